@@ -1,0 +1,65 @@
+"""The ``coworld-rl`` command line.
+
+Each subcommand lives in the module that owns it; this file only maps names to
+``module:function`` (imported lazily, so ``coworld-rl collect`` never imports the models).
+Every target is ``main(argv: list[str]) -> int | None`` and parses its own dataclass config.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": ("coworld_rl.envs.collect:main", "collect highway-env scenes into shards (+ the scene filter)"),
+    "eval": ("coworld_rl.eval.evaluate:main", "score a planner on a split: per-scene CSV, summary.json, PDMS tables"),
+    "pretrain vae": ("coworld_rl.pretrain.vae:main", "train the Wan video VAE on scene frames (Stage 1a)"),
+    "pretrain stage1": ("coworld_rl.pretrain.stage1:main", "train the action-conditioned world model (Stage 1)"),
+    "pretrain teachers": ("coworld_rl.pretrain.teachers:main", "train the frozen JEPA and geometry teachers"),
+    "pretrain stage2": ("coworld_rl.pretrain.stage2:main", "train the expert-token VLM (Stage 2)"),
+    "pretrain stage3": ("coworld_rl.pretrain.stage3:main", "train the HMEF diffusion planner (Stage 3)"),
+    "generate": ("coworld_rl.pretrain.generate:main", "world-model strips and GIFs for test scenes"),
+    "rl": ("coworld_rl.rl.train:main", "RL fine-tuning of the HMEF denoising chain"),
+    "quickstart": ("coworld_rl.quickstart:main", "the whole pipeline on a preset, ending in a PDMS table"),
+}
+
+
+def _usage() -> str:
+    width = max(len(k) for k in COMMANDS)
+    rows = "\n".join(f"  {name:<{width}}  {doc}" for name, (_, doc) in COMMANDS.items())
+    return f"usage: coworld-rl COMMAND [--preset tiny|full] [options]\n\ncommands:\n{rows}\n\n" \
+           "`coworld-rl COMMAND --help` lists a command's options."
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name = args[0]
+    if name == "pretrain":
+        if len(args) < 2 or args[1].startswith("-"):
+            print(_usage())
+            return 2
+        name = f"pretrain {args[1]}"
+        rest = args[2:]
+    else:
+        rest = args[1:]
+    if name not in COMMANDS:
+        print(f"coworld-rl: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    target, _ = COMMANDS[name]
+    module_name, func_name = target.split(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        if e.name and module_name.startswith(e.name):
+            print(f"coworld-rl: command {name!r} is not available in this version ({module_name} missing)", file=sys.stderr)
+            return 2
+        raise
+    result = getattr(module, func_name)(rest)
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

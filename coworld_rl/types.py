@@ -1,0 +1,254 @@
+"""Core data types shared by every part of coworld-rl.
+
+Shape legend (used in docstrings everywhere)::
+
+    B  batch                     G  samples per scene (group)
+    T  planned poses (8, 0.5 s)  D  pose dims = 3 (x, y, psi)
+    K  denoising steps           N  agents
+    S  10 Hz states (41 = 0..4 s) H  history poses (4: -1.5, -1.0, -0.5, 0 s)
+    E  expert token groups       L  lanes, P points per lane polyline
+    F  future frames (8, 2 Hz)   h, w  image height, width
+
+Frames: every pose in a :class:`Scene` is a *vehicle-centre* pose in the **ego frame** of the
+scene's current time: origin at the ego centre, +x along the ego heading, and highway-env's
+handedness kept (+y points to the driver's right, so a left lane change has y < 0 and a left turn
+has psi < 0). :mod:`coworld_rl.frames` converts between highway-env's world frame and this one.
+
+This module has no torch dependency: scenes are numpy records. :func:`collate` (in
+:mod:`coworld_rl.data`) turns a list of scenes into padded torch tensors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+T_PLAN = 8
+"""Planned poses per trajectory."""
+DT_PLAN = 0.5
+"""Seconds between planned poses (2 Hz)."""
+H_HIST = 4
+"""History poses, at -1.5, -1.0, -0.5 and 0 s."""
+S_STATES = 41
+"""10 Hz states over the 4 s horizon, t = 0.0 ... 4.0 s."""
+DT_SIM = 0.1
+"""Seconds between simulated / scored states (10 Hz)."""
+POSE_DIM = 3
+"""(x, y, psi)."""
+
+
+class Command(enum.IntEnum):
+    """Navigation command, as NAVSIM's driving command."""
+
+    LEFT = 0
+    STRAIGHT = 1
+    RIGHT = 2
+    UNKNOWN = 3
+
+    @property
+    def phrase(self) -> str:
+        return {0: "turn left", 1: "go straight", 2: "turn right", 3: "unknown"}[int(self)]
+
+
+SCENARIO_FAMILIES: tuple[str, ...] = ("highway", "merge", "intersection", "roundabout")
+"""The four scenario families. A scene's ``scenario`` is one of these."""
+
+EVENT_NAMES: tuple[str, ...] = ("lane_change", "braking", "turn", "cut_in", "leader_braking", "merge", "yield")
+"""Event tags a scene may carry (what happens in its 4 s future or at its start)."""
+
+
+class SceneValidationError(ValueError):
+    """A scene (or a shard holding it) is malformed. The message names the source and the field."""
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """Expected dtype kind and shape of one array field. ``None`` in a shape is a free size; a
+    string is a named size that must agree across fields of one scene."""
+
+    shape: tuple[int | str | None, ...]
+    kind: str  # numpy dtype kinds accepted: "f" float, "u" unsigned, "b" bool, "i" int
+    finite: bool = True
+
+
+@dataclass
+class Scene:
+    """One NAVSIM-style planning sample cut from a highway-env episode.
+
+    All poses and velocities are in the ego frame of the scene's current time (see module doc).
+    Angles are radians. Distances are metres, speeds m/s, accelerations m/s^2.
+    """
+
+    # --- identity -------------------------------------------------------------------------
+    scene_id: str
+    """Unique id: ``{scenario}-{variant}-s{seed}-e{episode}-t{time_ms}``."""
+    split: str
+    """``train`` or ``test`` (seed ranges are disjoint)."""
+    scenario: str
+    """Scenario family, one of :data:`SCENARIO_FAMILIES`."""
+    variant: str
+    """Generator inside the family, e.g. ``braking_leader``, ``cut_in``, ``lane_drop``, ``dense``."""
+    seed: int
+    episode: int
+    time: float
+    """Seconds since the episode started."""
+
+    # --- ego ------------------------------------------------------------------------------
+    history: np.ndarray
+    """(H, 3) float32: past ego poses at -1.5, -1.0, -0.5, 0 s; the last row is (0, 0, 0)."""
+    velocity: np.ndarray
+    """(2,) float32: ego velocity of the vehicle centre, ego frame."""
+    acceleration: np.ndarray
+    """(2,) float32: (d|v|/dt along heading, lateral = v * yaw rate), ego frame."""
+    yaw_rate: float
+    """rad/s at the current time."""
+    steering: float
+    """Front-wheel steering angle at the current time (rad, highway-env sign)."""
+    ego_size: np.ndarray
+    """(2,) float32: ego (length, width)."""
+    command: int
+    """:class:`Command` value."""
+    future: np.ndarray
+    """(T, 3) float32: the expert's next 8 poses at 2 Hz (ground truth)."""
+
+    # --- other agents (non-reactive log, 10 Hz) ----------------------------------------------
+    agents: np.ndarray
+    """(S, N, 5) float32: boxes (x, y, psi, length, width) at t = 0 ... 4 s. Zero where invalid."""
+    agents_valid: np.ndarray
+    """(S, N) bool: the agent exists at that state."""
+    agents_velocity: np.ndarray
+    """(S, N, 2) float32: agent velocity, ego frame."""
+
+    # --- map --------------------------------------------------------------------------------
+    lanes: np.ndarray
+    """(L, P, 2) float32: lane centreline polylines, in driving order, zero-padded."""
+    lanes_valid: np.ndarray
+    """(L, P) bool: which polyline points exist (a prefix of each row)."""
+    lane_widths: np.ndarray
+    """(L, P) float32: lane width at each point."""
+    lane_on_route: np.ndarray
+    """(L,) bool: lane belongs to the route's roadblocks (all same-direction lanes; DDC)."""
+    lane_on_centerline: np.ndarray
+    """(L,) bool: start lane and its successors along the route (EP, LK)."""
+    lane_in_junction: np.ndarray
+    """(L,) bool: lane lies inside an intersection or roundabout junction (LK skips it)."""
+    lane_speed_limit: np.ndarray
+    """(L,) float32: m/s."""
+
+    # --- frames -----------------------------------------------------------------------------
+    history_frames: np.ndarray
+    """(H, 3, h, w) uint8: ego-centred top-down RGB at -1.5 ... 0 s; the last one is :attr:`image`."""
+    future_frames: np.ndarray
+    """(F, 3, h, w) uint8: the same view at +0.5 ... +4.0 s."""
+
+    # --- labels, metric cache ----------------------------------------------------------------
+    events: tuple[str, ...] = ()
+    """Tags from :data:`EVENT_NAMES`."""
+    expert_crashed: bool = False
+    """The expert itself crashed within the scene's future (kept, flagged)."""
+    reference_progress: float = float("nan")
+    """PDM-Closed-style progress along the centreline (m): EP's reference; NaN until cached."""
+    cv_pdms: float = float("nan")
+    """Constant-velocity PDMS (filter cache); NaN until computed."""
+    expert_pdms: float = float("nan")
+    """Log-replay PDMS (filter cache); NaN until computed."""
+
+    SPECS: ClassVar[dict[str, FieldSpec]] = {
+        "history": FieldSpec((H_HIST, POSE_DIM), "f"),
+        "velocity": FieldSpec((2,), "f"),
+        "acceleration": FieldSpec((2,), "f"),
+        "ego_size": FieldSpec((2,), "f"),
+        "future": FieldSpec((T_PLAN, POSE_DIM), "f"),
+        "agents": FieldSpec((S_STATES, "N", 5), "f"),
+        "agents_valid": FieldSpec((S_STATES, "N"), "b"),
+        "agents_velocity": FieldSpec((S_STATES, "N", 2), "f"),
+        "lanes": FieldSpec(("L", "P", 2), "f"),
+        "lanes_valid": FieldSpec(("L", "P"), "b"),
+        "lane_widths": FieldSpec(("L", "P"), "f"),
+        "lane_on_route": FieldSpec(("L",), "b"),
+        "lane_on_centerline": FieldSpec(("L",), "b"),
+        "lane_in_junction": FieldSpec(("L",), "b"),
+        "lane_speed_limit": FieldSpec(("L",), "f"),
+        "history_frames": FieldSpec((H_HIST, 3, "h", "w"), "u"),
+        "future_frames": FieldSpec((T_PLAN, 3, "h", "w"), "u"),
+    }
+    """Array fields and their expected shapes; checked by :meth:`validate`."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def image(self) -> np.ndarray:
+        """(3, h, w) uint8: the current ego-centred top-down view."""
+        return self.history_frames[-1]
+
+    @property
+    def speed(self) -> float:
+        return float(np.hypot(*self.velocity))
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.agents.shape[1])
+
+    def validate(self, source: str = "") -> None:
+        """Check shapes, dtypes, finiteness and identity fields.
+
+        Raises :class:`SceneValidationError` naming ``source`` (a file, or the scene id) and the
+        field at fault.
+        """
+        where = source or f"scene {self.scene_id!r}"
+        sizes: dict[str, int] = {}
+        for name, spec in self.SPECS.items():
+            value = getattr(self, name)
+            if not isinstance(value, np.ndarray):
+                raise SceneValidationError(f"{where}: field {name!r} must be a numpy array, got {type(value).__name__}")
+            if value.dtype.kind not in spec.kind:
+                raise SceneValidationError(f"{where}: field {name!r} has dtype {value.dtype}, expected kind {spec.kind!r}")
+            if value.ndim != len(spec.shape):
+                raise SceneValidationError(
+                    f"{where}: field {name!r} has shape {value.shape}, expected {len(spec.shape)} dims {spec.shape}"
+                )
+            for dim, (got, want) in enumerate(zip(value.shape, spec.shape)):
+                if isinstance(want, int) and got != want:
+                    raise SceneValidationError(f"{where}: field {name!r} has shape {value.shape}, expected {spec.shape}")
+                if isinstance(want, str):
+                    if sizes.setdefault(want, got) != got:
+                        raise SceneValidationError(
+                            f"{where}: field {name!r} has {want}={got} in dim {dim}, other fields have {want}={sizes[want]}"
+                        )
+            if spec.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
+                raise SceneValidationError(f"{where}: field {name!r} holds NaN or inf")
+        for name in ("yaw_rate", "steering", "time"):
+            if not np.isfinite(getattr(self, name)):
+                raise SceneValidationError(f"{where}: field {name!r} is not finite: {getattr(self, name)!r}")
+        if self.scenario not in SCENARIO_FAMILIES:
+            raise SceneValidationError(f"{where}: field 'scenario' is {self.scenario!r}, expected one of {SCENARIO_FAMILIES}")
+        if self.split not in ("train", "test"):
+            raise SceneValidationError(f"{where}: field 'split' is {self.split!r}, expected 'train' or 'test'")
+        if int(self.command) not in {c.value for c in Command}:
+            raise SceneValidationError(f"{where}: field 'command' is {self.command!r}, expected 0..3")
+        unknown = set(self.events) - set(EVENT_NAMES)
+        if unknown:
+            raise SceneValidationError(f"{where}: field 'events' has unknown tags {sorted(unknown)}")
+        if np.abs(self.history[-1]).max() > 1e-3:
+            raise SceneValidationError(f"{where}: field 'history' must end at the ego origin, got {self.history[-1]}")
+
+    # --- (de)serialisation helpers, used by coworld_rl.data ---------------------------------------
+    ARRAY_FIELDS: ClassVar[tuple[str, ...]] = tuple(SPECS)
+    SCALAR_FIELDS: ClassVar[tuple[str, ...]] = (
+        "scene_id", "split", "scenario", "variant", "seed", "episode", "time", "yaw_rate", "steering",
+        "command", "events", "expert_crashed", "reference_progress", "cv_pdms", "expert_pdms",
+    )
+
+    def scalars(self) -> dict[str, Any]:
+        """JSON-ready identity, labels and metric-cache fields."""
+        out = {name: getattr(self, name) for name in self.SCALAR_FIELDS}
+        out["events"] = list(self.events)
+        return out
+
+    def replace(self, **changes: Any) -> "Scene":
+        return dataclasses.replace(self, **changes)
