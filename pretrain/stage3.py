@@ -1,0 +1,257 @@
+"""``coworld-rl pretrain stage3``: train the HMEF diffusion planner on the frozen Stage 2 model.
+
+::
+
+    coworld-rl pretrain stage3 --preset tiny --data DIR --stage2 runs/NAME/stage2 \
+        --teachers runs/NAME/teachers --out runs/NAME
+
+Steps: load the scenes; compute the frozen Stage 2 expert tokens and current-frame teacher tokens
+once per scene and cache them in ``runs/NAME/stage3/features/{train,test}.safetensors`` (keyed by
+scene ids and the source checkpoints, so a stale cache is recomputed); fit the action normaliser
+on the training split's futures; train :class:`~coworld_rl.models.hmef.HMEF` with the shared
+:class:`~coworld_rl.trainer.Trainer` (progress bar, ``metrics.jsonl``, checkpoints, resume);
+write ``alpha.json`` (learned fusion weights) and ``summary.json``.
+
+The checkpoint (``runs/NAME/stage3/checkpoint``) holds only the HMEF head (normaliser buffers
+included); its config names the Stage 2 and teachers checkpoints that
+:func:`coworld_rl.models.hmef.load_planner` loads beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from coworld_rl.checkpoint import find_checkpoint, to_jsonable
+from coworld_rl.data import atomic_write_json, iterate_batches, load_scenes, read_manifest
+from coworld_rl.models import hmef as H
+from coworld_rl.trainer import OptimConfig, Trainer
+
+STAGE = "stage3"
+
+
+@dataclass
+class Stage3Config:
+    """Stage 3 (HMEF) training job."""
+
+    data: Path = Path("data/tiny")
+    """Scene data directory (manifest.json + shards)."""
+    stage2: Path = Path("runs/tiny/stage2")
+    """Stage 2 run or checkpoint folder (the frozen expert-token VLM)."""
+    teachers: Path = Path("runs/tiny/teachers")
+    """Teachers run or checkpoint folder (frozen JEPA and geometry teachers)."""
+    out: Path = Path("runs/tiny")
+    """Run root; this stage writes to ``out/stage3``."""
+    model: H.HMEFConfig = field(default_factory=H.HMEFConfig)
+    """HMEF architecture and diffusion settings."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Optimiser, schedule, logging and checkpoint cadence."""
+    subset: str = "auto"
+    """Training scenes: ``all``, ``challenging``, or ``auto`` (challenging when the manifest has it)."""
+    limit_train: int = 0
+    """Use at most this many training scenes (0 = all)."""
+    limit_test: int = 0
+    """Use at most this many test scenes for the in-training evaluation (0 = all)."""
+    feature_batch: int = 32
+    """Scenes per forward pass of the frozen VLM / teachers when caching features."""
+    cache_features: bool = True
+    """Keep the frozen features on disk under ``out/stage3/features`` and reuse them."""
+    eval_every: int = 0
+    """Steps between test-split ADE evaluations (0: only at the end)."""
+    device: str = "cpu"
+    """Torch device."""
+    threads: int = 2
+    """torch.set_num_threads for this job."""
+
+    def __post_init__(self) -> None:
+        self.data, self.stage2, self.teachers, self.out = (Path(p) for p in (self.data, self.stage2, self.teachers, self.out))
+        if self.subset not in ("auto", "all", "challenging"):
+            raise ValueError(f"Stage3Config.subset must be auto/all/challenging, got {self.subset!r}")
+        for name in ("limit_train", "limit_test", "eval_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"Stage3Config.{name} must be >= 0, got {getattr(self, name)}")
+        if self.feature_batch < 1 or self.threads < 1:
+            raise ValueError("Stage3Config.feature_batch and threads must be >= 1")
+
+    @property
+    def run_dir(self) -> Path:
+        return self.out / STAGE
+
+
+def tiny() -> Stage3Config:
+    """A few minutes on 2 CPU cores."""
+    return Stage3Config(model=H.tiny(), optim=OptimConfig(steps=800, batch_size=32, lr=1e-3, warmup_steps=40,
+                                                          log_every=20, ckpt_every=200))
+
+
+def full() -> Stage3Config:
+    """Paper-like settings (the paper: 60k steps, batch 256, lr 2e-5 on 16 GPUs)."""
+    return Stage3Config(model=H.full(), optim=OptimConfig(steps=60000, batch_size=256, lr=2e-5, warmup_steps=1000,
+                                                          log_every=50, ckpt_every=2000),
+                        out=Path("runs/full"), data=Path("data/full"), stage2=Path("runs/full/stage2"),
+                        teachers=Path("runs/full/teachers"), feature_batch=64, device="cuda", threads=8)
+
+
+# ============================================================================================ data
+def training_scenes(data: Path, subset: str, limit: int = 0):
+    """Training split; ``auto`` picks "challenging" when the manifest lists it (else "all", warned)."""
+    if subset == "auto":
+        subset = "challenging" if read_manifest(data).get("challenging") else "all"
+        if subset == "all":
+            warnings.warn(f"{data}: manifest has no 'challenging' list; training Stage 3 on all scenes", stacklevel=2)
+    return load_scenes(data, "train", subset, limit=limit or None)
+
+
+def _pad_to(t: torch.Tensor, n: int) -> torch.Tensor:
+    return torch.nn.functional.pad(t, (0, 0, 0, n - t.shape[1])) if t.ndim == 3 else torch.nn.functional.pad(t, (0, n - t.shape[1]))
+
+
+def concat_features(parts: Sequence[H.HMEFFeatures]) -> H.HMEFFeatures:
+    """Concatenate feature batches along B, padding the variable-length ctx (and its mask)."""
+    n_ctx = max(p.ctx.shape[1] for p in parts)
+    out: dict[str, torch.Tensor] = {}
+    for name in parts[0].tensors():
+        ts = [getattr(p, name) for p in parts]
+        if name in ("ctx", "ctx_mask"):
+            ts = [_pad_to(t, n_ctx) for t in ts]
+        out[name] = torch.cat(ts, 0)
+    return H.HMEFFeatures.from_tensors(out)
+
+
+def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, desc: str = "features") -> H.HMEFFeatures:
+    """Frozen features of ``scenes`` in batches (CPU tensors), in scene order."""
+    from tqdm.auto import tqdm
+
+    parts = []
+    for batch in tqdm(iterate_batches(scenes, batch_size), total=-(-len(scenes) // batch_size), desc=desc, leave=False):
+        parts.append(H.compute_features(vlm, teachers, batch.to(device)).to("cpu"))
+    return concat_features(parts)
+
+
+def _cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
+    def meta(p: Path) -> str:
+        ckpt = find_checkpoint(p)
+        return f"{ckpt.resolve()}@{json.loads((ckpt / 'meta.json').read_text()).get('step')}:{(ckpt / 'model.safetensors').stat().st_mtime_ns}"
+
+    return {"scene_ids": json.dumps([s.scene_id for s in scenes]), "stage2": meta(stage2), "teachers": meta(teachers)}
+
+
+def cached_features(path: Path, scenes, vlm, teachers, cfg: Stage3Config, desc: str) -> H.HMEFFeatures:
+    """Load the feature cache at ``path`` if it matches (scenes and source checkpoints), else compute and write it."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    key = _cache_key(scenes, cfg.stage2, cfg.teachers)
+    if cfg.cache_features and path.is_file():
+        with safe_open(str(path), "pt") as f:
+            stored = f.metadata() or {}
+        if all(stored.get(k) == v for k, v in key.items()):
+            return H.HMEFFeatures.from_tensors(load_file(str(path)))
+    feats = compute_features_for(scenes, vlm, teachers, cfg.feature_batch, cfg.device, desc)
+    if cfg.cache_features:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        save_file({k: v.contiguous() for k, v in feats.tensors().items()}, str(tmp), metadata=key)
+        tmp.replace(path)
+    return feats
+
+
+def feature_batches(feats: H.HMEFFeatures, future: torch.Tensor, batch_size: int, seed: int, epoch: int, device: str):
+    """One shuffled epoch of (features, future) mini-batches; the order is seeded by (seed, epoch)."""
+    g = torch.Generator().manual_seed(seed * 100003 + epoch)
+    order = torch.randperm(future.shape[0], generator=g)
+    for i in range(0, len(order) - batch_size + 1, batch_size):  # drop the ragged tail
+        idx = order[i:i + batch_size]
+        yield feats.index(idx).to(device), future[idx].to(device)
+
+
+@torch.no_grad()
+def ade_fde(model: H.HMEF, feats: H.HMEFFeatures, future: torch.Tensor, steps: int | None = None,
+            seed: int = 0, batch_size: int = 256) -> dict[str, float]:
+    """Mean L2 displacement over the plan (ADE) and at its end (FDE), ODE sampling with seeded noise."""
+    g = torch.Generator().manual_seed(seed)
+    err = []
+    for i in range(0, future.shape[0], batch_size):
+        f = feats.index(slice(i, i + batch_size))
+        noise = torch.randn((f.batch_size, *model.noise_shape()), generator=g)
+        traj, _ = model.sample_from_condition(model.encode_condition(f), noise.to(future.device), steps)
+        err.append((traj[..., :2] - future[i:i + batch_size, :, :2]).norm(dim=-1))
+    e = torch.cat(err)
+    return {"ade": float(e.mean()), "fde": float(e[:, -1].mean())}
+
+
+# ============================================================================================ the job
+def load_frozen(cfg: Stage3Config):
+    """The frozen Stage 2 VLM and teachers (imported here: they belong to the Stage 2 engineer)."""
+    from coworld_rl.models.teachers import Teachers
+    from coworld_rl.models.vlm import ExpertVLM
+
+    vlm = ExpertVLM.from_checkpoint(find_checkpoint(cfg.stage2), device=cfg.device)
+    teachers = Teachers.from_checkpoint(find_checkpoint(cfg.teachers), device=cfg.device)
+    for m in (vlm, teachers):
+        if isinstance(m, torch.nn.Module):
+            m.eval().requires_grad_(False)
+    return vlm, teachers
+
+
+def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str, Any]:
+    """Run the Stage 3 job; ``vlm`` / ``teachers`` may be passed in (tests), else loaded from cfg."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.optim.seed)
+    cfg.data, cfg.stage2, cfg.teachers = cfg.data.resolve(), cfg.stage2.resolve(), cfg.teachers.resolve()
+    if vlm is None or teachers is None:
+        vlm, teachers = load_frozen(cfg)
+    train_scenes = training_scenes(cfg.data, cfg.subset, cfg.limit_train)
+    test_scenes = load_scenes(cfg.data, "test", "all", limit=cfg.limit_test or None)
+    if len(train_scenes) < 1:
+        raise ValueError(f"{cfg.data}: no training scenes")
+    feat_dir = cfg.run_dir / "features"
+    f_train = cached_features(feat_dir / "train.safetensors", train_scenes, vlm, teachers, cfg, "stage3 features (train)")
+    y_train = torch.stack([torch.from_numpy(s.future) for s in train_scenes]).float()
+    f_test = y_test = None
+    if test_scenes:
+        f_test = cached_features(feat_dir / "test.safetensors", test_scenes, vlm, teachers, cfg, "stage3 features (test)")
+        y_test = torch.stack([torch.from_numpy(s.future) for s in test_scenes]).float()
+
+    dims = H.input_dims(f_train)
+    model = H.HMEF(cfg.model, dims).to(cfg.device)
+    model.normalizer.fit(y_train, per_step=cfg.model.norm_per_step, margin=cfg.model.norm_margin)
+    trainer = Trainer(model, cfg.optim, cfg.run_dir, stage=STAGE, config={"stage3": cfg, "inputs": dims},
+                      parent=find_checkpoint(cfg.stage2))
+    bs = min(cfg.optim.batch_size, len(train_scenes))
+    eval_fn = (lambda: ade_fde(model, f_test.to(cfg.device), y_test.to(cfg.device))) if f_test is not None else None
+    metrics = trainer.fit(lambda b: model.loss(*b),
+                          lambda epoch: feature_batches(f_train, y_train, bs, cfg.optim.seed, epoch, cfg.device),
+                          eval_fn=eval_fn, eval_every=cfg.eval_every, desc="stage3 HMEF")
+    alpha = model.alpha_dict()
+    atomic_write_json(cfg.run_dir / "alpha.json", {"alpha": alpha, "experts": list(model.experts),
+                                                   "paper": {"dyn": 0.35, "sem": 0.19, "geo": 0.15, "traj": 0.31}})
+    summary = {"step": trainer.step, "metrics": metrics, "alpha": alpha, "inputs": to_jsonable(dims),
+               "n_train": len(train_scenes), "n_test": len(test_scenes),
+               "n_params": sum(p.numel() for p in model.parameters()), "checkpoint": str(trainer.ckpt_dir)}
+    atomic_write_json(cfg.run_dir / "summary.json", summary)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    from coworld_rl.config import cli
+
+    cfg = cli({"tiny": tiny, "full": full}, argv, prog="coworld-rl pretrain stage3",
+              description="Train the HMEF diffusion planner (Stage 3) on the frozen Stage 2 model.")
+    summary = train(cfg)
+    a = ", ".join(f"{k} {v:.3f}" for k, v in summary["alpha"].items())
+    m = summary["metrics"]
+    print(f"stage3 done at step {summary['step']}: loss {m.get('loss', float('nan')):.4f}, "
+          f"test ADE {m.get('eval/ade', float('nan')):.3f} m, FDE {m.get('eval/fde', float('nan')):.3f} m")
+    print(f"learned fusion weights α: {a}  (paper: dyn 0.35, sem 0.19, geo 0.15, traj 0.31)")
+    print(f"checkpoint: {summary['checkpoint']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
