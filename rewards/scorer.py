@@ -1,0 +1,518 @@
+"""NAVSIM v1.1 PDMS and v2 EPDMS, batched over scenes x candidates in torch (pdms_report.md §1, §4).
+
+``score(scenes_or_context, trajectories (B, G, T, 3)) -> PDMSResult`` of ``(B, G)`` tensors.
+
+Pipeline per candidate (all candidates at once): centre-pose plan -> rear-axle reference at 10 Hz
+-> LQR + kinematic bicycle (:mod:`coworld_rl.rewards.simulate`) -> 41 states -> sub-metrics
+against the logged (non-reactive) agents and the lane map -> aggregation.
+
+Sub-metrics (NAVSIM names; ``B, G`` shaped):
+
+* ``nc``  no at-fault collision, first-contact rule per (candidate, agent): STOPPED_EGO and
+  ACTIVE_REAR are not at fault, STOPPED_TRACK and ACTIVE_FRONT are, ACTIVE_LATERAL only while the
+  ego straddles lanes or is off road. Every agent is a vehicle, so an at-fault contact gives 0;
+  highway-env has **no static objects**, so NAVSIM's 0.5 penalty never occurs.
+* ``dac`` drivable area: 0 if any ego corner at any state is outside every lane (see
+  :mod:`coworld_rl.rewards.geometry` for the boundary tolerance).
+* ``ddc`` driving direction (v2 rule, with the junction exemption): 1 / 0.5 / 0 from the distance
+  driven outside the route's lanes within any 1 s window (< 2 m / < 6 m / more).
+* ``ttc`` v1 time-to-collision (t = 0..40, agent frames up to 4.9 s: past 4 s the log is extended
+  by constant velocity). ``ttc_v2`` is v2's (t = 0..31) and enters EPDMS.
+* ``ep`` ego progress (v1 value) against ``scene.reference_progress``, pairwise, 5 m threshold;
+  ``ep_v2`` is v2's unmasked, clipped variant. ``progress`` is the raw centreline progress (m).
+* ``comfort`` v1 comfort (six Savitzky-Golay checks on the 41 states).
+* ``lk`` lane keeping, ``hc`` history comfort, ``ec`` extended (two-frame) comfort (v2).
+  ``ec`` compares with the previous frame's simulated states; pass ``previous_states`` (e.g. the
+  ``states`` of the previous frame's result); without them ``ec`` is 1 (and keeps its weight 2).
+* ``tlc`` traffic-light compliance: highway-env has **no traffic lights**, so it is 1 everywhere.
+* ``pdms = nc * dac * (5 ep + 5 ttc + 2 comfort) / 12``.
+* ``epdms = nc' dac' ddc' tlc' * (5 ep_v2 + 5 ttc_v2' + 2 lk' + 2 hc + 2 ec) / 16`` with NAVSIM
+  v2.2's human penalty filter (m' = 1 where the logged expert scores m = 0); ``epdms_star`` is the
+  same without the filter (the paper's pre-fix EPDMS*).
+
+EP reference. ``reference_progress`` is the PDM-Closed-style planner's raw progress times its
+multiplier (NC * DAC), computed once per scene by :func:`coworld_rl.rewards.metric_cache`; the
+candidate's EP is ``p m / max(ref, p m)`` when that max exceeds 5 m. ``ep_mode="group"``
+normalises over the candidates of each scene instead (PDM-Closed's own internal scoring).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from coworld_rl.types import S_STATES, T_PLAN, Scene
+from coworld_rl.rewards.context import ScoringContext
+from coworld_rl.rewards.geometry import boxes_intersect, box_corners, cos_angle_to, points_in_grid
+from coworld_rl.rewards.savgol import savgol
+from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate
+
+# --- NAVSIM scorer constants (PDMScorerConfig, v1 L35-58 / v2 L40-73) -------------------------
+PROGRESS_WEIGHT, TTC_WEIGHT, COMFORT_WEIGHT = 5.0, 5.0, 2.0
+LANE_KEEPING_WEIGHT, HISTORY_COMFORT_WEIGHT, EXTENDED_COMFORT_WEIGHT = 2.0, 2.0, 2.0
+PROGRESS_DISTANCE_THRESHOLD = 5.0
+STOPPED_EGO_SPEED = 0.05  # NC: STOPPED_EGO
+TTC_STOPPED_SPEED = 5e-3
+TTC_OFFSETS = (0, 3, 6, 9)  # 0, 0.3, 0.6, 0.9 s
+TTC_V2_LAST_STEP = 31
+DDC_HORIZON = 10
+DDC_COMPLIANCE, DDC_VIOLATION = 2.0, 6.0
+LK_STEPS = 20
+COS_AHEAD = math.cos(math.radians(30.0))
+COS_BEHIND = math.cos(math.radians(150.0))
+# comfort bounds (pdm_comfort_metrics.py)
+LON_ACC = (-4.05, 2.40)
+LAT_ACC = 4.89
+JERK = 8.37
+LON_JERK = 4.13
+YAW_ACC = 1.93
+YAW_RATE = 0.95
+EC_LIMITS = {"acc": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_acc": 0.1}
+DT = 0.1
+CANDIDATE_CHUNK = 1024
+"""Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
+
+METRIC_KEYS = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms")
+"""The sub-metrics and aggregates every consumer reads (summary.json, rewards)."""
+
+
+@dataclass
+class PDMSResult(Mapping):
+    """Per-candidate scores, each ``(B, G)`` float64. Dict access: ``result["pdms"]``; iteration
+    runs over :data:`METRIC_KEYS` plus the extras (``progress, ttc_v2, ep_v2, tlc, epdms_star``).
+    ``states`` (not a key) holds the simulated rear-axle states, a dict of ``(B, G, S)`` tensors
+    (see :data:`~coworld_rl.rewards.simulate.STATE_KEYS`), to pass as the next frame's
+    ``previous_states``."""
+
+    nc: torch.Tensor
+    dac: torch.Tensor
+    ddc: torch.Tensor
+    ttc: torch.Tensor
+    ep: torch.Tensor
+    comfort: torch.Tensor
+    pdms: torch.Tensor
+    lk: torch.Tensor
+    hc: torch.Tensor
+    ec: torch.Tensor
+    epdms: torch.Tensor
+    progress: torch.Tensor
+    ttc_v2: torch.Tensor
+    ep_v2: torch.Tensor
+    tlc: torch.Tensor
+    epdms_star: torch.Tensor
+    states: dict[str, torch.Tensor] | None = field(default=None, repr=False)
+
+    def _keys(self) -> list[str]:
+        return [f.name for f in fields(self) if f.name != "states"]
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        if key not in self._keys():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self):
+        return iter(self._keys())
+
+    def __len__(self) -> int:
+        return len(self._keys())
+
+
+# ============================================================================== simulation
+def _as_trajectories(trajectories, batch: int) -> torch.Tensor:
+    """Validate ``(B, G, T, 3)`` plans and return them as float64."""
+    t = torch.as_tensor(trajectories)
+    if t.dim() != 4 or t.shape[-1] != 3:
+        raise ValueError(f"score: trajectories must have shape (B, G, T, 3), got {tuple(t.shape)}")
+    if t.shape[0] != batch:
+        raise ValueError(f"score: trajectories have B={t.shape[0]} but {batch} scenes were given")
+    if t.shape[2] != T_PLAN:
+        raise ValueError(f"score: trajectories have horizon T={t.shape[2]}, expected {T_PLAN} poses at 2 Hz (4 s)")
+    if t.shape[1] < 1:
+        raise ValueError("score: trajectories have G=0 candidates")
+    t = t.detach().to(torch.float64)
+    if not torch.isfinite(t).all():
+        bad = (~torch.isfinite(t)).nonzero()[0].tolist()
+        raise ValueError(f"score: trajectories hold NaN/inf (first at index {bad})")
+    return t
+
+
+def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``traj (B, G, T, 3)`` centre poses -> simulated rear-axle states, dict of ``(B, G, S)``."""
+    b, g = traj.shape[:2]
+    rep = lambda x: x[:, None].expand(b, g).reshape(-1)  # noqa: E731
+    offset = rep(ctx.length / 2)
+    ref = reference_poses(traj.reshape(b * g, T_PLAN, 3), offset)
+    zero = torch.zeros_like(offset)
+    init = {key: zero for key in STATE_KEYS}
+    init.update(x=-offset, vx=rep(ctx.v0), ax=rep(ctx.ax0), ay=rep(ctx.ay0), steering=rep(ctx.steering0),
+                yaw_rate=rep(ctx.yaw_rate0))
+    states = simulate(ref, init, rep(ctx.length))
+    return {k: v.reshape(b, g, -1) for k, v in states.items()}
+
+
+# ============================================================================== map queries
+def _lane_hits(grid: dict, px: torch.Tensor, py: torch.Tensor, n_lanes: int) -> torch.Tensor:
+    """``px, py (B, Q)`` -> ``(B, Q, n_lanes)`` bool: which lanes' areas contain each point."""
+    hit, owner = points_in_grid(px, py, grid["origin"], grid["nx"], grid["ny"], grid["cell_data"])
+    owner = torch.where(hit, owner, torch.full_like(owner, n_lanes))
+    out = torch.zeros(px.shape + (n_lanes + 1,), dtype=torch.bool, device=px.device)
+    out.scatter_(2, owner, True)
+    return out[..., :n_lanes]
+
+
+def ego_geometry(ctx: ScoringContext, st: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Centre, rear axle, speed and box of every state: ``(B, G, S)`` tensors, corners ``(B, G, S, 4, 2)``."""
+    d = (ctx.length / 2)[:, None, None]
+    c, s = torch.cos(st["heading"]), torch.sin(st["heading"])
+    cx, cy = st["x"] + d * c, st["y"] + d * s
+    corners = box_corners(cx, cy, st["heading"], ctx.length[:, None, None], ctx.width[:, None, None])
+    return {"cx": cx, "cy": cy, "rx": st["x"], "ry": st["y"], "h": st["heading"], "cos": c, "sin": s,
+            "speed": torch.hypot(st["vx"], st["vy"]), "corners": corners}
+
+
+def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """NAVSIM ``_calculate_ego_area`` per state (pdms_report §4.0), ``(B, G, S)`` bool each:
+    ``non_drivable``, ``multiple_lanes``, ``oncoming`` (centre in no route lane), ``centre_junction``,
+    ``rear_junction``."""
+    b, g, s = geo["cx"].shape
+    pts = torch.cat([geo["corners"], torch.stack([geo["cx"], geo["cy"]], -1)[..., None, :],
+                     torch.stack([geo["rx"], geo["ry"]], -1)[..., None, :]], -2)  # (B, G, S, 6, 2)
+    n_lanes = ctx.lane_on_route.shape[1]
+    hits = _lane_hits(ctx.lanes, pts[..., 0].reshape(b, -1), pts[..., 1].reshape(b, -1), n_lanes)
+    hits = hits.reshape(b, g, s, 6, n_lanes)
+    corners = hits[..., :4, :]
+    in_any = corners.any(-1)                                     # (B, G, S, 4)
+    any_corner = corners.any(-2)                                 # (B, G, S, L)
+    all_corner = corners.all(-2)
+    route = ctx.lane_on_route[:, None, None, :]
+    junction = ctx.lane_in_junction[:, None, None, :]
+    return {
+        "non_drivable": ~in_any.all(-1),
+        "multiple_lanes": (any_corner.sum(-1) > 1) & ~all_corner.any(-1),
+        "oncoming": ~(hits[..., 4, :] & route).any(-1),
+        "centre_junction": (hits[..., 4, :] & junction).any(-1),
+        "rear_junction": (hits[..., 5, :] & junction).any(-1),
+    }
+
+
+# ============================================================================== collisions
+def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``(B, G, S, 4, N)`` bool: ego box at state t shifted by k*speed*heading (k = 0, 0.3, 0.6,
+    0.9 s) intersects agent n at frame t + k. Broad phase by bounding circles, exact SAT on the rest."""
+    b, g, s = geo["cx"].shape
+    dev = geo["cx"].device
+    k_steps = torch.tensor(TTC_OFFSETS, device=dev)
+    delta = (k_steps.to(torch.float64) * DT)
+    shift = geo["speed"][..., None] * delta                                  # (B, G, S, 4)
+    ex = geo["cx"][..., None] + shift * geo["cos"][..., None]
+    ey = geo["cy"][..., None] + shift * geo["sin"][..., None]
+    frame = torch.arange(s, device=dev)[:, None] + k_steps[None]             # (S, 4)
+    ag = ctx.agents[:, frame]                                                # (B, S, 4, N, 5)
+    valid = ctx.agents_valid[:, frame]                                       # (B, S, 4, N)
+    r_e = 0.5 * torch.hypot(ctx.length, ctx.width)[:, None, None, None, None]
+    r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])[:, None]                 # (B, 1, S, 4, N)
+    dx = ag[:, None, ..., 0] - ex[..., None]
+    dy = ag[:, None, ..., 1] - ey[..., None]
+    near = (dx * dx + dy * dy <= (r_e + r_a) ** 2 + 1e-9) & valid[:, None]
+    idx = near.nonzero(as_tuple=True)
+    out = torch.zeros_like(near)
+    if idx[0].numel():
+        ib, ig, it, ik, ia = idx
+        agent = ag[ib, it, ik, ia]
+        hit = boxes_intersect(ex[ib, ig, it, ik], ey[ib, ig, it, ik], geo["h"][ib, ig, it], ctx.length[ib], ctx.width[ib],
+                              agent[:, 0], agent[:, 1], agent[:, 2], agent[:, 3], agent[:, 4])
+        out[idx] = hit
+    return out
+
+
+def _first_true(mask: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(any, index of the first True) along ``dim``."""
+    return mask.any(dim), mask.to(torch.uint8).argmax(dim)
+
+
+def collision_metrics(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]
+                      ) -> dict[str, torch.Tensor]:
+    """NC (§4.1) and TTC v1/v2 (§4.6) with NAVSIM's first-contact rules, ``(B, G)`` each."""
+    b, g, s = geo["cx"].shape
+    contact = _contacts(ctx, geo)                                            # (B, G, S, 4, N)
+    n = contact.shape[-1]
+    dev = contact.device
+    bi = torch.arange(b, device=dev)[:, None, None]
+    gi = torch.arange(g, device=dev)[None, :, None]
+    ni = torch.arange(n, device=dev)[None, None, :]
+    lateral_fault = flags["multiple_lanes"] | flags["non_drivable"]
+    # --- NC: classify each agent's first contact ---
+    has, tf = _first_true(contact[..., 0, :], 2)                             # (B, G, N)
+    agent = ctx.agents[bi, tf, ni]                                           # (B, G, N, 5)
+    h = geo["h"][bi, gi, tf]
+    cos_h, sin_h = torch.cos(h), torch.sin(h)
+    rx, ry = geo["rx"][bi, gi, tf], geo["ry"][bi, gi, tf]
+    behind = cos_angle_to(cos_h, sin_h, rx, ry, agent[..., 0], agent[..., 1]) < COS_BEHIND
+    half = (ctx.length / 2)[:, None, None]
+    bx, by = geo["cx"][bi, gi, tf] + half * cos_h, geo["cy"][bi, gi, tf] + half * sin_h
+    front = boxes_intersect(bx, by, h, torch.zeros_like(bx), ctx.width[:, None, None],
+                            agent[..., 0], agent[..., 1], agent[..., 2], agent[..., 3], agent[..., 4])
+    stopped_ego = geo["speed"][bi, gi, tf] <= STOPPED_EGO_SPEED
+    at_fault = has & ~stopped_ego & (ctx.agent_stopped[:, None, :] | (~behind & (front | lateral_fault[bi, gi, tf])))
+    nc = torch.where(at_fault.any(-1), 0.0, 1.0).to(torch.float64)
+    # --- TTC: each agent's first non-skipped event in (t, k) order ---
+    moving = (geo["speed"] >= TTC_STOPPED_SPEED)[..., None, None]
+    events = (contact & moving).permute(0, 1, 4, 2, 3)                     # (B, G, N, S, 4)
+    ttc_flag = lateral_fault | flags["rear_junction"]
+
+    def ttc(last_step: int) -> torch.Tensor:
+        ev = events[:, :, :, :last_step + 1].reshape(b, g, n, -1)
+        has_e, e = _first_true(ev, 3)
+        t_e, k_e = e // len(TTC_OFFSETS), e % len(TTC_OFFSETS)
+        frame = t_e + torch.tensor(TTC_OFFSETS, device=dev)[k_e]
+        ag = ctx.agents[bi, frame, ni]
+        he = geo["h"][bi, gi, t_e]
+        cosv = cos_angle_to(torch.cos(he), torch.sin(he), geo["rx"][bi, gi, t_e], geo["ry"][bi, gi, t_e], ag[..., 0], ag[..., 1])
+        fail = has_e & ((cosv > COS_AHEAD) | (ttc_flag[bi, gi, t_e] & (cosv >= COS_BEHIND)))
+        return torch.where(fail.any(-1), 0.0, 1.0).to(torch.float64)
+
+    return {"nc": nc, "ttc": ttc(s - 1), "ttc_v2": ttc(min(TTC_V2_LAST_STEP, s - 1))}
+
+
+# ============================================================================== map metrics
+def progress_along(ctx: ScoringContext, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+    """shapely ``LineString.project`` of points ``(B, Q)`` onto each scene's centreline -> ``(B, Q)``."""
+    cl = ctx.centerline
+    sx, sy = cl["start"][:, None, :, 0], cl["start"][:, None, :, 1]
+    ux, uy = cl["direction"][:, None, :, 0], cl["direction"][:, None, :, 1]
+    ln = cl["length"][:, None]
+    rx, ry = px[..., None] - sx, py[..., None] - sy
+    sc = torch.minimum((rx * ux + ry * uy).clamp_min(0.0), ln)
+    d2 = (rx - sc * ux) ** 2 + (ry - sc * uy) ** 2
+    d2 = torch.where(cl["radius0"][:, None] > 0, d2, torch.full_like(d2, float("inf")))
+    j = d2.argmin(-1, keepdim=True)
+    return (cl["cumlen"][:, None].expand_as(d2).gather(-1, j) + sc.gather(-1, j))[..., 0]
+
+
+def driving_direction(geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]) -> torch.Tensor:
+    """DDC (v2, §4.3): ``(B, G)`` in {0, 0.5, 1}."""
+    step = torch.hypot(torch.diff(geo["cx"], dim=-1), torch.diff(geo["cy"], dim=-1))
+    step = torch.cat([torch.zeros_like(step[..., :1]), step], -1)
+    step = step * (flags["oncoming"] & ~flags["centre_junction"])
+    csum = torch.cumsum(step, -1)
+    lagged = torch.cat([torch.zeros_like(csum[..., :DDC_HORIZON + 1]), csum[..., :-(DDC_HORIZON + 1)]], -1)
+    worst = (csum - lagged).amax(-1)
+    return torch.where(worst < DDC_COMPLIANCE, 1.0, torch.where(worst < DDC_VIOLATION, 0.5, 0.0)).to(torch.float64)
+
+
+def lane_keeping(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]) -> torch.Tensor:
+    """LK (v2, §4.10): 0 if the centre is > 0.5 m off the centreline for 20 consecutive
+    non-junction states (junction states neither count nor reset)."""
+    b, g, s = geo["cx"].shape
+    hits = _lane_hits(ctx.centerline, geo["cx"].reshape(b, -1), geo["cy"].reshape(b, -1), 1)
+    off = ~hits[..., 0].reshape(b, g, s)
+    skip = flags["centre_junction"]
+    count = torch.cumsum((off & ~skip).to(torch.int64), -1)
+    reset = ~off & ~skip
+    t = torch.arange(s, device=off.device).expand_as(count)
+    last_reset = torch.cummax(torch.where(reset, t, torch.full_like(t, -1)), -1).values
+    base = torch.where(last_reset >= 0, count.gather(-1, last_reset.clamp_min(0)), torch.zeros_like(count))
+    return torch.where((count - base).amax(-1) >= LK_STEPS, 0.0, 1.0).to(torch.float64)
+
+
+# ============================================================================== comfort
+def phase_unwrap(h: torch.Tensor) -> torch.Tensor:
+    """NAVSIM ``_phase_unwrap``: ``h - 2 pi cumsum(round(diff(h) / 2 pi))``."""
+    adj = torch.cumsum(torch.round(torch.diff(h, dim=-1) / (2 * math.pi)), -1)
+    return h - 2 * math.pi * torch.cat([torch.zeros_like(h[..., :1]), adj], -1)
+
+
+def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    return ((x > lo) & (x < hi)).all(-1)
+
+
+def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """v1 comfort (§4.7) on ``(..., n)`` signals -> ``(...)`` float64 in {0, 1}."""
+    n = ax.shape[-1]
+    lon = savgol(ax, n, 2)
+    lat = savgol(ay, n, 2)
+    jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), n, 2, deriv=1, delta=DT)
+    lon_jerk = savgol(savgol(ax, 8, 2), n, 2, deriv=1, delta=DT)
+    yaw = phase_unwrap(heading)
+    yaw_acc = savgol(yaw, 5, 3, deriv=2, delta=DT)   # window 5: NAVSIM drops the caller's window
+    yaw_rate = savgol(yaw, 5, 2, deriv=1, delta=DT)
+    ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
+          & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(yaw_acc, -YAW_ACC, YAW_ACC)
+          & _within(yaw_rate, -YAW_RATE, YAW_RATE))
+    return ok.to(torch.float64)
+
+
+def comfort_v2(ax, ay, heading, yaw_rate, yaw_acc, rear_to_centre) -> torch.Tensor:
+    """v2 comfort (history comfort's check, §4.8) on ``(..., n)`` signals -> ``(...)`` in {0, 1}.
+    Longitudinal acceleration is NAVSIM's "centre" value ``ax + d w^2 + d alpha`` (its sign
+    convention, kept), lateral is ``ay``; windows 8 / 15 / 5."""
+    d = rear_to_centre[..., None]
+    ax_c = ax + d * yaw_rate**2 + d * yaw_acc
+    lon = savgol(ax_c, 8, 2)
+    lat = savgol(ay, 8, 2)
+    jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), 15, 2, deriv=1, delta=DT)
+    lon_jerk = savgol(savgol(ax_c, 8, 2), 15, 2, deriv=1, delta=DT)
+    yaw = phase_unwrap(heading)
+    y_acc = savgol(yaw, 5, 3, deriv=2, delta=DT)
+    y_rate = savgol(yaw, 5, 2, deriv=1, delta=DT)
+    ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
+          & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(y_acc, -YAW_ACC, YAW_ACC)
+          & _within(y_rate, -YAW_RATE, YAW_RATE))
+    return ok.to(torch.float64)
+
+
+def history_comfort(ctx: ScoringContext, st: dict[str, torch.Tensor]) -> torch.Tensor:
+    """HC (§4.8): v2 comfort over the 14 past states + the 41 simulated states, ``(B, G)``."""
+    b, g, _ = st["ax"].shape
+    cat = {k: torch.cat([ctx.past[k][:, None].expand(b, g, -1), st[key]], -1)
+           for k, key in (("heading", "heading"), ("ax", "ax"), ("ay", "ay"), ("yaw_rate", "yaw_rate"), ("yaw_acc", "yaw_acc"))}
+    # the past headings live in the same (current ego) frame as the simulated ones
+    return comfort_v2(cat["ax"], cat["ay"], cat["heading"], cat["yaw_rate"], cat["yaw_acc"],
+                      (ctx.length / 2)[:, None].expand(b, g))
+
+
+def _ec_features(ax, ay, heading) -> dict[str, torch.Tensor]:
+    acc = savgol(torch.hypot(ax, ay), 8, 2)
+    yaw = phase_unwrap(heading)
+    return {"acc": acc, "jerk": savgol(acc, 15, 2, deriv=1, delta=DT),
+            "yaw_rate": savgol(yaw, 5, 2, deriv=1, delta=DT), "yaw_acc": savgol(yaw, 5, 2, deriv=2, delta=DT)}
+
+
+def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] | None, overlap_shift: int = 5) -> torch.Tensor:
+    """EC (§4.9): RMS differences of acceleration, jerk, yaw rate and yaw acceleration between
+    this frame's states ``[:-5]`` and the previous frame's ``[5:]`` (0.5 s earlier). ``prev``: dict
+    with ``ax, ay, heading`` of shape ``(B, G or 1, S)``; None gives 1."""
+    b, g, s = st["ax"].shape
+    if prev is None:
+        return torch.ones(b, g, dtype=torch.float64, device=st["ax"].device)
+    for k in ("ax", "ay", "heading"):
+        if k not in prev:
+            raise ValueError(f"score: previous_states lacks key {k!r}")
+        if prev[k].dim() != 3 or prev[k].shape[0] != b or prev[k].shape[1] not in (1, g) or prev[k].shape[2] != s:
+            raise ValueError(f"score: previous_states[{k!r}] has shape {tuple(prev[k].shape)}, expected ({b}, {g} or 1, {s})")
+    cur = _ec_features(st["ax"][..., :-overlap_shift], st["ay"][..., :-overlap_shift], st["heading"][..., :-overlap_shift])
+    p = {k: torch.as_tensor(prev[k], dtype=torch.float64)[..., overlap_shift:].expand(b, g, -1) for k in ("ax", "ay", "heading")}
+    old = _ec_features(p["ax"], p["ay"], p["heading"])
+    ok = torch.ones(b, g, dtype=torch.bool, device=st["ax"].device)
+    for k, limit in EC_LIMITS.items():
+        ok &= torch.sqrt(((cur[k] - old[k]) ** 2).mean(-1)) <= limit
+    return ok.to(torch.float64)
+
+
+# ============================================================================== per-candidate metrics
+def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict | None = None,
+                keep_states: bool = False) -> dict[str, torch.Tensor]:
+    """Every sub-metric before aggregation, ``(B, G)`` each, for validated plans ``(B, G, T, 3)``."""
+    st = simulate_candidates(ctx, traj)
+    geo = ego_geometry(ctx, st)
+    flags = area_flags(ctx, geo)
+    out = collision_metrics(ctx, geo, flags)
+    out["dac"] = (~flags["non_drivable"].any(-1)).to(torch.float64)
+    out["ddc"] = driving_direction(geo, flags)
+    b, g, s = geo["cx"].shape
+    proj = progress_along(ctx, torch.stack([geo["cx"][..., 0], geo["cx"][..., -1]], -1).reshape(b, -1),
+                          torch.stack([geo["cy"][..., 0], geo["cy"][..., -1]], -1).reshape(b, -1)).reshape(b, g, 2)
+    out["progress"] = (proj[..., 1] - proj[..., 0]).clamp_min(0.0)
+    out["comfort"] = comfort_v1(st["ax"], st["ay"], st["heading"])
+    out["lk"] = lane_keeping(ctx, geo, flags)
+    out["hc"] = history_comfort(ctx, st)
+    out["ec"] = extended_comfort(st, previous_states)
+    if keep_states:
+        out["states"] = st
+    return out
+
+
+def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_states: bool) -> dict[str, Any]:
+    b, g = traj.shape[:2]
+    step = max(1, CANDIDATE_CHUNK // b)
+    parts = []
+    for j in range(0, g, step):
+        prev = None
+        if previous_states is not None:
+            prev = {k: (v if v.shape[1] == 1 else v[:, j:j + step]) for k, v in previous_states.items() if torch.is_tensor(v)}
+        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states))
+    out: dict[str, Any] = {}
+    for k in parts[0]:
+        if k == "states":
+            out[k] = {s: torch.cat([p[k][s] for p in parts], 1) for s in parts[0][k]}
+        else:
+            out[k] = torch.cat([p[k] for p in parts], 1)
+    return out
+
+
+def _human_metrics(ctx: ScoringContext) -> dict[str, torch.Tensor]:
+    """The logged expert's sub-metrics (B, 1), scored alone without history (NAVSIM v2 human
+    filter); cached on the context."""
+    if "human" not in ctx.extras:
+        ctx.extras["human"] = raw_metrics(ctx, ctx.future[:, None])
+    return ctx.extras["human"]
+
+
+def aggregate(raw: dict[str, torch.Tensor], reference: torch.Tensor | None, human: dict[str, torch.Tensor] | None,
+              ep_mode: str = "reference") -> dict[str, torch.Tensor]:
+    """PDMS (v1) and EPDMS (v2) from raw sub-metrics ``(B, G)``; ``reference (B,)`` progress."""
+    p = raw["progress"]
+    mult1 = raw["nc"] * raw["dac"]
+    mult2 = mult1 * raw["ddc"]
+    if ep_mode == "reference":
+        ref = reference[:, None]
+        m1 = torch.maximum(ref, p * mult1)
+        m2 = torch.maximum(ref, p * mult2)
+    elif ep_mode == "group":
+        m1 = (p * mult1).amax(1, keepdim=True).expand_as(p)
+        m2 = (p * mult2).amax(1, keepdim=True).expand_as(p)
+    else:
+        raise ValueError(f"ep_mode must be 'reference' or 'group', got {ep_mode!r}")
+    ep = torch.where(m1 > PROGRESS_DISTANCE_THRESHOLD, p * mult1 / m1.clamp_min(1e-12), (mult1 > 0).to(p.dtype))
+    ep2 = torch.where(m2 > PROGRESS_DISTANCE_THRESHOLD, (p / m2.clamp_min(1e-12)).clamp(0.0, 1.0), torch.ones_like(p))
+    pdms = mult1 * (PROGRESS_WEIGHT * ep + TTC_WEIGHT * raw["ttc"] + COMFORT_WEIGHT * raw["comfort"]) / (
+        PROGRESS_WEIGHT + TTC_WEIGHT + COMFORT_WEIGHT)
+    tlc = torch.ones_like(p)
+    wsum = PROGRESS_WEIGHT + TTC_WEIGHT + LANE_KEEPING_WEIGHT + HISTORY_COMFORT_WEIGHT + EXTENDED_COMFORT_WEIGHT
+
+    def epdms_of(m: dict[str, torch.Tensor]) -> torch.Tensor:
+        return m["nc"] * m["dac"] * m["ddc"] * tlc * (
+            PROGRESS_WEIGHT * ep2 + TTC_WEIGHT * m["ttc_v2"] + LANE_KEEPING_WEIGHT * m["lk"]
+            + HISTORY_COMFORT_WEIGHT * raw["hc"] + EXTENDED_COMFORT_WEIGHT * raw["ec"]) / wsum
+
+    star = epdms_of(raw)
+    if human is not None:
+        filt = {k: torch.where(human[k] == 0, torch.ones_like(raw[k]), raw[k]) for k in ("nc", "dac", "ddc", "ttc_v2", "lk")}
+        epdms = epdms_of(filt)
+    else:
+        epdms = star
+    return {"ep": ep, "ep_v2": ep2, "pdms": pdms, "tlc": tlc, "epdms": epdms, "epdms_star": star}
+
+
+def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previous_states: dict | None = None,
+          reference_progress=None, ep_mode: str = "reference", human_filter: bool = True,
+          return_states: bool = False) -> PDMSResult:
+    """Score ``trajectories (B, G, T, 3)`` (centre poses, ego frame) on ``B`` scenes.
+
+    ``scenes``: a :class:`ScoringContext` (fastest when reused), a list of scenes, or a
+    ``SceneBatch``. ``reference_progress (B,)`` overrides the scenes' cached EP reference
+    (required when a scene's is NaN, unless ``ep_mode="group"``). ``previous_states``: the
+    previous frame's simulated states for EC (see :func:`extended_comfort`). ``human_filter``:
+    NAVSIM v2.2's filter for EPDMS. Returns a :class:`PDMSResult` of ``(B, G)`` tensors.
+    """
+    ctx = scenes if isinstance(scenes, ScoringContext) else ScoringContext.from_scenes(scenes)
+    traj = _as_trajectories(trajectories, len(ctx))
+    ref = None
+    if ep_mode == "reference":
+        ref = ctx.reference_progress if reference_progress is None else torch.as_tensor(reference_progress, dtype=torch.float64)
+        if ref.shape != (len(ctx),):
+            raise ValueError(f"score: reference_progress has shape {tuple(ref.shape)}, expected ({len(ctx)},)")
+        if not torch.isfinite(ref).all():
+            bad = [ctx.scenes[i].scene_id for i in torch.nonzero(~torch.isfinite(ref))[:, 0].tolist()[:3]]
+            raise ValueError(f"score: reference_progress is NaN for scene(s) {bad}; run "
+                             "coworld_rl.rewards.metric_cache(scenes) first or pass reference_progress=")
+    raw = _chunked_raw(ctx, traj, previous_states, return_states)
+    agg = aggregate(raw, ref, _human_metrics(ctx) if human_filter else None, ep_mode)
+    vals = {k: raw[k] for k in ("nc", "dac", "ddc", "ttc", "comfort", "lk", "hc", "ec", "progress", "ttc_v2")}
+    vals.update(agg)
+    return PDMSResult(**vals, states=raw.get("states"))

@@ -1,0 +1,263 @@
+"""From planned poses to 41 simulated ego states: interpolation, NAVSIM's LQR tracker and
+kinematic bicycle, batched over candidates in float64 (pdms_report.md §2).
+
+Reference point. Scenes store *vehicle-centre* poses. highway-env's vehicle is a kinematic bicycle
+with the centre of gravity half-way between the axles and wheelbase = LENGTH (5 m): its centre
+moves along heading + slip angle ``beta = atan(tan(delta)/2)`` with yaw rate ``v sin(beta)/(L/2)``.
+That is *exactly* a rear-axle bicycle (rear axle ``L/2`` behind the centre, moving along the
+heading at speed ``v cos(beta)``, yaw rate ``v_r tan(delta)/L``). So, as NAVSIM does with its
+rear-axle poses, the scorer converts every pose to the rear axle (``centre - L/2 (cos, sin)``),
+tracks and propagates rear-axle states with wheelbase ``L = ego length``, and converts back to the
+centre for boxes. Every other constant is NAVSIM's (gains, horizon, penalties, time constants).
+
+Initial state (row 0): rear axle at ``(-L/2, 0, 0)``, speed = the centre velocity's component along
+the heading (= the rear-axle speed), longitudinal and lateral acceleration, steering angle and yaw
+rate from the scene. (NAVSIM's ego states carry steering 0 and yaw rate 0 only because nuPlan logs
+lack them; we have them.)
+
+Exactness notes.
+* Velocity fit: NAVSIM solves ``pinv(A^T A + l R^T R) A^T y`` per proposal. With unit heading
+  vectors, ``A^T A = L^T L`` for a fixed lower-triangular ``L`` and ``A^T y = L^T p`` with ``p`` the
+  displacements projected on the headings, so the solve is one constant 40x40 matrix.
+* Curvature fit: ``A = diag(v) L``; in the variables ``z = L x`` (curvature x dt per step) the
+  normal equations are tridiagonal and are solved exactly (Thomas algorithm, vectorised over
+  candidates). ``pinv`` equals the inverse here because both systems are positive definite.
+* Lateral LQR: the 10-step composition of ``I + [[0, v dt, 0], [0, 0, v dt / L], [0, 0, 0]]`` is
+  written with cumulative sums instead of 10 matrix products.
+The per-candidate reference loop (:mod:`coworld_rl.rewards.loop_reference`) keeps NAVSIM's literal
+pinv / matrix-product form and the tests compare both.
+
+The 40 simulation steps are a closed-loop recursion (each command depends on the last state), so
+they are one loop over time; everything inside is batched over all candidates.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from coworld_rl.types import DT_PLAN, DT_SIM, S_STATES, T_PLAN
+
+# --- NAVSIM BatchLQRTracker defaults (batch_lqr.py L61-74) ---------------------------------------
+Q_LONG = 10.0
+R_LONG = 1.0
+Q_LAT = (1.0, 10.0, 0.0)
+R_LAT = 1.0
+HORIZON = 10
+JERK_PENALTY = 1e-4
+CURVATURE_RATE_PENALTY = 1e-2
+INITIAL_CURVATURE_PENALTY = 1e-10
+STOPPING_GAIN = 0.5
+STOPPING_VELOCITY = 0.2
+# --- NAVSIM BatchKinematicBicycleModel (batch_kinematic_bicycle.py L34-51) ----------------------
+MAX_STEERING = math.pi / 3
+ACCEL_TIME_CONSTANT = 0.2
+STEERING_TIME_CONSTANT = 0.05
+
+STATE_KEYS = ("x", "y", "heading", "vx", "vy", "ax", "ay", "steering", "steering_rate", "yaw_rate", "yaw_acc")
+"""Keys of a simulated-state dict; each value is ``(..., S)`` float64 (rear-axle quantities)."""
+
+
+def principal_value(a: torch.Tensor) -> torch.Tensor:
+    """Wrap to [-pi, pi) as nuPlan's ``principal_value``."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def unwrap(a: torch.Tensor) -> torch.Tensor:
+    """``np.unwrap`` along the last axis."""
+    d = torch.diff(a, dim=-1)
+    dd = principal_value(d)
+    dd = torch.where((dd == -math.pi) & (d > 0), torch.full_like(dd, math.pi), dd)
+    corr = dd - d
+    corr = torch.where(d.abs() < math.pi, torch.zeros_like(corr), corr)
+    return torch.cat([a[..., :1], a[..., :1] + torch.cumsum(d + corr, -1)], -1)
+
+
+@lru_cache(maxsize=None)
+def interpolation_matrix_np() -> np.ndarray:
+    """``(S, T+1)`` linear interpolation from poses at 0, 0.5, ..., 4.0 s to 0, 0.1, ..., 4.0 s."""
+    t_src = np.arange(T_PLAN + 1) * DT_PLAN
+    t_dst = np.arange(S_STATES) * DT_SIM
+    m = np.zeros((S_STATES, T_PLAN + 1))
+    for i, t in enumerate(t_dst):
+        j = min(int(np.floor(t / DT_PLAN + 1e-9)), T_PLAN - 1)
+        w = (t - t_src[j]) / DT_PLAN
+        m[i, j], m[i, j + 1] = 1 - w, w
+    return m
+
+
+def centre_to_rear(poses: torch.Tensor, rear_offset: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)`` centre poses -> rear-axle poses; ``rear_offset`` broadcasts to ``(...)``."""
+    c, s = torch.cos(poses[..., 2]), torch.sin(poses[..., 2])
+    return torch.stack([poses[..., 0] - rear_offset * c, poses[..., 1] - rear_offset * s, poses[..., 2]], -1)
+
+
+def reference_poses(plan: torch.Tensor, rear_offset: torch.Tensor) -> torch.Tensor:
+    """NAVSIM's ``transform_trajectory`` + ``get_trajectory_as_array`` on centre-pose plans.
+
+    ``plan (M, T, 3)`` centre poses at 0.5 ... 4 s in the current ego frame, ``rear_offset (M,)``.
+    Returns ``(M, S, 3)`` rear-axle reference poses at 0 ... 4 s (linear in x, y and unwrapped
+    heading, heading wrapped back), starting at the current rear axle ``(-offset, 0, 0)``.
+    """
+    m = plan.shape[0]
+    zero = torch.zeros(m, 1, 3, dtype=plan.dtype, device=plan.device)
+    poses = centre_to_rear(torch.cat([zero, plan], 1), rear_offset[:, None])
+    heading = unwrap(poses[..., 2])
+    w = torch.as_tensor(interpolation_matrix_np(), dtype=plan.dtype, device=plan.device)
+    xy = torch.einsum("st,mtc->msc", w, poses[..., :2])
+    h = principal_value(heading @ w.T)
+    return torch.cat([xy, h[..., None]], -1)
+
+
+@lru_cache(maxsize=None)
+def _integration_matrix_np(n: int = S_STATES - 1, dt: float = DT_SIM) -> np.ndarray:
+    """``L (n, n)``: row j = ``[dt, dt^2 (j ones), 0...]`` (NAVSIM's fit design, unit headings)."""
+    m = np.zeros((n, n))
+    m[:, 0] = dt
+    for j in range(1, n):
+        m[j, 1:j + 1] = dt * dt
+    return m
+
+
+@lru_cache(maxsize=None)
+def velocity_fit_matrix_np(n: int = S_STATES - 1, dt: float = DT_SIM, penalty: float = JERK_PENALTY) -> np.ndarray:
+    """``W (n, n)`` with ``[v0, a_0..a_{n-2}] = W p`` (``p`` = displacements along the headings)."""
+    lmat = _integration_matrix_np(n, dt)
+    band = -np.eye(n - 1)[:-1]
+    for i in range(len(band)):
+        band[i, i + 1] = 1.0
+    r = np.block([np.zeros((len(band), 1)), band])
+    return np.linalg.pinv(lmat.T @ lmat + penalty * r.T @ r) @ lmat.T
+
+
+def fit_velocity_profile(ref: torch.Tensor) -> torch.Tensor:
+    """``ref (M, S, 3)`` -> velocity profile ``(M, S-1)`` (NAVSIM batch_lqr_utils L73-132)."""
+    disp = torch.diff(ref[..., :2], dim=1)
+    h = ref[:, :-1, 2]
+    p = disp[..., 0] * torch.cos(h) + disp[..., 1] * torch.sin(h)
+    w = torch.as_tensor(velocity_fit_matrix_np(), dtype=ref.dtype, device=ref.device)
+    x = p @ w.T
+    v0, acc = x[:, :1], x[:, 1:]
+    return torch.cat([v0, v0 + DT_SIM * torch.cumsum(acc, 1)], 1)
+
+
+def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Curvature profile ``(M, S-1)`` from heading displacements and velocity profile ``v (M, S-1)``.
+
+    Minimises ``||diag(v) L x - dh||^2 + x^T Q x`` (NAVSIM batch_lqr_utils L135-186) through the
+    tridiagonal system in ``z = L x`` (see module doc); ``curvature_i = z_i / dt``.
+    """
+    dh = principal_value(torch.diff(ref[..., 2], dim=1))
+    n = dh.shape[1]
+    dt = DT_SIM
+    q = CURVATURE_RATE_PENALTY / dt**4
+    diag = v * v + 2 * q
+    diag[:, 0] = v[:, 0] ** 2 + q + INITIAL_CURVATURE_PENALTY / dt**2
+    diag[:, -1] = v[:, -1] ** 2 + q
+    rhs = v * dh
+    off = -q  # constant sub/super diagonal
+    cp = torch.empty_like(diag)
+    dp = torch.empty_like(diag)
+    cp[:, 0] = off / diag[:, 0]
+    dp[:, 0] = rhs[:, 0] / diag[:, 0]
+    for i in range(1, n):  # Thomas forward sweep (over unknowns, vectorised over candidates)
+        m = diag[:, i] - off * cp[:, i - 1]
+        cp[:, i] = off / m
+        dp[:, i] = (rhs[:, i] - off * dp[:, i - 1]) / m
+    z = torch.empty_like(diag)
+    z[:, -1] = dp[:, -1]
+    for i in range(n - 2, -1, -1):
+        z[:, i] = dp[:, i] - cp[:, i] * z[:, i + 1]
+    return z / dt
+
+
+def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
+    steps = np.arange(n)
+    ref_idx = np.minimum(steps + horizon, n - 1)
+    window = np.minimum(steps[:, None] + np.arange(horizon)[None], ref_idx[:, None])
+    return ref_idx, window
+
+
+def lateral_command(e_lat, e_head, steer, v_lin, curv, wheelbase):
+    """One-step lateral LQR (nuPlan ``_lateral_lqr_controller`` + ``_solve_one_step_lqr``).
+
+    ``e_lat, e_head, steer (M,)`` initial lateral state, ``v_lin, curv (M, N)`` linearisation
+    velocities and curvatures over the horizon, ``wheelbase (M,)``. Returns steering rate ``(M,)``.
+    """
+    dt = DT_SIM
+    a = v_lin * dt                      # lat  += a_k * head_k
+    b = v_lin * dt / wheelbase[:, None]  # head += b_k * steer_k
+    c = -v_lin * curv * dt              # affine on heading
+    n = v_lin.shape[1]
+    k = torch.arange(n, dtype=v_lin.dtype, device=v_lin.device)
+    # zero input: steer_k = steer; head_k = e_head + sum_{j<k} (b_j steer + c_j)
+    inc = b * steer[:, None] + c
+    head_before = e_head[:, None] + torch.cumsum(inc, 1) - inc          # head_k for k = 0..n-1
+    lat0 = e_lat + (a * head_before).sum(1)
+    head0 = e_head + inc.sum(1)
+    # unit input from zero state: steer_k = k dt; head_k = sum_{j<k} b_j j dt
+    inc_u = b * k * dt
+    head_u_before = torch.cumsum(inc_u, 1) - inc_u
+    lat_u = (a * head_u_before).sum(1)
+    head_u = inc_u.sum(1)
+    steer_u = n * dt
+    err_lat, err_head, err_steer = lat0, principal_value(head0), principal_value(steer)
+    q1, q2, q3 = Q_LAT
+    btqe = q1 * lat_u * err_lat + q2 * head_u * err_head + q3 * steer_u * err_steer
+    btqb = q1 * lat_u**2 + q2 * head_u**2 + q3 * steer_u**2
+    return -btqe / (btqb + R_LAT)
+
+
+def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
+    """NAVSIM ``PDMSimulator.simulate_proposals``: 40 steps of LQR + kinematic bicycle at 10 Hz.
+
+    ``ref (M, S, 3)`` rear-axle reference poses; ``init`` holds ``(M,)`` tensors for every key of
+    :data:`STATE_KEYS` (row 0); ``wheelbase (M,)``. Returns a dict of ``(M, S)`` float64 states.
+    """
+    dt = DT_SIM
+    n_steps = ref.shape[1] - 1
+    v_prof = fit_velocity_profile(ref)
+    k_prof = fit_curvature_profile(ref, v_prof)
+    ref_idx, window = _window_index(n_steps)
+    v_ref_all = v_prof[:, ref_idx]                 # (M, 40)
+    k_win_all = k_prof[:, window]                  # (M, 40, N)
+    k_lin = torch.arange(HORIZON, dtype=ref.dtype, device=ref.device) * dt
+    cols = {key: [init[key]] for key in STATE_KEYS}
+    x, y, h = init["x"], init["y"], init["heading"]
+    v, acc, steer, yaw = init["vx"], init["ax"], init["steering"], init["yaw_rate"]
+    for i in range(n_steps):
+        # --- tracker (BatchLQRTracker.track_trajectory) ---
+        rx, ry, rh = ref[:, i, 0], ref[:, i, 1], ref[:, i, 2]
+        dx, dy = x - rx, y - ry
+        e_lat = -dx * torch.sin(rh) + dy * torch.cos(rh)
+        e_head = principal_value(h - rh)
+        v_ref = v_ref_all[:, i]
+        stop = (v_ref <= STOPPING_VELOCITY) & (v <= STOPPING_VELOCITY)
+        b_long = HORIZON * dt
+        a_lqr = -(b_long * Q_LONG) * (v - v_ref) / (b_long * Q_LONG * b_long + R_LONG)
+        a_cmd = torch.where(stop, -STOPPING_GAIN * (v - v_ref), a_lqr)
+        v_lin = v[:, None] + k_lin[None] * a_cmd[:, None]
+        sr_cmd = lateral_command(e_lat, e_head, steer, v_lin, k_win_all[:, i], wheelbase)
+        sr_cmd = torch.where(stop, torch.zeros_like(sr_cmd), sr_cmd)
+        # --- bicycle (_update_commands + propagate_state), explicit Euler on the old state ---
+        acc_new = acc + dt / (dt + ACCEL_TIME_CONSTANT) * (a_cmd - acc)
+        steer_ideal = steer + dt * sr_cmd
+        steer_upd = steer + dt / (dt + STEERING_TIME_CONSTANT) * (steer_ideal - steer)
+        sr = (steer_upd - steer) / dt
+        x_new = x + v * torch.cos(h) * dt
+        y_new = y + v * torch.sin(h) * dt
+        h_new = principal_value(h + v * torch.tan(steer) / wheelbase * dt)
+        v_new = v + acc_new * dt
+        steer_new = (steer + sr * dt).clamp(-MAX_STEERING, MAX_STEERING)
+        yaw_new = v_new * torch.tan(steer_new) / wheelbase
+        yaw_acc = (yaw_new - yaw) / dt
+        zero = torch.zeros_like(x)
+        for key, val in (("x", x_new), ("y", y_new), ("heading", h_new), ("vx", v_new), ("vy", zero),
+                         ("ax", acc_new), ("ay", zero), ("steering", steer_new), ("steering_rate", sr),
+                         ("yaw_rate", yaw_new), ("yaw_acc", yaw_acc)):
+            cols[key].append(val)
+        x, y, h, v, acc, steer, yaw = x_new, y_new, h_new, v_new, acc_new, steer_new, yaw_new
+    return {key: torch.stack(val, 1) for key, val in cols.items()}
