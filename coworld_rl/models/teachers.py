@@ -84,8 +84,8 @@ class GeoConfig:
 
     image_size: int = 64
     """Frames are resized to this square size; features come at image_size / 8 per side."""
-    width: int = 32
-    """Channels of the first conv stage."""
+    width: int = 16
+    """Channels of the first conv stage (the second has twice as many)."""
     feature_dim: int = 64
     """d_geo: channels of the bottleneck tokens (the features)."""
     raster_size: int = 16
@@ -319,7 +319,7 @@ class GeoTeacher(nn.Module):
         self.cfg = cfg
         w, d = cfg.width, cfg.feature_dim
         self.encoder = nn.Sequential(
-            nn.Conv2d(3, w, 3, stride=2, padding=1), _Res(w),
+            nn.Conv2d(3, w, 3, stride=2, padding=1), nn.GELU(),
             nn.Conv2d(w, 2 * w, 3, stride=2, padding=1), _Res(2 * w),
             nn.Conv2d(2 * w, d, 3, stride=2, padding=1), _Res(d),
         )
@@ -372,10 +372,14 @@ class Teachers(nn.Module):
     def d_geo(self) -> int:
         return self.geo.dim
 
-    def loss(self, batch: Any, generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """Training loss of both teachers on a SceneBatch (current + future frames)."""
+    def loss(self, batch: Any, generator: torch.Generator | None = None, rasters: Tensor | None = None) -> dict[str, Tensor]:
+        """Training loss of both teachers on a SceneBatch (current + future frames). ``rasters``
+        ``(B, 1+T, 5, R, R)`` may be precomputed (:func:`geometry_targets` is the slow part)."""
         self.jepa.update_target()  # EMA of the student after the previous optimiser step
-        frames, rasters = geometry_targets(batch, self.cfg.geo)
+        if rasters is None:
+            frames, rasters = geometry_targets(batch, self.cfg.geo)
+        else:
+            frames = torch.cat([batch.image[:, None], batch.future_frames], 1)
         flat = frames.flatten(0, 1)
         out = {}
         for k, v in self.jepa.loss(flat, generator).items():
