@@ -1,0 +1,211 @@
+"""Stage-1 world model: loss masking, per-token timesteps, cond gradients / mask, sampling,
+checkpoint errors, and the three commands end to end on a tiny synthetic data dir."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from coworld_rl.checkpoint import CheckpointError, save_checkpoint, to_jsonable
+from coworld_rl.models.wm_data import clip_frames, write_synthetic_data
+from coworld_rl.models.wm_metrics import frechet_distance, psnr, ssim, swap_partners
+from coworld_rl.models.world_model import DiTConfig, VAEConfig, WorldModel, WorldModelConfig, future_flow_loss
+from coworld_rl.testing import synthetic_scenes
+
+
+def tiny_cfg(**kw):
+    return WorldModelConfig(vae=VAEConfig(base_dim=4, z_dim=4, dim_mult=(1, 2, 2, 2), image_size=32),
+                            dit=DiTConfig(num_heads=2, head_dim=16, ffn_dim=32, num_layers=1, freq_dim=16),
+                            cond_dim=24, **kw)
+
+
+@pytest.fixture(scope="module")
+def wm():
+    torch.manual_seed(0)
+    return WorldModel(tiny_cfg())
+
+
+@pytest.fixture(scope="module")
+def clip(wm):
+    frames = torch.from_numpy(clip_frames(synthetic_scenes(2, image_size=32)))
+    z = wm.encode_frames(frames)
+    return z[:, :, :4], z[:, :, 4:]
+
+
+def test_encode_frames_one_latent_frame_per_frame(wm, clip):
+    zh, zf = clip
+    assert zh.shape == (2, 4, 4, 4, 4) and zf.shape == (2, 4, 8, 4, 4)
+    assert not zh.requires_grad
+    assert wm.decode_latents(zf).shape == (2, 8, 3, 32, 32)
+    # frames are encoded independently: history alone gives the same latents
+    frames = torch.from_numpy(clip_frames(synthetic_scenes(2, image_size=32)))
+    assert torch.allclose(wm.encode_frames(frames[:, :4]), zh, atol=1e-5)
+
+
+def test_per_token_timesteps_zero_on_history(wm, clip):
+    zh, zf = clip
+    t = wm.timesteps(zh, zf, torch.tensor([0.25, 0.5]))
+    tpf = wm.tokens_per_frame(zh)
+    assert t.shape == (2, 12 * tpf)
+    assert (t[:, : 4 * tpf] == 0).all() and (t[0, 4 * tpf:] == 250).all() and (t[1, 4 * tpf:] == 500).all()
+
+
+def test_history_tokens_carry_no_loss(wm, clip, monkeypatch):
+    zh, zf = clip
+    cond = torch.randn(2, 5, 24)
+    sigma, noise = torch.tensor([0.3, 0.8]), torch.randn_like(zf)
+    base = wm.flow_loss(zh, zf, cond, sigma=sigma, noise=noise)["loss_flow"]
+    real = wm.velocity
+
+    def perturbed(frames):
+        def velocity(*a, **k):
+            out = real(*a, **k).clone()
+            out[:, :, frames] += 100.0 * torch.randn_like(out[:, :, frames])
+            return out
+        return velocity
+
+    monkeypatch.setattr(wm, "velocity", perturbed(slice(0, 4)))  # junk on history-token outputs
+    assert torch.allclose(wm.flow_loss(zh, zf, cond, sigma=sigma, noise=noise)["loss_flow"], base)
+    monkeypatch.setattr(wm, "velocity", perturbed(slice(4, 12)))  # junk on future-token outputs
+    assert wm.flow_loss(zh, zf, cond, sigma=sigma, noise=noise)["loss_flow"] > base + 1.0
+    # and the gradient w.r.t. the history outputs is exactly zero
+    pred = torch.randn(2, 4, 12, 4, 4, requires_grad=True)
+    future_flow_loss(pred, zf, 4, sigma)["loss_flow"].backward()
+    assert (pred.grad[:, :, :4] == 0).all() and (pred.grad[:, :, 4:] != 0).any()
+
+
+def test_target_is_noise_minus_future(wm, clip, monkeypatch):
+    zh, zf = clip
+    sigma, noise = torch.tensor([0.3, 0.8]), torch.randn_like(zf)
+    seen = {}
+
+    def velocity(z_hist, z_noisy, s, cond, mask=None):
+        seen["z_noisy"] = z_noisy
+        return torch.cat([z_hist, noise - zf], 2)  # the exact target on future tokens
+
+    monkeypatch.setattr(wm, "velocity", velocity)
+    assert wm.flow_loss(zh, zf, torch.zeros(2, 1, 24), sigma=sigma, noise=noise)["loss_flow"] == 0
+    s = sigma.view(2, 1, 1, 1, 1)
+    assert torch.allclose(seen["z_noisy"], (1 - s) * zf + s * noise)
+
+
+def test_gradients_reach_cond_and_mask_is_exact(wm, clip):
+    zh, zf = clip
+    cond = torch.randn(2, 6, 24, requires_grad=True)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    mask[1, 3:] = False
+    wm.flow_loss(zh, zf, cond, mask)["loss_flow"].backward()
+    g = cond.grad.abs().sum(-1)
+    assert (g[0] > 0).all() and (g[1, :3] > 0).all() and (g[1, 3:] == 0).all()
+    with torch.no_grad():
+        sig = torch.tensor([0.5])
+        padded = wm.velocity(zh[1:], zf[1:], sig, cond[1:], mask[1:])
+        short = wm.velocity(zh[1:], zf[1:], sig, cond[1:, :3])
+        unmasked = wm.velocity(zh[1:], zf[1:], sig, cond[1:])
+    assert torch.allclose(padded, short, atol=1e-5) and not torch.allclose(padded, unmasked, atol=1e-4)
+    with pytest.raises(ValueError, match="cond_dim=24"):
+        wm.flow_loss(zh, zf, torch.randn(2, 3, 7))
+
+
+def test_sample_shape_determinism_and_condition_dependence(wm, clip):
+    zh, _ = clip
+    cond = torch.randn(2, 4, 24)
+    a = wm.sample(zh, cond, steps=3, generator=torch.Generator().manual_seed(1))
+    b = wm.sample(zh, cond, steps=3, generator=torch.Generator().manual_seed(1))
+    c = wm.sample(zh, cond + 1.0, steps=3, generator=torch.Generator().manual_seed(1))
+    assert a.shape == (2, 4, 8, 4, 4) and torch.equal(a, b) and not torch.allclose(a, c)
+    s = wm.sigmas(20)
+    assert s.shape == (21,) and s[0] == 1 and s[-1] == 0 and (s[1:] < s[:-1]).all()
+
+
+def test_flow_loss_falls_when_overfitting_one_batch(clip):
+    torch.manual_seed(0)
+    model = WorldModel(tiny_cfg())
+    zh, zf = clip
+    cond = torch.randn(2, 4, 24)
+    sigma, noise = torch.tensor([0.3, 0.7]), torch.randn_like(zf)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = model.flow_loss(zh, zf, cond, sigma=sigma, noise=noise)["loss_flow"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.5 * losses[0]
+    assert all(not p.requires_grad for p in model.vae.parameters())
+
+
+def _save(wm, path, stage="stage1", files=None, state=None):
+    cfg = {"model": to_jsonable(wm.cfg)}
+    save_checkpoint(path, state_dict=state if state is not None else wm.state_dict(), config=cfg, stage=stage,
+                    step=1, extra_files=wm.extra_files() if files is None else files)
+    return path
+
+
+def test_checkpoint_round_trip_and_clear_errors(wm, clip, tmp_path):
+    zh, _ = clip
+    path = _save(wm, tmp_path / "ok")
+    back = WorldModel.from_checkpoint(path)
+    cond = torch.randn(2, 3, 24)
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    assert torch.equal(back.sample(zh, cond, steps=2, generator=g()), wm.sample(zh, cond, steps=2, generator=g()))
+    with pytest.raises(CheckpointError, match="does not exist"):
+        WorldModel.from_checkpoint(tmp_path / "nowhere")
+    with pytest.raises(CheckpointError, match="stage 'vae'"):
+        WorldModel.from_checkpoint(_save(wm, tmp_path / "wrong_stage", stage="vae"))
+    with pytest.raises(CheckpointError, match="dit_config.json is missing"):
+        files = {k: v for k, v in wm.extra_files().items() if k != "dit_config.json"}
+        WorldModel.from_checkpoint(_save(wm, tmp_path / "no_cfg", files=files))
+    with pytest.raises(CheckpointError, match="does not fit the model"):
+        state = {k: v for k, v in wm.state_dict().items() if not k.startswith("dit.blocks.0.ffn")}
+        WorldModel.from_checkpoint(_save(wm, tmp_path / "partial", state=state))
+    bad = _save(wm, tmp_path / "corrupt")
+    (bad / "model.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match="unreadable weights"):
+        WorldModel.from_checkpoint(bad)
+
+
+def test_metric_helpers():
+    x = torch.rand(2, 3, 3, 16, 16)
+    assert torch.isinf(psnr(x, x)).logical_not().all() and (psnr(x, x) > 90).all()
+    assert torch.allclose(ssim(x, x), torch.ones(2, 3), atol=1e-4) and (ssim(x, torch.rand_like(x)) < 0.5).all()
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(200, 4))
+    assert frechet_distance(a, a) == pytest.approx(0, abs=1e-6)
+    assert frechet_distance(a, a + 3.0) == pytest.approx(36.0, rel=1e-6)
+    scenes = synthetic_scenes(6)
+    for i, j in enumerate(swap_partners(scenes)):
+        assert i != j and (scenes[i].command != scenes[j].command or len({s.command for s in scenes}) == 1)
+
+
+def test_vae_stage1_generate_end_to_end(tmp_path):
+    from coworld_rl.checkpoint import load_checkpoint
+    from coworld_rl.pretrain import generate, stage1, vae
+    from coworld_rl.runlog import read_metrics
+
+    data = write_synthetic_data(tmp_path / "data", n_train=16, n_test=6, image_size=32)
+    out = tmp_path / "run"
+    arch = ["--vae.base-dim", "4", "--vae.z-dim", "4"]
+    assert vae.main(["--data", str(data), "--out", str(out), "--optim.steps", "2", "--optim.batch-size", "4",
+                     "--eval-frames", "8", "--vae.image-size", "32", *arch]) == 0
+    dit = ["--model.dit.num-layers", "1", "--model.dit.num-heads", "2", "--model.dit.head-dim", "16",
+           "--model.dit.ffn-dim", "32"]
+    args = ["--data", str(data), "--out", str(out), "--optim.steps", "4", "--optim.batch-size", "4",
+            "--optim.log-every", "2", "--eval-scenes", "6", "--eval-every", "0", "--text-cache", str(tmp_path / "tc"), *dit]
+    assert stage1.main(args) == 0
+    run = out / "stage1"
+    ck = load_checkpoint(run / "checkpoint", stage="stage1")
+    assert ck.meta["step"] == 4 and ck.meta["parent"].endswith("vae/checkpoint")
+    assert [r["step"] for r in read_metrics(run) if "loss_flow" in r] == [2, 4]
+    m = json.loads((run / "metrics.json").read_text())["test"]
+    assert len(m["true"]["psnr_per_step"]) == 8 and np.isfinite(m["fd_vae"]) and np.isfinite(m["fd_vae_swapped"])
+    wm = WorldModel.from_checkpoint(run)
+    assert wm.cond_dim == 384 and wm.latent_std.ne(1).any()  # the normaliser was estimated and saved
+    # a longer run resumes from step 4
+    assert stage1.main([*args[:5], "6", *args[6:]]) == 0
+    assert load_checkpoint(run / "checkpoint").meta["step"] == 6
+    assert generate.main(["--ckpt", str(run), "--data", str(data), "--out", str(tmp_path / "gen"), "--n-scenes", "2",
+                          "--steps", "2", "--text-cache", str(tmp_path / "tc")]) == 0
+    assert len(list((tmp_path / "gen").glob("*.png"))) == 2 and len(list((tmp_path / "gen").glob("*.gif"))) == 2
