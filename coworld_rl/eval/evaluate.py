@@ -1,0 +1,197 @@
+"""``coworld-rl eval``: score a planner on a split and write the PDMS / EPDMS tables.
+
+    coworld-rl eval --planner log-replay|constant-velocity|pdm-closed|CHECKPOINT_DIR \\
+        --data DIR --split test --out DIR [--subset challenging|all]
+
+Writes into ``--out``:
+
+* ``scenes.csv`` — one row per scene: id, family, variant, every sub-metric, PDMS, EPDMS, progress;
+* ``summary.json`` — ``{"planner", "split", "count", "overall": {nc, dac, ddc, ttc, comfort, ep,
+  pdms, lk, hc, ec, epdms}, "by_scenario": {family: {... , "count"}}}``, means in [0, 1];
+* ``extras.json`` — means of the v2-only columns Table 2 needs (``ep_v2, ttc_v2, tlc,
+  epdms_star``) and of the raw progress, overall and per family;
+* ``tables.md`` — Table 1 (PDMS) and Table 2 (EPDMS) layouts, x100, overall and per family.
+
+Scenes without a cached ``reference_progress`` get the metric cache computed on the fly.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from coworld_rl.config import cli
+from coworld_rl.data import atomic_write_bytes, atomic_write_json, iterate_batches, load_scenes
+from coworld_rl.eval.tables import table1, table2
+from coworld_rl.types import SCENARIO_FAMILIES, Scene
+
+SUMMARY_KEYS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
+EXTRA_KEYS = ("ep_v2", "ttc_v2", "tlc", "epdms_star", "progress")
+
+
+@dataclass
+class EvalConfig:
+    """``coworld-rl eval`` options."""
+
+    planner: str = "log-replay"
+    """``log-replay``, ``constant-velocity``, ``pdm-closed``, or a checkpoint / run directory."""
+    data: str = "data/tiny"
+    """Data directory written by ``coworld-rl collect`` (manifest.json + shards)."""
+    split: str = "test"
+    """``train`` or ``test``."""
+    out: str = "runs/eval"
+    """Output directory (created)."""
+    subset: str = "challenging"
+    """``challenging`` (NAVSIM-style filtered scenes, the default) or ``all``."""
+    batch_size: int = 64
+    """Scenes planned and scored at once."""
+    limit: int = 0
+    """Score at most this many scenes (0 = all)."""
+    device: str = "cpu"
+    """Device for checkpoint planners (the scorer runs on CPU)."""
+
+    def __post_init__(self) -> None:
+        if self.split not in ("train", "test"):
+            raise ValueError(f"eval: split must be 'train' or 'test', got {self.split!r}")
+        if self.subset not in ("challenging", "all"):
+            raise ValueError(f"eval: subset must be 'challenging' or 'all', got {self.subset!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"eval: batch_size must be >= 1, got {self.batch_size}")
+        if self.limit < 0:
+            raise ValueError(f"eval: limit must be >= 0, got {self.limit}")
+
+
+def tiny() -> EvalConfig:
+    return EvalConfig(data="data/tiny", batch_size=64)
+
+
+def full() -> EvalConfig:
+    return EvalConfig(data="data/full", batch_size=128)
+
+
+PRESETS = {"tiny": tiny, "full": full}
+
+
+def load_planner(spec: str, device: str = "cpu"):
+    """A reference planner by name, or a checkpoint's planner (``planner_from_checkpoint``)."""
+    from coworld_rl.rewards import REFERENCE_PLANNERS
+
+    if spec in REFERENCE_PLANNERS:
+        return REFERENCE_PLANNERS[spec]()
+    path = Path(spec)
+    if not path.exists():
+        raise SystemExit(f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} nor an existing checkpoint directory")
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    return planner_from_checkpoint(path, device)
+
+
+def score_planner(planner, scenes: Sequence[Scene], batch_size: int = 64, needs_frames: bool = True,
+                  progress: bool = True) -> list[dict[str, Any]]:
+    """Plan and score every scene; returns one row per scene (ids + all sub-metrics)."""
+    from coworld_rl.rewards import ScoringContext, score
+
+    rows: list[dict[str, Any]] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(scenes), desc="eval", unit="scene", file=sys.stderr)
+    for batch in iterate_batches(scenes, batch_size, frames=needs_frames):
+        with torch.no_grad():
+            plan = torch.as_tensor(planner.plan(batch)).detach().cpu()
+        if plan.shape[0] != len(batch):
+            raise ValueError(f"eval: planner returned {plan.shape[0]} plans for {len(batch)} scenes")
+        ctx = ScoringContext.from_scenes(batch.scenes)
+        res = score(ctx, plan[:, None])
+        for i, s in enumerate(batch.scenes):
+            row = {"scene_id": s.scene_id, "scenario": s.scenario, "variant": s.variant}
+            row.update({k: float(res[k][i, 0]) for k in SUMMARY_KEYS + EXTRA_KEYS})
+            rows.append(row)
+        if bar is not None:
+            bar.update(len(batch))
+    if bar is not None:
+        bar.close()
+    return rows
+
+
+def _means(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, float]:
+    return {k: (sum(r[k] for r in rows) / len(rows) if rows else float("nan")) for k in keys}
+
+
+def summarize(rows: Sequence[dict[str, Any]], planner: str, split: str) -> tuple[dict, dict]:
+    """``(summary, extras)`` as written to summary.json / extras.json."""
+    families = [f for f in SCENARIO_FAMILIES if any(r["scenario"] == f for r in rows)]
+    summary = {"planner": planner, "split": split, "count": len(rows), "overall": _means(rows, SUMMARY_KEYS),
+               "by_scenario": {}}
+    extras = {"overall": _means(rows, EXTRA_KEYS), "by_scenario": {}}
+    for f in families:
+        sub = [r for r in rows if r["scenario"] == f]
+        summary["by_scenario"][f] = dict(_means(sub, SUMMARY_KEYS), count=len(sub))
+        extras["by_scenario"][f] = dict(_means(sub, EXTRA_KEYS), count=len(sub))
+    return summary, extras
+
+
+def render_tables(summary: dict, extras: dict, name: str, subset: str) -> str:
+    """The markdown written to tables.md (and printed)."""
+    merged = dict(summary["overall"], **extras["overall"])
+    fam_rows = [(f"{name} / {f} (n={m['count']})", dict(m, **extras["by_scenario"][f])) for f, m in summary["by_scenario"].items()]
+    head = f"Planner `{name}`, split `{summary['split']}`, subset `{subset}`, {summary['count']} scenes.\n\n"
+    return (head + "## Table 1 layout (NAVSIM v1, PDMS)\n\n" + table1([(name, merged)] + fam_rows)
+            + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n" + table2([(name, merged)] + fam_rows) + "\n")
+
+
+def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    buf = io.StringIO()
+    fields = ["scene_id", "scenario", "variant", *SUMMARY_KEYS, *EXTRA_KEYS]
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{r[k]:.6f}" if isinstance(r[k], float) else r[k]) for k in fields})
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def run(cfg: EvalConfig) -> dict:
+    """Evaluate ``cfg.planner``; returns the summary dict."""
+    from coworld_rl.rewards import REFERENCE_PLANNERS, metric_cache
+
+    scenes = load_scenes(cfg.data, cfg.split, subset=cfg.subset, limit=cfg.limit or None)
+    if not scenes:
+        raise SystemExit(f"eval: no scenes in {cfg.data} split {cfg.split!r} subset {cfg.subset!r}")
+    missing = [i for i, s in enumerate(scenes) if math.isnan(s.reference_progress)]
+    if missing:
+        print(f"eval: {len(missing)} scenes lack the metric cache; computing it now", file=sys.stderr)
+        fixed = metric_cache([scenes[i] for i in missing])
+        for i, s in zip(missing, fixed):
+            scenes[i] = s
+    planner = load_planner(cfg.planner, cfg.device)
+    name = cfg.planner if cfg.planner in REFERENCE_PLANNERS else Path(cfg.planner).name
+    rows = score_planner(planner, scenes, cfg.batch_size, needs_frames=cfg.planner not in REFERENCE_PLANNERS)
+    summary, extras = summarize(rows, name, cfg.split)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "scenes.csv", rows)
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_json(out / "extras.json", extras)
+    text = render_tables(summary, extras, name, cfg.subset)
+    atomic_write_bytes(out / "tables.md", text.encode())
+    print(text)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = cli(PRESETS, argv, prog="coworld-rl eval", description=__doc__.split("\n\n")[0])
+    run(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,53 @@
+"""Markdown tables in the paper's layouts (values x100, one decimal).
+
+Table 1 (NAVSIM v1, PDMS): ``| Method | NC | DAC | TTC | Comf. | EP | PDMS |``.
+Table 2 (NAVSIM v2, EPDMS): ``| Method | NC | DAC | DDC | TL | EP | TTC | LK | HC | EC | EPDMS* | EPDMS |``.
+
+Rows are ``(name, metrics)`` where ``metrics`` maps sub-metric keys to means in [0, 1] (e.g. the
+``overall`` block of ``summary.json``). Table 2 reads ``ep_v2`` / ``ttc_v2`` / ``tlc`` /
+``epdms_star`` when present and falls back to ``ep`` / ``ttc`` / 1 / "--". RL and quickstart
+print their "w/o RL" and "w/ RL" rows through the same functions.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+TABLE1_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("Comf.", "comfort"), ("EP", "ep"), ("PDMS", "pdms"))
+TABLE2_COLUMNS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("NC", ("nc",)), ("DAC", ("dac",)), ("DDC", ("ddc",)), ("TL", ("tlc",)), ("EP", ("ep_v2", "ep")),
+    ("TTC", ("ttc_v2", "ttc")), ("LK", ("lk",)), ("HC", ("hc",)), ("EC", ("ec",)), ("EPDMS*", ("epdms_star",)),
+    ("EPDMS", ("epdms",)))
+
+Row = tuple[str, Mapping[str, float]]
+
+
+def _cell(value: float | None) -> str:
+    return "--" if value is None else f"{100.0 * float(value):.1f}"
+
+
+def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def table1(rows: Sequence[Row]) -> str:
+    """Paper Table 1 layout (PDMS and its sub-metrics, x100)."""
+    return _markdown(["Method"] + [c for c, _ in TABLE1_COLUMNS],
+                     [[name] + [_cell(m.get(k)) for _, k in TABLE1_COLUMNS] for name, m in rows])
+
+
+def table2(rows: Sequence[Row]) -> str:
+    """Paper Table 2 layout (EPDMS and its sub-metrics, x100). TL is 1 (no traffic lights)."""
+    out = []
+    for name, m in rows:
+        cells = [name]
+        for col, keys in TABLE2_COLUMNS:
+            val = next((m[k] for k in keys if k in m), None)
+            if val is None and col == "TL":
+                val = 1.0
+            cells.append(_cell(val))
+        out.append(cells)
+    return _markdown(["Method"] + [c for c, _ in TABLE2_COLUMNS], out)
