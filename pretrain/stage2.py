@@ -118,7 +118,10 @@ def load_world_model(stage1: Path, device: str):
     except ImportError as e:
         raise SystemExit(f"--stage1 {stage1}: the Stage 1 world model (coworld_rl.models.world_model) is not "
                          f"available: {e}") from e
-    return WorldModel.from_checkpoint(stage1).to(device).train().requires_grad_(True)
+    wm = WorldModel.from_checkpoint(stage1, device=device).train()
+    wm.requires_grad_(False)
+    wm.dit.requires_grad_(True)  # the DiT trains with L_dyn (paper Stage 2); the VAE stays frozen
+    return wm
 
 
 def _vlm_for_run(cfg: Stage2Config, scenes, run_dir: Path) -> ExpertVLM:

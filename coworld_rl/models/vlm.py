@@ -61,10 +61,10 @@ class VLMConfig:
     """The front image is resized to this square (multiple of patch_size·merge_size)."""
     vocab_size: int = 512
     """Offline BPE vocabulary (tiny only)."""
-    n_sem: int = 8
-    """Semantic expert tokens (= pooled JEPA target tokens)."""
-    n_geo: int = 8
-    """Geometric expert tokens (= pooled geometry target tokens)."""
+    n_sem: int = 16
+    """Semantic expert tokens (= pooled JEPA target tokens; 2 per future frame)."""
+    n_geo: int = 16
+    """Geometric expert tokens (= pooled geometry target tokens; 2 per future frame)."""
     n_dyn: int = 8
     """Dynamic expert tokens (the world model's condition sequence)."""
     n_traj: int = 8

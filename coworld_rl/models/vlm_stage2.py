@@ -9,8 +9,10 @@
     L      = w_dyn·L_dyn + w_sem·L_sem + w_geo·L_geo + w_traj·L_traj
 
 Pooling: :func:`coworld_rl.models.teachers.pool_tokens` turns the (F, n_tok) dense features of the
-8 future frames into exactly n_sem / n_geo tokens. Targets never change during Stage 2 (frozen
-teachers), so :class:`TargetCache` computes them once per scene and can keep them on disk.
+8 future frames into exactly n_sem / n_geo tokens (time-ordered; with 16 tokens, token 2k / 2k+1 is
+the front / rear half of future frame k). Targets never change during Stage 2 (frozen teachers), so
+:class:`TargetCache` computes them once per scene, can keep them on disk, and standardises them per
+(token, dim) with training-set statistics (see :meth:`TargetCache.fit_standardiser`).
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ class TargetCache:
         self.meta = dict(meta, n_sem=n_sem, n_geo=n_geo)
         self.sem: dict[str, Tensor] = {}
         self.geo: dict[str, Tensor] = {}
+        self.stats: dict[str, tuple[Tensor, Tensor]] = {}
 
     @torch.no_grad()
     def compute(self, batch) -> tuple[Tensor | None, Tensor | None]:
@@ -90,16 +93,38 @@ class TargetCache:
                     self.geo[s.scene_id] = geo[i].cpu()
         if path is not None and missing:
             self._save(Path(path))
+        self.fit_standardiser()
         return self
 
+    def fit_standardiser(self) -> None:
+        """Per (token, dim) mean / std of the cached targets over the training scenes.
+
+        Pooled teacher features of different scenes share a large common component (cos ≈ 0.99
+        between scenes on our top-down frames), so raw targets are nearly matched by a constant.
+        Aligning to standardised targets keeps the objective about what differs between scenes."""
+        for g in ("sem", "geo"):
+            table = getattr(self, g)
+            if table:
+                z = torch.stack(list(table.values()))
+                self.stats[g] = (z.mean(0), z.std(0).clamp_min(1e-3))
+
+    def _standardise(self, g: str, z: Tensor) -> Tensor:
+        if g not in self.stats:
+            return z
+        mean, std = self.stats[g]
+        return (z - mean.to(z)) / std.to(z)
+
     def lookup(self, batch) -> tuple[Tensor | None, Tensor | None]:
-        """Cached targets of a batch (computed on the spot for unseen scenes)."""
+        """Standardised targets of a batch, ``(B, n_sem, d_jepa)`` / ``(B, n_geo, d_geo)`` or None
+        for a disabled group (computed on the spot for scenes not in the cache)."""
         ids = [s.scene_id for s in batch.scenes]
         if any((self.n_sem and i not in self.sem) or (self.n_geo and i not in self.geo) for i in ids):
-            return self.compute(batch)
-        sem = torch.stack([self.sem[i] for i in ids]) if self.n_sem else None
-        geo = torch.stack([self.geo[i] for i in ids]) if self.n_geo else None
-        return sem, geo
+            sem, geo = self.compute(batch)
+        else:
+            sem = torch.stack([self.sem[i] for i in ids]) if self.n_sem else None
+            geo = torch.stack([self.geo[i] for i in ids]) if self.n_geo else None
+        return (None if sem is None else self._standardise("sem", sem),
+                None if geo is None else self._standardise("geo", geo))
 
     def _save(self, path: Path) -> None:
         from safetensors.torch import save_file
