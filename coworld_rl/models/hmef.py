@@ -608,9 +608,15 @@ class HMEFPlanner(nn.Module):
     def experts(self) -> tuple[str, ...]:
         return self.hmef.experts
 
+    @property
+    def device(self) -> torch.device:
+        return self.hmef.fusion_logits.device
+
     @torch.no_grad()
     def features(self, batch) -> HMEFFeatures:
-        """SceneBatch -> :class:`HMEFFeatures` with the frozen VLM and teachers."""
+        """SceneBatch -> :class:`HMEFFeatures` (on the model's device) with the frozen VLM and teachers."""
+        if hasattr(batch, "to"):
+            batch = batch.to(self.device)
         return compute_features(self.vlm, self.teachers, batch)
 
     def encode_condition(self, batch_or_feats) -> Condition:
