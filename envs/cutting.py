@@ -1,0 +1,322 @@
+"""Cut NAVSIM-style scenes from an :class:`~coworld_rl.envs.scenarios.EpisodeLog`.
+
+A scene at tick ``k`` (time ``t = k * 0.1``, always on the 0.5 s grid) uses ticks ``k-15 … k+40``:
+history poses at -1.5/-1.0/-0.5/0 s, the expert's future at +0.5 … +4.0 s, the other objects at
+all 41 ticks ``k … k+40``. Everything is transformed into the ego frame at ``t``
+(:mod:`coworld_rl.frames`, +y to the driver's right). No scene is cut unless its whole 4 s future
+lies inside the episode (and on the map, for the merge road's finite length).
+
+Which ticks become scenes: every 0.5 s tick after the warm-up inside an interaction window
+(scripted events, the expert's own lane changes, the approach to an obstacle / merge zone /
+junction), plus a ``background_prob`` share of the others.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from highway_env.road.lane import StraightLane
+
+from coworld_rl.envs.render import EGO, RenderConfig, TopDownRenderer
+from coworld_rl.envs.scenarios import EpisodeLog
+from coworld_rl.frames import world_to_ego_points, world_to_ego_poses, world_to_ego_vectors, wrap_angle
+from coworld_rl.types import DT_PLAN, H_HIST, S_STATES, T_PLAN, Command, Scene
+
+STEP = int(round(DT_PLAN / 0.1))  # ticks per 0.5 s
+FUT = (S_STATES - 1)  # ticks in 4 s
+HIST = (H_HIST - 1) * STEP
+
+
+@dataclass
+class CutConfig:
+    """How scenes are cut from an episode."""
+
+    agent_range: float = 80.0
+    """Objects closer than this to the ego at any of the 41 states are agents (m)."""
+    max_agents: int = 32
+    """At most this many agents per scene (nearest first)."""
+    lane_window: tuple[float, float, float] = (-40.0, 150.0, 50.0)
+    """Lane crop in the ego frame: (x back, x front, |y| max) in metres."""
+    lane_step: float = 2.0
+    """Spacing of lane polyline points (m)."""
+    render: RenderConfig = field(default_factory=RenderConfig)
+    """Frame geometry."""
+    lateral_command_lanes: bool = True
+    """Road-following families: command LEFT/RIGHT when the expert changes lane in its future."""
+
+    def __post_init__(self) -> None:
+        if self.agent_range <= 0 or self.max_agents < 1:
+            raise ValueError(f"CutConfig: agent_range must be > 0 and max_agents >= 1, got {self.agent_range}, {self.max_agents}")
+        b, f, side = self.lane_window
+        if not (b < 0 < f and side > 0):
+            raise ValueError(f"CutConfig.lane_window must be (back < 0, front > 0, side > 0), got {self.lane_window}")
+        if not 0.5 <= self.lane_step <= 10:
+            raise ValueError(f"CutConfig.lane_step must be in [0.5, 10] m, got {self.lane_step}")
+
+
+# ----------------------------------------------------------------------------------- map samples
+@dataclass
+class _Lane:
+    index: tuple
+    points: np.ndarray  # (M, 2) at 0.5 m
+    width: float
+    speed_limit: float
+
+
+def _sample_lane(lane, s0: float, s1: float, step: float) -> np.ndarray:
+    s = np.arange(s0, s1 + 1e-9, step)
+    if s[-1] < s1 - 1e-6:
+        s = np.append(s, s1)
+    if isinstance(lane, StraightLane):
+        return lane.start[None, :] + s[:, None] * lane.direction[None, :]
+    return np.asarray([lane.position(float(x), 0.0) for x in s])
+
+
+def map_lanes(log: EpisodeLog, fine: float = 0.5) -> list[_Lane]:
+    """Lane centres of the episode's map at ``fine`` spacing; long straight lanes (highway: 10 km)
+    are cropped to the stretch the episode can see."""
+    ego = log.pose[:, 0, :2]
+    lo, hi = ego.min(0) - 250.0, ego.max(0) + 250.0
+    out = []
+    for index, lane in log.road.network.lanes_dict().items():
+        s0, s1 = 0.0, float(lane.length)
+        if isinstance(lane, StraightLane) and lane.length > 1000:
+            ss = [lane.local_coordinates(np.array(p))[0] for p in ((lo[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]), (hi[0], lo[1]))]
+            s0, s1 = max(0.0, min(ss)), min(float(lane.length), max(ss))
+            if s1 <= s0:
+                continue
+        pts = _sample_lane(lane, s0, s1, fine)
+        limit = lane.speed_limit if lane.speed_limit is not None else 30.0
+        out.append(_Lane(index, pts, float(lane.width_at(0.0)), float(limit)))
+    return out
+
+
+def _successor(road, lanes_by_rb: dict, lane_index: tuple, next_rb: tuple) -> tuple | None:
+    """Lane of roadblock ``next_rb`` that continues ``lane_index`` (nearest start to its end)."""
+    cands = lanes_by_rb.get(next_rb)
+    if not cands:
+        return None
+    lane = road.network.get_lane(lane_index)
+    end = lane.position(lane.length, 0.0)
+    return min(cands, key=lambda li: float(np.linalg.norm(road.network.get_lane(li).position(0.0, 0.0) - end)))
+
+
+def centerline_lanes(log: EpisodeLog, lane_index: tuple, lanes_by_rb: dict) -> list[tuple]:
+    """Start lane plus its successors along the route's roadblocks."""
+    rbs = [tuple(r[:2]) for r in log.route]
+    chain = [tuple(lane_index)]
+    if tuple(lane_index[:2]) in rbs:
+        for rb in rbs[rbs.index(tuple(lane_index[:2])) + 1:]:
+            nxt = _successor(log.road, lanes_by_rb, chain[-1], rb)
+            if nxt is None:
+                break
+            chain.append(nxt)
+    return chain
+
+
+# ----------------------------------------------------------------------------------- cutting
+class SceneCutter:
+    """Cuts scenes (and renders frames, each 0.5 s tick once) from one episode log."""
+
+    def __init__(self, log: EpisodeLog, cfg: CutConfig, split: str, episode: int):
+        self.log, self.cfg, self.split, self.episode = log, cfg, split, episode
+        self.lanes = map_lanes(log)
+        self.lanes_by_rb: dict = {}
+        for ln in self.lanes:
+            self.lanes_by_rb.setdefault(tuple(ln.index[:2]), []).append(tuple(ln.index))
+        self.route_rbs = {tuple(r[:2]) for r in log.route}
+        sub = max(1, int(round(cfg.lane_step / 0.5)))
+        self.poly = [ln.points[::sub] if (len(ln.points) - 1) % sub == 0 else np.vstack([ln.points[::sub], ln.points[-1:]])
+                     for ln in self.lanes]
+        pts = np.concatenate([ln.points for ln in self.lanes])
+        hw = np.concatenate([np.full(len(ln.points), ln.width / 2) for ln in self.lanes])
+        on_route = np.concatenate([np.full(len(ln.points), tuple(ln.index[:2]) in self.route_rbs) for ln in self.lanes])
+        self.renderer = TopDownRenderer(cfg.render, pts, hw, on_route)
+        self._frames: dict[int, np.ndarray] = {}
+        self.render_seconds = 0.0
+        spd = log.speed[:, 0]
+        self.ego_acc = np.concatenate([[0.0], np.diff(spd) / log.dt])
+
+    # -------------------------------------------------------------- which ticks
+    def scene_ticks(self) -> list[int]:
+        log = self.log
+        ks = []
+        first = int(np.ceil(log.warmup_s / log.dt - 1e-6))
+        last = int(np.floor(log.max_time / log.dt + 1e-6))
+        windows = list(log.windows)
+        ch = log.ego_changing_lane
+        starts = np.nonzero(ch[1:] & ~ch[:-1])[0] + 1
+        windows += [(k * log.dt - 0.5, k * log.dt + 0.5) for k in starts]
+        rng = np.random.default_rng([log.seed, 104729])
+        for k in range(0, log.num_ticks, STEP):
+            if k < max(first, HIST) or k > last or k + FUT >= log.num_ticks:
+                continue
+            t = k * log.dt
+            inside = any(a - 1e-6 <= t <= b + 1e-6 for a, b in windows)
+            u = rng.random()
+            if inside or u < log.background_prob:
+                ks.append(k)
+        return ks
+
+    # -------------------------------------------------------------- one frame
+    def frame(self, k: int) -> np.ndarray:
+        f = self._frames.get(k)
+        if f is None:
+            import time
+
+            t0 = time.perf_counter()
+            log = self.log
+            pres = log.present[k]
+            idx = np.nonzero(pres)[0]
+            boxes = np.concatenate([log.pose[k, idx], log.size[idx]], 1)
+            kinds = np.where(log.is_obstacle[idx], 1, 0)
+            kinds[idx == 0] = 2
+            f = self.renderer.frame(log.pose[k, 0], boxes, kinds)
+            self._frames[k] = f
+            self.render_seconds += time.perf_counter() - t0
+        return f
+
+    # -------------------------------------------------------------- one scene
+    def scene(self, k: int) -> Scene:
+        log, cfg = self.log, self.cfg
+        dt = log.dt
+        origin = log.pose[k, 0]
+        hist = world_to_ego_poses(log.pose[k - HIST:k + 1:STEP, 0], origin)
+        fut = world_to_ego_poses(log.pose[k + STEP:k + FUT + 1:STEP, 0], origin)
+        speed = float(log.speed[k, 0])
+        steer = float(log.steering[k, 0])
+        beta = np.arctan(0.5 * np.tan(steer))
+        yaw_rate = float(wrap_angle(log.pose[k, 0, 2] - log.pose[k - 1, 0, 2]) / dt)
+        velocity = np.array([speed * np.cos(beta), speed * np.sin(beta)], np.float32)
+        acceleration = np.array([self.ego_acc[k], speed * yaw_rate], np.float32)
+
+        agents, valid, avel = self._agents(k, origin)
+        lanes = self._lanes(k, origin)
+        frames_h = np.stack([self.frame(j) for j in range(k - HIST, k + 1, STEP)])
+        frames_f = np.stack([self.frame(j) for j in range(k + STEP, k + FUT + 1, STEP)])
+        t = round(k * dt, 3)
+        scene = Scene(
+            scene_id=f"{log.family}-{log.variant}-s{log.seed}-e{self.episode}-t{int(round(t * 1000))}",
+            split=self.split, scenario=log.family, variant=log.variant, seed=int(log.seed), episode=int(self.episode),
+            time=float(t), history=hist.astype(np.float32), velocity=velocity, acceleration=acceleration,
+            yaw_rate=yaw_rate, steering=steer, ego_size=log.size[0].astype(np.float32), command=self._command(k, fut),
+            future=fut.astype(np.float32), agents=agents, agents_valid=valid, agents_velocity=avel,
+            history_frames=frames_h, future_frames=frames_f, events=self._events(k, fut),
+            expert_crashed=bool(log.ego_crashed[k:k + FUT + 1].any()), **lanes,
+        )
+        return scene
+
+    def _agents(self, k: int, origin: np.ndarray):
+        log, cfg = self.log, self.cfg
+        sl = slice(k, k + FUT + 1)
+        pose = log.pose[sl]  # (S, V, 3)
+        pres = log.present[sl].copy()
+        pres[:, 0] = False
+        d = np.hypot(pose[..., 0] - pose[:, :1, 0], pose[..., 1] - pose[:, :1, 1])
+        d = np.where(pres, d, np.inf)
+        near = (d < cfg.agent_range).any(0)
+        cand = np.nonzero(near)[0]
+        order = cand[np.argsort(d[:, cand].min(0), kind="stable")][: cfg.max_agents]
+        n = len(order)
+        agents = np.zeros((S_STATES, n, 5), np.float32)
+        valid = pres[:, order]
+        vel = np.zeros((S_STATES, n, 2), np.float32)
+        if n:
+            p = np.nan_to_num(pose[:, order])
+            ego_frame = world_to_ego_poses(p, origin)
+            agents[..., :3] = ego_frame
+            agents[..., 3:] = log.size[order][None]
+            spd = log.speed[sl][:, order]
+            beta = np.arctan(0.5 * np.tan(log.steering[sl][:, order]))
+            heading = p[..., 2] + beta
+            wv = np.stack([spd * np.cos(heading), spd * np.sin(heading)], -1)
+            vel[:] = world_to_ego_vectors(wv, origin[2])
+            agents[~valid] = 0.0
+            vel[~valid] = 0.0
+        return agents, valid, vel
+
+    def _lanes(self, k: int, origin: np.ndarray) -> dict:
+        cfg = self.cfg
+        back, front, side = cfg.lane_window
+        ego_lane = tuple(self.log.ego_lane[k])
+        centre = set(centerline_lanes(self.log, ego_lane, self.lanes_by_rb))
+        rows = []
+        for ln, poly in zip(self.lanes, self.poly):
+            e = world_to_ego_points(poly, origin)
+            m = (e[:, 0] >= back) & (e[:, 0] <= front) & (np.abs(e[:, 1]) <= side)
+            if m.sum() < 2:
+                continue
+            # longest contiguous run inside the window
+            edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
+            starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+            j = int(np.argmax(ends - starts))
+            seg = e[starts[j]:ends[j]]
+            if len(seg) < 2:
+                continue
+            rb = tuple(ln.index[:2])
+            rows.append((seg, ln.width, rb in self.route_rbs, tuple(ln.index) in centre,
+                         rb in self.log.junction_roadblocks, ln.speed_limit))
+        nl = len(rows)
+        p = max([len(r[0]) for r in rows], default=1)
+        lanes = np.zeros((nl, p, 2), np.float32)
+        lvalid = np.zeros((nl, p), bool)
+        widths = np.zeros((nl, p), np.float32)
+        for i, r in enumerate(rows):
+            lanes[i, :len(r[0])] = r[0]
+            lvalid[i, :len(r[0])] = True
+            widths[i, :len(r[0])] = r[1]
+        return dict(
+            lanes=lanes, lanes_valid=lvalid, lane_widths=widths,
+            lane_on_route=np.array([r[2] for r in rows], bool).reshape(nl),
+            lane_on_centerline=np.array([r[3] for r in rows], bool).reshape(nl),
+            lane_in_junction=np.array([r[4] for r in rows], bool).reshape(nl),
+            lane_speed_limit=np.array([r[5] for r in rows], np.float32).reshape(nl),
+        )
+
+    def _command(self, k: int, fut: np.ndarray) -> int:
+        log = self.log
+        if log.family in ("intersection", "roundabout"):
+            rb = tuple(log.ego_lane[k][:2])
+            return int(Command.STRAIGHT) if rb in log.post_junction else int(log.turn_command)
+        # Road-following families: the expert's lane change within the 4 s future, if any.
+        l0, l4 = tuple(log.ego_lane[k]), tuple(log.ego_lane[k + FUT])
+        ref = l0
+        if l4[:2] != l0[:2]:
+            chain = centerline_lanes(log, l0, self.lanes_by_rb)
+            ref = next((c for c in chain if c[:2] == l4[:2]), None)
+            if ref is None:
+                return int(Command.STRAIGHT)
+        if l4[2] < ref[2]:
+            return int(Command.LEFT)
+        if l4[2] > ref[2]:
+            return int(Command.RIGHT)
+        return int(Command.STRAIGHT)
+
+    def _events(self, k: int, fut: np.ndarray) -> tuple[str, ...]:
+        log = self.log
+        t = k * log.dt
+        sl = slice(k, k + FUT + 1)
+        ev = []
+        if log.ego_changing_lane[sl].any():
+            ev.append("lane_change")
+        if self.ego_acc[k + 1:k + FUT + 1].min() < -2.0:
+            ev.append("braking")
+        if abs(float(wrap_angle(log.pose[k + FUT, 0, 2] - log.pose[k, 0, 2]))) > 0.35:
+            ev.append("turn")
+        for e in log.events:
+            if t - 1.5 - 1e-6 <= e.time <= t + 4.0 + 1e-6 and e.name not in ev:
+                ev.append(e.name)
+        if log.ego_yielding[sl].any():
+            ev.append("yield")
+        return tuple(ev)
+
+
+def cut_episode(log: EpisodeLog, cfg: CutConfig, split: str, episode: int) -> tuple[list[Scene], float]:
+    """All scenes of one episode and the seconds spent rendering."""
+    cutter = SceneCutter(log, cfg, split, episode)
+    scenes = [cutter.scene(k) for k in cutter.scene_ticks()]
+    return scenes, cutter.render_seconds
+
+
+__all__ = ["CutConfig", "SceneCutter", "cut_episode", "map_lanes", "centerline_lanes", "EGO"]
