@@ -1,0 +1,175 @@
+"""RL over the HMEF denoising chain: SDE maths, exact log-probs, GRPO loss, reward shaping, the loop."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import types
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from coworld_rl.models import hmef as H
+from coworld_rl.rl.loss import ChainGRPOLoss, group_advantages, step_discount
+from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig, gaussian_log_prob, sde_mean, sigma_grid, step_std
+from test_hmef import fake_features, make_model
+
+
+def _policy(noise_level=0.3, steps=5, b=3):
+    feats = fake_features(b)
+    planner = H.HMEFPlanner(make_model(feats), steps=steps)
+    return FlowSDEPolicy(planner, SDEConfig(steps=steps, noise_level=noise_level)), feats
+
+
+def test_step_std_schedule_matches_flow_grpo():
+    sig = sigma_grid(10)
+    assert sig[0] == 1 and sig[-1] == 0
+    s = step_std(sig, 0.7)
+    std_dev = s * torch.sqrt(sig[:-1] - sig[1:])
+    # rl_diffusion_report §10.2: per-step std a·[1.00, 0.95, 0.63, 0.48, 0.39, 0.32, 0.26, 0.21, 0.16, 0.105]
+    expected = 0.7 * torch.tensor([1.00, 0.95, 0.63, 0.48, 0.39, 0.32, 0.26, 0.21, 0.16, 0.105])
+    torch.testing.assert_close(std_dev, expected, atol=0.7 * 0.011, rtol=0)
+
+
+def test_zero_noise_sde_is_the_euler_ode():
+    policy, feats = _policy(noise_level=0.0)
+    gen = torch.Generator().manual_seed(3)
+    traj, chain, lp = policy.sample(feats, group=1, generator=gen)
+    noise = chain[:, 0, 0]
+    ode, ode_chain = policy.actor.sample_from_condition(policy.actor.encode_condition(feats), noise, steps=5, return_chain=True)
+    torch.testing.assert_close(traj[:, 0], ode, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(chain[:, 0], ode_chain, atol=1e-5, rtol=1e-5)
+    assert torch.all(lp == 0)
+
+
+def test_log_prob_recomputes_sampled_values_exactly():
+    policy, feats = _policy()
+    traj, chain, lp = policy.sample(feats, group=4, generator=torch.Generator().manual_seed(0))
+    assert traj.shape == (3, 4, 8, 3) and chain.shape == (3, 4, 6, 8, 3) and lp.shape == (3, 4, 5)
+    again = policy.log_prob(feats, chain)
+    torch.testing.assert_close(again, lp, atol=1e-4, rtol=1e-5)
+    # the chain's samples differ across the group, and the final state denormalises to the plan
+    assert (chain[:, 0, -1] - chain[:, 1, -1]).abs().max() > 1e-3
+    torch.testing.assert_close(policy.actor.normalizer.denormalize(chain[:, :, -1]), traj)
+
+
+def test_gaussian_log_prob_and_mean_by_hand():
+    x, mu = torch.zeros(1, 8, 3), torch.ones(1, 8, 3)
+    lp = gaussian_log_prob(x, mu, 2.0)
+    assert float(lp) == pytest.approx(24 * (-1 / 8 - math.log(2.0) - 0.5 * math.log(2 * math.pi)))
+    # with s = 0 the mean is an Euler step along v = (x - x0)/σ
+    x, x0 = torch.tensor([2.0]), torch.tensor([1.0])
+    assert float(sde_mean(x, x0, 0.5, 0.25, 0.0)) == pytest.approx(2.0 + (2.0 - 1.0) / 0.5 * -0.25)
+
+
+def test_group_advantages():
+    r = torch.tensor([[1.0, 0.0, 0.5, 0.5], [0.7, 0.7, 0.7, 0.7]])
+    adv, keep = group_advantages(r, std_floor=0.05)
+    std = r[0].std(unbiased=False)
+    torch.testing.assert_close(adv[0], (r[0] - 0.5) / std)
+    assert keep.tolist() == [True, False] and torch.all(adv[1] == 0)
+    assert step_discount(3, 0.5).tolist() == [0.25, 0.5, 1.0]
+
+
+def _rollout(policy, feats, g=4):
+    traj, chain, lp = policy.sample(feats, group=g, generator=torch.Generator().manual_seed(1))
+    adv = torch.randn(chain.shape[0], g, generator=torch.Generator().manual_seed(2))
+    return TensorDict({"chain": chain, "sample_log_prob": lp, "advantage": adv, "future": traj[:, 0],
+                       "features": TensorDict(feats.tensors(), batch_size=[chain.shape[0]])}, batch_size=[chain.shape[0]])
+
+
+def test_first_update_ratio_is_one_and_only_the_actor_learns():
+    policy, feats = _policy()
+    loss = ChainGRPOLoss(policy, clip_epsilon=0.2, kl_coef=0.1, bc_coef=0.0, gamma_denoise=0.8)
+    td = _rollout(policy, feats)
+    out = loss(td)
+    assert float(out["clip_fraction"]) == 0 and float(out["ratio_mean"]) == pytest.approx(1.0, abs=1e-4)
+    expected = -(td["advantage"][..., None] * step_discount(5, 0.8)).mean()
+    assert float(out["loss_policy"].detach()) == pytest.approx(float(expected), abs=1e-4)
+    assert float(out["loss_kl"]) == pytest.approx(0.0, abs=1e-8)  # actor == base before any update
+    (out["loss_policy"] + out["loss_kl"]).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.actor.parameters())
+    assert all(p.grad is None for p in policy.base.parameters())
+
+
+def test_kl_grows_after_the_actor_moves():
+    policy, feats = _policy()
+    loss = ChainGRPOLoss(policy, kl_coef=1.0, bc_coef=0.1)
+    td = _rollout(policy, feats)
+    with torch.no_grad():
+        for p in policy.actor.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    out = loss(td)
+    assert float(out["loss_kl"]) > 0 and float(out["loss_bc"]) > 0 and float(out["approx_kl"]) >= 0
+
+
+def test_shaped_reward_with_navsim_weights_is_pdms():
+    from coworld_rl.rewards import metric_cache, score
+    from coworld_rl.rewards.shaping import RewardConfig, reward_parts
+    from coworld_rl.testing import synthetic_scenes
+
+    scenes = metric_cache(synthetic_scenes(4))
+    traj = torch.stack([torch.from_numpy(s.future) for s in scenes])[:, None].repeat(1, 3, 1, 1).double()
+    traj[:, 1, :, 0] *= 0.5  # slower
+    traj[:, 2, :, 1] += 6.0  # off to the right
+    res = score(scenes, traj)
+    shaped = reward_parts(res, RewardConfig(metric="shaped"))["reward"]
+    torch.testing.assert_close(shaped, res["pdms"].float(), atol=1e-5, rtol=0)
+    no_comfort = reward_parts(res, RewardConfig(metric="shaped", w_comfort=0.0, use_dac=False))["reward"]
+    assert no_comfort.shape == (4, 3) and torch.isfinite(no_comfort).all()
+    with pytest.raises(ValueError, match="metric"):
+        RewardConfig(metric="speed")
+
+
+def test_rl_loop_end_to_end_resumes_and_loads(tmp_path, monkeypatch):
+    """Stage 3 on fake frozen models -> 2 RL iterations -> resume to 3 -> the rl planner loads."""
+    from test_stage3 import FakeTeachers, FakeVLM, _cfg
+
+    from coworld_rl.checkpoint import save_checkpoint
+    from coworld_rl.data import collate, write_manifest, write_shard
+    from coworld_rl.pretrain import stage3
+    from coworld_rl.rewards import metric_cache
+    from coworld_rl.rl.train import GRPOConfig, RLConfig, run
+    from coworld_rl.testing import synthetic_scenes
+
+    data = tmp_path / "data"
+    train = metric_cache(synthetic_scenes(24, seed=1))
+    test = metric_cache([s.replace(split="test") for s in synthetic_scenes(6, seed=2)])
+    shards = []
+    for name, sc in (("train-00000.npz", train), ("test-00000.npz", test)):
+        shards.append({"file": name, "split": sc[0].split, "count": len(sc), "sha256": write_shard(data / name, sc)})
+    write_manifest(data, {"shards": shards})
+    for name in ("stage2", "teachers"):
+        save_checkpoint(tmp_path / name / "checkpoint", state_dict={"x": torch.zeros(1)}, config={}, stage=name, step=1)
+    with pytest.warns(UserWarning):
+        stage3.train(_cfg(tmp_path, data, 4), FakeVLM.from_checkpoint(None), FakeTeachers())
+    fake_vlm = types.ModuleType("coworld_rl.models.vlm")
+    fake_vlm.ExpertVLM = FakeVLM
+    fake_t = types.ModuleType("coworld_rl.models.teachers")
+    fake_t.Teachers = FakeTeachers
+    monkeypatch.setitem(sys.modules, "coworld_rl.models.vlm", fake_vlm)
+    monkeypatch.setitem(sys.modules, "coworld_rl.models.teachers", fake_t)
+
+    def cfg(iters):
+        return RLConfig(stage3=tmp_path / "runs" / "stage3", data=data, out=tmp_path / "runs", subset="all",
+                        iterations=iters, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
+                        sde=SDEConfig(steps=4), grpo=GRPOConfig(bc_coef=0.1), threads=1, feature_batch=8)
+
+    first = run(cfg(2))
+    assert set(first) >= {"before", "after"} and first["count"] == 6
+    rows = [json.loads(l) for l in (tmp_path / "runs" / "rl" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "rollout/reward" in r] == [1, 2]
+    assert 0 <= rows[0]["rollout/pdms"] <= 1 and rows[0]["rollout/endpoint_spread_m"] > 0
+    assert "train/loss_policy" in rows[0] or rows[0]["rollout/groups_kept"] == 0
+    run(cfg(3))  # resumes at iteration 2
+    rows = [json.loads(l) for l in (tmp_path / "runs" / "rl" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "rollout/reward" in r] == [1, 2, 3]
+    assert "HMEF w/ RL" in (tmp_path / "runs" / "rl" / "tables.md").read_text()
+
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    planner = planner_from_checkpoint(tmp_path / "runs" / "rl")
+    plan = planner.plan(collate(test))
+    assert plan.shape == (6, 8, 3) and torch.isfinite(plan).all()
