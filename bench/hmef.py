@@ -92,7 +92,12 @@ def pdms_tables(args) -> dict:
     if not args.planner or not args.data:
         raise SystemExit("bench/hmef.py pdms: --planner and --data are required")
     planner = H.load_planner(args.planner, "cpu")
-    scenes = load_scenes(args.data, "test", "all", limit=args.limit or None)
+    from coworld_rl.data import read_manifest
+
+    subset = args.subset
+    if subset == "auto":  # as `coworld-rl eval`: the challenging test scenes when the filter has run
+        subset = "challenging" if (read_manifest(args.data).get("challenging") or {}).get("scene_ids", {}).get("test") else "all"
+    scenes = load_scenes(args.data, "test", subset, limit=args.limit or None)
     if any(s.reference_progress != s.reference_progress for s in scenes):  # NaN: metric cache not run
         from coworld_rl.rewards.cache import metric_cache
 
@@ -113,7 +118,7 @@ def pdms_tables(args) -> dict:
         return torch.cat(out)
 
     with torch.no_grad():
-        result = {"n_scenes": len(scenes), "planner": str(args.planner), "alpha": model.alpha_dict()}
+        result = {"n_scenes": len(scenes), "subset": subset, "planner": str(args.planner), "alpha": model.alpha_dict()}
         result["vlm_only"] = _mean(_score_rows(scenes, torch.cat(vlm_traj)))
         result["steps"] = {}
         for k in args.steps:
@@ -131,7 +136,7 @@ def pdms_tables(args) -> dict:
 
 def _print_tables(r: dict) -> None:
     head = "".join(f"{k:>8}" for k in SUBMETRICS)
-    print(f"test scenes: {r['n_scenes']}    α: " + ", ".join(f"{k} {v:.3f}" for k, v in r["alpha"].items()))
+    print(f"test scenes: {r['n_scenes']} ({r['subset']})    α: " + ", ".join(f"{k} {v:.3f}" for k, v in r["alpha"].items()))
     print(f"{'planner':<16}{head}")
     for name, row in (("VLM only", r["vlm_only"]), ("VLM+HMEF", r["hmef"])):
         print(f"{name:<16}" + "".join(f"{row[k]:8.1f}" for k in SUBMETRICS))
@@ -154,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, nargs="+", default=None, help="denoising steps (latency: 10; pdms: 5 10 20)")
     ap.add_argument("--repeats", type=int, default=5, help="latency: timed repeats")
     ap.add_argument("--seeds", type=int, default=6, help="pdms: inference seeds 0..N-1")
+    ap.add_argument("--subset", default="auto", choices=("auto", "all", "challenging"),
+                    help="pdms: test scenes (auto: challenging when the manifest lists them, as coworld-rl eval)")
     ap.add_argument("--limit", type=int, default=0, help="pdms: at most this many test scenes (0 = all)")
     ap.add_argument("--eval-batch", type=int, default=64, help="pdms: scenes per forward pass")
     ap.add_argument("--out", default="", help="write the results as JSON here")
