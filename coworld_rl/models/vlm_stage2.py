@@ -160,11 +160,30 @@ class Stage2Model(nn.Module):
         self.loss_cfg = loss_cfg
         self.targets = targets
         self.world_model = world_model
+        self._latents: dict[str, tuple[Tensor, Tensor]] = {}
         cfg = vlm.cfg
         if (cfg.use_sem or cfg.use_geo) and targets is None:
             raise ValueError("Stage 2: the sem/geo groups need teacher targets (pass --teachers DIR)")
         if cfg.use_dyn and world_model is None:
             raise ValueError("Stage 2: the dyn group needs the Stage 1 world model (pass --stage1 DIR)")
+
+    @torch.no_grad()
+    def latents(self, batch) -> tuple[Tensor, Tensor]:
+        """World-model latents of the history / future frames, ``(B, C, H, h', w')`` / ``(B, C, T, h', w')``.
+
+        The VAE is frozen, so each scene is encoded once and kept in memory (CPU)."""
+        wm, cache = self.world_model, self._latents
+        todo = [i for i, s in enumerate(batch.scenes) if s.scene_id not in cache]
+        if todo:
+            idx = torch.tensor(todo, device=batch.history_frames.device)
+            zh = wm.encode_frames(batch.history_frames[idx])
+            zf = wm.encode_frames(batch.future_frames[idx])
+            for j, i in enumerate(todo):
+                cache[batch.scenes[i].scene_id] = (zh[j].cpu(), zf[j].cpu())
+        dev = batch.history_frames.device
+        zh = torch.stack([cache[s.scene_id][0] for s in batch.scenes]).to(dev)
+        zf = torch.stack([cache[s.scene_id][1] for s in batch.scenes]).to(dev)
+        return zh, zf
 
     def loss(self, batch) -> dict[str, Tensor]:
         """Weighted ``loss_*`` terms of the enabled groups plus diagnostics (``traj_ade_m``, ``sem_cos``...)."""
@@ -189,11 +208,8 @@ class Stage2Model(nn.Module):
             out["loss_geo"] = lc.w_geo * F.mse_loss(z_hat, z)
             out["geo_mse"] = F.mse_loss(z_hat, z).detach()
         if vlm.cfg.use_dyn:
-            wm = self.world_model
-            with torch.no_grad():
-                z_hist = wm.encode_frames(batch.history_frames)
-                z_fut = wm.encode_frames(batch.future_frames)
-            flow = wm.flow_loss(z_hist, z_fut, vlm.dyn_proj(tok.dyn))
+            z_hist, z_fut = self.latents(batch)
+            flow = self.world_model.flow_loss(z_hist, z_fut, vlm.dyn_proj(tok.dyn))
             out["loss_dyn"] = lc.w_dyn * flow["loss_flow"]
             out["dyn_flow"] = flow["loss_flow"].detach()
         return out
