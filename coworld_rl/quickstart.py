@@ -1,0 +1,161 @@
+"""``coworld-rl quickstart``: the whole pipeline on one preset, ending in a PDMS table.
+
+Steps (each is the ordinary subcommand, run in this process with the same preset; each one
+resumes or skips work that is already done, so a second quickstart is quick)::
+
+    collect            scenes -> DATA (shards, manifest, metric cache, challenging lists)
+    baselines          eval log replay, constant velocity, PDM-Closed on the test split
+    vae, stage1        Wan VAE, then the action-conditioned world model         OUT/{vae,stage1}
+    teachers, stage2   JEPA + geometry teachers, then the expert-token VLM      OUT/{teachers,stage2}
+    stage3             HMEF diffusion planner on the frozen Stage 2 features    OUT/stage3
+    rl                 GRPO over the HMEF denoising chain                       OUT/rl
+    eval               VLM only (Stage 2), HMEF w/o RL (Stage 3), HMEF w/ RL
+
+The final table (paper Table 1 and Table 2 layouts) is printed and written to
+``OUT/results.md`` with ``OUT/results.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from coworld_rl.config import cli
+from coworld_rl.data import atomic_write_bytes, atomic_write_json
+
+STEPS = ("collect", "baselines", "vae", "stage1", "teachers", "stage2", "stage3", "rl", "eval")
+
+# (row name, eval folder under OUT/eval, --planner value relative to OUT or a reference name)
+ROWS = (
+    ("Log replay (human)", "log-replay", "log-replay"),
+    ("Constant velocity", "constant-velocity", "constant-velocity"),
+    ("PDM-Closed-style", "pdm-closed", "pdm-closed"),
+    ("VLM only (Stage 2)", "stage2", "@stage2"),
+    ("HMEF w/o RL (Stage 3)", "stage3", "@stage3"),
+    ("HMEF w/ RL", "rl", "@rl"),
+)
+
+
+@dataclass
+class QuickstartConfig:
+    """The whole pipeline on one preset."""
+
+    preset: str = "tiny"
+    """Preset passed to every step (``tiny`` or ``full``)."""
+    data: Path = Path("data/tiny")
+    """Scene data directory."""
+    out: Path = Path("runs/tiny")
+    """Run folder holding every stage."""
+    steps: tuple[str, ...] = STEPS
+    """Steps to run, in pipeline order (a subset skips the others)."""
+    device: str = "cpu"
+    """Torch device for training and evaluation."""
+    extra: dict[str, list[str]] = field(default_factory=dict)
+    """Extra flags per step, e.g. ``{"rl": ["--iterations", "10"]}``."""
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.steps if s not in STEPS]
+        if unknown:
+            raise ValueError(f"QuickstartConfig.steps has unknown step(s) {unknown}; choose from {STEPS}")
+
+
+def tiny() -> QuickstartConfig:
+    return QuickstartConfig()
+
+
+def full() -> QuickstartConfig:
+    return QuickstartConfig(preset="full", data=Path("data/full"), out=Path("runs/full"), device="cuda")
+
+
+PRESETS = {"tiny": tiny, "full": full}
+
+
+def _argv(cfg: QuickstartConfig, step: str) -> tuple[str, list[str]]:
+    """(module:function, argv) of one pipeline step."""
+    d, o = str(cfg.data), str(cfg.out)
+    base = ["--preset", cfg.preset, "--data", d, "--out", o]
+    common = base + ["--device", cfg.device]
+    table = {
+        "collect": ("coworld_rl.envs.collect:main", ["--preset", cfg.preset, "--out", d]),
+        "vae": ("coworld_rl.pretrain.vae:main", base),  # the VAE job trains on the CPU threads it is given
+        "stage1": ("coworld_rl.pretrain.stage1:main", common + ["--vae", f"{o}/vae"]),
+        "teachers": ("coworld_rl.pretrain.teachers:main", common),
+        "stage2": ("coworld_rl.pretrain.stage2:main", common + ["--teachers", f"{o}/teachers", "--stage1", f"{o}/stage1"]),
+        "stage3": ("coworld_rl.pretrain.stage3:main", common + ["--stage2", f"{o}/stage2", "--teachers", f"{o}/teachers"]),
+        "rl": ("coworld_rl.rl.train:main", common + ["--stage3", f"{o}/stage3"]),
+    }
+    target, argv = table[step]
+    return target, argv + cfg.extra.get(step, [])
+
+
+def _call(target: str, argv: list[str]) -> None:
+    import importlib
+
+    module, func = target.split(":")
+    code = getattr(importlib.import_module(module), func)(argv)
+    if code:
+        raise SystemExit(f"quickstart: `{target} {' '.join(argv)}` exited with {code}")
+
+
+def _eval(cfg: QuickstartConfig, folder: str, planner: str) -> None:
+    spec = str(cfg.out / planner[1:]) if planner.startswith("@") else planner
+    _call("coworld_rl.eval.evaluate:main", ["--preset", cfg.preset, "--planner", spec, "--data", str(cfg.data),
+                                            "--split", "test", "--out", str(cfg.out / "eval" / folder),
+                                            "--device", cfg.device] + cfg.extra.get("eval", []))
+
+
+def results_table(out: Path) -> tuple[str, dict]:
+    """Table 1 / Table 2 rows from every ``OUT/eval/*/summary.json`` that exists."""
+    from coworld_rl.eval.tables import table1, table2
+
+    rows, found = [], {}
+    for name, folder, _ in ROWS:
+        path = out / "eval" / folder / "summary.json"
+        extras = out / "eval" / folder / "extras.json"
+        if not path.is_file():
+            continue
+        summary = json.loads(path.read_text())
+        metrics = dict(summary["overall"])
+        if extras.is_file():
+            metrics.update(json.loads(extras.read_text())["overall"])
+        rows.append((name, metrics))
+        found[name] = {"count": summary["count"], **metrics}
+    n = next(iter(found.values()))["count"] if found else 0
+    text = (f"Tiny-preset results on the challenging test split ({n} scenes), values x100.\n\n"
+            "## Table 1 layout (NAVSIM v1, PDMS)\n\n" + table1(rows)
+            + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n" + table2(rows) + "\n")
+    return text, found
+
+
+def run(cfg: QuickstartConfig) -> dict:
+    timings: dict[str, float] = {}
+    for step in STEPS:
+        if step not in cfg.steps:
+            continue
+        t0 = time.time()
+        print(f"\n=== quickstart: {step} ===", flush=True)
+        if step == "baselines":
+            for _, folder, planner in ROWS[:3]:
+                _eval(cfg, folder, planner)
+        elif step == "eval":
+            for _, folder, planner in ROWS[3:]:
+                if (cfg.out / planner[1:]).exists():
+                    _eval(cfg, folder, planner)
+        else:
+            _call(*_argv(cfg, step))
+        timings[step] = round(time.time() - t0, 1)
+    text, found = results_table(cfg.out)
+    text += "\nStep times (s): " + ", ".join(f"{k} {v}" for k, v in timings.items()) + "\n"
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(cfg.out / "results.md", text.encode())
+    atomic_write_json(cfg.out / "results.json", {"rows": found, "step_seconds": timings})
+    print("\n" + text)
+    return found
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = cli(PRESETS, argv, prog="coworld-rl quickstart", description=__doc__.split("\n\n")[0])
+    run(cfg)
+    return 0

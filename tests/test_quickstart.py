@@ -1,0 +1,37 @@
+"""The quickstart wires every step with flags that step's own CLI accepts, and builds its table."""
+
+import importlib
+import json
+
+import pytest
+
+from coworld_rl.config import cli
+from coworld_rl.quickstart import QuickstartConfig, _argv, results_table, tiny
+
+
+@pytest.mark.parametrize("step", ["collect", "vae", "stage1", "teachers", "stage2", "stage3", "rl"])
+def test_step_flags_parse_with_the_steps_own_cli(step, tmp_path):
+    cfg = tiny()
+    cfg.data, cfg.out = tmp_path / "d", tmp_path / "r"
+    target, argv = _argv(cfg, step)
+    module = importlib.import_module(target.split(":")[0])
+    parsed = cli({"tiny": module.tiny, "full": module.full}, argv)
+    assert str(parsed.out) == str(cfg.data if step == "collect" else cfg.out)
+    if step != "collect":
+        assert str(parsed.data) == str(cfg.data)
+
+
+def test_results_table_reads_eval_summaries(tmp_path):
+    keys = ["nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms"]
+    for folder, v in (("log-replay", 0.95), ("constant-velocity", 0.3)):
+        d = tmp_path / "eval" / folder
+        d.mkdir(parents=True)
+        (d / "summary.json").write_text(json.dumps({"count": 7, "overall": {k: v for k in keys}}))
+    text, found = results_table(tmp_path)
+    assert "| Log replay (human) | 95.0 | 95.0 |" in text and "| Constant velocity | 30.0 |" in text
+    assert "(7 scenes)" in text and set(found) == {"Log replay (human)", "Constant velocity"}
+
+
+def test_unknown_step_is_rejected():
+    with pytest.raises(ValueError, match="unknown step"):
+        QuickstartConfig(steps=("collect", "train-everything"))
