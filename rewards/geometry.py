@@ -35,8 +35,9 @@ def box_corners(x, y, h, length, width):
     """Corners of oriented boxes, in NAVSIM's ring order FL, RL, RR, FR.
 
     ``x, y, h (...)``, ``length, width`` broadcastable to ``(...)``. Returns ``(..., 4, 2)``.
-    "Left" is the +90 degree side in the local frame; the order only matters for the front bumper
-    (FL -> FR), which is symmetric.
+    "Left" is the +90 degree side of the heading in the frame's own axes, which in highway-env's
+    handedness (+y = driver's right) is the driver's right; only the front pair (indices 0, 3:
+    the bumper) matters to the metrics, and it is symmetric.
     """
     c, s = torch.cos(h)[..., None], torch.sin(h)[..., None]
     sign_l = torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=x.dtype, device=x.device)
