@@ -52,7 +52,7 @@ class Stage1Config:
     """Scenes: ``auto`` (challenging when listed, else all), ``all`` or ``challenging``."""
     max_scenes: int = 0
     """Use at most this many training scenes (0 = all)."""
-    eval_scenes: int = 96
+    eval_scenes: int = 64
     """Test scenes for the final metrics (0 skips them)."""
     eval_every: int = 100
     """Steps between test flow-loss evaluations (0 = only at the end)."""

@@ -36,7 +36,7 @@ class VAEStageConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     """The VAE architecture (or pretrained source)."""
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(
-        steps=200, batch_size=16, lr=2e-3, warmup_steps=20, log_every=10, ckpt_every=100))
+        steps=250, batch_size=16, lr=2e-3, warmup_steps=20, log_every=10, ckpt_every=100))
     """Optimisation (batch = frames)."""
     kl_weight: float = 1e-4
     """Weight of the KL term."""
@@ -48,6 +48,8 @@ class VAEStageConfig:
     """Test frames for the reconstruction PSNR logged at the end."""
     threads: int = 0
     """torch threads (0 keeps torch's default)."""
+    device: str = "cpu"
+    """Torch device."""
 
     def __post_init__(self) -> None:
         if isinstance(self.vae, dict):
@@ -67,7 +69,7 @@ def full() -> VAEStageConfig:
         data="data/full", out="runs/full",
         vae=VAEConfig(pretrained="Wan-AI/Wan2.2-TI2V-5B-Diffusers", subfolder="vae", image_size=256),
         optim=OptimConfig(steps=2000, batch_size=16, lr=2e-5, warmup_steps=100, log_every=20, ckpt_every=500),
-        kl_weight=1e-6,
+        kl_weight=1e-6, device="cuda",
     )
 
 
@@ -108,16 +110,16 @@ def main(argv: list[str] | None = None) -> int:
     stride = 2 ** (len(cfg.vae.dim_mult) - 1) if not cfg.vae.pretrained else 1
     if train.shape[-1] % stride or train.shape[-2] % stride:
         raise ValueError(f"{cfg.data}: frames are {tuple(train.shape[-2:])}, not divisible by the VAE stride {stride}")
-    module = VAEModule(build_vae(cfg.vae))
+    module = VAEModule(build_vae(cfg.vae)).to(cfg.device)
     run_dir = Path(cfg.out) / "vae"
 
     def batches(epoch: int):
         order = torch.randperm(len(train), generator=torch.Generator().manual_seed(cfg.optim.seed * 7 + epoch))
         for k in range(0, len(order) - cfg.optim.batch_size + 1, cfg.optim.batch_size):
-            yield train[order[k:k + cfg.optim.batch_size]]
+            yield train[order[k:k + cfg.optim.batch_size]].to(cfg.device)
 
     def eval_fn() -> dict[str, float]:
-        out = [module.loss(c, cfg.kl_weight) for c in test[: cfg.eval_frames].split(32)]
+        out = [module.loss(c.to(cfg.device), cfg.kl_weight) for c in test[: cfg.eval_frames].split(32)]
         return {"test_psnr": float(torch.stack([o["psnr"] for o in out]).mean()),
                 "test_l1": float(torch.stack([o["loss_l1"] for o in out]).mean())}
 

@@ -17,7 +17,7 @@ from coworld_rl.testing import synthetic_scenes
 def tiny_cfg(**kw):
     return WorldModelConfig(vae=VAEConfig(base_dim=4, z_dim=4, dim_mult=(1, 2, 2, 2), image_size=32),
                             dit=DiTConfig(num_heads=2, head_dim=16, ffn_dim=32, num_layers=1, freq_dim=16),
-                            cond_dim=24, **kw)
+                            cond_dim=24, **{"cond_drop": 0.0, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +117,28 @@ def test_sample_shape_determinism_and_condition_dependence(wm, clip):
     assert a.shape == (2, 4, 8, 4, 4) and torch.equal(a, b) and not torch.allclose(a, c)
     s = wm.sigmas(20)
     assert s.shape == (21,) and s[0] == 1 and s[-1] == 0 and (s[1:] < s[:-1]).all()
+
+
+def test_cond_dropout_and_classifier_free_guidance(clip):
+    torch.manual_seed(0)
+    model = WorldModel(tiny_cfg(cond_drop=0.5))
+    zh, zf = clip
+    cond = torch.randn(2, 5, 24, requires_grad=True)
+    null, mask = model.drop_cond(cond, None, torch.tensor([False, True]))
+    assert torch.equal(null[0], cond[0]) and (null[1] == 0).all()
+    assert mask[0].all() and mask[1].tolist() == [True, False, False, False, False]
+    null.sum().backward()
+    assert (cond.grad[0] == 1).all() and (cond.grad[1] == 0).all()
+    model.eval()  # no dropout at eval: the loss is deterministic given sigma and noise
+    kw = dict(sigma=torch.tensor([0.4, 0.6]), noise=torch.randn_like(zf))
+    assert torch.equal(model.flow_loss(zh, zf, cond, **kw)["loss_flow"], model.flow_loss(zh, zf, cond, **kw)["loss_flow"])
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    c = cond.detach()
+    plain = model.sample(zh, c, steps=2, generator=g(), guidance=1.0)
+    assert not torch.equal(plain, model.sample(zh, c, steps=2, generator=g(), guidance=3.0))
+    # guidance 0 is the unconditional model: the condition no longer matters
+    assert torch.allclose(model.sample(zh, c, steps=2, generator=g(), guidance=0.0),
+                          model.sample(zh, c + 5.0, steps=2, generator=g(), guidance=0.0), atol=1e-5)
 
 
 def test_flow_loss_falls_when_overfitting_one_batch(clip):

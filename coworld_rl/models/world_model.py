@@ -88,11 +88,11 @@ class DiTConfig:
 
     pretrained: str = ""
     """Local folder or hub id of a pretrained Wan DiT (``transformer`` subfolder); ``""`` builds from the fields below."""
-    num_heads: int = 3
+    num_heads: int = 4
     """Attention heads."""
     head_dim: int = 32
     """Channels per head (hidden = heads * head_dim)."""
-    ffn_dim: int = 192
+    ffn_dim: int = 256
     """Feed-forward width."""
     num_layers: int = 3
     """Transformer blocks."""
@@ -131,6 +131,10 @@ class WorldModelConfig:
     """Std of the logit-normal σ."""
     sample_steps: int = 20
     """Euler steps of :meth:`WorldModel.sample` by default."""
+    cond_drop: float = 0.1
+    """Training probability of replacing a sample's condition by the null condition (one zero token), for CFG."""
+    guidance: float = 3.0
+    """Classifier-free guidance scale of :meth:`WorldModel.sample` (1 = plain conditional sampling)."""
     sample_shift: float = 1.0
     """Time shift of the sampling schedule σ' = sσ / (1 + (s - 1)σ) (1 = linear)."""
 
@@ -141,6 +145,8 @@ class WorldModelConfig:
             self.dit = DiTConfig(**self.dit)
         if self.cond_dim < 1 or self.n_hist < 1 or self.n_fut < 1 or self.sample_steps < 1:
             raise ValueError(f"WorldModelConfig: cond_dim, n_hist, n_fut, sample_steps must be >= 1, got {self}")
+        if not 0 <= self.cond_drop < 1 or self.guidance < 0:
+            raise ValueError(f"WorldModelConfig: cond_drop must be in [0, 1) and guidance >= 0, got {self.cond_drop}, {self.guidance}")
         if self.sigma_logit_std <= 0 or self.sample_shift <= 0:
             raise ValueError("WorldModelConfig: sigma_logit_std and sample_shift must be > 0")
 
@@ -310,6 +316,8 @@ class WorldModel(nn.Module):
         Returns ``loss_flow`` (mean over future tokens) and diagnostics.
         """
         b = z_fut.shape[0]
+        if self.training and self.cfg.cond_drop > 0:
+            cond, cond_mask = self.drop_cond(cond, cond_mask, torch.rand(b, device=cond.device) < self.cfg.cond_drop)
         sigma = self.sample_sigma(b, z_fut.device) if sigma is None else sigma
         noise = torch.randn_like(z_fut) if noise is None else noise
         s = sigma.view(b, 1, 1, 1, 1)
@@ -317,6 +325,18 @@ class WorldModel(nn.Module):
         target = noise - z_fut
         pred = self.velocity(z_hist, z_noisy, sigma, cond, cond_mask)
         return future_flow_loss(pred, target, z_hist.shape[2], sigma)
+
+    @staticmethod
+    def drop_cond(cond: Tensor, cond_mask: Tensor | None, drop: Tensor) -> tuple[Tensor, Tensor]:
+        """Replace the rows ``drop (B,)`` of ``cond`` by the null condition: one zero token, the rest masked.
+
+        Multiplying (not overwriting) keeps the graph, so kept rows still pass gradients to ``cond``.
+        """
+        keep = (~drop).to(cond.dtype).view(-1, 1, 1)
+        mask = torch.ones(cond.shape[:2], dtype=torch.bool, device=cond.device) if cond_mask is None else cond_mask.bool()
+        mask = torch.where(drop[:, None], torch.zeros_like(mask), mask)
+        mask[:, 0] |= drop
+        return cond * keep, mask
 
     def sigmas(self, steps: int, device=None) -> Tensor:
         """Sampling schedule ``(steps + 1,)`` from 1 to 0 (shifted by ``sample_shift``)."""
@@ -326,16 +346,33 @@ class WorldModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, z_hist: Tensor, cond: Tensor, cond_mask: Tensor | None = None, steps: int | None = None,
-               generator: torch.Generator | None = None, n_fut: int | None = None) -> Tensor:
-        """Euler ODE from noise (σ=1) to data (σ=0): predicted ``z_fut (B, C, T, h', w')``."""
+               generator: torch.Generator | None = None, n_fut: int | None = None,
+               guidance: float | None = None) -> Tensor:
+        """Euler ODE from noise (σ=1) to data (σ=0): predicted ``z_fut (B, C, T, h', w')``.
+
+        ``guidance`` (default ``cfg.guidance``) > 1 applies classifier-free guidance against the null
+        condition of :meth:`drop_cond`: ``v = v_null + w (v_cond - v_null)``.
+        """
         steps = steps or self.cfg.sample_steps
+        scale = float(self.cfg.guidance if guidance is None else guidance)
         b, c, _, h, w = z_hist.shape
         n_fut = n_fut or self.cfg.n_fut
         x = torch.randn(b, c, n_fut, h, w, generator=generator, device=z_hist.device) if generator is not None \
             else torch.randn(b, c, n_fut, h, w, device=z_hist.device)
         sig = self.sigmas(steps, z_hist.device)
+        nh = z_hist.shape[2]
+        if scale != 1.0:  # one batched pass: conditional rows, then null rows
+            null, null_mask = self.drop_cond(cond, cond_mask, torch.ones(b, dtype=torch.bool, device=cond.device))
+            cond2 = torch.cat([cond, null])
+            mask2 = torch.cat([torch.ones(cond.shape[:2], dtype=torch.bool, device=cond.device)
+                               if cond_mask is None else cond_mask.bool(), null_mask])
         for i in range(steps):
-            v = self.velocity(z_hist, x, sig[i].expand(b), cond, cond_mask)[:, :, z_hist.shape[2]:]
+            t = sig[i].expand(b)
+            if scale != 1.0:
+                v2 = self.velocity(z_hist.repeat(2, 1, 1, 1, 1), x.repeat(2, 1, 1, 1, 1), t.repeat(2), cond2, mask2)[:, :, nh:]
+                v = v2[b:] + scale * (v2[:b] - v2[b:])
+            else:
+                v = self.velocity(z_hist, x, t, cond, cond_mask)[:, :, nh:]
             x = x + (sig[i + 1] - sig[i]) * v
         return x
 
