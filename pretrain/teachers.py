@@ -78,7 +78,7 @@ def load_train_scenes(data: Path, subset: str, split: str = "train", limit: int 
     return scenes
 
 
-def precompute_rasters(scenes, geo_cfg, chunk: int = 32) -> dict[str, torch.Tensor]:
+def precompute_rasters(scenes, geo_cfg, chunk: int = 8) -> dict[str, torch.Tensor]:
     """Geometry rasters ``(1+T, 5, R, R)`` of every scene, once (they never change)."""
     out = {}
     for batch in iterate_batches(scenes, chunk):

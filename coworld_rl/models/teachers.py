@@ -98,6 +98,8 @@ class GeoConfig:
     """Distance to the nearest agent is clipped here and divided by it."""
     boundary_width: float = 0.75
     """Half-width (m) of the lane-boundary band around |d| = lane width / 2."""
+    lane_stride: int = 4
+    """Rasterise lanes from every n-th polyline point (speed; see :func:`rasterize_geometry`)."""
 
     def __post_init__(self) -> None:
         if self.image_size % 8:
@@ -106,6 +108,8 @@ class GeoConfig:
             raise ValueError(f"GeoConfig.raster_size must be image_size/4 = {self.image_size // 4}, got {self.raster_size}")
         if self.view_metres <= 0:
             raise ValueError(f"GeoConfig.view_metres must be > 0, got {self.view_metres}")
+        if self.lane_stride < 1:
+            raise ValueError(f"GeoConfig.lane_stride must be >= 1, got {self.lane_stride}")
 
 
 @dataclass
@@ -173,8 +177,11 @@ def rasterize_geometry(
     grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1).reshape(1, 1, r * r, 2)
     pts = ego_to_world_points(grid, poses[:, :, None, :])  # (B, K, R², 2) in the current ego frame
 
-    # lanes as segments between consecutive valid points
-    a, bb = lanes[:, :, :-1], lanes[:, :, 1:]  # (B, L, P-1, 2)
+    # lanes as segments between consecutive valid points, every lane_stride-th point (chords of
+    # lane_stride x 2 m: exact on straight lanes, < 0.5 m off on a 20 m radius, below a raster pixel)
+    stride = cfg.lane_stride
+    lanes, lanes_valid, lane_widths = lanes[:, :, ::stride], lanes_valid[:, :, ::stride], lane_widths[:, :, ::stride]
+    a, bb = lanes[:, :, :-1], lanes[:, :, 1:]  # (B, L, P'-1, 2)
     seg_ok = lanes_valid[:, :, :-1] & lanes_valid[:, :, 1:]
     half_w = 0.5 * (lane_widths[:, :, :-1] + lane_widths[:, :, 1:]) / 2
     a = a.reshape(b, 1, 1, -1, 2)
