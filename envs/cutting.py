@@ -68,7 +68,7 @@ def _sample_lane(lane, s0: float, s1: float, step: float) -> np.ndarray:
     s = np.arange(s0, s1 + 1e-9, step)
     if s[-1] < s1 - 1e-6:
         s = np.append(s, s1)
-    if isinstance(lane, StraightLane):
+    if type(lane) is StraightLane:  # SineLane subclasses StraightLane: only plain ones are vectorised
         return lane.start[None, :] + s[:, None] * lane.direction[None, :]
     return np.asarray([lane.position(float(x), 0.0) for x in s])
 
@@ -81,7 +81,7 @@ def map_lanes(log: EpisodeLog, fine: float = 0.5) -> list[_Lane]:
     out = []
     for index, lane in log.road.network.lanes_dict().items():
         s0, s1 = 0.0, float(lane.length)
-        if isinstance(lane, StraightLane) and lane.length > 1000:
+        if type(lane) is StraightLane and lane.length > 1000:
             ss = [lane.local_coordinates(np.array(p))[0] for p in ((lo[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]), (hi[0], lo[1]))]
             s0, s1 = max(0.0, min(ss)), min(float(lane.length), max(ss))
             if s1 <= s0:

@@ -39,6 +39,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import Obstacle
 
+from coworld_rl.envs.fastroad import FastRegulatedRoad, FastRoad, FastRoadMixin, StraightHighwayNetwork
 from coworld_rl.envs.vehicles import (
     ExpertVehicle,
     IntersectionTrafficVehicle,
@@ -196,7 +197,7 @@ class ExpertConfig:
     """Acceleration cap (m/s²)."""
     jerk_max: float = 6.0
     """Rate limit on the commanded acceleration (m/s³)."""
-    yield_decel: float = 2.5
+    yield_decel: float = 3.0
     """Soft braking while yielding at a junction (m/s²)."""
 
     def __post_init__(self) -> None:
@@ -427,8 +428,12 @@ def _grid(t: float) -> float:
 def _build_highway(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) -> _Built:
     hc = cfg.highway
     n_lanes = int(rng.choice(hc.lanes))
-    net = RoadNetwork.straight_road_network(n_lanes, speed_limit=30.0)
-    road = Road(network=net, np_random=rng, record_history=False)
+    if _FAST[0]:
+        net = StraightHighwayNetwork.make(n_lanes, speed_limit=30.0)
+        road = FastRoad(network=net, np_random=rng, record_history=False)
+    else:
+        net = RoadNetwork.straight_road_network(n_lanes, speed_limit=30.0)
+        road = Road(network=net, np_random=rng, record_history=False)
     ego_lane_id = int(rng.integers(n_lanes))
     x0 = 300.0
     v0 = float(rng.uniform(*hc.ego_speed))
@@ -535,6 +540,10 @@ def _build_merge(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) ->
     h = _holder(MergeEnv, rng, neighbour_vehicles_connected_lanes=True)
     h._make_road()
     road = h.road
+    if _FAST[0]:
+        fast = FastRoad(network=road.network, np_random=rng, neighbour_vehicles_connected_lanes=True)
+        fast.objects = [type(o)(fast, o.position) for o in road.objects]
+        road = fast
     net = road.network
     v0 = float(rng.uniform(*mc.ego_speed))
     if variant == "ramp":
@@ -626,6 +635,8 @@ def _build_intersection(variant: str, rng: np.random.Generator, cfg: ScenarioCon
         h = _holder(IntersectionEnv, rng, other_vehicles_type="coworld_rl.envs.vehicles.IntersectionTrafficVehicle",
                     spawn_probability=ic.spawn_probability)
         h._make_road()
+        if _FAST[0]:
+            h.road = FastRegulatedRoad(network=h.road.network, np_random=rng)
         road = h.road
         h.controlled_vehicles = []
         # As IntersectionEnv._make_vehicles: spawn traffic, pre-simulate 3 s, add a challenger.
@@ -675,7 +686,8 @@ def _build_roundabout(variant: str, rng: np.random.Generator, cfg: ScenarioConfi
     h = _holder(RoundaboutEnv, rng)
     h._make_road()
     # Priorities via RegulatedRoad (the plain Road lets entering cars ignore circulating ones).
-    road = _SafeRegulatedRoad(network=h.road.network, np_random=rng, neighbour_vehicles_connected_lanes=True)
+    road = (_SafeFastRegulatedRoad if _FAST[0] else _SafeRegulatedRoad)(
+        network=h.road.network, np_random=rng, neighbour_vehicles_connected_lanes=True)
     net = road.network
     start = ("ser", "ses", 0)
     dest, cmd = _pick_destination(road, start, ["exr", "nxr", "wxr"], _TURNS[variant])
@@ -733,6 +745,14 @@ class _SafeRegulatedRoad(RegulatedRoad):
             return False
 
 
+class _SafeFastRegulatedRoad(FastRoadMixin, _SafeRegulatedRoad):
+    pass
+
+
+_FAST = [True]
+"""Use the vectorised roads of :mod:`coworld_rl.envs.fastroad` (tests compare both)."""
+
+
 _BUILDERS = {"highway": _build_highway, "merge": _build_merge, "intersection": _build_intersection,
              "roundabout": _build_roundabout}
 
@@ -764,8 +784,13 @@ class _Context:
             self.event(name, actor)
 
 
-def run_episode(family: str, variant: str, seed: int, cfg: ScenarioConfig | None = None) -> EpisodeLog:
-    """Build and simulate one episode at 10 Hz; deterministic in ``(family, variant, seed, cfg)``."""
+def run_episode(family: str, variant: str, seed: int, cfg: ScenarioConfig | None = None,
+                fast: bool = True) -> EpisodeLog:
+    """Build and simulate one episode at 10 Hz; deterministic in ``(family, variant, seed, cfg)``.
+
+    ``fast=False`` uses highway-env's own Road classes (same results, slower; for tests).
+    """
+    _FAST[0] = fast
     if family not in SCENARIO_FAMILIES:
         raise ValueError(f"family must be one of {SCENARIO_FAMILIES}, got {family!r}")
     if variant not in VARIANTS[family]:
@@ -774,6 +799,7 @@ def run_episode(family: str, variant: str, seed: int, cfg: ScenarioConfig | None
     rng = np.random.default_rng([seed, SCENARIO_FAMILIES.index(family), VARIANTS[family].index(variant)])
     with guard_idm_class_attrs():
         built = _BUILDERS[family](variant, rng, cfg)
+        built.ego.junction_roadblocks = built.junction_roadblocks
         rec = _Recorder(built.road, built.ego)
         tick = [0]
         ctx = _Context(rec, lambda: tick[0] * DT_SIM)

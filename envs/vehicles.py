@@ -69,8 +69,13 @@ class UrgentMobilMixin:
         if not urgent:
             return super().mobil(lane_index)
         new_preceding, new_following = self.road.neighbour_vehicles(self, lane_index)
-        if new_following is not None and self.lane_distance_to(new_following) > -self.LENGTH:
-            return False  # someone beside us
+        clear = self.LENGTH + 4.0
+        if new_following is not None and self.lane_distance_to(new_following) > -clear:
+            return False  # someone beside or just behind us
+        if new_preceding is not None and self.lane_distance_to(new_preceding) < clear:
+            return False  # someone beside or just ahead
+        if self.acceleration(ego_vehicle=self, front_vehicle=new_preceding) < -3.5:
+            return False
         pred_a = self.acceleration(ego_vehicle=new_following, front_vehicle=self)
         return bool(pred_a >= -self.URGENT_BRAKING_IMPOSED)
 
@@ -91,9 +96,11 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
     """Largest acceleration it commands (m/s²)."""
     jerk_max: float = 6.0
     """Largest change of commanded acceleration per second (m/s³)."""
-    yield_decel: float = 2.5
+    yield_decel: float = 3.0
     """Deceleration while a RegulatedRoad asks it to yield (m/s²), instead of IDM's stop-now brake."""
     dt: float = 0.1
+    junction_roadblocks: frozenset = frozenset()
+    """Roadblocks (from, to) inside a junction, where a yield request is ignored."""
     LANE_CHANGE_MAX_BRAKING_IMPOSED = 3.0  # merging needs to impose some braking on followers
 
     def __init__(self, *args, **kwargs):
@@ -118,6 +125,8 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
         # RegulatedRoad writes target_speed = 0 to make a car yield; keep the cruise speed instead
         # and brake softly for as long as the yield lasts.
         yielding = bool(getattr(self, "is_yielding", False))
+        if yielding and tuple(self.lane_index[:2]) in self.junction_roadblocks:
+            yielding = False  # already inside the junction: clear it rather than stop in it
         self.was_yielding = self.was_yielding or yielding
         self.target_speed = self.cruise_speed
         super().act()

@@ -1,0 +1,237 @@
+"""Scene generation: validity of real cut scenes, determinism, frames, shards, resume, filter."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coworld_rl.envs.collect import CollectConfig, collect
+from coworld_rl.envs.cutting import CutConfig, SceneCutter, cut_episode
+from coworld_rl.envs.render import RenderConfig
+from coworld_rl.envs.scenarios import HighwayConfig, ScenarioConfig, run_episode
+from coworld_rl.frames import world_to_ego_points
+from coworld_rl.types import S_STATES, T_PLAN, Command, SceneValidationError
+
+SMALL = CutConfig(render=RenderConfig(image_size=32, meters_per_pixel=1.0))
+
+
+def _seg_dist(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(((p[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab ** 2).sum(-1), 1e-9)[None], 0, 1)
+    q = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(p[:, None] - q, axis=-1).min(1)
+
+
+@pytest.fixture(scope="module")
+def scenes_by_family():
+    out = {}
+    for fam, var, seed in [("highway", "braking_leader", 0), ("merge", "main", 1), ("intersection", "left", 0),
+                           ("roundabout", "right", 0)]:
+        log = run_episode(fam, var, seed)
+        scenes, _ = cut_episode(log, SMALL, "train", episode=seed)
+        out[fam] = (log, scenes)
+    return out
+
+
+def test_real_scenes_valid_and_consistent(scenes_by_family):
+    for fam, (log, scenes) in scenes_by_family.items():
+        assert scenes, f"{fam}: no scenes cut"
+        end = (log.num_ticks - 1) * log.dt
+        for s in scenes:
+            s.validate()
+            assert s.scenario == fam
+            assert s.time >= log.warmup_s - 1e-9 and s.time + 4.0 <= end + 1e-9  # future inside the episode
+            assert s.history_frames.shape == (4, 3, 32, 32) and s.future_frames.shape == (T_PLAN, 3, 32, 32)
+            assert s.agents.shape[0] == S_STATES and np.isfinite(s.agents).all()
+            assert np.abs(s.history[-1]).max() < 1e-4
+            # ego-centred frames: the centre pixel is the ego (green)
+            c = s.image[:, 15:17, 15:17].reshape(3, -1)
+            assert ((c[1] > 200) & (c[0] < 100)).all(), f"{fam}: image centre is not the ego: {c}"
+            # acceleration is d|v|/dt along heading: bounded by the expert caps (no lane-change spikes)
+            assert -6.1 <= s.acceleration[0] <= 6.1
+            # agents are within range at some state, zero where invalid
+            assert (s.agents[~s.agents_valid] == 0).all()
+            # lanes: cropped window, valid prefix, route flags
+            assert s.lane_on_route.any() and s.lane_on_centerline.any()
+            assert (np.abs(s.lanes[s.lanes_valid]) <= 200).all()
+            # the expert's centre stays on the lane polygons (map geometry matches the simulator)
+            d = np.full(T_PLAN, np.inf)
+            for i in range(len(s.lanes)):
+                n = int(s.lanes_valid[i].sum())
+                d = np.minimum(d, _seg_dist(s.future[:, :2], s.lanes[i, :n]) - s.lane_widths[i, 0] / 2)
+            assert (d <= 0.3).all(), f"{s.scene_id}: expert centre off the lanes by {d.max():.2f} m"
+
+
+def test_junction_commands_follow_route(scenes_by_family):
+    _, scenes = scenes_by_family["intersection"]
+    assert scenes[0].command == int(Command.LEFT)
+    _, scenes = scenes_by_family["roundabout"]
+    assert scenes[0].command == int(Command.RIGHT)
+    lanes_in_junction = [s.lane_in_junction.any() for s in scenes]
+    assert any(lanes_in_junction)
+
+
+def test_scripted_events_tagged(scenes_by_family):
+    log, scenes = scenes_by_family["highway"]
+    assert [e.name for e in log.events] and all(e.name == "leader_braking" for e in log.events)
+    tagged = [s for s in scenes if "leader_braking" in s.events]
+    assert len(tagged) >= 3
+    # scenes are cut 0-1 s after the braking starts
+    starts = [e.time for e in log.events]
+    assert any(abs(s.time - t0) < 1e-6 for s in tagged for t0 in starts)
+
+
+def test_determinism_same_seed_identical_scenes():
+    a, _ = cut_episode(run_episode("highway", "cut_in", 3), SMALL, "train", 3)
+    b, _ = cut_episode(run_episode("highway", "cut_in", 3), SMALL, "train", 3)
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+        assert x.scalars() == y.scalars()
+        for name in x.ARRAY_FIELDS:
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
+
+
+def test_fast_roads_match_highway_env():
+    for fam, var in [("highway", "braking_leader"), ("merge", "ramp")]:
+        a = run_episode(fam, var, 2, fast=True)
+        b = run_episode(fam, var, 2, fast=False)
+        np.testing.assert_array_equal(a.present, b.present)
+        np.testing.assert_allclose(np.nan_to_num(a.pose), np.nan_to_num(b.pose), atol=1e-9)
+
+
+def test_intersection_does_not_change_idm_globally():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
+    run_episode("intersection", "straight", 0)
+    assert (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == before
+
+
+def test_left_lane_change_has_negative_y():
+    """A real highway-env left lane change (lane id decreases, world y decreases) ends at y < 0
+    in the ego frame, and the scene's command says LEFT."""
+    cfg = ScenarioConfig(highway=HighwayConfig(lanes=(2,)))
+    for seed in range(40):
+        log = run_episode("highway", "obstacle", seed, cfg)
+        ids = np.array([li[2] for li in log.ego_lane])
+        if ids[0] == 1 and (ids == 0).any():
+            break
+    else:
+        pytest.fail("no left lane change found in 40 obstacle episodes")
+    k_change = int(np.argmax(ids == 0))
+    k = max(15, (k_change - 15) // 5 * 5)  # a scene whose future contains the change
+    assert log.pose[k + 40, 0, 1] < log.pose[k, 0, 1] - 2.0  # world y decreases: left in highway-env
+    y_ego = world_to_ego_points(log.pose[k + 40, 0, :2], log.pose[k, 0])[1]
+    assert y_ego < -2.0
+    scene = SceneCutter(log, SMALL, "train", seed).scene(k)
+    assert scene.future[-1, 1] < -2.0
+    assert scene.command == int(Command.LEFT)
+    assert "lane_change" in scene.events
+
+
+# ----------------------------------------------------------------------------------- shards
+def _tiny_cfg(out: Path, **kw) -> CollectConfig:
+    base = dict(out=out, workers=0, scenes=6, test_scenes=3, episodes_per_shard=2, filter=False, progress=False,
+                mix={"highway/braking_leader": 1.0}, cut=SMALL)
+    base.update(kw)
+    return CollectConfig(**base)
+
+
+def _fake_filter():
+    def metric_cache(scenes):
+        return [s.replace(reference_progress=10.0, cv_pdms=0.5 if "leader_braking" in s.events else 0.95,
+                          expert_pdms=0.9) for s in scenes]
+
+    def is_challenging(scene, cv_max, expert_min):
+        return scene.cv_pdms < cv_max and scene.expert_pdms >= expert_min
+
+    return metric_cache, is_challenging
+
+
+def test_collect_resume_and_corruption(tmp_path):
+    from coworld_rl.data import load_scenes, read_manifest
+
+    cfg = _tiny_cfg(tmp_path / "d")
+    m1 = collect(cfg)
+    assert m1["complete"] and m1["counts"]["train"] >= 6 and m1["counts"]["test"] >= 3
+    tr, te = m1["seed_ranges"]["train"], m1["seed_ranges"]["test"]
+    assert tr[1] <= te[0] or te[1] <= tr[0]
+    files = sorted(p for p in cfg.out.iterdir())
+    stamps = {p.name: p.stat().st_mtime_ns for p in files}
+
+    # a re-run rewrites nothing
+    m2 = collect(cfg)
+    assert m2["_run"]["shards_made"] == 0 and not m2["_run"]["rewrote_manifest"]
+    assert {p.name: p.stat().st_mtime_ns for p in sorted(cfg.out.iterdir())} == stamps
+
+    # a "killed" run: one shard missing -> only that one is made again, identically
+    shard = m1["shards"][-1]
+    sha = shard["sha256"]
+    os.remove(cfg.out / shard["file"])
+    m3 = collect(cfg)
+    assert m3["_run"]["shards_made"] == 1
+    assert read_manifest(cfg.out)["shards"][-1]["sha256"] == sha
+
+    scenes = load_scenes(cfg.out, "train")
+    assert len(scenes) == m1["counts"]["train"]
+
+    # truncated shard -> error naming the file
+    target = cfg.out / m1["shards"][0]["file"]
+    data = target.read_bytes()
+    target.write_bytes(data[: len(data) // 2])
+    with pytest.raises(SceneValidationError, match=target.name):
+        load_scenes(cfg.out, m1["shards"][0]["split"])
+    with pytest.raises(SceneValidationError, match=target.name):
+        load_scenes(cfg.out, m1["shards"][0]["split"], verify=False)
+
+    # a shard missing a field -> error naming the file and the field
+    target.write_bytes(data)
+    with np.load(target, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "lane_widths"}
+    with open(target, "wb") as f:
+        np.savez(f, **arrays)
+    with pytest.raises(SceneValidationError, match="lane_widths"):
+        load_scenes(cfg.out, m1["shards"][0]["split"], verify=False)
+
+
+def test_collect_with_filter_writes_challenging_subset(tmp_path):
+    from coworld_rl.data import load_scenes
+
+    cfg = _tiny_cfg(tmp_path / "f", filter=True, scenes=4, test_scenes=2)
+    m = collect(cfg, filter_fns=_fake_filter())
+    ch = m["challenging"]
+    assert ch["cv_max"] == 0.8 and ch["expert_min"] == 0.8
+    assert ch["counts"]["train"] >= 4 and ch["counts"]["test"] >= 2
+    assert 0 < ch["kept_fraction_by_scenario"]["highway"] <= 1
+    kept = load_scenes(cfg.out, "train", subset="challenging")
+    assert len(kept) == ch["counts"]["train"]
+    assert all("leader_braking" in s.events and s.cv_pdms == 0.5 for s in kept)
+    # the cache is stored in the shards
+    all_train = load_scenes(cfg.out, "train")
+    assert all(np.isfinite(s.reference_progress) for s in all_train)
+
+
+def test_collect_refuses_other_settings(tmp_path):
+    cfg = _tiny_cfg(tmp_path / "g", scenes=2, test_scenes=1)
+    collect(cfg)
+    with pytest.raises(SystemExit, match="different settings"):
+        collect(dataclasses.replace(cfg, episodes_per_shard=3))
+
+
+def test_cli_no_filter(tmp_path, capsys):
+    from coworld_rl.envs.collect import main
+
+    rc = main(["--out", str(tmp_path / "c"), "--workers", "0", "--scenes", "2", "--test-scenes", "1",
+               "--episodes-per-shard", "1", "--no-filter", "--no-progress",
+               "--cut.render.image-size", "16"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "train:" in out and "events" in out
+    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    assert manifest["complete"] and "challenging" not in manifest
