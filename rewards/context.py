@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from coworld_rl.types import DT_SIM, H_HIST, S_STATES, Scene
-from coworld_rl.rewards.geometry import LANE_TOLERANCE, SegmentGrid, build_segment_grid, cell_table
+from coworld_rl.rewards.geometry import LANE_TOLERANCE, build_lane_grid, polyline_segments, stack_lane_grids
 
 TTC_FRAMES = 50
 """Agent frames kept (0 ... 4.9 s): NAVSIM v1's TTC looks up to 0.9 s past the last state."""
@@ -53,32 +53,18 @@ def _pad_stack(arrays: list[np.ndarray], fill, dtype) -> np.ndarray:
     return out
 
 
-def _grid_tensors(grids: list[SegmentGrid], end_tol: float, device) -> dict[str, torch.Tensor]:
-    """Pad per-scene segment grids into batch tensors: ``cell_data (B, Cmax+1, K, F)`` (the last
-    row of every scene is empty: points outside the grid), ``origin (B, 2)``, ``nx, ny (B,)``,
-    and the raw segments ``start, direction (B, M, 2)``, ``length, radius0, cumlen (B, M)``
-    (padded segments have radius -1) for projections."""
-    f64 = torch.float64
-    tables = [cell_table(g, end_tol) for g in grids]
-    cmax = max(t.shape[0] for t in tables)
-    kmax = max(t.shape[1] for t in tables)
-    empty = tables[0][-1, 0]  # an empty slot's features
-    data = np.broadcast_to(empty, (len(grids), cmax, kmax, empty.shape[-1])).copy()
-    for i, t in enumerate(tables):
-        data[i, :t.shape[0] - 1, :t.shape[1]] = t[:-1]
-    out = {"cell_data": torch.as_tensor(data, dtype=f64, device=device)}
-    seg = {
-        "start": _pad_stack([g.start for g in grids], 0.0, np.float64),
-        "direction": _pad_stack([g.direction for g in grids], 0.0, np.float64),
-        "length": _pad_stack([g.length for g in grids], 1.0, np.float64),
-        "radius0": _pad_stack([g.radius0 for g in grids], -1.0, np.float64),
-        "cumlen": _pad_stack([g.cumlen for g in grids], 0.0, np.float64),
+def _centerline_tensors(lines: list[np.ndarray], device) -> dict[str, torch.Tensor]:
+    """Padded centreline segments for projections: ``start, direction (B, M, 2)``, ``length,
+    radius0, cumlen (B, M)``; padded segments have ``radius0 = -1``."""
+    segs = [polyline_segments(c[None], np.ones((1, len(c)), bool), np.full((1, len(c)), LK_DEVIATION)) for c in lines]
+    raw = {
+        "start": _pad_stack([g[0] for g in segs], 0.0, np.float64),
+        "direction": _pad_stack([g[1] for g in segs], 0.0, np.float64),
+        "length": _pad_stack([g[2] for g in segs], 1.0, np.float64),
+        "radius0": _pad_stack([g[3] for g in segs], -1.0, np.float64),
+        "cumlen": _pad_stack([g[8] for g in segs], 0.0, np.float64),
     }
-    out.update({k: torch.as_tensor(v, dtype=f64, device=device) for k, v in seg.items()})
-    out["origin"] = torch.as_tensor(np.stack([g.origin for g in grids]), dtype=f64, device=device)
-    out["nx"] = torch.as_tensor([g.shape[0] for g in grids], dtype=torch.int64, device=device)
-    out["ny"] = torch.as_tensor([g.shape[1] for g in grids], dtype=torch.int64, device=device)
-    return out
+    return {k: torch.as_tensor(v, dtype=torch.float64, device=device) for k, v in raw.items()}
 
 
 def _extend_agents(scene: Scene, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -136,8 +122,9 @@ class ScoringContext:
     Ego: ``length, width, v0, ax0, ay0, steering0, yaw_rate0 (B,)``; ``future (B, T, 3)`` the
     expert plan; ``past (dict of (B, 14))`` history-comfort states. Agents: ``agents (B, F, N, 5)``,
     ``agents_valid (B, F, N) bool``, ``agents_velocity (B, F, N, 2)`` with F = :data:`TTC_FRAMES`, ``agent_stopped (B, N) bool``.
-    Map: ``lanes`` (segment grid dict), ``lane_on_route, lane_in_junction (B, L) bool``;
-    ``centerline`` (grid dict with radius :data:`LK_DEVIATION`, also used for projections),
+    Map: ``lanes`` (lane grid, :func:`~coworld_rl.rewards.geometry.stack_lane_grids`),
+    ``lane_on_route, lane_in_junction (B, L) bool``; ``centerline`` (padded segments, for
+    projections) and ``centerline_grid`` (its area of radius :data:`LK_DEVIATION`, for LK),
     ``speed_limit (B,)`` of the start lane. ``reference_progress (B,)`` (NaN where not cached).
     """
 
@@ -159,6 +146,7 @@ class ScoringContext:
     lane_on_route: torch.Tensor
     lane_in_junction: torch.Tensor
     centerline: dict[str, torch.Tensor]
+    centerline_grid: dict[str, torch.Tensor]
     speed_limit: torch.Tensor
     reference_progress: torch.Tensor
     device: str = "cpu"
@@ -178,11 +166,15 @@ class ScoringContext:
         def t(values, dtype=f64):
             return torch.as_tensor(np.asarray(values), dtype=dtype, device=device)
 
-        lane_grids, cl_grids, agents, valid, vels, stopped, speed_limit = [], [], [], [], [], [], []
+        lane_grids, cl_grids, cl_lines, agents, valid, vels, stopped, speed_limit = [], [], [], [], [], [], [], []
         for s in scenes:
-            lane_grids.append(build_segment_grid(s.lanes, s.lanes_valid, s.lane_widths.astype(np.float64) / 2 + LANE_TOLERANCE))
+            lane_grids.append(build_lane_grid(s.lanes, s.lanes_valid, s.lane_widths.astype(np.float64) / 2 + LANE_TOLERANCE,
+                                              LANE_TOLERANCE))
             cl = _centerline(s)
-            cl_grids.append(build_segment_grid(cl[None], np.ones((1, len(cl)), bool), np.full((1, len(cl)), LK_DEVIATION)))
+            cl_lines.append(cl)
+            # LK: within 0.5 m of the centreline LineString (shapely distance: round end caps)
+            cl_grids.append(build_lane_grid(cl[None], np.ones((1, len(cl)), bool), np.full((1, len(cl)), LK_DEVIATION),
+                                            float("inf")))
             a, v, vel_ext = _extend_agents(s, TTC_FRAMES)
             agents.append(a.transpose(1, 0, 2))  # (N, F, 5) so padding runs over N
             valid.append(v.T)
@@ -224,10 +216,11 @@ class ScoringContext:
             agents_valid=t(valid_arr.transpose(0, 2, 1), torch.bool),
             agents_velocity=t(vel_arr.transpose(0, 2, 1, 3)),
             agent_stopped=t(stopped_arr, torch.bool),
-            lanes=_grid_tensors(lane_grids, LANE_TOLERANCE, device),
+            lanes=stack_lane_grids(lane_grids, l_max, device),
             lane_on_route=t(on_route, torch.bool),
             lane_in_junction=t(in_junction, torch.bool),
-            centerline=_grid_tensors(cl_grids, float("inf"), device),
+            centerline=_centerline_tensors(cl_lines, device),
+            centerline_grid=stack_lane_grids(cl_grids, 1, device),
             speed_limit=t(speed_limit),
             reference_progress=t([s.reference_progress for s in scenes]),
             device=device,

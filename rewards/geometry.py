@@ -26,8 +26,8 @@ import torch
 
 LANE_TOLERANCE = 0.01
 """Metres: a point this close outside a lane's edge still counts as inside (see module doc)."""
-GRID_CELL = 2.0
-"""Metres: cell size of the per-scene segment lookup grid."""
+GRID_CELL = 1.0
+"""Metres: cell size of the per-scene lane lookup grid."""
 
 
 # ----------------------------------------------------------------------------------------- boxes
@@ -84,30 +84,8 @@ def cos_angle_to(hx, hy, px, py, qx, qy):
 
 
 # ----------------------------------------------------------------------------------------- lanes
-@dataclass
-class SegmentGrid:
-    """Polyline segments of one scene plus a uniform grid mapping each cell to the segments whose
-    (capsule) area can reach it. numpy, built once per scene.
-
-    ``start (M, 2)``, ``direction (M, 2)`` unit, ``length (M,)``, ``radius0/radius1 (M,)`` capsule
-    radius at either end (half width + tolerance), ``owner (M,)`` lane index, ``cut_start/cut_end
-    (M,)`` the lane's first/last segment (flat cut), ``cumlen (M,)`` arclength of the segment start
-    along its polyline. Grid: ``origin (2,)``, ``shape (nx, ny)``, ``cells (nx*ny, K)`` segment ids,
-    -1 padded.
-    """
-
-    start: np.ndarray
-    direction: np.ndarray
-    length: np.ndarray
-    radius0: np.ndarray
-    radius1: np.ndarray
-    owner: np.ndarray
-    cut_start: np.ndarray
-    cut_end: np.ndarray
-    cumlen: np.ndarray
-    origin: np.ndarray
-    shape: tuple[int, int]
-    cells: np.ndarray
+SEG_FEATURES = ("sx", "sy", "ux", "uy", "length", "radius0", "radius1", "s_min", "s_max", "owner")
+"""Columns of a segment feature row (see :class:`LaneGrid`)."""
 
 
 def polyline_segments(points: np.ndarray, valid: np.ndarray, radius: np.ndarray):
@@ -124,10 +102,9 @@ def polyline_segments(points: np.ndarray, valid: np.ndarray, radius: np.ndarray)
             continue
         d = np.diff(p, axis=0)
         ln = np.hypot(d[:, 0], d[:, 1])
-        keep = ln > 1e-6
-        if not keep.any():
+        idx = np.nonzero(ln > 1e-6)[0]
+        if not len(idx):
             continue
-        idx = np.nonzero(keep)[0]
         cum = np.concatenate([[0.0], np.cumsum(ln)])[:-1]
         out[0].append(p[idx])
         out[1].append(d[idx] / ln[idx, None])
@@ -148,86 +125,171 @@ def polyline_segments(points: np.ndarray, valid: np.ndarray, radius: np.ndarray)
     return tuple(np.concatenate(o) for o in out)
 
 
-def build_segment_grid(points: np.ndarray, valid: np.ndarray, radius: np.ndarray,
-                       cell: float = GRID_CELL) -> SegmentGrid:
-    """Segments of the polylines and the cell -> segment lookup (see :class:`SegmentGrid`)."""
-    start, direc, length, r0, r1, owner, cs, ce, cum = polyline_segments(points, valid, radius)
-    end = start + direc * length[:, None]
+def segment_features(seg, end_tol: float) -> np.ndarray:
+    """``(M, F)`` float64 rows in :data:`SEG_FEATURES` order from :func:`polyline_segments` output."""
+    start, direc, length, r0, r1, owner, cs, ce, _ = seg
+    f = np.zeros((len(start), len(SEG_FEATURES)))
+    if len(start):
+        f[:, 0:2], f[:, 2:4], f[:, 4], f[:, 5], f[:, 6] = start, direc, length, r0, r1
+        f[:, 7] = np.where(cs, -end_tol, -np.inf)
+        f[:, 8] = np.where(ce, length + end_tol, np.inf)
+        f[:, 9] = owner
+    return f
+
+
+def _contains_np(f: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """numpy twin of :func:`_contains` (features ``f (..., F)``)."""
+    rx, ry = px - f[..., 0], py - f[..., 1]
+    s = rx * f[..., 2] + ry * f[..., 3]
+    sc = np.minimum(np.maximum(s, 0.0), f[..., 4])
+    dx, dy = rx - sc * f[..., 2], ry - sc * f[..., 3]
+    rad = f[..., 5] + (f[..., 6] - f[..., 5]) * (sc / f[..., 4])
+    return (dx * dx + dy * dy <= rad * rad) & (s >= f[..., 7]) & (s <= f[..., 8])
+
+
+def _contains(f: torch.Tensor, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+    """Point ``(px, py)`` inside the lane area of segment rows ``f (..., F)`` (capsule of linearly
+    varying radius, flat cuts at the lane's ends)."""
+    sx, sy, ux, uy, ln, r0, r1, smin, smax, _ = f.unbind(-1)
+    rx, ry = px - sx, py - sy
+    s = rx * ux + ry * uy
+    sc = torch.minimum(s.clamp_min(0.0), ln)
+    dx, dy = rx - sc * ux, ry - sc * uy
+    rad = r0 + (r1 - r0) * (sc / ln)
+    return (dx * dx + dy * dy <= rad * rad) & (s >= smin) & (s <= smax)
+
+
+@dataclass
+class LaneGrid:
+    """Lane areas of one scene on a uniform grid (numpy, built once per scene).
+
+    ``features (M, F)``: the segments (:data:`SEG_FEATURES`). Grid of ``shape = (nx, ny)`` cells of
+    :data:`GRID_CELL` m from ``origin``; ``inside (nx*ny, L) bool``: lanes whose area contains the
+    whole cell; ``starts, counts (nx*ny,)`` + ``segments (K,)``: a CSR list of the segments that
+    only partly cover the cell (their lane does not contain it whole), to be tested exactly.
+    """
+
+    features: np.ndarray
+    origin: np.ndarray
+    shape: tuple[int, int]
+    inside: np.ndarray
+    starts: np.ndarray
+    counts: np.ndarray
+    segments: np.ndarray
+    n_lanes: int
+
+
+def build_lane_grid(points: np.ndarray, valid: np.ndarray, radius: np.ndarray, end_tol: float,
+                    cell: float = GRID_CELL) -> LaneGrid:
+    """The :class:`LaneGrid` of padded polylines ``points (L, P, 2)`` with capsule ``radius (L, P)``."""
+    n_lanes = points.shape[0]
+    seg = polyline_segments(points, valid, radius)
+    feats = segment_features(seg, end_tol)
+    start, direc, length = seg[0], seg[1], seg[2]
     if len(start) == 0:
-        return SegmentGrid(start, direc, length, r0, r1, owner, cs, ce, cum, np.zeros(2), (1, 1),
-                           np.full((1, 1), -1, np.int64))
-    rmax = np.maximum(r0, r1)
+        return LaneGrid(feats, np.zeros(2), (1, 1), np.zeros((1, n_lanes), bool), np.zeros(1, np.int64),
+                        np.zeros(1, np.int64), np.zeros(0, np.int64), n_lanes)
+    end = start + direc * length[:, None]
+    rmax = np.maximum(seg[3], seg[4])
     lo = np.minimum(start, end) - rmax[:, None]
     hi = np.maximum(start, end) + rmax[:, None]
     origin = lo.min(0) - cell
     nx, ny = (np.ceil((hi.max(0) - origin) / cell).astype(int) + 2).tolist()
     i0 = np.floor((lo - origin) / cell).astype(int)
     i1 = np.floor((hi - origin) / cell).astype(int)
-    # candidate (segment, cell) pairs from each capsule's bounding box, then an exact distance cut
     nxs, nys = i1[:, 0] - i0[:, 0] + 1, i1[:, 1] - i0[:, 1] + 1
     counts = nxs * nys
-    seg = np.repeat(np.arange(len(start)), counts)
+    sid = np.repeat(np.arange(len(start)), counts)
     local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    cx = i0[seg, 0] + local % nxs[seg]
-    cy = i0[seg, 1] + local // nxs[seg]
-    centre = origin + (np.stack([cx, cy], -1) + 0.5) * cell
-    rel = centre - start[seg]
-    s = np.clip((rel * direc[seg]).sum(-1), 0, length[seg])
-    dist = np.hypot(*(rel - s[:, None] * direc[seg]).T)
-    near = dist <= rmax[seg] + cell * 0.7072 + 1e-6
-    seg, flat = seg[near], (cx * ny + cy)[near]
-    order = np.lexsort((seg, flat))
-    seg, flat = seg[order], flat[order]
-    first = np.searchsorted(flat, flat, side="left")
-    rank = np.arange(len(flat)) - first
-    k = int(rank.max()) + 1 if len(rank) else 1
-    cells = np.full((nx * ny, k), -1, np.int64)
-    cells[flat, rank] = seg
-    return SegmentGrid(start, direc, length, r0, r1, owner, cs, ce, cum, origin, (nx, ny), cells)
+    cx = i0[sid, 0] + local % nxs[sid]
+    cy = i0[sid, 1] + local // nxs[sid]
+    # touching: the cell's circumcircle reaches the capsule (conservative)
+    ccx, ccy = origin[0] + (cx + 0.5) * cell, origin[1] + (cy + 0.5) * cell
+    rel = np.stack([ccx, ccy], -1) - start[sid]
+    sc = np.clip((rel * direc[sid]).sum(-1), 0, length[sid])
+    dist = np.hypot(*(rel - sc[:, None] * direc[sid]).T)
+    near = dist <= rmax[sid] + cell * 0.70711 + 1e-9
+    sid, cx, cy = sid[near], cx[near], cy[near]
+    flat = cx * ny + cy
+    # whole cell inside one segment's (convex) area: all four cell corners inside
+    f = feats[sid]
+    whole = np.ones(len(sid), bool)
+    for ox in (0.0, 1.0):
+        for oy in (0.0, 1.0):
+            whole &= _contains_np(f, origin[0] + (cx + ox) * cell, origin[1] + (cy + oy) * cell)
+    owner = feats[sid, 9].astype(np.int64)
+    inside = np.zeros((nx * ny, n_lanes), bool)
+    inside[flat[whole], owner[whole]] = True
+    partial = ~inside[flat, owner]
+    flat_p, sid_p = flat[partial], sid[partial]
+    order = np.argsort(flat_p, kind="stable")
+    flat_p, sid_p = flat_p[order], sid_p[order]
+    cnt = np.bincount(flat_p, minlength=nx * ny).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(cnt)[:-1]]).astype(np.int64)
+    return LaneGrid(feats, origin, (nx, ny), inside, starts, cnt, sid_p.astype(np.int64), n_lanes)
 
 
-CELL_FEATURES = ("sx", "sy", "ux", "uy", "length", "radius0", "radius1", "s_min", "s_max", "owner")
-"""Per (cell, slot) segment features stored in a grid's ``cell_data``; empty slots have radius -1."""
+def stack_lane_grids(grids: list[LaneGrid], n_lanes: int, device="cpu") -> dict[str, torch.Tensor]:
+    """Concatenate per-scene grids into flat batch tensors with global indices (no padding of the
+    per-cell lists): ``features (M_tot, F)``, ``inside (C_tot + 1, n_lanes) bool`` (last row: the
+    empty "outside" cell), ``starts, counts (C_tot + 1,)``, ``segments (K_tot,)``, and per scene
+    ``origin (B, 2)``, ``nx, ny, cell_offset (B,)``."""
+    feats, inside, starts, counts, segs = [], [], [], [], []
+    seg_off = cell_off = k_off = 0
+    offsets = []
+    for g in grids:
+        feats.append(g.features)
+        ins = np.zeros((g.inside.shape[0], n_lanes), bool)
+        ins[:, :g.inside.shape[1]] = g.inside
+        inside.append(ins)
+        starts.append(g.starts + k_off)
+        counts.append(g.counts)
+        segs.append(g.segments + seg_off)
+        offsets.append(cell_off)
+        seg_off += len(g.features)
+        cell_off += g.inside.shape[0]
+        k_off += len(g.segments)
+    inside.append(np.zeros((1, n_lanes), bool))
+    starts.append(np.zeros(1, np.int64))
+    counts.append(np.zeros(1, np.int64))
+    f64 = torch.float64
+    # float32 features: lane tests resolve ~1e-5 m at 150 m, far below LANE_TOLERANCE, at half the memory traffic
+    return {
+        "features": torch.as_tensor(np.concatenate(feats) if seg_off else np.zeros((1, len(SEG_FEATURES))), dtype=torch.float32, device=device),
+        "inside": torch.as_tensor(np.concatenate(inside), device=device),
+        "starts": torch.as_tensor(np.concatenate(starts), device=device),
+        "counts": torch.as_tensor(np.concatenate(counts), device=device),
+        "segments": torch.as_tensor(np.concatenate(segs) if k_off else np.zeros(0, np.int64), device=device),
+        "origin": torch.as_tensor(np.stack([g.origin for g in grids]), dtype=f64, device=device),
+        "nx": torch.as_tensor([g.shape[0] for g in grids], dtype=torch.int64, device=device),
+        "ny": torch.as_tensor([g.shape[1] for g in grids], dtype=torch.int64, device=device),
+        "cell_offset": torch.as_tensor(offsets, dtype=torch.int64, device=device),
+    }
 
 
-def cell_table(grid: SegmentGrid, end_tol: float) -> np.ndarray:
-    """``(C + 1, K, F)`` float64: the features of every cell's candidate segments (row C and
-    unused slots empty), so a point query is one gather. ``s_min/s_max`` bound the along-segment
-    coordinate (flat cuts at the lane's ends, ``end_tol`` past them)."""
-    feats = np.zeros((len(grid.start) + 1, len(CELL_FEATURES)))
-    feats[-1, CELL_FEATURES.index("radius0")] = feats[-1, CELL_FEATURES.index("radius1")] = -1.0
-    feats[-1, CELL_FEATURES.index("length")] = 1.0
-    if len(grid.start):
-        feats[:-1, 0:2] = grid.start
-        feats[:-1, 2:4] = grid.direction
-        feats[:-1, 4] = grid.length
-        feats[:-1, 5] = grid.radius0
-        feats[:-1, 6] = grid.radius1
-        feats[:-1, 7] = np.where(grid.cut_start, -end_tol, -np.inf)
-        feats[:-1, 8] = np.where(grid.cut_end, grid.length + end_tol, np.inf)
-        feats[:-1, 9] = grid.owner
-    cells = np.concatenate([grid.cells, np.full((1, grid.cells.shape[1]), -1)], 0)
-    return feats[cells]  # -1 picks the empty last row
+def lane_membership(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+    """Which lanes' areas contain each point: ``px, py (B, Q)`` -> ``(B, Q, L)`` bool.
 
-
-def points_in_grid(px, py, origin, nx, ny, cell_data):
-    """Lane-area membership of points against each point's cell's candidate segments.
-
-    ``px, py (B, Q)`` points per scene; ``origin (B, 2)``, ``nx, ny (B,)`` int64, ``cell_data
-    (B, C+1, K, F)`` (:func:`cell_table`, padded; row C is empty). Returns ``(hit (B, Q, K) bool,
-    owner (B, Q, K) int64)``.
+    Cells wholly inside a lane answer from the table; only the segments that partly cover a
+    point's cell are tested exactly (one flat list of (point, segment) pairs for the batch).
     """
-    ix = torch.floor((px - origin[:, None, 0]) / GRID_CELL).long()
-    iy = torch.floor((py - origin[:, None, 1]) / GRID_CELL).long()
-    inside = (ix >= 0) & (iy >= 0) & (ix < nx[:, None]) & (iy < ny[:, None])
-    flat = torch.where(inside, ix * ny[:, None] + iy, torch.full_like(ix, cell_data.shape[1] - 1))
-    b = torch.arange(px.shape[0], device=px.device)[:, None]
-    f = cell_data[b, flat]  # (B, Q, K, F)
-    sx, sy, ux, uy, ln, r0, r1, smin, smax, owner = f.unbind(-1)
-    rx, ry = px[..., None] - sx, py[..., None] - sy
-    s = rx * ux + ry * uy
-    sc = torch.minimum(s.clamp_min(0.0), ln)
-    dx, dy = rx - sc * ux, ry - sc * uy
-    rad = r0 + (r1 - r0) * (sc / ln)
-    hit = (dx * dx + dy * dy <= rad * rad) & (rad >= 0) & (s >= smin) & (s <= smax)
-    return hit, owner.long()
+    b, q = px.shape
+    ix = torch.floor((px - grid["origin"][:, None, 0]) / GRID_CELL).long()
+    iy = torch.floor((py - grid["origin"][:, None, 1]) / GRID_CELL).long()
+    nx, ny = grid["nx"][:, None], grid["ny"][:, None]
+    ok = (ix >= 0) & (iy >= 0) & (ix < nx) & (iy < ny)
+    empty = grid["inside"].shape[0] - 1
+    cell = torch.where(ok, grid["cell_offset"][:, None] + ix * ny + iy, torch.full_like(ix, empty)).reshape(-1)
+    out = grid["inside"].index_select(0, cell)                          # (B*Q, L)
+    cnt = grid["counts"].index_select(0, cell)
+    sel = torch.nonzero(cnt, as_tuple=True)[0]
+    if sel.numel():
+        c_sel = cnt.index_select(0, sel)
+        pair_pt = torch.repeat_interleave(sel, c_sel)
+        # position in the flat segment list: the cell's start + rank within the cell
+        shift = grid["starts"].index_select(0, cell.index_select(0, sel)) - (torch.cumsum(c_sel, 0) - c_sel)
+        pos = torch.repeat_interleave(shift, c_sel) + torch.arange(pair_pt.numel(), device=px.device)
+        f = grid["features"].index_select(0, grid["segments"].index_select(0, pos))
+        hit = _contains(f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype), py.reshape(-1).index_select(0, pair_pt).to(f.dtype))
+        out[pair_pt[hit], f[hit, 9].long()] = True
+    return out.reshape(b, q, -1)

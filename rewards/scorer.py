@@ -48,7 +48,7 @@ import torch
 
 from coworld_rl.types import S_STATES, T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
-from coworld_rl.rewards.geometry import boxes_intersect, box_corners, cos_angle_to, points_in_grid
+from coworld_rl.rewards.geometry import boxes_intersect, box_corners, cos_angle_to, lane_membership
 from coworld_rl.rewards.savgol import savgol
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate
 
@@ -158,11 +158,7 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor) -> dict[str, to
 # ============================================================================== map queries
 def _lane_hits(grid: dict, px: torch.Tensor, py: torch.Tensor, n_lanes: int) -> torch.Tensor:
     """``px, py (B, Q)`` -> ``(B, Q, n_lanes)`` bool: which lanes' areas contain each point."""
-    hit, owner = points_in_grid(px, py, grid["origin"], grid["nx"], grid["ny"], grid["cell_data"])
-    owner = torch.where(hit, owner, torch.full_like(owner, n_lanes))
-    out = torch.zeros(px.shape + (n_lanes + 1,), dtype=torch.bool, device=px.device)
-    out.scatter_(2, owner, True)
-    return out[..., :n_lanes]
+    return lane_membership(grid, px, py)[..., :n_lanes]
 
 
 def ego_geometry(ctx: ScoringContext, st: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -309,7 +305,7 @@ def lane_keeping(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[
     """LK (v2, §4.10): 0 if the centre is > 0.5 m off the centreline for 20 consecutive
     non-junction states (junction states neither count nor reset)."""
     b, g, s = geo["cx"].shape
-    hits = _lane_hits(ctx.centerline, geo["cx"].reshape(b, -1), geo["cy"].reshape(b, -1), 1)
+    hits = _lane_hits(ctx.centerline_grid, geo["cx"].reshape(b, -1), geo["cy"].reshape(b, -1), 1)
     off = ~hits[..., 0].reshape(b, g, s)
     skip = flags["centre_junction"]
     count = torch.cumsum((off & ~skip).to(torch.int64), -1)
