@@ -75,11 +75,10 @@ PRESETS = {"tiny": tiny, "full": full}
 def _argv(cfg: QuickstartConfig, step: str) -> tuple[str, list[str]]:
     """(module:function, argv) of one pipeline step."""
     d, o = str(cfg.data), str(cfg.out)
-    base = ["--preset", cfg.preset, "--data", d, "--out", o]
-    common = base + ["--device", cfg.device]
+    common = ["--preset", cfg.preset, "--data", d, "--out", o, "--device", cfg.device]
     table = {
         "collect": ("coworld_rl.envs.collect:main", ["--preset", cfg.preset, "--out", d]),
-        "vae": ("coworld_rl.pretrain.vae:main", base),  # the VAE job trains on the CPU threads it is given
+        "vae": ("coworld_rl.pretrain.vae:main", common),
         "stage1": ("coworld_rl.pretrain.stage1:main", common + ["--vae", f"{o}/vae"]),
         "teachers": ("coworld_rl.pretrain.teachers:main", common),
         "stage2": ("coworld_rl.pretrain.stage2:main", common + ["--teachers", f"{o}/teachers", "--stage1", f"{o}/stage1"]),
