@@ -382,7 +382,9 @@ def _ec_features(ax, ay, heading) -> dict[str, torch.Tensor]:
 def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] | None, overlap_shift: int = 5) -> torch.Tensor:
     """EC (§4.9): RMS differences of acceleration, jerk, yaw rate and yaw acceleration between
     this frame's states ``[:-5]`` and the previous frame's ``[5:]`` (0.5 s earlier). ``prev``: dict
-    with ``ax, ay, heading`` of shape ``(B, G or 1, S)``; None gives 1."""
+    with ``ax, ay, heading`` of shape ``(B, G or 1, S)`` (e.g. the previous frame's
+    ``PDMSResult.states``); None gives 1. The four features do not change under a rigid change of
+    frame, so the previous states may stay in the previous frame's ego frame."""
     b, g, s = st["ax"].shape
     if prev is None:
         return torch.ones(b, g, dtype=torch.float64, device=st["ax"].device)

@@ -220,6 +220,16 @@ def test_batched_equals_per_candidate_loop():
         np.testing.assert_allclose(got[k].numpy(), v, atol=1e-9, err_msg=k)
 
 
+def test_scene_batch_input_matches_scene_list():
+    from coworld_rl.data import collate
+
+    scenes = synthetic_scenes(2, seed=5)
+    traj = torch.as_tensor(np.stack([s.future for s in scenes]), dtype=torch.float64)[:, None]
+    a = score(scenes, traj, reference_progress=torch.tensor([50.0, 50.0]))
+    b = score(collate(scenes, frames=False), traj, reference_progress=torch.tensor([50.0, 50.0]))
+    assert all(torch.equal(a[k], b[k]) for k in a) and set(a) >= {"nc", "pdms", "epdms", "lk", "hc", "ec"}
+
+
 def test_chunking_and_context_reuse_do_not_change_scores(monkeypatch):
     from coworld_rl.rewards import scorer
 
