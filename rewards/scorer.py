@@ -197,32 +197,55 @@ def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> dict[str, t
 
 
 # ============================================================================== collisions
-def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> torch.Tensor:
-    """``(B, G, S, 4, N)`` bool: ego box at state t shifted by k*speed*heading (k = 0, 0.3, 0.6,
-    0.9 s) intersects agent n at frame t + k. Broad phase by bounding circles, exact SAT on the rest."""
+def candidate_agent_pairs(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """Broad phase: the (scene, candidate, agent) triples whose swept bounding boxes overlap (the
+    ego over its 41 states and their 0.9 s TTC projections, the agent over its 50 frames). Only
+    these can ever touch; returns index tensors ``(tb, tg, tn)``."""
     b, g, s = geo["cx"].shape
+    reach = TTC_OFFSETS[-1] * DT * geo["speed"]
+    px, py = geo["cx"] + reach * geo["cos"], geo["cy"] + reach * geo["sin"]
+    r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[:, None]
+    ex0 = torch.minimum(geo["cx"].amin(-1), px.amin(-1)) - r_e
+    ex1 = torch.maximum(geo["cx"].amax(-1), px.amax(-1)) + r_e
+    ey0 = torch.minimum(geo["cy"].amin(-1), py.amin(-1)) - r_e
+    ey1 = torch.maximum(geo["cy"].amax(-1), py.amax(-1)) + r_e               # (B, G)
+    ag, valid = ctx.agents, ctx.agents_valid                                # (B, F, N, 5), (B, F, N)
+    r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])
+    big = torch.finfo(ag.dtype).max
+    ax0 = torch.where(valid, ag[..., 0] - r_a, torch.full_like(r_a, big)).amin(1)
+    ax1 = torch.where(valid, ag[..., 0] + r_a, torch.full_like(r_a, -big)).amax(1)
+    ay0 = torch.where(valid, ag[..., 1] - r_a, torch.full_like(r_a, big)).amin(1)
+    ay1 = torch.where(valid, ag[..., 1] + r_a, torch.full_like(r_a, -big)).amax(1)  # (B, N)
+    near = ((ex0[..., None] <= ax1[:, None]) & (ax0[:, None] <= ex1[..., None])
+            & (ey0[..., None] <= ay1[:, None]) & (ay0[:, None] <= ey1[..., None]))
+    return near.nonzero(as_tuple=True)
+
+
+def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> torch.Tensor:
+    """``(P, S, 4)`` bool for the P candidate/agent triples: the ego box at state t shifted by
+    k * speed * heading (k = 0, 0.3, 0.6, 0.9 s) intersects the agent at frame t + k (exact SAT)."""
+    s = geo["cx"].shape[-1]
     dev = geo["cx"].device
     k_steps = torch.tensor(TTC_OFFSETS, device=dev)
-    delta = (k_steps.to(torch.float64) * DT)
-    shift = geo["speed"][..., None] * delta                                  # (B, G, S, 4)
-    ex = geo["cx"][..., None] + shift * geo["cos"][..., None]
-    ey = geo["cy"][..., None] + shift * geo["sin"][..., None]
-    frame = torch.arange(s, device=dev)[:, None] + k_steps[None]             # (S, 4)
-    ag = ctx.agents[:, frame]                                                # (B, S, 4, N, 5)
-    valid = ctx.agents_valid[:, frame]                                       # (B, S, 4, N)
-    r_e = 0.5 * torch.hypot(ctx.length, ctx.width)[:, None, None, None, None]
-    r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])[:, None]                 # (B, 1, S, 4, N)
-    dx = ag[:, None, ..., 0] - ex[..., None]
-    dy = ag[:, None, ..., 1] - ey[..., None]
-    near = (dx * dx + dy * dy <= (r_e + r_a) ** 2 + 1e-9) & valid[:, None]
+    shift = geo["speed"][tb, tg][..., None] * (k_steps.to(torch.float64) * DT)     # (P, S, 4)
+    c, si = geo["cos"][tb, tg][..., None], geo["sin"][tb, tg][..., None]
+    ex, ey = geo["cx"][tb, tg][..., None] + shift * c, geo["cy"][tb, tg][..., None] + shift * si
+    frame = torch.arange(s, device=dev)[:, None] + k_steps[None]                   # (S, 4)
+    track = ctx.agents.transpose(1, 2)[tb, tn]                                    # (P, F, 5)
+    ag = track[:, frame]                                                           # (P, S, 4, 5)
+    valid = ctx.agents_valid.transpose(1, 2)[tb, tn][:, frame]
+    # bounding circles first, exact SAT only where they overlap
+    r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[tb][:, None, None]
+    r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])
+    dx, dy = ag[..., 0] - ex, ag[..., 1] - ey
+    near = (dx * dx + dy * dy <= (r_e + r_a) ** 2 + 1e-9) & valid
     idx = near.nonzero(as_tuple=True)
     out = torch.zeros_like(near)
     if idx[0].numel():
-        ib, ig, it, ik, ia = idx
-        agent = ag[ib, it, ik, ia]
-        hit = boxes_intersect(ex[ib, ig, it, ik], ey[ib, ig, it, ik], geo["h"][ib, ig, it], ctx.length[ib], ctx.width[ib],
-                              agent[:, 0], agent[:, 1], agent[:, 2], agent[:, 3], agent[:, 4])
-        out[idx] = hit
+        ip = idx[0]
+        a = ag[idx]
+        out[idx] = boxes_intersect(ex[idx], ey[idx], geo["h"][tb[ip], tg[ip], idx[1]], ctx.length[tb[ip]], ctx.width[tb[ip]],
+                                   a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
     return out
 
 
@@ -233,46 +256,52 @@ def _first_true(mask: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tenso
 
 def collision_metrics(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]
                       ) -> dict[str, torch.Tensor]:
-    """NC (§4.1) and TTC v1/v2 (§4.6) with NAVSIM's first-contact rules, ``(B, G)`` each."""
+    """NC (§4.1) and TTC v1/v2 (§4.6) with NAVSIM's first-contact rules, ``(B, G)`` each.
+
+    Per (candidate, agent): NC counts the agent iff its *first* contact is at fault; TTC fails iff
+    its first non-skipped projected contact, in (t, k) order, is ahead (or not behind while the
+    ego straddles lanes / is off road / has its rear axle in a junction). Equivalent to NAVSIM's
+    sequential loops with ignore lists (the loop reference keeps those)."""
     b, g, s = geo["cx"].shape
-    contact = _contacts(ctx, geo)                                            # (B, G, S, 4, N)
-    n = contact.shape[-1]
-    dev = contact.device
-    bi = torch.arange(b, device=dev)[:, None, None]
-    gi = torch.arange(g, device=dev)[None, :, None]
-    ni = torch.arange(n, device=dev)[None, None, :]
+    dev = geo["cx"].device
+    tb, tg, tn = candidate_agent_pairs(ctx, geo)
+    ones = torch.ones(b, g, dtype=torch.float64, device=dev)
+    if tb.numel() == 0:
+        return {"nc": ones, "ttc": ones.clone(), "ttc_v2": ones.clone()}
+    contact = _contacts(ctx, geo, tb, tg, tn)                                        # (P, S, 4)
     lateral_fault = flags["multiple_lanes"] | flags["non_drivable"]
     # --- NC: classify each agent's first contact ---
-    has, tf = _first_true(contact[..., 0, :], 2)                             # (B, G, N)
-    agent = ctx.agents[bi, tf, ni]                                           # (B, G, N, 5)
-    h = geo["h"][bi, gi, tf]
+    has, tf = _first_true(contact[..., 0], 1)                                        # (P,)
+    agent = ctx.agents[tb, tf, tn]                                                   # (P, 5)
+    h = geo["h"][tb, tg, tf]
     cos_h, sin_h = torch.cos(h), torch.sin(h)
-    rx, ry = geo["rx"][bi, gi, tf], geo["ry"][bi, gi, tf]
-    behind = cos_angle_to(cos_h, sin_h, rx, ry, agent[..., 0], agent[..., 1]) < COS_BEHIND
-    half = (ctx.length / 2)[:, None, None]
-    bx, by = geo["cx"][bi, gi, tf] + half * cos_h, geo["cy"][bi, gi, tf] + half * sin_h
-    front = boxes_intersect(bx, by, h, torch.zeros_like(bx), ctx.width[:, None, None],
-                            agent[..., 0], agent[..., 1], agent[..., 2], agent[..., 3], agent[..., 4])
-    stopped_ego = geo["speed"][bi, gi, tf] <= STOPPED_EGO_SPEED
-    at_fault = has & ~stopped_ego & (ctx.agent_stopped[:, None, :] | (~behind & (front | lateral_fault[bi, gi, tf])))
-    nc = torch.where(at_fault.any(-1), 0.0, 1.0).to(torch.float64)
+    behind = cos_angle_to(cos_h, sin_h, geo["rx"][tb, tg, tf], geo["ry"][tb, tg, tf], agent[:, 0], agent[:, 1]) < COS_BEHIND
+    half = ctx.length[tb] / 2
+    bx, by = geo["cx"][tb, tg, tf] + half * cos_h, geo["cy"][tb, tg, tf] + half * sin_h
+    front = boxes_intersect(bx, by, h, torch.zeros_like(bx), ctx.width[tb],
+                            agent[:, 0], agent[:, 1], agent[:, 2], agent[:, 3], agent[:, 4])
+    stopped_ego = geo["speed"][tb, tg, tf] <= STOPPED_EGO_SPEED
+    at_fault = has & ~stopped_ego & (ctx.agent_stopped[tb, tn] | (~behind & (front | lateral_fault[tb, tg, tf])))
+
+    def to_score(fail: torch.Tensor) -> torch.Tensor:
+        count = torch.zeros(b, g, dtype=torch.float64, device=dev).index_put_((tb, tg), fail.to(torch.float64), accumulate=True)
+        return torch.where(count > 0, 0.0, 1.0).to(torch.float64)
+
     # --- TTC: each agent's first non-skipped event in (t, k) order ---
-    moving = (geo["speed"] >= TTC_STOPPED_SPEED)[..., None, None]
-    events = (contact & moving).permute(0, 1, 4, 2, 3)                     # (B, G, N, S, 4)
+    moving = (geo["speed"][tb, tg] >= TTC_STOPPED_SPEED)[..., None]                 # (P, S, 1)
+    events = contact & moving
     ttc_flag = lateral_fault | flags["rear_junction"]
+    offsets = torch.tensor(TTC_OFFSETS, device=dev)
 
     def ttc(last_step: int) -> torch.Tensor:
-        ev = events[:, :, :, :last_step + 1].reshape(b, g, n, -1)
-        has_e, e = _first_true(ev, 3)
+        has_e, e = _first_true(events[:, :last_step + 1].reshape(len(tb), -1), 1)
         t_e, k_e = e // len(TTC_OFFSETS), e % len(TTC_OFFSETS)
-        frame = t_e + torch.tensor(TTC_OFFSETS, device=dev)[k_e]
-        ag = ctx.agents[bi, frame, ni]
-        he = geo["h"][bi, gi, t_e]
-        cosv = cos_angle_to(torch.cos(he), torch.sin(he), geo["rx"][bi, gi, t_e], geo["ry"][bi, gi, t_e], ag[..., 0], ag[..., 1])
-        fail = has_e & ((cosv > COS_AHEAD) | (ttc_flag[bi, gi, t_e] & (cosv >= COS_BEHIND)))
-        return torch.where(fail.any(-1), 0.0, 1.0).to(torch.float64)
+        ag = ctx.agents[tb, t_e + offsets[k_e], tn]
+        he = geo["h"][tb, tg, t_e]
+        cosv = cos_angle_to(torch.cos(he), torch.sin(he), geo["rx"][tb, tg, t_e], geo["ry"][tb, tg, t_e], ag[:, 0], ag[:, 1])
+        return to_score(has_e & ((cosv > COS_AHEAD) | (ttc_flag[tb, tg, t_e] & (cosv >= COS_BEHIND))))
 
-    return {"nc": nc, "ttc": ttc(s - 1), "ttc_v2": ttc(min(TTC_V2_LAST_STEP, s - 1))}
+    return {"nc": to_score(at_fault), "ttc": ttc(s - 1), "ttc_v2": ttc(min(TTC_V2_LAST_STEP, s - 1))}
 
 
 # ============================================================================== map metrics
