@@ -173,7 +173,8 @@ def feature_batches(feats: H.HMEFFeatures, future: torch.Tensor, batch_size: int
 @torch.no_grad()
 def ade_fde(model: H.HMEF, feats: H.HMEFFeatures, future: torch.Tensor, steps: int | None = None,
             seed: int = 0, batch_size: int = 256) -> dict[str, float]:
-    """Mean L2 displacement over the plan (ADE) and at its end (FDE), ODE sampling with seeded noise."""
+    """Mean L2 displacement over the plan (ADE) and at its end (FDE), ODE sampling with seeded noise,
+    plus the held-out denoising loss and fused MSE."""
     g = torch.Generator().manual_seed(seed)
     err = []
     for i in range(0, future.shape[0], batch_size):
@@ -182,7 +183,14 @@ def ade_fde(model: H.HMEF, feats: H.HMEFFeatures, future: torch.Tensor, steps: i
         traj, _ = model.sample_from_condition(model.encode_condition(f), noise.to(future.device), steps)
         err.append((traj[..., :2] - future[i:i + batch_size, :, :2]).norm(dim=-1))
     e = torch.cat(err)
-    return {"ade": float(e.mean()), "fde": float(e[:, -1].mean())}
+    out = {"ade": float(e.mean()), "fde": float(e[:, -1].mean())}
+    # held-out denoising loss at seeded τ / ε (watch for over-fitting: the tiny splits are small)
+    losses = [model.loss(feats.index(slice(i, i + batch_size)), future[i:i + batch_size], generator=g)
+              for i in range(0, future.shape[0], batch_size)]
+    w = [min(batch_size, future.shape[0] - i) for i in range(0, future.shape[0], batch_size)]
+    for k in ("loss_diff", "fused_mse"):
+        out[k] = sum(float(l[k]) * n for l, n in zip(losses, w)) / sum(w)
+    return out
 
 
 # ============================================================================================ the job

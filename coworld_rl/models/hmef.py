@@ -146,8 +146,10 @@ class InputDims:
 
 def tiny() -> HMEFConfig:
     """Small enough to train in minutes on 2 CPU cores."""
+    # dropout 0.1: the tiny challenging split is a few hundred scenes and HMEF over-fits it without
+    # (held-out PDMS 56 -> 62 on the collected tiny data, untrained Stage 2 features)
     return HMEFConfig(d_model=64, n_heads=4, n_layers=2, expert_layers=1, perceiver_layers=1, n_latents=4,
-                      mlp_ratio=2.0, fusion_logit_scale=10.0)
+                      mlp_ratio=2.0, fusion_logit_scale=10.0, dropout=0.1)
 
 
 def full() -> HMEFConfig:
