@@ -163,6 +163,9 @@ def train_stage2(cfg: Stage2Config) -> Path:
     vlm.add_projections(teachers.d_jepa if teachers else None, teachers.d_geo if teachers else None,
                         int(world_model.cond_dim) if world_model is not None else None)
     model = Stage2Model(vlm, cfg.loss, targets, world_model).to(cfg.device)
+    if world_model is not None:  # the VAE is frozen: encode every clip once, before the timed loop
+        for b in iterate_batches(scenes, 32):
+            model.latents(b.to(cfg.device))
 
     trainer = Trainer(model, cfg.optim, run_dir, stage=ExpertVLM.STAGE, config=cfg,
                       parent=";".join(parents) or None, extra_files=vlm.extra_files)
