@@ -7,6 +7,20 @@ Works from :class:`~coworld_rl.types.Scene` records only (never imports envs or 
 * :func:`metric_cache`, :func:`is_challenging` — the scene filter used by ``coworld-rl collect``.
 * Reference planners: :class:`LogReplayPlanner`, :class:`ConstantVelocityPlanner`,
   :class:`PDMClosedPlanner` (``plan(batch) -> (B, T, 3)``).
+
+Choices where highway-env and NAVSIM differ (details in the modules):
+
+* Reference point: scenes hold centre poses; tracking and propagation run on the rear axle
+  (``L/2`` behind the centre, wheelbase ``L`` = ego length, exact for highway-env's bicycle),
+  boxes are built back at the centre (:mod:`~coworld_rl.rewards.simulate`).
+* Lane areas: capsules around the lane polylines, union = drivable area; a point within
+  ``LANE_TOLERANCE`` (1 cm) outside an edge is still inside (:mod:`~coworld_rl.rewards.geometry`).
+* Not expressible in highway-env: traffic lights (TLC = 1), object types (static objects' 0.5
+  NC penalty never occurs).
+* EC needs the previous frame's simulated states (``previous_states``); without them EC = 1.
+* HC's past states are derived from the 2 Hz history poses (:func:`~coworld_rl.rewards.context._past_states`).
+* The per-candidate numpy reference (:mod:`~coworld_rl.rewards.loop_reference`) checks the
+  batched code in the tests and the benchmark.
 """
 
 from coworld_rl.rewards.cache import CV_MAX, EXPERT_MIN, is_challenging, metric_cache

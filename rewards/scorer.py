@@ -10,8 +10,10 @@ Sub-metrics (NAVSIM names; ``B, G`` shaped):
 
 * ``nc``  no at-fault collision, first-contact rule per (candidate, agent): STOPPED_EGO and
   ACTIVE_REAR are not at fault, STOPPED_TRACK and ACTIVE_FRONT are, ACTIVE_LATERAL only while the
-  ego straddles lanes or is off road. Every agent is a vehicle, so an at-fault contact gives 0;
-  highway-env has **no static objects**, so NAVSIM's 0.5 penalty never occurs.
+  ego straddles lanes or is off road. A Scene carries no object type, so every agent counts as
+  a vehicle and an at-fault contact gives 0: NAVSIM's 0.5 for static objects (cones, barriers)
+  never occurs. highway-env's stopped ``Obstacle`` (highway/obstacle) is a zero-speed agent, i.e.
+  a STOPPED_TRACK contact, scored 0 like a stopped car.
 * ``dac`` drivable area: 0 if any ego corner at any state is outside every lane (see
   :mod:`coworld_rl.rewards.geometry` for the boundary tolerance).
 * ``ddc`` driving direction (v2 rule, with the junction exemption): 1 / 0.5 / 0 from the distance

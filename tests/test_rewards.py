@@ -294,3 +294,20 @@ def test_pdm_closed_prefers_centreline_on_ties_and_brakes_for_a_stopped_car():
 def test_expert_log_scores_high_on_synthetic_scenes():
     scenes = metric_cache(synthetic_scenes(6, seed=4))
     assert np.mean([s.expert_pdms for s in scenes]) >= 0.9
+
+
+def test_navsim_lqr_lags_then_overshoots_a_lane_change():
+    # NAVSIM's tracker constants are kept: a smooth 2 s, 4 m lane change at 25 m/s lags ~0.9 m
+    # mid-manoeuvre and overshoots the target lane centre by ~0.6 m (the pitfall)
+    v = 25.0
+    frac = np.clip(T_PLAN_S / 2.0, 0, 1)
+    y = 4.0 * (3 * frac**2 - 2 * frac**3)
+    dy = 4.0 * (6 * frac - 6 * frac**2) / 2.0 * (T_PLAN_S <= 2.0)
+    plan = np.stack([v * T_PLAN_S, y, np.arctan2(dy, v)], -1)
+    res = score([make_scene(speed=v)], torch.as_tensor(plan)[None, None], return_states=True)
+    st = res.states
+    cy = (st["y"] + 2.5 * torch.sin(st["heading"]))[0, 0].numpy()
+    fr = np.clip(T_SIM / 2.0, 0, 1)
+    lag = (4.0 * (3 * fr**2 - 2 * fr**3) - cy).max()
+    assert 0.5 < lag < 1.5 and 0.3 < (cy - 4.0).max() < 1.2
+    assert res["dac"].item() == 1.0 and res["comfort"].item() == 1.0
