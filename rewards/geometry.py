@@ -28,6 +28,8 @@ LANE_TOLERANCE = 0.01
 """Metres: a point this close outside a lane's edge still counts as inside (see module doc)."""
 GRID_CELL = 1.0
 """Metres: cell size of the per-scene lane lookup grid."""
+MAX_BIT_LANES = 62
+"""Scenes with at most this many lanes get int64 lane bitmasks (the fast path of area_flags)."""
 
 
 # ----------------------------------------------------------------------------------------- boxes
@@ -222,7 +224,7 @@ def build_lane_grid(points: np.ndarray, valid: np.ndarray, radius: np.ndarray, e
     inside[flat[whole], owner[whole]] = True
     partial = ~inside[flat, owner]
     flat_p, sid_p = flat[partial], sid[partial]
-    order = np.argsort(flat_p, kind="stable")
+    order = np.lexsort((owner[partial], flat_p))  # by cell, then lane: a lane's segments are adjacent
     flat_p, sid_p = flat_p[order], sid_p[order]
     cnt = np.bincount(flat_p, minlength=nx * ny).astype(np.int64)
     starts = np.concatenate([[0], np.cumsum(cnt)[:-1]]).astype(np.int64)
@@ -253,6 +255,10 @@ def stack_lane_grids(grids: list[LaneGrid], n_lanes: int, device="cpu") -> dict[
     starts.append(np.zeros(1, np.int64))
     counts.append(np.zeros(1, np.int64))
     f64 = torch.float64
+    bits = None
+    if n_lanes <= MAX_BIT_LANES:  # lane sets as int64 bitmasks (cheap set algebra in area_flags)
+        table = np.concatenate(inside)
+        bits = (table.astype(np.int64) << np.arange(n_lanes, dtype=np.int64)).sum(-1) if n_lanes else np.zeros(len(table), np.int64)
     # float32 features: lane tests resolve ~1e-5 m at 150 m, far below LANE_TOLERANCE, at half the memory traffic
     return {
         "features": torch.as_tensor(np.concatenate(feats) if seg_off else np.zeros((1, len(SEG_FEATURES))), dtype=torch.float32, device=device),
@@ -264,7 +270,53 @@ def stack_lane_grids(grids: list[LaneGrid], n_lanes: int, device="cpu") -> dict[
         "nx": torch.as_tensor([g.shape[0] for g in grids], dtype=torch.int64, device=device),
         "ny": torch.as_tensor([g.shape[1] for g in grids], dtype=torch.int64, device=device),
         "cell_offset": torch.as_tensor(offsets, dtype=torch.int64, device=device),
+        **({"inside_bits": torch.as_tensor(bits, device=device)} if bits is not None else {}),
     }
+
+
+def _cells_of(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+    """Flat global cell index of every point ``(B, Q)`` -> ``(B*Q,)`` (the empty row when outside)."""
+    ix = torch.floor((px - grid["origin"][:, None, 0]) / GRID_CELL).long()
+    iy = torch.floor((py - grid["origin"][:, None, 1]) / GRID_CELL).long()
+    nx, ny = grid["nx"][:, None], grid["ny"][:, None]
+    ok = (ix >= 0) & (iy >= 0) & (ix < nx) & (iy < ny)
+    empty = grid["inside"].shape[0] - 1
+    return torch.where(ok, grid["cell_offset"][:, None] + ix * ny + iy, torch.full_like(ix, empty)).reshape(-1)
+
+
+def _boundary_hits(grid: dict[str, torch.Tensor], cell: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
+    """Exact tests of each point against its cell's partly-covering segments.
+
+    Returns ``(point, lane)`` index tensors of the hits (duplicates possible), in point order and,
+    within a point, in lane order."""
+    cnt = grid["counts"].index_select(0, cell)
+    sel = torch.nonzero(cnt, as_tuple=True)[0]
+    if not sel.numel():
+        empty = torch.zeros(0, dtype=torch.int64, device=cell.device)
+        return empty, empty
+    c_sel = cnt.index_select(0, sel)
+    pair_pt = torch.repeat_interleave(sel, c_sel)
+    # position in the flat segment list: the cell's start + rank within the cell
+    shift = grid["starts"].index_select(0, cell.index_select(0, sel)) - (torch.cumsum(c_sel, 0) - c_sel)
+    pos = torch.repeat_interleave(shift, c_sel) + torch.arange(pair_pt.numel(), device=cell.device)
+    f = grid["features"].index_select(0, grid["segments"].index_select(0, pos))
+    hit = _contains(f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype), py.reshape(-1).index_select(0, pair_pt).to(f.dtype))
+    return pair_pt[hit], f[hit, 9].long()
+
+
+def lane_bits(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+    """Like :func:`lane_membership` but as int64 bitmasks ``(B, Q)`` (bit l = lane l); needs
+    ``grid["inside_bits"]`` (scenes with at most :data:`MAX_BIT_LANES` lanes)."""
+    b, q = px.shape
+    cell = _cells_of(grid, px, py)
+    out = grid["inside_bits"].index_select(0, cell).clone()
+    pt, lane = _boundary_hits(grid, cell, px, py)
+    if pt.numel():
+        key = pt * 64 + lane
+        first = torch.ones_like(key, dtype=torch.bool)
+        first[1:] = key[1:] != key[:-1]       # a lane's segments are adjacent: keep one hit per lane
+        out.index_add_(0, pt[first], torch.ones_like(lane[first]) << lane[first])
+    return out.reshape(b, q)
 
 
 def lane_membership(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
@@ -274,22 +326,9 @@ def lane_membership(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.T
     point's cell are tested exactly (one flat list of (point, segment) pairs for the batch).
     """
     b, q = px.shape
-    ix = torch.floor((px - grid["origin"][:, None, 0]) / GRID_CELL).long()
-    iy = torch.floor((py - grid["origin"][:, None, 1]) / GRID_CELL).long()
-    nx, ny = grid["nx"][:, None], grid["ny"][:, None]
-    ok = (ix >= 0) & (iy >= 0) & (ix < nx) & (iy < ny)
-    empty = grid["inside"].shape[0] - 1
-    cell = torch.where(ok, grid["cell_offset"][:, None] + ix * ny + iy, torch.full_like(ix, empty)).reshape(-1)
+    cell = _cells_of(grid, px, py)
     out = grid["inside"].index_select(0, cell)                          # (B*Q, L)
-    cnt = grid["counts"].index_select(0, cell)
-    sel = torch.nonzero(cnt, as_tuple=True)[0]
-    if sel.numel():
-        c_sel = cnt.index_select(0, sel)
-        pair_pt = torch.repeat_interleave(sel, c_sel)
-        # position in the flat segment list: the cell's start + rank within the cell
-        shift = grid["starts"].index_select(0, cell.index_select(0, sel)) - (torch.cumsum(c_sel, 0) - c_sel)
-        pos = torch.repeat_interleave(shift, c_sel) + torch.arange(pair_pt.numel(), device=px.device)
-        f = grid["features"].index_select(0, grid["segments"].index_select(0, pos))
-        hit = _contains(f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype), py.reshape(-1).index_select(0, pair_pt).to(f.dtype))
-        out[pair_pt[hit], f[hit, 9].long()] = True
+    pt, lane = _boundary_hits(grid, cell, px, py)
+    if pt.numel():
+        out[pt, lane] = True
     return out.reshape(b, q, -1)

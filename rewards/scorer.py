@@ -50,7 +50,7 @@ import torch
 
 from coworld_rl.types import S_STATES, T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
-from coworld_rl.rewards.geometry import boxes_intersect, box_corners, cos_angle_to, lane_membership
+from coworld_rl.rewards.geometry import boxes_intersect, box_corners, cos_angle_to, lane_bits, lane_membership
 from coworld_rl.rewards.savgol import savgol
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate
 
@@ -181,8 +181,22 @@ def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> dict[str, t
     pts = torch.cat([geo["corners"], torch.stack([geo["cx"], geo["cy"]], -1)[..., None, :],
                      torch.stack([geo["rx"], geo["ry"]], -1)[..., None, :]], -2)  # (B, G, S, 6, 2)
     n_lanes = ctx.lane_on_route.shape[1]
-    hits = _lane_hits(ctx.lanes, pts[..., 0].reshape(b, -1), pts[..., 1].reshape(b, -1), n_lanes)
-    hits = hits.reshape(b, g, s, 6, n_lanes)
+    px, py = pts[..., 0].reshape(b, -1), pts[..., 1].reshape(b, -1)
+    if "inside_bits" in ctx.lanes:  # lane sets as bitmasks: set algebra with integer ops
+        m = lane_bits(ctx.lanes, px, py).reshape(b, g, s, 6)
+        shifts = torch.arange(n_lanes, device=m.device)
+        route = (ctx.lane_on_route.long() << shifts).sum(-1)[:, None, None]
+        junction = (ctx.lane_in_junction.long() << shifts).sum(-1)[:, None, None]
+        c0, c1, c2, c3, centre, rear = m.unbind(-1)
+        any_c, all_c = c0 | c1 | c2 | c3, c0 & c1 & c2 & c3
+        return {
+            "non_drivable": (c0 == 0) | (c1 == 0) | (c2 == 0) | (c3 == 0),
+            "multiple_lanes": ((any_c & (any_c - 1)) != 0) & (all_c == 0),
+            "oncoming": (centre & route) == 0,
+            "centre_junction": (centre & junction) != 0,
+            "rear_junction": (rear & junction) != 0,
+        }
+    hits = _lane_hits(ctx.lanes, px, py, n_lanes).reshape(b, g, s, 6, n_lanes)
     corners = hits[..., :4, :]
     in_any = corners.any(-1)                                     # (B, G, S, 4)
     any_corner = corners.any(-2)                                 # (B, G, S, L)

@@ -311,3 +311,21 @@ def test_navsim_lqr_lags_then_overshoots_a_lane_change():
     lag = (4.0 * (3 * fr**2 - 2 * fr**3) - cy).max()
     assert 0.5 < lag < 1.5 and 0.3 < (cy - 4.0).max() < 1.2
     assert res["dac"].item() == 1.0 and res["comfort"].item() == 1.0
+
+
+def test_lane_bitmask_path_equals_boolean_path():
+    import dataclasses
+
+    from coworld_rl.rewards.scorer import area_flags, ego_geometry, simulate_candidates
+
+    scenes = [make_scene(lanes_y=(-2.0, 2.0)), make_scene(lanes_y=(0.0, 4.0, 8.0)), *synthetic_scenes(2, seed=8)]
+    scenes[1] = scenes[1].replace(lane_on_route=np.array([True, True, False]), lane_in_junction=np.array([False, True, False]))
+    ctx = ScoringContext.from_scenes(scenes)
+    traj = ctx.future[:, None].expand(len(scenes), 16, T_PLAN, 3) + torch.randn(len(scenes), 16, T_PLAN, 3, dtype=torch.float64) * 2
+    geo = ego_geometry(ctx, simulate_candidates(ctx, traj))
+    assert "inside_bits" in ctx.lanes
+    fast = area_flags(ctx, geo)
+    slow = area_flags(dataclasses.replace(ctx, lanes={k: v for k, v in ctx.lanes.items() if k != "inside_bits"}), geo)
+    for k in fast:
+        assert torch.equal(fast[k], slow[k]), k
+    assert 0 < fast["non_drivable"].float().mean() < 1 and fast["multiple_lanes"].any() and fast["centre_junction"].any()
