@@ -20,14 +20,22 @@ Scenario families and variants (``family/variant``; see :mod:`coworld_rl.envs.sc
 * ``intersection/{left,straight,right}`` — highway-env's 4-way intersection with priorities and
   spawning traffic; ``roundabout/{left,straight,right}`` — the two-lane roundabout.
 
-The expert ego is IDM + MOBIL along its route with braking capped at 3.5 m/s², a jerk limit and
-soft yielding (:mod:`coworld_rl.envs.vehicles`). Traffic is reactive (IDM/MOBIL). The spawn
+The expert ego is IDM + MOBIL along its route with braking capped at 3.5 m/s², acceleration at
+2 m/s², a jerk limit, soft yielding (never inside a junction), slowing before curves (2.5 m/s²
+lateral) and an "urgent" MOBIL that merges out of a lane blocked by an obstacle
+(:mod:`coworld_rl.envs.vehicles`). Traffic is reactive (IDM/MOBIL). The spawn
 transient is skipped (``warmup_s``) and scenes are oversampled in interaction windows.
 highway-env pitfalls handled here: we step ``road.act(); road.step(0.1)`` ourselves (no
 ``env.step``: no ``int(sim/policy)`` truncation, no merge/roundabout ``_rewards`` crash with
 continuous actions), intersection IDM parameters are written on a private subclass and restored
 (:func:`~coworld_rl.envs.vehicles.guard_idm_class_attrs`), and frames keep highway-env's y-right
 handedness (:mod:`coworld_rl.frames`).
+
+Map: every lane of the road network, sampled every 2 m and cropped to a window around the ego
+(highway lanes are 10 km long), plus straight *connector* lanes over the 5.6–7.7 m gaps that
+highway-env's roundabout leaves between its entry/exit lanes and the ring (cars drive across
+them; without connectors the expert's own path leaves the drivable area at every entry/exit).
+The expert's centre and box corners at its 8 future poses lie inside these lanes (tested).
 
 Scenes (every 0.5 s; every :class:`~coworld_rl.types.Scene` field) are in the ego frame of
 their time, vehicle-centre poses. Frames are ego-centred top-down rasters drawn with numpy

@@ -36,18 +36,18 @@ from coworld_rl.envs.scenarios import ALL_VARIANTS, ScenarioConfig, run_episode,
 from coworld_rl.types import SCENARIO_FAMILIES, SceneValidationError
 
 TINY_MIX: dict[str, float] = {
-    "highway/braking_leader": 0.30,
-    "highway/cut_in": 0.30,
-    "highway/obstacle": 0.10,
-    "highway/plain": 0.03,
-    "merge/ramp": 0.06,
-    "merge/main": 0.06,
-    "intersection/left": 0.03,
-    "intersection/straight": 0.03,
-    "intersection/right": 0.03,
-    "roundabout/left": 0.02,
-    "roundabout/straight": 0.02,
-    "roundabout/right": 0.02,
+    "highway/braking_leader": 0.36,
+    "highway/cut_in": 0.22,
+    "highway/obstacle": 0.11,
+    "highway/plain": 0.005,
+    "merge/ramp": 0.11,
+    "merge/main": 0.005,
+    "intersection/left": 0.04,
+    "intersection/straight": 0.01,
+    "intersection/right": 0.015,
+    "roundabout/left": 0.016,
+    "roundabout/straight": 0.014,
+    "roundabout/right": 0.01,
 }
 """Episode mix (weights per ``family/variant``); dominated by scripted events, which the filter
 keeps far more often than plain traffic."""

@@ -62,6 +62,8 @@ class _Lane:
     points: np.ndarray  # (M, 2) at 0.5 m
     width: float
     speed_limit: float
+    connects: tuple | None = None
+    """For a connector: the (from-lane, to-lane) indices it joins."""
 
 
 def _sample_lane(lane, s0: float, s1: float, step: float) -> np.ndarray:
@@ -89,6 +91,37 @@ def map_lanes(log: EpisodeLog, fine: float = 0.5) -> list[_Lane]:
         pts = _sample_lane(lane, s0, s1, fine)
         limit = lane.speed_limit if lane.speed_limit is not None else 30.0
         out.append(_Lane(index, pts, float(lane.width_at(0.0)), float(limit)))
+    return out + connectors(log.road.network, fine)
+
+
+def connectors(net, fine: float = 0.5, min_gap: float = 0.5, max_gap: float = 10.0) -> list[_Lane]:
+    """Straight connector lanes over the gaps highway-env leaves between consecutive lanes.
+
+    highway-env's roundabout entry/exit sine lanes end 5.6–7.7 m away from the ring lanes they
+    lead to; cars drive across the gap (their controller steers to the next lane), so without a
+    connector the expert's own path leaves the drivable area at every entry and exit.
+    """
+    out = []
+    for a, tos in net.graph.items():
+        for b, lanes in tos.items():
+            for i, la in enumerate(lanes):
+                end = la.position(la.length, 0.0)
+                h_end = la.heading_at(la.length)
+                for c, nxt in net.graph.get(b, {}).items():
+                    j = int(np.argmin([np.linalg.norm(m.position(0.0, 0.0) - end) for m in nxt]))
+                    lb = nxt[j]
+                    start = lb.position(0.0, 0.0)
+                    gap = float(np.linalg.norm(start - end))
+                    if not min_gap < gap < max_gap:
+                        continue
+                    d = np.arctan2(start[1] - end[1], start[0] - end[0])
+                    if abs(wrap_angle(d - h_end)) > np.pi / 3 or abs(wrap_angle(lb.heading_at(0.0) - d)) > np.pi / 3:
+                        continue  # not a continuation (e.g. an exit and the entry of the same arm)
+                    n = max(2, int(np.ceil(gap / fine)) + 1)
+                    pts = end[None] + np.linspace(0, 1, n)[:, None] * (start - end)[None]
+                    limit = la.speed_limit if la.speed_limit is not None else 30.0
+                    out.append(_Lane((f"{a}>{b}", f"{b}>{c}", f"{i}>{j}"), pts, float(la.width_at(la.length)), float(limit),
+                                     connects=((a, b, i), (b, c, j))))
     return out
 
 
@@ -131,12 +164,17 @@ class SceneCutter:
                      for ln in self.lanes]
         pts = np.concatenate([ln.points for ln in self.lanes])
         hw = np.concatenate([np.full(len(ln.points), ln.width / 2) for ln in self.lanes])
-        on_route = np.concatenate([np.full(len(ln.points), tuple(ln.index[:2]) in self.route_rbs) for ln in self.lanes])
+        on_route = np.concatenate([np.full(len(ln.points), self._on_route(ln)) for ln in self.lanes])
         self.renderer = TopDownRenderer(cfg.render, pts, hw, on_route)
         self._frames: dict[int, np.ndarray] = {}
         self.render_seconds = 0.0
         spd = log.speed[:, 0]
         self.ego_acc = np.concatenate([[0.0], np.diff(spd) / log.dt])
+
+    def _on_route(self, ln: _Lane) -> bool:
+        if ln.connects is not None:
+            return all(tuple(c[:2]) in self.route_rbs for c in ln.connects)
+        return tuple(ln.index[:2]) in self.route_rbs
 
     # -------------------------------------------------------------- which ticks
     def scene_ticks(self) -> list[int]:
@@ -255,6 +293,11 @@ class SceneCutter:
             if len(seg) < 2:
                 continue
             rb = tuple(ln.index[:2])
+            if ln.connects is not None:  # connectors: inside the junction, on the centreline between two of its lanes
+                on_centre = all(tuple(c) in centre or (c[0], c[1], None) in centre for c in ln.connects) or \
+                    (tuple(ln.connects[0]) in centre and ln.connects[1][:2] in {tuple(c[:2]) for c in centre})
+                rows.append((seg, ln.width, self._on_route(ln), on_centre, True, ln.speed_limit))
+                continue
             rows.append((seg, ln.width, rb in self.route_rbs, tuple(ln.index) in centre,
                          rb in self.log.junction_roadblocks, ln.speed_limit))
         nl = len(rows)

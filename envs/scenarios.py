@@ -94,6 +94,8 @@ class HighwayConfig:
     """Centre distance ahead of the ego at which a neighbour may cut in (m)."""
     cut_in_slower: tuple[float, float] = (1.0, 5.0)
     """A cutter drives this much slower than the ego after cutting in (m/s)."""
+    cut_in_decel: tuple[float, float] = (1.0, 2.5)
+    """How hard a cutter slows to its lower speed (m/s²)."""
     obstacle_ahead: tuple[float, float] = (110.0, 170.0)
     """Initial distance of the stopped obstacle ahead of the ego (m)."""
     obstacle_gap_range: tuple[float, float] = (40.0, 75.0)
@@ -107,7 +109,7 @@ class HighwayConfig:
         if not self.lanes or any(n < 2 or n > 6 for n in self.lanes):
             raise ValueError(f"HighwayConfig.lanes: lane counts must be 2..6, got {self.lanes}")
         for name in ("gap_range", "ego_speed", "traffic_speed", "brake_decel", "cut_in_ahead", "cut_in_slower",
-                     "obstacle_ahead"):
+                     "cut_in_decel", "obstacle_ahead", "obstacle_gap_range"):
             _check_range(f"HighwayConfig.{name}", getattr(self, name), 0.0)
         _check_range("HighwayConfig.brake_to_fraction", self.brake_to_fraction, 0.0, 1.0)
         if self.gap_range[0] < 8:
@@ -504,7 +506,8 @@ def _build_highway(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) 
         if best is None:
             return
         best = ctx.script(best)
-        best.start_cut_in(ego.lane_index, max(2.0, min(best.speed, ego.speed) - float(rng.uniform(*hc.cut_in_slower))))
+        best.start_cut_in(ego.lane_index, max(2.0, min(best.speed, ego.speed) - float(rng.uniform(*hc.cut_in_slower))),
+                          decel=float(rng.uniform(*hc.cut_in_decel)))
         ctx.event("cut_in", best)
 
     for i in range(n_ev):
@@ -521,11 +524,13 @@ def _build_highway(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) 
             return [(float(ts[0]), float(ts[-1]))] if len(ts) else []
 
         built.windows_fn = windows
-        built.background_prob = 0.1
+        built.background_prob = 0.05
+        obstacle_x = ox
+        built.stop_fn = lambda e: e.position[0] > obstacle_x + 10.0  # passed it: nothing left to learn
     elif n_ev:
         built.duration = first + (n_ev - 1) * hc.event_spacing_s + 1.0 + 4.0 + DT_SIM
         built.windows_fn = lambda log: [(e.time, e.time + 1.0) for e in log.events]
-        built.background_prob = 0.05
+        built.background_prob = 0.02
     else:
         built.duration = hc.warmup_s + 10.0
         built.background_prob = 0.5
@@ -547,7 +552,7 @@ def _build_merge(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) ->
     net = road.network
     v0 = float(rng.uniform(*mc.ego_speed))
     if variant == "ramp":
-        s = float(rng.uniform(60.0, 110.0))
+        s = float(rng.uniform(90.0, 130.0))
         ego = _expert(cfg.expert, road, ("j", "k", 0), s, v0, 20.0)
         ego_x = s
     else:
@@ -606,8 +611,9 @@ def _build_merge(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) ->
     built.every_tick = watch_merge
     built.windows_fn = windows
     built.max_time_fn = max_time
-    built.stop_fn = lambda e: e.position[0] > road_end - 5.0
-    built.background_prob = 0.15
+    # past the merge zone (x > 345) nothing is left to learn; the road itself ends at 460 m
+    built.stop_fn = lambda e: e.position[0] > 345.0
+    built.background_prob = 0.1
     return built
 
 

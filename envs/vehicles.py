@@ -99,9 +99,19 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
     yield_decel: float = 3.0
     """Deceleration while a RegulatedRoad asks it to yield (m/s²), instead of IDM's stop-now brake."""
     dt: float = 0.1
+    emergency_ttc: float = 1.5
+    """Below this time to collision with its leader it brakes at IDM's full 6 m/s² (s)."""
+    lat_accel_max: float = 2.5
+    """Lateral acceleration it accepts in curves (m/s²); it slows down before turns."""
+    curve_decel: float = 1.5
+    """Deceleration it plans with when slowing for a curve (m/s²)."""
     junction_roadblocks: frozenset = frozenset()
     """Roadblocks (from, to) inside a junction, where a yield request is ignored."""
     LANE_CHANGE_MAX_BRAKING_IMPOSED = 3.0  # merging needs to impose some braking on followers
+    # Gentler lateral control than highway-env's 0.6 s: smoother lane changes (comfort, yaw rate)
+    # that a scorer's tracker can follow without overshooting into the road edge.
+    TAU_LATERAL = 1.0
+    KP_LATERAL = 1.0 / TAU_LATERAL
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -119,6 +129,41 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
         v.cruise_speed = float(cruise_speed)
         return v
 
+    def _emergency(self) -> bool:
+        """Time to collision with the object ahead in its lane below ``emergency_ttc``."""
+        front, _ = self.road.neighbour_vehicles(self)
+        if front is None:
+            return False
+        gap = self.lane_distance_to(front) - (self.LENGTH + getattr(front, "LENGTH", 0.0)) / 2
+        closing = self.speed - float(np.dot(getattr(front, "velocity", np.zeros(2)), self.direction))
+        return gap < 1.0 or (closing > 0 and gap / closing < self.emergency_ttc)
+
+    def curve_speed(self) -> float:
+        """Highest speed from which the car can still slow (at ``curve_decel``) to take the curved
+        lanes ahead of it on its route at lateral acceleration ``lat_accel_max``."""
+        net = self.road.network
+        lane = net.get_lane(self.lane_index)
+        s = lane.local_coordinates(self.position)[0]
+        best = np.inf
+        dist = 0.0
+        lanes = [(lane, max(0.0, s))]
+        for rb in (self.route or []):
+            if tuple(rb[:2]) == tuple(self.lane_index[:2]) or len(lanes) > 4:
+                continue
+            try:
+                lanes.append((net.get_lane((rb[0], rb[1], rb[2] if rb[2] is not None else 0)), 0.0))
+            except (KeyError, IndexError):
+                break
+        for ln, s0 in lanes:
+            r = _min_radius(ln)
+            if r is not None:
+                v_curve = np.sqrt(self.lat_accel_max * r)
+                best = min(best, np.sqrt(v_curve ** 2 + 2 * self.curve_decel * dist))
+            dist += max(0.0, ln.length - s0)
+            if dist > 60.0:
+                break
+        return float(best)
+
     def act(self, action=None):
         if self.crashed:
             return
@@ -128,14 +173,19 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
         if yielding and tuple(self.lane_index[:2]) in self.junction_roadblocks:
             yielding = False  # already inside the junction: clear it rather than stop in it
         self.was_yielding = self.was_yielding or yielding
-        self.target_speed = self.cruise_speed
+        self.target_speed = min(self.cruise_speed, self.curve_speed())
         super().act()
         acc = float(self.action["acceleration"])
         if yielding:
             acc = min(acc, -self.yield_decel)
-        acc = float(np.clip(acc, -self.brake_max, self.accel_max))
-        step = self.jerk_max * self.dt
-        acc = float(np.clip(acc, self.last_accel - step, self.last_accel + step))
+        if self._emergency():
+            # Collision imminent: brake as hard as the car can (comfort gives way to safety).
+            acc = float(min(acc, -self.brake_max))
+            acc = float(max(acc, -self.ACC_MAX))
+        else:
+            acc = float(np.clip(acc, -self.brake_max, self.accel_max))
+            step = self.jerk_max * self.dt
+            acc = float(np.clip(acc, self.last_accel - step, self.last_accel + step))
         if self.speed + acc * self.dt < 0:  # never reverse
             acc = -self.speed / self.dt
         self.last_accel = acc
@@ -181,9 +231,14 @@ class ScriptedVehicle(IDMVehicle):
         self.hold_speed = float(target_speed)
         self.target_speed = float(target_speed)
 
-    def start_cut_in(self, lane_index, speed: float) -> None:
+    def start_cut_in(self, lane_index, speed: float, decel: float = 1.5) -> None:
+        """Steer into ``lane_index`` and slow to ``speed`` at ``decel`` (a *slow* cut-in: IDM's
+        own free-road term would brake at over 4 m/s² towards a lower target speed)."""
         self.target_lane_index = lane_index
-        self.target_speed = float(speed)
+        if speed < self.speed:
+            self.start_braking(decel, speed)
+        else:
+            self.target_speed = float(speed)
 
     def act(self, action=None):
         if self.crashed:
@@ -198,6 +253,18 @@ class ScriptedVehicle(IDMVehicle):
         if braking:
             self.action["acceleration"] = min(float(self.action["acceleration"]), -self.brake_decel)
             self.target_speed = self.hold_speed
+
+
+def _min_radius(lane) -> float | None:
+    """Smallest curvature radius of a lane (m), None for straight lanes."""
+    from highway_env.road.lane import CircularLane, SineLane
+
+    if isinstance(lane, CircularLane):
+        return float(lane.radius)
+    if isinstance(lane, SineLane):
+        k = abs(lane.amplitude) * lane.pulsation ** 2
+        return float(1.0 / k) if k > 1e-6 else None
+    return None
 
 
 def is_vehicle(obj) -> bool:

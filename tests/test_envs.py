@@ -235,3 +235,28 @@ def test_cli_no_filter(tmp_path, capsys):
     assert "train:" in out and "events" in out
     manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
     assert manifest["complete"] and "challenging" not in manifest
+
+
+def test_roundabout_gaps_are_bridged():
+    """highway-env's roundabout leaves 5.6-7.7 m between entry/exit lanes and the ring; the map
+    adds connector lanes there (and none between an arm's exit and entry)."""
+    from highway_env.envs.roundabout_env import RoundaboutEnv
+
+    from coworld_rl.envs.cutting import connectors
+    from coworld_rl.envs.scenarios import _holder
+
+    h = _holder(RoundaboutEnv, np.random.default_rng(0))
+    h._make_road()
+    conns = connectors(h.road.network)
+    assert len(conns) == 12
+    for c in conns:
+        gap = np.linalg.norm(c.points[-1] - c.points[0])
+        assert 5.0 < gap < 8.0 and c.width == 4.0
+
+
+def test_expert_slows_for_turns(scenes_by_family):
+    log, _ = scenes_by_family["intersection"]
+    on_turn = [k for k, li in enumerate(log.ego_lane) if li[0].startswith("ir")]
+    assert on_turn
+    # left turn radius 13 m at <= 2.5 m/s^2 lateral acceleration -> about 5.7 m/s
+    assert log.speed[on_turn, 0].max() < 6.5
