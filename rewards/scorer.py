@@ -247,20 +247,20 @@ def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> 
     c, si = geo["cos"][tb, tg][..., None], geo["sin"][tb, tg][..., None]
     ex, ey = geo["cx"][tb, tg][..., None] + shift * c, geo["cy"][tb, tg][..., None] + shift * si
     frame = torch.arange(s, device=dev)[:, None] + k_steps[None]                   # (S, 4)
-    track = ctx.agents.transpose(1, 2)[tb, tn]                                    # (P, F, 5)
-    ag = track[:, frame]                                                           # (P, S, 4, 5)
-    valid = ctx.agents_valid.transpose(1, 2)[tb, tn][:, frame]
-    # bounding circles first, exact SAT only where they overlap
+    # broad phase on positions only (invalid frames are moved far away), full boxes for the rest
+    far = torch.full_like(ctx.agents[..., 0], 1e9)
+    agx = torch.where(ctx.agents_valid, ctx.agents[..., 0], far).transpose(1, 2)[tb, tn][:, frame]   # (P, S, 4)
+    agy = torch.where(ctx.agents_valid, ctx.agents[..., 1], far).transpose(1, 2)[tb, tn][:, frame]
+    r_a = (0.5 * torch.hypot(ctx.agents[..., 3], ctx.agents[..., 4])).transpose(1, 2)[tb, tn][:, frame]
     r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[tb][:, None, None]
-    r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])
-    dx, dy = ag[..., 0] - ex, ag[..., 1] - ey
-    near = (dx * dx + dy * dy <= (r_e + r_a) ** 2 + 1e-9) & valid
+    dx, dy = agx - ex, agy - ey
+    near = dx * dx + dy * dy <= (r_e + r_a) ** 2 + 1e-9
     idx = near.nonzero(as_tuple=True)
     out = torch.zeros_like(near)
     if idx[0].numel():
-        ip = idx[0]
-        a = ag[idx]
-        out[idx] = boxes_intersect(ex[idx], ey[idx], geo["h"][tb[ip], tg[ip], idx[1]], ctx.length[tb[ip]], ctx.width[tb[ip]],
+        ip, it, ik = idx
+        a = ctx.agents[tb[ip], it + k_steps[ik], tn[ip]]
+        out[idx] = boxes_intersect(ex[idx], ey[idx], geo["h"][tb[ip], tg[ip], it], ctx.length[tb[ip]], ctx.width[tb[ip]],
                                    a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
     return out
 
