@@ -1,10 +1,15 @@
 """``coworld-rl generate``: world-model strips and GIFs for test scenes.
 
 For each chosen test scene (round-robin over the navigation commands, so left / straight / right
-all show), writes ``OUT/NNN_<scene_id>.png``: rows "GT" (history | ground-truth future),
-"pred" (the future sampled with the scene's true prompt) and "swapped" (with another scene's command
-and trajectory, same noise), and ``OUT/NNN_<scene_id>.gif`` playing GT | pred | swapped over the
-12 frames. ``OUT/prompts.json`` lists the prompts used.
+all show), writes ``OUT/NNN_<scene_id>.png`` with rows
+
+* "GT" - history | ground-truth future,
+* "VAE recon" - the ground-truth future through the frozen VAE (the best a latent model can do),
+* "pred" - the future sampled with the scene's true prompt,
+* "swapped" - sampled with another scene's command and trajectory (same noise),
+
+and ``OUT/NNN_<scene_id>.gif`` playing GT | pred | swapped over the 12 frames.
+``OUT/prompts.json`` lists the prompts used.
 """
 
 from __future__ import annotations
@@ -45,6 +50,8 @@ class GenerateConfig:
     """Sampling noise seed."""
     scale: int = 3
     """Pixel upscaling of the frames in the images."""
+    subset: str = "auto"
+    """Test scenes: ``auto`` (challenging when listed, else all), ``all`` or ``challenging``."""
     text_encoder: str = "minilm"
     """Frozen text encoder (as in Stage 1)."""
     text_cache: str = ""
@@ -83,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = find_checkpoint(cfg.ckpt).parent  # runs/NAME/stage1
     out = Path(cfg.out) if cfg.out else run_dir / "plots" / "generate"
     out.mkdir(parents=True, exist_ok=True)
-    test = load_split(cfg.data, "test", "all")
+    test = load_split(cfg.data, "test", cfg.subset)
     partners = swap_partners(test)
     idx = pick_scenes(test, cfg.n_scenes)
     text = TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device)
@@ -94,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = torch.from_numpy(clip_frames(scenes)).to(cfg.device)
     nh = wm.cfg.n_hist
     z_hist = wm.encode_frames(frames[:, :nh])
+    recon = wm.decode_latents(wm.encode_frames(frames[:, nh:])).cpu().numpy()  # the frozen VAE's ceiling
     preds = []
     for prompts in (p_true, p_swap):
         cond, mask = text.encode(prompts)
@@ -106,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         stem = f"{k:03d}_{s.scene_id}"
         cmd, cmd_sw = Command(s.command).phrase, Command(others[k].command).phrase
         title = f"{s.scene_id}  command: {cmd}  | swapped: {cmd_sw}"
-        img = strip_image([("GT", frames[k, :nh], frames[k, nh:]), (f"pred ({cmd})", None, preds[0][k]),
+        img = strip_image([("GT", frames[k, :nh], frames[k, nh:]), ("VAE recon", None, recon[k]),
+                           (f"pred ({cmd})", None, preds[0][k]),
                            (f"swapped ({cmd_sw})", None, preds[1][k])], title=title, scale=cfg.scale)
         _save(lambda p: img.save(p, format="PNG"), out / f"{stem}.png")
         hist = list(frames[k, :nh])

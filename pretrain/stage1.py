@@ -49,7 +49,9 @@ class Stage1Config:
     text_cache: str = ""
     """Prompt-state cache folder (``""`` = ``$COWORLD_CACHE/text`` or ``~/.cache/coworld-rl/text``)."""
     subset: str = "auto"
-    """Scenes: ``auto`` (challenging when listed, else all), ``all`` or ``challenging``."""
+    """Training scenes: ``auto`` (challenging when listed, else all), ``all`` or ``challenging``."""
+    eval_subset: str = "auto"
+    """Test scenes of the metrics, same choices."""
     max_scenes: int = 0
     """Use at most this many training scenes (0 = all)."""
     eval_scenes: int = 64
@@ -64,8 +66,9 @@ class Stage1Config:
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
             self.model = WorldModelConfig(**self.model)
-        if self.subset not in ("auto", "all", "challenging"):
-            raise ValueError(f"Stage1Config.subset must be auto|all|challenging, got {self.subset!r}")
+        for name in ("subset", "eval_subset"):
+            if getattr(self, name) not in ("auto", "all", "challenging"):
+                raise ValueError(f"Stage1Config.{name} must be auto|all|challenging, got {getattr(self, name)!r}")
         if min(self.max_scenes, self.eval_scenes, self.eval_every, self.threads) < 0:
             raise ValueError("Stage1Config: max_scenes, eval_scenes, eval_every, threads must be >= 0")
 
@@ -114,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     seed_everything(cfg.optim.seed)
     t0 = time.time()
     train = load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)
-    test = load_split(cfg.data, "test", cfg.subset, cfg.eval_scenes or 64)
+    test = load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes or 64)
     wm, parent = build_world_model(cfg)
     wm.to(cfg.device)
     cfg.model = wm.cfg  # the resolved config (VAE from its checkpoint) is what config.json stores

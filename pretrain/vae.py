@@ -87,12 +87,32 @@ class VAEModule(nn.Module):
         """``frames_u8 (B, 3, h, w)`` -> reconstruction + KL losses."""
         x = frames_u8.float()[:, :, None] / 127.5 - 1.0  # (B, 3, 1, h, w): one-frame clips
         post = self.vae.encode(x).latent_dist
-        rec = self.vae.decode(post.sample()).sample
+        rec = decode_unclamped(self.vae, post.sample())
         err = rec - x
         kl = 0.5 * (post.mean**2 + post.var - 1.0 - post.logvar).mean()
         mse = (err**2).mean()
         return {"loss_l1": err.abs().mean(), "loss_mse": mse, "loss_kl": kl_weight * kl, "kl": kl,
                 "psnr": 10 * torch.log10(4.0 / mse.detach().clamp_min(1e-10))}
+
+
+def decode_unclamped(vae, z: torch.Tensor) -> torch.Tensor:
+    """``vae.decode`` of one-frame latents ``(B, C, 1, h', w')`` without its final clamp to [-1, 1].
+
+    Training through the clamp dies on frames with saturated pixels (black off-road is exactly -1):
+    once the decoder overshoots, the clamp passes no gradient. This is ``AutoencoderKLWan._decode``
+    for T = 1 minus the clamp.
+    """
+    from diffusers.models.autoencoders.autoencoder_kl_wan import unpatchify
+
+    if z.shape[2] != 1:
+        raise ValueError(f"decode_unclamped: one-frame latents expected, got {tuple(z.shape)}")
+    vae.clear_cache()
+    vae._conv_idx = [0]
+    out = vae.decoder(vae.post_quant_conv(z), feat_cache=vae._feat_map, feat_idx=vae._conv_idx, first_chunk=True)
+    if vae.config.patch_size is not None:
+        out = unpatchify(out, patch_size=vae.config.patch_size)
+    vae.clear_cache()
+    return out
 
 
 def frames_of(scenes) -> np.ndarray:

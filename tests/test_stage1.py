@@ -231,3 +231,23 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     assert generate.main(["--ckpt", str(run), "--data", str(data), "--out", str(tmp_path / "gen"), "--n-scenes", "2",
                           "--steps", "2", "--text-cache", str(tmp_path / "tc")]) == 0
     assert len(list((tmp_path / "gen").glob("*.png"))) == 2 and len(list((tmp_path / "gen").glob("*.gif"))) == 2
+
+
+def test_vae_training_decode_matches_diffusers_without_clamp(wm):
+    from coworld_rl.pretrain.vae import VAEModule, decode_unclamped
+
+    z = 3 * torch.randn(2, 4, 1, 4, 4)
+    out = decode_unclamped(wm.vae, z)
+    assert torch.allclose(out.clamp(-1, 1), wm.vae.decode(z).sample, atol=1e-6)
+    # a black frame (exactly -1) still passes gradients into the decoder
+    vae = WorldModel(tiny_cfg()).vae.requires_grad_(True)
+    loss = VAEModule(vae).loss(torch.zeros(2, 3, 32, 32, dtype=torch.uint8), 1e-4)
+    (loss["loss_l1"] + loss["loss_mse"]).backward()
+    assert sum(float(p.grad.abs().sum()) for p in vae.parameters() if p.grad is not None) > 0
+
+
+def test_missing_pretrained_wan_vae_is_a_clear_error(tmp_path):
+    from coworld_rl.models.world_model import build_vae
+
+    with pytest.raises(FileNotFoundError, match="cannot load a Wan VAE there"):
+        build_vae(VAEConfig(pretrained=str(tmp_path)))  # an existing folder without a VAE: no hub access

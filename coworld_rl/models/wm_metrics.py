@@ -1,11 +1,14 @@
 """Test-split metrics of the world model: FD-VAE, PSNR and SSIM per future step, with true and
 swapped prompts.
 
-* **FD-VAE** - a Fréchet distance between the distributions of predicted and ground-truth future
-  clips, on features of *our own frozen Wan VAE encoder*: each clip's frames are re-encoded, the
-  normalised latents ``(C, T, h', w')`` are average-pooled to ``(C, 2, 2, 2)`` (early / late
-  future × image quadrants, so lateral motion shows) and flattened. It is **not I3D-FVD** (no I3D
-  weights here); compare its values only within one VAE.
+* **FD-VAE** - a Fréchet distance between the distributions of predicted and ground-truth clips,
+  on features of *our own frozen Wan VAE encoder*. As in video-prediction FVD practice, a clip is
+  the whole sequence, context included: the 4 ground-truth history frames followed by the 8 future
+  frames (predicted or ground truth), so the metric sees whether a future fits its past. The
+  frames are re-encoded, the normalised latents ``(C, 12, h', w')`` are average-pooled to
+  ``(C, 3, 2, 2)`` (history / +0.5–2 s / +2.5–4 s × image quadrants, so lateral motion shows) and
+  flattened. ``fd_vae_future`` is the same on the 8 future frames alone, pooled to ``(C, 2, 2, 2)``.
+  It is **not I3D-FVD** (no I3D weights here); compare values only within one VAE.
 * **PSNR / SSIM** - per future step, frames in [0, 1]; SSIM with an 11×11 Gaussian window (σ 1.5).
 * **Swapped** - the same with each scene's command and trajectory taken from another test scene
   (one with a different command where possible), same noise: shows the condition matters.
@@ -24,8 +27,10 @@ from coworld_rl.models.text import TextEncoder, scene_prompt
 from coworld_rl.models.wm_data import clip_frames
 from coworld_rl.types import Scene
 
-FD_POOL = (2, 2, 2)
-"""(time, height, width) pooling of the FD-VAE features."""
+FD_POOL = (3, 2, 2)
+"""(time, height, width) pooling of the FD-VAE features of a 12-frame clip (history + future)."""
+FD_POOL_FUTURE = (2, 2, 2)
+"""The same for the 8 future frames alone."""
 
 
 def psnr(pred: Tensor, target: Tensor) -> Tensor:
@@ -65,10 +70,11 @@ def frechet_distance(a: np.ndarray, b: np.ndarray, eps: float = 1e-6) -> float:
     return float(((mu1 - mu2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.trace(covmean))
 
 
-def fd_features(wm, frames01: Tensor) -> np.ndarray:
-    """``(B, T, 3, h, w)`` frames in [0, 1] -> ``(B, C * prod(FD_POOL))`` frozen-VAE features."""
-    z = wm.encode_frames((frames01 * 255).round().clamp(0, 255).to(torch.uint8))
-    return F.adaptive_avg_pool3d(z, FD_POOL).flatten(1).double().cpu().numpy()
+def fd_features(wm, frames01: Tensor, pool: tuple[int, int, int] = FD_POOL, batch_size: int = 32) -> np.ndarray:
+    """``(B, F, 3, h, w)`` frames in [0, 1] -> ``(B, C * prod(pool))`` frozen-VAE features."""
+    u8 = (frames01 * 255).round().clamp(0, 255).to(torch.uint8)
+    z = torch.cat([wm.encode_frames(u8[k:k + batch_size]).cpu() for k in range(0, len(u8), batch_size)])
+    return F.adaptive_avg_pool3d(z, pool).flatten(1).double().numpy()
 
 
 def swap_partners(scenes: Sequence[Scene]) -> list[int]:
@@ -117,23 +123,33 @@ def evaluate_world_model(wm, scenes: Sequence[Scene], text: TextEncoder, steps: 
     wm.eval()
     pred, gt = predict(wm, scenes, text, False, steps, batch_size, seed)
     pred_sw, _ = predict(wm, scenes, text, True, steps, batch_size, seed)
-    f_gt = fd_features(wm, gt)
+    hist = torch.from_numpy(np.stack([s.history_frames for s in scenes])).float() / 255.0
+
+    ref_clip, ref_fut = fd_features(wm, torch.cat([hist, gt], 1)), fd_features(wm, gt, FD_POOL_FUTURE)
+
+    def fd(fut: Tensor) -> tuple[float, float]:
+        """(clip FD, future-only FD) of predicted futures ``fut (B, T, 3, h, w)`` against the GT."""
+        return (frechet_distance(fd_features(wm, torch.cat([hist, fut], 1)), ref_clip),
+                frechet_distance(fd_features(wm, fut, FD_POOL_FUTURE), ref_fut))
+
     # references: the VAE's own reconstruction (upper bound) and "the last history frame forever"
     recon = torch.cat([wm.decode_latents(wm.encode_frames((gt[k:k + batch_size] * 255).round().to(torch.uint8)))
                        for k in range(0, len(gt), batch_size)])
     last = torch.from_numpy(np.stack([s.history_frames[-1] for s in scenes])).float() / 255.0
     copy_last = last[:, None].expand_as(gt)
+    fds = {name: fd(x) for name, x in (("", pred), ("_swapped", pred_sw), ("_vae_recon", recon), ("_copy_last", copy_last))}
     out = {
         "n_scenes": len(scenes),
         "sample_steps": steps or wm.cfg.sample_steps,
-        "fd_vae": frechet_distance(fd_features(wm, pred), f_gt),
-        "fd_vae_swapped": frechet_distance(fd_features(wm, pred_sw), f_gt),
-        "fd_vae_vae_recon": frechet_distance(fd_features(wm, recon), f_gt),
-        "fd_vae_copy_last": frechet_distance(fd_features(wm, copy_last), f_gt),
+        "guidance": wm.cfg.guidance,
+        **{f"fd_vae{name}": v[0] for name, v in fds.items()},
+        **{f"fd_vae_future{name}": v[1] for name, v in fds.items()},
         "true": frame_metrics(pred, gt),
         "swapped": frame_metrics(pred_sw, gt),
         "vae_recon": frame_metrics(recon, gt),
         "copy_last": frame_metrics(copy_last, gt),
-        "fd_features": f"frozen Wan VAE encoder (ours), latents pooled to (C,{FD_POOL[0]},{FD_POOL[1]},{FD_POOL[2]}); not I3D-FVD",
+        "fd_features": f"frozen Wan VAE encoder (ours); clip = 4 GT history + 8 future frames, latents pooled to "
+                       f"(C,{FD_POOL[0]},{FD_POOL[1]},{FD_POOL[2]}); fd_vae_future: future frames only, "
+                       f"(C,{FD_POOL_FUTURE[0]},{FD_POOL_FUTURE[1]},{FD_POOL_FUTURE[2]}); not I3D-FVD",
     }
     return out
