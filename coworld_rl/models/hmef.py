@@ -93,8 +93,10 @@ class HMEFConfig:
     """Euler denoising steps at inference (paper: 10; ablation 5/10/20)."""
     chain: str = "shared"
     """``shared``: one chain stepped with the fused prediction; ``per_expert``: one chain per expert."""
-    norm_per_step: bool = False
-    """Normalisation ranges per (step, coordinate) instead of per coordinate (the paper's choice)."""
+    norm_per_step: bool = True
+    """Empirical ranges per (future step, coordinate) instead of one range per coordinate. Per step
+    keeps the early poses' resolution (x spans ~0-10 m at 0.5 s but ~0-100 m at 4 s); on the tiny
+    data it lifted HMEF's held-out PDMS 44.5 -> 61.5 (EgoT Stage 2) and comfort 63 -> 88."""
     norm_margin: float = 0.05
     """Ranges are widened by this fraction of their span on each side (headroom for test scenes)."""
     dropout: float = 0.0
