@@ -126,8 +126,12 @@ def test_stage3_trains_resumes_and_loads(setup, monkeypatch):
     traj, chain = planner.sample(batch, steps=5, generator=torch.Generator().manual_seed(0))
     assert chain.shape == (8, 6, 8, 3)
     # the checkpoint's normaliser is the one fitted on the training split
-    lo = planner.normalizer.lo
-    assert torch.all(lo[:, 0] < 1) and planner.normalizer.hi[0, 0] > 20
+    from coworld_rl.data import load_scenes
+
+    ref = H.ActionNormalizer()
+    ref.fit(torch.stack([torch.from_numpy(s.future) for s in load_scenes(data, "train")]), per_step=True)
+    torch.testing.assert_close(planner.normalizer.lo, ref.lo)
+    torch.testing.assert_close(planner.normalizer.hi, ref.hi)
 
 
 def test_cli_parses_presets():
