@@ -23,7 +23,8 @@ Exactness notes.
   normal equations are tridiagonal and are solved exactly (Thomas algorithm, vectorised over
   candidates). ``pinv`` equals the inverse here because both systems are positive definite.
 * Lateral LQR: the 10-step composition of ``I + [[0, v dt, 0], [0, 0, v dt / L], [0, 0, 0]]`` is
-  written with cumulative sums instead of 10 matrix products.
+  written in closed form (polynomials in speed and acceleration, see :func:`lateral_command`)
+  instead of 10 matrix products.
 The per-candidate reference loop (:mod:`coworld_rl.rewards.loop_reference`) keeps NAVSIM's literal
 pinv / matrix-product form and the tests compare both.
 
@@ -181,28 +182,52 @@ def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.nda
     return ref_idx, window
 
 
-def lateral_command(e_lat, e_head, steer, v_lin, curv, wheelbase):
+@lru_cache(maxsize=None)
+def _lateral_coefficients(n: int = HORIZON, dt: float = DT_SIM) -> tuple[np.ndarray, dict[str, float]]:
+    """Constants of the closed-form 10-step lateral composition (see :func:`lateral_command`).
+
+    With ``v_j = v + j dt a`` and ``T_j = sum_{k>j} v_k dt``: ``v_j T_j = dt (al_j v^2 + be_j v a +
+    ga_j a^2)``. Returns the ``(n, 5)`` matrix of columns ``[al, be, ga, 1, j]`` (applied to the
+    curvature window) and the scalar sums."""
+    j = np.arange(n, dtype=np.float64)
+    n_after = n - 1 - j
+    s_after = np.array([j[k + 1:].sum() for k in range(n)])
+    al, be, ga = n_after, dt * (s_after + j * n_after), dt**2 * j * s_after
+    sums = {"S": j.sum(), "Q": (j**2).sum(), "al": al.sum(), "be": be.sum(), "ga": ga.sum(),
+            "jal": (j * al).sum(), "jbe": (j * be).sum(), "jga": (j * ga).sum()}
+    return np.stack([al, be, ga, np.ones(n), j], -1), sums
+
+
+def curvature_window_features(curv_windows: torch.Tensor) -> torch.Tensor:
+    """``(..., N)`` curvature windows -> ``(..., 5)`` projections on the closed-form coefficients."""
+    w, _ = _lateral_coefficients()
+    return curv_windows @ torch.as_tensor(w, dtype=curv_windows.dtype, device=curv_windows.device)
+
+
+def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     """One-step lateral LQR (nuPlan ``_lateral_lqr_controller`` + ``_solve_one_step_lqr``).
 
-    ``e_lat, e_head, steer (M,)`` initial lateral state, ``v_lin, curv (M, N)`` linearisation
-    velocities and curvatures over the horizon, ``wheelbase (M,)``. Returns steering rate ``(M,)``.
+    ``e_lat, e_head, steer (M,)`` initial lateral state; the linearisation velocities are
+    ``v + k dt acc`` (k = 0..N-1, ``v, acc (M,)``); ``kfeat (M, 5)`` = :func:`curvature_window_features`
+    of the horizon's curvatures; ``wheelbase (M,)``. Returns the steering-rate command ``(M,)``.
+
+    NAVSIM composes ``A <- M_k A, B <- M_k B + b, g <- M_k g + c_k`` over the 10 steps with
+    ``M_k = I + [[0, v_k dt, 0], [0, 0, v_k dt / L], [0, 0, 0]]``; the products are unit upper
+    triangular, so ``A e0 + g`` and ``B`` reduce to sums that are polynomials in ``(v, acc)`` with
+    constant coefficients (the per-candidate loop reference keeps the literal matrix products).
     """
-    dt = DT_SIM
-    a = v_lin * dt                      # lat  += a_k * head_k
-    b = v_lin * dt / wheelbase[:, None]  # head += b_k * steer_k
-    c = -v_lin * curv * dt              # affine on heading
-    n = v_lin.shape[1]
-    k = torch.arange(n, dtype=v_lin.dtype, device=v_lin.device)
-    # zero input: steer_k = steer; head_k = e_head + sum_{j<k} (b_j steer + c_j)
-    inc = b * steer[:, None] + c
-    head_before = e_head[:, None] + torch.cumsum(inc, 1) - inc          # head_k for k = 0..n-1
-    lat0 = e_lat + (a * head_before).sum(1)
-    head0 = e_head + inc.sum(1)
-    # unit input from zero state: steer_k = k dt; head_k = sum_{j<k} b_j j dt
-    inc_u = b * k * dt
-    head_u_before = torch.cumsum(inc_u, 1) - inc_u
-    lat_u = (a * head_u_before).sum(1)
-    head_u = inc_u.sum(1)
+    dt, n = DT_SIM, HORIZON
+    _, c = _lateral_coefficients()
+    k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(-1)
+    v2, va, a2 = v * v, v * acc, acc * acc
+    a_sum = dt * (n * v + dt * acc * c["S"])                       # sum_k v_k dt
+    vt_sum = dt * (c["al"] * v2 + c["be"] * va + c["ga"] * a2)     # sum_j v_j T_j
+    # zero input: lat_N = e_lat + e_head sum a_k + sum_j (b_j steer + c_j) T_j, head_N = e_head + sum inc_j
+    lat0 = e_lat + e_head * a_sum + steer * dt / wheelbase * vt_sum - dt * dt * (k_al * v2 + k_be * va + k_ga * a2)
+    head0 = e_head + steer * a_sum / wheelbase - dt * (v * k_one + dt * acc * k_j)
+    # unit steering-rate input from a zero state
+    head_u = dt * dt / wheelbase * (v * c["S"] + dt * acc * c["Q"])
+    lat_u = dt**3 / wheelbase * (c["jal"] * v2 + c["jbe"] * va + c["jga"] * a2)
     steer_u = n * dt
     err_lat, err_head, err_steer = lat0, principal_value(head0), principal_value(steer)
     q1, q2, q3 = Q_LAT
@@ -223,8 +248,7 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     k_prof = fit_curvature_profile(ref, v_prof)
     ref_idx, window = _window_index(n_steps)
     v_ref_all = v_prof[:, ref_idx]                 # (M, 40)
-    k_win_all = k_prof[:, window]                  # (M, 40, N)
-    k_lin = torch.arange(HORIZON, dtype=ref.dtype, device=ref.device) * dt
+    k_feat_all = curvature_window_features(k_prof[:, window])   # (M, 40, 5)
     cols = {key: [init[key]] for key in STATE_KEYS}
     x, y, h = init["x"], init["y"], init["heading"]
     v, acc, steer, yaw = init["vx"], init["ax"], init["steering"], init["yaw_rate"]
@@ -239,8 +263,7 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
         b_long = HORIZON * dt
         a_lqr = -(b_long * Q_LONG) * (v - v_ref) / (b_long * Q_LONG * b_long + R_LONG)
         a_cmd = torch.where(stop, -STOPPING_GAIN * (v - v_ref), a_lqr)
-        v_lin = v[:, None] + k_lin[None] * a_cmd[:, None]
-        sr_cmd = lateral_command(e_lat, e_head, steer, v_lin, k_win_all[:, i], wheelbase)
+        sr_cmd = lateral_command(e_lat, e_head, steer, v, a_cmd, k_feat_all[:, i], wheelbase)
         sr_cmd = torch.where(stop, torch.zeros_like(sr_cmd), sr_cmd)
         # --- bicycle (_update_commands + propagate_state), explicit Euler on the old state ---
         acc_new = acc + dt / (dt + ACCEL_TIME_CONSTANT) * (a_cmd - acc)

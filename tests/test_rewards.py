@@ -329,3 +329,24 @@ def test_lane_bitmask_path_equals_boolean_path():
     for k in fast:
         assert torch.equal(fast[k], slow[k]), k
     assert 0 < fast["non_drivable"].float().mean() < 1 and fast["multiple_lanes"].any() and fast["centre_junction"].any()
+
+
+def test_simulator_matches_literal_navsim_loop():
+    # closed-form fits / lateral composition == NAVSIM's pinv design matrices and 3x3 products
+    from coworld_rl.rewards import simulate as sim
+    from coworld_rl.rewards.loop_reference import reference, simulate_one
+
+    rng = np.random.default_rng(0)
+    m = 6
+    plans = np.cumsum(rng.normal([5, 0, 0], [2, 1, 0.1], (m, T_PLAN, 3)), 1)
+    ref = sim.reference_poses(torch.as_tensor(plans), torch.full((m,), 2.5, dtype=torch.float64))
+    init = {k: torch.zeros(m, dtype=torch.float64) for k in sim.STATE_KEYS}
+    init.update(x=torch.full((m,), -2.5, dtype=torch.float64), vx=torch.as_tensor(rng.uniform(0, 20, m)),
+                steering=torch.as_tensor(rng.uniform(-0.3, 0.3, m)), ax=torch.as_tensor(rng.uniform(-1, 1, m)))
+    st = sim.simulate(ref, init, torch.full((m,), 5.0, dtype=torch.float64))
+    for i in range(m):
+        r = reference(plans[i], 2.5)
+        np.testing.assert_allclose(ref[i].numpy(), r, atol=1e-12)
+        lit = simulate_one(r, {k: float(v[i]) for k, v in init.items()}, 5.0)
+        for k in sim.STATE_KEYS:
+            np.testing.assert_allclose(st[k][i].numpy(), lit[k], atol=1e-9, err_msg=k)
