@@ -17,7 +17,8 @@ Choices where highway-env and NAVSIM differ (details in the modules):
   ``LANE_TOLERANCE`` (1 cm) outside an edge is still inside (:mod:`~coworld_rl.rewards.geometry`).
 * Not expressible in highway-env: traffic lights (TLC = 1), object types (static objects' 0.5
   NC penalty never occurs).
-* EC needs the previous frame's simulated states (``previous_states``); without them EC = 1.
+* EC needs the previous frame: ``previous_plan=(previous_scenes, previous_trajectories)`` or its
+  simulated ``previous_states``; without either EC = 1 (and keeps its weight 2 of 16).
 * HC's past states are derived from the 2 Hz history poses (:func:`~coworld_rl.rewards.context._past_states`).
 * The per-candidate numpy reference (:mod:`~coworld_rl.rewards.loop_reference`) checks the
   batched code in the tests and the benchmark.

@@ -532,15 +532,25 @@ def aggregate(raw: dict[str, torch.Tensor], reference: torch.Tensor | None, huma
     return {"ep": ep, "ep_v2": ep2, "pdms": pdms, "tlc": tlc, "epdms": epdms, "epdms_star": star}
 
 
+def previous_frame_states(previous_scenes: ScoringContext | Sequence[Scene] | Any, previous_trajectories) -> dict[str, torch.Tensor]:
+    """Simulated states of the previous frame's plans (for EC): ``previous_scenes`` are the
+    scenes 0.5 s earlier (same order), ``previous_trajectories (B, G or 1, T, 3)`` the plans made
+    there, in their own ego frame. Returns a dict of ``(B, G or 1, S)`` tensors."""
+    ctx = previous_scenes if isinstance(previous_scenes, ScoringContext) else ScoringContext.from_scenes(previous_scenes)
+    return simulate_candidates(ctx, _as_trajectories(previous_trajectories, len(ctx)))
+
+
 def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previous_states: dict | None = None,
-          reference_progress=None, ep_mode: str = "reference", human_filter: bool = True,
-          return_states: bool = False) -> PDMSResult:
+          previous_plan: tuple | None = None, reference_progress=None, ep_mode: str = "reference",
+          human_filter: bool = True, return_states: bool = False) -> PDMSResult:
     """Score ``trajectories (B, G, T, 3)`` (centre poses, ego frame) on ``B`` scenes.
 
     ``scenes``: a :class:`ScoringContext` (fastest when reused), a list of scenes, or a
     ``SceneBatch``. ``reference_progress (B,)`` overrides the scenes' cached EP reference
     (required when a scene's is NaN, unless ``ep_mode="group"``). ``previous_states``: the
-    previous frame's simulated states for EC (see :func:`extended_comfort`). ``human_filter``:
+    previous frame's simulated states for EC (see :func:`extended_comfort`); or pass
+    ``previous_plan=(previous_scenes, previous_trajectories)`` and they are simulated here
+    (:func:`previous_frame_states`). Without either, EC is 1. ``human_filter``:
     NAVSIM v2.2's filter for EPDMS. Returns a :class:`PDMSResult` of ``(B, G)`` tensors.
     """
     ctx = scenes if isinstance(scenes, ScoringContext) else ScoringContext.from_scenes(scenes)
@@ -554,6 +564,10 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
             bad = [ctx.scenes[i].scene_id for i in torch.nonzero(~torch.isfinite(ref))[:, 0].tolist()[:3]]
             raise ValueError(f"score: reference_progress is NaN for scene(s) {bad}; run "
                              "coworld_rl.rewards.metric_cache(scenes) first or pass reference_progress=")
+    if previous_plan is not None:
+        if previous_states is not None:
+            raise ValueError("score: pass previous_states or previous_plan, not both")
+        previous_states = previous_frame_states(*previous_plan)
     raw = _chunked_raw(ctx, traj, previous_states, return_states)
     agg = aggregate(raw, ref, _human_metrics(ctx) if human_filter else None, ep_mode)
     vals = {k: raw[k] for k in ("nc", "dac", "ddc", "ttc", "comfort", "lk", "hc", "ec", "progress", "ttc_v2")}

@@ -188,6 +188,11 @@ def test_ec_needs_previous_states():
     jerky = {k: v.clone() for k, v in res.states.items()}
     jerky["heading"] = jerky["heading"] + 0.2 * torch.sin(torch.arange(S_STATES) * 0.8)
     assert score([scene], plan, previous_states=jerky)["ec"].item() == 0.0
+    # the previous frame's plan, simulated from the previous scene (0.5 s earlier, 10 m behind)
+    assert score([scene], plan, previous_plan=([scene], plan))["ec"].item() == 1.0
+    weave = cv_plan(20.0)
+    weave[:, 2] = 0.45 * (-1.0) ** np.arange(T_PLAN)
+    assert score([scene], plan, previous_plan=([scene], torch.as_tensor(weave)[None, None]))["ec"].item() == 0.0
 
 
 # ------------------------------------------------------------------------------------ parity
