@@ -134,3 +134,13 @@ def test_missing_teachers_is_a_clear_error(tmp_path):
 
     with pytest.raises(SystemExit, match="needs --teachers"):
         main(["--data", str(tmp_path), "--out", str(tmp_path / "r"), "--experts", "EgoT+Geo"])
+
+
+def test_table4_configurations_map_to_groups():
+    from coworld_rl.pretrain.stage2 import TABLE4, Stage2Config
+
+    labels = {name: Stage2Config(experts=name).vlm.label for name in TABLE4}
+    assert labels == {"EgoT": "EgoT", "EgoT+Geo": "EgoT+Geo", "EgoT+Sem": "EgoT+Sem", "EgoT+Sem+Dyn": "EgoT+Sem+Dyn",
+                      "EgoT+Geo+Sem": "EgoT+Geo+Sem", "all": "EgoT+Geo+Sem+Dyn"}
+    with pytest.raises(ValueError, match="experts"):
+        Stage2Config(experts="EgoT+Lidar")
