@@ -34,8 +34,10 @@ handedness (:mod:`coworld_rl.frames`).
 Map: every lane of the road network, sampled every 2 m and cropped to a window around the ego
 (highway lanes are 10 km long), plus straight *connector* lanes over the 5.6–7.7 m gaps that
 highway-env's roundabout leaves between its entry/exit lanes and the ring (cars drive across
-them; without connectors the expert's own path leaves the drivable area at every entry/exit).
-The expert's centre and box corners at its 8 future poses lie inside these lanes (tested).
+them; without connectors the expert's own path leaves the drivable area at every entry/exit;
+connectors are 2 m wider than a lane, since cars cross the gap on a curve). The expert's centre at
+its 8 future poses lies inside these lanes, and its box corners within 0.35 m (a rear corner
+swings out in tight exit curves) — tested.
 
 Scenes (every 0.5 s; every :class:`~coworld_rl.types.Scene` field) are in the ego frame of
 their time, vehicle-centre poses. Frames are ego-centred top-down rasters drawn with numpy

@@ -65,7 +65,7 @@ class CollectConfig:
     """Target train scenes: challenging ones when the filter runs, raw ones with --no-filter."""
     test_scenes: int = 400
     """Target test scenes (same rule)."""
-    episodes_per_shard: int = 40
+    episodes_per_shard: int = 25
     """Episodes (consecutive seeds) per shard."""
     train_seed_start: int = 0
     """First train seed; train seeds run upward from here."""

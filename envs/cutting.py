@@ -120,8 +120,9 @@ def connectors(net, fine: float = 0.5, min_gap: float = 0.5, max_gap: float = 10
                     n = max(2, int(np.ceil(gap / fine)) + 1)
                     pts = end[None] + np.linspace(0, 1, n)[:, None] * (start - end)[None]
                     limit = la.speed_limit if la.speed_limit is not None else 30.0
-                    out.append(_Lane((f"{a}>{b}", f"{b}>{c}", f"{i}>{j}"), pts, float(la.width_at(la.length)), float(limit),
-                                     connects=((a, b, i), (b, c, j))))
+                    # 2 m wider than the lanes: cars cross the gap on a curve, not on the chord
+                    out.append(_Lane((f"{a}>{b}", f"{b}>{c}", f"{i}>{j}"), pts, float(la.width_at(la.length)) + 2.0,
+                                     float(limit), connects=((a, b, i), (b, c, j))))
     return out
 
 

@@ -60,12 +60,22 @@ def test_real_scenes_valid_and_consistent(scenes_by_family):
             # lanes: cropped window, valid prefix, route flags
             assert s.lane_on_route.any() and s.lane_on_centerline.any()
             assert (np.abs(s.lanes[s.lanes_valid]) <= 200).all()
-            # the expert's centre stays on the lane polygons (map geometry matches the simulator)
-            d = np.full(T_PLAN, np.inf)
+            # the expert's box (centre and corners) stays on the lane areas: the map matches the
+            # simulator (roundabout connectors included), so its own DAC can only fail in tracking
+            f = s.future.astype(np.float64)
+            c, sn = np.cos(f[:, 2]), np.sin(f[:, 2])
+            length, width = s.ego_size
+            pts = [f[:, :2]] + [np.stack([f[:, 0] + c * dx - sn * dy, f[:, 1] + sn * dx + c * dy], -1)
+                                for dx in (length / 2, -length / 2) for dy in (width / 2, -width / 2)]
+            pts = np.concatenate(pts)
+            d = np.full(len(pts), np.inf)
             for i in range(len(s.lanes)):
                 n = int(s.lanes_valid[i].sum())
-                d = np.minimum(d, _seg_dist(s.future[:, :2], s.lanes[i, :n]) - s.lane_widths[i, 0] / 2)
-            assert (d <= 0.3).all(), f"{s.scene_id}: expert centre off the lanes by {d.max():.2f} m"
+                d = np.minimum(d, _seg_dist(pts, s.lanes[i, :n]) - s.lane_widths[i, 0] / 2)
+            assert (d[:T_PLAN] <= 0.05).all(), f"{s.scene_id}: expert centre off the lanes by {d[:T_PLAN].max():.2f} m"
+            # corners: highway-env steers the centre along the lane, so in tight curves (roundabout
+            # exits) a rear corner swings out by up to ~0.3 m
+            assert (d <= 0.35).all(), f"{s.scene_id}: expert box off the lanes by {d.max():.2f} m"
 
 
 def test_junction_commands_follow_route(scenes_by_family):
@@ -251,7 +261,7 @@ def test_roundabout_gaps_are_bridged():
     assert len(conns) == 12
     for c in conns:
         gap = np.linalg.norm(c.points[-1] - c.points[0])
-        assert 5.0 < gap < 8.0 and c.width == 4.0
+        assert 5.0 < gap < 8.0 and c.width == 6.0
 
 
 def test_expert_slows_for_turns(scenes_by_family):
