@@ -158,3 +158,42 @@ class StraightHighwayNetwork(RoadNetwork):
     def get_closest_lane_index(self, position, heading=None):
         i = int(np.clip(np.floor(position[1] / self._w + 0.5), 0, self._n - 1))
         return ("0", "1", i)
+
+
+# ----------------------------------------------------------------------------------- scalar clip
+class _ScalarClipNumpy:
+    """Stand-in for the ``np`` module inside highway-env's vehicle modules: ``clip`` on Python /
+    numpy scalars skips numpy's dispatch (a quarter of highway-env's step time) and returns the
+    same ``np.float64`` value; everything else is numpy itself."""
+
+    _scalars = (float, int, np.float64, np.float32, np.int64)
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    def clip(self, a, a_min, a_max, *args, **kwargs):
+        t = self._scalars
+        if not args and not kwargs and type(a) in t and type(a_min) in t and type(a_max) in t:
+            return np.float64(min(max(a, a_min), a_max))
+        return np.clip(a, a_min, a_max, *args, **kwargs)
+
+
+_SHIM = _ScalarClipNumpy()
+
+
+class scalar_clip:
+    """Context manager: swap :class:`_ScalarClipNumpy` into highway-env's vehicle modules for the
+    duration of a simulation (restored afterwards, so nothing outside the block is affected)."""
+
+    def __enter__(self):
+        from highway_env.vehicle import behavior, controller, kinematics
+
+        self._mods = [m for m in (behavior, controller, kinematics) if m.np is np]
+        for m in self._mods:
+            m.np = _SHIM
+        return self
+
+    def __exit__(self, *exc):
+        for m in self._mods:
+            m.np = np
+        return False

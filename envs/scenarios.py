@@ -28,6 +28,7 @@ Variants (``family/variant``):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable
@@ -39,7 +40,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import Obstacle
 
-from coworld_rl.envs.fastroad import FastRegulatedRoad, FastRoad, FastRoadMixin, StraightHighwayNetwork
+from coworld_rl.envs.fastroad import FastRegulatedRoad, FastRoad, FastRoadMixin, StraightHighwayNetwork, scalar_clip
 from coworld_rl.envs.vehicles import (
     ExpertVehicle,
     IntersectionTrafficVehicle,
@@ -803,7 +804,7 @@ def run_episode(family: str, variant: str, seed: int, cfg: ScenarioConfig | None
         raise ValueError(f"variant of {family!r} must be one of {VARIANTS[family]}, got {variant!r}")
     cfg = cfg or ScenarioConfig()
     rng = np.random.default_rng([seed, SCENARIO_FAMILIES.index(family), VARIANTS[family].index(variant)])
-    with guard_idm_class_attrs():
+    with guard_idm_class_attrs(), (scalar_clip() if fast else contextlib.nullcontext()):
         built = _BUILDERS[family](variant, rng, cfg)
         built.ego.junction_roadblocks = built.junction_roadblocks
         rec = _Recorder(built.road, built.ego)
