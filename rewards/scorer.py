@@ -239,29 +239,36 @@ def candidate_agent_pairs(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> 
 
 def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> torch.Tensor:
     """``(P, S, 4)`` bool for the P candidate/agent triples: the ego box at state t shifted by
-    k * speed * heading (k = 0, 0.3, 0.6, 0.9 s) intersects the agent at frame t + k (exact SAT)."""
+    k * speed * heading (k = 0, 0.3, 0.6, 0.9 s) intersects the agent at frame t + k.
+
+    Broad phase by bounding circles in float32 (with a 1 cm margin, so it only ever keeps extra
+    pairs), exact float64 SAT on the pairs it keeps."""
     s = geo["cx"].shape[-1]
     dev = geo["cx"].device
+    f32 = torch.float32
     k_steps = torch.tensor(TTC_OFFSETS, device=dev)
-    shift = geo["speed"][tb, tg][..., None] * (k_steps.to(torch.float64) * DT)     # (P, S, 4)
-    c, si = geo["cos"][tb, tg][..., None], geo["sin"][tb, tg][..., None]
-    ex, ey = geo["cx"][tb, tg][..., None] + shift * c, geo["cy"][tb, tg][..., None] + shift * si
+    delta = k_steps.to(torch.float64) * DT
+    shift = geo["speed"][tb, tg].to(f32)[..., None] * delta.to(f32)                 # (P, S, 4)
+    ex = geo["cx"][tb, tg].to(f32)[..., None] + shift * geo["cos"][tb, tg].to(f32)[..., None]
+    ey = geo["cy"][tb, tg].to(f32)[..., None] + shift * geo["sin"][tb, tg].to(f32)[..., None]
     frame = torch.arange(s, device=dev)[:, None] + k_steps[None]                   # (S, 4)
-    # broad phase on positions only (invalid frames are moved far away), full boxes for the rest
+    # positions only (invalid frames moved far away); full boxes for the pairs that survive
     far = torch.full_like(ctx.agents[..., 0], 1e9)
-    agx = torch.where(ctx.agents_valid, ctx.agents[..., 0], far).transpose(1, 2)[tb, tn][:, frame]   # (P, S, 4)
-    agy = torch.where(ctx.agents_valid, ctx.agents[..., 1], far).transpose(1, 2)[tb, tn][:, frame]
-    r_a = (0.5 * torch.hypot(ctx.agents[..., 3], ctx.agents[..., 4])).transpose(1, 2)[tb, tn][:, frame]
-    r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[tb][:, None, None]
+    agx = torch.where(ctx.agents_valid, ctx.agents[..., 0], far).to(f32).transpose(1, 2)[tb, tn][:, frame]
+    agy = torch.where(ctx.agents_valid, ctx.agents[..., 1], far).to(f32).transpose(1, 2)[tb, tn][:, frame]
+    r_a = (0.5 * torch.hypot(ctx.agents[..., 3], ctx.agents[..., 4])).to(f32).transpose(1, 2)[tb, tn][:, frame]
+    r_e = (0.5 * torch.hypot(ctx.length, ctx.width)).to(f32)[tb][:, None, None]
     dx, dy = agx - ex, agy - ey
-    near = dx * dx + dy * dy <= (r_e + r_a) ** 2 + 1e-9
+    near = dx * dx + dy * dy <= (r_e + r_a + 0.01) ** 2
     idx = near.nonzero(as_tuple=True)
     out = torch.zeros_like(near)
     if idx[0].numel():
         ip, it, ik = idx
-        a = ctx.agents[tb[ip], it + k_steps[ik], tn[ip]]
-        out[idx] = boxes_intersect(ex[idx], ey[idx], geo["h"][tb[ip], tg[ip], it], ctx.length[tb[ip]], ctx.width[tb[ip]],
-                                   a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
+        bb, gg = tb[ip], tg[ip]
+        sh = geo["speed"][bb, gg, it] * delta[ik]
+        a = ctx.agents[bb, it + k_steps[ik], tn[ip]]
+        out[idx] = boxes_intersect(geo["cx"][bb, gg, it] + sh * geo["cos"][bb, gg, it], geo["cy"][bb, gg, it] + sh * geo["sin"][bb, gg, it],
+                                   geo["h"][bb, gg, it], ctx.length[bb], ctx.width[bb], a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
     return out
 
 
