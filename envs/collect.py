@@ -36,21 +36,24 @@ from coworld_rl.envs.scenarios import ALL_VARIANTS, ScenarioConfig, run_episode,
 from coworld_rl.types import SCENARIO_FAMILIES, SceneValidationError
 
 TINY_MIX: dict[str, float] = {
-    "highway/braking_leader": 0.36,
+    "highway/braking_leader": 0.38,
     "highway/cut_in": 0.22,
     "highway/obstacle": 0.11,
     "highway/plain": 0.005,
     "merge/ramp": 0.11,
     "merge/main": 0.005,
     "intersection/left": 0.04,
-    "intersection/straight": 0.01,
-    "intersection/right": 0.015,
+    "intersection/straight": 0.008,
+    "intersection/right": 0.008,
     "roundabout/left": 0.016,
     "roundabout/straight": 0.014,
-    "roundabout/right": 0.01,
+    "roundabout/right": 0.006,
 }
 """Episode mix (weights per ``family/variant``); dominated by scripted events, which the filter
-keeps far more often than plain traffic."""
+keeps far more often than plain traffic. Kept fractions measured with this mix (tiny preset):
+braking_leader 0.81, obstacle 0.69, cut_in 0.58, merge/ramp 0.56, roundabout/left 0.48,
+intersection/left 0.50, roundabout/straight 0.42, roundabout/right 0.23, intersection/right 0.15,
+intersection/straight 0.18, highway/plain 0.10, merge/main 0.00 (weights follow)."""
 
 
 @dataclass
