@@ -246,8 +246,8 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def encode_frames(self, frames_u8: Tensor, chunk: int = 64) -> Tensor:
         """``(B, F, 3, h, w)`` uint8 -> normalised latents ``(B, C, F, h', w')``; frames encoded one by one."""
-        if frames_u8.ndim != 5 or frames_u8.shape[2] != 3:
-            raise ValueError(f"encode_frames: expected (B, F, 3, h, w) frames, got {tuple(frames_u8.shape)}")
+        if frames_u8.ndim != 5 or frames_u8.shape[2] != 3 or frames_u8.dtype != torch.uint8:
+            raise ValueError(f"encode_frames: expected (B, F, 3, h, w) uint8 frames, got {tuple(frames_u8.shape)} {frames_u8.dtype}")
         b, f = frames_u8.shape[:2]
         x = frames_u8.reshape(b * f, 3, 1, *frames_u8.shape[-2:]).to(self.latent_mean.device).float() / 127.5 - 1.0
         z = torch.cat([self.vae.encode(c).latent_dist.mode() for c in x.split(chunk)])  # (B*F, C, 1, h', w')
