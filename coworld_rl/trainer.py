@@ -71,6 +71,24 @@ class OptimConfig:
         return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
+def finished_run(run_dir: Path | str, stage: str, config: Any, steps: int) -> bool:
+    """True when ``run_dir/checkpoint`` is a finished ``stage`` run (at least ``steps`` steps) written
+    with exactly ``config``: a repeated command can then skip its preparation and training.
+
+    Any difference in the config (more steps, other data, other sizes) returns False, and the job
+    runs as usual (the :class:`Trainer` resumes from the checkpoint).
+    """
+    ckpt = Path(run_dir) / "checkpoint"
+    try:
+        meta = json.loads((ckpt / "meta.json").read_text())
+        saved = json.loads((ckpt / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    if meta.get("stage") != stage or int(meta.get("step", 0)) < steps or not (ckpt / "model.safetensors").is_file():
+        return False
+    return saved == json.loads(json.dumps(to_jsonable(config), sort_keys=True))
+
+
 def sum_losses(out: dict[str, torch.Tensor]) -> torch.Tensor:
     """Sum of the ``loss_*`` entries (each already weighted by the loss function)."""
     terms = [v for k, v in out.items() if k.startswith("loss_")]

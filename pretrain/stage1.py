@@ -33,7 +33,7 @@ from coworld_rl.models.text import TextEncoder, pad_states, scene_prompt
 from coworld_rl.models.wm_data import clip_frames, load_split
 from coworld_rl.models.world_model import (DiTConfig, VAEConfig, WorldModel, WorldModelConfig, build_vae,
                                            vae_from_checkpoint)
-from coworld_rl.trainer import OptimConfig, Trainer
+from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 
 
 @dataclass
@@ -130,6 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     wm, parent = build_world_model(cfg)
     wm.to(cfg.device)
     cfg.model = wm.cfg  # the resolved config (VAE from its checkpoint) is what config.json stores
+    run_dir = Path(cfg.out) / "stage1"
+    if finished_run(run_dir, "stage1", cfg, cfg.optim.steps) and (run_dir / "metrics.json").is_file():
+        print(f"stage1: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
+        return 0
     # 1. latents, once (the VAE is frozen); the normaliser comes from the training latents
     raw = encode_clips(wm, train)
     wm.set_normaliser(raw.to(cfg.device))
@@ -170,7 +174,6 @@ def main(argv: list[str] | None = None) -> int:
             losses.append(wm.flow_loss(zh, zf, cond, mask, sigma=sigma, noise=noise)["loss_flow"] * len(idx))
         return {"test_flow": float(torch.stack(losses).sum() / len(test))}
 
-    run_dir = Path(cfg.out) / "stage1"
     trainer = Trainer(wm, cfg.optim, run_dir, stage="stage1", config=cfg, parent=parent, extra_files=wm.extra_files)
     t1 = time.time()
     last = trainer.fit(lambda b: wm.flow_loss(*b), batches, eval_fn=eval_fn, eval_every=cfg.eval_every,

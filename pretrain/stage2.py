@@ -30,7 +30,7 @@ from coworld_rl.models.vlm import ExpertVLM, TextTokenizer, VLMConfig, build_vlm
 from coworld_rl.models.vlm_stage2 import Stage2LossConfig, Stage2Model, TargetCache
 from coworld_rl.models.vlm_text import driving_prompt
 from coworld_rl.pretrain.teachers import load_train_scenes
-from coworld_rl.trainer import OptimConfig, Trainer
+from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 
 TABLE4: dict[str, tuple[bool, bool, bool]] = {
     # name: (use_sem, use_geo, use_dyn); EgoT (trajectory) is always on
@@ -140,6 +140,9 @@ def train_stage2(cfg: Stage2Config) -> Path:
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.optim.seed)
     run_dir = Path(cfg.out) / "stage2"
+    if finished_run(run_dir, ExpertVLM.STAGE, cfg, cfg.optim.steps):
+        print(f"stage2: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
+        return run_dir / "checkpoint"
     scenes = load_train_scenes(cfg.data, cfg.subset, limit=cfg.limit)
     if len(scenes) < cfg.optim.batch_size:
         raise SystemExit(f"{cfg.data}: {len(scenes)} training scenes < batch_size {cfg.optim.batch_size}")

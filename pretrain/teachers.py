@@ -21,7 +21,7 @@ import torch
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.data import iterate_batches, load_scenes, read_manifest
 from coworld_rl.models.teachers import GeoConfig, JEPAConfig, Teachers, TeachersConfig, geometry_targets
-from coworld_rl.trainer import OptimConfig, Trainer
+from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 
 
 @dataclass
@@ -97,6 +97,9 @@ def train_teachers(cfg: TeachersRunConfig) -> Path:
         model.jepa.requires_grad_(False)
         cfg.teachers.w_jepa = 0.0
     run_dir = Path(cfg.out) / "teachers"
+    if finished_run(run_dir, Teachers.STAGE, cfg, cfg.optim.steps):
+        print(f"teachers: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
+        return run_dir / "checkpoint"
     trainer = Trainer(model, cfg.optim, run_dir, stage=Teachers.STAGE, config=cfg)
     gen = torch.Generator().manual_seed(cfg.optim.seed)
     rasters = precompute_rasters(scenes, cfg.teachers.geo)

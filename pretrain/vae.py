@@ -22,7 +22,7 @@ from torch import nn
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.models.wm_data import load_split
 from coworld_rl.models.world_model import VAE_CONFIG_FILE, VAEConfig, build_vae
-from coworld_rl.trainer import OptimConfig, Trainer
+from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 
 
 @dataclass
@@ -125,13 +125,16 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.optim.seed)
+    run_dir = Path(cfg.out) / "vae"
+    if finished_run(run_dir, "vae", cfg, cfg.optim.steps):
+        print(f"vae: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
+        return 0
     train = torch.from_numpy(frames_of(load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)))
     test = torch.from_numpy(frames_of(load_split(cfg.data, "test", "all", limit=max(1, cfg.eval_frames // 12 + 1))))
     stride = 2 ** (len(cfg.vae.dim_mult) - 1) if not cfg.vae.pretrained else 1
     if train.shape[-1] % stride or train.shape[-2] % stride:
         raise ValueError(f"{cfg.data}: frames are {tuple(train.shape[-2:])}, not divisible by the VAE stride {stride}")
     module = VAEModule(build_vae(cfg.vae)).to(cfg.device)
-    run_dir = Path(cfg.out) / "vae"
 
     def batches(epoch: int):
         order = torch.randperm(len(train), generator=torch.Generator().manual_seed(cfg.optim.seed * 7 + epoch))

@@ -45,3 +45,16 @@ def test_resume_continues_from_last_checkpoint(tmp_path):
     tr.fit(_loss(model2), _data)
     steps = [r["step"] for r in read_metrics(tmp_path)]
     assert steps == [5, 10, 15, 20, 25, 30]
+
+
+def test_finished_run_needs_same_config_and_all_steps(tmp_path):
+    from coworld_rl.trainer import finished_run
+
+    cfg = OptimConfig(steps=10, lr=0.05, warmup_steps=0, log_every=5, ckpt_every=5)
+    assert not finished_run(tmp_path, "toy", cfg, cfg.steps)
+    model = torch.nn.Linear(3, 1)
+    Trainer(model, cfg, tmp_path, stage="toy", config=cfg).fit(_loss(model), _data)
+    assert finished_run(tmp_path, "toy", cfg, cfg.steps)
+    assert not finished_run(tmp_path, "other-stage", cfg, cfg.steps)
+    longer = OptimConfig(steps=20, lr=0.05, warmup_steps=0, log_every=5, ckpt_every=5)
+    assert not finished_run(tmp_path, "toy", longer, longer.steps)
