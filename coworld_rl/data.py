@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,8 @@ from coworld_rl.types import Scene, SceneValidationError
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+SUBSETS = ("auto", "all", "challenging")
+"""Scene subsets :func:`load_scenes` accepts (see there)."""
 
 _PAD_AXES = {  # field -> {axis (without the leading M axis): size name}
     "agents": {1: "N"},
@@ -188,6 +191,17 @@ def write_manifest(data_dir: Path, manifest: dict[str, Any]) -> None:
     atomic_write_json(Path(data_dir) / MANIFEST, manifest)
 
 
+def resolve_subset(data_dir: Path | str, subset: str) -> str:
+    """``auto`` -> ``challenging`` when the manifest lists it, else ``all`` (with a warning);
+    ``all`` and ``challenging`` pass through."""
+    if subset != "auto":
+        return subset
+    if read_manifest(Path(data_dir)).get("challenging"):
+        return "challenging"
+    warnings.warn(f"{data_dir}: manifest has no 'challenging' list; using all scenes", stacklevel=3)
+    return "all"
+
+
 def load_scenes(
     data_dir: Path | str,
     split: str,
@@ -197,15 +211,16 @@ def load_scenes(
 ) -> list[Scene]:
     """Load validated scenes of ``split`` (``train`` / ``test``) from a data directory.
 
-    ``subset`` is ``all`` or ``challenging``. ``challenging`` keeps the scenes listed as such in the
-    manifest (written by the scorer's filter, ``coworld_rl.rewards``); it raises when the filter
-    has not been run. ``verify`` checks each shard's sha256 against the manifest.
+    ``subset`` is ``all``, ``challenging`` or ``auto``. ``challenging`` keeps the scenes listed as
+    such in the manifest (written by the scorer's filter, ``coworld_rl.rewards``); it raises when
+    the filter has not been run. ``auto`` is ``challenging`` when listed, else ``all`` (warned). ``verify`` checks each shard's sha256 against the manifest.
     """
     data_dir = Path(data_dir)
     if split not in ("train", "test"):
         raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-    if subset not in ("all", "challenging"):
-        raise ValueError(f"subset must be 'all' or 'challenging', got {subset!r}")
+    if subset not in SUBSETS:
+        raise ValueError(f"subset must be one of {SUBSETS}, got {subset!r}")
+    subset = resolve_subset(data_dir, subset)
     manifest = read_manifest(data_dir)
     keep: set[str] | None = None
     if subset == "challenging":

@@ -24,7 +24,7 @@ import torch
 
 from coworld_rl.checkpoint import find_checkpoint
 from coworld_rl.config import cli, seed_everything
-from coworld_rl.data import iterate_batches
+from coworld_rl.data import SUBSETS, iterate_batches
 from coworld_rl.models.teachers import Teachers
 from coworld_rl.models.vlm import ExpertVLM, TextTokenizer, VLMConfig, build_vlm
 from coworld_rl.models.vlm_stage2 import Stage2LossConfig, Stage2Model, TargetCache
@@ -58,8 +58,8 @@ class Stage2Config:
     """Stage 1 run (or checkpoint) folder; needed by the dyn group."""
     experts: str = ""
     """Table 4 configuration (one of TABLE4's names); empty keeps the vlm.use_* flags."""
-    subset: str = "challenging"
-    """Training scenes: ``challenging`` (falls back to ``all`` with a warning) or ``all``."""
+    subset: str = "auto"
+    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or ``all``."""
     limit: int = 0
     """Use at most this many training scenes (0 = all)."""
     eval_scenes: int = 64
@@ -85,8 +85,8 @@ class Stage2Config:
             if self.experts not in TABLE4:
                 raise ValueError(f"Stage2Config.experts must be one of {sorted(TABLE4)}, got {self.experts!r}")
             self.vlm.use_sem, self.vlm.use_geo, self.vlm.use_dyn = TABLE4[self.experts]
-        if self.subset not in ("all", "challenging"):
-            raise ValueError(f"Stage2Config.subset must be 'all' or 'challenging', got {self.subset!r}")
+        if self.subset not in SUBSETS:
+            raise ValueError(f"Stage2Config.subset must be one of {SUBSETS}, got {self.subset!r}")
 
     def check_inputs(self) -> None:
         """The enabled groups have their inputs (checked at run time, so presets stay buildable)."""

@@ -20,7 +20,6 @@ included); its config names the Stage 2 and teachers checkpoints that
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -28,7 +27,7 @@ from typing import Any, Sequence
 import torch
 
 from coworld_rl.checkpoint import find_checkpoint, to_jsonable
-from coworld_rl.data import atomic_write_json, iterate_batches, load_scenes, read_manifest
+from coworld_rl.data import atomic_write_json, iterate_batches, load_scenes
 from coworld_rl.models import hmef as H
 from coworld_rl.trainer import OptimConfig, Trainer
 
@@ -99,11 +98,7 @@ def full() -> Stage3Config:
 
 # ============================================================================================ data
 def training_scenes(data: Path, subset: str, limit: int = 0):
-    """Training split; ``auto`` picks "challenging" when the manifest lists it (else "all", warned)."""
-    if subset == "auto":
-        subset = "challenging" if read_manifest(data).get("challenging") else "all"
-        if subset == "all":
-            warnings.warn(f"{data}: manifest has no 'challenging' list; training Stage 3 on all scenes", stacklevel=2)
+    """Training split (``auto``: challenging when the manifest lists it, else all, warned)."""
     return load_scenes(data, "train", subset, limit=limit or None)
 
 

@@ -12,14 +12,13 @@ Run folder: ``OUT/teachers/{config.json, metrics.jsonl, checkpoint/}``; ``checkp
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
 from coworld_rl.config import cli, seed_everything
-from coworld_rl.data import iterate_batches, load_scenes, read_manifest
+from coworld_rl.data import SUBSETS, iterate_batches, load_scenes
 from coworld_rl.models.teachers import GeoConfig, JEPAConfig, Teachers, TeachersConfig, geometry_targets
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 
@@ -32,8 +31,8 @@ class TeachersRunConfig:
     """Data directory written by ``coworld-rl collect``."""
     out: Path = Path("runs/tiny")
     """Run folder; the teachers go to ``OUT/teachers``."""
-    subset: str = "challenging"
-    """Training scenes: ``challenging`` (falls back to ``all`` with a warning when the filter has not run) or ``all``."""
+    subset: str = "auto"
+    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or ``all``."""
     limit: int = 0
     """Use at most this many training scenes (0 = all)."""
     threads: int = 1
@@ -47,8 +46,8 @@ class TeachersRunConfig:
     """Optimisation."""
 
     def __post_init__(self) -> None:
-        if self.subset not in ("all", "challenging"):
-            raise ValueError(f"TeachersRunConfig.subset must be 'all' or 'challenging', got {self.subset!r}")
+        if self.subset not in SUBSETS:
+            raise ValueError(f"TeachersRunConfig.subset must be one of {SUBSETS}, got {self.subset!r}")
         if self.limit < 0:
             raise ValueError(f"TeachersRunConfig.limit must be >= 0, got {self.limit}")
 
@@ -67,11 +66,8 @@ def full() -> TeachersRunConfig:
 
 
 def load_train_scenes(data: Path, subset: str, split: str = "train", limit: int = 0):
-    """Scenes of ``split`` from ``data``; ``challenging`` falls back to ``all`` (with a warning) when
-    the manifest has no challenging list."""
-    if subset == "challenging" and not read_manifest(data).get("challenging"):
-        warnings.warn(f"{data}: manifest has no 'challenging' list; training on all {split} scenes", stacklevel=2)
-        subset = "all"
+    """Scenes of ``split`` from ``data`` (``subset`` as :func:`~coworld_rl.data.load_scenes`); exits
+    with a clear message when there are none."""
     scenes = load_scenes(data, split, subset=subset, limit=limit or None)
     if not scenes:
         raise SystemExit(f"{data}: no {subset!r} scenes in split {split!r}")

@@ -3,29 +3,18 @@ and a small synthetic data directory for end-to-end tries before real scenes exi
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from coworld_rl.data import load_scenes, read_manifest, write_manifest, write_shard
+from coworld_rl.data import load_scenes, write_manifest, write_shard
 from coworld_rl.types import Scene
 
 
-def resolve_subset(data_dir: str | Path, subset: str) -> str:
-    """``auto`` -> ``challenging`` when the manifest lists it, else ``all`` (with a warning)."""
-    if subset != "auto":
-        return subset
-    if read_manifest(Path(data_dir)).get("challenging"):
-        return "challenging"
-    warnings.warn(f"{data_dir}: manifest has no 'challenging' list; using subset 'all'", stacklevel=2)
-    return "all"
-
-
 def load_split(data_dir: str | Path, split: str, subset: str = "auto", limit: int | None = None) -> list[Scene]:
-    """Scenes of ``split`` with :func:`resolve_subset`; a clear error when none are there."""
-    scenes = load_scenes(data_dir, split, resolve_subset(data_dir, subset), limit=limit or None)
+    """Scenes of ``split`` (``subset`` as :func:`~coworld_rl.data.load_scenes`); a clear error when none are there."""
+    scenes = load_scenes(data_dir, split, subset, limit=limit or None)
     if not scenes:
         raise ValueError(f"{data_dir}: no {split!r} scenes (subset {subset!r})")
     return scenes

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
 from coworld_rl.config import cli, seed_everything
-from coworld_rl.data import atomic_write_bytes, atomic_write_json, load_scenes, read_manifest
+from coworld_rl.data import SUBSETS, atomic_write_bytes, atomic_write_json, load_scenes, resolve_subset
 from coworld_rl.rewards.shaping import RewardConfig, reward_parts
 from coworld_rl.rl.loss import ChainGRPOLoss, group_advantages
 from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
@@ -64,8 +64,8 @@ class RLConfig:
     """Scene data directory."""
     out: Path = Path("runs/tiny")
     """Run folder; this job writes ``OUT/rl``."""
-    subset: str = "challenging"
-    """Scene subset for training and evaluation: ``challenging`` or ``all``."""
+    subset: str = "auto"
+    """Scene subset for training and evaluation: ``challenging``, ``all`` or ``auto`` (challenging when listed)."""
     iterations: int = 40
     """RL iterations (sample → score → update)."""
     scenes_per_iter: int = 32
@@ -102,8 +102,8 @@ class RLConfig:
                 raise ValueError(f"RLConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.group_size < 2:
             raise ValueError(f"RLConfig.group_size must be >= 2 for group-relative advantages, got {self.group_size}")
-        if self.subset not in ("challenging", "all"):
-            raise ValueError(f"RLConfig.subset must be 'challenging' or 'all', got {self.subset!r}")
+        if self.subset not in SUBSETS:
+            raise ValueError(f"RLConfig.subset must be one of {SUBSETS}, got {self.subset!r}")
 
 
 def tiny() -> RLConfig:
@@ -119,13 +119,6 @@ PRESETS = {"tiny": tiny, "full": full}
 
 
 # ----------------------------------------------------------------------------------- pieces
-def _subset(data: Path, subset: str) -> str:
-    if subset == "challenging" and not read_manifest(data).get("challenging"):
-        print(f"rl: {data} has no challenging list; using all scenes", file=sys.stderr)
-        return "all"
-    return subset
-
-
 def evaluate(planner, scenes, batch_size: int = 64) -> dict:
     """Deterministic-planner summary (``summary.json`` shape) on ``scenes``."""
     from coworld_rl.eval.evaluate import score_planner, summarize
@@ -202,7 +195,7 @@ def run(cfg: RLConfig) -> dict:
     policy.actor.train().requires_grad_(True)
     optim = torch.optim.AdamW([p for p in policy.actor.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=0.0)
 
-    subset = _subset(Path(cfg.data), cfg.subset)
+    subset = resolve_subset(cfg.data, cfg.subset)
     train = load_scenes(cfg.data, "train", subset, limit=cfg.train_limit or None)
     test = load_scenes(cfg.data, "test", subset, limit=cfg.eval_limit or None)
     if not train or not test:
