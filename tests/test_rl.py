@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
-import types
 
 import pytest
 import torch
@@ -125,32 +123,20 @@ def test_shaped_reward_with_navsim_weights_is_pdms():
 
 def test_rl_loop_end_to_end_resumes_and_loads(tmp_path, monkeypatch):
     """Stage 3 on fake frozen models -> 2 RL iterations -> resume to 3 -> the rl planner loads."""
-    from test_stage3 import FakeTeachers, FakeVLM, _cfg
+    from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
 
-    from coworld_rl.checkpoint import save_checkpoint
-    from coworld_rl.data import collate, write_manifest, write_shard
+    from coworld_rl.data import collate
     from coworld_rl.pretrain import stage3
     from coworld_rl.rewards import metric_cache
     from coworld_rl.rl.train import GRPOConfig, RLConfig, run
     from coworld_rl.testing import synthetic_scenes
 
-    data = tmp_path / "data"
     train = metric_cache(synthetic_scenes(24, seed=1))
     test = metric_cache([s.replace(split="test") for s in synthetic_scenes(6, seed=2)])
-    shards = []
-    for name, sc in (("train-00000.npz", train), ("test-00000.npz", test)):
-        shards.append({"file": name, "split": sc[0].split, "count": len(sc), "sha256": write_shard(data / name, sc)})
-    write_manifest(data, {"shards": shards})
-    for name in ("stage2", "teachers"):
-        save_checkpoint(tmp_path / name / "checkpoint", state_dict={"x": torch.zeros(1)}, config={}, stage=name, step=1)
+    data = write_data_and_fake_parents(tmp_path, train, test)
     with pytest.warns(UserWarning):
         stage3.train(_cfg(tmp_path, data, 4), FakeVLM.from_checkpoint(None), FakeTeachers())
-    fake_vlm = types.ModuleType("coworld_rl.models.vlm")
-    fake_vlm.ExpertVLM = FakeVLM
-    fake_t = types.ModuleType("coworld_rl.models.teachers")
-    fake_t.Teachers = FakeTeachers
-    monkeypatch.setitem(sys.modules, "coworld_rl.models.vlm", fake_vlm)
-    monkeypatch.setitem(sys.modules, "coworld_rl.models.teachers", fake_t)
+    use_fake_frozen_models(monkeypatch)
 
     def cfg(iters):
         return RLConfig(stage3=tmp_path / "runs" / "stage3", data=data, out=tmp_path / "runs", subset="all",

@@ -67,10 +67,9 @@ class FakeTeachers(torch.nn.Module):
         return cls()
 
 
-@pytest.fixture()
-def setup(tmp_path: Path):
+def write_data_and_fake_parents(tmp_path: Path, train, test) -> Path:
+    """A data dir of one train and one test shard, plus placeholder stage2 / teachers checkpoints."""
     data = tmp_path / "data"
-    train, test = synthetic_scenes(40, seed=1), [s.replace(split="test") for s in synthetic_scenes(8, seed=2)]
     shards = []
     for name, scenes in (("train-00000.npz", train), ("test-00000.npz", test)):
         sha = write_shard(data / name, scenes)
@@ -78,7 +77,23 @@ def setup(tmp_path: Path):
     write_manifest(data, {"shards": shards})
     for name in ("stage2", "teachers"):
         save_checkpoint(tmp_path / name / "checkpoint", state_dict={"x": torch.zeros(1)}, config={}, stage=name, step=1)
-    return tmp_path, data, test
+    return data
+
+
+def use_fake_frozen_models(monkeypatch) -> None:
+    """Make Stage 3's loader find FakeVLM / FakeTeachers where it imports the real ones."""
+    fake_vlm = types.ModuleType("coworld_rl.models.vlm")
+    fake_vlm.ExpertVLM = FakeVLM
+    fake_t = types.ModuleType("coworld_rl.models.teachers")
+    fake_t.Teachers = FakeTeachers
+    monkeypatch.setitem(sys.modules, "coworld_rl.models.vlm", fake_vlm)
+    monkeypatch.setitem(sys.modules, "coworld_rl.models.teachers", fake_t)
+
+
+@pytest.fixture()
+def setup(tmp_path: Path):
+    train, test = synthetic_scenes(40, seed=1), [s.replace(split="test") for s in synthetic_scenes(8, seed=2)]
+    return tmp_path, write_data_and_fake_parents(tmp_path, train, test), test
 
 
 def _cfg(tmp_path, data, steps):
@@ -110,12 +125,7 @@ def test_stage3_trains_resumes_and_loads(setup, monkeypatch):
     assert [r["step"] for r in (json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()) if "loss" in r][:3] == [2, 4, 6]
 
     # load_planner through the registry, with the frozen models it names
-    fake_vlm = types.ModuleType("coworld_rl.models.vlm")
-    fake_vlm.ExpertVLM = FakeVLM
-    fake_t = types.ModuleType("coworld_rl.models.teachers")
-    fake_t.Teachers = FakeTeachers
-    monkeypatch.setitem(sys.modules, "coworld_rl.models.vlm", fake_vlm)
-    monkeypatch.setitem(sys.modules, "coworld_rl.models.teachers", fake_t)
+    use_fake_frozen_models(monkeypatch)
     from coworld_rl.models.registry import planner_from_checkpoint
 
     planner = planner_from_checkpoint(run)
