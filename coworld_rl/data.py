@@ -87,8 +87,8 @@ def _pad(arr: np.ndarray, sizes: dict[int, int]) -> np.ndarray:
     return np.pad(arr, width) if any(w != (0, 0) for w in width) else arr
 
 
-def encode_shard(scenes: Sequence[Scene]) -> dict[str, np.ndarray]:
-    """Stack scenes into the shard arrays described in the module doc."""
+def encode_shard(scenes: Sequence[Scene], fields: Sequence[str] = Scene.ARRAY_FIELDS) -> dict[str, np.ndarray]:
+    """Stack scenes into the shard arrays described in the module doc (``fields``: which array fields)."""
     if not scenes:
         raise ValueError("encode_shard: no scenes")
     n = [s.agents.shape[1] for s in scenes]
@@ -96,7 +96,7 @@ def encode_shard(scenes: Sequence[Scene]) -> dict[str, np.ndarray]:
     points = [s.lanes.shape[1] for s in scenes]
     maxima = {"N": max(n), "L": max(lanes), "P": max(points)}
     out: dict[str, np.ndarray] = {}
-    for name in Scene.ARRAY_FIELDS:
+    for name in fields:
         axes = _PAD_AXES.get(name, {})
         out[name] = np.stack([_pad(getattr(s, name), {a: maxima[k] for a, k in axes.items()}) for s in scenes])
     out["n_agents"] = np.asarray(n, np.int32)
@@ -285,12 +285,9 @@ def collate(scenes: Sequence[Scene], frames: bool = True) -> SceneBatch:
 
     if not scenes:
         raise ValueError("collate: no scenes")
-    arrays = encode_shard(scenes)
-    tensors: dict[str, torch.Tensor] = {}
-    for name in Scene.ARRAY_FIELDS:
-        if not frames and name.endswith("_frames"):
-            continue
-        tensors[name] = torch.from_numpy(np.ascontiguousarray(arrays[name]))
+    names = [n for n in Scene.ARRAY_FIELDS if frames or not n.endswith("_frames")]
+    arrays = encode_shard(scenes, names)
+    tensors = {name: torch.from_numpy(np.ascontiguousarray(arrays[name])) for name in names}
     for name in ("yaw_rate", "steering", "reference_progress"):
         tensors[name] = torch.tensor([getattr(s, name) for s in scenes], dtype=torch.float32)
     tensors["command"] = torch.tensor([int(s.command) for s in scenes], dtype=torch.int64)

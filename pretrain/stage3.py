@@ -22,12 +22,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
 from coworld_rl.checkpoint import find_checkpoint, to_jsonable
-from coworld_rl.data import atomic_write_json, iterate_batches, load_scenes
+from coworld_rl.data import atomic_write_json, load_scenes
 from coworld_rl.models import hmef as H
 from coworld_rl.trainer import OptimConfig, Trainer
 
@@ -97,37 +97,6 @@ def full() -> Stage3Config:
 
 
 # ============================================================================================ data
-def training_scenes(data: Path, subset: str, limit: int = 0):
-    """Training split (``auto``: challenging when the manifest lists it, else all, warned)."""
-    return load_scenes(data, "train", subset, limit=limit or None)
-
-
-def _pad_to(t: torch.Tensor, n: int) -> torch.Tensor:
-    return torch.nn.functional.pad(t, (0, 0, 0, n - t.shape[1])) if t.ndim == 3 else torch.nn.functional.pad(t, (0, n - t.shape[1]))
-
-
-def concat_features(parts: Sequence[H.HMEFFeatures]) -> H.HMEFFeatures:
-    """Concatenate feature batches along B, padding the variable-length ctx (and its mask)."""
-    n_ctx = max(p.ctx.shape[1] for p in parts)
-    out: dict[str, torch.Tensor] = {}
-    for name in parts[0].tensors():
-        ts = [getattr(p, name) for p in parts]
-        if name in ("ctx", "ctx_mask"):
-            ts = [_pad_to(t, n_ctx) for t in ts]
-        out[name] = torch.cat(ts, 0)
-    return H.HMEFFeatures.from_tensors(out)
-
-
-def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, desc: str = "features") -> H.HMEFFeatures:
-    """Frozen features of ``scenes`` in batches (CPU tensors), in scene order."""
-    from tqdm.auto import tqdm
-
-    parts = []
-    for batch in tqdm(iterate_batches(scenes, batch_size), total=-(-len(scenes) // batch_size), desc=desc, leave=False):
-        parts.append(H.compute_features(vlm, teachers, batch.to(device)).to("cpu"))
-    return concat_features(parts)
-
-
 def _cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
     def meta(p: Path) -> str:
         ckpt = find_checkpoint(p)
@@ -147,7 +116,7 @@ def cached_features(path: Path, scenes, vlm, teachers, cfg: Stage3Config, desc: 
             stored = f.metadata() or {}
         if all(stored.get(k) == v for k, v in key.items()):
             return H.HMEFFeatures.from_tensors(load_file(str(path)))
-    feats = compute_features_for(scenes, vlm, teachers, cfg.feature_batch, cfg.device, desc)
+    feats = H.compute_features_for(scenes, vlm, teachers, cfg.feature_batch, cfg.device, desc)
     if cfg.cache_features:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp")
@@ -209,7 +178,7 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     cfg.data, cfg.stage2, cfg.teachers = cfg.data.resolve(), cfg.stage2.resolve(), cfg.teachers.resolve()
     if vlm is None or teachers is None:
         vlm, teachers = load_frozen(cfg)
-    train_scenes = training_scenes(cfg.data, cfg.subset, cfg.limit_train)
+    train_scenes = load_scenes(cfg.data, "train", cfg.subset, limit=cfg.limit_train or None)
     test_scenes = load_scenes(cfg.data, "test", "all", limit=cfg.limit_test or None)
     if len(train_scenes) < 1:
         raise ValueError(f"{cfg.data}: no training scenes")

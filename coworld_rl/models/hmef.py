@@ -675,6 +675,34 @@ def compute_features(vlm, teachers, batch) -> HMEFFeatures:
                         jepa=jepa, geo_scene=geo, **{k: v.to(tok.ctx.device) for k, v in ego_from_batch(batch).items()})
 
 
+def _pad_to(t: torch.Tensor, n: int) -> torch.Tensor:
+    return F.pad(t, (0, 0, 0, n - t.shape[1])) if t.ndim == 3 else F.pad(t, (0, n - t.shape[1]))
+
+
+def concat_features(parts: Sequence[HMEFFeatures]) -> HMEFFeatures:
+    """Concatenate feature batches along B, padding the variable-length ctx (and its mask)."""
+    n_ctx = max(p.ctx.shape[1] for p in parts)
+    out: dict[str, torch.Tensor] = {}
+    for name in parts[0].tensors():
+        ts = [getattr(p, name) for p in parts]
+        if name in ("ctx", "ctx_mask"):
+            ts = [_pad_to(t, n_ctx) for t in ts]
+        out[name] = torch.cat(ts, 0)
+    return HMEFFeatures.from_tensors(out)
+
+
+def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, desc: str = "features") -> HMEFFeatures:
+    """Frozen features of ``scenes`` in batches (CPU tensors), in scene order (Stage 3 and RL)."""
+    from tqdm.auto import tqdm
+
+    from coworld_rl.data import iterate_batches
+
+    parts = []
+    for batch in tqdm(iterate_batches(scenes, batch_size), total=-(-len(scenes) // batch_size), desc=desc, leave=False):
+        parts.append(compute_features(vlm, teachers, batch.to(device)).to("cpu"))
+    return concat_features(parts)
+
+
 def input_dims(feats: HMEFFeatures) -> InputDims:
     """Infer :class:`InputDims` from one batch of features (empty groups and sources left out)."""
     experts = tuple(e for e in EXPERTS if getattr(feats, e).shape[1] > 0)

@@ -180,8 +180,8 @@ def result_tables(before: dict, after: dict) -> str:
 
 # ----------------------------------------------------------------------------------- the loop
 def run(cfg: RLConfig) -> dict:
+    from coworld_rl.models.hmef import compute_features_for
     from coworld_rl.models.hmef import load_planner as load_stage3
-    from coworld_rl.pretrain.stage3 import compute_features_for
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
