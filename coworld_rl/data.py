@@ -33,7 +33,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from coworld_rl.types import Scene, SceneValidationError
+from coworld_rl.types import SPLITS, Observation, Scene, SceneValidationError
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -209,15 +209,16 @@ def load_scenes(
     limit: int | None = None,
     verify: bool = True,
 ) -> list[Scene]:
-    """Load validated scenes of ``split`` (``train`` / ``test``) from a data directory.
+    """Load validated scenes of ``split`` (one of :data:`~coworld_rl.types.SPLITS`: ``train`` /
+    ``val`` / ``test``) from a data directory.
 
     ``subset`` is ``all``, ``challenging`` or ``auto``. ``challenging`` keeps the scenes listed as
     such in the manifest (written by the scorer's filter, ``coworld_rl.rewards``); it raises when
     the filter has not been run. ``auto`` is ``challenging`` when listed, else ``all`` (warned). ``verify`` checks each shard's sha256 against the manifest.
     """
     data_dir = Path(data_dir)
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     if subset not in SUBSETS:
         raise ValueError(f"subset must be one of {SUBSETS}, got {subset!r}")
     subset = resolve_subset(data_dir, subset)
@@ -254,7 +255,8 @@ class SceneBatch:
     ``lane_on_route / lane_on_centerline / lane_in_junction (B, L) bool``,
     ``lane_speed_limit (B, L)``, ``history_frames (B, H, 3, h, w) uint8``,
     ``future_frames (B, F, 3, h, w) uint8``, ``reference_progress (B,)`` (NaN where not cached).
-    ``scenes`` keeps the source records (ids, scenario, prompts).
+    ``scenes`` keeps the source records (ids, scenario, prompts): Scenes, or Observations in a
+    planner's batch (which then lacks every future field; see :class:`~coworld_rl.types.Observation`).
     """
 
     scenes: list[Scene]
@@ -278,18 +280,24 @@ class SceneBatch:
         return SceneBatch(self.scenes, {k: v.to(device) for k, v in self.tensors.items()})
 
 
-def collate(scenes: Sequence[Scene], frames: bool = True) -> SceneBatch:
-    """Pad and stack scenes into a :class:`SceneBatch` (see its shapes). ``frames=False`` skips
-    the image tensors (the scorer does not need them)."""
+def collate(scenes: Sequence[Scene] | Sequence[Observation], frames: bool = True) -> SceneBatch:
+    """Pad and stack scenes (or planner :class:`~coworld_rl.types.Observation` s) into a
+    :class:`SceneBatch` (see its shapes). ``frames=False`` skips the image tensors (the scorer does
+    not need them). A batch of Observations holds only their fields (``agents (B, 1, N, 5)``, no
+    ``future``, ``future_frames`` or ``reference_progress``)."""
     import torch
 
     if not scenes:
         raise ValueError("collate: no scenes")
-    names = [n for n in Scene.ARRAY_FIELDS if frames or not n.endswith("_frames")]
+    kind = type(scenes[0])
+    if any(type(s) is not kind for s in scenes):
+        raise TypeError("collate: a batch mixes Scenes and Observations")
+    names = [n for n in kind.ARRAY_FIELDS if frames or not n.endswith("_frames")]
     arrays = encode_shard(scenes, names)
     tensors = {name: torch.from_numpy(np.ascontiguousarray(arrays[name])) for name in names}
     for name in ("yaw_rate", "steering", "reference_progress"):
-        tensors[name] = torch.tensor([getattr(s, name) for s in scenes], dtype=torch.float32)
+        if name in kind.SCALAR_FIELDS:
+            tensors[name] = torch.tensor([getattr(s, name) for s in scenes], dtype=torch.float32)
     tensors["command"] = torch.tensor([int(s.command) for s in scenes], dtype=torch.int64)
     return SceneBatch(list(scenes), tensors)
 

@@ -60,6 +60,10 @@ SCENARIO_FAMILIES: tuple[str, ...] = ("highway", "merge", "intersection", "round
 EVENT_NAMES: tuple[str, ...] = ("lane_change", "braking", "turn", "cut_in", "leader_braking", "merge", "yield")
 """Event tags a scene may carry (what happens in its 4 s future or at its start)."""
 
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+"""Data splits, from disjoint seed ranges. Settings are chosen on ``val``; ``test`` is read only by
+``eval`` and the final table rows."""
+
 
 class SceneValidationError(ValueError):
     """A scene (or a shard holding it) is malformed. The message names the source and the field."""
@@ -87,7 +91,7 @@ class Scene:
     scene_id: str
     """Unique id: ``{scenario}-{variant}-s{seed}-e{episode}-t{time_ms}``."""
     split: str
-    """``train`` or ``test`` (seed ranges are disjoint)."""
+    """One of :data:`SPLITS` (``train`` / ``val`` / ``test``; seed ranges are disjoint)."""
     scenario: str
     """Scenario family, one of :data:`SCENARIO_FAMILIES`."""
     variant: str
@@ -111,7 +115,17 @@ class Scene:
     ego_size: np.ndarray
     """(2,) float32: ego (length, width)."""
     command: int
-    """:class:`Command` value."""
+    """:class:`Command` value, from the route only (never from what the expert did later):
+
+    * intersection / roundabout: the turn the route takes through the junction (LEFT / STRAIGHT /
+      RIGHT by the heading change from entry to exit), STRAIGHT once the ego is on the exit road;
+    * highway / merge: LEFT or RIGHT only where the route itself needs a lane change soon — the
+      ego's current lane ends (a ramp merging into the main road, a lane drop) within the
+      distance it covers in 4 s at its current speed (at least ``CutConfig.command_min_lookahead``
+      metres), towards the lane that continues; else STRAIGHT. An obstacle or a slow leader never
+      sets LEFT/RIGHT: deciding to change lanes around it is the planner's job.
+
+    Inputs are the map, the route and the ego's state at t0 (see ``SceneCutter._command``)."""
     future: np.ndarray
     """(T, 3) float32: the expert's next 8 poses at 2 Hz (ground truth)."""
 
@@ -201,41 +215,16 @@ class Scene:
         field at fault.
         """
         where = source or f"scene {self.scene_id!r}"
-        sizes: dict[str, int] = {}
-        for name, spec in self.SPECS.items():
-            value = getattr(self, name)
-            if not isinstance(value, np.ndarray):
-                raise SceneValidationError(f"{where}: field {name!r} must be a numpy array, got {type(value).__name__}")
-            if value.dtype.kind not in spec.kind:
-                raise SceneValidationError(f"{where}: field {name!r} has dtype {value.dtype}, expected kind {spec.kind!r}")
-            if value.ndim != len(spec.shape):
-                raise SceneValidationError(
-                    f"{where}: field {name!r} has shape {value.shape}, expected {len(spec.shape)} dims {spec.shape}"
-                )
-            for dim, (got, want) in enumerate(zip(value.shape, spec.shape)):
-                if isinstance(want, int) and got != want:
-                    raise SceneValidationError(f"{where}: field {name!r} has shape {value.shape}, expected {spec.shape}")
-                if isinstance(want, str):
-                    if sizes.setdefault(want, got) != got:
-                        raise SceneValidationError(
-                            f"{where}: field {name!r} has {want}={got} in dim {dim}, other fields have {want}={sizes[want]}"
-                        )
-            if spec.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
-                raise SceneValidationError(f"{where}: field {name!r} holds NaN or inf")
-        for name in ("yaw_rate", "steering", "time"):
-            if not np.isfinite(getattr(self, name)):
-                raise SceneValidationError(f"{where}: field {name!r} is not finite: {getattr(self, name)!r}")
-        if self.scenario not in SCENARIO_FAMILIES:
-            raise SceneValidationError(f"{where}: field 'scenario' is {self.scenario!r}, expected one of {SCENARIO_FAMILIES}")
-        if self.split not in ("train", "test"):
-            raise SceneValidationError(f"{where}: field 'split' is {self.split!r}, expected 'train' or 'test'")
-        if int(self.command) not in {c.value for c in Command}:
-            raise SceneValidationError(f"{where}: field 'command' is {self.command!r}, expected 0..3")
+        _check_fields(self, where)
+        if self.split not in SPLITS:
+            raise SceneValidationError(f"{where}: field 'split' is {self.split!r}, expected one of {SPLITS}")
         unknown = set(self.events) - set(EVENT_NAMES)
         if unknown:
             raise SceneValidationError(f"{where}: field 'events' has unknown tags {sorted(unknown)}")
-        if np.abs(self.history[-1]).max() > 1e-3:
-            raise SceneValidationError(f"{where}: field 'history' must end at the ego origin, got {self.history[-1]}")
+
+    def observation(self) -> "Observation":
+        """What a planner may see of this scene (:class:`Observation`: nothing after t0)."""
+        return Observation.from_scene(self)
 
     # --- (de)serialisation helpers, used by coworld_rl.data ---------------------------------------
     ARRAY_FIELDS: ClassVar[tuple[str, ...]] = tuple(SPECS)
@@ -252,3 +241,151 @@ class Scene:
 
     def replace(self, **changes: Any) -> "Scene":
         return dataclasses.replace(self, **changes)
+
+
+def _check_fields(obj: Any, where: str) -> None:
+    """Shape / dtype / finiteness checks of ``obj.SPECS`` plus the fields a Scene and an
+    Observation share (scenario, command, finite scalars, history ending at the origin)."""
+    sizes: dict[str, int] = {}
+    for name, spec in obj.SPECS.items():
+        value = getattr(obj, name)
+        if not isinstance(value, np.ndarray):
+            raise SceneValidationError(f"{where}: field {name!r} must be a numpy array, got {type(value).__name__}")
+        if value.dtype.kind not in spec.kind:
+            raise SceneValidationError(f"{where}: field {name!r} has dtype {value.dtype}, expected kind {spec.kind!r}")
+        if value.ndim != len(spec.shape):
+            raise SceneValidationError(
+                f"{where}: field {name!r} has shape {value.shape}, expected {len(spec.shape)} dims {spec.shape}"
+            )
+        for dim, (got, want) in enumerate(zip(value.shape, spec.shape)):
+            if isinstance(want, int) and got != want:
+                raise SceneValidationError(f"{where}: field {name!r} has shape {value.shape}, expected {spec.shape}")
+            if isinstance(want, str):
+                if sizes.setdefault(want, got) != got:
+                    raise SceneValidationError(
+                        f"{where}: field {name!r} has {want}={got} in dim {dim}, other fields have {want}={sizes[want]}"
+                    )
+        if spec.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise SceneValidationError(f"{where}: field {name!r} holds NaN or inf")
+    for name in ("yaw_rate", "steering", "time"):
+        if not np.isfinite(getattr(obj, name)):
+            raise SceneValidationError(f"{where}: field {name!r} is not finite: {getattr(obj, name)!r}")
+    if obj.scenario not in SCENARIO_FAMILIES:
+        raise SceneValidationError(f"{where}: field 'scenario' is {obj.scenario!r}, expected one of {SCENARIO_FAMILIES}")
+    if int(obj.command) not in {c.value for c in Command}:
+        raise SceneValidationError(f"{where}: field 'command' is {obj.command!r}, expected 0..3")
+    if np.abs(obj.history[-1]).max() > 1e-3:
+        raise SceneValidationError(f"{where}: field 'history' must end at the ego origin, got {obj.history[-1]}")
+
+
+def _frozen_view(a: np.ndarray) -> np.ndarray:
+    """A read-only view (the scene's own array stays writable)."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """What a planner may see: the :class:`Scene` at its current time t0, nothing from after it.
+
+    This is the planner input contract (DESIGN §3). ``eval``, the RL env and the closed-loop env
+    hand non-privileged planners Observations (batched by :func:`coworld_rl.data.collate`), never
+    Scenes. There is no ``future``, ``future_frames``, agent state after t0, ``events``,
+    ``expert_crashed``, ``variant`` (it names the scripted event to come), nor any scorer cache
+    (``reference_progress`` is the scorer's EP reference, ``cv_pdms`` / ``expert_pdms`` are filter
+    labels): reading one raises ``AttributeError`` (frozen, slotted; arrays are read-only views).
+
+    The agents keep the Scene's layout with a state axis of length 1 (``agents (1, N, 5)``), so
+    code that reads state 0 works on both. The command comes from the route (see
+    :attr:`Scene.command`); the route's lanes (``lane_on_route``, ``lane_on_centerline``) are
+    navigation information, as NAVSIM gives its route. ``scene_id`` is for bookkeeping and seeded
+    noise only (planners must not parse it).
+
+    Planners that need more are *privileged* (``planner.privileged = True``: log replay, the
+    PDM-Closed-style planner that scores its proposals against the logged agents); they get the
+    Scene and their rows are marked privileged in the tables and ``summary.json``.
+    """
+
+    scene_id: str
+    scenario: str
+    """Scenario family (the road type is visible in the map anyway)."""
+    time: float
+    """Seconds since the episode started."""
+    history: np.ndarray
+    """(H, 3) float32: past ego poses at -1.5 ... 0 s (last row (0, 0, 0))."""
+    velocity: np.ndarray
+    """(2,) float32."""
+    acceleration: np.ndarray
+    """(2,) float32."""
+    yaw_rate: float
+    steering: float
+    ego_size: np.ndarray
+    """(2,) float32 (length, width)."""
+    command: int
+    """:class:`Command` value, from the route."""
+    agents: np.ndarray
+    """(1, N, 5) float32: agent boxes at t0."""
+    agents_valid: np.ndarray
+    """(1, N) bool."""
+    agents_velocity: np.ndarray
+    """(1, N, 2) float32: agent velocities at t0."""
+    lanes: np.ndarray
+    """(L, P, 2) float32 lane centrelines (map, as in :class:`Scene`)."""
+    lanes_valid: np.ndarray
+    lane_widths: np.ndarray
+    lane_on_route: np.ndarray
+    lane_on_centerline: np.ndarray
+    lane_in_junction: np.ndarray
+    lane_speed_limit: np.ndarray
+    history_frames: np.ndarray
+    """(H, 3, h, w) uint8: top-down frames at -1.5 ... 0 s; the last is :attr:`image`."""
+
+    SPECS: ClassVar[dict[str, FieldSpec]] = {
+        **{k: v for k, v in Scene.SPECS.items() if k not in ("future", "future_frames", "agents", "agents_valid",
+                                                              "agents_velocity")},
+        "agents": FieldSpec((1, "N", 5), "f"),
+        "agents_valid": FieldSpec((1, "N"), "b"),
+        "agents_velocity": FieldSpec((1, "N", 2), "f"),
+    }
+    ARRAY_FIELDS: ClassVar[tuple[str, ...]] = tuple(SPECS)
+    SCALAR_FIELDS: ClassVar[tuple[str, ...]] = ("scene_id", "scenario", "time", "yaw_rate", "steering", "command")
+
+    def __post_init__(self) -> None:
+        _check_fields(self, f"observation {self.scene_id!r}")
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> "Observation":
+        """The t0 part of ``scene`` (read-only views, no copies of the frames)."""
+        arrays = {name: _frozen_view(getattr(scene, name)) for name in cls.ARRAY_FIELDS
+                  if name not in ("agents", "agents_valid", "agents_velocity")}
+        for name in ("agents", "agents_valid", "agents_velocity"):
+            arrays[name] = _frozen_view(getattr(scene, name)[:1])
+        return cls(scene_id=scene.scene_id, scenario=scene.scenario, time=float(scene.time),
+                   yaw_rate=float(scene.yaw_rate), steering=float(scene.steering), command=int(scene.command), **arrays)
+
+    @property
+    def image(self) -> np.ndarray:
+        """(3, h, w) uint8: the current ego-centred top-down view."""
+        return self.history_frames[-1]
+
+    @property
+    def speed(self) -> float:
+        return float(np.hypot(*self.velocity))
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.agents.shape[1])
+
+    def scalars(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in self.SCALAR_FIELDS}
+
+
+def observe(scenes: Any) -> list[Observation]:
+    """Observations of a sequence of scenes (Observations pass through)."""
+    return [s if isinstance(s, Observation) else s.observation() for s in scenes]
+
+
+def is_privileged(planner: Any) -> bool:
+    """Whether ``planner`` declares itself privileged (it gets Scenes, see :class:`Observation`)."""
+    return bool(getattr(planner, "privileged", False))
