@@ -5,22 +5,36 @@
     CKPT/
       config.json          the resolved dataclass config of the run that wrote it
       model.safetensors    weights (normaliser buffers included)
-      meta.json            stage, step, metrics, parent checkpoint path, library version
-      trainer.pt           optional optimiser / scheduler / RNG state for resuming;
+      meta.json            stage, step, metrics, parents (paths relative to the run folder, with the
+                           sha256 of their weights), library version
+      trainer.pt           optional optimiser / RNG / data-position state for resuming;
                            read with ``torch.load(weights_only=True)`` only
 
-The folder is written as ``.CKPT.tmp-<pid>`` and renamed over the old one, so a killed run
-always leaves the last complete checkpoint. Nothing is ever unpickled.
+Writing: the folder is built as ``.CKPT.tmp-<pid>`` (every file and the folder fsynced), then the
+old folder is renamed to ``.CKPT.old-<pid>``, the new one into place, and the old one removed. A
+kill between the two renames leaves no ``CKPT/`` but a complete ``.CKPT.old-<pid>``:
+:func:`checkpoint_dir` (used by every loader) reads that copy, and :func:`recover_checkpoint` (run
+by the trainer before it resumes) moves it back. Stale ``.tmp-<pid>`` files of dead processes are
+removed by :func:`clean_stale_tmp`. Nothing is ever unpickled.
+
+Parents: ``meta.json`` stores ``parents: [{"path": relative, "sha256": ...}]`` relative to the
+run-stage folder (``CKPT/..``), so a moved or copied run tree keeps pointing at its own parents.
+:func:`load_checkpoint` resolves them, refuses one whose weights' sha256 differs, and exposes the
+resolved absolute path(s) as ``meta["parent"]`` (``;``-joined when several). Old metas with an
+absolute ``parent`` and no checksum are read as before.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
+import re
 import shutil
+import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -30,6 +44,114 @@ from coworld_rl import __version__
 
 class CheckpointError(RuntimeError):
     """A checkpoint folder is missing, incomplete, of the wrong stage, or does not fit the model."""
+
+
+# ----------------------------------------------------------------------------------- fault points
+def fault_point(name: str) -> None:
+    """Fault injection for the kill tests: ``COWORLD_RL_FAULT=name[:n]`` SIGKILLs this process the
+    ``n``-th time (default 1st) it reaches ``name``. A no-op unless the variable is set."""
+    spec = os.environ.get("COWORLD_RL_FAULT")
+    if not spec:
+        return
+    want, _, n = spec.partition(":")
+    if want != name:
+        return
+    count = _FAULT_COUNTS[name] = _FAULT_COUNTS.get(name, 0) + 1
+    if count == int(n or 1):
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+_FAULT_COUNTS: dict[str, int] = {}
+
+
+# ----------------------------------------------------------------------------------- file system
+def fsync_path(path: Path) -> None:
+    """fsync a file or a folder (so a rename inside it survives a crash)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+_TMP_RE = re.compile(r"^\..+\.(tmp|old)-(\d+)(\.[^.]*)?$")
+
+
+def clean_stale_tmp(folder: Path | str) -> list[Path]:
+    """Remove ``.NAME.tmp-PID`` / ``.NAME.old-PID`` files and folders in ``folder`` left by dead
+    processes (an ``.old`` folder is kept when it is the only copy of its checkpoint). Returns them."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        m = _TMP_RE.match(p.name)
+        if not m or int(m.group(2)) == os.getpid() or _pid_alive(int(m.group(2))):
+            continue
+        if m.group(1) == "old":
+            target = folder / p.name[1:].rsplit(".old-", 1)[0]
+            if not target.exists():
+                continue  # the only copy: recover_checkpoint moves it back
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+        removed.append(p)
+    return removed
+
+
+def _old_copies(path: Path) -> list[Path]:
+    return sorted((p for p in path.parent.glob(f".{path.name}.old-*") if (p / "meta.json").is_file()),
+                  key=lambda p: p.stat().st_mtime_ns, reverse=True)
+
+
+def checkpoint_dir(path: Path | str) -> Path:
+    """``path``, or, when a kill between the two renames of :func:`save_checkpoint` left none, its
+    complete ``.old`` copy (read in place)."""
+    path = Path(path)
+    if not path.exists():
+        old = _old_copies(path)
+        if old:
+            return old[0]
+    return path
+
+
+def recover_checkpoint(path: Path | str) -> Path:
+    """Finish an interrupted swap: move a lone ``.old`` copy back to ``path``; drop stale copies."""
+    path = Path(path)
+    old = _old_copies(path)
+    if not path.exists() and old:
+        warnings.warn(f"{path}: recovered the previous checkpoint from {old[0].name} (a save was interrupted)",
+                      stacklevel=2)
+        os.replace(old[0], path)
+        fsync_path(path.parent)
+    clean_stale_tmp(path.parent)
+    return path
+
+
+def sha256_of(path: Path) -> str:
+    """sha256 of a file (cached per path, size and mtime: weights are hashed once per process)."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _SHA_CACHE:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        _SHA_CACHE[key] = h.hexdigest()
+    return _SHA_CACHE[key]
+
+
+_SHA_CACHE: dict[tuple, str] = {}
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -47,6 +169,37 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+def _parent_list(parent: str | Path | Sequence[str | Path] | None) -> list[Path]:
+    if parent is None or parent == "":
+        return []
+    if isinstance(parent, (str, Path)):
+        return [Path(p) for p in str(parent).split(";") if p]
+    return [Path(p) for p in parent]
+
+
+def _weights_of(ckpt: Path) -> Path:
+    """The weights file of a checkpoint folder, or of a run folder's ``checkpoint/``."""
+    for w in (ckpt / "model.safetensors", ckpt / "checkpoint" / "model.safetensors"):
+        if w.is_file():
+            return w
+    return ckpt / "model.safetensors"
+
+
+def _parent_entry(parent: Path, stage_dir: Path) -> dict[str, Any]:
+    """``{"path": relative to stage_dir, "sha256": of its weights}`` (sha None when it has none)."""
+    parent = Path(parent).resolve()
+    weights = _weights_of(parent)
+    return {"path": os.path.relpath(parent, stage_dir.resolve()),
+            "sha256": sha256_of(weights) if weights.is_file() else None}
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
 def save_checkpoint(
     path: Path | str,
     *,
@@ -55,40 +208,67 @@ def save_checkpoint(
     stage: str,
     step: int,
     metrics: dict[str, float] | None = None,
-    parent: str | Path | None = None,
+    parent: str | Path | Sequence[str | Path] | None = None,
     trainer_state: dict[str, Any] | None = None,
     extra_files: dict[str, bytes] | None = None,
+    meta_extra: dict[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint folder atomically and return its path.
 
-    ``extra_files`` are copied verbatim into the folder (e.g. a tokenizer's JSON).
+    ``parent``: the checkpoint(s) this one was trained from (a path, a ``;``-joined string or a
+    list); stored relative to ``path.parent`` with their sha256. ``extra_files`` are copied
+    verbatim into the folder (e.g. a tokenizer's JSON); ``meta_extra`` adds keys to meta.json.
+    An ``OSError`` (e.g. a full disk) is re-raised naming the file being written.
     """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
-    save_file(tensors, str(tmp / "model.safetensors"))
-    (tmp / "config.json").write_text(json.dumps(to_jsonable(config), indent=2, sort_keys=True) + "\n")
-    meta = {
-        "stage": stage,
-        "step": int(step),
-        "metrics": to_jsonable(metrics or {}),
-        "parent": str(parent) if parent is not None else None,
-        "library_version": __version__,
-    }
-    (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-    if trainer_state is not None:
-        torch.save(trainer_state, tmp / "trainer.pt")
-    for name, data in (extra_files or {}).items():
-        (tmp / name).write_bytes(data)
-    old = path.with_name(f".{path.name}.old-{os.getpid()}")
-    if path.exists():
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old.exists():
-        shutil.rmtree(old)
+    current = tmp
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        tensors = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
+        current = tmp / "model.safetensors"
+        save_file(tensors, str(current))
+        fsync_path(current)
+        parents = [_parent_entry(p, path.parent) for p in _parent_list(parent)]
+        meta = {
+            "stage": stage,
+            "step": int(step),
+            "metrics": to_jsonable(metrics or {}),
+            "parent": ";".join(p["path"] for p in parents) or None,
+            "parents": parents,
+            "library_version": __version__,
+            **to_jsonable(meta_extra or {}),
+        }
+        files = {"config.json": (json.dumps(to_jsonable(config), indent=2, sort_keys=True) + "\n").encode(),
+                 "meta.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(), **(extra_files or {})}
+        if trainer_state is not None:
+            current = tmp / "trainer.pt"
+            with open(current, "wb") as f:
+                torch.save(trainer_state, f)
+                f.flush()
+                os.fsync(f.fileno())
+        for name, data in files.items():
+            current = tmp / name
+            _write_file(current, data)
+        fsync_path(tmp)
+        current = path
+        old = path.with_name(f".{path.name}.old-{os.getpid()}")
+        if old.exists():
+            shutil.rmtree(old)
+        if path.exists():
+            os.replace(path, old)
+        fault_point("checkpoint-swap")  # the window the .old recovery covers
+        os.replace(tmp, path)
+        fsync_path(path.parent)
+        if old.exists():
+            shutil.rmtree(old)
+    except OSError as e:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise OSError(e.errno, f"cannot write checkpoint file {current}: {e.strerror or e}", str(current)) from e
     return path
 
 
@@ -107,15 +287,39 @@ class Checkpoint:
 
     def trainer_state(self) -> dict[str, Any] | None:
         f = self.path / "trainer.pt"
-        return torch.load(f, weights_only=True, map_location="cpu") if f.is_file() else None
+        if not f.is_file():
+            return None
+        try:
+            return torch.load(f, weights_only=True, map_location="cpu")
+        except Exception as e:  # torch raises RuntimeError / EOFError / UnpicklingError on a damaged file
+            raise CheckpointError(f"{f}: unreadable trainer state (truncated or corrupted): {type(e).__name__}") from e
 
 
-def load_checkpoint(path: Path | str, stage: str | tuple[str, ...] | None = None) -> Checkpoint:
+def resolve_parents(path: Path, meta: dict[str, Any], verify: bool = True) -> list[Path]:
+    """The parent checkpoint paths of a checkpoint at ``path`` (absolute). New metas store them
+    relative to ``path.parent`` with a sha256, checked here when ``verify``; old metas store
+    absolute paths and are returned as they are."""
+    entries = meta.get("parents")
+    if entries is None:  # an old meta: absolute path(s), no checksum
+        return _parent_list(meta.get("parent"))
+    out = []
+    for e in entries:
+        p = (path.parent / e["path"]).resolve()
+        weights = _weights_of(p)
+        if verify and e.get("sha256") and weights.is_file() and sha256_of(weights) != e["sha256"]:
+            raise CheckpointError(f"{path / 'meta.json'}: parent {p} has different weights than when this checkpoint was "
+                                  "written (sha256 mismatch); it was retrained or replaced")
+        out.append(p)
+    return out
+
+
+def load_checkpoint(path: Path | str, stage: str | tuple[str, ...] | None = None, verify_parents: bool = True) -> Checkpoint:
     """Load a checkpoint folder; ``stage`` checks that it was written by the expected stage.
 
-    Raises :class:`CheckpointError` with the folder and the missing or bad file named.
+    Raises :class:`CheckpointError` with the folder and the missing or bad file named. The
+    returned ``meta["parent"]`` holds the resolved absolute parent path(s) (see the module doc).
     """
-    path = Path(path)
+    path = checkpoint_dir(path)
     if not path.is_dir():
         raise CheckpointError(f"{path}: checkpoint folder does not exist")
     for name in ("config.json", "model.safetensors", "meta.json"):
@@ -134,14 +338,22 @@ def load_checkpoint(path: Path | str, stage: str | tuple[str, ...] | None = None
         wanted = (stage,) if isinstance(stage, str) else stage
         if meta.get("stage") not in wanted:
             raise CheckpointError(f"{path}: meta.json says stage {meta.get('stage')!r}, expected one of {wanted}")
+    parents = resolve_parents(path, meta, verify=verify_parents)
+    meta["parent"] = ";".join(str(p) for p in parents) or None
     return Checkpoint(path, state, config, meta)
 
 
 def find_checkpoint(path: Path | str) -> Path:
     """Accept a checkpoint folder or a run-stage folder holding ``checkpoint/``."""
     path = Path(path)
-    if (path / "meta.json").is_file():
-        return path
-    if (path / "checkpoint" / "meta.json").is_file():
-        return path / "checkpoint"
-    raise CheckpointError(f"{path}: neither a checkpoint folder nor a run folder with checkpoint/ inside")
+    for cand in (path, path / "checkpoint"):
+        c = checkpoint_dir(cand)
+        if (c / "meta.json").is_file():
+            return c
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint or run folder")
+    for cand in (path, path / "checkpoint"):
+        if (cand / "model.safetensors").is_file():
+            raise CheckpointError(f"{cand / 'meta.json'}: missing (incomplete checkpoint)")
+    raise CheckpointError(f"{path}: neither a checkpoint folder (meta.json, model.safetensors) nor a run folder "
+                          "with checkpoint/ inside")

@@ -28,8 +28,10 @@ class MetricsLogger:
         self.path = Path(run_dir) / "metrics.jsonl"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self.path.exists():
-            kept = [ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= resume_step]
-            self.path.write_text("".join(ln + "\n" for ln in kept))
+            kept = [row for row in read_metrics(self.path) if row.get("step", 0) <= resume_step]
+            from coworld_rl.data import atomic_write_bytes
+
+            atomic_write_bytes(self.path, "".join(json.dumps(row) + "\n" for row in kept).encode())
         elif resume_step is None and self.path.exists():
             self.path.unlink()
         self._file = open(self.path, "a")
@@ -63,8 +65,27 @@ class MetricsLogger:
 
 
 def read_metrics(path: Path | str) -> list[dict[str, Any]]:
-    """Rows of a ``metrics.jsonl`` file (or of ``DIR/metrics.jsonl``)."""
+    """Rows of a ``metrics.jsonl`` file (or of ``DIR/metrics.jsonl``).
+
+    A torn last line (a run killed mid-write) is dropped with a warning naming the file; a bad
+    line anywhere else is a ``ValueError`` naming the file and line.
+    """
+    import warnings
+
     path = Path(path)
     if path.is_dir():
         path = path / "metrics.jsonl"
-    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    lines = path.read_text().splitlines()
+    rows = []
+    for i, ln in enumerate(lines):
+        if not ln.strip():
+            continue
+        try:
+            rows.append(json.loads(ln))
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:
+                warnings.warn(f"{path}: dropped a torn last line ({len(ln)} characters; the run was interrupted mid-write)",
+                              stacklevel=2)
+                break
+            raise ValueError(f"{path}: line {i + 1} is not valid JSON: {e}") from None
+    return rows
