@@ -42,8 +42,10 @@ class CutConfig:
     """Spacing of lane polyline points (m)."""
     render: RenderConfig = field(default_factory=RenderConfig)
     """Frame geometry."""
-    lateral_command_lanes: bool = True
-    """Road-following families: command LEFT/RIGHT when the expert changes lane in its future."""
+    command_min_lookahead: float = 50.0
+    """Road-following families: a lane end of the route commands LEFT/RIGHT when it lies within
+    the distance covered in 4 s at the current speed, but at least this far (m), so a slow or
+    stopped ego on a merge lane still gets the lane change its route needs (see ``Scene.command``)."""
 
     def __post_init__(self) -> None:
         if self.agent_range <= 0 or self.max_agents < 1:
@@ -53,6 +55,8 @@ class CutConfig:
             raise ValueError(f"CutConfig.lane_window must be (back < 0, front > 0, side > 0), got {self.lane_window}")
         if not 0.5 <= self.lane_step <= 10:
             raise ValueError(f"CutConfig.lane_step must be in [0.5, 10] m, got {self.lane_step}")
+        if not 0 <= self.command_min_lookahead <= 500:
+            raise ValueError(f"CutConfig.command_min_lookahead must be in [0, 500] m, got {self.command_min_lookahead}")
 
 
 # ----------------------------------------------------------------------------------- map samples
@@ -149,6 +153,44 @@ def centerline_lanes(log: EpisodeLog, lane_index: tuple, lanes_by_rb: dict) -> l
     return chain
 
 
+LANE_DROP_GAP = 1.0
+"""A lane whose nearest successor on the next route roadblock starts farther than this from its
+end (m) ends there: the route needs a lane change (highway-env's merge lane: 4 m)."""
+
+
+def route_lane_change(net, route: list, lane_index: tuple, position: np.ndarray, lookahead: float) -> int:
+    """The :class:`Command` the ROUTE implies on a road-following map: LEFT / RIGHT when the ego's
+    lane (``lane_index``, ego centre ``position`` in world coordinates, both at t0) ends within
+    ``lookahead`` metres along the route's roadblocks, towards the lane that continues; else STRAIGHT.
+
+    Reads only the map, the route and the current state, never the expert's future. A lane
+    "ends" when the next route roadblock has no lane starting within :data:`LANE_DROP_GAP` of its
+    end (a merge lane, a lane drop); the end of the route itself needs no lane change.
+    """
+    rbs = [tuple(r[:2]) for r in route]
+    lane_index = tuple(lane_index)
+    if lane_index[:2] not in rbs:
+        return int(Command.STRAIGHT)
+    i = rbs.index(lane_index[:2])
+    lane = net.get_lane(lane_index)
+    remaining = float(lane.length - lane.local_coordinates(np.asarray(position, float))[0])
+    while remaining <= lookahead and i + 1 < len(rbs):
+        a, b = rbs[i + 1]
+        cands = net.graph.get(a, {}).get(b, [])
+        if not cands:
+            break
+        end = lane.position(lane.length, 0.0)
+        gaps = [float(np.linalg.norm(c.position(0.0, 0.0) - end)) for c in cands]
+        j = int(np.argmin(gaps))
+        if gaps[j] > LANE_DROP_GAP:
+            # highway-env lateral coordinate: + is the driver's right
+            lateral = float(lane.local_coordinates(cands[j].position(0.0, 0.0))[1])
+            return int(Command.LEFT if lateral < 0 else Command.RIGHT)
+        lane, i = cands[j], i + 1
+        remaining += float(lane.length)
+    return int(Command.STRAIGHT)
+
+
 # ----------------------------------------------------------------------------------- cutting
 class SceneCutter:
     """Cuts scenes (and renders frames, each 0.5 s tick once) from one episode log."""
@@ -239,7 +281,7 @@ class SceneCutter:
             scene_id=f"{log.family}-{log.variant}-s{log.seed}-e{self.episode}-t{int(round(t * 1000))}",
             split=self.split, scenario=log.family, variant=log.variant, seed=int(log.seed), episode=int(self.episode),
             time=float(t), history=hist.astype(np.float32), velocity=velocity, acceleration=acceleration,
-            yaw_rate=yaw_rate, steering=steer, ego_size=log.size[0].astype(np.float32), command=self._command(k, fut),
+            yaw_rate=yaw_rate, steering=steer, ego_size=log.size[0].astype(np.float32), command=self._command(k),
             future=fut.astype(np.float32), agents=agents, agents_valid=valid, agents_velocity=avel,
             history_frames=frames_h, future_frames=frames_f, events=self._events(k, fut),
             expert_crashed=bool(log.ego_crashed[k:k + FUT + 1].any()), **lanes,
@@ -318,24 +360,15 @@ class SceneCutter:
             lane_speed_limit=np.array([r[5] for r in rows], np.float32).reshape(nl),
         )
 
-    def _command(self, k: int, fut: np.ndarray) -> int:
+    def _command(self, k: int) -> int:
+        """The route's command at tick ``k`` (rule in ``Scene.command``): only the route, the map and
+        the ego's state at ``k`` are read, never a later tick of the log."""
         log = self.log
         if log.family in ("intersection", "roundabout"):
             rb = tuple(log.ego_lane[k][:2])
             return int(Command.STRAIGHT) if rb in log.post_junction else int(log.turn_command)
-        # Road-following families: the expert's lane change within the 4 s future, if any.
-        l0, l4 = tuple(log.ego_lane[k]), tuple(log.ego_lane[k + FUT])
-        ref = l0
-        if l4[:2] != l0[:2]:
-            chain = centerline_lanes(log, l0, self.lanes_by_rb)
-            ref = next((c for c in chain if c[:2] == l4[:2]), None)
-            if ref is None:
-                return int(Command.STRAIGHT)
-        if l4[2] < ref[2]:
-            return int(Command.LEFT)
-        if l4[2] > ref[2]:
-            return int(Command.RIGHT)
-        return int(Command.STRAIGHT)
+        lookahead = max(float(log.speed[k, 0]) * FUT * log.dt, self.cfg.command_min_lookahead)
+        return route_lane_change(log.road.network, log.route, tuple(log.ego_lane[k]), log.pose[k, 0, :2], lookahead)
 
     def _events(self, k: int, fut: np.ndarray) -> tuple[str, ...]:
         log = self.log
@@ -363,4 +396,4 @@ def cut_episode(log: EpisodeLog, cfg: CutConfig, split: str, episode: int) -> tu
     return scenes, cutter.render_seconds
 
 
-__all__ = ["CutConfig", "SceneCutter", "cut_episode", "map_lanes", "centerline_lanes", "EGO"]
+__all__ = ["CutConfig", "SceneCutter", "cut_episode", "map_lanes", "centerline_lanes", "route_lane_change", "EGO"]

@@ -125,7 +125,8 @@ def test_intersection_does_not_change_idm_globally():
 
 def test_left_lane_change_has_negative_y():
     """A real highway-env left lane change (lane id decreases, world y decreases) ends at y < 0
-    in the ego frame, and the scene's command says LEFT."""
+    in the ego frame. It is the expert's choice around an obstacle, not the route's: the command
+    stays STRAIGHT (the route says "follow the road")."""
     cfg = ScenarioConfig(highway=HighwayConfig(lanes=(2,)))
     for seed in range(40):
         log = run_episode("highway", "obstacle", seed, cfg)
@@ -141,8 +142,60 @@ def test_left_lane_change_has_negative_y():
     assert y_ego < -2.0
     scene = SceneCutter(log, SMALL, "train", seed).scene(k)
     assert scene.future[-1, 1] < -2.0
-    assert scene.command == int(Command.LEFT)
+    assert scene.command == int(Command.STRAIGHT)
     assert "lane_change" in scene.events
+    # every scene of the episode: STRAIGHT, though the expert changes lane in some futures
+    scenes = [SceneCutter(log, SMALL, "train", seed).scene(j) for j in range(15, k_change + 1, 5)]
+    assert {s.command for s in scenes} == {int(Command.STRAIGHT)}
+    assert any(s.future[-1, 1] < -2.0 for s in scenes)
+
+
+def _doctored(log, k: int, lane_index: tuple, dy: float):
+    """A copy of ``log`` that agrees with it up to tick ``k`` and differs after: the ego sits in
+    ``lane_index`` and is shifted ``dy`` metres sideways from tick ``k + 1`` on."""
+    pose = log.pose.copy()
+    pose[k + 1:, 0, 1] += dy
+    lanes = list(log.ego_lane[:k + 1]) + [lane_index] * (log.num_ticks - k - 1)
+    return dataclasses.replace(log, pose=pose, ego_lane=lanes)
+
+
+def test_command_ignores_the_expert_future():
+    """The command of a scene is a function of the route and the t0 state: cutting the same tick
+    from a log whose future was altered (another lane, shifted poses) gives the same command,
+    while the future itself differs."""
+    from coworld_rl.envs.scenarios import run_episode
+
+    cases = [("highway", "obstacle", 3, ("0", "1", 0), 1), ("merge", "ramp", 0, ("c", "d", 1), 0)]
+    for fam, var, seed, other_lane, want in cases:
+        log = run_episode(fam, var, seed)
+        cutter = SceneCutter(log, SMALL, "train", seed)
+        ks = [k for k in cutter.scene_ticks() if cutter._command(k) == want]
+        assert ks, f"{fam}/{var}: no scene with command {want}"
+        k = ks[len(ks) // 2]
+        a = cutter.scene(k)
+        b = SceneCutter(_doctored(log, k, other_lane, 3.5), SMALL, "train", seed).scene(k)
+        assert np.abs(a.future[:, 1] - b.future[:, 1]).max() > 3.0
+        assert a.command == b.command == want
+
+
+def test_merge_lane_commands_left_before_it_ends():
+    """merge/ramp: the ramp's merge lane ends; within 4 s (>= 50 m) of its end the route needs a
+    left lane change (LEFT); on the ramp far from the end and on the main road: STRAIGHT."""
+    from coworld_rl.envs.cutting import route_lane_change
+    from coworld_rl.envs.scenarios import run_episode
+
+    log = run_episode("merge", "ramp", 0)
+    net, route = log.road.network, log.route
+    merge_lane = ("b", "c", 2)
+    end = net.get_lane(merge_lane).position(net.get_lane(merge_lane).length, 0.0)
+    assert route_lane_change(net, route, merge_lane, end - [30.0, 0.0], 50.0) == int(Command.LEFT)
+    assert route_lane_change(net, route, merge_lane, end - [70.0, 0.0], 50.0) == int(Command.STRAIGHT)
+    assert route_lane_change(net, route, merge_lane, end - [70.0, 0.0], 80.0) == int(Command.LEFT)
+    # the ramp's own lanes connect without a gap: no command until the merge lane's end is near
+    assert route_lane_change(net, route, ("j", "k", 0), net.get_lane(("j", "k", 0)).position(10.0, 0.0), 80.0) \
+        == int(Command.STRAIGHT)
+    main = ("b", "c", 1)
+    assert route_lane_change(net, route, main, net.get_lane(main).position(70.0, 0.0), 80.0) == int(Command.STRAIGHT)
 
 
 # ----------------------------------------------------------------------------------- shards
