@@ -8,26 +8,62 @@ function, so they pass those in and keep one readable loop here::
     trainer.fit(loss_fn=lambda batch: model.loss(batch), batches=lambda epoch: iterate_batches(...))
 
 Run folder: ``run_dir/{config.json, metrics.jsonl, checkpoint/}``. ``checkpoint/`` is rewritten
-atomically every ``ckpt_every`` steps and at the end, with the optimiser state in ``trainer.pt``
-(read with ``weights_only=True``). A killed run started again with the same ``run_dir`` resumes
-from the last checkpoint: weights, optimiser, step counter and the data epoch (batches restart at
-the start of that epoch, reshuffled by its seed).
+atomically every ``ckpt_every`` steps and at the end, with the resume state in ``trainer.pt``
+(read with ``weights_only=True``): optimiser, step, epoch and the number of batches of that epoch
+already used, the python / numpy / torch (CPU and CUDA) RNG states and those of every generator
+passed as ``generators``, the partial logging window, and whether the final evaluation ran. The
+learning rate is a pure function of the step (:meth:`OptimConfig.lr_at`), so there is no
+scheduler state. A killed run started again with the same arguments therefore ends with the same
+weights and metrics, bit for bit on CPU with the same thread count, as a run never killed
+(``tests/test_faults.py`` kills real processes to check it). Resuming with a different config is
+refused, naming the fields, unless they are resume-safe (:data:`RESUME_SAFE`: more steps, cadence,
+threads, device, out) or listed in ``--optim.resume-override``; every change is recorded in
+meta.json under ``resume_changes``.
+
+Numerical guard: a non-finite loss or gradient norm skips the step (logged as ``skipped_nonfinite``
+with a warning); ``max_nonfinite`` in a row stop the run with :class:`TrainingDiverged`, leaving
+the last good checkpoint untouched.
+
+Distributed: under ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1) the trainer joins the
+process group (gloo on CPU, nccl on GPU), wraps the loss in DistributedDataParallel and gives each
+rank a rank-strided slice of every global batch (``batch_size`` stays the global batch and must
+divide by N); logged losses are averaged over ranks, and rank 0 alone logs and checkpoints.
+Ranks share the seed, so resume works the same way.
 """
+
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import random
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from coworld_rl.checkpoint import load_checkpoint, save_checkpoint, to_jsonable
+from coworld_rl.checkpoint import (checkpoint_dir, clean_stale_tmp, fault_point, load_checkpoint, recover_checkpoint,
+                                   save_checkpoint, to_jsonable)
+from coworld_rl.data import atomic_write_json
 from coworld_rl.runlog import MetricsLogger
+
+RESUME_SAFE = frozenset({"steps", "log_every", "ckpt_every", "eval_every", "threads", "device", "out", "progress",
+                         "resume_override", "max_nonfinite"})
+"""Config fields (last dotted part) that may change when a run is resumed."""
+
+
+class TrainingDiverged(FloatingPointError):
+    """Too many non-finite losses or gradients in a row; the last good checkpoint is kept."""
+
+
+class ConfigMismatch(ValueError):
+    """A run folder's checkpoint was written with a different config than the one resuming it."""
 
 
 @dataclass
@@ -54,13 +90,22 @@ class OptimConfig:
     """Steps between checkpoints (the last step always writes one)."""
     seed: int = 0
     """Seed of initialisation and data order."""
+    max_nonfinite: int = 5
+    """Non-finite losses / gradient norms in a row (each skips its step) before the run stops."""
+    resume_override: tuple[str, ...] = ()
+    """Config fields (dotted, e.g. ``optim.lr``, or a last part such as ``lr``) allowed to differ from the
+    checkpoint's when resuming; recorded in meta.json."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "log_every", "ckpt_every"):
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "max_nonfinite"):
             if getattr(self, name) < 1:
                 raise ValueError(f"OptimConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.lr <= 0:
+        if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"OptimConfig.lr must be > 0, got {self.lr}")
+        for name in ("weight_decay", "warmup_steps", "grad_clip"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"OptimConfig.{name} must be >= 0, got {getattr(self, name)}")
+        self.resume_override = tuple(self.resume_override)
         if not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"OptimConfig.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
 
@@ -71,14 +116,45 @@ class OptimConfig:
         return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
+
+# ------------------------------------------------------------------------------ config changes
+def _flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(obj, dict):
+        out: dict[str, Any] = {}
+        for k, v in obj.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: obj}
+
+
+def config_changes(saved: dict[str, Any], config: Any) -> dict[str, tuple[Any, Any]]:
+    """``{dotted field: (saved value, new value)}`` for the leaves that differ. Fields present on
+    one side only (a library version added or removed them) are not changes."""
+    a = _flatten(saved)
+    b = _flatten(json.loads(json.dumps(to_jsonable(config), sort_keys=True)))
+    return {k: (a[k], b[k]) for k in sorted(a.keys() & b.keys()) if a[k] != b[k]}
+
+
+def refused_changes(changes: dict[str, Any], override: Iterable[str] = ()) -> list[str]:
+    """The changed fields neither resume-safe nor overridden (``override`` entries match a dotted
+    field exactly or as its suffix)."""
+    override = tuple(override)
+
+    def allowed(k: str) -> bool:
+        return k.rsplit(".", 1)[-1] in RESUME_SAFE or any(k == o or k.endswith("." + o) for o in override)
+
+    return [k for k in changes if not allowed(k)]
+
+
 def finished_run(run_dir: Path | str, stage: str, config: Any, steps: int) -> bool:
     """True when ``run_dir/checkpoint`` is a finished ``stage`` run (at least ``steps`` steps) written
-    with exactly ``config``: a repeated command can then skip its preparation and training.
+    with ``config`` (up to resume-safe fields such as threads): a repeated command can then skip
+    its preparation and training.
 
-    Any difference in the config (more steps, other data, other sizes) returns False, and the job
-    runs as usual (the :class:`Trainer` resumes from the checkpoint).
+    Any other difference in the config (more steps, other data, other sizes) returns False, and the
+    job runs as usual (the :class:`Trainer` resumes from the checkpoint, or refuses the change).
     """
-    ckpt = Path(run_dir) / "checkpoint"
+    ckpt = checkpoint_dir(Path(run_dir) / "checkpoint")
     try:
         meta = json.loads((ckpt / "meta.json").read_text())
         saved = json.loads((ckpt / "config.json").read_text())
@@ -86,7 +162,109 @@ def finished_run(run_dir: Path | str, stage: str, config: Any, steps: int) -> bo
         return False
     if meta.get("stage") != stage or int(meta.get("step", 0)) < steps or not (ckpt / "model.safetensors").is_file():
         return False
-    return saved == json.loads(json.dumps(to_jsonable(config), sort_keys=True))
+    if meta.get("final_eval_pending"):
+        return False
+    return not refused_changes(config_changes(saved, config))
+
+
+# ------------------------------------------------------------------------------ RNG state
+def rng_state(generators: dict[str, torch.Generator]) -> dict[str, Any]:
+    """Every RNG as tensors / ints (``torch.load(weights_only=True)`` reads it back)."""
+    py = random.getstate()
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "python": {"version": py[0], "state": torch.tensor(py[1], dtype=torch.int64),
+                   "gauss": py[2] if py[2] is not None else float("nan")},
+        "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
+                  "gauss": float(gauss)},
+        "generators": {k: g.get_state() for k, g in generators.items()},
+    }
+
+
+def set_rng_state(state: dict[str, Any], generators: dict[str, torch.Generator], where: str) -> None:
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    py = state["python"]
+    gauss = float(py["gauss"])
+    random.setstate((int(py["version"]), tuple(int(x) for x in py["state"].tolist()), None if gauss != gauss else gauss))
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]), float(n["gauss"])))
+    saved = state.get("generators", {})
+    if set(saved) != set(generators):
+        raise ConfigMismatch(f"{where}: trainer.pt holds generators {sorted(saved)}, this job has {sorted(generators)}")
+    for k, g in generators.items():
+        g.set_state(saved[k])
+
+
+# ------------------------------------------------------------------------------ distributed
+def world() -> tuple[int, int]:
+    """``(rank, world_size)``: (0, 1) outside torchrun."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed() -> tuple[int, int]:
+    """Join the process group when launched by torchrun (``WORLD_SIZE`` > 1): nccl when CUDA is
+    available (and select ``cuda:LOCAL_RANK``), else gloo. Returns ``(rank, world_size)``."""
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        if torch.cuda.is_available():
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return world()
+
+
+def shard_batch(batch: Any, rank: int, world_size: int) -> Any:
+    """Rank ``rank``'s strided slice ``[rank::world_size]`` of a global batch: tensors, tuples,
+    lists, dicts, :class:`~coworld_rl.data.SceneBatch` and objects with ``index(idx)`` (features)."""
+    if world_size == 1:
+        return batch
+    if torch.is_tensor(batch):
+        if batch.shape[0] % world_size:
+            raise ValueError(f"global batch of {batch.shape[0]} does not divide by WORLD_SIZE {world_size}")
+        return batch[rank::world_size]
+    if isinstance(batch, (tuple, list)):
+        return type(batch)(shard_batch(b, rank, world_size) for b in batch)
+    if isinstance(batch, dict):
+        return {k: shard_batch(v, rank, world_size) for k, v in batch.items()}
+    from coworld_rl.data import SceneBatch
+
+    if isinstance(batch, SceneBatch):
+        if len(batch) % world_size:
+            raise ValueError(f"global batch of {len(batch)} does not divide by WORLD_SIZE {world_size}")
+        return SceneBatch(batch.scenes[rank::world_size], {k: v[rank::world_size] for k, v in batch.tensors.items()})
+    if hasattr(batch, "index") and hasattr(batch, "batch_size"):
+        if batch.batch_size % world_size:
+            raise ValueError(f"global batch of {batch.batch_size} does not divide by WORLD_SIZE {world_size}")
+        return batch.index(torch.arange(rank, batch.batch_size, world_size))
+    raise TypeError(f"shard_batch: cannot split a {type(batch).__name__} across ranks")
+
+
+class _LossModule(torch.nn.Module):
+    """Lets DDP see the loss function as ``forward`` (its gradient hooks need a forward call)."""
+
+    def __init__(self, module: torch.nn.Module):
+        super().__init__()
+        self.module = module
+        self.fn: Callable[[Any], dict[str, torch.Tensor]] | None = None
+
+    def forward(self, batch: Any) -> dict[str, torch.Tensor]:
+        return self.fn(batch)
+
+
+class _NoLog:
+    def log(self, step: int, **metrics: Any) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
 
 
 def sum_losses(out: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -97,11 +275,16 @@ def sum_losses(out: dict[str, torch.Tensor]) -> torch.Tensor:
     return torch.stack([t.float() for t in terms]).sum()
 
 
+def _scalars(out: dict[str, Any]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().float().reshape(()) for k, v in out.items() if torch.is_tensor(v) and v.numel() == 1}
+
+
 class Trainer:
-    """AdamW over ``module``'s trainable parameters, with logging, checkpoints and resume.
+    """AdamW over ``module``'s trainable parameters, with logging, checkpoints and exact resume.
 
     ``extra_files`` is called at every checkpoint and returns files to store beside the weights
     (e.g. a tokenizer). ``state_dict_fn`` picks what to save (default: the whole module).
+    ``generators`` are the torch generators the loss or data draw from (saved and restored).
     """
 
     def __init__(
@@ -116,29 +299,62 @@ class Trainer:
         extra_files: Callable[[], dict[str, bytes]] | None = None,
         state_dict_fn: Callable[[], dict[str, torch.Tensor]] | None = None,
         resume: bool = True,
+        generators: dict[str, torch.Generator] | None = None,
     ):
         self.module, self.cfg, self.stage, self.config, self.parent = module, cfg, stage, config, parent
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoint"
         self.extra_files = extra_files or (lambda: {})
         self.state_dict_fn = state_dict_fn or module.state_dict
+        self.generators = dict(generators or {})
+        self.rank, self.world_size = init_distributed()
+        if self.world_size > 1 and torch.cuda.is_available() and next(module.parameters()).is_cuda:
+            module.to(torch.device("cuda", torch.cuda.current_device()))
         params = [p for p in module.parameters() if p.requires_grad]
         if not params:
             raise ValueError(f"{stage}: the module has no trainable parameters")
         self.optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.step = 0
         self.epoch = 0
+        self.batch_in_epoch = 0  # batches of `epoch` already used
+        self.window: dict[str, list[float]] = {}
+        self.final_eval_done = False
+        self.resume_changes: list[dict[str, Any]] = []
         self.last_metrics: dict[str, float] = {}
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.rank == 0:
+            recover_checkpoint(self.ckpt_dir)
+            clean_stale_tmp(self.run_dir)
+        self._barrier()
         resumed = resume and (self.ckpt_dir / "trainer.pt").is_file()
         if resumed:
             self._resume()
-        (self.run_dir / "config.json").write_text(json.dumps(to_jsonable(config), indent=2, sort_keys=True) + "\n")
-        self.logger = MetricsLogger(self.run_dir, resume_step=self.step if resumed else None)
+        if self.rank == 0:
+            atomic_write_json(self.run_dir / "config.json", to_jsonable(config))
+            self.logger: Any = MetricsLogger(self.run_dir, resume_step=self.step if resumed else None)
+        else:
+            self.logger = _NoLog()
+        self._ddp = None
+        if self.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self._ddp = DistributedDataParallel(_LossModule(module), find_unused_parameters=True)
+
+    def _barrier(self) -> None:
+        if self.world_size > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
 
     # ------------------------------------------------------------------------------ checkpoints
     def _resume(self) -> None:
         ckpt = load_checkpoint(self.ckpt_dir, stage=self.stage)
+        changes = config_changes(ckpt.config, self.config)
+        refused = refused_changes(changes, self.cfg.resume_override)
+        if refused:
+            shown = ", ".join(f"{k} {changes[k][0]!r} -> {changes[k][1]!r}" for k in refused[:6])
+            raise ConfigMismatch(f"{self.ckpt_dir}: cannot resume with a different config ({shown}); use the same "
+                                 f"arguments, a new --out, or --optim.resume-override {' '.join(refused)}")
         missing, unexpected = self.module.load_state_dict(ckpt.state_dict, strict=False)
         if unexpected or [k for k in missing if k in dict(self.module.named_parameters())]:
             raise RuntimeError(f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
@@ -147,22 +363,35 @@ class Trainer:
             self.optim.load_state_dict(state["optim"])
         self.step = int(state.get("step", ckpt.meta["step"]))
         self.epoch = int(state.get("epoch", 0))
-        if "rng" in state:
+        self.batch_in_epoch = int(state.get("batch_in_epoch", 0))
+        self.window = {k: v.tolist() for k, v in state.get("window", {}).items()}
+        self.final_eval_done = bool(int(state.get("final_eval_done", 0)))
+        if isinstance(state.get("rng"), dict):
+            set_rng_state(state["rng"], self.generators, str(self.ckpt_dir / "trainer.pt"))
+        elif "rng" in state:  # an older trainer.pt: the torch CPU state only
             torch.set_rng_state(state["rng"])
+        self.last_metrics = {k: v for k, v in ckpt.meta.get("metrics", {}).items() if v is not None}
+        self.resume_changes = list(ckpt.meta.get("resume_changes", []))
+        if changes:
+            self.resume_changes.append({"step": self.step, "changed": {k: list(v) for k, v in changes.items()}})
 
-    def save(self) -> Path:
-        return save_checkpoint(
-            self.ckpt_dir,
-            state_dict=self.state_dict_fn(),
-            config=self.config,
-            stage=self.stage,
-            step=self.step,
-            metrics=self.last_metrics,
-            parent=self.parent,
-            trainer_state={"optim": self.optim.state_dict(), "step": torch.tensor(self.step),
-                           "epoch": torch.tensor(self.epoch), "rng": torch.get_rng_state()},
-            extra_files=self.extra_files(),
-        )
+    def save(self) -> Path | None:
+        """Write the checkpoint (rank 0; other ranks wait for it)."""
+        path = None
+        if self.rank == 0:
+            state = {"optim": self.optim.state_dict(), "step": torch.tensor(self.step), "epoch": torch.tensor(self.epoch),
+                     "batch_in_epoch": torch.tensor(self.batch_in_epoch), "rng": rng_state(self.generators),
+                     "window": {k: torch.tensor(v, dtype=torch.float64) for k, v in self.window.items()},
+                     "final_eval_done": torch.tensor(int(self.final_eval_done))}
+            path = save_checkpoint(
+                self.ckpt_dir, state_dict=self.state_dict_fn(), config=self.config, stage=self.stage, step=self.step,
+                metrics=self.last_metrics, parent=self.parent, trainer_state=state, extra_files=self.extra_files(),
+                meta_extra={"resume_changes": self.resume_changes, "world_size": self.world_size,
+                            "final_eval_pending": bool(getattr(self, "_eval_pending", False) and not self.final_eval_done)},
+            )
+        self._barrier()
+        fault_point("after-checkpoint")
+        return path
 
     # ------------------------------------------------------------------------------ the loop
     def fit(
@@ -173,45 +402,66 @@ class Trainer:
         eval_every: int = 0,
         desc: str | None = None,
     ) -> dict[str, float]:
-        """Train until ``cfg.steps``. ``batches(epoch)`` yields one epoch of batches.
+        """Train until ``cfg.steps``. ``batches(epoch)`` yields one epoch of (global) batches, the
+        same sequence every time it is called with the same epoch.
 
         Returns the last logged metrics. ``eval_fn`` runs every ``eval_every`` steps and at the end;
         its values are logged under ``eval/``.
         """
         cfg = self.cfg
-        if self.step >= cfg.steps:
-            return self.last_metrics
+        self._eval_pending = eval_fn is not None
+        if self.step < cfg.steps:
+            self._train(loss_fn, batches, eval_fn, eval_every, desc)
+        if eval_fn is not None and not self.final_eval_done:
+            self._evaluate(eval_fn)
+            self.final_eval_done = True
+            self.save()
+        self.logger.close()
+        return self.last_metrics
+
+    def _train(self, loss_fn, batches, eval_fn, eval_every, desc) -> None:
+        cfg = self.cfg
         self.module.train()
-        bar = tqdm(total=cfg.steps, initial=self.step, desc=desc or self.stage, dynamic_ncols=True, leave=False)
-        window: dict[str, list[float]] = {}
+        self.final_eval_done = False
+        if self._ddp is not None:
+            self._ddp.module.fn = loss_fn
+        forward = self._ddp if self._ddp is not None else loss_fn
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=desc or self.stage, dynamic_ncols=True, leave=False,
+                   disable=self.rank != 0)
+        bad_in_a_row = 0
         t0 = time.time()
         while self.step < cfg.steps:
-            for batch in batches(self.epoch):
+            n_batches = 0
+            for i, batch in enumerate(batches(self.epoch)):
+                n_batches += 1
+                if i < self.batch_in_epoch:
+                    continue  # used before the resume
+                self.batch_in_epoch = i + 1
                 for group in self.optim.param_groups:
                     group["lr"] = cfg.lr_at(self.step)
-                out = loss_fn(batch)
+                out = forward(shard_batch(batch, self.rank, self.world_size))
                 loss = sum_losses(out)
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"{self.stage}: non-finite loss at step {self.step}: "
-                                             f"{ {k: float(v) for k, v in out.items() if torch.is_tensor(v) and v.numel() == 1} }")
                 self.optim.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = (torch.nn.utils.clip_grad_norm_(self.module.parameters(), cfg.grad_clip)
-                             if cfg.grad_clip > 0 else torch.tensor(0.0))
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.module.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
+                scalars = self._mean_over_ranks({**_scalars(out), "loss": loss.detach().float()})
+                if not (math.isfinite(scalars["loss"]) and math.isfinite(float(grad_norm))):
+                    bad_in_a_row += 1
+                    self._skip(scalars, float(grad_norm), bad_in_a_row, i)
+                    continue
+                bad_in_a_row = 0
                 self.optim.step()
                 self.step += 1
-                for k, v in out.items():
-                    if torch.is_tensor(v) and v.numel() == 1:
-                        window.setdefault(k, []).append(float(v.detach()))
-                window.setdefault("loss", []).append(float(loss.detach()))
-                window.setdefault("grad_norm", []).append(float(grad_norm))
+                for k, v in scalars.items():
+                    self.window.setdefault(k, []).append(v)
+                self.window.setdefault("grad_norm", []).append(float(grad_norm))
                 bar.update(1)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                    self.last_metrics = {k: sum(v) / len(v) for k, v in window.items()}
+                    self.last_metrics = {k: sum(v) / len(v) for k, v in self.window.items()}
                     self.last_metrics["lr"] = cfg.lr_at(self.step - 1)
                     self.last_metrics["steps_per_s"] = cfg.log_every / max(time.time() - t0, 1e-9)
                     t0 = time.time()
-                    window.clear()
+                    self.window.clear()
                     self.logger.log(self.step, **self.last_metrics)
                     bar.set_postfix(loss=f"{self.last_metrics['loss']:.4f}")
                 if eval_fn is not None and eval_every and self.step % eval_every == 0 and self.step < cfg.steps:
@@ -221,15 +471,40 @@ class Trainer:
                 if self.step >= cfg.steps:
                     break
             else:
+                if n_batches == 0:
+                    raise ValueError(f"{self.stage}: epoch {self.epoch} yielded no batches (too few scenes for the batch size?)")
                 self.epoch += 1
+                self.batch_in_epoch = 0
                 continue
             break
         bar.close()
-        if eval_fn is not None:
-            self._evaluate(eval_fn)
-            self.save()
-        self.logger.close()
-        return self.last_metrics
+
+    def _mean_over_ranks(self, scalars: dict[str, torch.Tensor]) -> dict[str, float]:
+        keys = sorted(scalars)
+        vec = torch.stack([scalars[k].cpu().double() for k in keys])
+        if self.world_size > 1:
+            import torch.distributed as dist
+
+            dev = next(self.module.parameters()).device if dist.get_backend() == "nccl" else torch.device("cpu")
+            vec = vec.to(dev)
+            dist.all_reduce(vec)
+            vec = vec.cpu() / self.world_size
+        return {k: float(v) for k, v in zip(keys, vec.tolist())}
+
+    def _skip(self, scalars: dict[str, float], grad_norm: float, bad_in_a_row: int, batch_index: int) -> None:
+        """A non-finite loss or gradient: no update; log it; stop after ``max_nonfinite`` in a row."""
+        self.optim.zero_grad(set_to_none=True)
+        where = f"step {self.step + 1} (epoch {self.epoch}, batch {batch_index})"
+        what = {k: v for k, v in scalars.items() if not math.isfinite(v)} or {"grad_norm": grad_norm}
+        warnings.warn(f"{self.stage}: non-finite {what} at {where}; step skipped ({bad_in_a_row} in a row)", stacklevel=3)
+        self.logger.log(self.step + 1, skipped_nonfinite=1, nonfinite_in_a_row=bad_in_a_row, grad_norm=grad_norm,
+                        **{k: v for k, v in scalars.items()})
+        if bad_in_a_row >= self.cfg.max_nonfinite:
+            self.logger.close()
+            kept = (f"the last good checkpoint is {self.ckpt_dir} (step {json.loads((self.ckpt_dir / 'meta.json').read_text())['step']})"
+                    if (self.ckpt_dir / "meta.json").is_file() else "no checkpoint was written yet")
+            raise TrainingDiverged(f"{self.stage}: {bad_in_a_row} non-finite losses or gradients in a row, last at {where} "
+                                   f"({what}); stopped, {kept}. Lower --optim.lr or check the data")
 
     def _evaluate(self, eval_fn: Callable[[], dict[str, float]]) -> None:
         self.module.eval()

@@ -20,13 +20,14 @@ included); its config names the Stage 2 and teachers checkpoints that
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from coworld_rl.checkpoint import find_checkpoint, to_jsonable
+from coworld_rl.checkpoint import clean_stale_tmp, find_checkpoint, fsync_path, to_jsonable
 from coworld_rl.data import atomic_write_json, load_scenes
 from coworld_rl.models import hmef as H
 from coworld_rl.trainer import OptimConfig, Trainer
@@ -119,9 +120,10 @@ def cached_features(path: Path, scenes, vlm, teachers, cfg: Stage3Config, desc: 
     feats = H.compute_features_for(scenes, vlm, teachers, cfg.feature_batch, cfg.device, desc)
     if cfg.cache_features:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # atomic; stale ones are cleaned by the Trainer
         save_file({k: v.contiguous() for k, v in feats.tensors().items()}, str(tmp), metadata=key)
-        tmp.replace(path)
+        fsync_path(tmp)
+        os.replace(tmp, path)
     return feats
 
 
@@ -183,6 +185,7 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     if len(train_scenes) < 1:
         raise ValueError(f"{cfg.data}: no training scenes")
     feat_dir = cfg.run_dir / "features"
+    clean_stale_tmp(feat_dir)
     f_train = cached_features(feat_dir / "train.safetensors", train_scenes, vlm, teachers, cfg, "stage3 features (train)")
     y_train = torch.stack([torch.from_numpy(s.future) for s in train_scenes]).float()
     f_test = y_test = None

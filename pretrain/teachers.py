@@ -7,7 +7,8 @@ frame and the 8 future frames of every training scene. The full preset loads pre
 weights (``--teachers.jepa.jepa-model``) and trains only the geometric teacher.
 
 Run folder: ``OUT/teachers/{config.json, metrics.jsonl, checkpoint/}``; ``checkpoint/`` is what
-:meth:`coworld_rl.models.teachers.Teachers.from_checkpoint` reads. A killed run resumes.
+:meth:`coworld_rl.models.teachers.Teachers.from_checkpoint` reads. A killed run resumes exactly
+(the JEPA mask generator's state is saved with the others).
 """
 
 from __future__ import annotations
@@ -96,8 +97,8 @@ def train_teachers(cfg: TeachersRunConfig) -> Path:
     if finished_run(run_dir, Teachers.STAGE, cfg, cfg.optim.steps):
         print(f"teachers: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
         return run_dir / "checkpoint"
-    trainer = Trainer(model, cfg.optim, run_dir, stage=Teachers.STAGE, config=cfg)
-    gen = torch.Generator().manual_seed(cfg.optim.seed)
+    gen = torch.Generator().manual_seed(cfg.optim.seed)  # JEPA masks; its state is in every checkpoint
+    trainer = Trainer(model, cfg.optim, run_dir, stage=Teachers.STAGE, config=cfg, generators={"mask": gen})
     rasters = precompute_rasters(scenes, cfg.teachers.geo)
 
     def loss_fn(batch):

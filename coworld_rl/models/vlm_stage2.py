@@ -18,6 +18,7 @@ the front / rear half of future frame k). Targets never change during Stage 2 (f
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -132,7 +133,7 @@ class TargetCache:
         tensors = {f"sem/{k}": v.contiguous() for k, v in self.sem.items()}
         tensors.update({f"geo/{k}": v.contiguous() for k, v in self.geo.items()})
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # per process: concurrent runs never share it
         save_file(tensors, str(tmp), metadata={"__meta__": json.dumps(self.meta, sort_keys=True)})
         tmp.replace(path)
 
