@@ -2,7 +2,9 @@
 
 Work is split by **seed range**: shard ``{split}-{i:05d}.npz`` holds the scenes of episodes with
 seeds ``[seed_start(split) + i * E, seed_start(split) + (i + 1) * E)`` (``E =
-episodes_per_shard``); train and test seed ranges are disjoint. Shards are made by a
+episodes_per_shard``); the train, val and test seed ranges are disjoint. Val and test episodes
+keep every ``heldout_scene_stride``-th scene tick (1 s apart instead of 0.5 s), so the held-out
+scenes spread over more, less correlated episodes. Shards are made by a
 ``concurrent.futures.ProcessPoolExecutor`` (spawn) with ``workers`` processes, each shard end to
 end in one process: simulate, cut, fill the metric cache (``coworld_rl.rewards.metric_cache``),
 apply NAVSIM's filter (``is_challenging``: constant velocity < ``cv_max`` PDMS and the expert >=
@@ -33,7 +35,7 @@ from coworld_rl.data import MANIFEST, read_manifest, sha256_file, write_manifest
 from coworld_rl.envs.cutting import CutConfig, cut_episode
 from coworld_rl.envs.render import RenderConfig
 from coworld_rl.envs.scenarios import ALL_VARIANTS, ScenarioConfig, run_episode, sample_variant
-from coworld_rl.types import SCENARIO_FAMILIES, SceneValidationError
+from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, SceneValidationError
 
 TINY_MIX: dict[str, float] = {
     "highway/braking_leader": 0.38,
@@ -66,14 +68,21 @@ class CollectConfig:
     """Worker processes (0 = run in this process)."""
     scenes: int = 2000
     """Target train scenes: challenging ones when the filter runs, raw ones with --no-filter."""
-    test_scenes: int = 400
-    """Target test scenes (same rule)."""
+    val_scenes: int = 300
+    """Target val scenes (same rule): what settings are chosen on."""
+    test_scenes: int = 600
+    """Target test scenes (same rule): read only by ``eval`` and the final rows."""
     episodes_per_shard: int = 25
     """Episodes (consecutive seeds) per shard."""
     train_seed_start: int = 0
     """First train seed; train seeds run upward from here."""
+    val_seed_start: int = 5_000_000
+    """First val seed (kept far from the other ranges, so no two splits share a seed)."""
     test_seed_start: int = 10_000_000
-    """First test seed (kept far from the train range, so the splits never share a seed)."""
+    """First test seed (same rule)."""
+    heldout_scene_stride: int = 2
+    """Val and test keep every n-th scene tick of an episode (train keeps all): more episodes for
+    the same number of scenes, so scene correlation inside an episode matters less."""
     max_shards: int = 400
     """Safety cap on shards per split."""
     mix: dict[str, float] = field(default_factory=lambda: dict(TINY_MIX))
@@ -97,18 +106,22 @@ class CollectConfig:
         self.out = Path(self.out)
         if self.workers < 0:
             raise ValueError(f"CollectConfig.workers must be >= 0, got {self.workers}")
-        if self.scenes < 0 or self.test_scenes < 0:
-            raise ValueError(f"CollectConfig.scenes/test_scenes must be >= 0, got {self.scenes}, {self.test_scenes}")
+        if min(self.scenes, self.val_scenes, self.test_scenes) < 0:
+            raise ValueError(f"CollectConfig.scenes/val_scenes/test_scenes must be >= 0, got "
+                             f"{self.scenes}, {self.val_scenes}, {self.test_scenes}")
+        if self.heldout_scene_stride < 1:
+            raise ValueError(f"CollectConfig.heldout_scene_stride must be >= 1, got {self.heldout_scene_stride}")
         if self.episodes_per_shard < 1:
             raise ValueError(f"CollectConfig.episodes_per_shard must be >= 1, got {self.episodes_per_shard}")
-        if self.train_seed_start < 0 or self.test_seed_start < 0:
-            raise ValueError("CollectConfig: seed starts must be >= 0")
-        lo, hi = sorted([self.train_seed_start, self.test_seed_start])
-        if hi - lo < self.max_shards * self.episodes_per_shard:
-            raise ValueError(
-                f"CollectConfig: train seeds from {self.train_seed_start} and test seeds from {self.test_seed_start} "
-                f"could overlap within max_shards * episodes_per_shard = {self.max_shards * self.episodes_per_shard}"
-            )
+        starts = {sp: self.seed_start(sp) for sp in SPLITS}
+        if min(starts.values()) < 0:
+            raise ValueError(f"CollectConfig: seed starts must be >= 0, got {starts}")
+        span = self.max_shards * self.episodes_per_shard
+        order = sorted(starts.items(), key=lambda kv: kv[1])
+        for (a, sa), (b, sb) in zip(order, order[1:]):
+            if sb - sa < span:
+                raise ValueError(f"CollectConfig: {a} seeds from {sa} and {b} seeds from {sb} could overlap within "
+                                 f"max_shards * episodes_per_shard = {span}")
         bad = sorted(set(self.mix) - set(ALL_VARIANTS))
         if bad:
             raise ValueError(f"CollectConfig.mix: unknown variants {bad}; known: {list(ALL_VARIANTS)}")
@@ -118,28 +131,33 @@ class CollectConfig:
             raise ValueError(f"CollectConfig: cv_max in (0, 1] and expert_min in [0, 1], got {self.cv_max}, {self.expert_min}")
 
     def seed_start(self, split: str) -> int:
-        return self.train_seed_start if split == "train" else self.test_seed_start
+        return {"train": self.train_seed_start, "val": self.val_seed_start, "test": self.test_seed_start}[split]
 
     def target(self, split: str) -> int:
-        return self.scenes if split == "train" else self.test_scenes
+        return {"train": self.scenes, "val": self.val_scenes, "test": self.test_scenes}[split]
+
+    def scene_stride(self, split: str) -> int:
+        return 1 if split == "train" else self.heldout_scene_stride
 
     def fingerprint(self) -> dict[str, Any]:
         """The settings that determine shard contents (must match to resume into a directory)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "workers", "scenes", "test_scenes", "max_shards", "progress"):
+        for k in ("out", "workers", "scenes", "val_scenes", "test_scenes", "max_shards", "progress"):
             d.pop(k)
         return json.loads(json.dumps(d, default=str))
 
 
 def tiny() -> CollectConfig:
-    """2-core CPU preset: 64x64 frames, >= 2000 / 400 challenging scenes in a few minutes."""
+    """2-core CPU preset: 64x64 frames, >= 2000 / 300 / 600 challenging train / val / test scenes
+    (test from about 190 episodes) in a few minutes."""
     return CollectConfig()
 
 
 def full() -> CollectConfig:
     """Paper-scale preset: larger frames, ~100k train / 12k test challenging scenes."""
-    return CollectConfig(out=Path("data/full"), workers=max(1, (os.cpu_count() or 2)), scenes=100_000, test_scenes=12_000,
-                         episodes_per_shard=100, max_shards=20_000, test_seed_start=100_000_000,
+    return CollectConfig(out=Path("data/full"), workers=max(1, (os.cpu_count() or 2)), scenes=100_000, val_scenes=6_000,
+                         test_scenes=12_000, episodes_per_shard=100, max_shards=20_000, val_seed_start=50_000_000,
+                         test_seed_start=100_000_000,
                          cut=CutConfig(render=RenderConfig(image_size=128, meters_per_pixel=0.5)))
 
 
@@ -183,7 +201,7 @@ def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> d
         t0 = time.perf_counter()
         log = run_episode(family, variant, seed, cfg.scenario)
         t1 = time.perf_counter()
-        got, rsec = cut_episode(log, cfg.cut, split, episode=seed - cfg.seed_start(split))
+        got, rsec = cut_episode(log, cfg.cut, split, episode=seed - cfg.seed_start(split), stride=cfg.scene_stride(split))
         t2 = time.perf_counter()
         t_sim += t1 - t0
         t_render += rsec
@@ -217,6 +235,7 @@ def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> d
         "event_scenes": sum(1 for s in scenes if s.events),
         "expert_crashed": sum(1 for s in scenes if s.expert_crashed),
         "challenging_ids": kept,
+        "challenging_episodes": len({s.episode for s in scenes if s.scene_id in kept_set}),
         "challenging_by_variant": dict(Counter(f"{s.scenario}/{s.variant}" for s in scenes if s.scene_id in kept_set)),
         "timing": {"simulate": t_sim, "render": t_render, "cut": t_cut, "filter": t_filter, "write": t_write,
                    "total": time.perf_counter() - t_all},
@@ -249,7 +268,7 @@ def _prefix(cfg: CollectConfig, done: dict[int, dict], split: str) -> int | None
 
 def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complete: bool) -> dict[str, Any]:
     shards = []
-    for split in ("train", "test"):
+    for split in SPLITS:
         for i in sorted(done[split]):
             shards.append(done[split][i])
     listed = [s for s in shards if s["file"] is not None]
@@ -265,8 +284,9 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
         "events": {},
         "event_scenes": {},
         "expert_crashed": {},
+        "episodes": {},
     }
-    for split in ("train", "test"):
+    for split in SPLITS:
         ss = [s for s in shards if s["split"] == split]
         if ss:
             m["seed_ranges"][split] = [min(s["seeds"][0] for s in ss), max(s["seeds"][1] for s in ss)]
@@ -276,6 +296,8 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
         m["events"][split] = dict(sum((Counter(s["events"]) for s in ss), Counter()))
         m["event_scenes"][split] = sum(s["event_scenes"] for s in ss)
         m["expert_crashed"][split] = sum(s["expert_crashed"] for s in ss)
+        m["episodes"][split] = {"simulated": sum(s["seeds"][1] - s["seeds"][0] for s in ss),
+                                "with_challenging": sum(s.get("challenging_episodes", 0) for s in ss)}
     if cfg.filter:
         total = sum((Counter(s["scenarios"]) for s in shards), Counter())
         kept: Counter = Counter()
@@ -287,8 +309,8 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
         m["challenging"] = {
             "cv_max": cfg.cv_max,
             "expert_min": cfg.expert_min,
-            "scene_ids": {sp: [i for s in shards if s["split"] == sp for i in s["challenging_ids"]] for sp in ("train", "test")},
-            "counts": {sp: sum(len(s["challenging_ids"]) for s in shards if s["split"] == sp) for sp in ("train", "test")},
+            "scene_ids": {sp: [i for s in shards if s["split"] == sp for i in s["challenging_ids"]] for sp in SPLITS},
+            "counts": {sp: sum(len(s["challenging_ids"]) for s in shards if s["split"] == sp) for sp in SPLITS},
             "kept_fraction_by_scenario": {f: kept[f] / total[f] for f in SCENARIO_FAMILIES if total[f]},
             "kept_fraction_by_variant": {v: kept_v[v] / total_v[v] for v in sorted(total_v)},
         }
@@ -297,7 +319,7 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
 
 def _load_done(cfg: CollectConfig) -> dict[str, dict[int, dict]]:
     """Shards of an existing manifest whose file is present with a matching sha256."""
-    done: dict[str, dict[int, dict]] = {"train": {}, "test": {}}
+    done: dict[str, dict[int, dict]] = {sp: {} for sp in SPLITS}
     if not (cfg.out / MANIFEST).is_file():
         return done
     m = read_manifest(cfg.out)
@@ -313,7 +335,7 @@ def _load_done(cfg: CollectConfig) -> dict[str, dict[int, dict]]:
     for s in m.get("empty_shards", []):
         done[s["split"]][int(s["index"])] = {**s, "file": None, "num_scenes": 0, "sha256": None, "scenarios": {},
                                              "variants": {}, "episodes": {}, "events": {}, "event_scenes": 0,
-                                             "expert_crashed": 0, "challenging_ids": [], "challenging_by_variant": {},
+                                             "expert_crashed": 0, "challenging_ids": [], "challenging_episodes": 0, "challenging_by_variant": {},
                                              "timing": {}}
     return done
 
@@ -348,13 +370,14 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
             i += 1
         return i if i < cfg.max_shards else None
 
-    submitted: dict[str, set[int]] = {"train": set(), "test": set()}
+    submitted: dict[str, set[int]] = {sp: set() for sp in SPLITS}
     bar = None
     if cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.scenes + cfg.test_scenes, unit="scene", desc="collect", dynamic_ncols=True,
-                   initial=min(cfg.scenes + cfg.test_scenes, sum(_entry_count(cfg, e) for d in done.values() for e in d.values())))
+        total = sum(cfg.target(sp) for sp in SPLITS)
+        bar = tqdm(total=total, unit="scene", desc="collect", dynamic_ncols=True,
+                   initial=min(total, sum(_entry_count(cfg, e) for d in done.values() for e in d.values())))
 
     def finish(entry: dict) -> None:
         nonlocal made
@@ -371,7 +394,7 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
 
     if cfg.workers == 0:
         while True:
-            jobs = [(sp, needed(sp, 0)) for sp in ("test", "train")]
+            jobs = [(sp, needed(sp, 0)) for sp in ("test", "val", "train")]
             jobs = [(sp, i) for sp, i in jobs if i is not None]
             if not jobs:
                 break
@@ -385,7 +408,7 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
             while True:
                 while len(futures) < cfg.workers:
                     job = None
-                    for sp in ("test", "train"):
+                    for sp in ("test", "val", "train"):
                         i = needed(sp, len(submitted[sp]))
                         if i is not None:
                             job = (sp, i)
@@ -404,7 +427,7 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
         bar.close()
 
     # Keep exactly the deterministic prefix of each split; drop shards made beyond it.
-    for split in ("train", "test"):
+    for split in SPLITS:
         k = _prefix(cfg, done[split], split)
         if k is None:
             continue
@@ -412,7 +435,7 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
             f = done[split].pop(i).get("file")
             if f and (cfg.out / f).is_file():
                 os.remove(cfg.out / f)
-    complete = all(_prefix(cfg, done[sp], sp) is not None for sp in ("train", "test"))
+    complete = all(_prefix(cfg, done[sp], sp) is not None for sp in SPLITS)
     manifest = build_manifest(cfg, done, complete=complete)
     text = json.dumps(dict(manifest, format_version=1), indent=2, sort_keys=True) + "\n"
     if text != old_text:
@@ -430,14 +453,16 @@ def summary(manifest: dict[str, Any]) -> str:
     if run.get("shards_made"):
         t = run["timing"]
         lines.append("worker time: " + ", ".join(f"{k} {t.get(k, 0):.1f}s" for k in ("simulate", "render", "cut", "filter", "write", "total")))
-    for sp in ("train", "test"):
-        lines.append(f"{sp}: {manifest['counts'][sp]} raw scenes, {manifest['event_scenes'][sp]} with events, "
+    for sp in SPLITS:
+        eps = manifest.get("episodes", {}).get(sp, {})
+        lines.append(f"{sp}: {manifest['counts'].get(sp, 0)} raw scenes from {eps.get('simulated', '?')} episodes "
+                     f"({eps.get('with_challenging', '?')} with challenging scenes), {manifest['event_scenes'].get(sp, 0)} with events, "
                      f"{manifest['expert_crashed'][sp]} expert crashed; scenarios {manifest['scenario_mix'][sp]}")
         lines.append(f"  events {manifest['events'][sp]}")
     ch = manifest.get("challenging")
     if ch:
-        lines.append(f"challenging (cv < {ch['cv_max']}, expert >= {ch['expert_min']}): train {ch['counts']['train']}, "
-                     f"test {ch['counts']['test']}")
+        lines.append(f"challenging (cv < {ch['cv_max']}, expert >= {ch['expert_min']}): "
+                     + ", ".join(f"{sp} {ch['counts'].get(sp, 0)}" for sp in SPLITS))
         lines.append("  kept fraction by scenario: " + ", ".join(f"{k} {v:.2f}" for k, v in ch["kept_fraction_by_scenario"].items()))
         lines.append("  kept fraction by variant: " + ", ".join(f"{k} {v:.2f}" for k, v in ch["kept_fraction_by_variant"].items()))
     if run.get("shards_made") and run.get("seconds"):

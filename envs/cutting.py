@@ -389,10 +389,13 @@ class SceneCutter:
         return tuple(ev)
 
 
-def cut_episode(log: EpisodeLog, cfg: CutConfig, split: str, episode: int) -> tuple[list[Scene], float]:
-    """All scenes of one episode and the seconds spent rendering."""
+def cut_episode(log: EpisodeLog, cfg: CutConfig, split: str, episode: int, stride: int = 1) -> tuple[list[Scene], float]:
+    """The scenes of one episode (every ``stride``-th scene tick: val/test use 2, scenes 1 s apart)
+    and the seconds spent rendering."""
+    if stride < 1:
+        raise ValueError(f"cut_episode: stride must be >= 1, got {stride}")
     cutter = SceneCutter(log, cfg, split, episode)
-    scenes = [cutter.scene(k) for k in cutter.scene_ticks()]
+    scenes = [cutter.scene(k) for k in cutter.scene_ticks()[::stride]]
     return scenes, cutter.render_seconds
 
 

@@ -200,7 +200,7 @@ def test_merge_lane_commands_left_before_it_ends():
 
 # ----------------------------------------------------------------------------------- shards
 def _tiny_cfg(out: Path, **kw) -> CollectConfig:
-    base = dict(out=out, workers=0, scenes=6, test_scenes=3, episodes_per_shard=2, filter=False, progress=False,
+    base = dict(out=out, workers=0, scenes=6, val_scenes=2, test_scenes=3, episodes_per_shard=2, filter=False, progress=False,
                 mix={"highway/braking_leader": 1.0}, cut=SMALL)
     base.update(kw)
     return CollectConfig(**base)
@@ -222,9 +222,16 @@ def test_collect_resume_and_corruption(tmp_path):
 
     cfg = _tiny_cfg(tmp_path / "d")
     m1 = collect(cfg)
-    assert m1["complete"] and m1["counts"]["train"] >= 6 and m1["counts"]["test"] >= 3
-    tr, te = m1["seed_ranges"]["train"], m1["seed_ranges"]["test"]
-    assert tr[1] <= te[0] or te[1] <= tr[0]
+    assert m1["complete"] and m1["counts"]["train"] >= 6 and m1["counts"]["val"] >= 2 and m1["counts"]["test"] >= 3
+    ranges = sorted(m1["seed_ranges"][sp] for sp in ("train", "val", "test"))
+    assert all(a[1] <= b[0] for a, b in zip(ranges, ranges[1:]))  # disjoint seed ranges
+    assert {sp: m1["episodes"][sp]["simulated"] for sp in ("train", "val", "test")} == {
+        sp: sum(s["seeds"][1] - s["seeds"][0] for s in m1["shards"] if s["split"] == sp) for sp in ("train", "val", "test")}
+    val = load_scenes(cfg.out, "val")
+    assert len(val) == m1["counts"]["val"] and {s.split for s in val} == {"val"}
+    for ep in {s.episode for s in val}:  # held-out scenes: every 2nd tick, >= 1 s apart
+        times = sorted(s.time for s in val if s.episode == ep)
+        assert all(b - a >= 1.0 - 1e-6 for a, b in zip(times, times[1:]))
     files = sorted(p for p in cfg.out.iterdir())
     stamps = {p.name: p.stat().st_mtime_ns for p in files}
 
@@ -281,7 +288,7 @@ def test_collect_with_filter_writes_challenging_subset(tmp_path):
 
 
 def test_collect_refuses_other_settings(tmp_path):
-    cfg = _tiny_cfg(tmp_path / "g", scenes=2, test_scenes=1)
+    cfg = _tiny_cfg(tmp_path / "g", scenes=2, val_scenes=1, test_scenes=1)
     collect(cfg)
     with pytest.raises(SystemExit, match="different settings"):
         collect(dataclasses.replace(cfg, episodes_per_shard=3))
@@ -290,12 +297,12 @@ def test_collect_refuses_other_settings(tmp_path):
 def test_cli_no_filter(tmp_path, capsys):
     from coworld_rl.envs.collect import main
 
-    rc = main(["--out", str(tmp_path / "c"), "--workers", "0", "--scenes", "2", "--test-scenes", "1",
+    rc = main(["--out", str(tmp_path / "c"), "--workers", "0", "--scenes", "2", "--val-scenes", "1", "--test-scenes", "1",
                "--episodes-per-shard", "1", "--no-filter", "--no-progress",
                "--cut.render.image-size", "16"])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "train:" in out and "events" in out
+    assert "train:" in out and "val:" in out and "events" in out
     manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
     assert manifest["complete"] and "challenging" not in manifest
 
