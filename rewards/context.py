@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from coworld_rl.types import DT_SIM, H_HIST, S_STATES, Scene
+from coworld_rl.rewards.centerline import centerline_points, scene_chain
 from coworld_rl.rewards.geometry import LANE_TOLERANCE, build_lane_grid, polyline_segments, stack_lane_grids
 
 TTC_FRAMES = 50
@@ -28,19 +29,15 @@ LK_DEVIATION = 0.5
 
 
 def _centerline(scene: Scene) -> np.ndarray:
-    """(P, 2) float64 centreline: the ``lane_on_centerline`` lanes in their stored (driving) order,
-    concatenated. Falls back to the lane nearest the ego when a scene marks none."""
-    lanes = np.nonzero(scene.lane_on_centerline)[0]
-    if len(lanes) == 0:
-        d = [np.hypot(*scene.lanes[i][scene.lanes_valid[i]].T).min() if scene.lanes_valid[i].any() else np.inf
-             for i in range(len(scene.lanes))]
-        if not np.isfinite(min(d, default=np.inf)):
-            raise ValueError(f"scene {scene.scene_id!r}: no lane polyline to build a centreline from")
-        lanes = [int(np.argmin(d))]
-    pts = np.concatenate([scene.lanes[i][scene.lanes_valid[i]] for i in lanes]).astype(np.float64)
-    if len(pts) < 2:
-        raise ValueError(f"scene {scene.scene_id!r}: centreline has fewer than 2 points")
-    return pts
+    """(P, 2) float64 centreline: the start lane and its successors chained by geometry
+    (:func:`~coworld_rl.rewards.centerline.scene_chain`; storage order is road-network order, not
+    driving order). Falls back to the lane nearest the ego when a scene flags none."""
+    if not len(scene.lanes):
+        raise ValueError(f"scene {scene.scene_id!r}: no lane polyline to build a centreline from")
+    try:
+        return centerline_points(scene.lanes, scene.lanes_valid, scene_chain(scene))
+    except ValueError as e:
+        raise ValueError(f"scene {scene.scene_id!r}: {e}") from None
 
 
 def _pad_stack(arrays: list[np.ndarray], fill, dtype) -> np.ndarray:
@@ -182,8 +179,7 @@ class ScoringContext:
             first = v.argmax(0)
             vel = s.agents_velocity[first, np.arange(v.shape[1])] if v.shape[1] else np.zeros((0, 2))
             stopped.append(np.hypot(vel[:, 0], vel[:, 1]) <= STOPPED_TRACK_SPEED if v.shape[1] else np.zeros(0, bool))
-            on_cl = np.nonzero(s.lane_on_centerline)[0]
-            speed_limit.append(float(s.lane_speed_limit[on_cl[0]]) if len(on_cl) else float(s.lane_speed_limit.max(initial=0.0)))
+            speed_limit.append(float(s.lane_speed_limit[scene_chain(s)[0]]) if len(s.lanes) else 0.0)
         n_max = max(1, max(a.shape[0] for a in agents))
         agents_arr = np.zeros((len(scenes), n_max, TTC_FRAMES, 5))
         valid_arr = np.zeros((len(scenes), n_max, TTC_FRAMES), bool)

@@ -355,3 +355,53 @@ def test_simulator_matches_literal_navsim_loop():
         lit = simulate_one(r, {k: float(v[i]) for k, v in init.items()}, 5.0)
         for k in sim.STATE_KEYS:
             np.testing.assert_allclose(st[k][i].numpy(), lit[k], atol=1e-9, err_msg=k)
+
+
+# ------------------------------------------------------------------------------------ centreline order
+def _merge_scene_stored_out_of_order():
+    """A merge: the ego's ramp lane (C, x -60..40) continues into the merge lane (A, x 40..200);
+    the main lane B (y = -4) runs beside. Stored in road-network order [A, B, C]: the ego's own
+    lane last, as envs/cutting.py stores a merge ramp."""
+    base = make_scene(lanes_y=(0.0,), speed=20.0)
+    xa, xb, xc = np.arange(40.0, 200.1, 2.0), np.arange(-60.0, 200.1, 2.0), np.arange(-60.0, 40.1, 2.0)
+    polys = [np.stack([xa, np.zeros_like(xa)], -1), np.stack([xb, np.full_like(xb, -4.0)], -1),
+             np.stack([xc, np.zeros_like(xc)], -1)]
+    p = max(len(q) for q in polys)
+    lanes = np.zeros((3, p, 2), np.float32)
+    valid = np.zeros((3, p), bool)
+    for i, q in enumerate(polys):
+        lanes[i, :len(q)], valid[i, :len(q)] = q, True
+    return base.replace(lanes=lanes, lanes_valid=valid, lane_widths=np.full((3, p), 4.0, np.float32),
+                        lane_on_route=np.ones(3, bool), lane_on_centerline=np.array([True, False, True]),
+                        lane_in_junction=np.zeros(3, bool), lane_speed_limit=np.full(3, 30.0, np.float32))
+
+
+def test_centreline_follows_successors_not_storage_order():
+    from coworld_rl.rewards.centerline import check_centerline, scene_chain
+
+    scene = _merge_scene_stored_out_of_order()
+    assert scene_chain(scene) == [2, 0]
+    assert check_centerline(scene) == []
+    assert check_centerline(scene, [0, 2])             # storage order: jumps back 260 m and revisits itself
+    scene = metric_cache([scene])[0]
+    assert scene.reference_progress > 70.0             # was 0 with the storage order: EP = 1 for every plan
+    r = score_one(scene, scene.future)                 # log replay: 80 m along a straight centreline
+    assert r["progress"] == pytest.approx(80.0, abs=0.5)
+    assert r["ep"] == pytest.approx(min(1.0, r["progress"] / scene.reference_progress)) and r["ep"] > 0.85
+    assert score_one(scene, cv_plan(10.0))["ep"] < 0.7   # a slower plan makes less progress (EP is not 1 for all)
+
+
+def test_centreline_square_step_join_and_check_failures():
+    from coworld_rl.rewards.centerline import chain_lanes, check_polyline
+
+    x0, x1 = np.arange(-40.0, 40.1, 2.0), np.arange(40.0, 120.1, 2.0)
+    ramp = np.stack([x0, np.zeros_like(x0)], -1)
+    main = np.stack([x1, np.full_like(x1, -4.0)], -1)      # starts beside the ramp's end (a merge lane ending)
+    other = np.stack([x1[::-1], np.full_like(x1, 8.0)], -1)  # oncoming: never a successor
+    lanes = np.stack([main, other, ramp])
+    valid, widths = np.ones(lanes.shape[:2], bool), np.full(lanes.shape[:2], 4.0)
+    assert chain_lanes(lanes, valid, widths, None, np.ones(3, bool), rear_axle=(-2.5, 0.0)) == [2, 0]
+    assert check_polyline(np.concatenate([ramp, main])) == []
+    assert "folds back" in check_polyline(np.concatenate([ramp, ramp[::-1][1:]]))[0]
+    loop = np.stack([30 * np.cos(np.linspace(0, 2.1 * np.pi, 80)), 30 * np.sin(np.linspace(0, 2.1 * np.pi, 80))], -1)
+    assert any("revisits" in p for p in check_polyline(loop))
