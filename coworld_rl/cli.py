@@ -21,6 +21,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("coworld_rl.pretrain.generate:main", "world-model strips and GIFs for test scenes"),
     "rl": ("coworld_rl.rl.train:main", "RL fine-tuning of the HMEF denoising chain"),
     "quickstart": ("coworld_rl.quickstart:main", "the whole pipeline on a preset, ending in a PDMS table"),
+    "sweep": ("coworld_rl.workflows.sweep:main", "reward-ablation sweep: RL for every reward variant x seed, table + plot"),
+    "ablate": ("coworld_rl.workflows.ablate:main", "the paper's ablations (experts|planner|steps|seeds) with seeds and intervals"),
+    "plot": ("coworld_rl.plots.run:main", "regenerate a run folder's PNGs (curves, bird's-eye views, bars, strips)"),
 }
 
 

@@ -65,3 +65,112 @@ def test_user_formula_parsing():
     with pytest.raises(ValueError, match="formula"):
         RewardConfig(metric="pdms", formula="nc")
     assert set(VARIANTS) >= {"pdms", "epdms", "ep-heavy", "no-ttc", "no-comfort", "collision-only", "progress-only"}
+
+
+# ------------------------------------------------------------------------------------ statistics
+def test_bootstrap_interval_covers_the_mean_and_widens_with_seed_spread():
+    from coworld_rl.workflows.stats import diff_stats, row_stats
+
+    rng = np.random.default_rng(0)
+    scenes = rng.uniform(0.5, 1.0, 200)
+    tight = np.stack([scenes + 0.001 * k for k in range(3)])
+    loose = np.stack([scenes + 0.1 * k for k in range(3)])
+    a, b = row_stats(tight, reps=500), row_stats(loose, reps=500)
+    assert a["lo"] <= a["mean"] <= a["hi"] and b["lo"] <= b["mean"] <= b["hi"]
+    assert (b["hi"] - b["lo"]) > 1.5 * (a["hi"] - a["lo"]) and b["std"] == pytest.approx(0.1)
+    assert a["n_seeds"] == 3 and a["n_scenes"] == 200 and len(a["seeds"]) == 3
+    # paired scenes: a constant +0.05 shift is resolved, the same rows against themselves are not
+    assert diff_stats(tight, tight + 0.05, reps=500)["outside"]
+    assert not diff_stats(tight, tight, reps=500)["outside"]
+    assert not diff_stats(tight, loose - 0.1, reps=500)["outside"]  # seed spread swamps a 0 mean shift
+
+
+def test_table_stats_aligns_scenes_by_id_and_renders_pairs():
+    from coworld_rl.workflows.stats import markdown_table, table_stats
+
+    def rows(v, order=1):
+        ids = [f"s{i}" for i in range(20)][::order]
+        return [{"scene_id": i, **{k: v + (0.01 if int(i[1:]) % 2 else 0.0) for k in ("nc", "dac", "ttc", "comfort", "ep",
+                                                                                          "pdms", "epdms")}} for i in ids]
+
+    st = table_stats({"A": [rows(0.5), rows(0.52, -1)], "B": [rows(0.9)]}, metrics=("pdms", "epdms"), reps=300)
+    assert st["rows"]["A"]["pdms"]["mean"] == pytest.approx(0.515) and st["rows"]["B"]["pdms"]["std"] == 0
+    assert st["pairs"][0]["a"] == "A" and st["pairs"][0]["outside"]
+    text = markdown_table(st, metrics=("pdms", "epdms"), paper={"A": {"pdms": 83.7}})
+    assert "| A | 2 | **51.5 ± 1.4" in text and "83.7" in text and "B vs A: PDMS +39.0" in text
+    assert "outside the interval" in text
+    with pytest.raises(ValueError, match="lacks scenes"):
+        table_stats({"A": [rows(0.5), rows(0.5)[:5]]}, metrics=("pdms",))
+
+
+# ------------------------------------------------------------------------------------ commands on fakes
+@pytest.fixture()
+def fake_stage3(tmp_path, monkeypatch):
+    """Data + a Stage 3 run on fake frozen models (as the RL tests build it)."""
+    from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
+
+    from coworld_rl.pretrain import stage3
+    from coworld_rl.rewards import metric_cache
+    from coworld_rl.testing import synthetic_scenes
+
+    train = metric_cache(synthetic_scenes(16, seed=1))
+    test = metric_cache([s.replace(split="test") for s in synthetic_scenes(6, seed=2)])
+    data = write_data_and_fake_parents(tmp_path, train, test)
+    with pytest.warns(UserWarning):
+        stage3.train(_cfg(tmp_path, data, 4), FakeVLM.from_checkpoint(None), FakeTeachers())
+    use_fake_frozen_models(monkeypatch)
+    return tmp_path, data
+
+
+def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage3, monkeypatch):
+    from coworld_rl.rl.policy import SDEConfig
+    from coworld_rl.rl.train import RLConfig
+    from coworld_rl.workflows import sweep
+
+    tmp_path, data = fake_stage3
+    rl = RLConfig(subset="all", iterations=1, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
+                  sde=SDEConfig(steps=4), feature_batch=8)
+    cfg = sweep.SweepConfig(rewards="pdms,collision-only,nc*(ep)", seeds=2, start=tmp_path / "runs" / "stage3", data=data,
+                            out=tmp_path / "sweep", rl=rl, bootstrap=200)
+    st = sweep.run(cfg)
+    assert list(st["rows"]) == ["w/o RL (start)", "pdms", "collision-only", "nc*(ep)"]
+    assert st["rows"]["pdms"]["pdms"]["n_seeds"] == 2 and st["rows"]["pdms"]["pdms"]["n_scenes"] == 6
+    out = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert set(out["rows"]["collision-only"]) >= {"nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"}
+    assert "| collision-only | 2 |" in (tmp_path / "sweep" / "sweep.md").read_text()
+    assert (tmp_path / "sweep" / "plots" / "sweep.png").stat().st_size > 5000
+    assert (tmp_path / "sweep" / "trials" / f"{sweep.slug('nc*(ep)')}-s1" / "rl" / "checkpoint").is_dir()
+
+    def no_training(cfg):
+        raise AssertionError("a finished trial was re-run")
+
+    monkeypatch.setattr("coworld_rl.rl.train.run", no_training)
+    again = sweep.run(cfg)
+    assert again["rows"]["pdms"]["pdms"]["mean"] == st["rows"]["pdms"]["pdms"]["mean"]
+    with pytest.raises(ValueError, match="unknown gate"):
+        sweep.SweepConfig(rewards="pdms,speed*(ep)")
+
+
+def test_sweep_cli_takes_from():
+    from coworld_rl.config import cli
+    from coworld_rl.workflows import sweep
+
+    args = ["--rewards", "pdms,ep-heavy", "--seeds", "3", "--start", "runs/x/stage3", "--rl.iterations", "5"]
+    cfg = cli(sweep.PRESETS, args)
+    assert cfg.variants() == ["pdms", "ep-heavy"] and cfg.start.name == "stage3" and cfg.rl.iterations == 5
+
+
+def test_ablate_steps_trains_seeds_and_scores_each_step_count(fake_stage3, capsys):
+    from coworld_rl.workflows import ablate
+
+    tmp_path, data = fake_stage3
+    cfg = ablate.AblateConfig(table="steps", seeds=2, data=data, out=tmp_path / "abl", teachers=tmp_path / "teachers",
+                              stage2=tmp_path / "stage2", stage3_steps=2, denoise_steps="2,4", bootstrap=200)
+    st = ablate.run(cfg)
+    assert list(st["rows"]) == ["Step = 2", "Step = 4"] and st["rows"]["Step = 4"]["pdms"]["n_seeds"] == 2
+    text = (tmp_path / "abl" / "steps.md").read_text()
+    assert "Step = 4 vs Step = 2: PDMS" in text and "No `val` split" in text and "| Step = 10 |" in text
+    assert (tmp_path / "abl" / "plots" / "steps.png").is_file()
+    # the second seed reused the first one's frozen-feature cache (hard links)
+    f0, f1 = (tmp_path / "abl" / "stage3" / f"base-s{s}" / "stage3" / "features" / "train.safetensors" for s in (0, 1))
+    assert f0.stat().st_ino == f1.stat().st_ino

@@ -1,0 +1,1 @@
+"""User workflows: reward sweeps (sweep.py) and the paper ablations (ablate.py), with seed statistics (stats.py)."""

@@ -1,0 +1,300 @@
+"""``coworld-rl ablate TABLE``: the paper's ablations with training seeds and bootstrap intervals.
+
+::
+
+    coworld-rl ablate experts --seeds 2   # Table 4: six expert-token configurations, VLM only (Stage 2 x seeds)
+    coworld-rl ablate planner --seeds 2   # Table 5: EgoT only vs Full experts  x  VLM only vs VLM+HMEF
+    coworld-rl ablate steps   --seeds 2   # Table 6: 5 / 10 / 20 Euler denoising steps of HMEF (Stage 3 x seeds)
+    coworld-rl ablate seeds   --seeds 2   # appendix: six inference seeds of each trained Stage 3
+
+Every row is trained once per training seed (``--seeds N``: seeds 0..N-1, the optimiser's seed)
+and scored on the same test scenes; the table gives mean ± std over the seeds and a 95 %
+bootstrap interval over seeds and scenes (:mod:`coworld_rl.workflows.stats`), the paper's number
+beside ours, and for each adjacent pair of rows whether the PDMS difference is outside its
+interval. Where the table is a choice (which steps, which experts), the row PDMS on ``val`` is
+reported and the row it picks is named; ``test`` only scores.
+
+Trials live under ``OUT/<stage>/<name>-s<seed>`` and each scoring under ``.../eval-<split>-<row>``;
+finished ones are skipped on re-run. Stage 2 runs read ``--teachers`` and ``--stage1``; the
+``steps`` and ``seeds`` tables train Stage 3 on ``--stage2``. VLM+AE (ReCogDrive's action expert)
+is not implemented: Table 5 has four of the paper's five rows.
+
+Outputs: ``OUT/<table>.md``, ``OUT/<table>.json``, ``OUT/plots/<table>.png``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from coworld_rl.config import cli
+from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.workflows import stats, trials
+
+TABLES = ("experts", "planner", "steps", "seeds")
+
+# The paper's numbers (NAVSIM v1 navtest, x100): NC, DAC, TTC, C, EP, PDMS.
+_COLS = ("nc", "dac", "ttc", "comfort", "ep", "pdms")
+PAPER: dict[str, dict[str, dict[str, float]]] = {
+    "experts": {n: dict(zip(_COLS, v)) for n, v in {
+        "EgoT": (97.7, 92.7, 92.7, 100, 78.5, 83.7), "EgoT+Geo": (97.7, 93.9, 92.7, 100, 80.3, 85.1),
+        "EgoT+Sem": (98.1, 93.7, 93.8, 100, 79.0, 85.2), "EgoT+Sem+Dyn": (98.3, 95.4, 95.1, 100, 81.1, 87.3),
+        "EgoT+Geo+Sem": (98.4, 95.6, 95.0, 100, 81.9, 87.7), "all": (98.4, 96.5, 95.3, 100, 82.3, 88.7)}.items()},
+    "planner": {n: dict(zip(_COLS, v)) for n, v in {
+        "EgoT only / VLM only": (97.7, 92.7, 92.7, 100, 78.5, 83.7), "Full experts / VLM only": (98.4, 96.5, 95.3, 100, 82.3, 88.7),
+        "EgoT only / VLM+HMEF": (98.3, 96.8, 95.0, 100, 83.2, 88.9), "Full experts / VLM+HMEF": (99.1, 97.0, 96.5, 100, 84.0, 90.0)}.items()},
+    "steps": {n: dict(zip(_COLS, v)) for n, v in {
+        "Step = 5": (99.0, 96.8, 95.9, 100, 83.6, 89.5), "Step = 10": (99.1, 97.0, 96.5, 100, 84.0, 90.0),
+        "Step = 20": (99.1, 96.7, 96.4, 100, 83.5, 89.7)}.items()},
+    "seeds": {f"inference seed {s}": {"pdms": p, "epdms": e} for s, p, e in zip(
+        (42, 1, 2, 3, 4, 5), (89.964, 89.975, 89.986, 89.971, 89.982, 90.000), (89.979, 89.989, 89.961, 89.983, 90.000, 89.997))},
+}
+"""Paper Tables 4, 5 (less VLM+AE: 89.1), 6 and the appendix inference-seed table."""
+
+
+@dataclass
+class AblateConfig:
+    """One of the paper's ablation tables, with training seeds."""
+
+    table: str = "steps"
+    """``experts`` (Table 4), ``planner`` (Table 5), ``steps`` (Table 6) or ``seeds`` (appendix); positional."""
+    seeds: int = 2
+    """Training seeds per row (0 .. seeds-1)."""
+    data: Path = Path("data/tiny")
+    """Scene data directory."""
+    out: Path = Path("runs/tiny/ablate")
+    """Ablation folder (trials, tables, plots)."""
+    teachers: Path = Path("runs/tiny/teachers")
+    """Teachers run (Stage 2 sem/geo targets, Stage 3 scene tokens)."""
+    stage1: Path = Path("runs/tiny/stage1")
+    """Stage 1 run (Stage 2's dyn group)."""
+    stage2: Path = Path("runs/tiny/stage2")
+    """The Stage 2 run the ``steps`` and ``seeds`` tables train Stage 3 on."""
+    stage2_steps: int = 0
+    """Stage 2 training steps per trial (0 = the preset's)."""
+    stage3_steps: int = 0
+    """Stage 3 training steps per trial (0 = the preset's)."""
+    denoise_steps: str = "5,10,20"
+    """``steps`` table: Euler denoising steps at inference."""
+    inference_seeds: str = "42,1,2,3,4,5"
+    """``seeds`` table: inference-noise seeds (the paper's six)."""
+    split: str = "test"
+    """Split the table scores."""
+    select_on: str = "val"
+    """Split on which the row choice is made and reported (``""`` skips; skipped too when the data has no such split)."""
+    eval_limit: int = 0
+    """Score at most this many scenes per split (0 = all)."""
+    bootstrap: int = 2000
+    """Bootstrap replicates."""
+    threads: int = 1
+    """torch threads of every trial."""
+    device: str = "cpu"
+    """Torch device."""
+
+    def __post_init__(self) -> None:
+        self.data, self.out, self.teachers, self.stage1, self.stage2 = (
+            Path(p) for p in (self.data, self.out, self.teachers, self.stage1, self.stage2))
+        if self.table not in TABLES:
+            raise ValueError(f"AblateConfig.table must be one of {TABLES}, got {self.table!r}")
+        if self.seeds < 1:
+            raise ValueError(f"AblateConfig.seeds must be >= 1, got {self.seeds}")
+        for name in ("denoise_steps", "inference_seeds"):
+            try:
+                vals = [int(v) for v in getattr(self, name).split(",")]
+            except ValueError:
+                raise ValueError(f"AblateConfig.{name} must be comma-separated integers, got {getattr(self, name)!r}") from None
+            if name == "denoise_steps" and min(vals) < 1:
+                raise ValueError(f"AblateConfig.denoise_steps must be >= 1, got {vals}")
+        if self.split not in ("val", "test") or self.select_on not in ("", "val", "test", "train"):
+            raise ValueError(f"AblateConfig: split must be val|test and select_on ''|val, got {self.split!r}, {self.select_on!r}")
+
+    def ints(self, name: str) -> list[int]:
+        return [int(v) for v in getattr(self, name).split(",")]
+
+
+def tiny() -> AblateConfig:
+    return AblateConfig()
+
+
+def full() -> AblateConfig:
+    return AblateConfig(data=Path("data/full"), out=Path("runs/full/ablate"), teachers=Path("runs/full/teachers"),
+                        stage1=Path("runs/full/stage1"), stage2=Path("runs/full/stage2"), threads=8, device="cuda")
+
+
+PRESETS = {"tiny": tiny, "full": full}
+
+
+# ------------------------------------------------------------------------------------ trials
+def _call(target: str, argv: list[str]) -> None:
+    import importlib
+
+    module, func = target.split(":")
+    if getattr(importlib.import_module(module), func)(argv):
+        raise SystemExit(f"ablate: `{target} {' '.join(argv)}` failed")
+
+
+def stage2_trial(cfg: AblateConfig, experts: str, seed: int) -> Path:
+    """Stage 2 with one expert configuration and seed (skips itself when finished): its run folder."""
+    folder = cfg.out / "stage2" / f"{experts.replace('+', '_')}-s{seed}"
+    argv = ["--data", str(cfg.data), "--out", str(folder), "--experts", experts, "--optim.seed", str(seed),
+            "--threads", str(cfg.threads), "--device", cfg.device]
+    if experts != "EgoT" and ("Sem" in experts or "Geo" in experts or experts == "all"):
+        argv += ["--teachers", str(cfg.teachers)]
+    if "Dyn" in experts or experts == "all":
+        argv += ["--stage1", str(cfg.stage1)]
+    if cfg.stage2_steps:
+        argv += ["--optim.steps", str(cfg.stage2_steps)]
+    _call("coworld_rl.pretrain.stage2:main", argv)
+    return folder / "stage2"
+
+
+def _share_features(folder: Path, siblings: list[Path]) -> None:
+    """Hard-link a sibling trial's frozen-feature cache (same Stage 2, teachers and scenes: same key)."""
+    dest = folder / "stage3" / "features"
+    for sib in siblings:
+        src = sib / "stage3" / "features"
+        if src.is_dir() and not dest.exists():
+            dest.mkdir(parents=True)
+            for f in src.glob("*.safetensors"):
+                os.link(f, dest / f.name)
+            return
+
+
+def stage3_trial(cfg: AblateConfig, stage2: Path, name: str, seed: int) -> Path:
+    """Stage 3 (HMEF) on a frozen Stage 2 with one seed: its run folder."""
+    folder = cfg.out / "stage3" / f"{name}-s{seed}"
+    if not (folder / "stage3" / "checkpoint" / "meta.json").is_file():
+        _share_features(folder, sorted((cfg.out / "stage3").glob(f"{name}-s*")))
+    argv = ["--data", str(cfg.data), "--stage2", str(stage2), "--teachers", str(cfg.teachers), "--out", str(folder),
+            "--optim.seed", str(seed), "--threads", str(cfg.threads), "--device", cfg.device]
+    if cfg.stage3_steps:
+        argv += ["--optim.steps", str(cfg.stage3_steps)]
+    done = folder / "stage3" / "summary.json"
+    if not done.is_file():
+        _call("coworld_rl.pretrain.stage3:main", argv)
+    return folder / "stage3"
+
+
+def score(cfg: AblateConfig, ckpt: Path, row: str, split: str, load: Callable[[], object]) -> list[dict]:
+    """Per-scene rows of one trained model as one table row on ``split`` (stored beside the trial)."""
+    slug = "".join(c if c.isalnum() else "_" for c in row)
+    from coworld_rl.checkpoint import find_checkpoint
+
+    meta = (find_checkpoint(ckpt) / "meta.json").read_text()  # a retrained checkpoint is scored again
+    key = trials.trial_key(ckpt=ckpt.resolve(), meta=meta, row=row, split=split, limit=cfg.eval_limit,
+                           data=cfg.data.resolve())
+
+    def work():
+        return trials.score_rows(load(), trials.eval_scenes(cfg.data, split, limit=cfg.eval_limit))
+
+    return trials.run_trial(ckpt.parent / f"eval-{split}-{slug}", key, work, split)
+
+
+def _vlm(cfg: AblateConfig, run: Path):
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    return lambda: planner_from_checkpoint(run, cfg.device)
+
+
+def _hmef(cfg: AblateConfig, run: Path, steps: int | None = None, seed: int = 0):
+    from coworld_rl.models.hmef import load_planner
+
+    return lambda: load_planner(run, cfg.device, steps=steps, seed=seed)
+
+
+def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
+    """Row name -> per-training-seed lists of per-scene rows on ``split`` (training what is missing)."""
+    seeds = range(cfg.seeds)
+    if cfg.table == "experts":
+        from coworld_rl.pretrain.stage2 import TABLE4
+
+        return {e: [score(cfg, r, e, split, _vlm(cfg, r)) for r in (stage2_trial(cfg, e, s) for s in seeds)] for e in TABLE4}
+    if cfg.table == "planner":
+        rows: dict[str, list[list[dict]]] = {}
+        s2 = {e: [stage2_trial(cfg, e, s) for s in seeds] for e in ("EgoT", "all")}
+        label = {"EgoT": "EgoT only", "all": "Full experts"}
+        for e in ("EgoT", "all"):
+            rows[f"{label[e]} / VLM only"] = [score(cfg, r, "vlm", split, _vlm(cfg, r)) for r in s2[e]]
+        for e in ("EgoT", "all"):
+            runs = [stage3_trial(cfg, r, e.replace("+", "_"), s) for s, r in zip(seeds, s2[e])]
+            rows[f"{label[e]} / VLM+HMEF"] = [score(cfg, r, "hmef", split, _hmef(cfg, r)) for r in runs]
+        return rows
+    runs = [stage3_trial(cfg, cfg.stage2, "base", s) for s in seeds]
+    if cfg.table == "steps":
+        return {f"Step = {k}": [score(cfg, r, f"steps{k}", split, _hmef(cfg, r, steps=k)) for r in runs]
+                for k in cfg.ints("denoise_steps")}
+    return {f"inference seed {i}": [score(cfg, r, f"seed{i}", split, _hmef(cfg, r, seed=i)) for r in runs]
+            for i in cfg.ints("inference_seeds")}
+
+
+def _has_split(data: Path, split: str) -> bool:
+    from coworld_rl.data import read_manifest
+
+    return any(s.get("split") == split for s in read_manifest(data)["shards"])
+
+
+def selection(cfg: AblateConfig) -> str:
+    """The row ``select_on`` picks (highest mean PDMS), as a report line."""
+    if not cfg.select_on or cfg.table == "seeds":
+        return ""
+    if not _has_split(cfg.data, cfg.select_on):
+        return f"No `{cfg.select_on}` split in {cfg.data}: no row is chosen (the table only scores `{cfg.split}`).\n"
+    rows = table_rows(cfg, cfg.select_on)
+    means = {n: sum(sum(r["pdms"] for r in rs) / len(rs) for rs in runs) / len(runs) for n, runs in rows.items()}
+    best = max(means, key=means.get)
+    listed = ", ".join(f"{n} {100 * m:.1f}" for n, m in means.items())
+    return f"Chosen on `{cfg.select_on}` (mean PDMS over seeds: {listed}): **{best}**.\n"
+
+
+def seed_spread(rows: dict[str, list[list[dict]]]) -> str:
+    """``seeds`` table: the std over inference seeds within each trained model vs over training seeds."""
+    import numpy as np
+
+    names = list(rows)
+    per = np.array([[sum(r["pdms"] for r in run) / len(run) for run in rows[n]] for n in names])  # (inference, training)
+    inf_std = per.std(0, ddof=1) if per.shape[0] > 1 else np.zeros(per.shape[1])
+    train_std = float(per.mean(0).std(ddof=1)) if per.shape[1] > 1 else float("nan")
+    return ("PDMS std over inference seeds, per trained model: " + ", ".join(f"seed {s}: {100 * v:.3f}" for s, v in enumerate(inf_std))
+            + f"; over training seeds (mean over inference seeds): {100 * train_std:.3f}. "
+            "Paper: 1.3 (x100: 0.013) over six inference seeds, training seeds not run.\n")
+
+
+def paper_table(table: str) -> str:
+    rows = PAPER[table]
+    cols = [c for c in ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms") if all(c in r for r in rows.values())]
+    lines = ["| paper row | " + " | ".join(stats.LABELS[c] for c in cols) + " |", "|---|" + "---:|" * len(cols)]
+    lines += [f"| {n} | " + " | ".join(f"{r[c]:g}" for c in cols) + " |" for n, r in rows.items()]
+    return "\n".join(lines) + "\n"
+
+
+def run(cfg: AblateConfig) -> dict:
+    from coworld_rl.plots.bars import metric_bars
+
+    titles = {"experts": "Table 4 (expert tokens, VLM only)", "planner": "Table 5 (representation x planner)",
+              "steps": "Table 6 (denoising steps)", "seeds": "Appendix (inference seeds)"}
+    rows = table_rows(cfg, cfg.split)
+    st = stats.table_stats(rows, reps=cfg.bootstrap)
+    text = stats.markdown_table(st, paper=PAPER[cfg.table], title=f"## {titles[cfg.table]}: ours, split `{cfg.split}`")
+    text += "\n" + selection(cfg)
+    if cfg.table == "seeds":
+        text += "\n" + seed_spread(rows)
+    text += f"\nThe paper's rows (NAVSIM v1 navtest, one training run):\n\n{paper_table(cfg.table)}"
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(cfg.out / f"{cfg.table}.json", {"table": cfg.table, "seeds": cfg.seeds, "split": cfg.split,
+                                                      "paper": PAPER[cfg.table], **st})
+    atomic_write_bytes(cfg.out / f"{cfg.table}.md", text.encode())
+    metric_bars(st["rows"], cfg.out / "plots" / f"{cfg.table}.png", title=titles[cfg.table])
+    print("\n" + text)
+    return st
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] in TABLES:
+        args = ["--table", args[0]] + args[1:]
+    cfg = cli(PRESETS, args, prog="coworld-rl ablate {experts,planner,steps,seeds}", description=__doc__.split("\n\n")[0])
+    run(cfg)
+    return 0

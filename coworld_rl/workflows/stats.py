@@ -1,0 +1,117 @@
+"""Seed-and-scene statistics for sweeps and ablations: mean ± std over training seeds and a
+two-level bootstrap interval.
+
+Why not rliable's stratified bootstrap alone: it resamples runs within each task, so with the
+2–3 training seeds a CPU can afford it sees only seed noise and ignores that the test scenes are
+a sample too. Here every replicate resamples the seeds (with replacement) *and* the test scenes
+(with replacement, the same scenes for every seed and every row: a paired design), and takes the
+mean. The 95 % interval is the percentile interval of those replicates. A difference between two
+rows is called *outside the interval* when the bootstrap interval of the difference (rows
+resampled independently over seeds, paired over scenes) excludes 0.
+
+Shapes: a row's scores are ``(S, N)`` — S training seeds × N test scenes, one metric.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+
+METRICS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
+"""Sub-metrics reported per row (the scorer's names; ``summary.json`` keys)."""
+LABELS = {"nc": "NC", "dac": "DAC", "ddc": "DDC", "ttc": "TTC", "comfort": "C", "ep": "EP", "pdms": "PDMS",
+          "lk": "LK", "hc": "HC", "ec": "EC", "epdms": "EPDMS"}
+
+
+def score_matrix(runs: Sequence[Sequence[Mapping]], key: str) -> np.ndarray:
+    """``(S, N)`` scores of ``key`` from per-seed lists of per-scene rows, aligned by ``scene_id``."""
+    if not runs:
+        raise ValueError("score_matrix: no runs")
+    ids = [r["scene_id"] for r in runs[0]]
+    out = np.empty((len(runs), len(ids)))
+    for s, rows in enumerate(runs):
+        by_id = {r["scene_id"]: float(r[key]) for r in rows}
+        missing = [i for i in ids if i not in by_id]
+        if missing:
+            raise ValueError(f"score_matrix: seed {s} lacks scenes {missing[:3]} (runs must score the same scenes)")
+        out[s] = [by_id[i] for i in ids]
+    return out
+
+
+def _replicates(x: np.ndarray, seed_idx: np.ndarray, scene_idx: np.ndarray) -> np.ndarray:
+    """Replicate means: x (S, N), seed_idx (R, S), scene_idx (R, N) -> (R,)."""
+    cols = x[:, scene_idx].mean(-1)  # (S, R): each seed's mean over the resampled scenes
+    return cols.T[np.arange(len(seed_idx))[:, None], seed_idx].mean(-1)
+
+
+def bootstrap_indices(n_seeds: int, n_scenes: int, reps: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    return rng.integers(0, n_seeds, (reps, n_seeds)), rng.integers(0, n_scenes, (reps, n_scenes))
+
+
+def row_stats(x: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95) -> dict[str, float]:
+    """``{mean, std, lo, hi, n_seeds, n_scenes}`` of one row's ``(S, N)`` scores; std over the seeds' means (ddof 1)."""
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    rng = np.random.default_rng(seed)
+    si, ni = bootstrap_indices(*x.shape, reps, rng)
+    rep = _replicates(x, si, ni)
+    q = (1 - level) / 2
+    per_seed = x.mean(1)
+    return {"mean": float(per_seed.mean()), "std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
+            "lo": float(np.quantile(rep, q)), "hi": float(np.quantile(rep, 1 - q)),
+            "seeds": [float(v) for v in per_seed], "n_seeds": int(x.shape[0]), "n_scenes": int(x.shape[1])}
+
+
+def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95) -> dict[str, float]:
+    """Interval of ``mean(b) - mean(a)``: seeds resampled per row, scenes paired. ``outside`` = 0 not in it."""
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"diff_stats: rows score different scene counts ({a.shape[1]} vs {b.shape[1]})")
+    rng = np.random.default_rng(seed)
+    sa, ni = bootstrap_indices(a.shape[0], a.shape[1], reps, rng)
+    sb = rng.integers(0, b.shape[0], (reps, b.shape[0]))
+    rep = _replicates(b, sb, ni) - _replicates(a, sa, ni)
+    q = (1 - level) / 2
+    lo, hi = float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
+    return {"diff": float(b.mean(1).mean() - a.mean(1).mean()), "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
+
+
+def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequence[str] = METRICS, reps: int = 2000,
+                seed: int = 0, compare: str = "pdms") -> dict:
+    """Stats of every row and metric, plus adjacent-row differences of ``compare``.
+
+    ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns
+    ``{"rows": {name: {metric: row_stats}}, "pairs": [{"a", "b", **diff_stats}]}``.
+    """
+    mats = {name: {k: score_matrix(runs, k) for k in metrics} for name, runs in rows.items()}
+    out = {"rows": {n: {k: row_stats(m[k], reps, seed) for k in metrics} for n, m in mats.items()}, "pairs": []}
+    names = list(rows)
+    for a, b in zip(names, names[1:]):
+        out["pairs"].append({"a": a, "b": b, "metric": compare, **diff_stats(mats[a][compare], mats[b][compare], reps, seed)})
+    return out
+
+
+def markdown_table(stats: dict, metrics: Sequence[str] = ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"),
+                   paper: Mapping[str, Mapping[str, float]] | None = None, title: str = "") -> str:
+    """Rows of ``mean ± std [lo, hi]`` x100, the paper's PDMS beside them, then the adjacent-pair verdicts."""
+    paper = paper or {}
+    head = ["row", "seeds"] + [LABELS[k] for k in metrics] + (["PDMS (paper)"] if paper else [])
+    lines = ([f"{title}\n"] if title else []) + ["| " + " | ".join(head) + " |", "|---|---:|" + "---:|" * (len(head) - 2)]
+    for name, st in stats["rows"].items():
+        cells = [name, str(st[metrics[0]]["n_seeds"])]
+        for k in metrics:
+            s = st[k]
+            cell = f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
+            cells.append(f"**{cell}**" if k == "pdms" else cell)
+        if paper:
+            p = paper.get(name, {}).get("pdms")
+            cells.append("" if p is None else f"{p:.1f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    n = next(iter(stats["rows"].values()))[metrics[0]]["n_scenes"] if stats["rows"] else 0
+    lines.append(f"\nValues x100 on {n} test scenes: mean ± std over training seeds, [95 % bootstrap interval over "
+                 "seeds and scenes].\n")
+    for p in stats["pairs"]:
+        verdict = "outside the interval (a real difference)" if p["outside"] else "inside the interval (not resolved)"
+        lines.append(f"- {p['b']} vs {p['a']}: {LABELS.get(p['metric'], p['metric'])} {100 * p['diff']:+.1f} "
+                     f"[{100 * p['lo']:+.1f}, {100 * p['hi']:+.1f}], {verdict}")
+    return "\n".join(lines) + "\n"

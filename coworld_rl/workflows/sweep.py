@@ -1,0 +1,194 @@
+"""``coworld-rl sweep``: reward-ablation sweeps — RL from one start checkpoint for every reward variant × seed.
+
+::
+
+    coworld-rl sweep --rewards pdms,ep-heavy,collision-only --seeds 3 --from runs/tiny/stage3 \\
+        [--data data/tiny] [--out runs/tiny/sweep] [--rl.iterations 10] [--ray-address local|HOST:PORT]
+
+Every trial is the ordinary RL job (``coworld_rl.rl.train.run`` with a :class:`RLConfig` whose
+``reward``, ``seed`` and ``out`` are the trial's), then its planner is scored on the test split
+(every trial on the same scenes) into ``OUT/trials/<variant>-s<seed>/scenes.csv``. The start
+checkpoint is scored once as the ``w/o RL`` row. A trial whose ``trial.json`` holds the same key
+(variant, seed, RL config, start, data) is skipped on re-run.
+
+Outputs: ``OUT/sweep.json`` (per variant and metric: mean, std over seeds, the 95 % two-level
+bootstrap interval; adjacent-pair PDMS differences), ``OUT/sweep.md`` (the table) and
+``OUT/plots/sweep.png`` (sub-metrics per variant with the intervals).
+
+Trials run in this process, one after the other, by default. ``--ray-address local`` runs them as
+Ray Tune trials on this machine, ``--ray-address HOST:PORT`` on a running Ray cluster (the
+optional extra ``ray``: ``pip install 'coworld-rl[ray]'``); the cluster's workers must see the
+same paths (a shared file system), since each trial writes its folder itself.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from coworld_rl.checkpoint import find_checkpoint
+from coworld_rl.config import cli
+from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.rewards.shaping import reward_config
+from coworld_rl.rl.train import RLConfig
+from coworld_rl.rl.train import full as rl_full
+from coworld_rl.rl.train import tiny as rl_tiny
+from coworld_rl.workflows import stats, trials
+
+
+@dataclass
+class SweepConfig:
+    """RL for every reward variant × training seed from one start checkpoint."""
+
+    rewards: str = "pdms,ep-heavy,collision-only"
+    """Comma-separated reward variants (``coworld_rl.rewards.shaping.VARIANTS``) or formulas such as ``nc*dac*(2*ep+ttc)``."""
+    seeds: int = 3
+    """Training seeds per variant (0 .. seeds-1)."""
+    start: Path = Path("runs/tiny/stage3")
+    """Start checkpoint (a Stage 3 run or checkpoint folder); ``--from`` on the command line."""
+    data: Path = Path("data/tiny")
+    """Scene data directory."""
+    out: Path = Path("runs/tiny/sweep")
+    """Sweep folder: ``trials/``, ``sweep.json``, ``sweep.md``, ``plots/``."""
+    rl: RLConfig = field(default_factory=rl_tiny)
+    """RL settings of every trial (``--rl.iterations 10``); ``stage3``, ``data``, ``out``, ``seed``, ``reward`` are set per trial."""
+    split: str = "test"
+    """Split the trials are scored on."""
+    eval_limit: int = 0
+    """Score at most this many scenes (0 = all)."""
+    rl_check_scenes: int = 8
+    """Test scenes of the RL job's own before/after check (the sweep scores every trial itself)."""
+    bootstrap: int = 2000
+    """Bootstrap replicates of the intervals."""
+    ray_address: str = ""
+    """``""`` in-process; ``local`` a local Ray instance; ``HOST:PORT`` a Ray cluster (Ray Tune trials)."""
+    ray_cpus_per_trial: float = 1.0
+    """CPUs Ray reserves per trial."""
+    threads: int = 1
+    """torch threads per trial."""
+
+    def __post_init__(self) -> None:
+        self.start, self.data, self.out = Path(self.start), Path(self.data), Path(self.out)
+        if self.seeds < 1:
+            raise ValueError(f"SweepConfig.seeds must be >= 1, got {self.seeds}")
+        if not self.variants():
+            raise ValueError(f"SweepConfig.rewards names no variant: {self.rewards!r}")
+        for v in self.variants():
+            reward_config(v)  # a bad name or formula fails here, before any training
+        if self.split not in ("val", "test"):
+            raise ValueError(f"SweepConfig.split must be 'val' or 'test', got {self.split!r}")
+        if self.bootstrap < 100:
+            raise ValueError(f"SweepConfig.bootstrap must be >= 100, got {self.bootstrap}")
+
+    def variants(self) -> list[str]:
+        return [v.strip() for v in self.rewards.split(",") if v.strip()]
+
+
+def tiny() -> SweepConfig:
+    return SweepConfig()
+
+
+def full() -> SweepConfig:
+    return SweepConfig(start=Path("runs/full/stage3"), data=Path("data/full"), out=Path("runs/full/sweep"),
+                       rl=rl_full(), threads=0)
+
+
+PRESETS = {"tiny": tiny, "full": full}
+
+
+def slug(variant: str) -> str:
+    """A folder name for a variant: the name itself, or ``formula-<hash>`` for a formula."""
+    if re.fullmatch(r"[a-z0-9-]+", variant):
+        return variant
+    return "formula-" + hashlib.sha256(variant.encode()).hexdigest()[:8]
+
+
+def trial_spec(cfg: SweepConfig, variant: str, seed: int) -> dict[str, Any]:
+    """Everything one trial needs, as plain data (Ray ships it to a worker)."""
+    folder = (cfg.out / "trials" / f"{slug(variant)}-s{seed}").resolve()
+    rl = replace(cfg.rl, stage3=find_checkpoint(cfg.start).resolve(), data=cfg.data.resolve(), out=folder, seed=seed,
+                 reward=reward_config(variant), eval_limit=cfg.rl_check_scenes, threads=cfg.threads or cfg.rl.threads)
+    return {"folder": str(folder), "variant": variant, "seed": seed, "rl": rl, "split": cfg.split,
+            "eval_limit": cfg.eval_limit, "data": str(cfg.data.resolve())}
+
+
+def run_one(spec: dict[str, Any]) -> list[dict]:
+    """One trial (RL, then score the RL planner); skipped when already finished with the same key."""
+    from coworld_rl.models.registry import planner_from_checkpoint
+    from coworld_rl.rl.train import run as rl_run
+
+    rl: RLConfig = spec["rl"]
+    key = trials.trial_key(kind="sweep", variant=spec["variant"], seed=spec["seed"], rl=rl, split=spec["split"],
+                           eval_limit=spec["eval_limit"])
+
+    def work():
+        print(f"\n=== sweep: {spec['variant']} seed {spec['seed']} ===", flush=True)
+        rl_run(rl)
+        scenes = trials.eval_scenes(spec["data"], spec["split"], limit=spec["eval_limit"])
+        return trials.score_rows(planner_from_checkpoint(Path(rl.out) / "rl", rl.device), scenes)
+
+    return trials.run_trial(Path(spec["folder"]), key, work, spec["split"])
+
+
+def _run_ray(cfg: SweepConfig, specs: list[dict]) -> list[list[dict]]:
+    try:
+        import ray
+        from ray import tune
+    except ImportError as e:
+        raise SystemExit("sweep: --ray-address needs Ray Tune (pip install 'coworld-rl[ray]')") from e
+
+    def trainable(config: dict) -> dict:
+        rows = run_one(config["spec"])
+        return {"pdms": sum(r["pdms"] for r in rows) / len(rows)}
+
+    ray.init(address=None if cfg.ray_address == "local" else cfg.ray_address, ignore_reinit_error=True,
+             include_dashboard=False, log_to_driver=True)
+    tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": cfg.ray_cpus_per_trial}),
+                       param_space={"spec": tune.grid_search(specs)},
+                       run_config=tune.RunConfig(name="sweep", storage_path=str((cfg.out / "ray").resolve()), verbose=1))
+    results = tuner.fit()
+    errors = [r.error for r in results if r.error is not None]
+    if errors:
+        raise SystemExit(f"sweep: {len(errors)} Ray trial(s) failed; first: {errors[0]}")
+    # every trial wrote its folder; read them back in the order of the specs
+    return [run_one(s) for s in specs]
+
+
+def run(cfg: SweepConfig) -> dict:
+    from coworld_rl.models.registry import planner_from_checkpoint
+    from coworld_rl.plots.bars import metric_bars
+
+    variants = cfg.variants()
+    specs = [trial_spec(cfg, v, s) for v in variants for s in range(cfg.seeds)]
+    scenes = trials.eval_scenes(cfg.data, cfg.split, limit=cfg.eval_limit)
+    start = find_checkpoint(cfg.start).resolve()
+    base_key = trials.trial_key(kind="start", start=start, split=cfg.split, eval_limit=cfg.eval_limit, data=cfg.data.resolve())
+    base = trials.run_trial(cfg.out / "trials" / "start", base_key,
+                            lambda: trials.score_rows(planner_from_checkpoint(start, cfg.rl.device), scenes), cfg.split)
+    rows_of = _run_ray(cfg, specs) if cfg.ray_address else [run_one(s) for s in specs]
+    table_rows: dict[str, list] = {"w/o RL (start)": [base]}
+    for i, v in enumerate(variants):
+        table_rows[v] = rows_of[i * cfg.seeds:(i + 1) * cfg.seeds]
+    st = stats.table_stats(table_rows, reps=cfg.bootstrap)
+    title = (f"Reward sweep from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
+             f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`.")
+    text = stats.markdown_table(st, title=title)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(cfg.out / "sweep.json", {"start": str(start), "variants": variants, "seeds": cfg.seeds,
+                                               "rl": trials.trial_key(rl=cfg.rl)["rl"], **st})
+    atomic_write_bytes(cfg.out / "sweep.md", text.encode())
+    metric_bars(st["rows"], cfg.out / "plots" / "sweep.png", title="Reward sweep: test sub-metrics per variant")
+    print("\n" + text)
+    return st
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = ["--start" if a == "--from" else ("--start=" + a[7:] if a.startswith("--from=") else a)
+            for a in (sys.argv[1:] if argv is None else argv)]
+    cfg = cli(PRESETS, args, prog="coworld-rl sweep", description=__doc__.split("\n\n")[0])
+    run(cfg)
+    return 0

@@ -1,0 +1,75 @@
+"""Pieces the sweep and the ablations share: score a checkpoint on a split into per-scene rows,
+and keep those rows beside the trial so a re-run skips finished work.
+
+A finished trial is a folder with ``trial.json`` (``{"key": ..., "summary": ...}``) and
+``scenes.csv`` (one row per scene, :func:`coworld_rl.eval.evaluate.write_csv`). The key is the
+JSON of everything that defines the trial; a different key re-runs it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from coworld_rl.checkpoint import to_jsonable
+from coworld_rl.data import atomic_write_json, load_scenes, resolve_subset
+
+
+def eval_scenes(data: Path | str, split: str, subset: str = "auto", limit: int = 0):
+    """The scenes every row of a table is scored on (the same for every row: paired statistics)."""
+    scenes = load_scenes(data, split, resolve_subset(data, subset), limit=limit or None)
+    if not scenes:
+        raise SystemExit(f"{data}: no scenes in split {split!r} subset {subset!r}")
+    return scenes
+
+
+def score_rows(planner, scenes, batch_size: int = 64) -> list[dict[str, Any]]:
+    """Per-scene rows (``scenes.csv`` dicts) of a planner object on ``scenes``."""
+    from coworld_rl.eval.evaluate import score_planner
+
+    was = getattr(planner, "training", False)
+    if hasattr(planner, "eval"):
+        planner.eval()
+    rows = score_planner(planner, scenes, batch_size, progress=False)
+    if hasattr(planner, "train"):
+        planner.train(was)
+    return rows
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    with open(path) as f:
+        return [{k: (v if k in ("scene_id", "scenario", "variant") else float(v)) for k, v in r.items()}
+                for r in csv.DictReader(f)]
+
+
+def trial_key(**parts: Any) -> dict:
+    return json.loads(json.dumps(to_jsonable(parts), sort_keys=True))
+
+
+def finished(folder: Path, key: dict) -> list[dict[str, Any]] | None:
+    """The stored rows when ``folder`` holds a finished trial with this key, else None."""
+    try:
+        meta = json.loads((folder / "trial.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if meta.get("key") != key or not (folder / "scenes.csv").is_file():
+        return None
+    return read_rows(folder / "scenes.csv")
+
+
+def run_trial(folder: Path, key: dict, work: Callable[[], Sequence[dict[str, Any]]], split: str = "test") -> list[dict]:
+    """Rows of a trial: stored ones when finished with the same key, else ``work()`` (then stored)."""
+    from coworld_rl.eval.evaluate import summarize, write_csv
+
+    rows = finished(folder, key)
+    if rows is not None:
+        print(f"  {folder}: finished, skipped", flush=True)
+        return rows
+    rows = list(work())
+    folder.mkdir(parents=True, exist_ok=True)
+    write_csv(folder / "scenes.csv", rows)
+    summary, extras = summarize(rows, folder.name, split)
+    atomic_write_json(folder / "trial.json", {"key": key, "summary": summary, "extras": extras})
+    return read_rows(folder / "scenes.csv")  # the stored precision, as a re-run reads it
