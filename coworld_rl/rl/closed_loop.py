@@ -1,0 +1,485 @@
+"""``coworld-rl rl --mode closed-loop``: PPO on HMEF's denoising chain in the live PlanningEnv.
+
+The planner drives ``coworld/Planning-v0`` (envs/planning.py): every env step it sees an
+observation (ego frame, history, speed, acceleration, command), plans an (8, 3) ego-frame
+trajectory with the Flow-GRPO SDE chain (:class:`~coworld_rl.rl.policy.FlowSDEPolicy`), the ego
+tracks its first 0.5 s, and the env pays a PDMS-shaped step reward. One iteration::
+
+    collector (TorchRL; ``workers`` processes, or in-process for 0)
+        ChainActor: obs -> frozen VLM + teachers -> features -> SDE chain
+                    -> action (8, 3) m, chain (K+1, 8, 3) normalised, action_log_prob (K,)
+        -> a rollout of ``frames_per_batch`` env steps, time last
+    features of s_t and s_{t+1} (frozen, no grad) -> critic V -> GAE over env steps (value.py)
+    env-step advantage A_t -> per denoising step A_t·γ_d^{K−1−k} (DPPO's two-level MDP, value.py)
+    epochs × minibatches of env steps: ClosedLoopPPOLoss (clipped chain ratio + KL to the frozen
+    start + value loss), AdamW on the actor and the critic (two learning rates)
+    -> collector.update_policy_weights_()
+
+The env never imports models: observations reach the models only through :func:`observation_batch`.
+``OUT/rl-closed/checkpoint`` (stage ``rl-closed``, parent = the start checkpoint: a Stage 3 or an
+open-loop ``rl`` checkpoint) holds the actor (``actor.*``) and critic (``critic.*``) weights and is
+written atomically every ``ckpt_every`` iterations with the optimiser, the iteration and the RNG
+states; a killed run resumes there. It loads as a planner through the registry (deterministic ODE).
+
+Reproducibility: each iteration's collection is seeded from ``(seed, iteration)`` (env seeds and
+the policy's sampling noise, ``reset_at_each_iter``), so with ``workers = 0`` a resumed run
+repeats the uninterrupted run exactly. With workers the seeds are the same but the asynchronous
+collector's batch order is not, so runs are reproducible only statistically.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
+from coworld_rl.config import seed_everything
+from coworld_rl.data import SceneBatch, atomic_write_json
+from coworld_rl.models.hmef import HMEFFeatures, concat_features
+from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
+from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
+from coworld_rl.runlog import MetricsLogger
+from coworld_rl.trainer import sum_losses
+
+STAGE = "rl-closed"
+
+
+@dataclass
+class PPOConfig:
+    """Closed-loop PPO over the chain (DPPO's two-level MDP; see coworld_rl/rl/value.py)."""
+
+    gamma: float = 0.9
+    """Env-step discount (one step = 0.5 s; 0.9 ≈ a 5 s horizon)."""
+    lmbda: float = 0.9
+    """GAE λ over env steps."""
+    gamma_denoise: float = 0.8
+    """Denoising discount: denoising step k of an env step gets A_t·γ_d^{K−1−k}."""
+    clip_epsilon: float = 0.2
+    """PPO clip on the per-step ratio of the summed 24-dim log-density."""
+    kl_coef: float = 0.01
+    """β of the exact KL between the actor's and the frozen start's step Gaussians."""
+    vf_coef: float = 0.5
+    """Weight of ½·(V − R)²."""
+    value_clip: float = 0.0
+    """PPO2 value clipping around the rollout's value (0 = off)."""
+    normalize_advantage: bool = True
+    """Standardise A over each iteration's batch (DPPO does)."""
+    epochs: int = 2
+    """Passes over one iteration's env steps."""
+    minibatch: int = 32
+    """Env steps per gradient step (each with all K denoising steps)."""
+    lr: float = 3e-5
+    """AdamW learning rate of the actor (the HMEF head)."""
+    critic_lr: float = 1e-3
+    """AdamW learning rate of the critic."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip (actor and critic separately)."""
+    critic_warmup: int = 1
+    """First iterations that train only the critic (a random critic gives random advantages)."""
+
+    def __post_init__(self) -> None:
+        for name in ("gamma", "lmbda", "gamma_denoise"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"PPOConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("epochs", "minibatch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass
+class ClosedLoopConfig:
+    """Closed-loop PPO fine-tuning of a Stage 3 (or open-loop RL) planner in PlanningEnv."""
+
+    start: Path = Path("runs/tiny/stage3")
+    """Checkpoint (or run folder) to fine-tune: a Stage 3 or an open-loop ``rl`` checkpoint."""
+    out: Path = Path("runs/tiny")
+    """Run folder; this job writes ``OUT/rl-closed``."""
+    env_id: str = "coworld/Planning-v0"
+    """Gymnasium id of the env (``module:Id`` imports ``module`` first)."""
+    env_kwargs: str = "{}"
+    """JSON object of keyword arguments for ``gymnasium.make`` (e.g. ``{"family": "highway"}``)."""
+    workers: int = 2
+    """Collector processes (MultiAsyncCollector, one env each); 0 collects in this process."""
+    iterations: int = 8
+    """PPO iterations (collect → advantages → update)."""
+    frames_per_batch: int = 64
+    """Env steps per iteration (per worker batch with workers)."""
+    max_frames_per_traj: int = 0
+    """Cut episodes after this many steps (0 = the env's own horizon)."""
+    sde: SDEConfig = field(default_factory=SDEConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    feature_batch: int = 32
+    """Observations per batch when computing frozen features for the update."""
+    eval_episodes: int = 0
+    """Closed-loop evaluation of the start and the result on this many held-out episodes per family
+    (coworld_rl.eval.closed_loop; 0 = skip)."""
+    ckpt_every: int = 1
+    """Iterations between checkpoints (the last always writes one)."""
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1
+    """torch CPU threads of the learner (0 keeps torch's default); workers use 1."""
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "frames_per_batch", "feature_batch", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ClosedLoopConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("workers", "max_frames_per_traj", "eval_episodes", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"ClosedLoopConfig.{name} must be >= 0, got {getattr(self, name)}")
+        try:
+            kw = json.loads(self.env_kwargs)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"ClosedLoopConfig.env_kwargs is not JSON: {self.env_kwargs!r} ({e})") from e
+        if not isinstance(kw, dict):
+            raise ValueError(f"ClosedLoopConfig.env_kwargs must be a JSON object, got {self.env_kwargs!r}")
+
+
+def tiny() -> ClosedLoopConfig:
+    return ClosedLoopConfig()
+
+
+def full() -> ClosedLoopConfig:
+    return ClosedLoopConfig(start=Path("runs/full/stage3"), out=Path("runs/full"), workers=8, iterations=200,
+                            frames_per_batch=256, ppo=PPOConfig(minibatch=64, epochs=4), device="cuda", threads=0)
+
+
+PRESETS = {"tiny": tiny, "full": full}
+
+
+# ----------------------------------------------------------------------------------- observations
+def _command_index(cmd: torch.Tensor) -> torch.Tensor:
+    """(B,) or (B, 1) int, or (B, 4) one-hot (torchrl's Discrete encoding) -> (B,) int64."""
+    if cmd.ndim == 2 and cmd.shape[-1] > 1:
+        return cmd.float().argmax(-1)
+    return cmd.reshape(cmd.shape[0]).long()
+
+
+def observation_batch(obs: TensorDict) -> SceneBatch:
+    """A flat ``[B]`` TensorDict of env observations -> the SceneBatch fields HMEF's frozen models read.
+
+    Reads ``history_frames (B, H, 3, h, w)`` (or ``image (B, 3, h, w)``; channels-last is accepted)
+    uint8, ``history (B, H, 3)``, ``velocity (B, 2)``, ``acceleration (B, 2)``, ``command``.
+    """
+    keys = set(obs.keys())
+    if "history_frames" in keys:
+        frames = obs["history_frames"]
+    elif "image" in keys:
+        frames = obs["image"][:, None]
+    else:
+        raise KeyError(f"observation_batch: the observation has no 'history_frames' or 'image' (keys {sorted(keys)})")
+    if frames.shape[-1] == 3 and frames.shape[-3] != 3:
+        frames = frames.movedim(-1, -3)
+    missing = [k for k in ("history", "velocity", "acceleration", "command") if k not in keys]
+    if missing:
+        raise KeyError(f"observation_batch: the observation lacks {missing} (keys {sorted(keys)})")
+    b = obs.batch_size[0]
+    tensors = {"history_frames": frames.to(torch.uint8), "history": obs["history"].float(),
+               "velocity": obs["velocity"].float(), "acceleration": obs["acceleration"].float(),
+               "command": _command_index(obs["command"])}
+    return SceneBatch([None] * b, tensors)
+
+
+@torch.no_grad()
+def observation_features(planner, obs: TensorDict, batch_size: int) -> HMEFFeatures:
+    """Frozen features of a flat ``[N]`` observation TensorDict, in chunks (ctx padded by concat)."""
+    parts = [planner.features(observation_batch(obs[i:i + batch_size])).to("cpu")
+             for i in range(0, obs.batch_size[0], batch_size)]
+    return concat_features(parts)
+
+
+class ChainActor(TensorDictModuleBase):
+    """The collector's policy: observation -> one SDE chain of the actor.
+
+    Writes ``action (*B, 8, 3)`` (metres, ego frame), ``chain (*B, K+1, 8, 3)`` (normalised) and
+    ``action_log_prob (*B, K)``. The actor runs in eval mode (no dropout), so the stored
+    log-probs are exactly what :meth:`FlowSDEPolicy.log_prob` recomputes.
+    """
+
+    def __init__(self, policy: FlowSDEPolicy, obs_keys: list[str]):
+        super().__init__()
+        self.policy = policy
+        self.in_keys = list(obs_keys)
+        self.out_keys = ["action", "chain", "action_log_prob"]
+
+    @torch.no_grad()
+    def forward(self, td: TensorDict) -> TensorDict:
+        lead = td.batch_size
+        flat = td.reshape(-1) if len(lead) != 1 else td
+        self.policy.actor.eval()
+        feats = self.policy.planner.features(observation_batch(flat.select(*self.in_keys)))
+        traj, chain, lp = self.policy.sample(feats, 1)
+        out = {"action": traj[:, 0].float(), "chain": chain[:, 0], "action_log_prob": lp[:, 0]}
+        for k, v in out.items():
+            td.set(k, v.reshape(*lead, *v.shape[1:]).to(td.device) if td.device is not None else v.reshape(*lead, *v.shape[1:]))
+        return td
+
+
+# ----------------------------------------------------------------------------------- env and collector
+def make_env(env_id: str, env_kwargs: str, threads: int = 1):
+    """TorchRL env on the Gymnasium env (runs in the collector worker; imports no models)."""
+    import gymnasium as gym
+    from torchrl.envs import GymWrapper
+
+    if threads:
+        torch.set_num_threads(threads)
+    if env_id.startswith("coworld/"):
+        import coworld_rl.envs.planning  # noqa: F401  (registers coworld/Planning-v0)
+    return GymWrapper(gym.make(env_id, **json.loads(env_kwargs)))
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    return (seed * 1_000_003 + iteration * 7919) % (2**31 - 1)
+
+
+def make_collector(cfg: ClosedLoopConfig, actor: ChainActor, total_frames: int, seed: int):
+    """workers = 0: torchrl's in-process Collector; else MultiAsyncCollector, one env per worker."""
+    from torchrl.collectors import Collector, MultiAsyncCollector
+
+    env_fn = functools.partial(make_env, cfg.env_id, cfg.env_kwargs, 1)
+    common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, reset_at_each_iter=True,
+                  max_frames_per_traj=cfg.max_frames_per_traj or None, auto_register_policy_transforms=False)
+    if cfg.workers == 0:
+        collector = Collector(env_fn(), actor, **common)
+    else:
+        collector = MultiAsyncCollector([env_fn] * cfg.workers, actor, **common)
+    collector.set_seed(seed)
+    return collector
+
+
+# ----------------------------------------------------------------------------------- advantages
+def _next_is_following(batch: TensorDict) -> torch.Tensor:
+    """``[..., T]`` bool: s_{t+1} is the observation of step t+1 of the same rollout row (so its
+    value need not be computed twice)."""
+    done = batch["next", "done"].squeeze(-1)
+    same = torch.zeros_like(done)
+    ids = batch.get(("collector", "traj_ids"), None)
+    cont = ~done[..., :-1]
+    if ids is not None:
+        cont = cont & (ids[..., :-1] == ids[..., 1:])
+    same[..., :-1] = cont
+    return same
+
+
+@torch.no_grad()
+def rollout_tensordict(batch: TensorDict, policy: FlowSDEPolicy, critic: ValueHead, obs_keys: list[str],
+                       cfg: ClosedLoopConfig) -> tuple[TensorDict, dict[str, float]]:
+    """Collected batch ``[..., T]`` -> the flat ``[N]`` training TensorDict of ClosedLoopPPOLoss.
+
+    Computes the frozen features of every s_t (and of the s_{t+1} that are not the next row's s_t),
+    V, GAE over env steps, and (optionally) standardised advantages.
+    """
+    shape = batch.batch_size
+    flat = batch.reshape(-1)
+    feats = observation_features(policy.planner, flat.select(*obs_keys), cfg.feature_batch)
+    v = critic(feats).view(shape)
+    follow = _next_is_following(batch)
+    v_next = torch.zeros_like(v)
+    v_next[..., :-1] = v[..., 1:]
+    need = ~follow.reshape(-1)
+    if need.any():
+        nf = observation_features(policy.planner, flat["next"].select(*obs_keys)[need], cfg.feature_batch)
+        v_next.view(-1)[need] = critic(nf)
+    batch.set("state_value", v[..., None])
+    batch.set(("next", "state_value"), v_next[..., None])
+    env_step_gae(batch, cfg.ppo.gamma, cfg.ppo.lmbda)
+    adv = batch["advantage"].reshape(-1)
+    logs = {"rollout/advantage_std": float(adv.std()), "rollout/value_mean": float(v.mean())}
+    if cfg.ppo.normalize_advantage and adv.numel() > 1:
+        adv = (adv - adv.mean()) / adv.std().clamp_min(1e-6)
+    td = TensorDict({"chain": flat["chain"], "action_log_prob": flat["action_log_prob"], "advantage": adv,
+                     "value_target": batch["value_target"].reshape(-1), "state_value": v.reshape(-1),
+                     "features": TensorDict(feats.tensors(), batch_size=[flat.batch_size[0]])},
+                    batch_size=[flat.batch_size[0]])
+    return td, logs
+
+
+def rollout_logs(batch: TensorDict) -> dict[str, float]:
+    """Step reward, completed-episode return / length and termination rate of one batch."""
+    r = batch["next", "reward"].reshape(-1).float()
+    done = batch["next", "done"].reshape(-1)
+    term = batch["next", "terminated"].reshape(-1)
+    logs = {"rollout/step_reward": float(r.mean()), "rollout/episodes_done": float(done.sum()),
+            "rollout/terminated_rate": float(term.float().sum() / done.float().sum().clamp_min(1))}
+    ids = batch.get(("collector", "traj_ids"), None)
+    if ids is not None and done.any():
+        ids = ids.reshape(-1)
+        ended = ids[done].unique()
+        rets = torch.stack([r[ids == i].sum() for i in ended])
+        lens = torch.stack([(ids == i).sum() for i in ended]).float()
+        logs["rollout/episode_return"], logs["rollout/episode_len"] = float(rets.mean()), float(lens.mean())
+    return logs
+
+
+# ----------------------------------------------------------------------------------- update
+def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: TensorDict, cfg: ClosedLoopConfig,
+           generator: torch.Generator, critic_only: bool) -> dict[str, float]:
+    """``epochs`` passes of minibatch updates; returns the mean of every logged entry."""
+    actor_params = [p for p in loss_module.chain_loss.policy.actor.parameters() if p.requires_grad]
+    critic_params = list(loss_module.critic.parameters())
+    sums: dict[str, list[float]] = {}
+    for _ in range(cfg.ppo.epochs):
+        order = torch.randperm(td.batch_size[0], generator=generator)
+        for start in range(0, len(order), cfg.ppo.minibatch):
+            out = loss_module(td[order[start:start + cfg.ppo.minibatch]])
+            terms = dict(out.items())
+            if critic_only:
+                terms = {"loss_value": terms["loss_value"]}
+            optim.zero_grad(set_to_none=True)
+            sum_losses(terms).backward()
+            gn_a = torch.nn.utils.clip_grad_norm_(actor_params, cfg.ppo.grad_clip) if not critic_only else torch.zeros(())
+            gn_c = torch.nn.utils.clip_grad_norm_(critic_params, cfg.ppo.grad_clip)
+            optim.step()
+            for k, v in out.items():
+                sums.setdefault(k, []).append(float(v.detach()))
+            sums.setdefault("grad_norm_actor", []).append(float(gn_a))
+            sums.setdefault("grad_norm_critic", []).append(float(gn_c))
+    return {f"train/{k}": sum(v) / len(v) for k, v in sums.items()}
+
+
+# ----------------------------------------------------------------------------------- checkpoints
+def _rng_state() -> dict:
+    np_state = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]),
+            "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)), "numpy_pos": int(np_state[2])}
+
+
+def _set_rng_state(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    random.setstate((3, tuple(int(x) for x in s["python"]), None))
+    np.random.set_state(("MT19937", s["numpy_keys"].numpy().astype(np.uint32), s["numpy_pos"], 0, 0.0))
+
+
+def load_planner(path: Path | str, device: str = "cpu"):
+    """Registry entry for stage "rl-closed": the start checkpoint's planner (Stage 3 or rl, through
+    the registry) with this checkpoint's fine-tuned HMEF weights."""
+    from coworld_rl.checkpoint import CheckpointError
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    ckpt = load_checkpoint(find_checkpoint(path), stage=STAGE)
+    parent = ckpt.meta.get("parent")
+    if not parent or not Path(parent).exists():
+        raise CheckpointError(f"{ckpt.path / 'meta.json'}: field 'parent' (the start checkpoint) is {parent!r}, which does not exist")
+    planner = planner_from_checkpoint(parent, device)
+    state = {k[len("actor."):]: v for k, v in ckpt.state_dict.items() if k.startswith("actor.")}
+    missing, unexpected = planner.hmef.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{ckpt.path / 'model.safetensors'}: weights do not fit the parent HMEF "
+                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+    return planner.eval()
+
+
+def closed_loop_eval(planner, cfg: ClosedLoopConfig) -> dict | None:
+    """h4a's closed-loop evaluation on held-out seeds (None when it is off or not available)."""
+    if not cfg.eval_episodes:
+        return None
+    from coworld_rl.eval.closed_loop import evaluate_planner
+
+    return evaluate_planner(planner, episodes=cfg.eval_episodes, seed=cfg.seed, **json.loads(cfg.env_kwargs))
+
+
+# ----------------------------------------------------------------------------------- the loop
+def run(cfg: ClosedLoopConfig) -> dict:
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    run_dir = Path(cfg.out) / STAGE
+    ckpt_dir = run_dir / "checkpoint"
+    start_ckpt = find_checkpoint(cfg.start).resolve()
+    planner = planner_from_checkpoint(start_ckpt, cfg.device)
+    policy = FlowSDEPolicy(planner, cfg.sde).to(cfg.device)
+    policy.actor.eval().requires_grad_(True)  # eval: no dropout, so stored log-probs are exact
+    critic = ValueHead(policy.actor.dims).to(cfg.device)
+    loss_module = ClosedLoopPPOLoss(policy, critic, cfg.ppo.clip_epsilon, cfg.ppo.kl_coef, cfg.ppo.gamma_denoise,
+                                    cfg.ppo.vf_coef, cfg.ppo.value_clip)
+    optim = torch.optim.AdamW([{"params": [p for p in policy.actor.parameters() if p.requires_grad], "lr": cfg.ppo.lr},
+                               {"params": list(critic.parameters()), "lr": cfg.ppo.critic_lr}], weight_decay=0.0)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n")
+
+    start, before = 0, None
+    if (ckpt_dir / "trainer.pt").is_file():
+        ck = load_checkpoint(ckpt_dir, stage=STAGE)
+        policy.actor.load_state_dict({k[6:]: v for k, v in ck.state_dict.items() if k.startswith("actor.")})
+        critic.load_state_dict({k[7:]: v for k, v in ck.state_dict.items() if k.startswith("critic.")})
+        state = ck.trainer_state()
+        optim.load_state_dict(state["optim"])
+        gen.set_state(state["generator"])
+        _set_rng_state(state["rng"])
+        start = int(state["iteration"])
+        before = ck.meta["metrics"].get("before")
+        print(f"{STAGE}: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
+    if before is None:
+        before = closed_loop_eval(planner, cfg)
+
+    def save(it: int, after: dict | None = None) -> None:
+        state = {f"actor.{k}": v for k, v in policy.actor.state_dict().items()}
+        state.update({f"critic.{k}": v for k, v in critic.state_dict().items()})
+        save_checkpoint(ckpt_dir, state_dict=state, config=cfg, stage=STAGE, step=it, parent=start_ckpt,
+                        metrics={"before": before, "after": after},
+                        trainer_state={"optim": optim.state_dict(), "iteration": torch.tensor(it),
+                                       "generator": gen.get_state(), "rng": _rng_state()})
+
+    logger = MetricsLogger(run_dir, resume_step=start if start else None)
+    obs_keys = None
+    if start < cfg.iterations:
+        probe = make_env(cfg.env_id, cfg.env_kwargs, 0)
+        obs_keys = [k for k in probe.observation_spec.keys() if isinstance(k, str)]
+        probe.close()
+        actor = ChainActor(policy, obs_keys)
+        total = (cfg.iterations - start) * cfg.frames_per_batch
+        collector = make_collector(cfg, actor, total, iteration_seed(cfg.seed, start))
+        stream = iter(collector)
+        bar = tqdm(total=cfg.iterations, initial=start, desc=STAGE, dynamic_ncols=True, leave=False)
+        for it in range(start, cfg.iterations):
+            t0 = time.time()
+            if cfg.workers == 0:  # in-process: this iteration's envs and noise depend on (seed, it) only
+                collector.set_seed(iteration_seed(cfg.seed, it))
+                torch.manual_seed(iteration_seed(cfg.seed, it))
+            batch = next(stream)
+            t1 = time.time()
+            logs = rollout_logs(batch)
+            td, adv_logs = rollout_tensordict(batch, policy, critic, obs_keys, cfg)
+            logs.update(adv_logs)
+            logs.update(update(loss_module, optim, td, cfg, gen, critic_only=it < cfg.ppo.critic_warmup))
+            collector.update_policy_weights_()
+            logs["time/collect_s"], logs["time/update_s"] = t1 - t0, time.time() - t1
+            logger.log(it + 1, **logs)
+            bar.update(1)
+            bar.set_postfix(reward=f"{logs['rollout/step_reward']:.3f}")
+            if (it + 1) % cfg.ckpt_every == 0 and it + 1 < cfg.iterations:
+                save(it + 1)
+        bar.close()
+        collector.shutdown()
+    policy.actor.eval()
+    after = closed_loop_eval(planner, cfg)
+    save(cfg.iterations, after)
+    logger.close()
+    result = {"start": str(start_ckpt), "iterations": cfg.iterations, "before": before, "after": after}
+    atomic_write_json(run_dir / "summary.json", result)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    from coworld_rl.config import cli
+
+    cfg = cli(PRESETS, argv, prog="coworld-rl rl --mode closed-loop", description=__doc__.split("\n\n")[0])
+    run(cfg)
+    return 0

@@ -1,0 +1,184 @@
+"""Closed-loop PPO over the HMEF chain: GAE by hand, ratio 1 before any update, one iteration end to
+end on a tiny stand-in env with fake frozen models, and an exact resume."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from tensordict import TensorDict
+
+from coworld_rl.models import hmef as H
+from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
+from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
+from test_hmef import fake_features, make_model
+
+TINY_ID = "cwtest/TinyPlanning-v0"
+
+
+class TinyPlanningEnv(gym.Env):
+    """Stand-in with PlanningEnv's interface: Dict observation, (8, 3) ego-frame plan as action.
+
+    The ego drives along a straight lane at the plan's first-pose speed; reward = staying near the
+    centreline (1 − |y|/4, clipped) — it terminates beyond |y| > 4 m and truncates after 6 steps.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, horizon: int = 6):
+        self.horizon = horizon
+        self.observation_space = spaces.Dict({
+            "history_frames": spaces.Box(0, 255, (4, 3, 16, 16), np.uint8),
+            "history": spaces.Box(-np.inf, np.inf, (4, 3), np.float32),
+            "velocity": spaces.Box(-np.inf, np.inf, (2,), np.float32),
+            "acceleration": spaces.Box(-np.inf, np.inf, (2,), np.float32),
+            "command": spaces.Discrete(4),
+        })
+        self.action_space = spaces.Box(-200.0, 200.0, (8, 3), np.float32)
+
+    def _obs(self):
+        frames = np.full((4, 3, 16, 16), int(np.clip(100 + 20 * self.y, 0, 255)), np.uint8)
+        hist = np.stack([np.arange(-3, 1) * 0.5 * self.v, np.full(4, self.y), np.zeros(4)], -1).astype(np.float32)
+        return {"history_frames": frames, "history": hist, "velocity": np.array([self.v, 0.0], np.float32),
+                "acceleration": np.zeros(2, np.float32), "command": 1}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.y, self.v = 0, float(self.np_random.uniform(-1, 1)), float(self.np_random.uniform(5, 15))
+        return self._obs(), {}
+
+    def step(self, action):
+        a = np.asarray(action, np.float32)
+        self.t += 1
+        self.y += float(np.clip(a[0, 1], -3, 3))
+        self.v = float(np.clip(a[0, 0] / 0.5, 0, 30))
+        reward = float(np.clip(1 - abs(self.y) / 4, 0, 1))
+        terminated = abs(self.y) > 4
+        return self._obs(), reward, terminated, self.t >= self.horizon, {"rewards": {"centre": reward}}
+
+
+if TINY_ID not in gym.registry:
+    gym.register(TINY_ID, entry_point=TinyPlanningEnv)
+
+
+# ----------------------------------------------------------------------------------- GAE
+def test_gae_over_a_tiny_rollout_matches_a_hand_computation():
+    v = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])
+    v_next = torch.tensor([2.0, 9.0, 4.0, 7.0, 6.0])
+    r = torch.tensor([1.0, 0.5, 1.0, 0.0, 2.0])
+    # step 1 ends by termination (no bootstrap), step 3 by truncation (bootstrap from V(s_4') = 7)
+    term = torch.tensor([False, True, False, False, False])
+    done = torch.tensor([False, True, False, True, False])
+    td = TensorDict({"state_value": v[:, None],
+                     "next": {"state_value": v_next[:, None], "reward": r[:, None], "done": done[:, None],
+                              "terminated": term[:, None]}}, [5])
+    g, lam = 0.9, 0.8
+    env_step_gae(td, g, lam)
+    delta = [1 + g * 2 - 1, 0.5 - 2, 1 + g * 4 - 3, 0 + g * 7 - 4, 2 + g * 6 - 5]
+    a4 = delta[4]
+    a3 = delta[3]  # done: the recursion stops here
+    a2 = delta[2] + g * lam * a3
+    a1 = delta[1]
+    a0 = delta[0] + g * lam * a1
+    expected = torch.tensor([a0, a1, a2, a3, a4])
+    torch.testing.assert_close(td["advantage"].squeeze(-1), expected)
+    torch.testing.assert_close(td["value_target"].squeeze(-1), expected + v)
+
+
+# ----------------------------------------------------------------------------------- loss
+def test_first_minibatch_ratio_is_one_and_the_denoising_spread_is_dppo():
+    feats = fake_features(6)
+    planner = H.HMEFPlanner(make_model(feats), steps=4)
+    policy = FlowSDEPolicy(planner, SDEConfig(steps=4, noise_level=0.3))
+    critic = ValueHead(policy.actor.dims)
+    loss = ClosedLoopPPOLoss(policy, critic, clip_epsilon=0.2, kl_coef=0.1, gamma_denoise=0.5, vf_coef=0.5)
+    _, chain, lp = policy.sample(feats, 1, generator=torch.Generator().manual_seed(0))
+    adv = torch.tensor([1.0, -1.0, 0.5, 2.0, -0.3, 0.0])
+    target = torch.linspace(-1, 1, 6)
+    td = TensorDict({"chain": chain[:, 0], "action_log_prob": lp[:, 0], "advantage": adv, "value_target": target,
+                     "state_value": torch.zeros(6), "features": TensorDict(feats.tensors(), [6])}, [6])
+    out = loss(td)
+    assert float(out["ratio_mean"]) == pytest.approx(1.0, abs=1e-4) and float(out["clip_fraction"]) == 0
+    assert float(out["ratio_max"]) == pytest.approx(1.0, abs=1e-3)
+    # ρ = 1: the surrogate is the advantage spread over the K = 4 steps as A·γ_d^{K−1−k}
+    spread = adv[:, None] * torch.tensor([0.125, 0.25, 0.5, 1.0])
+    assert float(out["loss_policy"].detach()) == pytest.approx(float(-spread.mean()), abs=1e-4)
+    assert float(out["loss_kl"].detach()) == pytest.approx(0.0, abs=1e-8)
+    with torch.no_grad():
+        v = critic(feats)
+    assert float(out["loss_value"].detach()) == pytest.approx(float(0.25 * ((v - target) ** 2).mean()), rel=1e-4)
+    (out["loss_policy"] + out["loss_value"]).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.actor.parameters())
+    assert all(p.grad is not None for p in critic.parameters())
+    assert all(p.grad is None for p in policy.base.parameters())
+
+
+# ----------------------------------------------------------------------------------- the loop
+@pytest.fixture()
+def stage3_ckpt(tmp_path, monkeypatch):
+    from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
+
+    from coworld_rl.pretrain import stage3
+    from coworld_rl.testing import synthetic_scenes
+
+    train = synthetic_scenes(16, seed=1, image_size=16)
+    test = [s.replace(split="test") for s in synthetic_scenes(4, seed=2, image_size=16)]
+    data = write_data_and_fake_parents(tmp_path, train, test)
+    with pytest.warns(UserWarning):
+        stage3.train(_cfg(tmp_path, data, 2), FakeVLM.from_checkpoint(None), FakeTeachers())
+    use_fake_frozen_models(monkeypatch)
+    return tmp_path / "runs" / "stage3"
+
+
+def _cl_cfg(start, out, iters):
+    from coworld_rl.rl.closed_loop import ClosedLoopConfig, PPOConfig
+
+    return ClosedLoopConfig(start=start, out=out, env_id=TINY_ID, workers=0, iterations=iters, frames_per_batch=8,
+                            sde=SDEConfig(steps=3), ppo=PPOConfig(epochs=1, minibatch=4, critic_warmup=1, lr=1e-3),
+                            feature_batch=4, threads=1, seed=3)
+
+
+def _rows(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_closed_loop_iterations_run_resume_exactly_and_load(stage3_ckpt, tmp_path):
+    from coworld_rl.checkpoint import load_checkpoint
+    from coworld_rl.models.registry import planner_from_checkpoint
+    from coworld_rl.rl.closed_loop import ChainActor, make_env, observation_batch, run
+
+    straight = run(_cl_cfg(stage3_ckpt, tmp_path / "a", 2))
+    assert straight["iterations"] == 2
+    rows = _rows(tmp_path / "a" / "rl-closed")
+    assert [r["step"] for r in rows if "rollout/step_reward" in r] == [1, 2]
+    assert 0 <= rows[0]["rollout/step_reward"] <= 1
+    assert "train/loss_value" in rows[0] and "train/loss_policy" in rows[-1] and "train/approx_kl" in rows[-1]
+
+    run(_cl_cfg(stage3_ckpt, tmp_path / "b", 1))
+    run(_cl_cfg(stage3_ckpt, tmp_path / "b", 2))  # resumes at iteration 1
+    rows_b = _rows(tmp_path / "b" / "rl-closed")
+    assert [r["step"] for r in rows_b if "rollout/step_reward" in r] == [1, 2]
+    a = load_checkpoint(tmp_path / "a" / "rl-closed" / "checkpoint", stage="rl-closed")
+    b = load_checkpoint(tmp_path / "b" / "rl-closed" / "checkpoint", stage="rl-closed")
+    assert a.meta["step"] == b.meta["step"] == 2
+    for k, v in a.state_dict.items():
+        torch.testing.assert_close(b.state_dict[k], v, msg=f"resumed weights differ at {k}")
+    s3 = load_checkpoint(stage3_ckpt / "checkpoint", stage="stage3")
+    moved = [k for k in s3.state_dict if torch.any(s3.state_dict[k] != a.state_dict.get(f"actor.{k.removeprefix('hmef.')}", s3.state_dict[k]))]
+    assert moved, "closed-loop RL did not change the actor"
+
+    planner = planner_from_checkpoint(tmp_path / "a" / "rl-closed")
+    env = make_env(TINY_ID, "{}")
+    td = env.reset()
+    batch = observation_batch(td.select(*[k for k in env.observation_spec.keys() if isinstance(k, str)]).unsqueeze(0))
+    plan, _ = planner.sample(batch, generator=torch.Generator().manual_seed(0), return_chain=False)
+    assert plan.shape == (1, 8, 3) and torch.isfinite(plan).all()
+    # the collector's policy writes the chain and its per-step log-probs for one unbatched env step
+    actor = ChainActor(FlowSDEPolicy(planner, SDEConfig(steps=3)), ["history_frames", "history", "velocity",
+                                                                     "acceleration", "command"])
+    out = actor(td)
+    assert out["action"].shape == (8, 3) and out["chain"].shape == (4, 8, 3) and out["action_log_prob"].shape == (3,)
