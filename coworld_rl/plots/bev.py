@@ -38,7 +38,7 @@ def _lane_polygon(line: np.ndarray, widths: np.ndarray) -> np.ndarray | None:
 
 def draw_scene(ax, scene: Scene, plans: Mapping[str, np.ndarray] | None = None, samples: np.ndarray | None = None,
                scores: Mapping[str, float] | None = None, future_every: int = 10) -> None:
-    """Draw one scene on ``ax`` (lanes, agents now and every ``future_every`` states, ego, plans)."""
+    """Draw one scene on ``ax`` (lanes, agents now and every ``future_every`` states, ego, plans; PDMS in the title)."""
     for lane, valid, w, on_route in zip(scene.lanes, scene.lanes_valid, scene.lane_widths, scene.lane_on_route):
         poly = _lane_polygon(lane[valid], w[valid])
         if poly is not None:
@@ -61,18 +61,20 @@ def draw_scene(ax, scene: Scene, plans: Mapping[str, np.ndarray] | None = None, 
     all_plans = {"ground truth": scene.future, **(plans or {})}
     for i, (name, traj) in enumerate(all_plans.items()):
         traj = np.concatenate([[[0.0, 0.0, 0.0]], np.asarray(traj)])
-        label = name + (f" (PDMS {100 * scores[name]:.0f})" if scores and name in scores else "")
         ax.plot(traj[:, 0], -traj[:, 1], marker="o", ms=2.5, lw=1.6 if name != "ground truth" else 2.2,
                 ls="-" if name != "ground truth" else ":", color=PLAN_COLORS.get(name, COLORS[(i + 4) % len(COLORS)]),
-                label=label, zorder=6)
+                label=name, zorder=6)
     pts = np.concatenate([np.asarray(t)[:, :2] for t in all_plans.values()] + [np.zeros((1, 2))])
-    lo, hi = pts.min(0) - [15, 12], pts.max(0) + [15, 12]
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(-hi[1], -lo[1])
+    x0, x1 = pts[:, 0].min() - 12, pts[:, 0].max() + 12
+    yc, half = pts[:, 1].mean(), max(np.ptp(pts[:, 1]) / 2 + 8, 0.3 * (x1 - x0))  # a readable, not a sliver, panel
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(-(yc + half), -(yc - half))
     ax.set_aspect("equal")
     ax.grid(False)
-    ax.set_title(f"{scene.scenario}/{scene.variant}\n{scene.scene_id}", fontsize=7)
-    ax.legend(fontsize=6, loc="upper left", framealpha=0.85)
+    ax.tick_params(labelsize=6)
+    sc = " · ".join(f"{k} {100 * v:.0f}" for k, v in (scores or {}).items())
+    ax.set_title(f"{scene.scenario}/{scene.variant}  {scene.scene_id.split('-', 2)[-1]}" + (f"\nPDMS: {sc}" if sc else ""),
+                 fontsize=7)
 
 
 def bev_grid(scenes: Sequence[Scene], path: Path | str, plans: Mapping[str, np.ndarray] | None = None,
@@ -90,9 +92,16 @@ def bev_grid(scenes: Sequence[Scene], path: Path | str, plans: Mapping[str, np.n
             continue
         draw_scene(ax, scenes[i], {k: v[i] for k, v in (plans or {}).items()},
                    None if samples is None else samples[i], {k: float(v[i]) for k, v in (scores or {}).items()})
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    if samples is not None:
+        handles.append(plt.Line2D([], [], color=PLAN_COLORS["w/ RL"], alpha=0.3, lw=0.8))
+        labels.append(f"w/ RL samples (G={samples.shape[1]})")
+    handles += [plt.Rectangle((0, 0), 1, 1, color=COLORS[1]), plt.Rectangle((0, 0), 1, 1, fill=False, ec=COLORS[1])]
+    labels += ["agents at t0", "agents at +1..4 s"]
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     return save(fig, path)
 
 
