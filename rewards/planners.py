@@ -3,6 +3,10 @@
 Each has ``plan(batch) -> (B, T, 3)`` float32 centre poses in the ego frame (``batch`` is a
 ``SceneBatch``, a list of scenes or a :class:`ScoringContext`), deterministic.
 
+Log replay (the expert's future) and PDM-Closed (scores its proposals against the logged agents
+over 0-4 s) are *privileged* (``privileged = True``): they read the whole Scene, so ``eval`` hands
+them Scenes and marks their rows; constant velocity needs only the Observation (the t0 velocity).
+
 PDM-Closed-style (NAVSIM's metric-cache planner, pdms_report §4.5): 15 proposals = IDM along the
 centreline at 5 target-speed fractions (0.2 ... 1.0) x 3 lateral offsets (0, -1, +1 m). The IDM
 leader is the nearest agent ahead inside the proposal's corridor, agents forecast by constant
@@ -50,6 +54,8 @@ class LogReplayPlanner:
     """The expert's logged future (the ground truth)."""
 
     name = "log-replay"
+    privileged = True
+    """Reads the expert's future."""
 
     def plan(self, batch: Any) -> torch.Tensor:
         scenes = batch.scenes if hasattr(batch, "scenes") else batch
@@ -60,6 +66,8 @@ class ConstantVelocityPlanner:
     """NAVSIM's constant-velocity agent: the current speed straight along the current heading."""
 
     name = "constant-velocity"
+    privileged = False
+    """Reads the t0 velocity only: works on Observations."""
 
     def plan(self, batch: Any) -> torch.Tensor:
         scenes = batch.scenes if hasattr(batch, "scenes") else batch
@@ -189,6 +197,8 @@ class PDMClosedPlanner:
     """PDM-Closed-style rule planner (see module doc)."""
 
     name = "pdm-closed"
+    privileged = True
+    """Scores its proposals against the logged agents (their future), as NAVSIM's PDM-Closed does."""
 
     def plan(self, batch: Any) -> torch.Tensor:
         return pdm_closed(as_context(batch))["plan"].to(torch.float32)

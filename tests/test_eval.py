@@ -30,16 +30,25 @@ def test_eval_writes_summary_csv_and_tables(data_dir, tmp_path, planner, capsys)
     out = tmp_path / planner
     assert main(["--planner", planner, "--data", str(data_dir), "--split", "test", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary) == {"planner", "split", "count", "overall", "by_scenario"}
+    assert set(summary) == {"planner", "split", "count", "episodes", "privileged", "observation", "pdms_ci95",
+                            "epdms_ci95", "bootstrap", "overall", "by_scenario"}
     assert summary["planner"] == planner and summary["split"] == "test" and summary["count"] == 4
+    assert summary["episodes"] == 4  # synthetic scenes: one per seed
+    assert summary["privileged"] == (planner != "constant-velocity")
+    assert summary["observation"]["command"] in ("route", "expert_future") and "route_tint" in summary["observation"]
+    assert summary["bootstrap"]["resamples"] == 2000 and summary["bootstrap"]["cluster"] == "episode"
+    for key in ("pdms", "epdms"):
+        lo, hi = summary[f"{key}_ci95"]
+        assert lo <= summary["overall"][key] + 1e-9 and summary["overall"][key] <= hi + 1e-9
     assert set(summary["overall"]) == set(SUMMARY_KEYS)
     assert all(0.0 <= v <= 1.0 for v in summary["overall"].values())
     fam = summary["by_scenario"]["highway"]
-    assert set(fam) == set(SUMMARY_KEYS) | {"count"} and fam["count"] == 4
+    assert set(fam) == set(SUMMARY_KEYS) | {"count", "pdms_ci95"} and fam["count"] == 4
     rows = list(csv.DictReader((out / "scenes.csv").open()))
-    assert len(rows) == 4 and {"scene_id", "scenario", "pdms", "epdms"} <= set(rows[0])
+    assert len(rows) == 4 and {"scene_id", "scenario", "seed", "pdms", "epdms"} <= set(rows[0])
     text = (out / "tables.md").read_text()
     assert "| Method | NC | DAC | TTC | Comf. | EP | PDMS |" in text and "EPDMS" in text
+    assert ("†" in text) == summary["privileged"] and "episode-clustered bootstrap" in text
     assert "| Method | NC | DAC | TTC | Comf. | EP | PDMS |" in capsys.readouterr().out
 
 
@@ -59,3 +68,27 @@ def test_tables_layout_and_scaling():
     t2 = table2([("x", row)]).splitlines()
     assert t2[0].startswith("| Method | NC | DAC | DDC | TL | EP | TTC | LK | HC | EC | EPDMS* | EPDMS |")
     assert "| 100.0 |" in t2[2] and t2[2].endswith("| 50.0 |") and "--" in t2[2]
+
+
+def test_cluster_bootstrap_widens_with_correlated_episodes():
+    """Scenes of one episode share a large episode effect: resampling episodes must give a much
+    wider interval than resampling scenes, and both contain the mean; the result is seeded."""
+    import numpy as np
+
+    from coworld_rl.eval.bootstrap import cluster_bootstrap_ci
+
+    rng = np.random.default_rng(1)
+    episodes = np.repeat(np.arange(20), 30)
+    values = rng.normal(0.7, 0.15, 20)[episodes] + rng.normal(0, 0.01, len(episodes))
+    lo_c, hi_c = cluster_bootstrap_ci(values, episodes, resamples=1000, seed=0)
+    lo_s, hi_s = cluster_bootstrap_ci(values, np.arange(len(values)), resamples=1000, seed=0)
+    mean = values.mean()
+    assert lo_c < mean < hi_c and lo_s < mean < hi_s
+    assert (hi_c - lo_c) > 3 * (hi_s - lo_s)
+    assert cluster_bootstrap_ci(values, episodes, resamples=1000, seed=0) == (lo_c, hi_c)
+    # uneven episode sizes: the statistic is the per-scene mean (scene-weighted), not a mean of episode means
+    v2, c2 = np.array([1.0] * 9 + [0.0]), np.array([0] * 9 + [1])
+    lo, hi = cluster_bootstrap_ci(v2, c2, resamples=500, seed=0)
+    assert lo == 0.0 and hi == 1.0 and 0.0 <= 0.9 <= hi
+    with pytest.raises(ValueError, match="one length"):
+        cluster_bootstrap_ci([1.0, 2.0], [0])

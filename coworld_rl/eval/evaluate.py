@@ -5,14 +5,23 @@
 
 Writes into ``--out``:
 
-* ``scenes.csv`` — one row per scene: id, family, variant, every sub-metric, PDMS, EPDMS, progress;
-* ``summary.json`` — ``{"planner", "split", "count", "overall": {nc, dac, ddc, ttc, comfort, ep,
-  pdms, lk, hc, ec, epdms}, "by_scenario": {family: {... , "count"}}}``, means in [0, 1];
+* ``scenes.csv`` — one row per scene: id, family, variant, episode seed, every sub-metric, PDMS,
+  EPDMS, progress;
+* ``summary.json`` — ``{"planner", "split", "count", "episodes", "privileged", "observation",
+  "pdms_ci95", "epdms_ci95", "bootstrap", "overall": {nc, dac, ddc, ttc, comfort, ep, pdms, lk, hc,
+  ec, epdms}, "by_scenario": {family: {..., "count", "pdms_ci95"}}}``, means in [0, 1].
+  ``pdms_ci95`` is a 95 % percentile interval of the per-scene mean from an episode-clustered
+  bootstrap (:mod:`coworld_rl.eval.bootstrap`: whole episodes resampled, 2000 resamples, seed 0);
+  ``privileged`` marks reference planners that read the whole Scene (log replay, PDM-Closed);
+  ``observation`` states what the other planners were given (``route_tint``, ``command``);
 * ``extras.json`` — means of the v2-only columns Table 2 needs (``ep_v2, ttc_v2, tlc,
   epdms_star``) and of the raw progress, overall and per family;
 * ``tables.md`` — Table 1 (PDMS) and Table 2 (EPDMS) layouts, x100, overall and per family.
 
 Scenes without a cached ``reference_progress`` get the metric cache computed on the fly.
+
+Planner input contract: a planner gets a batch of :class:`~coworld_rl.types.Observation` s (the
+scene at t0, no future fields); only a planner with ``privileged = True`` gets the Scenes.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import csv
 import io
 import json
 import math
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,9 +39,10 @@ from typing import Any, Sequence
 import torch
 
 from coworld_rl.config import cli
-from coworld_rl.data import atomic_write_bytes, atomic_write_json, iterate_batches, load_scenes
-from coworld_rl.eval.tables import table1, table2
-from coworld_rl.types import SCENARIO_FAMILIES, Scene
+from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate, load_scenes, read_manifest
+from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci
+from coworld_rl.eval.tables import PRIVILEGED_NOTE, row_name, table1, table2
+from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, Scene, is_privileged, observe
 
 SUMMARY_KEYS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
 EXTRA_KEYS = ("ep_v2", "ttc_v2", "tlc", "epdms_star", "progress")
@@ -46,7 +57,7 @@ class EvalConfig:
     data: str = "data/tiny"
     """Data directory written by ``coworld-rl collect`` (manifest.json + shards)."""
     split: str = "test"
-    """``train`` or ``test``."""
+    """``train``, ``val`` or ``test`` (choose settings on ``val``; ``test`` is for the final rows)."""
     out: str = "runs/eval"
     """Output directory (created)."""
     subset: str = "challenging"
@@ -59,8 +70,8 @@ class EvalConfig:
     """Device for checkpoint planners (the scorer runs on CPU)."""
 
     def __post_init__(self) -> None:
-        if self.split not in ("train", "test"):
-            raise ValueError(f"eval: split must be 'train' or 'test', got {self.split!r}")
+        if self.split not in SPLITS:
+            raise ValueError(f"eval: split must be one of {SPLITS}, got {self.split!r}")
         if self.subset not in ("challenging", "all"):
             raise ValueError(f"eval: subset must be 'challenging' or 'all', got {self.subset!r}")
         if self.batch_size < 1:
@@ -94,9 +105,16 @@ def load_planner(spec: str, device: str = "cpu"):
     return planner_from_checkpoint(path, device)
 
 
+def planner_batch(planner, scenes: Sequence[Scene], frames: bool = True):
+    """What ``planner.plan`` is handed for ``scenes``: a batch of Observations, or of the Scenes
+    themselves for a privileged planner (see :class:`~coworld_rl.types.Observation`)."""
+    return collate(list(scenes) if is_privileged(planner) else observe(scenes), frames=frames)
+
+
 def score_planner(planner, scenes: Sequence[Scene], batch_size: int = 64, needs_frames: bool = True,
                   progress: bool = True) -> list[dict[str, Any]]:
-    """Plan and score every scene; returns one row per scene (ids + all sub-metrics)."""
+    """Plan and score every scene; returns one row per scene (ids + all sub-metrics). The planner
+    sees Observations only, unless it is privileged (:func:`planner_batch`)."""
     from coworld_rl.rewards import ScoringContext, score
 
     rows: list[dict[str, Any]] = []
@@ -105,19 +123,20 @@ def score_planner(planner, scenes: Sequence[Scene], batch_size: int = 64, needs_
         from tqdm import tqdm
 
         bar = tqdm(total=len(scenes), desc="eval", unit="scene", file=sys.stderr)
-    for batch in iterate_batches(scenes, batch_size, frames=needs_frames):
+    for start in range(0, len(scenes), batch_size):
+        chunk = list(scenes[start:start + batch_size])
         with torch.no_grad():
-            plan = torch.as_tensor(planner.plan(batch)).detach().cpu()
-        if plan.shape[0] != len(batch):
-            raise ValueError(f"eval: planner returned {plan.shape[0]} plans for {len(batch)} scenes")
-        ctx = ScoringContext.from_scenes(batch.scenes)
+            plan = torch.as_tensor(planner.plan(planner_batch(planner, chunk, needs_frames))).detach().cpu()
+        if plan.shape[0] != len(chunk):
+            raise ValueError(f"eval: planner returned {plan.shape[0]} plans for {len(chunk)} scenes")
+        ctx = ScoringContext.from_scenes(chunk)
         res = score(ctx, plan[:, None])
-        for i, s in enumerate(batch.scenes):
-            row = {"scene_id": s.scene_id, "scenario": s.scenario, "variant": s.variant}
+        for i, s in enumerate(chunk):
+            row = {"scene_id": s.scene_id, "scenario": s.scenario, "variant": s.variant, "seed": int(s.seed)}
             row.update({k: float(res[k][i, 0]) for k in SUMMARY_KEYS + EXTRA_KEYS})
             rows.append(row)
         if bar is not None:
-            bar.update(len(batch))
+            bar.update(len(chunk))
     if bar is not None:
         bar.close()
     return rows
@@ -127,15 +146,47 @@ def _means(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, flo
     return {k: (sum(r[k] for r in rows) / len(rows) if rows else float("nan")) for k in keys}
 
 
-def summarize(rows: Sequence[dict[str, Any]], planner: str, split: str) -> tuple[dict, dict]:
-    """``(summary, extras)`` as written to summary.json / extras.json."""
+def episode_key(row: dict[str, Any]) -> str:
+    """The episode a scene row comes from (its seed; parsed from the scene id for older rows)."""
+    if row.get("seed") not in (None, ""):
+        return str(int(float(row["seed"])))
+    m = re.search(r"-s(\d+)-e\d+-t", str(row["scene_id"]))
+    return m.group(1) if m else str(row["scene_id"])
+
+
+def _ci(rows: Sequence[dict[str, Any]], key: str) -> list[float]:
+    lo, hi = cluster_bootstrap_ci([r[key] for r in rows], [episode_key(r) for r in rows], RESAMPLES, SEED)
+    return [lo, hi]
+
+
+def observation_info(data: Path | str | None) -> dict[str, Any]:
+    """What non-privileged planners saw, from the data's manifest: ``route_tint`` (the frames tint
+    the route's roads), ``command`` (``route``, or ``expert_future`` for data cut before issue 9)."""
+    try:
+        cut = read_manifest(Path(data))["config"]["cut"] if data is not None else {}
+    except Exception:  # noqa: BLE001 - the note is informative; a missing manifest must not stop eval
+        cut = {}
+    return {"input": "Observation (t0 only)", "route_tint": bool(cut.get("render", {}).get("route_tint", True)),
+            "command": "route" if "command_min_lookahead" in cut else "expert_future"}
+
+
+def summarize(rows: Sequence[dict[str, Any]], planner: str, split: str, privileged: bool = False,
+              observation: dict[str, Any] | None = None) -> tuple[dict, dict]:
+    """``(summary, extras)`` as written to summary.json / extras.json (module doc), with the
+    episode-clustered bootstrap intervals of PDMS and EPDMS."""
     families = [f for f in SCENARIO_FAMILIES if any(r["scenario"] == f for r in rows)]
-    summary = {"planner": planner, "split": split, "count": len(rows), "overall": _means(rows, SUMMARY_KEYS),
-               "by_scenario": {}}
+    summary = {"planner": planner, "split": split, "count": len(rows),
+               "episodes": len({episode_key(r) for r in rows}), "privileged": bool(privileged),
+               "pdms_ci95": _ci(rows, "pdms"), "epdms_ci95": _ci(rows, "epdms"),
+               "bootstrap": {"resamples": RESAMPLES, "seed": SEED, "level": 0.95, "cluster": "episode",
+                             "statistic": "mean over scenes"},
+               "overall": _means(rows, SUMMARY_KEYS), "by_scenario": {}}
+    if observation is not None:
+        summary["observation"] = dict(observation, input="Scene (privileged)") if privileged else observation
     extras = {"overall": _means(rows, EXTRA_KEYS), "by_scenario": {}}
     for f in families:
         sub = [r for r in rows if r["scenario"] == f]
-        summary["by_scenario"][f] = dict(_means(sub, SUMMARY_KEYS), count=len(sub))
+        summary["by_scenario"][f] = dict(_means(sub, SUMMARY_KEYS), count=len(sub), pdms_ci95=_ci(sub, "pdms"))
         extras["by_scenario"][f] = dict(_means(sub, EXTRA_KEYS), count=len(sub))
     return summary, extras
 
@@ -143,19 +194,27 @@ def summarize(rows: Sequence[dict[str, Any]], planner: str, split: str) -> tuple
 def render_tables(summary: dict, extras: dict, name: str, subset: str) -> str:
     """The markdown written to tables.md (and printed)."""
     merged = dict(summary["overall"], **extras["overall"])
+    privileged = bool(summary.get("privileged"))
+    name = row_name(name, privileged)
     fam_rows = [(f"{name} / {f} (n={m['count']})", dict(m, **extras["by_scenario"][f])) for f, m in summary["by_scenario"].items()]
-    head = f"Planner `{name}`, split `{summary['split']}`, subset `{subset}`, {summary['count']} scenes.\n\n"
+    head = f"Planner `{name}`, split `{summary['split']}`, subset `{subset}`, {summary['count']} scenes"
+    if "episodes" in summary:
+        lo, hi = summary["pdms_ci95"]
+        head += (f" from {summary['episodes']} episodes; PDMS {100 * summary['overall']['pdms']:.1f} "
+                 f"[{100 * lo:.1f}, {100 * hi:.1f}] (95 % episode-clustered bootstrap)")
+    head += ".\n\n" + (PRIVILEGED_NOTE + "\n\n" if privileged else "")
     return (head + "## Table 1 layout (NAVSIM v1, PDMS)\n\n" + table1([(name, merged)] + fam_rows)
             + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n" + table2([(name, merged)] + fam_rows) + "\n")
 
 
 def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     buf = io.StringIO()
-    fields = ["scene_id", "scenario", "variant", *SUMMARY_KEYS, *EXTRA_KEYS]
+    fields = ["scene_id", "scenario", "variant", "seed", *SUMMARY_KEYS, *EXTRA_KEYS]
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
     for r in rows:
-        w.writerow({k: (f"{r[k]:.6f}" if isinstance(r[k], float) else r[k]) for k in fields})
+        w.writerow({k: ("" if k not in r else int(r[k]) if k == "seed" else f"{r[k]:.6f}" if isinstance(r[k], float)
+                        else r[k]) for k in fields})
     atomic_write_bytes(path, buf.getvalue().encode())
 
 
@@ -175,7 +234,8 @@ def run(cfg: EvalConfig) -> dict:
     planner = load_planner(cfg.planner, cfg.device)
     name = cfg.planner if cfg.planner in REFERENCE_PLANNERS else Path(cfg.planner).name
     rows = score_planner(planner, scenes, cfg.batch_size, needs_frames=cfg.planner not in REFERENCE_PLANNERS)
-    summary, extras = summarize(rows, name, cfg.split)
+    summary, extras = summarize(rows, name, cfg.split, privileged=is_privileged(planner),
+                                observation=observation_info(cfg.data))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "scenes.csv", rows)

@@ -6,7 +6,9 @@ Table 2 (NAVSIM v2, EPDMS): ``| Method | NC | DAC | DDC | TL | EP | TTC | LK | H
 Rows are ``(name, metrics)`` where ``metrics`` maps sub-metric keys to means in [0, 1] (e.g. the
 ``overall`` block of ``summary.json``). Table 2 reads ``ep_v2`` / ``ttc_v2`` / ``tlc`` /
 ``epdms_star`` when present and falls back to ``ep`` / ``ttc`` / 1 / "--". RL and quickstart
-print their "w/o RL" and "w/ RL" rows through the same functions.
+print their "w/o RL" and "w/ RL" rows through the same functions. Rows of privileged reference
+planners carry :data:`PRIVILEGED_MARK` in their name (:func:`row_name`) and the table a
+:data:`PRIVILEGED_NOTE` footnote.
 """
 
 from __future__ import annotations
@@ -51,3 +53,14 @@ def table2(rows: Sequence[Row]) -> str:
             cells.append(_cell(val))
         out.append(cells)
     return _markdown(["Method"] + [c for c, _ in TABLE2_COLUMNS], out)
+
+
+PRIVILEGED_MARK = " †"
+"""Appended to the name of a privileged row (a reference planner that reads the whole Scene)."""
+PRIVILEGED_NOTE = ("† privileged reference: reads the whole Scene (log replay: the expert's future; PDM-Closed: picks "
+                   "its proposal by scoring against the logged agents), not the planner Observation.")
+
+
+def row_name(name: str, privileged: bool) -> str:
+    """``name`` with the privileged mark when ``privileged``."""
+    return name + PRIVILEGED_MARK if privileged and not name.endswith(PRIVILEGED_MARK) else name

@@ -1,0 +1,146 @@
+"""The planner input contract: planners get Observations (a scene at t0), never the future."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from coworld_rl.data import collate
+from coworld_rl.eval.evaluate import planner_batch, score_planner
+from coworld_rl.rewards import REFERENCE_PLANNERS, metric_cache
+from coworld_rl.testing import synthetic_scene
+from coworld_rl.types import Observation, is_privileged, observe
+
+FUTURE_FIELDS = ("future", "future_frames", "events", "expert_crashed", "variant", "reference_progress", "cv_pdms",
+                 "expert_pdms", "split", "seed", "episode")
+
+
+def _pair():
+    """Two scenes (same map and ego state kinds) whose futures differ: one keeps the lane, one
+    changes lane; the agents move differently after t0."""
+    a = synthetic_scene(3, image_size=32, lane_change=0)
+    b = synthetic_scene(4, image_size=32, lane_change=-1, n_agents=3)
+    return a, b
+
+
+def _swap_futures(a, b):
+    """``a`` with ``b``'s future (expert poses, future frames, agents after t0) and vice versa."""
+    def take(dst, src):
+        agents, valid, vel = dst.agents.copy(), dst.agents_valid.copy(), dst.agents_velocity.copy()
+        agents[1:], valid[1:], vel[1:] = src.agents[1:, : dst.num_agents], src.agents_valid[1:, : dst.num_agents], \
+            src.agents_velocity[1:, : dst.num_agents]
+        return dst.replace(future=src.future.copy(), future_frames=src.future_frames.copy(), agents=agents,
+                           agents_valid=valid, agents_velocity=vel, events=src.events)
+    return take(a, b), take(b, a)
+
+
+class Spy:
+    """A planner that records what it can reach; plans constant velocity."""
+
+    privileged = False
+
+    def __init__(self):
+        self.reached: list[str] = []
+        self.seen: list = []
+
+    def plan(self, batch):
+        self.seen.append(batch)
+        for name in ("future", "future_frames", "reference_progress"):
+            try:
+                getattr(batch, name)
+                self.reached.append(f"batch.{name}")
+            except AttributeError:
+                pass
+        for obs in batch.scenes:
+            for name in FUTURE_FIELDS:
+                try:
+                    getattr(obs, name)
+                    self.reached.append(f"obs.{name}")
+                except AttributeError:
+                    pass
+        return REFERENCE_PLANNERS["constant-velocity"]().plan(batch)
+
+
+def test_planner_reaches_no_future_field():
+    scenes = metric_cache(list(_pair()))
+    spy = Spy()
+    rows = score_planner(spy, scenes, batch_size=2, progress=False)
+    assert len(rows) == 2 and spy.reached == []
+    batch = spy.seen[0]
+    assert all(isinstance(o, Observation) for o in batch.scenes)
+    assert batch.agents.shape[1] == 1 and batch.agents_valid.shape[1] == 1  # t0 only
+    obs = scenes[0].observation()
+    with pytest.raises(AttributeError):
+        obs.future
+    with pytest.raises((AttributeError, TypeError, dataclasses.FrozenInstanceError)):
+        obs.future = scenes[0].future  # no attribute can be added (slots) or changed (frozen)
+    with pytest.raises(ValueError):
+        obs.history[0, 0] = 1.0  # arrays are read-only views
+    assert scenes[0].history[0, 0] == obs.history[0, 0]  # ... of the scene's own data
+    np.testing.assert_array_equal(obs.agents[0], scenes[0].agents[0])
+
+
+def test_reference_planners_privilege_flags():
+    assert is_privileged(REFERENCE_PLANNERS["log-replay"]())
+    assert is_privileged(REFERENCE_PLANNERS["pdm-closed"]())
+    assert not is_privileged(REFERENCE_PLANNERS["constant-velocity"]())
+    scenes = list(_pair())
+    assert isinstance(planner_batch(REFERENCE_PLANNERS["log-replay"](), scenes).scenes[0], type(scenes[0]))
+    assert isinstance(planner_batch(REFERENCE_PLANNERS["constant-velocity"](), scenes).scenes[0], Observation)
+
+
+class _Teachers(torch.nn.Module):
+    """Frozen-teacher stand-in: tokens from the current frame's pixels."""
+
+    def __init__(self, d: int = 8):
+        super().__init__()
+        self.w = torch.nn.Linear(3, d)
+
+    def _tok(self, frames):  # (B, F, 3, h, w) -> (B, F, 4, d)
+        x = frames.float().mean((3, 4)) / 255
+        return self.w(x)[:, :, None].expand(-1, -1, 4, -1)
+
+    def jepa_tokens(self, frames):
+        return self._tok(frames)
+
+    def geo_tokens(self, frames):
+        return self._tok(frames) * 2
+
+
+def _learned_planners(scenes):
+    """A tiny Stage 2 VLM planner and a tiny HMEF planner on top of it (random weights)."""
+    from coworld_rl.models import hmef as H
+    from coworld_rl.models.vlm import VLMConfig, VLMPlanner, build_vlm
+    from coworld_rl.models.vlm_text import batch_prompts
+
+    tiny = dict(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, vision_depth=1, vision_hidden=32,
+                image_size=32, n_sem=2, n_geo=2, n_dyn=2, n_traj=2, head_hidden=32)
+    vlm = build_vlm(VLMConfig(**tiny), batch_prompts(collate(observe(scenes)))).eval()
+    teachers = _Teachers().eval()
+    feats = H.compute_features(vlm, teachers, collate(observe(scenes)))
+    head = H.HMEF(H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=3, mlp_ratio=2.0, steps=3),
+                  H.input_dims(feats))
+    with torch.no_grad():  # adaLN-Zero is an identity at init: perturb so the plan depends on the inputs
+        for p in head.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return {"stage2-vlm": VLMPlanner(vlm), "stage3-hmef": H.HMEFPlanner(head, vlm, teachers).eval()}
+
+
+def test_swapping_futures_leaves_every_unprivileged_plan_unchanged():
+    a, b = _pair()
+    a2, b2 = _swap_futures(a, b)
+    assert not np.allclose(a.future, a2.future) and not np.array_equal(a.future_frames, a2.future_frames)
+    planners = {"constant-velocity": REFERENCE_PLANNERS["constant-velocity"](), **_learned_planners([a, b])}
+    for name, planner in planners.items():
+        assert not is_privileged(planner)
+        with torch.no_grad():
+            before = planner.plan(planner_batch(planner, [a, b]))
+            after = planner.plan(planner_batch(planner, [a2, b2]))
+        assert torch.equal(torch.as_tensor(before), torch.as_tensor(after)), name
+        assert not torch.equal(torch.as_tensor(before)[0], torch.as_tensor(before)[1]), name  # plans do depend on t0
+    # the privileged log replay does see the future: the swap moves its plan
+    lr = REFERENCE_PLANNERS["log-replay"]()
+    assert not torch.equal(lr.plan(planner_batch(lr, [a, b])), lr.plan(planner_batch(lr, [a2, b2])))
