@@ -30,8 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _usage() -> str:
     width = max(len(k) for k in COMMANDS)
     rows = "\n".join(f"  {name:<{width}}  {doc}" for name, (_, doc) in COMMANDS.items())
-    return f"usage: coworld-rl COMMAND [--preset tiny|full] [options]\n\ncommands:\n{rows}\n\n" \
-           "`coworld-rl COMMAND --help` lists a command's options."
+    return f"usage: coworld-rl COMMAND [--preset tiny|full] [--tensorboard] [options]\n\ncommands:\n{rows}\n\n" \
+           "`coworld-rl COMMAND --help` lists a command's options; --tensorboard also logs to RUN/<stage>/tensorboard."
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,6 +48,11 @@ def main(argv: list[str] | None = None) -> int:
         rest = args[2:]
     else:
         rest = args[1:]
+    if "--tensorboard" in rest:  # opt-in for every training command: MetricsLogger reads it (coworld_rl.runlog)
+        import os
+
+        rest = [a for a in rest if a != "--tensorboard"]
+        os.environ["COWORLD_TENSORBOARD"] = "1"
     if name not in COMMANDS:
         print(f"coworld-rl: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2

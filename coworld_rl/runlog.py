@@ -1,9 +1,15 @@
-"""Run logging: ``metrics.jsonl`` always, TensorBoard when asked for (DESIGN §7)."""
+"""Run logging: ``metrics.jsonl`` always, TensorBoard when asked for (DESIGN §7).
+
+TensorBoard is opt-in: ``coworld-rl COMMAND --tensorboard`` (any training command) sets
+``COWORLD_TENSORBOARD=1``, and every :class:`MetricsLogger` created without an explicit
+``tensorboard=`` then also writes ``RUN/<stage>/tensorboard`` (needs the ``tensorboard`` extra).
+"""
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -24,7 +30,7 @@ class MetricsLogger:
     describes one consistent history.
     """
 
-    def __init__(self, run_dir: Path | str, resume_step: int | None = None, tensorboard: bool = False):
+    def __init__(self, run_dir: Path | str, resume_step: int | None = None, tensorboard: bool | None = None):
         self.path = Path(run_dir) / "metrics.jsonl"
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self.path.exists():
@@ -36,6 +42,8 @@ class MetricsLogger:
             self.path.unlink()
         self._file = open(self.path, "a")
         self._tb = None
+        if tensorboard is None:
+            tensorboard = tensorboard_requested()
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -62,6 +70,14 @@ class MetricsLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+TENSORBOARD_ENV = "COWORLD_TENSORBOARD"
+
+
+def tensorboard_requested() -> bool:
+    """True when ``--tensorboard`` was given to the command line (``COWORLD_TENSORBOARD=1``)."""
+    return os.environ.get(TENSORBOARD_ENV, "") not in ("", "0")
 
 
 def read_metrics(path: Path | str) -> list[dict[str, Any]]:

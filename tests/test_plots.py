@@ -68,3 +68,33 @@ def test_plot_command_on_a_run_folder(tmp_path, capsys):
     assert "no data folder" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="not a run folder"):
         main([str(tmp_path / "nope")])
+
+
+def test_tensorboard_is_opt_in_from_the_command_line(tmp_path, monkeypatch):
+    pytest.importorskip("tensorboard")
+    import coworld_rl.cli as cli
+    from coworld_rl.runlog import TENSORBOARD_ENV
+
+    monkeypatch.delenv(TENSORBOARD_ENV, raising=False)
+    with MetricsLogger(tmp_path / "off") as log:
+        log.log(1, loss=1.0)
+    assert not (tmp_path / "off" / "tensorboard").exists()
+    seen = {}
+
+    def fake_train(argv):  # stands in for a training command: it logs through MetricsLogger
+        seen["argv"] = argv
+        with MetricsLogger(tmp_path / "on") as log:
+            log.log(1, loss=1.0, **{"rollout/reward": 0.5})
+        return 0
+
+    monkeypatch.setitem(cli.COMMANDS, "pretrain fake", ("test_plots:fake_train", ""))
+    monkeypatch.setattr("test_plots.fake_train", fake_train, raising=False)
+    assert cli.main(["pretrain", "fake", "--tensorboard", "--steps", "3"]) == 0
+    assert seen["argv"] == ["--steps", "3"]
+    events = list((tmp_path / "on" / "tensorboard").glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tmp_path / "on" / "tensorboard"))
+    acc.Reload()
+    assert {"loss", "rollout/reward"} <= set(acc.Tags()["scalars"])
