@@ -592,7 +592,8 @@ class HMEFPlanner(nn.Module):
     """Frozen Stage 2 VLM + frozen teachers + the trainable :class:`HMEF` head: the Stage 3 planner.
 
     ``plan(batch) -> (B, T, 3)`` is deterministic (per-scene noise seeded by ``seed`` and the scene
-    id). The RL side uses :meth:`encode_condition`, :meth:`denoise_step` and :meth:`sample`.
+    id); ``batch`` is a collated batch of :class:`~coworld_rl.types.Observation` s (``eval`` and the
+    envs hand it nothing else; a Scene batch works too, only its t0 fields are read). The RL side uses :meth:`encode_condition`, :meth:`denoise_step` and :meth:`sample`.
     ``vlm`` / ``teachers`` may be ``None`` when only cached features are used.
     """
 
@@ -692,13 +693,18 @@ def concat_features(parts: Sequence[HMEFFeatures]) -> HMEFFeatures:
 
 
 def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, desc: str = "features") -> HMEFFeatures:
-    """Frozen features of ``scenes`` in batches (CPU tensors), in scene order (Stage 3 and RL)."""
+    """Frozen features of ``scenes`` in batches (CPU tensors), in scene order (Stage 3 and RL).
+
+    The frozen models read each scene's :class:`~coworld_rl.types.Observation` only (the planner
+    input contract), so training features and planning features come from the same t0 data.
+    """
     from tqdm.auto import tqdm
 
     from coworld_rl.data import iterate_batches
+    from coworld_rl.types import observe
 
     parts = []
-    for batch in tqdm(iterate_batches(scenes, batch_size), total=-(-len(scenes) // batch_size), desc=desc, leave=False):
+    for batch in tqdm(iterate_batches(observe(scenes), batch_size), total=-(-len(scenes) // batch_size), desc=desc, leave=False):
         parts.append(compute_features(vlm, teachers, batch.to(device)).to("cpu"))
     return concat_features(parts)
 
