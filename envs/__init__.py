@@ -60,4 +60,16 @@ nothing; a killed run resumes from its complete shards.
 
 from coworld_rl.data import load_scenes
 
+
+def _register() -> None:
+    """Gymnasium ids (``gymnasium.make("coworld/Planning-v0", family=..., variant=...)``); the env
+    modules are imported only when an env is made."""
+    from gymnasium.envs.registration import register, registry
+
+    if "coworld/Planning-v0" not in registry:
+        register(id="coworld/Planning-v0", entry_point="coworld_rl.envs.planning:PlanningEnv")
+
+
+_register()
+
 __all__ = ["load_scenes"]

@@ -791,63 +791,113 @@ class _Context:
             self.event(name, actor)
 
 
+class Episode:
+    """One live episode at 10 Hz: the only simulation loop (``run_episode`` for collection and
+    :class:`~coworld_rl.envs.planning.PlanningEnv` both step it).
+
+    ``record()`` stores the current tick; ``advance()`` runs the scripted hooks due at this tick,
+    then ``road.act(); road.step(0.1)`` and moves to the next tick. Whoever steps the episode decides
+    when it ends (collection: 4 s after the goal or a stall; the env: its own termination).
+    """
+
+    def __init__(self, family: str, variant: str, seed: int, cfg: ScenarioConfig | None = None, fast: bool = True):
+        _FAST[0] = fast
+        if family not in SCENARIO_FAMILIES:
+            raise ValueError(f"family must be one of {SCENARIO_FAMILIES}, got {family!r}")
+        if variant not in VARIANTS[family]:
+            raise ValueError(f"variant of {family!r} must be one of {VARIANTS[family]}, got {variant!r}")
+        self.family, self.variant, self.seed, self.fast = family, variant, int(seed), fast
+        self.cfg = cfg or ScenarioConfig()
+        rng = np.random.default_rng([seed, SCENARIO_FAMILIES.index(family), VARIANTS[family].index(variant)])
+        with self.simulating():
+            self.built = _BUILDERS[family](variant, rng, self.cfg)
+        self.built.ego.junction_roadblocks = self.built.junction_roadblocks
+        self.rec = _Recorder(self.built.road, self.built.ego)
+        self.k = 0
+        self.ctx = _Context(self.rec, lambda: self.k * DT_SIM)
+        self.schedule = sorted(((int(round(t / DT_SIM)), i, fn) for i, (t, fn) in enumerate(self.built.schedule)))
+        self.max_ticks = int(round(self.built.duration / DT_SIM)) + 1
+
+    def simulating(self):
+        """Context for any highway-env call on this episode's road (IDM class attributes guarded,
+        the scalar-clip shim on the fast path)."""
+        stack = contextlib.ExitStack()
+        stack.enter_context(guard_idm_class_attrs())
+        if self.fast:
+            stack.enter_context(scalar_clip())
+        return stack
+
+    @property
+    def road(self) -> Road:
+        return self.built.road
+
+    @property
+    def ego(self) -> ExpertVehicle:
+        return self.built.ego
+
+    @property
+    def time(self) -> float:
+        return self.k * DT_SIM
+
+    def record(self) -> None:
+        self.rec.record()
+
+    def advance(self) -> None:
+        """Hooks due at tick ``k``, then one 0.1 s step of every vehicle; ``k += 1``."""
+        built, k = self.built, self.k
+        with self.simulating():
+            while self.schedule and self.schedule[0][0] == k:
+                self.schedule.pop(0)[2](self.ctx)
+            if built.every_tick is not None:
+                built.every_tick(self.ctx)
+            if built.every_second is not None and k > 0 and k % int(round(1.0 / DT_SIM)) == 0:
+                built.every_second(self.ctx)
+            built.road.act()
+            built.road.step(DT_SIM)
+        self.k = k + 1
+
+    def log(self) -> EpisodeLog:
+        """The :class:`EpisodeLog` of every tick recorded so far."""
+        built, rec = self.built, self.rec
+        pose, speed, steer, present = rec.arrays()
+        log = EpisodeLog(
+            family=self.family, variant=self.variant, seed=self.seed, dt=DT_SIM, pose=pose, speed=speed,
+            steering=steer, present=present, size=np.asarray(rec.size, float), is_obstacle=np.asarray(rec.obstacle, bool),
+            ego_crashed=np.asarray(rec.ego_crashed, bool), ego_lane=rec.ego_lane,
+            ego_changing_lane=np.asarray(rec.ego_changing, bool), ego_yielding=np.asarray(rec.ego_yield, bool),
+            events=self.ctx.events, road=built.road, route=built.route, warmup_s=built.warmup_s, windows=[],
+            background_prob=built.background_prob, max_time=0.0, turn_command=built.turn_command,
+            post_junction=tuple(built.post_junction), junction_roadblocks=built.junction_roadblocks,
+        )
+        log.windows = built.windows_fn(log) if built.windows_fn else []
+        t_end = (log.num_ticks - 1) * DT_SIM - 4.0
+        log.max_time = min(t_end, built.max_time_fn(log)) if built.max_time_fn else t_end
+        return log
+
+
 def run_episode(family: str, variant: str, seed: int, cfg: ScenarioConfig | None = None,
                 fast: bool = True) -> EpisodeLog:
     """Build and simulate one episode at 10 Hz; deterministic in ``(family, variant, seed, cfg)``.
 
-    ``fast=False`` uses highway-env's own Road classes (same results, slower; for tests).
+    The expert drives; the episode ends 4 s after the expert passes its goal (``stop_fn``) or has
+    stood still for 2 s, or at the scenario's duration. ``fast=False`` uses highway-env's own Road
+    classes (same results, slower; for tests).
     """
-    _FAST[0] = fast
-    if family not in SCENARIO_FAMILIES:
-        raise ValueError(f"family must be one of {SCENARIO_FAMILIES}, got {family!r}")
-    if variant not in VARIANTS[family]:
-        raise ValueError(f"variant of {family!r} must be one of {VARIANTS[family]}, got {variant!r}")
-    cfg = cfg or ScenarioConfig()
-    rng = np.random.default_rng([seed, SCENARIO_FAMILIES.index(family), VARIANTS[family].index(variant)])
-    with guard_idm_class_attrs(), (scalar_clip() if fast else contextlib.nullcontext()):
-        built = _BUILDERS[family](variant, rng, cfg)
-        built.ego.junction_roadblocks = built.junction_roadblocks
-        rec = _Recorder(built.road, built.ego)
-        tick = [0]
-        ctx = _Context(rec, lambda: tick[0] * DT_SIM)
-        schedule = sorted(((int(round(t / DT_SIM)), i, fn) for i, (t, fn) in enumerate(built.schedule)))
-        every_tick = built.every_tick
-        max_ticks = int(round(built.duration / DT_SIM)) + 1
-        stop_at = None
-        stopped = 0
-        per_second = int(round(1.0 / DT_SIM))
-        for k in range(max_ticks):
-            tick[0] = k
-            rec.record()
-            if stop_at is not None and k >= stop_at:
-                break
-            stopped = stopped + 1 if built.ego.speed < 0.5 else 0
-            if stop_at is None and ((built.stop_fn is not None and built.stop_fn(built.ego))
-                                    or stopped * DT_SIM >= 2.0):
-                # End 4 s later: past the goal, or stalled (a stopped expert makes no useful scene).
-                stop_at = k + int(round(4.0 / DT_SIM)) + 1
-            while schedule and schedule[0][0] == k:
-                schedule.pop(0)[2](ctx)
-            if every_tick is not None:
-                every_tick(ctx)
-            if built.every_second is not None and k > 0 and k % per_second == 0:
-                built.every_second(ctx)
-            built.road.act()
-            built.road.step(DT_SIM)
-    pose, speed, steer, present = rec.arrays()
-    log = EpisodeLog(
-        family=family, variant=variant, seed=seed, dt=DT_SIM, pose=pose, speed=speed, steering=steer, present=present,
-        size=np.asarray(rec.size, float), is_obstacle=np.asarray(rec.obstacle, bool),
-        ego_crashed=np.asarray(rec.ego_crashed, bool), ego_lane=rec.ego_lane,
-        ego_changing_lane=np.asarray(rec.ego_changing, bool), ego_yielding=np.asarray(rec.ego_yield, bool),
-        events=ctx.events, road=built.road, route=built.route, warmup_s=built.warmup_s, windows=[],
-        background_prob=built.background_prob, max_time=0.0, turn_command=built.turn_command,
-        post_junction=tuple(built.post_junction), junction_roadblocks=built.junction_roadblocks,
-    )
-    log.windows = built.windows_fn(log) if built.windows_fn else []
-    t_end = (log.num_ticks - 1) * DT_SIM - 4.0
-    log.max_time = min(t_end, built.max_time_fn(log)) if built.max_time_fn else t_end
-    return log
+    ep = Episode(family, variant, seed, cfg, fast)
+    built = ep.built
+    stop_at = None
+    stopped = 0
+    for k in range(ep.max_ticks):
+        ep.record()
+        if stop_at is not None and k >= stop_at:
+            break
+        stopped = stopped + 1 if built.ego.speed < 0.5 else 0
+        if stop_at is None and ((built.stop_fn is not None and built.stop_fn(built.ego))
+                                or stopped * DT_SIM >= 2.0):
+            # End 4 s later: past the goal, or stalled (a stopped expert makes no useful scene).
+            stop_at = k + int(round(4.0 / DT_SIM)) + 1
+        ep.advance()
+    return ep.log()
 
 
 def sample_variant(seed: int, mix: dict[str, float]) -> tuple[str, str]:

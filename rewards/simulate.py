@@ -218,7 +218,7 @@ def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     """
     dt, n = DT_SIM, HORIZON
     _, c = _lateral_coefficients()
-    k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(-1)
+    k_al, k_be, k_ga, k_one, k_j = (kfeat[..., i] for i in range(5))  # torch or numpy (the env's scalar path)
     v2, va, a2 = v * v, v * acc, acc * acc
     a_sum = dt * (n * v + dt * acc * c["S"])                       # sum_k v_k dt
     vt_sum = dt * (c["al"] * v2 + c["be"] * va + c["ga"] * a2)     # sum_j v_j T_j

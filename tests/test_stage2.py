@@ -101,7 +101,7 @@ def test_target_cache_on_disk_round_trip(tmp_path):
 
 def _data_dir(tmp_path):
     shards = []
-    for split, n, seed in (("train", 8, 1), ("test", 4, 2)):
+    for split, n, seed in (("train", 8, 1), ("val", 4, 3), ("test", 4, 2)):
         f = f"{split}-00000.npz"
         sha = write_shard(tmp_path / f, synthetic_scenes(n, seed=seed, image_size=32, split=split))
         shards.append({"file": f, "split": split, "count": n, "sha256": sha})
@@ -124,6 +124,7 @@ def test_cli_trains_resumes_and_gives_a_planner(tmp_path):
     main(flags + ["--optim.steps", "5"])  # resumes from step 3
     rows = [json.loads(line) for line in (out / "stage2" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if "loss_traj" in r] == [1, 2, 3, 4, 5]
+    assert any("eval/val_ade_m" in r for r in rows) and not any("test" in k for r in rows for k in r)  # held-out = val
     planner = planner_from_checkpoint(out / "stage2")
     batch = collate(synthetic_scenes(2, seed=9, image_size=32))
     assert planner.plan(batch).shape == (2, 8, 3)

@@ -68,10 +68,12 @@ class FakeTeachers(torch.nn.Module):
 
 
 def write_data_and_fake_parents(tmp_path: Path, train, test) -> Path:
-    """A data dir of one train and one test shard, plus placeholder stage2 / teachers checkpoints."""
+    """A data dir of one train, one val (the test scenes relabelled) and one test shard, plus
+    placeholder stage2 / teachers checkpoints."""
     data = tmp_path / "data"
     shards = []
-    for name, scenes in (("train-00000.npz", train), ("test-00000.npz", test)):
+    val = [s.replace(split="val") for s in test]
+    for name, scenes in (("train-00000.npz", train), ("val-00000.npz", val), ("test-00000.npz", test)):
         sha = write_shard(data / name, scenes)
         shards.append({"file": name, "split": scenes[0].split, "count": len(scenes), "sha256": sha})
     write_manifest(data, {"shards": shards})

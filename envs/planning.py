@@ -1,0 +1,549 @@
+"""``PlanningEnv``: a Gymnasium driving env whose action is a plan (closed-loop planning).
+
+    env = gymnasium.make("coworld/Planning-v0", family="highway", variant="braking_leader")
+    obs, info = env.reset(seed=10_000_000)
+    obs, reward, terminated, truncated, info = env.step(plan)      # plan (8, 3), ego frame
+
+Simulation. One episode of :mod:`coworld_rl.envs.scenarios` (the same :class:`~coworld_rl.envs.scenarios.Episode`
+loop that collection runs: same builders, reactive IDM/MOBIL traffic, the same scripted braking
+leaders, cut-ins, obstacles, merges and junction turns). The expert drives the warm-up
+(``warmup_s`` of the scenario, so 1.5 s of history exists); from then on the action drives the ego.
+Each step the plan (8 centre poses at 0.5 ... 4 s in the ego frame, metres / radians, +y to the
+driver's right) is tracked with the scorer's LQR controller and kinematic bicycle on the rear axle
+(:mod:`coworld_rl.envs.tracking`, equal to :func:`coworld_rl.rewards.simulate.simulate`); the
+first 0.5 s (5 states at 10 Hz) are applied to highway-env's ego vehicle while the traffic steps
+with it, then the env returns the next observation (replanning every 0.5 s). The tracker's state
+(speed, acceleration, steering, yaw rate) carries over between steps. Collisions are highway-env's
+own (``Road.step``). Plans are clipped to :data:`ACTION_LOW` / :data:`ACTION_HIGH`.
+
+Observation (``spaces.Dict``; ego frame at the step's time t0, nothing from after t0):
+
+=====================  =====================  ================================================
+key                    space                  content
+=====================  =====================  ================================================
+``frames``             (H, 3, n, n) uint8     top-down frames at -1.5, -1, -0.5, 0 s (last = now)
+``history``            (H, 3) float32         ego poses at -1.5 ... 0 s (last row 0)
+``velocity``           (2,) float32           ego centre velocity
+``acceleration``       (2,) float32           (d|v|/dt, v * yaw rate)
+``yaw_rate``           (1,) float32           rad/s
+``steering``           (1,) float32           front-wheel angle (rad)
+``ego_size``           (2,) float32           (length, width)
+``command``            Discrete(4)            :class:`~coworld_rl.types.Command`, from the route
+``scenario``           Discrete(4)            index in :data:`~coworld_rl.types.SCENARIO_FAMILIES`
+``time``               (1,) float32           seconds since the episode started
+``agents``             (N, 5) float32         boxes (x, y, psi, length, width) at t0, nearest first
+``agents_valid``       MultiBinary(N)         which rows are agents
+``agents_velocity``    (N, 2) float32         agent velocities at t0
+``lanes``              (L, P, 2) float32      lane centrelines (as :class:`~coworld_rl.types.Scene`)
+``lanes_valid``        MultiBinary((L, P))
+``lane_widths``        (L, P) float32
+``lane_on_route``      MultiBinary(L)         route flags, as in Scene
+``lane_on_centerline`` MultiBinary(L)
+``lane_in_junction``   MultiBinary(L)
+``lane_speed_limit``   (L,) float32
+=====================  =====================  ================================================
+
+``N = max_agents`` (32), ``L = max_lanes`` (48), ``P = max_points`` (112), ``H = 4``, ``n`` the
+render size (64). Rows past the valid ones are zero. :func:`to_observation` rebuilds the planner's
+:class:`~coworld_rl.types.Observation` from it at every step; :func:`to_scene` a Scene for the
+privileged PDM-Closed-style planner, with the agents forecast at constant velocity (as
+PDM-Closed forecasts them), never their real future.
+
+Step reward (PDMS-shaped; the named parts are in ``info["rewards"]``)::
+
+    r = nc * dac * (5 * ep + 5 * ttc + 2 * comfort) / 12          in [0, 1]
+
+* ``nc`` — 0 if the ego had an *at-fault* collision during the 0.5 s (with an obstacle, or with a
+  vehicle whose centre is not behind the ego's rear axle; being rear-ended is not at fault), else 1.
+* ``dac`` — 0 if a corner of the ego box left the drivable area (farther than half a lane width +
+  ``offroad_tolerance`` from every lane-centre sample, as the frames draw the road) at any of the
+  5 states, else 1.
+* ``ep`` — progress along the route's centreline during the step over what the lane's speed limit
+  allows in that time, clipped to [0, 1].
+* ``ttc`` — what the plan commits to: 0 if the tracked plan (the same tracker, all 4 s) overlaps an
+  agent forecast at constant velocity from t0 within ``ttc_horizon_s``, else 1.
+* ``comfort`` — 1 if the tracked 4 s plan passes NAVSIM's comfort bounds (the scorer's thresholds
+  and Savitzky–Golay filters), else 0.
+
+Termination: any collision, leaving the drivable area (``dac == 0``) or reaching the route's end
+(the scenario's goal: past the merge zone, 20–25 m down the exit lane of a junction, past the
+obstacle) terminate; the scenario's duration or ``horizon_s`` truncates. ``info`` also holds
+``crashed``, ``at_fault``, ``offroad``, ``goal_reached``, ``progress`` (m along the route since
+reset), ``events`` (scripted events so far), ``family``, ``variant``, ``seed``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from coworld_rl.envs.cutting import STEP, CutConfig, SceneCutter, centerline_lanes
+from coworld_rl.envs.scenarios import VARIANTS, Episode, EpisodeLog, ScenarioConfig
+from coworld_rl.envs.tracking import rear_to_centre, track
+from coworld_rl.envs.vehicles import ExpertVehicle, is_vehicle
+from coworld_rl.frames import ego_to_world_poses, world_to_ego_poses, wrap_angle
+from coworld_rl.types import DT_PLAN, DT_SIM, H_HIST, S_STATES, SCENARIO_FAMILIES, T_PLAN, Observation, Scene
+
+ACTION_LOW = np.tile(np.array([-20.0, -40.0, -math.pi], np.float32), (T_PLAN, 1))
+ACTION_HIGH = np.tile(np.array([160.0, 40.0, math.pi], np.float32), (T_PLAN, 1))
+"""Bounds of a plan (x, y, psi per pose): 4 s at 40 m/s ahead, +-40 m sideways."""
+TICKS = int(round(DT_PLAN / DT_SIM))
+HIST_TICKS = (H_HIST - 1) * STEP
+REWARD_PARTS = ("nc", "dac", "ep", "ttc", "comfort")
+
+
+@dataclass
+class PlanningConfig:
+    """Options of :class:`PlanningEnv` (every field is also a ``gymnasium.make`` keyword)."""
+
+    family: str = "highway"
+    """Scenario family, one of :data:`~coworld_rl.types.SCENARIO_FAMILIES`."""
+    variant: str = ""
+    """Variant of the family (``""``: drawn from the family's variants by the reset seed)."""
+    horizon_s: float = 0.0
+    """Truncate after this many seconds of planning (0: the scenario's duration)."""
+    max_agents: int = 32
+    max_lanes: int = 48
+    max_points: int = 112
+    offroad_tolerance: float = 0.5
+    """Metres a box corner may lie outside a lane before it counts as off the drivable area."""
+    ttc_horizon_s: float = 2.0
+    """The plan's commitment checked by the ``ttc`` part (s)."""
+    ego_driver: str = "plan"
+    """``plan`` (the action drives) or ``expert`` (IDM/MOBIL drives itself, the action is ignored:
+    the reference run of the closed-loop evaluation)."""
+    cut: CutConfig = field(default_factory=CutConfig)
+    """Agent range, lane window and frame geometry (the scenes' own settings)."""
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+
+    def __post_init__(self) -> None:
+        if self.family not in SCENARIO_FAMILIES:
+            raise ValueError(f"PlanningConfig.family must be one of {SCENARIO_FAMILIES}, got {self.family!r}")
+        if self.variant and self.variant not in VARIANTS[self.family]:
+            raise ValueError(f"PlanningConfig.variant of {self.family!r} must be one of {VARIANTS[self.family]}, got {self.variant!r}")
+        if self.horizon_s < 0:
+            raise ValueError(f"PlanningConfig.horizon_s must be >= 0, got {self.horizon_s}")
+        for name in ("max_agents", "max_lanes", "max_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PlanningConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.ego_driver not in ("plan", "expert"):
+            raise ValueError(f"PlanningConfig.ego_driver must be 'plan' or 'expert', got {self.ego_driver!r}")
+        if not 0.1 <= self.ttc_horizon_s <= 4.0:
+            raise ValueError(f"PlanningConfig.ttc_horizon_s must be in [0.1, 4], got {self.ttc_horizon_s}")
+
+
+# ----------------------------------------------------------------------------------- live log
+class _LiveLog:
+    """An :class:`EpisodeLog` filled tick by tick from the episode's recorder, so that the scene
+    cutter's frame, lane, agent and command code reads the live episode exactly as it reads a
+    finished one (arrays sized for the whole episode plus 4 s; rows after ``k`` are absent)."""
+
+    def __init__(self, ep: Episode):
+        self.ep = ep
+        ticks = ep.max_ticks + S_STATES + 1
+        self.log = EpisodeLog(
+            family=ep.family, variant=ep.variant, seed=ep.seed, dt=DT_SIM, pose=np.full((ticks, 8, 3), np.nan),
+            speed=np.zeros((ticks, 8)), steering=np.zeros((ticks, 8)), present=np.zeros((ticks, 8), bool),
+            size=np.zeros((0, 2)), is_obstacle=np.zeros(0, bool), ego_crashed=np.zeros(ticks, bool),
+            ego_lane=ep.rec.ego_lane, ego_changing_lane=np.zeros(ticks, bool), ego_yielding=np.zeros(ticks, bool),
+            events=ep.ctx.events, road=ep.road, route=ep.built.route, warmup_s=ep.built.warmup_s, windows=[],
+            background_prob=0.0, max_time=0.0, turn_command=ep.built.turn_command,
+            post_junction=tuple(ep.built.post_junction), junction_roadblocks=ep.built.junction_roadblocks)
+
+    def sync(self) -> int:
+        """Copy the newest recorded tick into the arrays; returns its index."""
+        log, rec = self.log, self.ep.rec
+        k = len(rec.rows) - 1
+        v = len(rec.size)
+        if v > log.pose.shape[1]:
+            grow = max(v, 2 * log.pose.shape[1]) - log.pose.shape[1]
+            log.pose = np.concatenate([log.pose, np.full((len(log.pose), grow, 3), np.nan)], 1)
+            for name in ("speed", "steering", "present"):
+                a = getattr(log, name)
+                setattr(log, name, np.concatenate([a, np.zeros((len(a), grow), a.dtype)], 1))
+        if v != len(log.size):
+            log.size = np.asarray(rec.size, float)
+            log.is_obstacle = np.asarray(rec.obstacle, bool)
+        row = np.asarray(rec.rows[k])
+        idx = row[:, 0].astype(int)
+        log.pose[k, idx] = row[:, 1:4]
+        log.speed[k, idx] = row[:, 4]
+        log.steering[k, idx] = row[:, 5]
+        log.present[k, idx] = True
+        log.ego_crashed[k] = rec.ego_crashed[k]
+        return k
+
+
+class _TrackedEgo(ExpertVehicle):
+    """The ego while a plan drives it (the class of the episode's ego object is swapped, so every
+    script that holds the ego keeps working): ``act`` does nothing, ``step`` moves to the next
+    tracked state. Collisions stay highway-env's (``Road.step`` checks the pairs)."""
+
+    def act(self, action=None):
+        pass
+
+    def step(self, dt: float) -> None:
+        x, y, heading, speed, acc, steer = self.next_state
+        self.position = np.array([x, y], float)
+        self.heading = float(heading)
+        self.speed = float(speed)
+        self.action = {"acceleration": float(acc), "steering": float(steer)}
+        if self.impact is not None:
+            self.crashed = True
+            self.impact = None
+        self.on_state_update()
+        self.target_lane_index = self.lane_index
+
+
+def _pad(a: np.ndarray, shape: tuple, dtype) -> np.ndarray:
+    out = np.zeros(shape, dtype)
+    sl = tuple(slice(0, min(s, t)) for s, t in zip(a.shape, shape))
+    out[sl] = a[sl]
+    return out
+
+
+def _polyline_progress(points: np.ndarray, cum: np.ndarray, p: np.ndarray) -> float:
+    """Arclength of the projection of ``p (2,)`` on the polyline ``points (M, 2)`` (nearest segment)."""
+    a, b = points[:-1], points[1:]
+    d = b - a
+    ln2 = np.maximum((d * d).sum(1), 1e-12)
+    t = np.clip(((p - a) * d).sum(1) / ln2, 0.0, 1.0)
+    q = a + t[:, None] * d
+    j = int(np.argmin(((q - p) ** 2).sum(1)))
+    return float(cum[j] + t[j] * math.sqrt(ln2[j]))
+
+
+# ----------------------------------------------------------------------------------- the env
+class PlanningEnv(gym.Env):
+    """Closed-loop planning in live highway-env (module doc: spaces, reward, termination)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, config: PlanningConfig | None = None, render_mode: str | None = None, **overrides):
+        cfg = config or PlanningConfig()
+        if overrides:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, **overrides)
+        self.cfg = cfg
+        self.render_mode = render_mode
+        n = cfg.cut.render.image_size
+        na, nl, npt = cfg.max_agents, cfg.max_lanes, cfg.max_points
+        box = lambda *shape: spaces.Box(-np.inf, np.inf, shape, np.float32)  # noqa: E731
+        self.observation_space = spaces.Dict({
+            "frames": spaces.Box(0, 255, (H_HIST, 3, n, n), np.uint8),
+            "history": box(H_HIST, 3), "velocity": box(2), "acceleration": box(2), "yaw_rate": box(1),
+            "steering": box(1), "ego_size": box(2), "command": spaces.Discrete(4),
+            "scenario": spaces.Discrete(len(SCENARIO_FAMILIES)), "time": box(1),
+            "agents": box(na, 5), "agents_valid": spaces.MultiBinary(na), "agents_velocity": box(na, 2),
+            "lanes": box(nl, npt, 2), "lanes_valid": spaces.MultiBinary((nl, npt)), "lane_widths": box(nl, npt),
+            "lane_on_route": spaces.MultiBinary(nl), "lane_on_centerline": spaces.MultiBinary(nl),
+            "lane_in_junction": spaces.MultiBinary(nl), "lane_speed_limit": box(nl),
+        })
+        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (T_PLAN, 3), np.float32)
+        self.ep: Episode | None = None
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        cfg = self.cfg
+        ep_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
+        variants = VARIANTS[cfg.family]
+        variant = cfg.variant or variants[int(np.random.default_rng([ep_seed, 31337]).integers(len(variants)))]
+        self.ep = ep = Episode(cfg.family, variant, ep_seed, cfg.scenario)
+        self.live = _LiveLog(ep)
+        warm = int(round(ep.built.warmup_s / DT_SIM))
+        for _ in range(warm):
+            ep.record()
+            self.live.sync()
+            ep.advance()
+        ep.record()
+        self.k = self.live.sync()
+        self.k0 = self.k
+        self.cutter = self._cutter()
+        self.length = float(ep.ego.LENGTH)
+        ego = ep.ego
+        beta = math.atan(0.5 * math.tan(float(ego.action.get("steering", 0.0))))
+        log = self.live.log
+        self.state = {"vx": float(ego.speed) * math.cos(beta), "ax": float(getattr(ego, "last_accel", 0.0)),
+                      "steering": float(ego.action.get("steering", 0.0)),
+                      "yaw_rate": float(wrap_angle(log.pose[self.k, 0, 2] - log.pose[self.k - 1, 0, 2]) / DT_SIM)}
+        if cfg.ego_driver == "plan":
+            ego.__class__ = _TrackedEgo
+        self._route_line()
+        self.s0 = self.s = self._progress(log.pose[self.k, 0, :2])
+        steps = int(round((ep.max_ticks - 1 - self.k) / TICKS))
+        if cfg.horizon_s > 0:
+            steps = min(steps, int(round(cfg.horizon_s / DT_PLAN)))
+        self.max_steps = max(1, steps)
+        self.steps = 0
+        self.obs = self._observation()
+        return self.obs, self._info(crashed=False, at_fault=False, offroad=False, goal=False, rewards=None)
+
+    def _cutter(self) -> SceneCutter:
+        """A scene cutter over the live log; long straight lanes are cropped around the stretch the
+        ego can reach within the episode (the log's ego rows are filled with that reach for the
+        crop only)."""
+        log, k = self.live.log, self.k
+        saved = log.pose[k + 1:, 0].copy()
+        reach = 40.0 * (self.ep.max_ticks - k) * DT_SIM
+        x, y, h = log.pose[k, 0]
+        log.pose[k + 1:, 0] = (x + reach * math.cos(h), y + reach * math.sin(h), h)
+        try:
+            return SceneCutter(log, self.cfg.cut, "test", 0)
+        finally:
+            log.pose[k + 1:, 0] = saved
+
+    def _route_line(self) -> None:
+        cut = self.cutter
+        chain = centerline_lanes(self.live.log, tuple(self.live.log.ego_lane[self.k]), cut.lanes_by_rb)
+        by_index = {tuple(ln.index): ln for ln in cut.lanes}
+        pts = np.concatenate([by_index[c].points for c in chain if c in by_index])
+        self.route_points = pts
+        self.route_cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+
+    def _progress(self, p: np.ndarray) -> float:
+        return _polyline_progress(self.route_points, self.route_cum, np.asarray(p, float))
+
+    # ------------------------------------------------------------------ observation
+    def _observation(self) -> dict:
+        cfg, log, k, cut = self.cfg, self.live.log, self.k, self.cutter
+        origin = log.pose[k, 0].copy()
+        hist = world_to_ego_poses(log.pose[k - HIST_TICKS:k + 1:STEP, 0], origin)
+        speed, steer = float(log.speed[k, 0]), float(log.steering[k, 0])
+        beta = math.atan(0.5 * math.tan(steer))
+        yaw_rate = float(wrap_angle(log.pose[k, 0, 2] - log.pose[k - 1, 0, 2]) / DT_SIM)
+        acc = (speed - float(log.speed[k - 1, 0])) / DT_SIM
+        agents, valid, avel = cut._agents(k, origin)
+        lanes = cut._lanes(k, origin)
+        na, nl, npt = cfg.max_agents, cfg.max_lanes, cfg.max_points
+        if len(lanes["lanes"]) > nl:  # keep the route's centreline, then the nearest lanes
+            d = np.where(lanes["lanes_valid"], np.hypot(*lanes["lanes"].transpose(2, 0, 1)), np.inf).min(1)
+            keep = np.sort(np.argsort(d - 1e6 * lanes["lane_on_centerline"], kind="stable")[:nl])
+            lanes = {key: val[keep] for key, val in lanes.items()}
+        f32 = np.float32
+        obs = {
+            "frames": np.stack([cut.frame(j) for j in range(k - HIST_TICKS, k + 1, STEP)]),
+            "history": hist.astype(f32), "velocity": np.array([speed * math.cos(beta), speed * math.sin(beta)], f32),
+            "acceleration": np.array([acc, speed * yaw_rate], f32), "yaw_rate": np.array([yaw_rate], f32),
+            "steering": np.array([steer], f32), "ego_size": log.size[0].astype(f32),
+            "command": int(cut._command(k)), "scenario": SCENARIO_FAMILIES.index(cfg.family),
+            "time": np.array([k * DT_SIM], f32),
+            "agents": _pad(agents[0], (na, 5), f32), "agents_valid": _pad(valid[0], (na,), np.int8),
+            "agents_velocity": _pad(avel[0], (na, 2), f32),
+            "lanes": _pad(lanes["lanes"], (nl, npt, 2), f32), "lanes_valid": _pad(lanes["lanes_valid"], (nl, npt), np.int8),
+            "lane_widths": _pad(lanes["lane_widths"], (nl, npt), f32),
+            "lane_on_route": _pad(lanes["lane_on_route"], (nl,), np.int8),
+            "lane_on_centerline": _pad(lanes["lane_on_centerline"], (nl,), np.int8),
+            "lane_in_junction": _pad(lanes["lane_in_junction"], (nl,), np.int8),
+            "lane_speed_limit": _pad(lanes["lane_speed_limit"], (nl,), f32),
+        }
+        return obs
+
+    # ------------------------------------------------------------------ step
+    def step(self, action):
+        if self.ep is None:
+            raise RuntimeError("PlanningEnv.step before reset")
+        cfg, ep, log = self.cfg, self.ep, self.live.log
+        plan = np.clip(np.nan_to_num(np.asarray(action, np.float64).reshape(T_PLAN, 3)), ACTION_LOW, ACTION_HIGH)
+        origin = log.pose[self.k, 0].copy()
+        st = track(plan, self.state, self.length)
+        centre = rear_to_centre(st["x"], st["y"], st["heading"], self.length)       # (S, 3) plan frame
+        world = ego_to_world_poses(centre, origin)
+        beta = np.arctan(0.5 * np.tan(st["steering"]))
+        crashed = at_fault = offroad = False
+        j = 0
+        for j in range(1, TICKS + 1):
+            if cfg.ego_driver == "plan":
+                ep.ego.next_state = (*world[j], st["vx"][j] / math.cos(beta[j]), st["ax"][j], st["steering"][j])
+            ep.advance()
+            ep.record()
+            self.k = self.live.sync()
+            if ep.ego.crashed:
+                crashed, at_fault = True, self._at_fault()
+            if not self._on_road(log.pose[self.k, 0]):
+                offroad = True
+            if crashed or offroad:
+                break
+        if cfg.ego_driver == "plan":
+            self.state = {key: float(st[key][j]) for key in ("vx", "ax", "steering", "yaw_rate")}
+        else:
+            e = ep.ego
+            b = math.atan(0.5 * math.tan(float(e.action.get("steering", 0.0))))
+            self.state = {"vx": float(e.speed) * math.cos(b), "ax": float(e.action.get("acceleration", 0.0)),
+                          "steering": float(e.action.get("steering", 0.0)),
+                          "yaw_rate": float(wrap_angle(log.pose[self.k, 0, 2] - log.pose[self.k - 1, 0, 2]) / DT_SIM)}
+        s_new = self._progress(log.pose[self.k, 0, :2])
+        limit = self._speed_limit()
+        parts = {
+            "nc": 0.0 if at_fault else 1.0,
+            "dac": 0.0 if offroad else 1.0,
+            "ep": float(np.clip((s_new - self.s) / (limit * j * DT_SIM), 0.0, 1.0)),
+            "ttc": self._ttc(centre),
+            "comfort": self._comfort(st),
+        }
+        self.s = s_new
+        reward = parts["nc"] * parts["dac"] * (5 * parts["ep"] + 5 * parts["ttc"] + 2 * parts["comfort"]) / 12
+        self.steps += 1
+        goal = bool(ep.built.stop_fn is not None and ep.built.stop_fn(ep.ego))
+        terminated = crashed or offroad or goal
+        truncated = not terminated and (self.steps >= self.max_steps or ep.k + TICKS >= ep.max_ticks)
+        self.obs = self._observation()
+        return self.obs, float(reward), terminated, truncated, self._info(crashed, at_fault, offroad, goal, parts)
+
+    def _info(self, crashed, at_fault, offroad, goal, rewards) -> dict:
+        ep = self.ep
+        return {"rewards": dict(rewards) if rewards else {k: 1.0 for k in REWARD_PARTS}, "crashed": bool(crashed),
+                "at_fault": bool(at_fault), "offroad": bool(offroad), "goal_reached": bool(goal),
+                "progress": float(self.s - self.s0), "events": [e.name for e in ep.ctx.events],
+                "family": ep.family, "variant": ep.variant, "seed": ep.seed, "time": self.k * DT_SIM}
+
+    # ------------------------------------------------------------------ reward parts
+    def _corners(self, pose: np.ndarray) -> np.ndarray:
+        length, width = self.live.log.size[0]
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        dl = np.array([1, 1, -1, -1]) * length / 2
+        dw = np.array([1, -1, -1, 1]) * width / 2
+        return np.stack([pose[0] + dl * c - dw * s, pose[1] + dl * s + dw * c], -1)
+
+    def _on_road(self, pose: np.ndarray) -> bool:
+        r = self.cutter.renderer
+        dist, idx = r.tree.query(self._corners(pose), k=1, distance_upper_bound=12.0)
+        ok = np.isfinite(dist)
+        return bool(ok.all() and (dist <= r.half_width[np.where(ok, idx, 0)] + self.cfg.offroad_tolerance).all())
+
+    def _at_fault(self) -> bool:
+        """Collision partner: an obstacle, or a vehicle whose centre is not behind the ego's rear axle."""
+        ego = self.ep.ego
+        heading = np.array([math.cos(ego.heading), math.sin(ego.heading)])
+        for o in self.ep.road.vehicles + self.ep.road.objects:
+            if o is ego or not (getattr(o, "crashed", False) or getattr(o, "hit", False)):
+                continue
+            if np.linalg.norm(o.position - ego.position) > 12.0:
+                continue
+            if not is_vehicle(o) or float(np.dot(o.position - ego.position, heading)) > -ego.LENGTH / 2:
+                return True
+        return False
+
+    def _speed_limit(self) -> float:
+        lane = self.ep.road.network.get_lane(self.ep.ego.lane_index)
+        return float(lane.speed_limit) if lane.speed_limit else 30.0
+
+    def _ttc(self, centre: np.ndarray) -> float:
+        import torch
+
+        from coworld_rl.rewards.geometry import boxes_intersect
+
+        obs = self.obs
+        valid = obs["agents_valid"].astype(bool)
+        if not valid.any():
+            return 1.0
+        n = int(round(self.cfg.ttc_horizon_s / DT_SIM))
+        t = np.arange(1, n + 1) * DT_SIM
+        a = obs["agents"][valid].astype(np.float64)
+        v = obs["agents_velocity"][valid].astype(np.float64)
+        ax, ay = a[None, :, 0] + v[None, :, 0] * t[:, None], a[None, :, 1] + v[None, :, 1] * t[:, None]
+        e = centre[1:n + 1]
+        length, width = self.live.log.size[0]
+        f = lambda x: torch.as_tensor(np.broadcast_to(x, ax.shape).copy())  # noqa: E731
+        hit = boxes_intersect(f(e[:, None, 0]), f(e[:, None, 1]), f(e[:, None, 2]), f(length), f(width),
+                              f(ax), f(ay), f(a[None, :, 2]), f(a[None, :, 3]), f(a[None, :, 4]))
+        return 0.0 if bool(hit.any()) else 1.0
+
+    def _comfort(self, st: dict) -> float:
+        from coworld_rl.rewards.loop_reference import _comfort
+
+        return _comfort(st["ax"], np.zeros_like(st["ax"]), st["heading"], n_v1=True)
+
+    # ------------------------------------------------------------------ privileged helpers
+    def expert_plan(self, reach: float = 120.0) -> np.ndarray:
+        """The expert's plan (8, 3) in the current ego frame: IDM/MOBIL drives the ego for 4 s in a
+        copy of the live road (traffic within ``reach`` metres, reactive). Privileged: it sees how
+        the traffic will react; the closed-loop evaluation's log-replay row."""
+        ep = self.ep
+        road = ep.road
+        memo = {id(road.network): road.network}
+        for lane in road.network.lanes_list():
+            memo[id(lane)] = lane
+        with ep.simulating():
+            sim_road = copy.deepcopy(road, memo)
+            ego = sim_road.vehicles[road.vehicles.index(ep.ego)]
+            sim_road.vehicles = [v for v in sim_road.vehicles if np.linalg.norm(v.position - ego.position) < reach]
+            ego.__class__ = ExpertVehicle
+            rbs = [tuple(r[:2]) for r in (ego.route or [])]
+            if tuple(ego.lane_index[:2]) in rbs:
+                ego.route = list(ego.route[rbs.index(tuple(ego.lane_index[:2])):])
+            ego.target_lane_index = ego.lane_index
+            ego.last_accel = self.state["ax"]
+            poses = []
+            for i in range(1, T_PLAN * TICKS + 1):
+                sim_road.act()
+                sim_road.step(DT_SIM)
+                if i % TICKS == 0:
+                    poses.append((ego.position[0], ego.position[1], ego.heading))
+        origin = self.live.log.pose[self.k, 0]
+        return world_to_ego_poses(np.asarray(poses, float), origin).astype(np.float32)
+
+    def render(self):
+        return self.obs["frames"][-1].transpose(1, 2, 0) if self.ep is not None else None
+
+
+# ----------------------------------------------------------------------------------- converters
+def _trim(obs: dict) -> tuple[int, int, int]:
+    n = int(np.asarray(obs["agents_valid"]).astype(bool).sum())
+    lv = np.asarray(obs["lanes_valid"]).astype(bool)
+    nl = int(lv.any(1).sum())
+    npt = int(lv.sum(1).max()) if nl else 1
+    return n, max(nl, 0), max(npt, 1)
+
+
+def to_observation(obs: dict, scene_id: str = "planning-env") -> Observation:
+    """The planner's :class:`~coworld_rl.types.Observation` from one (unbatched) env observation."""
+    n, nl, npt = _trim(obs)
+    a = lambda key, dtype=np.float32: np.asarray(obs[key]).astype(dtype)  # noqa: E731
+    return Observation(
+        scene_id=scene_id, scenario=SCENARIO_FAMILIES[int(obs["scenario"])], time=float(np.asarray(obs["time"]).reshape(-1)[0]),
+        history=a("history"), velocity=a("velocity"), acceleration=a("acceleration"),
+        yaw_rate=float(np.asarray(obs["yaw_rate"]).reshape(-1)[0]), steering=float(np.asarray(obs["steering"]).reshape(-1)[0]),
+        ego_size=a("ego_size"), command=int(obs["command"]),
+        agents=a("agents")[None, :n], agents_valid=a("agents_valid", bool)[None, :n],
+        agents_velocity=a("agents_velocity")[None, :n],
+        lanes=a("lanes")[:nl, :npt], lanes_valid=a("lanes_valid", bool)[:nl, :npt], lane_widths=a("lane_widths")[:nl, :npt],
+        lane_on_route=a("lane_on_route", bool)[:nl], lane_on_centerline=a("lane_on_centerline", bool)[:nl],
+        lane_in_junction=a("lane_in_junction", bool)[:nl], lane_speed_limit=a("lane_speed_limit")[:nl],
+        history_frames=np.asarray(obs["frames"], np.uint8),
+    )
+
+
+def to_scene(obs: dict, scene_id: str = "planning-env", seed: int = 0, variant: str = "") -> Scene:
+    """A :class:`~coworld_rl.types.Scene` from one env observation for scorer-based planners: the
+    agents over 0 ... 4 s are a constant-velocity forecast from t0 (PDM-Closed's own forecast),
+    ``future`` is the constant-velocity plan and ``future_frames`` repeat the current frame. No
+    field holds the episode's real future."""
+    o = to_observation(obs, scene_id)
+    t = (np.arange(S_STATES) * DT_SIM).astype(np.float32)
+    agents = np.repeat(o.agents, S_STATES, 0).copy()
+    agents[..., 0] += t[:, None] * o.agents_velocity[0, :, 0]
+    agents[..., 1] += t[:, None] * o.agents_velocity[0, :, 1]
+    speed = float(np.hypot(*o.velocity))
+    future = np.zeros((T_PLAN, 3), np.float32)
+    future[:, 0] = speed * np.arange(1, T_PLAN + 1) * DT_PLAN
+    return Scene(
+        scene_id=scene_id, split="test", scenario=o.scenario, variant=variant or "planning", seed=int(seed), episode=0,
+        time=o.time, history=o.history.copy(), velocity=o.velocity.copy(), acceleration=o.acceleration.copy(),
+        yaw_rate=o.yaw_rate, steering=o.steering, ego_size=o.ego_size.copy(), command=o.command, future=future,
+        agents=agents, agents_valid=np.repeat(o.agents_valid, S_STATES, 0).copy(),
+        agents_velocity=np.repeat(o.agents_velocity, S_STATES, 0).copy(), lanes=o.lanes.copy(),
+        lanes_valid=o.lanes_valid.copy(), lane_widths=o.lane_widths.copy(), lane_on_route=o.lane_on_route.copy(),
+        lane_on_centerline=o.lane_on_centerline.copy(), lane_in_junction=o.lane_in_junction.copy(),
+        lane_speed_limit=o.lane_speed_limit.copy(), history_frames=o.history_frames.copy(),
+        future_frames=np.repeat(o.history_frames[-1:], T_PLAN, 0),
+    )
+
+
+__all__ = ["PlanningEnv", "PlanningConfig", "to_observation", "to_scene", "ACTION_LOW", "ACTION_HIGH", "REWARD_PARTS"]

@@ -1,0 +1,107 @@
+"""The scorer's LQR tracker and kinematic bicycle for ONE plan, in numpy float64 (the env's hot path).
+
+:func:`coworld_rl.rewards.simulate.simulate` is batched torch: for a single candidate its ~3,000
+tiny tensor ops cost ~70 ms of CPU, more than the traffic simulation of an env step. This module
+runs the same equations on numpy scalars, reusing the scorer's constants, its precomputed
+velocity-fit matrix, its closed-form lateral LQR (:func:`~coworld_rl.rewards.simulate.lateral_command`,
+which is array-agnostic) and the same tridiagonal curvature system (solved with
+``scipy.linalg.solve_banded`` instead of the vectorised Thomas sweep). ``tests/test_planning_env.py``
+checks it against ``simulate`` to 1e-9.
+
+Frames: the plan's ego frame (origin at the ego centre at replanning time, +y to the driver's
+right). States are rear-axle quantities as in the scorer (rear axle at ``(-L/2, 0, 0)`` at t0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import solve_banded
+
+from coworld_rl.rewards import simulate as sim
+from coworld_rl.rewards.loop_reference import reference
+from coworld_rl.types import DT_SIM, S_STATES
+
+_KEYS = ("x", "y", "heading", "vx", "ax", "steering", "steering_rate", "yaw_rate", "yaw_acc")
+
+
+def _pv(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Same system as :func:`~coworld_rl.rewards.simulate.fit_curvature_profile` for one candidate."""
+    dh = _pv(np.diff(ref[:, 2]))
+    dt = DT_SIM
+    q = sim.CURVATURE_RATE_PENALTY / dt**4
+    diag = v * v + 2 * q
+    diag[0] = v[0] ** 2 + q + sim.INITIAL_CURVATURE_PENALTY / dt**2
+    diag[-1] = v[-1] ** 2 + q
+    n = len(diag)
+    ab = np.empty((3, n))
+    ab[0], ab[1], ab[2] = -q, diag, -q
+    return solve_banded((1, 1), ab, v * dh) / dt
+
+
+def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = S_STATES - 1) -> dict[str, np.ndarray]:
+    """Track ``plan (T, 3)`` centre poses (0.5 ... 4 s, ego frame) for ``steps`` 0.1 s steps.
+
+    ``init`` holds the t0 rear-axle state (``vx, ax, steering, yaw_rate``; x, y, heading are the
+    rear axle at ``(-L/2, 0, 0)``); ``length`` is the wheelbase (= ego length, see
+    :mod:`~coworld_rl.rewards.simulate`). Returns ``(steps + 1,)`` arrays for ``x, y, heading, vx,
+    ax, steering, steering_rate, yaw_rate, yaw_acc`` (row 0 = t0), equal to the first rows of the
+    scorer's ``simulate``.
+    """
+    dt = DT_SIM
+    ref = reference(np.asarray(plan, np.float64), length / 2)  # (S, 3) rear-axle reference
+    n = len(ref) - 1
+    disp = np.diff(ref[:, :2], axis=0)
+    h = ref[:-1, 2]
+    fit = sim.velocity_fit_matrix_np() @ (disp[:, 0] * np.cos(h) + disp[:, 1] * np.sin(h))
+    v_prof = np.concatenate([fit[:1], fit[0] + dt * np.cumsum(fit[1:])])
+    k_prof = _curvature_profile(ref, v_prof)
+    ref_idx, window = sim._window_index(n)
+    w5, _ = sim._lateral_coefficients()
+    wheelbase = float(length)
+    x, y, hd = -length / 2, 0.0, 0.0
+    v, acc, steer, yaw = (float(init[k]) for k in ("vx", "ax", "steering", "yaw_rate"))
+    out = {k: [0.0] for k in _KEYS}
+    for key, val in (("x", x), ("y", y), ("heading", hd), ("vx", v), ("ax", acc), ("steering", steer),
+                     ("yaw_rate", yaw)):
+        out[key][0] = val
+    for i in range(steps):
+        rx, ry, rh = ref[i]
+        dx, dy = x - rx, y - ry
+        e_lat = -dx * math.sin(rh) + dy * math.cos(rh)
+        e_head = _pv(hd - rh)
+        v_ref = v_prof[ref_idx[i]]
+        stop = v_ref <= sim.STOPPING_VELOCITY and v <= sim.STOPPING_VELOCITY
+        b_long = sim.HORIZON * dt
+        if stop:
+            a_cmd, sr_cmd = -sim.STOPPING_GAIN * (v - v_ref), 0.0
+        else:
+            a_cmd = -(b_long * sim.Q_LONG) * (v - v_ref) / (b_long * sim.Q_LONG * b_long + sim.R_LONG)
+            kfeat = k_prof[window[i]] @ w5
+            sr_cmd = float(sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeat, wheelbase))
+        # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags
+        acc_new = acc + dt / (dt + sim.ACCEL_TIME_CONSTANT) * (a_cmd - acc)
+        steer_upd = steer + dt / (dt + sim.STEERING_TIME_CONSTANT) * (steer + dt * sr_cmd - steer)
+        sr = (steer_upd - steer) / dt
+        x, y = x + v * math.cos(hd) * dt, y + v * math.sin(hd) * dt
+        hd = _pv(hd + v * math.tan(steer) / wheelbase * dt)
+        v = v + acc_new * dt
+        steer_new = min(max(steer + sr * dt, -sim.MAX_STEERING), sim.MAX_STEERING)
+        yaw_new = v * math.tan(steer_new) / wheelbase
+        yaw_acc = (yaw_new - yaw) / dt
+        acc, steer, yaw = acc_new, steer_new, yaw_new
+        for key, val in (("x", x), ("y", y), ("heading", hd), ("vx", v), ("ax", acc), ("steering", steer),
+                         ("steering_rate", sr), ("yaw_rate", yaw), ("yaw_acc", yaw_acc)):
+            out[key].append(val)
+    return {k: np.asarray(val) for k, val in out.items()}
+
+
+def rear_to_centre(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: float) -> np.ndarray:
+    """``(..., 3)`` centre poses from rear-axle states."""
+    d = length / 2
+    return np.stack([x + d * np.cos(heading), y + d * np.sin(heading), heading], -1)
