@@ -24,13 +24,14 @@ import torch
 
 from coworld_rl.checkpoint import find_checkpoint
 from coworld_rl.config import cli, seed_everything
-from coworld_rl.data import SUBSETS, iterate_batches
+from coworld_rl.data import SUBSETS, collate, iterate_batches, load_scenes
 from coworld_rl.models.teachers import Teachers
 from coworld_rl.models.vlm import ExpertVLM, TextTokenizer, VLMConfig, build_vlm
 from coworld_rl.models.vlm_stage2 import Stage2LossConfig, Stage2Model, TargetCache
 from coworld_rl.models.vlm_text import driving_prompt
 from coworld_rl.pretrain.teachers import load_train_scenes
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
+from coworld_rl.types import observe
 
 TABLE4: dict[str, tuple[bool, bool, bool]] = {
     # name: (use_sem, use_geo, use_dyn); EgoT (trajectory) is always on
@@ -63,7 +64,7 @@ class Stage2Config:
     limit: int = 0
     """Use at most this many training scenes (0 = all)."""
     eval_scenes: int = 64
-    """Test scenes for the in-training ADE check (0 disables)."""
+    """Val scenes for the in-training ADE check (0 disables; test is never read in training)."""
     eval_every: int = 100
     """Steps between in-training ADE checks."""
     cache_targets: bool = True
@@ -146,7 +147,8 @@ def train_stage2(cfg: Stage2Config) -> Path:
     scenes = load_train_scenes(cfg.data, cfg.subset, limit=cfg.limit)
     if len(scenes) < cfg.optim.batch_size:
         raise SystemExit(f"{cfg.data}: {len(scenes)} training scenes < batch_size {cfg.optim.batch_size}")
-    test = load_train_scenes(cfg.data, "all", split="test", limit=cfg.eval_scenes) if cfg.eval_scenes else []
+    # held-out metrics on val (data collected before the val split has none: no eval); test is never read here
+    val = load_scenes(cfg.data, "val", "all", limit=cfg.eval_scenes) if cfg.eval_scenes else []
 
     vlm = _vlm_for_run(cfg, scenes, run_dir)
     vlm.set_traj_stats(torch.stack([torch.from_numpy(s.future) for s in scenes]))
@@ -178,12 +180,12 @@ def train_stage2(cfg: Stage2Config) -> Path:
 
     def eval_fn():
         ade, fde, n = 0.0, 0.0, 0
-        for b in iterate_batches(test, 32):
-            err = (vlm.plan(b.to(cfg.device))[..., :2] - b.future.to(cfg.device)[..., :2]).norm(dim=-1)
+        for b in iterate_batches(val, 32):  # the planner sees Observations; the future is the target only
+            err = (vlm.plan(collate(observe(b.scenes)).to(cfg.device))[..., :2] - b.future.to(cfg.device)[..., :2]).norm(dim=-1)
             ade, fde, n = ade + float(err.mean(1).sum()), fde + float(err[:, -1].sum()), n + len(b)
-        return {"test_ade_m": ade / n, "test_fde_m": fde / n}
+        return {"val_ade_m": ade / n, "val_fde_m": fde / n}
 
-    metrics = trainer.fit(model.loss, batches, eval_fn=eval_fn if test else None, eval_every=cfg.eval_every,
+    metrics = trainer.fit(model.loss, batches, eval_fn=eval_fn if val else None, eval_every=cfg.eval_every,
                           desc=f"stage2 {vlm.cfg.label}")
     print(f"stage2 {vlm.cfg.label}: {trainer.step} steps, "
           + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if "loss" in k or "ade" in k or "cos" in k))

@@ -6,7 +6,7 @@
         --teachers runs/NAME/teachers --out runs/NAME
 
 Steps: load the scenes; compute the frozen Stage 2 expert tokens and current-frame teacher tokens
-once per scene and cache them in ``runs/NAME/stage3/features/{train,test}.safetensors`` (keyed by
+once per scene and cache them in ``runs/NAME/stage3/features/{train,val}.safetensors`` (keyed by
 scene ids and the source checkpoints, so a stale cache is recomputed); fit the action normaliser
 on the training split's futures; train :class:`~coworld_rl.models.hmef.HMEF` with the shared
 :class:`~coworld_rl.trainer.Trainer` (progress bar, ``metrics.jsonl``, checkpoints, resume);
@@ -55,14 +55,14 @@ class Stage3Config:
     """Training scenes: ``all``, ``challenging``, or ``auto`` (challenging when the manifest has it)."""
     limit_train: int = 0
     """Use at most this many training scenes (0 = all)."""
-    limit_test: int = 0
-    """Use at most this many test scenes for the in-training evaluation (0 = all)."""
+    limit_val: int = 0
+    """Use at most this many val scenes for the in-training evaluation (0 = all; test is never read here)."""
     feature_batch: int = 32
     """Scenes per forward pass of the frozen VLM / teachers when caching features."""
     cache_features: bool = True
     """Keep the frozen features on disk under ``out/stage3/features`` and reuse them."""
     eval_every: int = 0
-    """Steps between test-split ADE evaluations (0: only at the end)."""
+    """Steps between val-split ADE evaluations (0: only at the end)."""
     device: str = "cpu"
     """Torch device."""
     threads: int = 2
@@ -72,7 +72,7 @@ class Stage3Config:
         self.data, self.stage2, self.teachers, self.out = (Path(p) for p in (self.data, self.stage2, self.teachers, self.out))
         if self.subset not in ("auto", "all", "challenging"):
             raise ValueError(f"Stage3Config.subset must be auto/all/challenging, got {self.subset!r}")
-        for name in ("limit_train", "limit_test", "eval_every"):
+        for name in ("limit_train", "limit_val", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Stage3Config.{name} must be >= 0, got {getattr(self, name)}")
         if self.feature_batch < 1 or self.threads < 1:
@@ -181,17 +181,17 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     if vlm is None or teachers is None:
         vlm, teachers = load_frozen(cfg)
     train_scenes = load_scenes(cfg.data, "train", cfg.subset, limit=cfg.limit_train or None)
-    test_scenes = load_scenes(cfg.data, "test", "all", limit=cfg.limit_test or None)
+    val_scenes = load_scenes(cfg.data, "val", "all", limit=cfg.limit_val or None)  # data without val: no eval
     if len(train_scenes) < 1:
         raise ValueError(f"{cfg.data}: no training scenes")
     feat_dir = cfg.run_dir / "features"
     clean_stale_tmp(feat_dir)
     f_train = cached_features(feat_dir / "train.safetensors", train_scenes, vlm, teachers, cfg, "stage3 features (train)")
     y_train = torch.stack([torch.from_numpy(s.future) for s in train_scenes]).float()
-    f_test = y_test = None
-    if test_scenes:
-        f_test = cached_features(feat_dir / "test.safetensors", test_scenes, vlm, teachers, cfg, "stage3 features (test)")
-        y_test = torch.stack([torch.from_numpy(s.future) for s in test_scenes]).float()
+    f_val = y_val = None
+    if val_scenes:
+        f_val = cached_features(feat_dir / "val.safetensors", val_scenes, vlm, teachers, cfg, "stage3 features (val)")
+        y_val = torch.stack([torch.from_numpy(s.future) for s in val_scenes]).float()
 
     dims = H.input_dims(f_train)
     model = H.HMEF(cfg.model, dims).to(cfg.device)
@@ -199,7 +199,7 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     trainer = Trainer(model, cfg.optim, cfg.run_dir, stage=STAGE, config={"stage3": cfg, "inputs": dims},
                       parent=find_checkpoint(cfg.stage2))
     bs = min(cfg.optim.batch_size, len(train_scenes))
-    eval_fn = (lambda: ade_fde(model, f_test.to(cfg.device), y_test.to(cfg.device))) if f_test is not None else None
+    eval_fn = (lambda: ade_fde(model, f_val.to(cfg.device), y_val.to(cfg.device))) if f_val is not None else None
     metrics = trainer.fit(lambda b: model.loss(*b),
                           lambda epoch: feature_batches(f_train, y_train, bs, cfg.optim.seed, epoch, cfg.device),
                           eval_fn=eval_fn, eval_every=cfg.eval_every, desc="stage3 HMEF")
@@ -207,7 +207,7 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     atomic_write_json(cfg.run_dir / "alpha.json", {"alpha": alpha, "experts": list(model.experts),
                                                    "paper": {"dyn": 0.35, "sem": 0.19, "geo": 0.15, "traj": 0.31}})
     summary = {"step": trainer.step, "metrics": metrics, "alpha": alpha, "inputs": to_jsonable(dims),
-               "n_train": len(train_scenes), "n_test": len(test_scenes),
+               "n_train": len(train_scenes), "n_val": len(val_scenes),
                "n_params": sum(p.numel() for p in model.parameters()), "checkpoint": str(trainer.ckpt_dir)}
     atomic_write_json(cfg.run_dir / "summary.json", summary)
     return summary
@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ", ".join(f"{k} {v:.3f}" for k, v in summary["alpha"].items())
     m = summary["metrics"]
     print(f"stage3 done at step {summary['step']}: loss {m.get('loss', float('nan')):.4f}, "
-          f"test ADE {m.get('eval/ade', float('nan')):.3f} m, FDE {m.get('eval/fde', float('nan')):.3f} m")
+          f"val ADE {m.get('eval/ade', float('nan')):.3f} m, FDE {m.get('eval/fde', float('nan')):.3f} m")
     print(f"learned fusion weights α: {a}  (paper: dyn 0.35, sem 0.19, geo 0.15, traj 0.31)")
     print(f"checkpoint: {summary['checkpoint']}")
     return 0
