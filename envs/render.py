@@ -7,8 +7,13 @@ Road surface comes from a k-d tree over lane-centre samples (every 0.5 m): a pix
 lies within half a lane width of the nearest sample, and a lane marking when it lies near that
 half-width (boundaries between lanes and road edges). Agents are filled boxes.
 
-Colours (RGB): off-road black; road grey, lanes on the route lighter and blue-tinted; markings
-white; other vehicles blue; static obstacles red; the ego green.
+Colours (RGB): off-road black; road grey, lanes on the route lighter and blue-tinted (when
+``route_tint``); markings white; other vehicles blue; static obstacles red; the ego green.
+
+The route tint is a stated choice of the observation, on by default: the route is navigation
+information a benchmark may give its planners (NAVSIM gives its route, and the command comes
+from it), and it is already in the Observation as ``lane_on_route``. ``eval`` records the choice in
+every ``summary.json`` (``observation.route_tint``).
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ class RenderConfig:
     """Frames are ``image_size`` x ``image_size`` pixels."""
     meters_per_pixel: float = 1.0
     """Ground resolution (the view spans image_size * meters_per_pixel metres)."""
+    route_tint: bool = True
+    """Tint the route's roads (navigation information, like NAVSIM's route); False draws every road alike."""
 
     def __post_init__(self) -> None:
         if not 8 <= self.image_size <= 1024:
@@ -84,7 +91,8 @@ class TopDownRenderer:
         img = np.empty((n * n, 3), np.uint8)
         img[:] = OFFROAD
         img[road] = ROAD
-        img[road & self.on_route[idx]] = ROUTE
+        if self.cfg.route_tint:
+            img[road & self.on_route[idx]] = ROUTE
         img[mark] = MARKING
         if len(boxes):
             self._boxes(img, pts, boxes, kinds, ego_pose)

@@ -330,3 +330,19 @@ def test_expert_slows_for_turns(scenes_by_family):
     assert on_turn
     # left turn radius 13 m at <= 2.5 m/s^2 lateral acceleration -> about 5.7 m/s
     assert log.speed[on_turn, 0].max() < 6.5
+
+
+def test_route_tint_is_a_config_choice():
+    """render.route_tint=False draws the route's roads like any road; True tints them."""
+    from coworld_rl.envs.render import ROAD, ROUTE, TopDownRenderer
+
+    pts = np.stack([np.arange(-40.0, 40.0, 0.5), np.zeros(160)], -1)
+    pts = np.concatenate([pts, pts + [0.0, 4.0]])
+    on_route = np.r_[np.ones(160, bool), np.zeros(160, bool)]
+    frames = {}
+    for tint in (True, False):
+        r = TopDownRenderer(RenderConfig(image_size=32, route_tint=tint), pts, np.full(320, 2.0), on_route)
+        frames[tint] = r.frame(np.zeros(3), np.zeros((0, 5)), np.zeros(0, int)).transpose(1, 2, 0).reshape(-1, 3)
+    is_route = {t: (f == ROUTE).all(-1) for t, f in frames.items()}
+    assert is_route[True].sum() > 50 and is_route[False].sum() == 0
+    assert ((frames[False] == ROAD).all(-1) >= is_route[True]).all()  # the tinted pixels are plain road instead
