@@ -1,7 +1,10 @@
 """Planners from checkpoints: ``meta.json``'s stage picks the loader (imported lazily).
 
 Each loader is ``load_planner(path: Path, device: str) -> Planner``, where a Planner has
-``plan(batch: SceneBatch) -> Tensor (B, T, 3)`` in the ego frame, deterministic at eval.
+``plan(batch) -> Tensor (B, T, 3)`` in the ego frame, deterministic at eval. ``batch`` is a
+collated batch of :class:`~coworld_rl.types.Observation` s (``coworld_rl.data.collate``): the
+planner input contract, what ``eval`` and the envs hand every learned planner. None of these
+planners is privileged (``privileged`` is absent, i.e. False).
 """
 
 from __future__ import annotations

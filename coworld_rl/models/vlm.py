@@ -368,7 +368,9 @@ def build_vlm(cfg: VLMConfig, prompts: list[str] | None = None) -> ExpertVLM:
 
 
 class VLMPlanner:
-    """``plan(batch) -> (B, T, 3)``: the trajectory head of a frozen Stage 2 VLM."""
+    """``plan(batch) -> (B, T, 3)``: the trajectory head of a frozen Stage 2 VLM. ``batch`` is a
+    collated batch of :class:`~coworld_rl.types.Observation` s (it reads the current image and the
+    t0 ego state and command only)."""
 
     def __init__(self, vlm: ExpertVLM):
         self.vlm = vlm
