@@ -159,3 +159,64 @@ def test_rl_loop_end_to_end_resumes_and_loads(tmp_path, monkeypatch):
     planner = planner_from_checkpoint(tmp_path / "runs" / "rl")
     plan = planner.plan(collate(test))
     assert plan.shape == (6, 8, 3) and torch.isfinite(plan).all()
+
+
+# ------------------------------------------------------------------ exact ratios (issue 10, item 1)
+def _trained_style_policy(dtype=torch.float32, steps=6, b=4):
+    """HMEF with dropout 0.1, left in train mode (as a trainer leaves it), a few real Adam steps."""
+    feats = fake_features(b, seed=5)
+    model = make_model(feats, dropout=0.1).train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    future = torch.randn(b, 8, 3, generator=torch.Generator().manual_seed(6)) * 3
+    for _ in range(3):
+        out = model.loss(feats, future)
+        opt.zero_grad()
+        (out["loss_diff"] + out["loss_fusion"]).backward()
+        opt.step()
+    policy = FlowSDEPolicy(H.HMEFPlanner(model, steps=steps), SDEConfig(steps=steps, noise_level=0.4)).to(dtype)
+    policy.actor.train()  # exact_mode must switch dropout off by itself
+    return policy, feats, future
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_log_prob_of_stored_chain_equals_sampling_value(dtype):
+    policy, feats, _ = _trained_style_policy(dtype)
+    traj, chain, lp = policy.sample(feats, group=5, generator=torch.Generator().manual_seed(0))
+    assert lp.dtype == dtype and chain.dtype == dtype
+    again = policy.log_prob(feats, chain)
+    assert float((again.detach() - lp).abs().max()) == 0.0  # bit for bit: the same function, row-independent
+    # a minibatch of other rows: float32 GEMM kernels depend on the row count (~1 ulp of μ), so
+    # equal to 1e-5 in log p there (exact in float64 to 1e-12)
+    sub = policy.log_prob(feats.index(torch.tensor([2, 0])), chain[[2, 0]])
+    torch.testing.assert_close(sub.detach(), lp[[2, 0]], atol=1e-5 if dtype == torch.float32 else 1e-12, rtol=0)
+    assert policy.actor.training  # the caller's mode is restored
+
+
+def test_first_minibatch_ratio_is_one_with_dropout_flat_rows():
+    from coworld_rl.rl.policy import ChainActor, encode_rows
+
+    policy, feats, future = _trained_style_policy()
+    g = 4
+    idx = torch.arange(feats.batch_size).repeat_interleave(g)
+    rows = TensorDict({"features": TensorDict(feats.index(idx).tensors(), batch_size=[len(idx)]), "scene_index": idx},
+                      batch_size=[len(idx)])
+    ChainActor(policy, torch.Generator().manual_seed(3))(rows)
+    assert rows["action"].shape == (16, 8, 3) and rows["action_log_prob"].shape == (16, 6) and rows["chain"].shape == (16, 7, 8, 3)
+    rows["advantage"] = torch.randn(16)
+    rows["future"] = future[idx]
+    loss = ChainGRPOLoss(policy, kl_coef=0.1, bc_coef=0.1)
+    perm = torch.randperm(16, generator=torch.Generator().manual_seed(4))[:7]
+    out = loss(rows[perm])
+    assert float(out["ratio_dev_max"]) < 1e-5 and float(out["clip_fraction"]) == 0
+    lp = policy.log_prob_rows(encode_rows(policy.actor, feats.index(idx), idx), rows["chain"])
+    assert (lp.detach() - rows["action_log_prob"]).abs().max() < 1e-5
+    # the old bug, for contrast: recomputing with dropout on moves log p far from the sampled value
+    with torch.no_grad():
+        cond = policy.actor.train().encode_condition(feats).repeat_interleave(g)
+        x0 = policy.actor.denoise_step(rows["chain"][:, 0], 0.0, cond).x0_fused
+        mu = sde_mean(rows["chain"][:, 0], x0, 1.0, policy.sigmas[1], policy.stds[0])
+        noisy_lp = gaussian_log_prob(rows["chain"][:, 1], mu, policy.step_std_dev()[0])
+    assert (noisy_lp - rows["action_log_prob"][:, 0]).abs().max() > 1e-2
+    # only the last K' steps are recomputed when train_steps is set
+    out2 = ChainGRPOLoss(policy, kl_coef=0.0, bc_coef=0.0, train_steps=2)(rows[perm])
+    assert float(out2["ratio_dev_max"]) < 1e-5

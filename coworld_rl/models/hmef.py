@@ -254,8 +254,9 @@ def _mlp(d_in: int, d_hidden: int, d_out: int, dropout: float = 0.0) -> nn.Seque
 def timestep_embedding(tau: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
     """(B,) τ in [0, 1] -> (B, dim) sinusoidal features (τ scaled by 1000, as in DiT)."""
     half = dim // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=tau.device, dtype=torch.float32) / half)
-    args = 1000.0 * tau.float()[:, None] * freqs[None]
+    dt = tau.dtype if tau.is_floating_point() else torch.float32
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=tau.device, dtype=dt) / half)
+    args = 1000.0 * tau.to(dt)[:, None] * freqs[None]
     emb = torch.cat([torch.cos(args), torch.sin(args)], -1)
     return F.pad(emb, (0, dim - emb.shape[-1]))
 
@@ -327,7 +328,8 @@ class ExpertEncoder(nn.Module):
         if n < 1 or n > self.pos.shape[0]:
             raise ValueError(f"ExpertEncoder: expert group has {n} tokens; need 1..{self.pos.shape[0]} (max_expert_tokens)")
         h = self.encoder(self.proj(tokens) + self.pos[:n])
-        return torch.einsum("tn,bnd->btd", step_assignment(n, self.horizon, tokens.device), self.step_proj(h))
+        h = self.step_proj(h)
+        return torch.einsum("tn,bnd->btd", step_assignment(n, self.horizon, tokens.device).to(h.dtype), h)
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -464,6 +466,11 @@ class HMEF(nn.Module):
         self.fusion_logits = nn.Parameter(torch.zeros(len(self.experts)))  # w_raw; α uniform at init
         self.normalizer = ActionNormalizer(horizon)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """Parameter dtype; inputs are cast to it (float32 by default, float64 after ``.double()``)."""
+        return self.act_in.weight.dtype
+
     # ------------------------------------------------------------------------------ fusion
     @property
     def alpha(self) -> torch.Tensor:
@@ -486,7 +493,7 @@ class HMEF(nn.Module):
             tok, mask = {"vlm": (feats.ctx, feats.ctx_mask), "jepa": (feats.jepa, None), "geo": (feats.geo_scene, None)}[s]
             if tok.shape[1] == 0:
                 raise ValueError(f"HMEF: scene source {s!r} has no tokens but the model was built with it")
-            scene.append(self.perceivers[s](tok.float(), mask) + self.source_emb[i])
+            scene.append(self.perceivers[s](tok.to(self.dtype), mask) + self.source_emb[i])
         if not scene:  # no scene source enabled: C is one learned null token per scene
             scene.append(self.source_emb[0].expand(b, 1, -1))
         expert = []
@@ -494,10 +501,11 @@ class HMEF(nn.Module):
             tok = getattr(feats, e)
             if tok.shape[1] == 0:
                 raise ValueError(f"HMEF: expert group {e!r} is empty but the model was built with it")
-            expert.append(self.expert_enc[e](tok.float()))
-        hist = self.hist_mlp((feats.history.float() / _HIST_SCALE).flatten(1))
-        status = self.status_mlp(torch.cat([feats.velocity.float() / _VEL_SCALE, feats.acceleration.float() / _ACC_SCALE,
-                                            F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).float()], -1))
+            expert.append(self.expert_enc[e](tok.to(self.dtype)))
+        dt = self.dtype
+        hist = self.hist_mlp((feats.history.to(dt) / _HIST_SCALE).flatten(1))
+        status = self.status_mlp(torch.cat([feats.velocity.to(dt) / _VEL_SCALE, feats.acceleration.to(dt) / _ACC_SCALE,
+                                            F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).to(dt)], -1))
         ego = self.ego_fuse(torch.cat([hist, status], -1))
         return Condition(torch.cat(scene, 1), torch.stack(expert, 1), ego)
 
@@ -513,10 +521,10 @@ class HMEF(nn.Module):
             x = x.unsqueeze(1).expand(-1, e_n, -1, -1)
         if x.shape != (b, e_n, t_n, POSE_DIM):
             raise ValueError(f"HMEF.predict_x0: x has shape {tuple(x.shape)}, expected ({b}, [{e_n},] {t_n}, {POSE_DIM})")
-        tau = torch.as_tensor(tau, dtype=torch.float32, device=x.device)
+        tau = torch.as_tensor(tau, dtype=self.dtype, device=x.device)
         tau = tau.expand(b) if tau.ndim == 0 else tau
         temb = self.t_mlp(timestep_embedding(tau, self.cfg.d_model))
-        r = (self.act_in(x.float()) + cond.expert + cond.ego[:, None, None] + temb[:, None, None]
+        r = (self.act_in(x.to(self.dtype)) + cond.expert + cond.ego[:, None, None] + temb[:, None, None]
              + self.step_pos[None, None] + self.expert_emb[None, :, None])
         r = self.r_norm(r).reshape(b, e_n * t_n, -1)
         c = cond.scene
@@ -531,7 +539,7 @@ class HMEF(nn.Module):
 
         ``x (B, T, 3)`` shared chain or ``(B, E, T, 3)`` per-expert chain; ``tau`` in [0, 1).
         """
-        tau_b = torch.as_tensor(tau, dtype=torch.float32, device=x.device)
+        tau_b = torch.as_tensor(tau, dtype=self.dtype, device=x.device)
         tau_b = tau_b.expand(x.shape[0]) if tau_b.ndim == 0 else tau_b
         if (tau_b >= 1).any() or (tau_b < 0).any():
             raise ValueError("denoise_step: tau must lie in [0, 1)")

@@ -7,7 +7,7 @@ advantage is discounted towards the early (noisier) steps: Â_{ik} = A_i · γ^{
 
 :class:`ChainGRPOLoss` is a TorchRL ``LossModule``: it reads a TensorDict and returns one with
 ``loss_policy``, ``loss_kl``, ``loss_bc`` and diagnostics (``approx_kl``, ``clip_fraction``,
-``ratio_mean``, ``ratio_max``). The trainer sums the ``loss_*`` entries.
+``ratio_*``). The trainer sums the ``loss_*`` entries.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from tensordict import TensorDict
 from torchrl.objectives import LossModule
 
 from coworld_rl.models.hmef import HMEFFeatures
-from coworld_rl.rl.policy import FlowSDEPolicy
+from coworld_rl.rl.policy import FlowSDEPolicy, _unique_first, encode_rows, exact_mode
 
 
 def group_advantages(rewards: torch.Tensor, std_floor: float = 0.05, clip: float = 5.0,
@@ -45,45 +45,89 @@ def step_discount(steps: int, gamma: float, device=None) -> torch.Tensor:
 class ChainGRPOLoss(LossModule):
     """Clipped surrogate over denoising steps + KL to the frozen base + optional BC.
 
-    Input TensorDict (batch size ``[B]``): ``chain (B, G, K+1, T, D)``, ``sample_log_prob (B, G, K)``,
-    ``advantage (B, G)``, ``future (B, T, 3)`` (for BC) and ``features`` (the HMEFFeatures tensors).
+    Input TensorDict, either layout:
 
-    * ``loss_policy`` = −mean_{b,g,k} min(ρ·Â, clip(ρ, 1±ε)·Â)
-    * ``loss_kl`` = β · mean_{b,g} Σ_k ‖μ_θ − μ_base‖² / (2·std_k²) — the exact KL between the two
-      Gaussian steps (same std), summed over steps and dims.
+    * flat rows ``[N]`` (the collector / replay-buffer path): ``chain (N, K+1, T, D)``,
+      ``action_log_prob (N, K)``, ``advantage (N,)``, ``features`` ``[N]`` (HMEFFeatures tensors),
+      optional ``scene_index (N,)`` (rows of one scene are encoded once) and ``future (N, T, 3)``
+      (needed when ``bc_coef > 0``);
+    * grouped ``[B]``: ``chain (B, G, K+1, T, D)``, ``sample_log_prob (B, G, K)``, ``advantage (B, G)``,
+      ``features`` ``[B]``, ``future (B, T, 3)``.
+
+    ``train_steps`` K′ > 0 trains only the last K′ denoising steps (DPPO); only those are recomputed.
+
+    * ``loss_policy`` = −mean_{rows,k} min(ρ·Â, clip(ρ, 1±ε)·Â), Â_k = A·γ^{K−1−k}
+    * ``loss_kl`` = β · mean_rows Σ_k ‖μ_θ − μ_base‖² / (2·std_k²) — the exact KL between the two
+      Gaussian steps (same std), summed over the trained steps and dims.
     * ``loss_bc`` = λ_BC · the Stage 3 loss on the ground truth (keeps the planner near the data).
+
+    Diagnostics: ``approx_kl`` (k3), ``clip_fraction``, ``ratio_mean/min/max``, ``ratio_dev_max``
+    and ``ratio_dev_mean`` (|ρ − 1|; exactly 0 on an iteration's first minibatch), ``kl_base``.
     """
 
     def __init__(self, policy: FlowSDEPolicy, clip_epsilon: float = 0.2, kl_coef: float = 0.01,
-                 bc_coef: float = 0.1, gamma_denoise: float = 0.8):
+                 bc_coef: float = 0.1, gamma_denoise: float = 0.8, train_steps: int = 0):
         super().__init__()
         self.policy = policy
         self.clip_epsilon, self.kl_coef, self.bc_coef, self.gamma_denoise = clip_epsilon, kl_coef, bc_coef, gamma_denoise
+        self.train_steps = train_steps
+
+    @staticmethod
+    def _rows(td: TensorDict):
+        """-> make_cond(model) (N rows), chain (N, K+1, T, D), old log p (N, K), advantage (N,),
+        and the features / future once per scene (for BC)."""
+        feats = HMEFFeatures.from_tensors(dict(td["features"].items()))
+        future = td.get("future", None)
+        old = td.get("action_log_prob", None)
+        old = td["sample_log_prob"] if old is None else old
+        chain = td["chain"]
+        if chain.ndim == 5:  # grouped [B]
+            b, g = chain.shape[:2]
+
+            def make_cond(model):
+                with exact_mode(model):
+                    return model.encode_condition(feats).repeat_interleave(g)
+            return make_cond, chain.reshape(b * g, *chain.shape[2:]), old.reshape(b * g, -1), td["advantage"].reshape(-1), feats, future
+        idx = td.get("scene_index", None)
+
+        def make_cond(model):
+            return encode_rows(model, feats, idx)
+        if idx is not None:  # BC once per scene
+            _, first, _ = _unique_first(idx.reshape(-1))
+            return make_cond, chain, old, td["advantage"].reshape(-1), feats.index(first), \
+                (future[first] if future is not None else None)
+        return make_cond, chain, old, td["advantage"].reshape(-1), feats, future
 
     def forward(self, td: TensorDict) -> TensorDict:
-        feats = HMEFFeatures.from_tensors(dict(td["features"].items()))
-        chain, old_lp, adv = td["chain"], td["sample_log_prob"], td["advantage"]
-        need_kl = self.kl_coef > 0
-        lp, means = self.policy.log_prob(feats, chain, return_means=True)
-        k = lp.shape[-1]
-        log_ratio = lp - old_lp
+        make_cond, chain, old_lp, adv, feats, future = self._rows(td)
+        cond = make_cond(self.policy.actor)
+        k_all = old_lp.shape[-1]
+        kp = self.train_steps if 0 < self.train_steps < k_all else k_all
+        steps = torch.arange(k_all - kp, k_all)
+        lp, means = self.policy.log_prob_rows(cond, chain, steps=steps, return_means=True)
+        log_ratio = lp - old_lp[:, steps].to(lp.dtype)
         ratio = log_ratio.exp()
-        a = adv[..., None] * step_discount(k, self.gamma_denoise, adv.device)
+        a = adv[:, None].to(lp.dtype) * step_discount(k_all, self.gamma_denoise, adv.device)[steps].to(lp.dtype)
         surrogate = torch.minimum(ratio * a, ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon) * a)
         out = {"loss_policy": -surrogate.mean()}
-        if need_kl:
+        if self.kl_coef > 0:
+            base = self.policy.base
             with torch.no_grad():
-                _, base_means = self.policy.log_prob(feats, chain, model=self.policy.base, return_means=True)
-            var = self.policy.step_std_dev().pow(2)[None, None, :, None, None]
+                _, base_means = self.policy.log_prob_rows(make_cond(base), chain, model=base, steps=steps, return_means=True)
+            var = self.policy.step_std_dev().to(lp.dtype)[steps].pow(2)[None, :, None, None]
             kl = ((means - base_means) ** 2 / (2 * var)).sum((-3, -2, -1))
             out["loss_kl"] = self.kl_coef * kl.mean()
             out["kl_base"] = kl.mean().detach()
         if self.bc_coef > 0:
-            bc = self.policy.actor.loss(feats, td["future"])
+            if future is None:
+                raise KeyError("ChainGRPOLoss: bc_coef > 0 needs td['future'] (the ground-truth plan)")
+            with exact_mode(self.policy.actor):
+                bc = self.policy.actor.loss(feats, future)
             out["loss_bc"] = self.bc_coef * (bc["loss_diff"] + bc["loss_fusion"])
         with torch.no_grad():
+            dev = (ratio - 1).abs()
             out["approx_kl"] = ((ratio - 1) - log_ratio).mean()  # k3 estimator, >= 0
-            out["clip_fraction"] = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
-            out["ratio_mean"] = ratio.mean()
-            out["ratio_max"] = ratio.max()
+            out["clip_fraction"] = (dev > self.clip_epsilon).float().mean()
+            out["ratio_mean"], out["ratio_min"], out["ratio_max"] = ratio.mean(), ratio.min(), ratio.max()
+            out["ratio_dev_max"], out["ratio_dev_mean"] = dev.max(), dev.mean()
         return TensorDict(out, batch_size=[])

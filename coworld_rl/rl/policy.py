@@ -20,19 +20,77 @@ Chains are in HMEF's normalised action space; trajectories are denormalised (met
 
 The policy keeps a frozen copy of the supervised HMEF beside the fine-tuned one (DPPO): the KL
 term and the "w/o RL" rows read the frozen base.
+
+**Exact ratios.** Sampling and log-prob recomputation must evaluate *the same function*, or the
+first PPO ratio is not 1 (issue 10: dropout 0.1 in train mode gave ratio_max ≈ 17 before any
+update). Every network evaluation here runs under :func:`exact_mode`: dropout off (eval mode)
+and PyTorch's MHA / TransformerEncoder inference fast path off (it is taken only under no_grad,
+so it would make the no-grad sampling differ from the with-grad recomputation by ~3e-5 in log p).
+Rows are independent, so a minibatch recomputes bit-identical log-probs (tested). The network
+also runs in float64 after ``policy.double()``.
+
+TorchRL: :class:`ChainActor` wraps the policy as a ``TensorDictModule`` for collectors (flat rows
+``[N]`` of scene features in, ``action (N, T, 3)``, ``action_log_prob (N, K)`` and
+``chain (N, K+1, T, D)`` out). Stable API (h4b's closed-loop PPO reuses it):
+``FlowSDEPolicy.sample / log_prob`` (grouped ``(B, G, …)``), ``sample_rows / log_prob_rows``
+(flat rows with a per-row condition), ``encode_rows`` and :class:`ChainActor`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from coworld_rl.models.hmef import HMEF, HMEFFeatures, HMEFPlanner, scene_noise
+from coworld_rl.models.hmef import HMEF, Condition, HMEFFeatures, HMEFPlanner, scene_noise
+
+FEATURE_KEYS: tuple[str, ...] = tuple(f.name for f in fields(HMEFFeatures))
+"""Names of the :class:`HMEFFeatures` tensors, as stored under ``td["features"]``."""
+
+
+@contextlib.contextmanager
+def exact_mode(*models: nn.Module):
+    """Evaluate ``models`` as one fixed function: eval mode (no dropout) and no MHA fast path.
+
+    Restores the previous training flags and fast-path setting on exit.
+    """
+    flags = [m.training for m in models]
+    fast = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    for m in models:
+        m.eval()
+    try:
+        yield
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fast)
+        for m, f in zip(models, flags):
+            m.train(f)
+
+
+def encode_rows(model: HMEF, feats: HMEFFeatures, scene_index: torch.Tensor | None = None) -> Condition:
+    """Condition for ``N`` rows; rows with the same ``scene_index (N,)`` share one encoding (the G
+    samples of a scene are encoded once, then indexed). Runs under :func:`exact_mode`: build every
+    condition that :meth:`FlowSDEPolicy.log_prob_rows` reads with this function."""
+    with exact_mode(model):
+        if scene_index is None:
+            return model.encode_condition(feats)
+        _, first, inverse = _unique_first(scene_index.reshape(-1))
+        return model.encode_condition(feats.index(first)).index(inverse)
+
+
+def _unique_first(idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(unique values, first row of each, inverse (N,))``."""
+    uniq, inverse = torch.unique(idx, return_inverse=True)
+    first = torch.full((len(uniq),), len(idx), dtype=torch.long, device=idx.device)
+    first.scatter_reduce_(0, inverse, torch.arange(len(idx), device=idx.device), "amin")
+    return uniq, first, inverse
 
 
 @dataclass
@@ -118,6 +176,54 @@ class FlowSDEPolicy(nn.Module):
         return self.stds * torch.sqrt(self.sigmas[:-1] - self.sigmas[1:])
 
     @torch.no_grad()
+    def sample_rows(self, cond: Condition, generator: torch.Generator | None = None, model: HMEF | None = None):
+        """One SDE chain per row of ``cond`` (N rows).
+
+        Returns ``trajectories (N, T, 3)`` (metres, ego frame), ``chain (N, K+1, T, D)``
+        (normalised) and ``log_prob (N, K)``, all in the model's dtype.
+        """
+        model = model or self.actor
+        n, dt = cond.batch_size, model.dtype
+        shape = (n, model.horizon, 3)
+        dev = self.sigmas.device
+        x = torch.randn(shape, generator=generator, dtype=dt).to(dev)
+        chain, lps = [x], []
+        sig_all, stds, std_dev = self.sigmas.to(dt), self.stds.to(dt), self.step_std_dev().to(dt)
+        with exact_mode(model):
+            for k in range(self.steps):
+                sig, sig_next = sig_all[k], sig_all[k + 1]
+                x0 = model.denoise_step(x, 1.0 - sig, cond).x0_fused
+                mu = sde_mean(x, x0, sig, sig_next, stds[k])
+                if float(std_dev[k]) > 0:
+                    x = mu + std_dev[k] * torch.randn(shape, generator=generator, dtype=dt).to(dev)
+                    lps.append(gaussian_log_prob(x, mu, std_dev[k]))
+                else:
+                    x = mu
+                    lps.append(torch.zeros(n, device=dev, dtype=dt))
+                chain.append(x)
+        return model.normalizer.denormalize(x), torch.stack(chain, 1), torch.stack(lps, 1)
+
+    def log_prob_rows(self, cond: Condition, chain: torch.Tensor, model: HMEF | None = None,
+                      steps: torch.Tensor | None = None, return_means: bool = False):
+        """Recompute ``log_prob (N, K')`` of stored chains ``(N, K+1, T, D)`` under ``model`` (default
+        the actor; gradients flow). ``steps``: the step indices to score (default all K, in order);
+        only those steps are evaluated. With ``return_means`` also returns μ ``(N, K', T, D)``."""
+        model = model or self.actor
+        dt = model.dtype
+        ks = torch.arange(self.steps) if steps is None else torch.as_tensor(steps)
+        chain = chain.to(dt)
+        sig_all, stds, std_dev = self.sigmas.to(dt), self.stds.to(dt), self.step_std_dev().to(dt)
+        means, lps = [], []
+        with exact_mode(model):
+            for k in ks.tolist():
+                x0 = model.denoise_step(chain[:, k], 1.0 - sig_all[k], cond).x0_fused
+                mu = sde_mean(chain[:, k], x0, sig_all[k], sig_all[k + 1], stds[k])
+                means.append(mu)
+                lps.append(gaussian_log_prob(chain[:, k + 1], mu, std_dev[k]) if float(std_dev[k]) > 0
+                           else torch.zeros(chain.shape[0], device=chain.device, dtype=dt))
+        lp = torch.stack(lps, 1)
+        return (lp, torch.stack(means, 1)) if return_means else lp
+
     def sample(self, feats: HMEFFeatures, group: int, generator: torch.Generator | None = None,
                model: HMEF | None = None):
         """G SDE samples per scene.
@@ -126,43 +232,57 @@ class FlowSDEPolicy(nn.Module):
         (normalised) and ``log_prob (B, G, K)``.
         """
         model = model or self.actor
-        cond = model.encode_condition(feats).repeat_interleave(group)
-        n = cond.batch_size
-        shape = (n, model.horizon, 3)
-        x = torch.randn(shape, generator=generator).to(self.sigmas.device)
-        chain, lps = [x], []
-        std_dev = self.step_std_dev()
-        for k in range(self.steps):
-            sig, sig_next = self.sigmas[k], self.sigmas[k + 1]
-            x0 = model.denoise_step(x, 1.0 - sig, cond).x0_fused
-            mu = sde_mean(x, x0, sig, sig_next, self.stds[k])
-            if float(std_dev[k]) > 0:
-                x = mu + std_dev[k] * torch.randn(shape, generator=generator).to(mu.device)
-                lps.append(gaussian_log_prob(x, mu, std_dev[k]))
-            else:
-                x = mu
-                lps.append(torch.zeros(n, device=mu.device))
-            chain.append(x)
-        b = n // group
-        traj = model.normalizer.denormalize(x).reshape(b, group, model.horizon, 3)
-        return traj, torch.stack(chain, 1).reshape(b, group, self.steps + 1, model.horizon, 3), \
-            torch.stack(lps, 1).reshape(b, group, self.steps)
+        with torch.no_grad(), exact_mode(model):
+            cond = model.encode_condition(feats).repeat_interleave(group)
+        traj, chain, lp = self.sample_rows(cond, generator, model)
+        b = cond.batch_size // group
+        return (traj.reshape(b, group, *traj.shape[1:]), chain.reshape(b, group, *chain.shape[1:]),
+                lp.reshape(b, group, -1))
 
     def log_prob(self, feats: HMEFFeatures, chain: torch.Tensor, model: HMEF | None = None,
-                 return_means: bool = False):
-        """Recompute ``log_prob (B, G, K)`` of stored chains ``(B, G, K+1, T, D)`` under ``model``
-        (default the actor; gradients flow). With ``return_means`` also returns μ ``(B, G, K, T, D)``."""
+                 return_means: bool = False, steps: torch.Tensor | None = None):
+        """Recompute ``log_prob (B, G, K')`` of stored chains ``(B, G, K+1, T, D)`` under ``model``
+        (default the actor; gradients flow). With ``return_means`` also returns μ ``(B, G, K', T, D)``."""
         model = model or self.actor
         b, g = chain.shape[:2]
-        cond = model.encode_condition(feats).repeat_interleave(g)
-        flat = chain.reshape(b * g, *chain.shape[2:])
-        means = self.step_means(model, cond, flat)
-        std_dev = self.step_std_dev()
-        lp = torch.stack([gaussian_log_prob(flat[:, k + 1], means[:, k], std_dev[k]) for k in range(self.steps)], 1)
-        lp = lp.reshape(b, g, self.steps)
+        with exact_mode(model):
+            cond = model.encode_condition(feats).repeat_interleave(g)
+        out = self.log_prob_rows(cond, chain.reshape(b * g, *chain.shape[2:]), model, steps, return_means)
         if return_means:
-            return lp, means.reshape(b, g, *means.shape[1:])
-        return lp
+            return out[0].reshape(b, g, -1), out[1].reshape(b, g, *out[1].shape[1:])
+        return out.reshape(b, g, -1)
+
+
+class ChainActor(TensorDictModuleBase):
+    """The SDE chain policy as a TorchRL module (for ``SyncDataCollector`` and friends).
+
+    Reads flat rows ``[N]``: ``features`` (a TensorDict of :data:`FEATURE_KEYS`, one scene per row)
+    and optionally ``scene_index (N,)`` (rows of the same scene are encoded once). Writes
+    ``action (N, T, 3)`` float32 metres (the scene-replay env's action), ``action_log_prob (N, K)``
+    (per denoising step, the sampling values that :meth:`FlowSDEPolicy.log_prob_rows` recomputes)
+    and ``chain (N, K+1, T, D)``. ``generator`` makes the samples reproducible (its state is part
+    of an exact resume). ``features_fn(td) -> HMEFFeatures`` replaces the ``features`` lookup, e.g.
+    to run the frozen VLM on raw observations.
+    """
+
+    def __init__(self, policy: FlowSDEPolicy, generator: torch.Generator | None = None, features_fn=None):
+        super().__init__()
+        self.policy, self.generator, self.features_fn = policy, generator, features_fn
+        self.in_keys = [("features", k) for k in FEATURE_KEYS] + ["scene_index"] if features_fn is None else []
+        self.out_keys = ["action", "action_log_prob", "chain"]
+
+    @torch.no_grad()
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        shape = td.batch_size
+        flat = td.reshape(-1)
+        feats = self.features_fn(flat) if self.features_fn is not None else \
+            HMEFFeatures.from_tensors(dict(flat["features"].items()))
+        cond = encode_rows(self.policy.actor, feats, flat.get("scene_index", None))
+        traj, chain, lp = self.policy.sample_rows(cond, self.generator)
+        td.set("action", traj.float().reshape(*shape, *traj.shape[1:]))
+        td.set("action_log_prob", lp.reshape(*shape, lp.shape[-1]))
+        td.set("chain", chain.reshape(*shape, *chain.shape[1:]))
+        return td
 
 
 def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
@@ -185,4 +305,4 @@ def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
     return planner
 
 
-__all__ = ["FlowSDEPolicy", "SDEConfig", "gaussian_log_prob", "load_planner", "scene_noise", "sde_mean", "sigma_grid", "step_std"]
+__all__ = ["FEATURE_KEYS", "ChainActor", "FlowSDEPolicy", "SDEConfig", "encode_rows", "exact_mode", "gaussian_log_prob", "load_planner", "scene_noise", "sde_mean", "sigma_grid", "step_std"]
