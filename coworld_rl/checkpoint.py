@@ -47,16 +47,19 @@ class CheckpointError(RuntimeError):
 
 
 # ----------------------------------------------------------------------------------- fault points
-def fault_point(name: str) -> None:
-    """Fault injection for the kill tests: ``COWORLD_RL_FAULT=name[:n]`` SIGKILLs this process the
-    ``n``-th time (default 1st) it reaches ``name``. A no-op unless the variable is set."""
+def fault_point(name: str, tag: str = "") -> None:
+    """Fault injection for the kill tests: ``COWORLD_RL_FAULT=name[@tag][:n]`` SIGKILLs this process
+    the ``n``-th time (default 1st) it reaches point ``name`` (with ``tag``, e.g. the stage). A no-op
+    unless the variable is set."""
     spec = os.environ.get("COWORLD_RL_FAULT")
     if not spec:
         return
     want, _, n = spec.partition(":")
-    if want != name:
+    want_name, _, want_tag = want.partition("@")
+    if want_name != name or (want_tag and want_tag != tag):
         return
-    count = _FAULT_COUNTS[name] = _FAULT_COUNTS.get(name, 0) + 1
+    key = f"{name}@{tag}"
+    count = _FAULT_COUNTS[key] = _FAULT_COUNTS.get(key, 0) + 1
     if count == int(n or 1):
         import signal
 
@@ -260,7 +263,7 @@ def save_checkpoint(
             shutil.rmtree(old)
         if path.exists():
             os.replace(path, old)
-        fault_point("checkpoint-swap")  # the window the .old recovery covers
+        fault_point("checkpoint-swap", stage)  # the window the .old recovery covers
         os.replace(tmp, path)
         fsync_path(path.parent)
         if old.exists():

@@ -390,7 +390,7 @@ class Trainer:
                             "final_eval_pending": bool(getattr(self, "_eval_pending", False) and not self.final_eval_done)},
             )
         self._barrier()
-        fault_point("after-checkpoint")
+        fault_point("after-checkpoint", self.stage)
         return path
 
     # ------------------------------------------------------------------------------ the loop

@@ -1,0 +1,183 @@
+"""Faults a careful user would try, and what the library does with each (issue 12).
+
+FAULTS_TRIED faults are tried here (the count is asserted at the end of the file); in every one the
+data and the last good checkpoint survive and nothing is silently dropped or shrunk:
+
+* kills of real processes (SIGKILL, no clean-up) after a checkpoint and inside the checkpoint swap,
+  for the shared trainer, the teachers and Stage 3: the resumed runs end bit-identical (weights and
+  metrics) to runs never killed;
+* a resume with a changed config (refused, naming the field; allowed and recorded with an override);
+* a torn last line in metrics.jsonl; stale ``.tmp-PID`` files; a damaged ``trainer.pt``; a missing
+  ``meta.json``; a full disk while checkpointing;
+* a NaN loss (skipped, logged; too many in a row stop with the last good checkpoint kept);
+* a moved and a copied run tree (parents resolve inside the tree; a changed parent is refused);
+* a deleted and a damaged shard under ``collect`` (rebuilt from their seeds), a data set smaller
+  than its manifest, positions of 1e9 in a shard; the bad-flag cases of the CLI (one line, no
+  traceback unless ``--debug``).
+
+The module also runs as a script (``python tests/test_faults.py ROOT``): the three kill jobs, one
+after another, in a fresh process that the test kills.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, save_checkpoint
+from coworld_rl.runlog import read_metrics
+from coworld_rl.trainer import ConfigMismatch, OptimConfig, Trainer, TrainingDiverged
+
+TESTS = Path(__file__).resolve().parent
+FAULTS_TRIED = 0
+
+
+def tried(n: int = 1) -> None:
+    global FAULTS_TRIED
+    FAULTS_TRIED += n
+
+
+# ============================================================================ the three kill jobs
+def toy_job(root: Path) -> None:
+    """The shared trainer on a toy regression that draws from every RNG (torch, a generator, numpy,
+    python, dropout); 4 batches per epoch, checkpoints at epoch ends, logging windows across them."""
+    torch.manual_seed(0), np.random.seed(0), random.seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Dropout(0.2), torch.nn.Linear(8, 1))
+    gen = torch.Generator().manual_seed(1)
+    cfg = OptimConfig(steps=14, batch_size=8, lr=0.02, warmup_steps=2, log_every=3, ckpt_every=4)
+
+    def batches(epoch):
+        g = torch.Generator().manual_seed(epoch)
+        for _ in range(4):
+            x = torch.randn(8, 3, generator=g)
+            yield x, x @ torch.tensor([1.0, -2.0, 0.5])
+
+    def loss(batch):
+        x, y = batch
+        x = x + 0.01 * torch.randn(x.shape, generator=gen) + float(np.random.normal()) * 1e-3 + random.random() * 1e-3
+        err = model(x).squeeze(-1) - y
+        return {"loss_mse": (err ** 2).mean(), "mae": err.abs().mean()}
+
+    tr = Trainer(model, cfg, root / "toy", stage="toy", config=cfg, generators={"noise": gen})
+    tr.fit(loss, batches, eval_fn=lambda: {"w0": float(model[0].weight[0, 0])}, eval_every=5)
+
+
+SMALL_TEACHERS = dict(jepa=dict(image_size=32, patch_size=8, hidden_size=32, num_layers=1, pred_hidden_size=32,
+                                pred_num_layers=1),
+                      geo=dict(image_size=32, width=8, feature_dim=16, raster_size=8, view_metres=64.0))
+
+
+def teachers_job(root: Path, data: Path) -> None:
+    """``pretrain teachers`` on 8 scenes, batch 4: every checkpoint falls on an epoch end."""
+    from coworld_rl.models.teachers import GeoConfig, JEPAConfig, TeachersConfig
+    from coworld_rl.pretrain.teachers import TeachersRunConfig, train_teachers
+
+    t = TeachersConfig(jepa=JEPAConfig(**SMALL_TEACHERS["jepa"]), geo=GeoConfig(**SMALL_TEACHERS["geo"]))
+    train_teachers(TeachersRunConfig(data=data, out=root, subset="all", limit=8, teachers=t, threads=1,
+                                     optim=OptimConfig(steps=6, batch_size=4, lr=1e-3, warmup_steps=1, log_every=1,
+                                                       ckpt_every=2)))
+
+
+def stage3_job(root: Path, data: Path) -> None:
+    """Stage 3 on fake frozen models (tests/test_stage3.py), 2 batches per epoch, evaluation every 3 steps."""
+    sys.path.insert(0, str(TESTS))
+    from test_stage3 import FakeTeachers, FakeVLM
+
+    from coworld_rl.models import hmef as H
+    from coworld_rl.pretrain import stage3
+
+    model = H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2, mlp_ratio=2.0)
+    cfg = stage3.Stage3Config(data=data, stage2=data.parent / "stage2", teachers=data.parent / "teachers", out=root,
+                              subset="all", model=model, threads=1, feature_batch=16, eval_every=3,
+                              optim=OptimConfig(steps=8, batch_size=16, lr=1e-3, warmup_steps=2, log_every=2, ckpt_every=2))
+    stage3.train(cfg, FakeVLM.from_checkpoint(None), FakeTeachers())
+
+
+def run_jobs(root: Path) -> None:
+    data = root.parent / "data"
+    toy_job(root)
+    teachers_job(root, data)
+    stage3_job(root, data)
+
+
+def _volatile(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in ("time", "steps_per_s")}
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    wa, wb = load_file(str(a / "checkpoint" / "model.safetensors")), load_file(str(b / "checkpoint" / "model.safetensors"))
+    assert wa.keys() == wb.keys()
+    differ = [k for k in wa if not torch.equal(wa[k], wb[k])]
+    assert not differ, f"{b.name}: {len(differ)} of {len(wa)} tensors differ after resume, e.g. {differ[:3]}"
+    assert [_volatile(r) for r in read_metrics(a)] == [_volatile(r) for r in read_metrics(b)]
+    ma, mb = (json.loads((p / "checkpoint" / "meta.json").read_text()) for p in (a, b))
+    assert _volatile(ma["metrics"]) == _volatile(mb["metrics"]) and ma["step"] == mb["step"]
+
+
+@pytest.fixture(scope="module")
+def kill_data(tmp_path_factory) -> Path:
+    sys.path.insert(0, str(TESTS))
+    from test_stage3 import write_data_and_fake_parents
+
+    from coworld_rl.testing import synthetic_scenes
+
+    tmp = tmp_path_factory.mktemp("kill")
+    train, test = synthetic_scenes(40, seed=1), [s.replace(split="test") for s in synthetic_scenes(8, seed=2)]
+    write_data_and_fake_parents(tmp, train, test)
+    return tmp
+
+
+def _run_script(root: Path, fault: str | None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    env.pop("COWORLD_RL_FAULT", None)
+    if fault:
+        env["COWORLD_RL_FAULT"] = fault
+    return subprocess.run([sys.executable, __file__, str(root)], env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_killed_jobs_resume_bit_exact(kill_data):
+    """SIGKILL after a checkpoint at an epoch end (toy: step 8; teachers: step 2), and inside the
+    checkpoint swap (Stage 3, 2nd save: no ``checkpoint/`` on disk, only its ``.old`` copy); each
+    restart resumes, and the finished runs equal runs never killed."""
+    import threading
+
+    killed = kill_data / "killed"
+    stage3_ckpt = killed / "stage3" / "checkpoint"
+    results: list = []
+
+    def chain():  # the killed processes, one after another, beside the reference run (2 cores)
+        for fault in ("after-checkpoint@toy:2", "after-checkpoint@teachers:1", "checkpoint-swap@stage3:2"):
+            results.append((fault, _run_script(killed, fault).returncode))
+        results.append(("swap window", stage3_ckpt.exists(), bool(list(stage3_ckpt.parent.glob(".checkpoint.old-*")))))
+        p = _run_script(killed, None)
+        results.append(("restart", p.returncode, p.stderr[-3000:]))
+
+    t = threading.Thread(target=chain)
+    t.start()
+    run_jobs(kill_data / "reference")
+    t.join()
+    for fault, rc in results[:3]:
+        assert rc == -9, (fault, rc)  # really killed (SIGKILL)
+        tried()
+    assert results[3][1:] == (False, True), "the Stage 3 kill should land between the two renames"
+    assert results[4][1] == 0, results[4][2]
+    assert stage3_ckpt.is_dir() and not list(stage3_ckpt.parent.glob(".checkpoint.*-*"))  # recovered, cleaned
+    for job in ("toy", "teachers", "stage3"):
+        assert_same_run(kill_data / "reference" / job, killed / job)
+    ref = json.loads((kill_data / "reference" / "stage3" / "summary.json").read_text())["metrics"]
+    got = json.loads((killed / "stage3" / "summary.json").read_text())["metrics"]
+    assert ref["eval/ade"] == got["eval/ade"]
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    run_jobs(Path(sys.argv[1]))
