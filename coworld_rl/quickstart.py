@@ -10,9 +10,11 @@ resumes or skips work that is already done, so a second quickstart is quick)::
     stage3             HMEF diffusion planner on the frozen Stage 2 features    OUT/stage3
     rl                 GRPO over the HMEF denoising chain                       OUT/rl
     eval               VLM only (Stage 2), HMEF w/o RL (Stage 3), HMEF w/ RL
+    plots              training curves, bird's-eye views, metric bars, world-model strips   OUT/plots
 
 The final table (paper Table 1 and Table 2 layouts) is printed and written to
-``OUT/results.md`` with ``OUT/results.json``.
+``OUT/results.md`` with ``OUT/results.json`` (with the step times); ``coworld-rl plot OUT``
+redraws the figures. ``--tensorboard`` also logs every training step to ``OUT/<stage>/tensorboard``.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
 
-STEPS = ("collect", "baselines", "vae", "stage1", "teachers", "stage2", "stage3", "rl", "eval")
+STEPS = ("collect", "baselines", "vae", "stage1", "teachers", "stage2", "stage3", "rl", "eval", "plots")
 
 # (row name, eval folder under OUT/eval, --planner value relative to OUT or a reference name)
 ROWS = (
@@ -54,6 +56,8 @@ class QuickstartConfig:
     """Torch device for training and evaluation."""
     extra: dict[str, list[str]] = field(default_factory=dict)
     """Extra flags per step, e.g. ``{"rl": ["--iterations", "10"]}``."""
+    tensorboard: bool = False
+    """Also write TensorBoard logs (``OUT/<stage>/tensorboard``) from every training step."""
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.steps if s not in STEPS]
@@ -128,8 +132,29 @@ def results_table(out: Path) -> tuple[str, dict]:
     return text, found
 
 
+def _loadavg() -> str:
+    """The 1/5/15-minute load averages (step times mean little without them on a shared machine)."""
+    try:
+        return " ".join(open("/proc/loadavg").read().split()[:3])
+    except OSError:
+        return ""
+
+
+def _plots(cfg: QuickstartConfig) -> None:
+    from coworld_rl.plots.run import PlotConfig, run_plots
+
+    run_plots(PlotConfig(run=cfg.out, data=cfg.data, device=cfg.device))
+
+
 def run(cfg: QuickstartConfig) -> dict:
+    import os
+
+    from coworld_rl.runlog import TENSORBOARD_ENV
+
+    if cfg.tensorboard:
+        os.environ[TENSORBOARD_ENV] = "1"
     timings: dict[str, float] = {}
+    loads: dict[str, str] = {}
     for step in STEPS:
         if step not in cfg.steps:
             continue
@@ -142,14 +167,18 @@ def run(cfg: QuickstartConfig) -> dict:
             for _, folder, planner in ROWS[3:]:
                 if (cfg.out / planner[1:]).exists():
                     _eval(cfg, folder, planner)
+        elif step == "plots":
+            _plots(cfg)
         else:
             _call(*_argv(cfg, step))
         timings[step] = round(time.time() - t0, 1)
+        loads[step] = _loadavg()
     text, found = results_table(cfg.out)
-    text += "\nStep times (s): " + ", ".join(f"{k} {v}" for k, v in timings.items()) + "\n"
+    text += ("\nStep times (s): " + ", ".join(f"{k} {v}" for k, v in timings.items())
+             + f" (total {sum(timings.values()):.0f}; load average after each step in results.json)\n")
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(cfg.out / "results.md", text.encode())
-    atomic_write_json(cfg.out / "results.json", {"rows": found, "step_seconds": timings})
+    atomic_write_json(cfg.out / "results.json", {"rows": found, "step_seconds": timings, "load_average": loads})
     print("\n" + text)
     return found
 

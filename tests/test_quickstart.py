@@ -35,3 +35,27 @@ def test_results_table_reads_eval_summaries(tmp_path):
 def test_unknown_step_is_rejected():
     with pytest.raises(ValueError, match="unknown step"):
         QuickstartConfig(steps=("collect", "train-everything"))
+
+
+def test_plots_step_draws_the_run_and_tensorboard_flag_sets_the_env(tmp_path, monkeypatch):
+    import os
+
+    from coworld_rl.quickstart import run
+    from coworld_rl.runlog import TENSORBOARD_ENV, MetricsLogger
+
+    monkeypatch.delenv(TENSORBOARD_ENV, raising=False)
+    out = tmp_path / "r"
+    with MetricsLogger(out / "stage3", tensorboard=False) as log:
+        log.log(1, loss=1.0)
+        log.log(2, loss=0.5)
+    d = out / "eval" / "pdm-closed"
+    d.mkdir(parents=True)
+    keys = ["nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms"]
+    (d / "summary.json").write_text(json.dumps({"count": 2, "overall": {k: 0.9 for k in keys}}))
+    cfg = QuickstartConfig(data=tmp_path / "missing-data", out=out, steps=("plots",), tensorboard=True)
+    run(cfg)
+    assert os.environ[TENSORBOARD_ENV] == "1"
+    assert (out / "plots" / "curves_stage3.png").is_file() and (out / "plots" / "results.png").is_file()
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["step_seconds"]) == {"plots"} and "plots" in res["load_average"]
+    assert "PDM-Closed-style" in (out / "results.md").read_text()

@@ -174,3 +174,33 @@ def test_ablate_steps_trains_seeds_and_scores_each_step_count(fake_stage3, capsy
     # the second seed reused the first one's frozen-feature cache (hard links)
     f0, f1 = (tmp_path / "abl" / "stage3" / f"base-s{s}" / "stage3" / "features" / "train.safetensors" for s in (0, 1))
     assert f0.stat().st_ino == f1.stat().st_ino
+
+
+def test_frozen_features_are_computed_once_per_weights_and_scene(monkeypatch):
+    from test_stage3 import FakeTeachers, FakeVLM
+
+    from coworld_rl.data import collate
+    from coworld_rl.models import hmef as H
+    from coworld_rl.testing import synthetic_scenes
+    from coworld_rl.types import observe
+
+    H.clear_feature_memo()
+    vlm, teachers = FakeVLM.from_checkpoint(None), FakeTeachers()
+    calls = []
+    orig = vlm.expert_tokens
+    monkeypatch.setattr(vlm, "expert_tokens", lambda b: calls.append(len(b)) or orig(b))
+    scenes = synthetic_scenes(6, seed=3)
+    first = H.compute_features_for(scenes, vlm, teachers, 4, "cpu")
+    assert calls == [4, 2]
+    again = H.compute_features_for(scenes[::-1], vlm, teachers, 4, "cpu")  # all from the memo, in the asked order
+    assert calls == [4, 2]
+    torch.testing.assert_close(again.dyn, first.dyn.flip(0))
+    planner = H.HMEFPlanner(H.HMEF(H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2),
+                                   H.input_dims(first)), FakeVLM.from_checkpoint(None), FakeTeachers())
+    got = planner.features(collate(observe(scenes[:3])))  # a second copy of the same weights: same key
+    torch.testing.assert_close(got.traj, first.traj[:3])
+    assert calls == [4, 2]
+    other = [s.replace(velocity=s.velocity + 1.0) for s in synthetic_scenes(2, seed=3)]  # same ids, other content
+    H.compute_features_for(other, vlm, teachers, 4, "cpu")
+    assert calls == [4, 2, 2]
+    H.clear_feature_memo()

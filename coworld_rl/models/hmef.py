@@ -627,10 +627,18 @@ class HMEFPlanner(nn.Module):
 
     @torch.no_grad()
     def features(self, batch) -> HMEFFeatures:
-        """SceneBatch -> :class:`HMEFFeatures` (on the model's device) with the frozen VLM and teachers."""
+        """SceneBatch -> :class:`HMEFFeatures` (on the model's device) with the frozen VLM and teachers
+        (read from the in-process memo when these frozen weights already saw these scenes)."""
+        ids = [scene_key(s) for s in batch.scenes] if getattr(batch, "scenes", None) is not None else None
+        memo = _memo_for(self.vlm, self.teachers) if ids else None
+        if memo is not None and all(i in memo for i in ids):
+            return concat_features([memo[i] for i in ids]).to(self.device)
         if hasattr(batch, "to"):
             batch = batch.to(self.device)
-        return compute_features(self.vlm, self.teachers, batch)
+        feats = compute_features(self.vlm, self.teachers, batch)
+        if memo is not None:
+            _remember(memo, ids, feats)
+        return feats
 
     def encode_condition(self, batch_or_feats) -> Condition:
         """Condition for a SceneBatch (frozen features computed here) or for :class:`HMEFFeatures`."""
@@ -700,21 +708,82 @@ def concat_features(parts: Sequence[HMEFFeatures]) -> HMEFFeatures:
     return HMEFFeatures.from_tensors(out)
 
 
+# Frozen features are a pure function of (frozen weights, scene): Stage 3, RL and eval of one run
+# all need them for the same scenes. Within one process (the quickstart runs every step in one)
+# they are computed once: memo[sha256 of the frozen weights][scene_key] = that scene's row (CPU).
+_FEATURE_MEMO: dict[str, dict[str, HMEFFeatures]] = {}
+
+
+def frozen_key(*models: Any) -> str | None:
+    """sha256 of the models' weights and buffers (cached on each module); None if any is not an nn.Module."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for m in models:
+        if not isinstance(m, nn.Module):
+            return None
+        key = getattr(m, "_frozen_sha256", None)
+        if key is None:
+            hm = hashlib.sha256(type(m).__name__.encode())
+            for name, t in m.state_dict().items():
+                hm.update(name.encode())
+                hm.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+            key = hm.hexdigest()
+            m._frozen_sha256 = key  # frozen models only: their weights never change after this
+        h.update(key.encode())
+    return h.hexdigest()
+
+
+def scene_key(s: Any) -> str:
+    """Memo key of a Scene / Observation: its id plus a checksum of what the frozen models read
+    (two data sets may reuse an id, tests' synthetic scenes do)."""
+    import numpy as np
+
+    crc = 0
+    for name in ("history", "velocity", "acceleration", "history_frames"):
+        crc = zlib.crc32(memoryview(np.ascontiguousarray(getattr(s, name))).cast("B"), crc)
+    return f"{s.scene_id}:{s.command}:{crc:08x}"
+
+
+def _memo_for(vlm, teachers) -> dict[str, HMEFFeatures] | None:
+    key = frozen_key(vlm, teachers)
+    return None if key is None else _FEATURE_MEMO.setdefault(key, {})
+
+
+def _remember(memo: dict[str, HMEFFeatures], ids: Sequence[str], feats: HMEFFeatures) -> None:
+    cpu = feats.to("cpu")
+    for i, sid in enumerate(ids):
+        memo[sid] = cpu.index(slice(i, i + 1))
+
+
+def clear_feature_memo() -> None:
+    """Forget every memoised frozen feature (frees their memory)."""
+    _FEATURE_MEMO.clear()
+
+
 def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, desc: str = "features") -> HMEFFeatures:
     """Frozen features of ``scenes`` in batches (CPU tensors), in scene order (Stage 3 and RL).
 
     The frozen models read each scene's :class:`~coworld_rl.types.Observation` only (the planner
     input contract), so training features and planning features come from the same t0 data.
+    Scenes these frozen weights already saw in this process come from the memo.
     """
     from tqdm.auto import tqdm
 
     from coworld_rl.data import iterate_batches
     from coworld_rl.types import observe
 
+    memo = _memo_for(vlm, teachers)
+    keys = [scene_key(s) for s in scenes]
+    todo = [s for s, k in zip(scenes, keys) if memo is None or k not in memo]
     parts = []
-    for batch in tqdm(iterate_batches(observe(scenes), batch_size), total=-(-len(scenes) // batch_size), desc=desc, leave=False):
-        parts.append(compute_features(vlm, teachers, batch.to(device)).to("cpu"))
-    return concat_features(parts)
+    for batch in tqdm(iterate_batches(observe(todo), batch_size), total=-(-len(todo) // batch_size), desc=desc, leave=False):
+        feats = compute_features(vlm, teachers, batch.to(device)).to("cpu")
+        if memo is None:
+            parts.append(feats)
+        else:
+            _remember(memo, [scene_key(s) for s in batch.scenes], feats)
+    return concat_features(parts if memo is None else [memo[k] for k in keys])
 
 
 def input_dims(feats: HMEFFeatures) -> InputDims:
