@@ -1,9 +1,11 @@
-"""Stage 2 benchmarks: training step time / peak memory, and the Table 4 ablation.
+"""Stage 2 benchmark: training step time / peak memory per Table 4 configuration (speed only).
 
 ::
 
     python bench/stage2.py step [--batch-size 16] [--steps 10] [--threads 1] [--device cpu] [--out FILE.json]
-    python bench/stage2.py table4 --data DIR --teachers DIR --stage1 DIR --out runs/abl [--steps 400] [-- stage2 flags]
+
+The Table 4 ablation itself (training + scoring every configuration, with seeds and intervals)
+is ``coworld-rl ablate experts`` (:mod:`coworld_rl.workflows.ablate`).
 
 ``step``: for each Table 4 configuration it builds the tiny preset's VLM, untrained tiny teachers (targets
 cached up front, as the real run does) and, for the dyn branch, an untrained tiny Stage 1 world
@@ -11,10 +13,6 @@ model (frozen Wan VAE + trainable DiT), then times full AdamW steps (forward, ba
 step) on synthetic 64 px scenes. Memory: the process's peak RSS so far (CPU; cumulative over the
 configurations, run one ``--configs`` at a time for a per-configuration figure) or
 ``torch.cuda.max_memory_allocated`` (GPU).
-
-``table4``: trains Stage 2 once per Table 4 configuration (same data, seed and steps; run folders
-``OUT/<config>/stage2``), scores each trajectory head with ``coworld-rl eval`` on the test split
-("VLM only" rows) and writes ``OUT/table4.md`` / ``OUT/table4.json`` beside the paper's PDMS.
 """
 
 from __future__ import annotations
@@ -87,44 +85,6 @@ def bench_config(name: str, args) -> dict:
             "peak_mem_mib": peak, "mem_kind": "cuda_max_allocated" if args.device.startswith("cuda") else "process_peak_rss"}
 
 
-PAPER_TABLE4 = {"EgoT": 83.7, "EgoT+Geo": 85.1, "EgoT+Sem": 85.2, "EgoT+Sem+Dyn": 87.3, "EgoT+Geo+Sem": 87.7, "all": 88.7}
-"""Paper Table 4 (NAVSIM v1 navtest PDMS, VLM only)."""
-
-
-def table4(args, extra: list[str]) -> int:
-    from coworld_rl.eval.evaluate import main as eval_main
-    from coworld_rl.pretrain.stage2 import main as stage2_main
-
-    out = Path(args.out)
-    rows = []
-    for name in args.configs.split(","):
-        run = out / name.replace("+", "_")
-        flags = ["--data", args.data, "--out", str(run), "--experts", name, "--optim.steps", str(args.steps),
-                 "--threads", str(args.threads), "--subset", args.train_subset]
-        if "Sem" in name or "Geo" in name or name == "all":
-            flags += ["--teachers", args.teachers]
-        if "Dyn" in name or name == "all":
-            flags += ["--stage1", args.stage1]
-        t = time.perf_counter()
-        stage2_main(flags + extra)
-        train_s = time.perf_counter() - t
-        ev = run / "eval"
-        eval_main(["--planner", str(run / "stage2"), "--data", args.data, "--split", "test", "--out", str(ev),
-                   "--subset", args.eval_subset])
-        summary = json.loads((ev / "summary.json").read_text())
-        m = summary["overall"]
-        rows.append({"config": name, "pdms": 100 * m["pdms"], "nc": 100 * m["nc"], "dac": 100 * m["dac"],
-                     "ttc": 100 * m["ttc"], "comfort": 100 * m["comfort"], "ep": 100 * m["ep"],
-                     "count": summary["count"], "train_s": train_s, "paper_pdms": PAPER_TABLE4[name]})
-        (out / "table4.json").write_text(json.dumps(rows, indent=2) + "\n")
-    lines = ["| config | NC | DAC | TTC | C | EP | PDMS (ours) | PDMS (paper) | train s |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    lines += [f"| {r['config']} | {r['nc']:.1f} | {r['dac']:.1f} | {r['ttc']:.1f} | {r['comfort']:.1f} | {r['ep']:.1f} | "
-              f"**{r['pdms']:.1f}** | {r['paper_pdms']:.1f} | {r['train_s']:.0f} |" for r in rows]
-    (out / "table4.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    return 0
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -135,20 +95,8 @@ def main(argv=None) -> int:
     st.add_argument("--device", default="cpu")
     st.add_argument("--configs", default="EgoT,EgoT+Geo+Sem,all", help="comma-separated Table 4 names")
     st.add_argument("--out", default="")
-    tb = sub.add_parser("table4", help="train + score the six Table 4 configurations")
-    tb.add_argument("--data", required=True)
-    tb.add_argument("--teachers", required=True)
-    tb.add_argument("--stage1", required=True)
-    tb.add_argument("--out", required=True)
-    tb.add_argument("--steps", type=int, default=400)
-    tb.add_argument("--threads", type=int, default=1)
-    tb.add_argument("--train-subset", default="challenging")
-    tb.add_argument("--eval-subset", default="challenging")
-    tb.add_argument("--configs", default=",".join(PAPER_TABLE4))
-    args, extra = p.parse_known_args(argv)
+    args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.cmd == "table4":
-        return table4(args, extra)
     torch.manual_seed(0)
     rows = [bench_config(name, args) for name in args.configs.split(",")]
     print(f"| config | B | trainable params | step ms (median / min) | peak mem MiB ({rows[0]['mem_kind']}) |")
