@@ -149,7 +149,7 @@ def _rows(run_dir):
 def test_closed_loop_iterations_run_resume_exactly_and_load(stage3_ckpt, tmp_path):
     from coworld_rl.checkpoint import load_checkpoint
     from coworld_rl.models.registry import planner_from_checkpoint
-    from coworld_rl.rl.closed_loop import ChainActor, make_env, observation_batch, run
+    from coworld_rl.rl.closed_loop import chain_actor, make_env, observation_batch, run
 
     straight = run(_cl_cfg(stage3_ckpt, tmp_path / "a", 2))
     assert straight["iterations"] == 2
@@ -178,7 +178,6 @@ def test_closed_loop_iterations_run_resume_exactly_and_load(stage3_ckpt, tmp_pat
     plan, _ = planner.sample(batch, generator=torch.Generator().manual_seed(0), return_chain=False)
     assert plan.shape == (1, 8, 3) and torch.isfinite(plan).all()
     # the collector's policy writes the chain and its per-step log-probs for one unbatched env step
-    actor = ChainActor(FlowSDEPolicy(planner, SDEConfig(steps=3)), ["history_frames", "history", "velocity",
-                                                                     "acceleration", "command"])
+    actor = chain_actor(FlowSDEPolicy(planner, SDEConfig(steps=3)))
     out = actor(td)
     assert out["action"].shape == (8, 3) and out["chain"].shape == (4, 8, 3) and out["action_log_prob"].shape == (3,)

@@ -37,17 +37,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
 from coworld_rl.config import seed_everything
 from coworld_rl.data import SceneBatch, atomic_write_json
 from coworld_rl.models.hmef import HMEFFeatures, concat_features
-from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
+from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
 from coworld_rl.runlog import MetricsLogger
 from coworld_rl.trainer import sum_losses
@@ -63,6 +63,8 @@ class PPOConfig:
     """Env-step discount (one step = 0.5 s; 0.9 ≈ a 5 s horizon)."""
     lmbda: float = 0.9
     """GAE λ over env steps."""
+    train_steps: int = 0
+    """Train only the last K′ denoising steps (DPPO's ``ft_denoising_steps``; 0 = all K)."""
     gamma_denoise: float = 0.8
     """Denoising discount: denoising step k of an env step gets A_t·γ_d^{K−1−k}."""
     clip_epsilon: float = 0.2
@@ -92,6 +94,8 @@ class PPOConfig:
         for name in ("gamma", "lmbda", "gamma_denoise"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"PPOConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.train_steps < 0:
+            raise ValueError(f"PPOConfig.train_steps must be >= 0, got {self.train_steps}")
         for name in ("epochs", "minibatch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -109,9 +113,15 @@ class ClosedLoopConfig:
     out: Path = Path("runs/tiny")
     """Run folder; this job writes ``OUT/rl-closed``."""
     env_id: str = "coworld/Planning-v0"
-    """Gymnasium id of the env (``module:Id`` imports ``module`` first)."""
+    """Gymnasium id of the env (``module:Id`` imports ``module`` first). For ``coworld/Planning-v0``
+    every episode draws its family from ``families`` and its seed from ``train_seeds``."""
+    families: tuple[str, ...] = ("highway", "merge", "intersection", "roundabout")
+    """Scenario families training episodes are drawn from (uniformly)."""
+    train_seeds: tuple[int, int] = (0, 5_000_000)
+    """Episode seeds [low, high) of training: the train range of ``collect`` (val starts at 5e6,
+    test at 1e7), so the held-out evaluation seeds are never trained on."""
     env_kwargs: str = "{}"
-    """JSON object of keyword arguments for ``gymnasium.make`` (e.g. ``{"family": "highway"}``)."""
+    """JSON object of extra PlanningConfig keyword arguments (e.g. ``{"horizon_s": 10}``)."""
     workers: int = 2
     """Collector processes (MultiAsyncCollector, one env each); 0 collects in this process."""
     iterations: int = 8
@@ -141,6 +151,11 @@ class ClosedLoopConfig:
         for name in ("workers", "max_frames_per_traj", "eval_episodes", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ClosedLoopConfig.{name} must be >= 0, got {getattr(self, name)}")
+        self.families = tuple(self.families)
+        if not self.families:
+            raise ValueError("ClosedLoopConfig.families must name at least one family")
+        if not 0 <= self.train_seeds[0] < self.train_seeds[1]:
+            raise ValueError(f"ClosedLoopConfig.train_seeds must be [low, high) with 0 <= low < high, got {self.train_seeds}")
         try:
             kw = json.loads(self.env_kwargs)
         except json.JSONDecodeError as e:
@@ -172,12 +187,12 @@ def _command_index(cmd: torch.Tensor) -> torch.Tensor:
 def observation_batch(obs: TensorDict) -> SceneBatch:
     """A flat ``[B]`` TensorDict of env observations -> the SceneBatch fields HMEF's frozen models read.
 
-    Reads ``history_frames (B, H, 3, h, w)`` (or ``image (B, 3, h, w)``; channels-last is accepted)
+    Reads ``frames`` / ``history_frames (B, H, 3, h, w)`` (or ``image (B, 3, h, w)``; channels-last is accepted)
     uint8, ``history (B, H, 3)``, ``velocity (B, 2)``, ``acceleration (B, 2)``, ``command``.
     """
     keys = set(obs.keys())
-    if "history_frames" in keys:
-        frames = obs["history_frames"]
+    if "frames" in keys or "history_frames" in keys:
+        frames = obs["frames" if "frames" in keys else "history_frames"]
     elif "image" in keys:
         frames = obs["image"][:, None]
     else:
@@ -187,11 +202,10 @@ def observation_batch(obs: TensorDict) -> SceneBatch:
     missing = [k for k in ("history", "velocity", "acceleration", "command") if k not in keys]
     if missing:
         raise KeyError(f"observation_batch: the observation lacks {missing} (keys {sorted(keys)})")
-    b = obs.batch_size[0]
     tensors = {"history_frames": frames.to(torch.uint8), "history": obs["history"].float(),
                "velocity": obs["velocity"].float(), "acceleration": obs["acceleration"].float(),
                "command": _command_index(obs["command"])}
-    return SceneBatch([None] * b, tensors)
+    return SceneBatch(None, tensors)  # no records: HMEFPlanner.features keeps no memo for live observations
 
 
 @torch.no_grad()
@@ -202,43 +216,82 @@ def observation_features(planner, obs: TensorDict, batch_size: int) -> HMEFFeatu
     return concat_features(parts)
 
 
-class ChainActor(TensorDictModuleBase):
-    """The collector's policy: observation -> one SDE chain of the actor.
+def features_of_observations(planner, td: TensorDict) -> HMEFFeatures:
+    """``features_fn`` of :class:`~coworld_rl.rl.policy.ChainActor`: flat ``[N]`` observation rows ->
+    the frozen features (picklable through ``functools.partial``, for collector workers)."""
+    return planner.features(observation_batch(td))
 
-    Writes ``action (*B, 8, 3)`` (metres, ego frame), ``chain (*B, K+1, 8, 3)`` (normalised) and
-    ``action_log_prob (*B, K)``. The actor runs in eval mode (no dropout), so the stored
-    log-probs are exactly what :meth:`FlowSDEPolicy.log_prob` recomputes.
-    """
 
-    def __init__(self, policy: FlowSDEPolicy, obs_keys: list[str]):
-        super().__init__()
-        self.policy = policy
-        self.in_keys = list(obs_keys)
-        self.out_keys = ["action", "chain", "action_log_prob"]
-
-    @torch.no_grad()
-    def forward(self, td: TensorDict) -> TensorDict:
-        lead = td.batch_size
-        flat = td.reshape(-1) if len(lead) != 1 else td
-        self.policy.actor.eval()
-        feats = self.policy.planner.features(observation_batch(flat.select(*self.in_keys)))
-        traj, chain, lp = self.policy.sample(feats, 1)
-        out = {"action": traj[:, 0].float(), "chain": chain[:, 0], "action_log_prob": lp[:, 0]}
-        for k, v in out.items():
-            td.set(k, v.reshape(*lead, *v.shape[1:]).to(td.device) if td.device is not None else v.reshape(*lead, *v.shape[1:]))
-        return td
+def chain_actor(policy: FlowSDEPolicy) -> ChainActor:
+    """The collector's policy: h3's ChainActor, fed from raw observations through the frozen models.
+    Writes ``action (*B, 8, 3)`` metres, ``chain (*B, K+1, 8, 3)`` and ``action_log_prob (*B, K)``;
+    the noise comes from torch's global RNG (seeded per iteration, or by the collector in workers)."""
+    return ChainActor(policy, features_fn=functools.partial(features_of_observations, policy.planner))
 
 
 # ----------------------------------------------------------------------------------- env and collector
-def make_env(env_id: str, env_kwargs: str, threads: int = 1):
+PLANNING_ID = "coworld/Planning-v0"
+INFO_KEYS = ("r_nc", "r_dac", "r_ep", "r_ttc", "r_comfort", "crashed", "offroad", "goal_reached")
+"""Per-step info entries the collector keeps (the reward parts of ``info["rewards"]`` as ``r_*``)."""
+POLICY_KEYS = ("frames", "history", "velocity", "acceleration", "command")
+"""The PlanningEnv observation keys the HMEF policy reads (the learner keeps only these: the map
+and agent arrays are large and the frozen models see the scene through the frames)."""
+
+
+class TrainingEnv(gym.Env):
+    """PlanningEnv episodes with the family drawn from ``families`` and the seed from ``seeds``
+    ([low, high)) at every reset; ``reset(seed=s)`` re-seeds that draw (so ``collector.set_seed``
+    fixes the sequence of episodes). One PlanningEnv per family is kept and reused. The observation
+    keeps :data:`POLICY_KEYS`; ``info`` is flattened to :data:`INFO_KEYS` floats (torchrl's info
+    reader keeps them per step)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, families: tuple[str, ...], seeds: tuple[int, int], **kwargs):
+        from coworld_rl.envs.planning import PlanningEnv
+
+        self.families, self.seeds = tuple(families), tuple(seeds)
+        self.envs = {f: PlanningEnv(family=f, **kwargs) for f in self.families}
+        self.current = self.envs[self.families[0]]
+        space = self.current.observation_space
+        self.observation_space = gym.spaces.Dict({k: space[k] for k in POLICY_KEYS})
+        self.action_space = self.current.action_space
+        self._draw = np.random.default_rng()
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self._draw = np.random.default_rng(seed)
+        self.current = self.envs[self.families[int(self._draw.integers(len(self.families)))]]
+        obs, info = self.current.reset(seed=int(self._draw.integers(*self.seeds)), options=options)
+        return self._keep(obs), self._flat(info)
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.current.step(action)
+        return self._keep(obs), r, term, trunc, self._flat(info)
+
+    @staticmethod
+    def _keep(obs: dict) -> dict:
+        return {k: obs[k] for k in POLICY_KEYS}
+
+    @staticmethod
+    def _flat(info: dict) -> dict[str, float]:
+        out = {f"r_{k}": float(v) for k, v in info.get("rewards", {}).items()}
+        out.update({k: float(info.get(k, 0.0)) for k in ("crashed", "offroad", "goal_reached")})
+        return {k: np.asarray(out.get(k, 0.0), np.float32) for k in INFO_KEYS}
+
+
+def make_env(env_id: str, env_kwargs: str, threads: int = 1, families: tuple[str, ...] = ("highway",),
+             seeds: tuple[int, int] = (0, 5_000_000)):
     """TorchRL env on the Gymnasium env (runs in the collector worker; imports no models)."""
-    import gymnasium as gym
     from torchrl.envs import GymWrapper
+    from torchrl.envs.libs.gym import default_info_dict_reader
 
     if threads:
         torch.set_num_threads(threads)
-    if env_id.startswith("coworld/"):
-        import coworld_rl.envs.planning  # noqa: F401  (registers coworld/Planning-v0)
+    if env_id == PLANNING_ID:
+        env = GymWrapper(TrainingEnv(families, seeds, **json.loads(env_kwargs)))
+        env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS)))
+        return env
     return GymWrapper(gym.make(env_id, **json.loads(env_kwargs)))
 
 
@@ -246,11 +299,11 @@ def iteration_seed(seed: int, iteration: int) -> int:
     return (seed * 1_000_003 + iteration * 7919) % (2**31 - 1)
 
 
-def make_collector(cfg: ClosedLoopConfig, actor: ChainActor, total_frames: int, seed: int):
+def make_collector(cfg: ClosedLoopConfig, actor, total_frames: int, seed: int):
     """workers = 0: torchrl's in-process Collector; else MultiAsyncCollector, one env per worker."""
     from torchrl.collectors import Collector, MultiAsyncCollector
 
-    env_fn = functools.partial(make_env, cfg.env_id, cfg.env_kwargs, 1)
+    env_fn = functools.partial(make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds)
     common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, reset_at_each_iter=True,
                   max_frames_per_traj=cfg.max_frames_per_traj or None, auto_register_policy_transforms=False)
     if cfg.workers == 0:
@@ -407,7 +460,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     policy.actor.eval().requires_grad_(True)  # eval: no dropout, so stored log-probs are exact
     critic = ValueHead(policy.actor.dims).to(cfg.device)
     loss_module = ClosedLoopPPOLoss(policy, critic, cfg.ppo.clip_epsilon, cfg.ppo.kl_coef, cfg.ppo.gamma_denoise,
-                                    cfg.ppo.vf_coef, cfg.ppo.value_clip)
+                                    cfg.ppo.vf_coef, cfg.ppo.value_clip, cfg.ppo.train_steps)
     optim = torch.optim.AdamW([{"params": [p for p in policy.actor.parameters() if p.requires_grad], "lr": cfg.ppo.lr},
                                {"params": list(critic.parameters()), "lr": cfg.ppo.critic_lr}], weight_decay=0.0)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -440,10 +493,10 @@ def run(cfg: ClosedLoopConfig) -> dict:
     logger = MetricsLogger(run_dir, resume_step=start if start else None)
     obs_keys = None
     if start < cfg.iterations:
-        probe = make_env(cfg.env_id, cfg.env_kwargs, 0)
+        probe = make_env(cfg.env_id, cfg.env_kwargs, 0, cfg.families, cfg.train_seeds)
         obs_keys = [k for k in probe.observation_spec.keys() if isinstance(k, str)]
         probe.close()
-        actor = ChainActor(policy, obs_keys)
+        actor = chain_actor(policy)
         total = (cfg.iterations - start) * cfg.frames_per_batch
         collector = make_collector(cfg, actor, total, iteration_seed(cfg.seed, start))
         stream = iter(collector)

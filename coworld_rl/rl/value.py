@@ -100,24 +100,20 @@ class ClosedLoopPPOLoss(LossModule):
     ``features`` (the HMEFFeatures tensors of s_t).
 
     Returns ``loss_policy``, ``loss_kl`` (if kl_coef > 0), ``loss_value`` and diagnostics
-    (``approx_kl``, ``clip_fraction``, ``ratio_mean``, ``ratio_max``, ``kl_base``,
-    ``explained_variance``, ``value_mean``).
+    (ChainGRPOLoss's ``approx_kl``, ``clip_fraction``, ``ratio_*``, ``kl_base``; and
+    ``explained_variance``, ``value_mean``). ``train_steps`` K′ > 0 trains only the last K′ steps.
     """
 
     def __init__(self, policy: FlowSDEPolicy, critic: ValueHead, clip_epsilon: float = 0.2, kl_coef: float = 0.01,
-                 gamma_denoise: float = 0.8, vf_coef: float = 0.5, value_clip: float = 0.0):
+                 gamma_denoise: float = 0.8, vf_coef: float = 0.5, value_clip: float = 0.0, train_steps: int = 0):
         super().__init__()
         self.chain_loss = ChainGRPOLoss(policy, clip_epsilon=clip_epsilon, kl_coef=kl_coef, bc_coef=0.0,
-                                        gamma_denoise=gamma_denoise)
+                                        gamma_denoise=gamma_denoise, train_steps=train_steps)
         self.critic = critic
         self.vf_coef, self.value_clip = vf_coef, value_clip
 
     def forward(self, td: TensorDict) -> TensorDict:
-        n = td.batch_size[0]
-        lp = td["action_log_prob"][:, None]
-        inner = TensorDict({"chain": td["chain"][:, None], "sample_log_prob": lp, "action_log_prob": lp,
-                            "advantage": td["advantage"][:, None], "features": td["features"]}, batch_size=[n])
-        out = dict(self.chain_loss(inner).items())
+        out = dict(self.chain_loss(td.select("chain", "action_log_prob", "advantage", "features")).items())
         feats = HMEFFeatures.from_tensors(dict(td["features"].items()))
         v = self.critic(feats)
         target, v_old = td["value_target"], td["state_value"]
