@@ -3,6 +3,10 @@
 Each subcommand lives in the module that owns it; this file only maps names to
 ``module:function`` (imported lazily, so ``coworld-rl collect`` never imports the models).
 Every target is ``main(argv: list[str]) -> int | None`` and parses its own dataclass config.
+
+Errors: the library's own (bad checkpoint, bad shard, a refused resume, a diverged run) and
+``OSError`` / ``ValueError`` from bad input print ONE line naming the file, field or flag and exit
+with status 2; ``--debug`` (anywhere on the line) shows the full traceback instead.
 """
 
 from __future__ import annotations
@@ -39,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args or args[0] in ("-h", "--help"):
         print(_usage())
         return 0
+    debug = "--debug" in args  # full tracebacks
+    args = [a for a in args if a != "--debug"]
+    if not args:
+        print(_usage())
+        return 0
     name = args[0]
     if name == "pretrain":
         if len(args) < 2 or args[1].startswith("-"):
@@ -65,8 +74,37 @@ def main(argv: list[str] | None = None) -> int:
             print(f"coworld-rl: command {name!r} is not available in this version ({module_name} missing)", file=sys.stderr)
             return 2
         raise
-    result = getattr(module, func_name)(rest)
+    if debug:
+        return int(getattr(module, func_name)(rest) or 0)
+    try:
+        result = getattr(module, func_name)(rest)
+    except KeyboardInterrupt:
+        print(f"coworld-rl {name}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:
+        if not isinstance(e, _expected_errors()):
+            raise  # a bug: keep the traceback
+        print(f"coworld-rl {name}: {one_line(e)}", file=sys.stderr)
+        return 2
     return int(result or 0)
+
+
+def one_line(e: BaseException) -> str:
+    """The error as one line; an OSError names its file (``ENOSPC``, a missing path, ...)."""
+    text = str(e) or type(e).__name__
+    if isinstance(e, OSError) and e.filename:
+        msg = e.strerror or text
+        text = msg if str(e.filename) in msg else f"{e.filename}: {msg}"
+    return " ".join(text.split())
+
+
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    """The library's own errors plus OSError / ValueError (bad input): one line, no traceback."""
+    from coworld_rl.checkpoint import CheckpointError
+    from coworld_rl.trainer import TrainingDiverged
+    from coworld_rl.types import SceneValidationError
+
+    return (CheckpointError, SceneValidationError, TrainingDiverged, OSError, ValueError)
 
 
 if __name__ == "__main__":

@@ -41,7 +41,53 @@ def cli(presets: dict[str, Callable[[], C]], argv: Sequence[str] | None = None, 
         raise SystemExit(f"{prog or 'coworld-rl'}: unknown --preset {name!r}; choose from {sorted(presets)}")
     default = presets[name]()
     desc = (description or "") + f"\n\nPreset: {name} (choose with --preset {{{','.join(presets)}}})."
+    args = bool_values_to_flags(args, bool_flags(type(default)))
     return tyro.cli(type(default), default=default, args=args, prog=prog, description=desc.strip())
+
+
+_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
+
+
+def bool_flags(cls: type, prefix: str = "") -> set[str]:
+    """The ``--flag`` names (``a.b-c`` form, nested dataclasses included) of ``cls``'s bool fields."""
+    import dataclasses
+    import typing
+
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:  # an unresolvable annotation: no bool rewriting for this class
+        return set()
+    out: set[str] = set()
+    for f in dataclasses.fields(cls):
+        t, name = hints.get(f.name), prefix + f.name.replace("_", "-")
+        if t is bool:
+            out.add(name)
+        elif isinstance(t, type) and dataclasses.is_dataclass(t):
+            out |= bool_flags(t, name + ".")
+    return out
+
+
+def bool_values_to_flags(args: list[str], flags: set[str]) -> list[str]:
+    """Accept ``--flag True|False`` (and ``=``) for bool fields as well as tyro's ``--flag`` /
+    ``--no-flag``: ``--reward.use-dac False`` becomes ``--reward.no-use-dac``."""
+    out, i = [], 0
+    while i < len(args):
+        a = args[i]
+        name, eq, value = a[2:].partition("=") if a.startswith("--") else ("", "", "")
+        key = name.replace("_", "-")
+        if key in flags:
+            if not eq and i + 1 < len(args) and args[i + 1].lower() in _TRUE | _FALSE:
+                value, i = args[i + 1], i + 1
+            elif eq and value.lower() not in _TRUE | _FALSE:
+                raise SystemExit(f"--{name}: expected True or False, got {value!r}")
+            if value.lower() in _FALSE:
+                head, _, last = key.rpartition(".")
+                a = f"--{head + '.' if head else ''}no-{last}"
+            else:
+                a = f"--{key}"
+        out.append(a)
+        i += 1
+    return out
 
 
 def seed_everything(seed: int) -> None:

@@ -60,11 +60,23 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:  # e.g. ENOSPC: name the file (write() errors carry no filename)
+        tmp.unlink(missing_ok=True)
+        raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}", str(path)) from e
+    try:  # the rename itself survives a crash once the folder is synced
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
@@ -233,14 +245,37 @@ def load_scenes(
             )
         keep = set(ch["scene_ids"][split])
     scenes: list[Scene] = []
+    listed = 0
     for shard in manifest["shards"]:
         if shard.get("split") != split:
             continue
         got = read_shard(data_dir / shard["file"], shard.get("sha256") if verify else None)
+        n = shard.get("num_scenes", shard.get("count"))
+        if n is not None and len(got) != n:
+            raise SceneValidationError(f"{data_dir / shard['file']}: holds {len(got)} scenes, the manifest says {n}")
+        listed += len(got)
         scenes.extend(s for s in got if keep is None or s.scene_id in keep)
         if limit is not None and len(scenes) >= limit:
             return scenes[:limit]
+    _check_complete(data_dir, manifest, split, listed, keep, scenes)
     return scenes
+
+
+def _check_complete(data_dir: Path, manifest: dict[str, Any], split: str, listed: int, keep: set[str] | None,
+                    scenes: list[Scene]) -> None:
+    """A data set smaller than its manifest says is an error (a dropped or shrunk shard), never a
+    silently smaller evaluation."""
+    where = data_dir / MANIFEST
+    counted = manifest.get("counts", {}).get(split)
+    if counted is not None and listed != counted:
+        raise SceneValidationError(f"{where}: field 'counts' says {counted} {split} scenes, its shards hold {listed} "
+                                   "(a shard was dropped or shrunk); re-run `coworld-rl collect` on this directory")
+    if keep is not None and len(scenes) != len(keep):
+        raise SceneValidationError(f"{where}: {len(keep) - len(scenes)} of {len(keep)} challenging {split} scenes listed in "
+                                   "'challenging' are in no shard; re-run `coworld-rl collect` on this directory")
+    if manifest.get("complete") is False:
+        warnings.warn(f"{where}: 'complete' is false (collect stopped before its targets): {split} has {len(scenes)} scenes",
+                      stacklevel=3)
 
 
 # ----------------------------------------------------------------------------------- batching

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from coworld_rl.checkpoint import (checkpoint_dir, clean_stale_tmp, fault_point, load_checkpoint, recover_checkpoint,
+from coworld_rl.checkpoint import (CheckpointError, checkpoint_dir, clean_stale_tmp, fault_point, load_checkpoint, recover_checkpoint,
                                    save_checkpoint, to_jsonable)
 from coworld_rl.data import atomic_write_json
 from coworld_rl.runlog import MetricsLogger
@@ -357,7 +357,7 @@ class Trainer:
                                  f"arguments, a new --out, or --optim.resume-override {' '.join(refused)}")
         missing, unexpected = self.module.load_state_dict(ckpt.state_dict, strict=False)
         if unexpected or [k for k in missing if k in dict(self.module.named_parameters())]:
-            raise RuntimeError(f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
+            raise CheckpointError(f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
         state = ckpt.trainer_state() or {}
         if "optim" in state:
             self.optim.load_state_dict(state["optim"])
