@@ -68,6 +68,8 @@ def _register() -> None:
 
     if "coworld/Planning-v0" not in registry:
         register(id="coworld/Planning-v0", entry_point="coworld_rl.envs.planning:PlanningEnv")
+    if "coworld/SceneReplay-v0" not in registry:  # one open-loop plan per logged scene (envs/replay.py)
+        register(id="coworld/SceneReplay-v0", entry_point="coworld_rl.envs.replay:SceneReplayGymEnv")
 
 
 _register()

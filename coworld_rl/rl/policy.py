@@ -285,6 +285,19 @@ class ChainActor(TensorDictModuleBase):
         return td
 
 
+def make_collector(env, actor: ChainActor, frames_per_batch: int, total_frames: int = -1, **kwargs):
+    """A single-process TorchRL collector (``Collector`` in torchrl >= 0.11, else ``SyncDataCollector``)."""
+    try:
+        from torchrl.collectors import Collector
+    except ImportError:  # older torchrl
+        from torchrl.collectors import SyncDataCollector as Collector
+    import inspect
+
+    if "auto_register_policy_transforms" in inspect.signature(Collector.__init__).parameters:
+        kwargs.setdefault("auto_register_policy_transforms", False)  # the chain policy needs no env transforms
+    return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, **kwargs)
+
+
 def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
     """Registry entry for stage "rl": the Stage 3 planner named by ``meta.json``'s parent, with
     the fine-tuned HMEF weights of this checkpoint."""
@@ -305,4 +318,4 @@ def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
     return planner
 
 
-__all__ = ["FEATURE_KEYS", "ChainActor", "FlowSDEPolicy", "SDEConfig", "encode_rows", "exact_mode", "gaussian_log_prob", "load_planner", "scene_noise", "sde_mean", "sigma_grid", "step_std"]
+__all__ = ["FEATURE_KEYS", "ChainActor", "FlowSDEPolicy", "SDEConfig", "encode_rows", "exact_mode", "make_collector", "gaussian_log_prob", "load_planner", "scene_noise", "sde_mean", "sigma_grid", "step_std"]
