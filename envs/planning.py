@@ -32,19 +32,21 @@ key                    space                  content
 ``scenario``           Discrete(4)            index in :data:`~coworld_rl.types.SCENARIO_FAMILIES`
 ``time``               (1,) float32           seconds since the episode started
 ``agents``             (N, 5) float32         boxes (x, y, psi, length, width) at t0, nearest first
-``agents_valid``       MultiBinary(N)         which rows are agents
+``agents_valid``       (N,) int8 {0, 1}       which rows are agents
 ``agents_velocity``    (N, 2) float32         agent velocities at t0
 ``lanes``              (L, P, 2) float32      lane centrelines (as :class:`~coworld_rl.types.Scene`)
-``lanes_valid``        MultiBinary((L, P))
+``lanes_valid``        (L, P) int8 {0, 1}
 ``lane_widths``        (L, P) float32
-``lane_on_route``      MultiBinary(L)         route flags, as in Scene
-``lane_on_centerline`` MultiBinary(L)
-``lane_in_junction``   MultiBinary(L)
+``lane_on_route``      (L,) int8 {0, 1}       route flags, as in Scene
+``lane_on_centerline`` (L,) int8 {0, 1}
+``lane_in_junction``   (L,) int8 {0, 1}
 ``lane_speed_limit``   (L,) float32
 =====================  =====================  ================================================
 
 ``N = max_agents`` (32), ``L = max_lanes`` (48), ``P = max_points`` (112), ``H = 4``, ``n`` the
-render size (64). Rows past the valid ones are zero. :func:`to_observation` rebuilds the planner's
+render size (64). Rows past the valid ones are zero. Float entries are bounded by
+:data:`OBS_BOUND`; masks are ``Box(0, 1, int8)`` (TorchRL's Gym conversion rejects a 2-D
+``MultiBinary``). :func:`to_observation` rebuilds the planner's
 :class:`~coworld_rl.types.Observation` from it at every step; :func:`to_scene` a Scene for the
 privileged PDM-Closed-style planner, with the agents forecast at constant velocity (as
 PDM-Closed forecasts them), never their real future.
@@ -84,7 +86,7 @@ from gymnasium import spaces
 
 from coworld_rl.envs.cutting import STEP, CutConfig, SceneCutter, centerline_lanes
 from coworld_rl.envs.scenarios import VARIANTS, Episode, EpisodeLog, ScenarioConfig
-from coworld_rl.envs.tracking import rear_to_centre, track
+from coworld_rl.envs.tracking import comfort, rear_to_centre, track
 from coworld_rl.envs.vehicles import ExpertVehicle, is_vehicle
 from coworld_rl.frames import ego_to_world_poses, world_to_ego_poses, wrap_angle
 from coworld_rl.types import DT_PLAN, DT_SIM, H_HIST, S_STATES, SCENARIO_FAMILIES, T_PLAN, Observation, Scene
@@ -92,6 +94,8 @@ from coworld_rl.types import DT_PLAN, DT_SIM, H_HIST, S_STATES, SCENARIO_FAMILIE
 ACTION_LOW = np.tile(np.array([-20.0, -40.0, -math.pi], np.float32), (T_PLAN, 1))
 ACTION_HIGH = np.tile(np.array([160.0, 40.0, math.pi], np.float32), (T_PLAN, 1))
 """Bounds of a plan (x, y, psi per pose): 4 s at 40 m/s ahead, +-40 m sideways."""
+OBS_BOUND = 1.0e4
+"""Bound of every float observation entry (metres, m/s, rad; far beyond any value that occurs)."""
 TICKS = int(round(DT_PLAN / DT_SIM))
 HIST_TICKS = (H_HIST - 1) * STEP
 REWARD_PARTS = ("nc", "dac", "ep", "ttc", "comfort")
@@ -234,16 +238,17 @@ class PlanningEnv(gym.Env):
         self.render_mode = render_mode
         n = cfg.cut.render.image_size
         na, nl, npt = cfg.max_agents, cfg.max_lanes, cfg.max_points
-        box = lambda *shape: spaces.Box(-np.inf, np.inf, shape, np.float32)  # noqa: E731
+        box = lambda *shape: spaces.Box(-OBS_BOUND, OBS_BOUND, shape, np.float32)  # noqa: E731
+        mask = lambda *shape: spaces.Box(0, 1, shape, np.int8)  # noqa: E731
         self.observation_space = spaces.Dict({
             "frames": spaces.Box(0, 255, (H_HIST, 3, n, n), np.uint8),
             "history": box(H_HIST, 3), "velocity": box(2), "acceleration": box(2), "yaw_rate": box(1),
             "steering": box(1), "ego_size": box(2), "command": spaces.Discrete(4),
             "scenario": spaces.Discrete(len(SCENARIO_FAMILIES)), "time": box(1),
-            "agents": box(na, 5), "agents_valid": spaces.MultiBinary(na), "agents_velocity": box(na, 2),
-            "lanes": box(nl, npt, 2), "lanes_valid": spaces.MultiBinary((nl, npt)), "lane_widths": box(nl, npt),
-            "lane_on_route": spaces.MultiBinary(nl), "lane_on_centerline": spaces.MultiBinary(nl),
-            "lane_in_junction": spaces.MultiBinary(nl), "lane_speed_limit": box(nl),
+            "agents": box(na, 5), "agents_valid": mask(na), "agents_velocity": box(na, 2),
+            "lanes": box(nl, npt, 2), "lanes_valid": mask(nl, npt), "lane_widths": box(nl, npt),
+            "lane_on_route": mask(nl), "lane_on_centerline": mask(nl),
+            "lane_in_junction": mask(nl), "lane_speed_limit": box(nl),
         })
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (T_PLAN, 3), np.float32)
         self.ep: Episode | None = None
@@ -283,7 +288,7 @@ class PlanningEnv(gym.Env):
         self.max_steps = max(1, steps)
         self.steps = 0
         self.obs = self._observation()
-        return self.obs, self._info(crashed=False, at_fault=False, offroad=False, goal=False, rewards=None)
+        return dict(self.obs), self._info(crashed=False, at_fault=False, offroad=False, goal=False, rewards=None)
 
     def _cutter(self) -> SceneCutter:
         """A scene cutter over the live log; long straight lanes are cropped around the stretch the
@@ -357,6 +362,8 @@ class PlanningEnv(gym.Env):
         world = ego_to_world_poses(centre, origin)
         beta = np.arctan(0.5 * np.tan(st["steering"]))
         crashed = at_fault = offroad = False
+        # the executed poses are the tracked ones: one drivable-area query for the five ticks
+        on_road = self._on_road(world[1:TICKS + 1]) if cfg.ego_driver == "plan" else None
         j = 0
         for j in range(1, TICKS + 1):
             if cfg.ego_driver == "plan":
@@ -366,7 +373,7 @@ class PlanningEnv(gym.Env):
             self.k = self.live.sync()
             if ep.ego.crashed:
                 crashed, at_fault = True, self._at_fault()
-            if not self._on_road(log.pose[self.k, 0]):
+            if not (on_road[j - 1] if on_road is not None else self._on_road(log.pose[self.k, 0][None])[0]):
                 offroad = True
             if crashed or offroad:
                 break
@@ -393,8 +400,8 @@ class PlanningEnv(gym.Env):
         goal = bool(ep.built.stop_fn is not None and ep.built.stop_fn(ep.ego))
         terminated = crashed or offroad or goal
         truncated = not terminated and (self.steps >= self.max_steps or ep.k + TICKS >= ep.max_ticks)
-        self.obs = self._observation()
-        return self.obs, float(reward), terminated, truncated, self._info(crashed, at_fault, offroad, goal, parts)
+        self.obs = self._observation()  # kept for the ttc part; callers get a shallow copy (TorchRL edits it)
+        return dict(self.obs), float(reward), terminated, truncated, self._info(crashed, at_fault, offroad, goal, parts)
 
     def _info(self, crashed, at_fault, offroad, goal, rewards) -> dict:
         ep = self.ep
@@ -404,18 +411,21 @@ class PlanningEnv(gym.Env):
                 "family": ep.family, "variant": ep.variant, "seed": ep.seed, "time": self.k * DT_SIM}
 
     # ------------------------------------------------------------------ reward parts
-    def _corners(self, pose: np.ndarray) -> np.ndarray:
+    def _corners(self, poses: np.ndarray) -> np.ndarray:
+        """``poses (M, 3)`` world centre poses -> ``(M, 4, 2)`` ego box corners."""
         length, width = self.live.log.size[0]
-        c, s = math.cos(pose[2]), math.sin(pose[2])
+        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
         dl = np.array([1, 1, -1, -1]) * length / 2
         dw = np.array([1, -1, -1, 1]) * width / 2
-        return np.stack([pose[0] + dl * c - dw * s, pose[1] + dl * s + dw * c], -1)
+        return np.stack([poses[:, :1] + dl * c - dw * s, poses[:, 1:2] + dl * s + dw * c], -1)
 
-    def _on_road(self, pose: np.ndarray) -> bool:
+    def _on_road(self, poses: np.ndarray) -> np.ndarray:
+        """``(M,)`` bool: every corner of the ego box at each pose lies on a lane (+ tolerance)."""
         r = self.cutter.renderer
-        dist, idx = r.tree.query(self._corners(pose), k=1, distance_upper_bound=12.0)
+        dist, idx = r.tree.query(self._corners(poses).reshape(-1, 2), k=1, distance_upper_bound=12.0)
         ok = np.isfinite(dist)
-        return bool(ok.all() and (dist <= r.half_width[np.where(ok, idx, 0)] + self.cfg.offroad_tolerance).all())
+        ok &= dist <= r.half_width[np.where(ok, idx, 0)] + self.cfg.offroad_tolerance
+        return ok.reshape(-1, 4).all(1)
 
     def _at_fault(self) -> bool:
         """Collision partner: an obstacle, or a vehicle whose centre is not behind the ego's rear axle."""
@@ -456,9 +466,7 @@ class PlanningEnv(gym.Env):
         return 0.0 if bool(hit.any()) else 1.0
 
     def _comfort(self, st: dict) -> float:
-        from coworld_rl.rewards.loop_reference import _comfort
-
-        return _comfort(st["ax"], np.zeros_like(st["ax"]), st["heading"], n_v1=True)
+        return comfort(st["ax"], st["heading"])
 
     # ------------------------------------------------------------------ privileged helpers
     def expert_plan(self, reach: float = 120.0) -> np.ndarray:

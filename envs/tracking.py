@@ -105,3 +105,23 @@ def rear_to_centre(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: fl
     """``(..., 3)`` centre poses from rear-axle states."""
     d = length / 2
     return np.stack([x + d * np.cos(heading), y + d * np.sin(heading), heading], -1)
+
+
+def comfort(ax: np.ndarray, heading: np.ndarray) -> float:
+    """The scorer's v1 comfort (:func:`coworld_rl.rewards.scorer.comfort_v1`, ``ay = 0`` as the
+    tracker's states carry) on one ``(S,)`` state sequence, with the same Savitzky–Golay matrices
+    and NAVSIM's 8-decimal rounding; 1.0 inside every bound, else 0.0."""
+    from coworld_rl.rewards import scorer as sc
+    from coworld_rl.rewards.savgol import savgol_matrix_np
+
+    n = len(ax)
+    sg = lambda y, w, p, d=0: np.round(savgol_matrix_np(n, w, p, d, sc.DT if d else 1.0) @ y, 8)  # noqa: E731
+    yaw = heading - 2 * np.pi * np.concatenate([[0.0], np.cumsum(np.round(np.diff(heading) / (2 * np.pi)))])
+    lon = sg(ax, n, 2)
+    jerk = sg(sg(np.abs(ax), 8, 2), n, 2, 1)
+    lon_jerk = sg(sg(ax, 8, 2), n, 2, 1)
+    yaw_acc, yaw_rate = sg(yaw, 5, 3, 2), sg(yaw, 5, 2, 1)
+    ok = ((lon > sc.LON_ACC[0]) & (lon < sc.LON_ACC[1])).all() and (np.abs(jerk) < sc.JERK).all() \
+        and (np.abs(lon_jerk) < sc.LON_JERK).all() and (np.abs(yaw_acc) < sc.YAW_ACC).all() \
+        and (np.abs(yaw_rate) < sc.YAW_RATE).all()
+    return float(ok)

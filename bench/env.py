@@ -1,0 +1,102 @@
+"""Benchmark PlanningEnv: env steps/s beside raw highway-env steps/s of the same scenario and traffic.
+
+    .venv/bin/python bench/env.py [--family highway --variant plain --seeds 4 --steps 16]
+
+*Raw* is the scenario's own simulation loop (:class:`coworld_rl.envs.scenarios.Episode`, what
+collection runs): the expert drives, ``record(); advance()`` five times per 0.5 s, no frames, no
+observation. *Env* is ``PlanningEnv.step`` on the same seeds (same road, traffic and scripts):
+LQR tracking of the plan, the five ticks, the observation (one new 64x64 frame rendered per step,
+lanes, agents, command) and the reward parts. The plan is the constant-velocity plan (computing it
+is outside the timer; an episode that crashes is restarted on the next seed). The ratio is
+env time per step over raw time per step (target <= 1.3). CPU time (``process_time``) is reported
+beside wall time since the machine is shared; the load average is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def _cv(obs) -> np.ndarray:
+    v = float(np.hypot(*obs["velocity"]))
+    p = np.zeros((8, 3), np.float32)
+    p[:, 0] = v * np.arange(1, 9) * 0.5
+    return p
+
+
+def raw(family: str, variant: str, seeds: list[int], steps: int) -> tuple[float, float, int]:
+    from coworld_rl.envs.scenarios import Episode
+
+    wall = cpu = 0.0
+    n = 0
+    for seed in seeds:
+        ep = Episode(family, variant, seed)
+        for _ in range(int(round(ep.built.warmup_s / 0.1))):
+            ep.record()
+            ep.advance()
+        ep.record()
+        for _ in range(steps):
+            if ep.k + 5 >= ep.max_ticks:
+                break
+            w, c = time.perf_counter(), time.process_time()
+            for _ in range(5):
+                ep.advance()
+                ep.record()
+            wall += time.perf_counter() - w
+            cpu += time.process_time() - c
+            n += 1
+    return wall, cpu, n
+
+
+def env(family: str, variant: str, seeds: list[int], steps: int) -> tuple[float, float, int]:
+    from coworld_rl.envs.planning import PlanningEnv
+
+    e = PlanningEnv(family=family, variant=variant)
+    wall = cpu = 0.0
+    n = 0
+    for seed in seeds:
+        obs, _ = e.reset(seed=seed)
+        for _ in range(steps):
+            plan = _cv(obs)
+            w, c = time.perf_counter(), time.process_time()
+            obs, _, term, trunc, _ = e.step(plan)
+            wall += time.perf_counter() - w
+            cpu += time.process_time() - c
+            n += 1
+            if term or trunc:
+                break
+    return wall, cpu, n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--family", default="highway")
+    ap.add_argument("--variant", default="plain")
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=16, help="env steps per seed (0.5 s each)")
+    ap.add_argument("--seed0", type=int, default=10_000_000)
+    a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    seeds = list(range(a.seed0, a.seed0 + a.seeds))
+    load = open("/proc/loadavg").read().split()[:3]
+    env(a.family, a.variant, seeds[:1], 2)  # warm imports / caches
+    rw, rc, rn = raw(a.family, a.variant, seeds, a.steps)
+    ew, ec, en = env(a.family, a.variant, seeds, a.steps)
+    res = {"scenario": f"{a.family}/{a.variant}", "seeds": len(seeds), "loadavg": load,
+           "raw_steps": rn, "raw_steps_per_s_wall": rn / rw, "raw_steps_per_s_cpu": rn / rc,
+           "env_steps": en, "env_steps_per_s_wall": en / ew, "env_steps_per_s_cpu": en / ec,
+           "ratio_wall": (ew / en) / (rw / rn), "ratio_cpu": (ec / en) / (rc / rn)}
+    print(f"| scenario | raw steps/s (cpu) | env steps/s (cpu) | ratio cpu | ratio wall | load |\n|---|---:|---:|---:|---:|---|\n"
+          f"| {res['scenario']} | {res['raw_steps_per_s_cpu']:.1f} | {res['env_steps_per_s_cpu']:.1f} | "
+          f"{res['ratio_cpu']:.2f}x | {res['ratio_wall']:.2f}x | {' '.join(load)} |")
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()

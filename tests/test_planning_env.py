@@ -1,0 +1,139 @@
+"""PlanningEnv: the three env checkers, the tracker against the scorer, tracking tolerance, the
+expert's own plan completing a highway episode, and the observation contract."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from coworld_rl.envs.planning import PlanningEnv, to_observation, to_scene
+from coworld_rl.envs.scenarios import HighwayConfig, ScenarioConfig
+from coworld_rl.envs.tracking import comfort, track
+from coworld_rl.types import Observation
+
+SEED = 10_000_003
+
+
+def small_env(**kw) -> PlanningEnv:
+    """Two-lane sparse highway, short horizon: the checkers reset many times."""
+    sc = ScenarioConfig(highway=HighwayConfig(lanes=(2,), gap_range=(55.0, 65.0), warmup_s=1.5))
+    kw.setdefault("horizon_s", 1.5)
+    return PlanningEnv(family="highway", variant="plain", scenario=sc, **kw)
+
+
+def cv_plan(obs) -> np.ndarray:
+    p = np.zeros((8, 3), np.float32)
+    p[:, 0] = float(np.hypot(*obs["velocity"])) * np.arange(1, 9) * 0.5
+    return p
+
+
+def test_gymnasium_check_env():
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(small_env(), skip_render_check=True)
+
+
+def test_sb3_check_env():
+    from stable_baselines3.common.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # shape advice for the Dict entries
+        check_env(small_env(), warn=True)
+
+
+def test_torchrl_check_env_specs():
+    from torchrl.envs import GymWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    env = GymWrapper(small_env())
+    check_env_specs(env, seed=SEED)
+    assert env.action_spec.shape[-2:] == (8, 3)
+
+
+def test_make_registered_id():
+    import gymnasium
+
+    import coworld_rl.envs  # noqa: F401  (registers the ids)
+
+    env = gymnasium.make("coworld/Planning-v0", family="highway", variant="braking_leader", horizon_s=1.0)
+    obs, info = env.reset(seed=SEED)
+    assert info["variant"] == "braking_leader" and obs["frames"].shape == (4, 3, 64, 64)
+    env.close()
+
+
+def test_tracker_equals_scorer_simulate():
+    from coworld_rl.rewards.scorer import comfort_v1
+    from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate
+
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        v = rng.uniform(2, 25)
+        t = np.arange(1, 9) * 0.5
+        plan = np.stack([v * t + rng.normal(0, 1, 8).cumsum(), rng.normal(0, 0.5, 8).cumsum(),
+                         rng.normal(0, 0.05, 8).cumsum()], -1)
+        init = dict(vx=v, ax=rng.normal(), steering=rng.normal(0, 0.02), yaw_rate=rng.normal(0, 0.05))
+        ours = track(plan, init, 5.0)
+        ti = {k: torch.zeros(1, dtype=torch.float64) for k in STATE_KEYS}
+        ti.update(x=torch.tensor([-2.5], dtype=torch.float64), **{k: torch.tensor([float(x)], dtype=torch.float64)
+                                                               for k, x in init.items()})
+        ref = reference_poses(torch.tensor(plan[None]), torch.tensor([2.5], dtype=torch.float64))
+        theirs = simulate(ref, ti, torch.tensor([5.0], dtype=torch.float64))
+        for k in ("x", "y", "heading", "vx", "ax", "steering", "yaw_rate"):
+            np.testing.assert_allclose(ours[k], theirs[k][0].numpy(), atol=1e-9, err_msg=k)
+        ax = theirs["ax"]
+        assert comfort(ours["ax"], ours["heading"]) == float(comfort_v1(ax, torch.zeros_like(ax), theirs["heading"])[0])
+
+
+def test_tracking_first_half_second_lands_on_the_plan():
+    """Tolerance: after 0.5 s the ego centre is within 0.5 m (and 0.05 rad) of the plan's first
+    pose, for lane keeping and for a left lane change (the LQR tracker lags a little)."""
+    env = small_env(horizon_s=3.0)
+    obs, _ = env.reset(seed=SEED)
+    for lateral in (0.0, -1.2):
+        plan = cv_plan(obs)
+        plan[:, 1] = lateral * np.minimum(np.arange(1, 9) / 4, 1.0)  # -y = left
+        origin = env.live.log.pose[env.k, 0].copy()
+        obs, _, term, _, info = env.step(plan)
+        assert not term, info
+        from coworld_rl.frames import world_to_ego_poses
+
+        got = world_to_ego_poses(env.live.log.pose[env.k, 0], origin)
+        assert np.hypot(*(got[:2] - plan[0, :2])) < 0.5, (got, plan[0])
+        assert abs(got[2] - plan[0, 2]) < 0.05
+
+
+def test_expert_plan_completes_highway_episode():
+    env = small_env(horizon_s=5.0)
+    obs, _ = env.reset(seed=SEED)
+    steps, total = 0, 0.0
+    while True:
+        obs, r, term, trunc, info = env.step(env.expert_plan())
+        steps, total = steps + 1, total + r
+        if term or trunc:
+            break
+    assert trunc and not info["crashed"] and not info["offroad"], info
+    assert steps == 10 and total / steps > 0.8
+    assert set(info["rewards"]) == {"nc", "dac", "ep", "ttc", "comfort"}
+
+
+def test_observation_has_no_future_and_rebuilds():
+    env = small_env()
+    obs, _ = env.reset(seed=SEED)
+    assert env.observation_space.contains(obs)
+    o = to_observation(obs)
+    assert isinstance(o, Observation) and o.agents.shape[0] == 1
+    for name in ("future", "future_frames", "events", "variant"):
+        assert not hasattr(o, name)
+    np.testing.assert_array_equal(o.image, obs["frames"][-1])
+    sc = to_scene(obs)
+    # agents at t0 are the observation's; later states are a constant-velocity forecast
+    np.testing.assert_allclose(sc.agents[0], o.agents[0])
+    np.testing.assert_allclose(sc.agents[10, :, :2], o.agents[0, :, :2] + 1.0 * o.agents_velocity[0], atol=1e-4)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="PlanningConfig.variant"):
+        PlanningEnv(family="merge", variant="braking_leader")
