@@ -4,8 +4,9 @@ Loads the frozen VAE of ``coworld-rl pretrain vae`` (``OUT/vae`` by default), en
 training clip once (4 history + 8 future frames, one latent frame each), estimates the latent
 normaliser, encodes the structured prompts with the frozen MiniLM (cached on disk), then trains the
 Wan DiT by flow matching on the future latents with the shared :class:`~coworld_rl.trainer.Trainer`.
-At the end it writes the test-split metrics (FD-VAE, PSNR / SSIM per step, true vs swapped
-prompts; :mod:`coworld_rl.models.wm_metrics`) to ``OUT/stage1/metrics.json``.
+The in-training flow loss is measured on ``val`` (``metrics.jsonl``: ``eval/val_flow``). At the end
+it writes the test-split metrics (FD-VAE, PSNR / SSIM per step, true vs swapped prompts;
+:mod:`coworld_rl.models.wm_metrics`) to ``OUT/stage1/metrics.json``: the world model's final rows.
 
 Run folder ``OUT/stage1/``: config.json, metrics.jsonl, metrics.json, checkpoint/ (stage
 ``stage1``: VAE + DiT + normaliser weights, ``vae_config.json``, ``dit_config.json``; parent = the
@@ -28,7 +29,7 @@ from pathlib import Path
 import torch
 
 from coworld_rl.config import cli, seed_everything
-from coworld_rl.data import atomic_write_json
+from coworld_rl.data import atomic_write_json, load_scenes
 from coworld_rl.models.text import TextEncoder, pad_states, scene_prompt
 from coworld_rl.models.wm_data import clip_frames, load_split
 from coworld_rl.models.world_model import (DiTConfig, VAEConfig, WorldModel, WorldModelConfig, build_vae,
@@ -66,7 +67,7 @@ class Stage1Config:
     eval_scenes: int = 64
     """Test scenes for the final metrics (0 skips them)."""
     eval_every: int = 100
-    """Steps between test flow-loss evaluations (0 = only at the end)."""
+    """Steps between val flow-loss evaluations (0 = only at the end; test is never read in training)."""
     threads: int = 0
     """torch threads (0 keeps torch's default)."""
     device: str = "cpu"
@@ -126,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     seed_everything(cfg.optim.seed)
     t0 = time.time()
     train = load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)
-    test = load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes or 64)
+    test = load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes or 64)  # the final world-model rows only
+    # the in-training flow loss is held out on val, never test (older data without val: no in-training eval)
+    val = load_scenes(cfg.data, "val", "all", limit=cfg.eval_scenes or 64)
     wm, parent = build_world_model(cfg)
     wm.to(cfg.device)
     cfg.model = wm.cfg  # the resolved config (VAE from its checkpoint) is what config.json stores
@@ -138,14 +141,14 @@ def main(argv: list[str] | None = None) -> int:
     raw = encode_clips(wm, train)
     wm.set_normaliser(raw.to(cfg.device))
     z_train = wm.normalise(raw.to(cfg.device)).cpu()
-    z_test = encode_clips(wm, test)
+    z_val = encode_clips(wm, val) if val else None
     # 2. prompt states, once (frozen encoder, cached on disk)
     text = TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device)
     if text.dim != wm.cond_dim:
         raise ValueError(f"text encoder {cfg.text_encoder!r} has width {text.dim}, model.cond_dim is {wm.cond_dim}")
     s_train = text.states([scene_prompt(s) for s in train])
-    s_test = text.states([scene_prompt(s) for s in test])
-    print(f"stage1: {len(train)} train / {len(test)} test scenes, latents {tuple(z_train.shape[1:])}, "
+    s_val = text.states([scene_prompt(s) for s in val]) if val else None
+    print(f"stage1: {len(train)} train / {len(val)} val / {len(test)} test scenes, latents {tuple(z_train.shape[1:])}, "
           f"prep {time.time() - t0:.1f} s")
     nh = wm.cfg.n_hist
     dev = cfg.device
@@ -163,25 +166,25 @@ def main(argv: list[str] | None = None) -> int:
             yield make_batch(z_train, s_train, order[k:k + bs])
 
     def eval_fn() -> dict[str, float]:
-        # test flow loss on a fixed σ grid and fixed noise: comparable across steps
+        # val flow loss on a fixed σ grid and fixed noise: comparable across steps
         g = torch.Generator().manual_seed(1234)
         losses = []
-        for k in range(0, len(test), 32):
-            idx = list(range(k, min(k + 32, len(test))))
-            zh, zf, cond, mask = make_batch(z_test, s_test, idx)
+        for k in range(0, len(val), 32):
+            idx = list(range(k, min(k + 32, len(val))))
+            zh, zf, cond, mask = make_batch(z_val, s_val, idx)
             sigma = torch.linspace(0.05, 0.95, len(idx), device=dev)
             noise = torch.randn(zf.shape, generator=g).to(dev)
             losses.append(wm.flow_loss(zh, zf, cond, mask, sigma=sigma, noise=noise)["loss_flow"] * len(idx))
-        return {"test_flow": float(torch.stack(losses).sum() / len(test))}
+        return {"val_flow": float(torch.stack(losses).sum() / len(val))}
 
     trainer = Trainer(wm, cfg.optim, run_dir, stage="stage1", config=cfg, parent=parent, extra_files=wm.extra_files)
     t1 = time.time()
-    last = trainer.fit(lambda b: wm.flow_loss(*b), batches, eval_fn=eval_fn, eval_every=cfg.eval_every,
+    last = trainer.fit(lambda b: wm.flow_loss(*b), batches, eval_fn=eval_fn if val else None, eval_every=cfg.eval_every,
                        desc="pretrain stage1")
     train_s = time.time() - t1
     report = {"train_seconds": round(train_s, 1), "prep_seconds": round(t1 - t0, 1), "steps": trainer.step,
               "final_train": {k: v for k, v in last.items() if not k.startswith("eval/")},
-              "test_flow": last.get("eval/test_flow")}
+              "val_flow": last.get("eval/val_flow")}
     if cfg.eval_scenes:
         from coworld_rl.models.wm_metrics import evaluate_world_model
 

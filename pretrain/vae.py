@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from coworld_rl.config import cli, seed_everything
+from coworld_rl.data import load_scenes
 from coworld_rl.models.wm_data import load_split
 from coworld_rl.models.world_model import VAE_CONFIG_FILE, VAEConfig, build_vae
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
@@ -130,7 +131,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vae: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
         return 0
     train = torch.from_numpy(frames_of(load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)))
-    test = torch.from_numpy(frames_of(load_split(cfg.data, "test", "all", limit=max(1, cfg.eval_frames // 12 + 1))))
+    # held-out metrics on val, never test (data collected before the val split has none: no eval)
+    held = load_scenes(cfg.data, "val", "all", limit=max(1, cfg.eval_frames // 12 + 1))
+    val = torch.from_numpy(frames_of(held)) if held else None
     stride = 2 ** (len(cfg.vae.dim_mult) - 1) if not cfg.vae.pretrained else 1
     if train.shape[-1] % stride or train.shape[-2] % stride:
         raise ValueError(f"{cfg.data}: frames are {tuple(train.shape[-2:])}, not divisible by the VAE stride {stride}")
@@ -142,15 +145,16 @@ def main(argv: list[str] | None = None) -> int:
             yield train[order[k:k + cfg.optim.batch_size]].to(cfg.device)
 
     def eval_fn() -> dict[str, float]:
-        out = [module.loss(c.to(cfg.device), cfg.kl_weight) for c in test[: cfg.eval_frames].split(32)]
-        return {"test_psnr": float(torch.stack([o["psnr"] for o in out]).mean()),
-                "test_l1": float(torch.stack([o["loss_l1"] for o in out]).mean())}
+        out = [module.loss(c.to(cfg.device), cfg.kl_weight) for c in val[: cfg.eval_frames].split(32)]
+        return {"val_psnr": float(torch.stack([o["psnr"] for o in out]).mean()),
+                "val_l1": float(torch.stack([o["loss_l1"] for o in out]).mean())}
 
     trainer = Trainer(module, cfg.optim, run_dir, stage="vae", config=cfg,
                       extra_files=lambda: {VAE_CONFIG_FILE: _vae_config_json(module.vae)})
-    metrics = trainer.fit(lambda b: module.loss(b, cfg.kl_weight), batches, eval_fn=eval_fn, desc="pretrain vae")
+    metrics = trainer.fit(lambda b: module.loss(b, cfg.kl_weight), batches, eval_fn=eval_fn if val is not None else None,
+                          desc="pretrain vae")
     print(f"vae: {run_dir / 'checkpoint'}  train psnr {metrics.get('psnr', float('nan')):.2f} dB, "
-          f"test psnr {metrics.get('eval/test_psnr', float('nan')):.2f} dB")
+          f"val psnr {metrics.get('eval/val_psnr', float('nan')):.2f} dB")
     return 0
 
 

@@ -207,7 +207,7 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     from coworld_rl.pretrain import generate, stage1, vae
     from coworld_rl.runlog import read_metrics
 
-    data = write_synthetic_data(tmp_path / "data", n_train=16, n_test=6, image_size=32)
+    data = write_synthetic_data(tmp_path / "data", n_train=16, n_test=6, image_size=32, n_val=4)
     out = tmp_path / "run"
     arch = ["--vae.base-dim", "4", "--vae.z-dim", "4"]
     assert vae.main(["--data", str(data), "--out", str(out), "--optim.steps", "2", "--optim.batch-size", "4",
@@ -221,6 +221,9 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     ck = load_checkpoint(run / "checkpoint", stage="stage1")
     assert ck.meta["step"] == 4 and ck.meta["parent"].endswith("vae/checkpoint")
     assert [r["step"] for r in read_metrics(run) if "loss_flow" in r] == [2, 4]
+    # held-out metrics during training come from val, never test
+    assert any("eval/val_flow" in r for r in read_metrics(run)) and any("eval/val_psnr" in r for r in read_metrics(out / "vae"))
+    assert not any("test" in k for r in [*read_metrics(run), *read_metrics(out / "vae")] for k in r)
     m = json.loads((run / "metrics.json").read_text())["test"]
     assert len(m["true"]["psnr_per_step"]) == 8 and np.isfinite(m["fd_vae"]) and np.isfinite(m["fd_vae_swapped"])
     wm = WorldModel.from_checkpoint(run)

@@ -26,14 +26,16 @@ def clip_frames(scenes: Sequence[Scene]) -> np.ndarray:
 
 
 def write_synthetic_data(data_dir: str | Path, n_train: int = 480, n_test: int = 96, image_size: int = 64,
-                         shard_size: int = 128, seed: int = 0) -> Path:
+                         shard_size: int = 128, seed: int = 0, n_val: int = 0) -> Path:
     """A data directory of :func:`coworld_rl.testing.synthetic_scenes` (straight roads, lane changes)."""
     from coworld_rl.testing import synthetic_scenes
 
     data_dir = Path(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
     shards = []
-    for split, n, s in (("train", n_train, seed), ("test", n_test, seed + 7919)):
+    for split, n, s in (("train", n_train, seed), ("val", n_val, seed + 4999), ("test", n_test, seed + 7919)):
+        if n == 0:
+            continue
         scenes = synthetic_scenes(n, seed=s, image_size=image_size, split=split)
         for k in range(0, n, shard_size):
             name = f"{split}-{k // shard_size:05d}.npz"
