@@ -121,8 +121,10 @@ def test_shaped_reward_with_navsim_weights_is_pdms():
         RewardConfig(metric="speed")
 
 
-def test_rl_loop_end_to_end_resumes_and_loads(tmp_path, monkeypatch):
-    """Stage 3 on fake frozen models -> 2 RL iterations -> resume to 3 -> the rl planner loads."""
+def test_rl_loop_end_to_end_exact_resume_and_loads(tmp_path, monkeypatch):
+    """Stage 3 on fake frozen models -> TorchRL loop; 4 iterations straight == 2 + resume 2 (bit for
+    bit); a resume with another config is refused naming the field; the rl planner loads."""
+    from safetensors.torch import load_file
     from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
 
     from coworld_rl.data import collate
@@ -138,25 +140,39 @@ def test_rl_loop_end_to_end_resumes_and_loads(tmp_path, monkeypatch):
         stage3.train(_cfg(tmp_path, data, 4), FakeVLM.from_checkpoint(None), FakeTeachers())
     use_fake_frozen_models(monkeypatch)
 
-    def cfg(iters):
-        return RLConfig(stage3=tmp_path / "runs" / "stage3", data=data, out=tmp_path / "runs", subset="all",
-                        iterations=iters, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
-                        sde=SDEConfig(steps=4), grpo=GRPOConfig(bc_coef=0.1), threads=1, feature_batch=8)
+    def cfg(iters, out, **kw):
+        return RLConfig(stage3=tmp_path / "runs" / "stage3", data=data, out=tmp_path / out, subset="all",
+                        iterations=iters, scenes_per_iter=6, group_size=4, minibatch_scenes=3, ckpt_every=1,
+                        sde=SDEConfig(steps=4), grpo=GRPOConfig(bc_coef=0.1), threads=1, feature_batch=8, **kw)
 
-    first = run(cfg(2))
-    assert set(first) >= {"before", "after"} and first["count"] == 6
-    rows = [json.loads(l) for l in (tmp_path / "runs" / "rl" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows if "rollout/reward" in r] == [1, 2]
-    assert 0 <= rows[0]["rollout/pdms"] <= 1 and rows[0]["rollout/endpoint_spread_m"] > 0
-    assert "train/loss_policy" in rows[0] or rows[0]["rollout/groups_kept"] == 0
-    run(cfg(3))  # resumes at iteration 2
-    rows = [json.loads(l) for l in (tmp_path / "runs" / "rl" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows if "rollout/reward" in r] == [1, 2, 3]
-    assert "HMEF w/ RL" in (tmp_path / "runs" / "rl" / "tables.md").read_text()
+    straight = run(cfg(4, "a"))
+    assert set(straight) >= {"before", "after"} and straight["count"] == 6
+    rows = [json.loads(l) for l in (tmp_path / "a" / "rl" / "metrics.jsonl").read_text().splitlines()]
+    it_rows = [r for r in rows if "rollout/reward" in r]
+    assert [r["step"] for r in it_rows] == [1, 2, 3, 4]
+    assert 0 <= it_rows[0]["rollout/pdms"] <= 1 and it_rows[0]["rollout/endpoint_spread_m"] > 0
+    kept = [r for r in it_rows if "first/ratio_dev_max" in r]
+    assert kept and all(r["first/ratio_dev_max"] < 1e-5 for r in kept)  # exact first-minibatch ratios
+    assert all(r["time/score_s"] > 0 and r["time/sample_s"] > 0 for r in it_rows)
+    run(cfg(2, "b"))
+    with pytest.raises(SystemExit, match=r"lr"):
+        run(cfg(4, "b", lr=3e-4))
+    run(cfg(4, "b"))  # resumes at iteration 2
+    wa = load_file(tmp_path / "a" / "rl" / "checkpoint" / "model.safetensors")
+    wb = load_file(tmp_path / "b" / "rl" / "checkpoint" / "model.safetensors")
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    base = load_file(tmp_path / "runs" / "stage3" / "checkpoint" / "model.safetensors") if (tmp_path / "runs" / "stage3" / "checkpoint").is_dir() else None
+    if base is not None and kept:
+        assert any(not torch.equal(wa["actor." + k], v) for k, v in base.items() if "actor." + k in wa)  # RL moved the weights
+    rows_b = [json.loads(l) for l in (tmp_path / "b" / "rl" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows_b if "rollout/reward" in r] == [1, 2, 3, 4]
+    assert "HMEF w/ RL" in (tmp_path / "b" / "rl" / "tables.md").read_text()
+    per_scene = json.loads((tmp_path / "b" / "rl" / "per_scene.json").read_text())
+    assert len(per_scene["before"]) == len(per_scene["after"]) == 6
 
     from coworld_rl.models.registry import planner_from_checkpoint
 
-    planner = planner_from_checkpoint(tmp_path / "runs" / "rl")
+    planner = planner_from_checkpoint(tmp_path / "b" / "rl")
     plan = planner.plan(collate(test))
     assert plan.shape == (6, 8, 3) and torch.isfinite(plan).all()
 
