@@ -99,6 +99,9 @@ def test_table_stats_aligns_scenes_by_id_and_renders_pairs():
     text = markdown_table(st, metrics=("pdms", "epdms"), paper={"A": {"pdms": 83.7}})
     assert "| A | 2 | **51.5 ± 1.4" in text and "83.7" in text and "B vs A: PDMS +39.0" in text
     assert "outside the interval" in text
+    from coworld_rl.workflows.trials import pick_line
+
+    assert "**B**" in pick_line({"A": [rows(0.5)], "B": [rows(0.6), rows(0.4), rows(0.8)]}, "val")
     with pytest.raises(ValueError, match="lacks scenes"):
         table_stats({"A": [rows(0.5), rows(0.5)[:5]]}, metrics=("pdms",))
 
@@ -137,7 +140,10 @@ def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage
     assert st["rows"]["pdms"]["pdms"]["n_seeds"] == 2 and st["rows"]["pdms"]["pdms"]["n_scenes"] == 6
     out = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
     assert set(out["rows"]["collision-only"]) >= {"nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"}
-    assert "| collision-only | 2 |" in (tmp_path / "sweep" / "sweep.md").read_text()
+    md = (tmp_path / "sweep" / "sweep.md").read_text()
+    from coworld_rl.workflows.trials import has_split
+
+    assert "| collision-only | 2 |" in md and ("Chosen on `val`" if has_split(data, "val") else "No `val` split") in md
     assert (tmp_path / "sweep" / "plots" / "sweep.png").stat().st_size > 5000
     assert (tmp_path / "sweep" / "trials" / f"{sweep.slug('nc*(ep)')}-s1" / "rl" / "checkpoint").is_dir()
 
@@ -169,7 +175,10 @@ def test_ablate_steps_trains_seeds_and_scores_each_step_count(fake_stage3, capsy
     st = ablate.run(cfg)
     assert list(st["rows"]) == ["Step = 2", "Step = 4"] and st["rows"]["Step = 4"]["pdms"]["n_seeds"] == 2
     text = (tmp_path / "abl" / "steps.md").read_text()
-    assert "Step = 4 vs Step = 2: PDMS" in text and "No `val` split" in text and "| Step = 10 |" in text
+    from coworld_rl.workflows.trials import has_split
+
+    assert "Step = 4 vs Step = 2: PDMS" in text and "| Step = 10 |" in text
+    assert ("Chosen on `val`" if has_split(data, "val") else "No `val` split") in text
     assert (tmp_path / "abl" / "plots" / "steps.png").is_file()
     # the second seed reused the first one's frozen-feature cache (hard links)
     f0, f1 = (tmp_path / "abl" / "stage3" / f"base-s{s}" / "stage3" / "features" / "train.safetensors" for s in (0, 1))

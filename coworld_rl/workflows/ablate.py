@@ -230,23 +230,13 @@ def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
             for i in cfg.ints("inference_seeds")}
 
 
-def _has_split(data: Path, split: str) -> bool:
-    from coworld_rl.data import read_manifest
-
-    return any(s.get("split") == split for s in read_manifest(data)["shards"])
-
-
 def selection(cfg: AblateConfig) -> str:
     """The row ``select_on`` picks (highest mean PDMS), as a report line."""
     if not cfg.select_on or cfg.table == "seeds":
         return ""
-    if not _has_split(cfg.data, cfg.select_on):
+    if not trials.has_split(cfg.data, cfg.select_on):
         return f"No `{cfg.select_on}` split in {cfg.data}: no row is chosen (the table only scores `{cfg.split}`).\n"
-    rows = table_rows(cfg, cfg.select_on)
-    means = {n: sum(sum(r["pdms"] for r in rs) / len(rs) for rs in runs) / len(runs) for n, runs in rows.items()}
-    best = max(means, key=means.get)
-    listed = ", ".join(f"{n} {100 * m:.1f}" for n, m in means.items())
-    return f"Chosen on `{cfg.select_on}` (mean PDMS over seeds: {listed}): **{best}**.\n"
+    return trials.pick_line(table_rows(cfg, cfg.select_on), cfg.select_on)
 
 
 def seed_spread(rows: dict[str, list[list[dict]]]) -> str:

@@ -57,7 +57,9 @@ class SweepConfig:
     rl: RLConfig = field(default_factory=rl_tiny)
     """RL settings of every trial (``--rl.iterations 10``); ``stage3``, ``data``, ``out``, ``seed``, ``reward`` are set per trial."""
     split: str = "test"
-    """Split the trials are scored on."""
+    """Split the table scores."""
+    select_on: str = "val"
+    """Split on which the best variant is named (``""`` skips; skipped too when the data has no such split)."""
     eval_limit: int = 0
     """Score at most this many scenes (0 = all)."""
     rl_check_scenes: int = 8
@@ -79,8 +81,8 @@ class SweepConfig:
             raise ValueError(f"SweepConfig.rewards names no variant: {self.rewards!r}")
         for v in self.variants():
             reward_config(v)  # a bad name or formula fails here, before any training
-        if self.split not in ("val", "test"):
-            raise ValueError(f"SweepConfig.split must be 'val' or 'test', got {self.split!r}")
+        if self.split not in ("val", "test") or self.select_on not in ("", "val", "test"):
+            raise ValueError(f"SweepConfig: split must be val|test and select_on ''|val|test, got {self.split!r}, {self.select_on!r}")
         if self.bootstrap < 100:
             raise ValueError(f"SweepConfig.bootstrap must be >= 100, got {self.bootstrap}")
 
@@ -114,6 +116,17 @@ def trial_spec(cfg: SweepConfig, variant: str, seed: int) -> dict[str, Any]:
                  reward=reward_config(variant), eval_limit=cfg.rl_check_scenes, threads=cfg.threads or cfg.rl.threads)
     return {"folder": str(folder), "variant": variant, "seed": seed, "rl": rl, "split": cfg.split,
             "eval_limit": cfg.eval_limit, "data": str(cfg.data.resolve())}
+
+
+def score_on(spec: dict[str, Any], split: str) -> list[dict]:
+    """A finished trial's RL planner scored on another split (``select_on``), stored beside it."""
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    folder = Path(spec["folder"])
+    key = trials.trial_key(kind="sweep-select", rl=spec["rl"], split=split, eval_limit=spec["eval_limit"])
+    return trials.run_trial(folder / f"eval-{split}", key, lambda: trials.score_rows(
+        planner_from_checkpoint(folder / "rl", spec["rl"].device),
+        trials.eval_scenes(spec["data"], split, limit=spec["eval_limit"])), split)
 
 
 def run_one(spec: dict[str, Any]) -> list[dict]:
@@ -177,6 +190,12 @@ def run(cfg: SweepConfig) -> dict:
     title = (f"Reward sweep from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
              f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`.")
     text = stats.markdown_table(st, title=title)
+    if cfg.select_on and trials.has_split(cfg.data, cfg.select_on):
+        picked = {v: [score_on(s, cfg.select_on) for s in specs[i * cfg.seeds:(i + 1) * cfg.seeds]]
+                  for i, v in enumerate(variants)}
+        text += "\n" + trials.pick_line(picked, cfg.select_on)
+    elif cfg.select_on:
+        text += f"\nNo `{cfg.select_on}` split in {cfg.data}: no variant is chosen.\n"
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg.out / "sweep.json", {"start": str(start), "variants": variants, "seeds": cfg.seeds,
                                                "rl": trials.trial_key(rl=cfg.rl)["rl"], **st})

@@ -25,6 +25,21 @@ def eval_scenes(data: Path | str, split: str, subset: str = "auto", limit: int =
     return scenes
 
 
+def has_split(data: Path | str, split: str) -> bool:
+    """Whether the data folder's manifest lists shards of ``split``."""
+    from coworld_rl.data import read_manifest
+
+    return any(s.get("split") == split for s in read_manifest(Path(data))["shards"])
+
+
+def pick_line(rows: dict[str, list[list[dict[str, Any]]]], split: str, metric: str = "pdms") -> str:
+    """``Chosen on `split` (...): **best**`` from row name -> per-seed per-scene rows on that split."""
+    means = {n: sum(sum(r[metric] for r in rs) / len(rs) for rs in runs) / len(runs) for n, runs in rows.items()}
+    best = max(means, key=means.get)
+    listed = ", ".join(f"{n} {100 * m:.1f}" for n, m in means.items())
+    return f"Chosen on `{split}` (mean {metric.upper()} over seeds: {listed}): **{best}**.\n"
+
+
 def score_rows(planner, scenes, batch_size: int = 64) -> list[dict[str, Any]]:
     """Per-scene rows (``scenes.csv`` dicts) of a planner object on ``scenes``."""
     from coworld_rl.eval.evaluate import score_planner
