@@ -301,15 +301,17 @@ def iteration_seed(seed: int, iteration: int) -> int:
 
 def make_collector(cfg: ClosedLoopConfig, actor, total_frames: int, seed: int):
     """workers = 0: torchrl's in-process Collector; else MultiAsyncCollector, one env per worker."""
-    from torchrl.collectors import Collector, MultiAsyncCollector
+    from torchrl.collectors import MultiAsyncCollector
+
+    from coworld_rl.rl.policy import make_collector as in_process_collector
 
     env_fn = functools.partial(make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds)
-    common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=total_frames, reset_at_each_iter=True,
-                  max_frames_per_traj=cfg.max_frames_per_traj or None, auto_register_policy_transforms=False)
+    common = dict(reset_at_each_iter=True, max_frames_per_traj=cfg.max_frames_per_traj or None)
     if cfg.workers == 0:
-        collector = Collector(env_fn(), actor, **common)
+        collector = in_process_collector(env_fn(), actor, cfg.frames_per_batch, total_frames, **common)
     else:
-        collector = MultiAsyncCollector([env_fn] * cfg.workers, actor, **common)
+        collector = MultiAsyncCollector([env_fn] * cfg.workers, actor, frames_per_batch=cfg.frames_per_batch,
+                                        total_frames=total_frames, auto_register_policy_transforms=False, **common)
     collector.set_seed(seed)
     return collector
 
@@ -362,12 +364,16 @@ def rollout_tensordict(batch: TensorDict, policy: FlowSDEPolicy, critic: ValueHe
 
 
 def rollout_logs(batch: TensorDict) -> dict[str, float]:
-    """Step reward, completed-episode return / length and termination rate of one batch."""
+    """Step reward (and its parts), completed-episode return / length and termination rate of one batch."""
     r = batch["next", "reward"].reshape(-1).float()
     done = batch["next", "done"].reshape(-1)
     term = batch["next", "terminated"].reshape(-1)
     logs = {"rollout/step_reward": float(r.mean()), "rollout/episodes_done": float(done.sum()),
             "rollout/terminated_rate": float(term.float().sum() / done.float().sum().clamp_min(1))}
+    nxt = batch["next"]
+    for k in INFO_KEYS:  # reward parts and events per step (TrainingEnv's info)
+        if k in nxt.keys():
+            logs[f"rollout/{k}"] = float(nxt[k].float().mean())
     ids = batch.get(("collector", "traj_ids"), None)
     if ids is not None and done.any():
         ids = ids.reshape(-1)
