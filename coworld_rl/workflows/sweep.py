@@ -155,7 +155,10 @@ def _run_ray(cfg: SweepConfig, specs: list[dict]) -> list[list[dict]]:
         raise SystemExit("sweep: --ray-address needs Ray Tune (pip install 'coworld-rl[ray]')") from e
 
     def trainable(config: dict) -> dict:
-        rows = run_one(config["spec"])
+        import importlib
+
+        module, func = config["spec"].get("runner", "coworld_rl.workflows.sweep:run_one").split(":")
+        rows = getattr(importlib.import_module(module), func)(config["spec"])
         return {"pdms": sum(r["pdms"] for r in rows) / len(rows)}
 
     ray.init(address=None if cfg.ray_address == "local" else cfg.ray_address, ignore_reinit_error=True,
@@ -163,11 +166,15 @@ def _run_ray(cfg: SweepConfig, specs: list[dict]) -> list[list[dict]]:
     tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": cfg.ray_cpus_per_trial}),
                        param_space={"spec": tune.grid_search(specs)},
                        run_config=tune.RunConfig(name="sweep", storage_path=str((cfg.out / "ray").resolve()), verbose=1))
-    results = tuner.fit()
+    try:
+        results = tuner.fit()
+    finally:
+        if cfg.ray_address == "local":
+            ray.shutdown()
     errors = [r.error for r in results if r.error is not None]
     if errors:
         raise SystemExit(f"sweep: {len(errors)} Ray trial(s) failed; first: {errors[0]}")
-    # every trial wrote its folder; read them back in the order of the specs
+    # every trial wrote its folder; read them back in the order of the specs (run_one skips finished ones)
     return [run_one(s) for s in specs]
 
 
