@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from coworld_rl.checkpoint import clean_stale_tmp
 from coworld_rl.data import MANIFEST, read_manifest, sha256_file, write_manifest, write_shard
 from coworld_rl.envs.cutting import CutConfig, cut_episode
 from coworld_rl.envs.render import RenderConfig
@@ -317,8 +318,9 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
     return m
 
 
-def _load_done(cfg: CollectConfig) -> dict[str, dict[int, dict]]:
-    """Shards of an existing manifest whose file is present with a matching sha256."""
+def _load_done(cfg: CollectConfig, damaged: dict[str, dict[int, dict]] | None = None) -> dict[str, dict[int, dict]]:
+    """Shards of an existing manifest whose file is present with a matching sha256. Listed shards
+    that are missing or damaged go to ``damaged`` (they stay in the manifest until rebuilt)."""
     done: dict[str, dict[int, dict]] = {sp: {} for sp in SPLITS}
     if not (cfg.out / MANIFEST).is_file():
         return done
@@ -332,6 +334,10 @@ def _load_done(cfg: CollectConfig) -> dict[str, dict[int, dict]]:
         path = cfg.out / s["file"]
         if path.is_file() and sha256_file(path) == s["sha256"]:
             done[s["split"]][int(s["index"])] = s
+        elif damaged is not None:
+            print(f"collect: {path} is {'damaged' if path.exists() else 'missing'}; rebuilding it from seeds "
+                  f"{s['seeds']}", file=sys.stderr)
+            damaged[s["split"]][int(s["index"])] = s
     for s in m.get("empty_shards", []):
         done[s["split"]][int(s["index"])] = {**s, "file": None, "num_scenes": 0, "sha256": None, "scenarios": {},
                                              "variants": {}, "episodes": {}, "events": {}, "event_scenes": 0,
@@ -348,7 +354,13 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
         filter_fns = _load_filter()
     elif cfg.filter and filter_fns is None:
         _load_filter()  # fail before any work if the scorer is missing
-    done = _load_done(cfg)
+    clean_stale_tmp(cfg.out)  # .NAME.tmp-PID files of killed runs
+    damaged: dict[str, dict[int, dict]] = {sp: {} for sp in SPLITS}
+    done = _load_done(cfg, damaged)
+
+    def listed() -> dict[str, dict[int, dict]]:
+        """What the manifest lists: the finished shards, and damaged ones not rebuilt yet (never dropped)."""
+        return {sp: {**damaged[sp], **done[sp]} for sp in SPLITS}
     old_text = (cfg.out / MANIFEST).read_text() if (cfg.out / MANIFEST).is_file() else None
     t_start = time.perf_counter()
     timing: Counter = Counter()
@@ -363,6 +375,9 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
             return None
         avg = (sum(_entry_count(cfg, e) for e in done[split].values()) / n_done) if n_done else 0.0
         have = sum(_entry_count(cfg, e) for e in done[split].values())
+        gaps = sorted(i for i in damaged[split] if i not in done[split] and i not in submitted[split])
+        if gaps:
+            return gaps[0]  # a listed shard went missing or bad: rebuild it first, from its seeds
         if n_done and have + in_flight * avg >= cfg.target(split):
             return None  # what is in flight should be enough; wait for it
         i = 0
@@ -387,7 +402,7 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
         made += 1
         for k, v in entry["timing"].items():
             timing[k] += v
-        write_manifest(cfg.out, build_manifest(cfg, done, complete=False))
+        write_manifest(cfg.out, build_manifest(cfg, listed(), complete=False))
         if bar is not None:
             bar.update(_entry_count(cfg, entry))
             bar.set_postfix(raw=sum(e["num_scenes"] for d in done.values() for e in d.values()))
@@ -436,7 +451,9 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
             if f and (cfg.out / f).is_file():
                 os.remove(cfg.out / f)
     complete = all(_prefix(cfg, done[sp], sp) is not None for sp in SPLITS)
-    manifest = build_manifest(cfg, done, complete=complete)
+    # an unfinished split keeps listing its damaged shards: loading it fails loudly on them
+    final = {sp: done[sp] if _prefix(cfg, done[sp], sp) is not None else listed()[sp] for sp in SPLITS}
+    manifest = build_manifest(cfg, final, complete=complete)
     text = json.dumps(dict(manifest, format_version=1), indent=2, sort_keys=True) + "\n"
     if text != old_text:
         write_manifest(cfg.out, manifest)

@@ -178,6 +178,52 @@ def test_killed_jobs_resume_bit_exact(kill_data):
     assert ref["eval/ade"] == got["eval/ade"]
 
 
+# ============================================================================ data: nothing lost
+def _collect_cfg(out: Path, **kw):
+    from coworld_rl.envs.collect import CollectConfig
+    from coworld_rl.envs.cutting import CutConfig
+    from coworld_rl.envs.render import RenderConfig
+
+    base = dict(out=out, workers=0, scenes=8, val_scenes=1, test_scenes=1, episodes_per_shard=1, filter=False,
+                progress=False, mix={"highway/braking_leader": 1.0}, cut=CutConfig(render=RenderConfig(image_size=16)))
+    return CollectConfig(**{**base, **kw})
+
+
+def test_collect_rebuilds_deleted_and_damaged_shards(tmp_path):
+    from coworld_rl.data import load_scenes, read_manifest
+    from coworld_rl.envs.collect import collect
+
+    cfg = _collect_cfg(tmp_path / "d", scenes=30)
+    m1 = collect(cfg)
+    train = sorted((s for s in m1["shards"] if s["split"] == "train"), key=lambda s: s["num_scenes"])
+    # the shards left still hold more than the target: the old collect then made nothing and dropped them
+    assert m1["complete"] and sum(s["num_scenes"] for s in train[1:]) >= cfg.scenes
+    ids = [s.scene_id for s in load_scenes(cfg.out, "train")]
+    deleted, damaged = (cfg.out / train[i]["file"] for i in (0, 1))
+    deleted.unlink()
+    damaged.write_bytes(damaged.read_bytes()[:100])
+    m2 = collect(cfg)
+    tried(2)
+    assert m2["complete"] and m2["_run"]["shards_made"] == 2
+    assert [s["file"] for s in read_manifest(cfg.out)["shards"]] == [s["file"] for s in m1["shards"]]
+    assert [s.scene_id for s in load_scenes(cfg.out, "train")] == ids  # rebuilt from the same seeds
+
+
+def test_smaller_data_set_than_manifest_is_an_error(tmp_path):
+    from coworld_rl.data import load_scenes, read_manifest, write_manifest
+    from coworld_rl.envs.collect import collect
+    from coworld_rl.types import SceneValidationError
+
+    cfg = _collect_cfg(tmp_path / "d", scenes=2)
+    collect(cfg)
+    m = read_manifest(cfg.out)
+    dropped = dict(m, shards=[s for s in m["shards"] if s["split"] != "train" or s["index"] != 0])
+    write_manifest(cfg.out, dropped)  # what the old collect did to a damaged shard
+    with pytest.raises(SceneValidationError, match="counts"):
+        load_scenes(cfg.out, "train")
+    tried()
+
+
 if __name__ == "__main__":
     torch.set_num_threads(1)
     run_jobs(Path(sys.argv[1]))
