@@ -135,8 +135,11 @@ class ClosedLoopConfig:
     feature_batch: int = 32
     """Observations per batch when computing frozen features for the update."""
     eval_episodes: int = 0
-    """Closed-loop evaluation of the start and the result on this many held-out episodes per family
-    (coworld_rl.eval.closed_loop; 0 = skip)."""
+    """After training, drive the start and the result on this many held-out episodes per family
+    (coworld_rl.eval.closed_loop, the same seeds for both; 0 = skip)."""
+    eval_seed_start: int = 5_000_000
+    """First seed of that evaluation: the val range (settings are chosen there); the final numbers
+    use the test range (10_000_000, ``coworld-rl eval --closed-loop``'s default)."""
     ckpt_every: int = 1
     """Iterations between checkpoints (the last always writes one)."""
     seed: int = 0
@@ -148,7 +151,7 @@ class ClosedLoopConfig:
         for name in ("iterations", "frames_per_batch", "feature_batch", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ClosedLoopConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("workers", "max_frames_per_traj", "eval_episodes", "threads"):
+        for name in ("workers", "max_frames_per_traj", "eval_episodes", "eval_seed_start", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ClosedLoopConfig.{name} must be >= 0, got {getattr(self, name)}")
         self.families = tuple(self.families)
@@ -442,13 +445,19 @@ def load_planner(path: Path | str, device: str = "cpu"):
     return planner.eval()
 
 
-def closed_loop_eval(planner, cfg: ClosedLoopConfig) -> dict | None:
-    """h4a's closed-loop evaluation on held-out seeds (None when it is off or not available)."""
-    if not cfg.eval_episodes:
-        return None
-    from coworld_rl.eval.closed_loop import evaluate_planner
+def closed_loop_eval(start: Path, result: Path, cfg: ClosedLoopConfig) -> dict:
+    """The start and the result driven by ``coworld_rl.eval.closed_loop`` on the same held-out seeds
+    (``eval_seed_start + i`` per family); writes ``OUT/rl-closed/closed_loop/`` and returns
+    ``{"before": overall, "after": overall}`` (CL score, collision, off-road, completion, ...)."""
+    from coworld_rl.eval.closed_loop import ClosedLoopConfig as EvalConfig
+    from coworld_rl.eval.closed_loop import run as run_eval
 
-    return evaluate_planner(planner, episodes=cfg.eval_episodes, seed=cfg.seed, **json.loads(cfg.env_kwargs))
+    ecfg = EvalConfig(planner=f"{start},{result}", episodes=cfg.eval_episodes, families=cfg.families,
+                      seed_start=cfg.eval_seed_start,
+                      out=str(Path(cfg.out) / STAGE / "closed_loop"), device=cfg.device, threads=cfg.threads or 1)
+    before, after = run_eval(ecfg, **json.loads(cfg.env_kwargs))
+    return {"before": before["overall"], "after": after["overall"], "seed_start": cfg.eval_seed_start,
+            "episodes_per_family": cfg.eval_episodes}
 
 
 # ----------------------------------------------------------------------------------- the loop
@@ -473,7 +482,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n")
 
-    start, before = 0, None
+    start = 0
     if (ckpt_dir / "trainer.pt").is_file():
         ck = load_checkpoint(ckpt_dir, stage=STAGE)
         policy.actor.load_state_dict({k[6:]: v for k, v in ck.state_dict.items() if k.startswith("actor.")})
@@ -483,16 +492,13 @@ def run(cfg: ClosedLoopConfig) -> dict:
         gen.set_state(state["generator"])
         _set_rng_state(state["rng"])
         start = int(state["iteration"])
-        before = ck.meta["metrics"].get("before")
         print(f"{STAGE}: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
-    if before is None:
-        before = closed_loop_eval(planner, cfg)
 
-    def save(it: int, after: dict | None = None) -> None:
+    def save(it: int) -> None:
         state = {f"actor.{k}": v for k, v in policy.actor.state_dict().items()}
         state.update({f"critic.{k}": v for k, v in critic.state_dict().items()})
         save_checkpoint(ckpt_dir, state_dict=state, config=cfg, stage=STAGE, step=it, parent=start_ckpt,
-                        metrics={"before": before, "after": after},
+                        metrics={"iteration": it},
                         trainer_state={"optim": optim.state_dict(), "iteration": torch.tensor(it),
                                        "generator": gen.get_state(), "rng": _rng_state()})
 
@@ -527,11 +533,11 @@ def run(cfg: ClosedLoopConfig) -> dict:
                 save(it + 1)
         bar.close()
         collector.shutdown()
-    policy.actor.eval()
-    after = closed_loop_eval(planner, cfg)
-    save(cfg.iterations, after)
+    save(cfg.iterations)
     logger.close()
-    result = {"start": str(start_ckpt), "iterations": cfg.iterations, "before": before, "after": after}
+    result = {"start": str(start_ckpt), "iterations": cfg.iterations}
+    if cfg.eval_episodes:
+        result["closed_loop"] = closed_loop_eval(start_ckpt, ckpt_dir, cfg)
     atomic_write_json(run_dir / "summary.json", result)
     return result
 
