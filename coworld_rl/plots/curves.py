@@ -44,8 +44,8 @@ def stage_panels(rows: Sequence[dict], stage: str) -> list[tuple[list[str], str,
         return [(["rollout/reward", "rollout/reward_best_of_g"], "RL reward per iteration", False),
                 ([k for k in RL_PARTS if k in keys], "RL sub-metrics of the samples", False),
                 (train_losses, "RL loss terms", False), (diag, "RL diagnostics", True)]
-    losses = [k for k in keys if k == "loss" or (k.startswith("loss_") and "/" not in k)]
-    evals = [k for k in keys if k.startswith("eval/")]
+    losses = [k for k in keys if k.split("/")[-1] == "loss" or k.split("/")[-1].startswith("loss_")]
+    evals = [k for k in keys if k.startswith("eval/") and not k.startswith(("eval/before_", "eval/after_"))]
     return [(losses, f"{stage}: training losses", True), (evals, f"{stage}: held-out metrics", False)]
 
 
