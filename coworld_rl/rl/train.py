@@ -380,6 +380,20 @@ def run(cfg: RLConfig) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    mode = "open-loop"
+    for i, a in enumerate(args):  # --mode open-loop|closed-loop (closed loop: coworld_rl/rl/closed_loop.py, h4b)
+        if a == "--mode" and i + 1 < len(args) or a.startswith("--mode="):
+            mode = args[i + 1] if a == "--mode" else a.split("=", 1)[1]
+            del args[i:i + (2 if a == "--mode" else 1)]
+            break
+    if mode == "closed-loop":
+        from coworld_rl.rl.closed_loop import main as closed_loop_main
+
+        return closed_loop_main(args)
+    if mode != "open-loop":
+        raise SystemExit(f"coworld-rl rl: --mode must be 'open-loop' or 'closed-loop', got {mode!r}")
+    argv = args
     cfg = cli(PRESETS, argv, prog="coworld-rl rl", description=__doc__.split("\n\n")[0])
     run(cfg)
     return 0
