@@ -181,3 +181,15 @@ def test_closed_loop_iterations_run_resume_exactly_and_load(stage3_ckpt, tmp_pat
     actor = chain_actor(FlowSDEPolicy(planner, SDEConfig(steps=3)))
     out = actor(td)
     assert out["action"].shape == (8, 3) and out["chain"].shape == (4, 8, 3) and out["action_log_prob"].shape == (3,)
+
+
+def test_rl_command_dispatches_closed_loop(capsys):
+    from coworld_rl.rl.train import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--mode", "closed-loop", "--help"])
+    assert e.value.code == 0 and "closed-loop" in capsys.readouterr().out
+    from coworld_rl.rl.closed_loop import ClosedLoopConfig
+
+    with pytest.raises(ValueError, match="env_kwargs"):
+        ClosedLoopConfig(env_kwargs="[1]")
