@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain stage3": ("coworld_rl.pretrain.stage3:main", "train the HMEF diffusion planner (Stage 3)"),
     "generate": ("coworld_rl.pretrain.generate:main", "world-model strips and GIFs for test scenes"),
     "rl": ("coworld_rl.rl.train:main", "RL fine-tuning of the HMEF denoising chain"),
+    "baseline sb3": ("coworld_rl.baselines.sb3:main", "stable-baselines3 PPO/SAC baseline trained in PlanningEnv"),
     "quickstart": ("coworld_rl.quickstart:main", "the whole pipeline on a preset, ending in a PDMS table"),
     "sweep": ("coworld_rl.workflows.sweep:main", "reward-ablation sweep: RL for every reward variant x seed, table + plot"),
     "ablate": ("coworld_rl.workflows.ablate:main", "the paper's ablations (experts|planner|steps|seeds) with seeds and intervals"),
@@ -49,11 +50,11 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     name = args[0]
-    if name == "pretrain":
+    if name in ("pretrain", "baseline"):
         if len(args) < 2 or args[1].startswith("-"):
             print(_usage())
             return 2
-        name = f"pretrain {args[1]}"
+        name = f"{name} {args[1]}"
         rest = args[2:]
     else:
         rest = args[1:]

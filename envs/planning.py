@@ -469,23 +469,29 @@ class PlanningEnv(gym.Env):
         return comfort(st["ax"], st["heading"])
 
     # ------------------------------------------------------------------ privileged helpers
-    def expert_plan(self, reach: float = 120.0) -> np.ndarray:
+    def expert_plan(self, reach: float = 100.0) -> np.ndarray:
         """The expert's plan (8, 3) in the current ego frame: IDM/MOBIL drives the ego for 4 s in a
-        copy of the live road (traffic within ``reach`` metres, reactive). Privileged: it sees how
-        the traffic will react; the closed-loop evaluation's log-replay row."""
+        copy of the live road holding the traffic within ``reach`` metres (reactive). Privileged: it
+        sees how the traffic will react; the closed-loop evaluation's log-replay row."""
         ep = self.ep
-        road = ep.road
-        memo = {id(road.network): road.network}
+        road, me = ep.road, ep.ego
+        near = [v for v in road.vehicles if v is me or np.linalg.norm(v.position - me.position) < reach]
+        shallow = copy.copy(road)
+        shallow.vehicles, shallow.objects = near, list(road.objects)
+        memo = {id(road.network): road.network, id(road): shallow, id(ep.ctx): None}
         for lane in road.network.lanes_list():
             memo[id(lane)] = lane
         with ep.simulating():
-            sim_road = copy.deepcopy(road, memo)
-            ego = sim_road.vehicles[road.vehicles.index(ep.ego)]
-            sim_road.vehicles = [v for v in sim_road.vehicles if np.linalg.norm(v.position - ego.position) < reach]
+            sim_road = copy.deepcopy(shallow, memo)  # only the near vehicles are copied
+            for obj in sim_road.vehicles + sim_road.objects:
+                obj.road = sim_road
+            ego = sim_road.vehicles[near.index(me)]
             ego.__class__ = ExpertVehicle
             rbs = [tuple(r[:2]) for r in (ego.route or [])]
             if tuple(ego.lane_index[:2]) in rbs:
                 ego.route = list(ego.route[rbs.index(tuple(ego.lane_index[:2])):])
+            elif ego.route:
+                ego.plan_route_to(ego.route[-1][1])
             ego.target_lane_index = ego.lane_index
             ego.last_accel = self.state["ax"]
             poses = []

@@ -248,7 +248,12 @@ def run(cfg: EvalConfig) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli(PRESETS, argv, prog="coworld-rl eval", description=__doc__.split("\n\n")[0])
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--closed-loop" in args:  # closed-loop evaluation in PlanningEnv (coworld_rl.eval.closed_loop)
+        from coworld_rl.eval import closed_loop
+
+        return closed_loop.main([a for a in args if a != "--closed-loop"])
+    cfg = cli(PRESETS, args, prog="coworld-rl eval", description=__doc__.split("\n\n")[0])
     run(cfg)
     return 0
 

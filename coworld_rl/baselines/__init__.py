@@ -1,0 +1,1 @@
+"""Baselines trained in PlanningEnv (stable-baselines3): ``coworld-rl baseline sb3``."""

@@ -1,0 +1,307 @@
+"""Closed-loop evaluation: planners drive :class:`~coworld_rl.envs.planning.PlanningEnv` on held-out seeds.
+
+    coworld-rl eval --closed-loop --episodes 4 --planner constant-velocity,pdm-closed,log-replay,RUN/stage3 --out DIR
+
+Every family gets ``--episodes`` episodes on the TEST seed range (``seed_start + i``; variants taken
+in turn), the same seeds for every planner. Planners (``--planner``, comma-separated):
+
+* ``log-replay`` — the expert: IDM/MOBIL drives the ego for 4 s in a copy of the live road
+  (reactive traffic) and that plan is tracked like any other (privileged: it sees how the traffic
+  reacts, :meth:`PlanningEnv.expert_plan`);
+* ``constant-velocity`` — the current speed straight ahead;
+* ``pdm-closed`` — the PDM-Closed-style rule planner replanning every 0.5 s on a Scene rebuilt from
+  the observation with constant-velocity agent forecasts (:func:`~coworld_rl.envs.planning.to_scene`;
+  PDM-Closed's own forecast, not the real future);
+* a checkpoint or run directory (Stage 2 "VLM only", Stage 3 "HMEF w/o RL", RL, SB3 baselines):
+  ``plan(collate([Observation]))`` through :mod:`coworld_rl.models.registry`.
+
+Per episode (``episodes`` rows of ``closed_loop.json``): steps, return, mean step reward, collision,
+at-fault collision, off-road, goal reached, progress (m along the route), route completion, the
+fraction of steps whose plan passed ``ttc`` and ``comfort``, and the closed-loop score::
+
+    score = [no at-fault collision] * [no off-road] * (5 * completion + 5 * ttc_frac + 2 * comfort_frac) / 12
+
+(nuPlan's closed-loop score in spirit: multipliers for at-fault collisions and the drivable area, a
+weighted average of progress, TTC and comfort). ``completion`` is 1 when the route's goal is
+reached, else ``min(1, progress / expert progress)`` where the expert progress is that of the
+expert IDM/MOBIL driving itself on the same seed and horizon (``reference`` in the JSON). The
+summary has the means overall and per family (rates for the booleans).
+
+Writes ``closed_loop.json`` and ``closed_loop.md`` into ``--out`` (beside the open-loop
+``summary.json``; with several planners, ``--out/<planner>/closed_loop.json`` each and one
+combined ``--out/closed_loop.md``). Where an open-loop ``summary.json`` lies beside, its PDMS is
+put in the table next to the closed-loop score.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from coworld_rl.config import cli
+from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.types import SCENARIO_FAMILIES
+
+EPISODE_KEYS = ("steps", "return", "mean_reward", "collision", "at_fault", "offroad", "goal", "progress",
+                "completion", "ttc", "comfort", "score")
+SUMMARY_KEYS = ("collision", "at_fault", "offroad", "goal", "completion", "mean_reward", "ttc", "comfort", "score")
+TABLE_COLUMNS = (("collision", "coll. %"), ("offroad", "off-road %"), ("completion", "route compl. %"),
+                 ("mean_reward", "step reward"), ("score", "CL score"))
+
+
+@dataclass
+class ClosedLoopConfig:
+    """``coworld-rl eval --closed-loop`` options."""
+
+    planner: str = "constant-velocity"
+    """Comma-separated: ``log-replay``, ``constant-velocity``, ``pdm-closed``, checkpoint / run directories."""
+    episodes: int = 4
+    """Episodes per family."""
+    families: tuple[str, ...] = SCENARIO_FAMILIES
+    """Families to drive."""
+    seed_start: int = 10_000_000
+    """First TEST seed (``coworld-rl collect``'s tiny test seed range starts here)."""
+    horizon_s: float = 0.0
+    """Truncate episodes after this many seconds (0: the scenario's duration)."""
+    out: str = "runs/eval"
+    """Output directory (created)."""
+    device: str = "cpu"
+    """Device for checkpoint planners."""
+    threads: int = 1
+    """torch threads."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"closed-loop: episodes must be >= 1, got {self.episodes}")
+        bad = [f for f in self.families if f not in SCENARIO_FAMILIES]
+        if bad or not self.families:
+            raise ValueError(f"closed-loop: families must be among {SCENARIO_FAMILIES}, got {self.families}")
+        if self.horizon_s < 0:
+            raise ValueError(f"closed-loop: horizon_s must be >= 0, got {self.horizon_s}")
+        if not self.planner.strip():
+            raise ValueError("closed-loop: planner must name at least one planner")
+
+
+def tiny() -> ClosedLoopConfig:
+    return ClosedLoopConfig()
+
+
+def full() -> ClosedLoopConfig:
+    return ClosedLoopConfig(episodes=50, seed_start=100_000_000)
+
+
+PRESETS = {"tiny": tiny, "full": full}
+
+
+# ----------------------------------------------------------------------------------- drivers
+Driver = Callable[[Any, dict], np.ndarray]
+"""``driver(env, obs) -> plan (T, 3)``: what a planner does at one env step."""
+
+
+def planner_driver(planner) -> Driver:
+    """A planner's ``plan(batch) -> (B, T, 3)`` on the env's observation, rebuilt as the planner's
+    :class:`~coworld_rl.types.Observation` (a Scene with constant-velocity agent forecasts for
+    scorer-based planners, which read agents over the 4 s)."""
+    import torch
+
+    from coworld_rl.data import collate
+    from coworld_rl.envs.planning import to_observation, to_scene
+    from coworld_rl.rewards.planners import PDMClosedPlanner
+
+    scene_based = isinstance(planner, PDMClosedPlanner)
+
+    def drive(env, obs) -> np.ndarray:
+        rec = to_scene(obs) if scene_based else to_observation(obs)
+        with torch.no_grad():
+            plan = planner.plan([rec] if scene_based else collate([rec]))
+        return np.asarray(torch.as_tensor(plan).detach().cpu()[0], np.float32)
+
+    return drive
+
+
+def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
+    """``(name, driver, privileged)`` for a ``--planner`` entry."""
+    from coworld_rl.rewards import REFERENCE_PLANNERS
+
+    if spec == "log-replay":
+        return spec, (lambda env, obs: env.unwrapped.expert_plan()), True
+    if spec in REFERENCE_PLANNERS:
+        return spec, planner_driver(REFERENCE_PLANNERS[spec]()), False
+    path = Path(spec)
+    if not path.exists():
+        raise SystemExit(f"closed-loop: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} "
+                         "nor an existing checkpoint directory")
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    planner = planner_from_checkpoint(path, device)
+    if hasattr(planner, "eval"):
+        planner.eval()
+    name = path.name if path.name != "checkpoint" else path.parent.name
+    return name, planner_driver(planner), bool(getattr(planner, "privileged", False))
+
+
+# ----------------------------------------------------------------------------------- episodes
+def episode_plan(cfg: ClosedLoopConfig) -> list[tuple[str, str, int]]:
+    """``(family, variant, seed)`` of every episode: seeds ``seed_start + i``, variants in turn."""
+    from coworld_rl.envs.scenarios import VARIANTS
+
+    return [(f, VARIANTS[f][i % len(VARIANTS[f])], cfg.seed_start + i) for f in cfg.families for i in range(cfg.episodes)]
+
+
+def _env(family: str, variant: str, horizon_s: float, **overrides):
+    from coworld_rl.envs.planning import PlanningEnv
+
+    return PlanningEnv(family=family, variant=variant, horizon_s=horizon_s, **overrides)
+
+
+def expert_progress(family: str, variant: str, seed: int, horizon_s: float = 0.0, **overrides) -> dict:
+    """The expert driving itself (``ego_driver="expert"``): its route progress and whether it
+    reached the goal, the reference of ``completion``."""
+    env = _env(family, variant, horizon_s, ego_driver="expert", **overrides)
+    env.reset(seed=seed)
+    dummy = np.zeros((8, 3), np.float32)
+    while True:
+        _, _, term, trunc, info = env.step(dummy)
+        if term or trunc:
+            return {"progress": info["progress"], "goal": info["goal_reached"], "crashed": info["crashed"]}
+
+
+def run_episode(driver: Driver, family: str, variant: str, seed: int, horizon_s: float = 0.0,
+                reference: dict | None = None, **overrides) -> dict:
+    """Drive one episode; returns its row (see module doc)."""
+    env = _env(family, variant, horizon_s, **overrides)
+    obs, _ = env.reset(seed=seed)
+    rewards, ttc, comfort = [], [], []
+    info: dict = {}
+    while True:
+        obs, r, term, trunc, info = env.step(driver(env, obs))
+        rewards.append(r)
+        ttc.append(info["rewards"]["ttc"])
+        comfort.append(info["rewards"]["comfort"])
+        if term or trunc:
+            break
+    ref = reference or expert_progress(family, variant, seed, horizon_s, **overrides)
+    goal = bool(info["goal_reached"])
+    completion = 1.0 if goal else float(min(1.0, max(0.0, info["progress"]) / max(ref["progress"], 1.0)))
+    row = {"family": family, "variant": variant, "seed": seed, "steps": len(rewards), "return": float(sum(rewards)),
+           "mean_reward": float(np.mean(rewards)), "collision": bool(info["crashed"]), "at_fault": bool(info["at_fault"]),
+           "offroad": bool(info["offroad"]), "goal": goal, "progress": float(info["progress"]), "completion": completion,
+           "ttc": float(np.mean(ttc)), "comfort": float(np.mean(comfort))}
+    row["score"] = episode_score(row)
+    return row
+
+
+def episode_score(row: dict) -> float:
+    """nuPlan-style closed-loop score of one episode (module doc)."""
+    gate = (0.0 if row["at_fault"] else 1.0) * (0.0 if row["offroad"] else 1.0)
+    return gate * (5 * row["completion"] + 5 * row["ttc"] + 2 * row["comfort"]) / 12
+
+
+def summarize(rows: list[dict]) -> dict:
+    def means(sub):
+        return {k: float(np.mean([float(r[k]) for r in sub])) for k in SUMMARY_KEYS} | {"episodes": len(sub)}
+
+    fams = [f for f in SCENARIO_FAMILIES if any(r["family"] == f for r in rows)]
+    return {"overall": means(rows), "by_scenario": {f: means([r for r in rows if r["family"] == f]) for f in fams}}
+
+
+def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, **overrides) -> dict:
+    """Closed-loop result of one planner: ``{planner, privileged, seeds, overall, by_scenario, episodes,
+    reference}``; ``overrides`` are extra :class:`~coworld_rl.envs.planning.PlanningConfig` fields."""
+    name, driver, privileged = make_driver(spec, cfg.device)
+    plan = episode_plan(cfg)
+    references = references if references is not None else {}
+    bar = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(plan), desc=f"closed-loop {name}", unit="episode", file=sys.stderr)
+    rows = []
+    for family, variant, seed in plan:
+        key = f"{family}/{variant}/{seed}"
+        if key not in references:
+            references[key] = expert_progress(family, variant, seed, cfg.horizon_s, **overrides)
+        rows.append(run_episode(driver, family, variant, seed, cfg.horizon_s, references[key], **overrides))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(score=f"{np.mean([r['score'] for r in rows]):.3f}")
+    if bar is not None:
+        bar.close()
+    return {"planner": name, "privileged": privileged, "episodes_per_family": cfg.episodes,
+            "seed_start": cfg.seed_start, "horizon_s": cfg.horizon_s, **summarize(rows), "episodes": rows,
+            "reference": {k: references[k] for k in sorted({f"{r['family']}/{r['variant']}/{r['seed']}" for r in rows})}}
+
+
+# ----------------------------------------------------------------------------------- tables
+def render_table(results: list[dict], open_loop: dict[str, float] | None = None) -> str:
+    """Markdown: one row per planner overall, then per family; open-loop PDMS beside where known."""
+    open_loop = open_loop or {}
+    head = "| planner | family | episodes | " + " | ".join(c for _, c in TABLE_COLUMNS) + " | open-loop PDMS |\n"
+    head += "|---|---|---:|" + "---:|" * (len(TABLE_COLUMNS) + 1) + "\n"
+    lines = []
+    for res in results:
+        label = res["planner"] + (" (privileged)" if res["privileged"] else "")
+        for fam, m in [("all", res["overall"])] + list(res["by_scenario"].items()):
+            cells = []
+            for key, _ in TABLE_COLUMNS:
+                v = m[key]
+                cells.append(f"{v:.3f}" if key == "mean_reward" else f"{100 * v:.1f}")
+            ol = open_loop.get(res["planner"]) if fam == "all" else None
+            lines.append(f"| {label} | {fam} | {m['episodes']} | " + " | ".join(cells) + f" | {'' if ol is None else f'{100 * ol:.1f}'} |")
+    ranking = sorted(results, key=lambda r: -r["overall"]["score"])
+    text = head + "\n".join(lines) + "\n\nClosed-loop ranking (CL score): " + " > ".join(r["planner"] for r in ranking)
+    known = [r for r in results if r["planner"] in open_loop]
+    if len(known) > 1:
+        text += "\nOpen-loop ranking (PDMS): " + " > ".join(r["planner"] for r in sorted(known, key=lambda r: -open_loop[r["planner"]]))
+    return text + "\n"
+
+
+def _open_loop_pdms(out: Path) -> float | None:
+    p = out / "summary.json"
+    if not p.exists():
+        return None
+    try:
+        return float(json.loads(p.read_text())["overall"]["pdms"])
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
+def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    specs = [s.strip() for s in cfg.planner.split(",") if s.strip()]
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    references: dict = {}
+    results, open_loop = [], {}
+    for spec in specs:
+        res = evaluate(spec, cfg, references, **overrides)
+        where = out if len(specs) == 1 else out / res["planner"]
+        where.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(where / "closed_loop.json", res)
+        pdms = _open_loop_pdms(where)
+        if pdms is not None:
+            open_loop[res["planner"]] = pdms
+        results.append(res)
+    text = f"Closed loop: {cfg.episodes} episodes per family, test seeds from {cfg.seed_start}.\n\n" + render_table(results, open_loop)
+    atomic_write_bytes(out / "closed_loop.md", text.encode())
+    print(text)
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = cli(PRESETS, argv, prog="coworld-rl eval --closed-loop", description=__doc__.split("\n\n")[0])
+    run(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
