@@ -95,8 +95,9 @@ class HMEFConfig:
     """``shared``: one chain stepped with the fused prediction; ``per_expert``: one chain per expert."""
     norm_per_step: bool = True
     """Empirical ranges per (future step, coordinate) instead of one range per coordinate. Per step
-    keeps the early poses' resolution (x spans ~0-10 m at 0.5 s but ~0-100 m at 4 s); on the tiny
-    data it lifted HMEF's held-out PDMS 44.5 -> 61.5 (EgoT Stage 2) and comfort 63 -> 88."""
+    keeps the early poses' resolution (x spans ~0-10 m at 0.5 s but ~0-100 m at 4 s). Chosen before
+    the val split existed; the numbers it was chosen on were test numbers and are withdrawn. Re-check
+    it on val: ``coworld-rl pretrain stage3 --model.norm-per-step False`` and eval ``--split val``."""
     norm_margin: float = 0.05
     """Ranges are widened by this fraction of their span on each side (headroom for test scenes)."""
     dropout: float = 0.0
@@ -148,8 +149,9 @@ class InputDims:
 
 def tiny() -> HMEFConfig:
     """Small enough to train in minutes on 2 CPU cores."""
-    # dropout 0.1: the tiny challenging split is a few hundred scenes and HMEF over-fits it without
-    # (held-out PDMS 56 -> 62 on the collected tiny data, untrained Stage 2 features)
+    # dropout 0.1 and fusion_logit_scale 10: the tiny challenging train split is a few thousand scenes
+    # and HMEF over-fits it without dropout; the short run needs a faster α. Both were chosen before
+    # the val split existed (on test numbers, withdrawn); re-check them on val, never on test.
     return HMEFConfig(d_model=64, n_heads=4, n_layers=2, expert_layers=1, perceiver_layers=1, n_latents=4,
                       mlp_ratio=2.0, fusion_logit_scale=10.0, dropout=0.1)
 
