@@ -17,6 +17,8 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("coworld_rl.envs.collect:main", "collect highway-env scenes into shards (+ the scene filter)"),
     "eval": ("coworld_rl.eval.evaluate:main", "score a planner on a split: per-scene CSV, summary.json, PDMS tables"),
+    "score": ("coworld_rl.eval.score:main", "score stored trajectories (npz: scene_ids, trajectories) like eval"),
+    "check-centreline": ("coworld_rl.rewards.centerline:main", "check every scene's centreline in a collection"),
     "pretrain vae": ("coworld_rl.pretrain.vae:main", "train the Wan video VAE on scene frames (Stage 1a)"),
     "pretrain stage1": ("coworld_rl.pretrain.stage1:main", "train the action-conditioned world model (Stage 1)"),
     "pretrain teachers": ("coworld_rl.pretrain.teachers:main", "train the frozen JEPA and geometry teachers"),

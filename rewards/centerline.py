@@ -9,8 +9,8 @@ not behind it, heading within :data:`JOIN_ANGLE`). Nothing here depends on how t
 so the same code serves scenes and the plain-array interface
 (:meth:`~coworld_rl.rewards.context.ScoringContext.from_arrays`).
 
-:func:`check_centerline` is the collection-wide sanity check (``python -m
-coworld_rl.rewards.centerline --data DIR``): every flagged lane is on the chain, the chain moves
+:func:`check_centerline` is the collection-wide sanity check (``coworld-rl
+check-centreline --data DIR``): every flagged lane is on the chain, the chain moves
 forward at every join, and the polyline never comes back to a place it has already passed.
 """
 
@@ -231,7 +231,7 @@ def check_collection(data_dir, splits: Sequence[str] = ("train", "val", "test"),
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m coworld_rl.rewards.centerline",
+    p = argparse.ArgumentParser(prog="coworld-rl check-centreline",
                                 description="Check the centreline of every scene of a collection.")
     p.add_argument("--data", required=True, help="data directory (manifest.json + shards)")
     p.add_argument("--splits", nargs="+", default=["train", "val", "test"])

@@ -222,6 +222,21 @@ class ScoringContext:
             device=device,
         )
 
+    @classmethod
+    def from_arrays(cls, device: str = "cpu", **arrays) -> "ScoringContext":
+        """A context from plain batched arrays, no :class:`Scene` needed; arguments and defaults in
+        :func:`coworld_rl.rewards.standalone.context_from_arrays`."""
+        from coworld_rl.rewards.standalone import context_from_arrays
+
+        return context_from_arrays(device=device, **arrays)
+
+    def with_pdm_reference(self) -> "ScoringContext":
+        """A copy whose ``reference_progress`` is the PDM-Closed-style planner's (what
+        :func:`~coworld_rl.rewards.metric_cache` stores for scenes)."""
+        from coworld_rl.rewards.planners import pdm_closed
+
+        return self.with_reference_progress(pdm_closed(self)["reference_progress"])
+
     def with_reference_progress(self, progress: torch.Tensor) -> "ScoringContext":
         """A shallow copy with ``reference_progress (B,)`` replaced."""
         import dataclasses

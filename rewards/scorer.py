@@ -576,6 +576,7 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
             raise ValueError("score: pass previous_states or previous_plan, not both")
         previous_states = previous_frame_states(*previous_plan)
     raw = _chunked_raw(ctx, traj, previous_states, return_states)
+    human_filter = human_filter and not ctx.extras.get("no_expert", False)  # from_arrays without an expert plan
     agg = aggregate(raw, ref, _human_metrics(ctx) if human_filter else None, ep_mode)
     vals = {k: raw[k] for k in ("nc", "dac", "ddc", "ttc", "comfort", "lk", "hc", "ec", "progress", "ttc_v2")}
     vals.update(agg)
