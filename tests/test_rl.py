@@ -122,7 +122,7 @@ def test_shaped_reward_with_navsim_weights_is_pdms():
 
 
 def test_rl_loop_end_to_end_exact_resume_and_loads(tmp_path, monkeypatch):
-    """Stage 3 on fake frozen models -> TorchRL loop; 4 iterations straight == 2 + resume 2 (bit for
+    """Stage 3 on fake frozen models -> TorchRL loop; 3 iterations straight == 1 + resume 2 (bit for
     bit); a resume with another config is refused naming the field; the rl planner loads."""
     from safetensors.torch import load_file
     from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
@@ -145,27 +145,25 @@ def test_rl_loop_end_to_end_exact_resume_and_loads(tmp_path, monkeypatch):
                         iterations=iters, scenes_per_iter=6, group_size=4, minibatch_scenes=3, ckpt_every=1,
                         sde=SDEConfig(steps=4), grpo=GRPOConfig(bc_coef=0.1), threads=1, feature_batch=8, **kw)
 
-    straight = run(cfg(4, "a"))
+    straight = run(cfg(3, "a"))
     assert set(straight) >= {"before", "after"} and straight["count"] == 6
     rows = [json.loads(l) for l in (tmp_path / "a" / "rl" / "metrics.jsonl").read_text().splitlines()]
     it_rows = [r for r in rows if "rollout/reward" in r]
-    assert [r["step"] for r in it_rows] == [1, 2, 3, 4]
+    assert [r["step"] for r in it_rows] == [1, 2, 3]
     assert 0 <= it_rows[0]["rollout/pdms"] <= 1 and it_rows[0]["rollout/endpoint_spread_m"] > 0
     kept = [r for r in it_rows if "first/ratio_dev_max" in r]
     assert kept and all(r["first/ratio_dev_max"] < 1e-5 for r in kept)  # exact first-minibatch ratios
+    assert any(r["train/grad_norm"] > 0 for r in kept)  # the actor was updated (so the resume check means something)
     assert all(r["time/score_s"] > 0 and r["time/sample_s"] > 0 for r in it_rows)
-    run(cfg(2, "b"))
-    with pytest.raises(SystemExit, match=r"lr"):
-        run(cfg(4, "b", lr=3e-4))
-    run(cfg(4, "b"))  # resumes at iteration 2
+    run(cfg(1, "b"))
+    with pytest.raises(SystemExit, match=r"\(lr, seed\)"):
+        run(cfg(3, "b", lr=3e-4, seed=1))
+    run(cfg(3, "b"))  # resumes at iteration 1
     wa = load_file(tmp_path / "a" / "rl" / "checkpoint" / "model.safetensors")
     wb = load_file(tmp_path / "b" / "rl" / "checkpoint" / "model.safetensors")
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
-    base = load_file(tmp_path / "runs" / "stage3" / "checkpoint" / "model.safetensors") if (tmp_path / "runs" / "stage3" / "checkpoint").is_dir() else None
-    if base is not None and kept:
-        assert any(not torch.equal(wa["actor." + k], v) for k, v in base.items() if "actor." + k in wa)  # RL moved the weights
     rows_b = [json.loads(l) for l in (tmp_path / "b" / "rl" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows_b if "rollout/reward" in r] == [1, 2, 3, 4]
+    assert [r["step"] for r in rows_b if "rollout/reward" in r] == [1, 2, 3]
     assert "HMEF w/ RL" in (tmp_path / "b" / "rl" / "tables.md").read_text()
     per_scene = json.loads((tmp_path / "b" / "rl" / "per_scene.json").read_text())
     assert len(per_scene["before"]) == len(per_scene["after"]) == 6
