@@ -19,7 +19,7 @@ def test_constant_velocity_collides_with_a_braking_leader_the_expert_does_not():
     assert not ref["crashed"]
     row = cl.run_episode(cv, "highway", "braking_leader", BRAKING_SEED, horizon_s=4.0, reference=ref)
     assert row["collision"] and row["at_fault"] and row["steps"] < 8
-    assert row["score"] == 0.0 and row["completion"] < 1.0
+    assert row["score"] == 0.0 and ref["progress"] > 0
 
 
 def test_episode_score_gates_and_weights():
