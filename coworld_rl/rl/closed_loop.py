@@ -397,12 +397,10 @@ def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: Ten
     for _ in range(cfg.ppo.epochs):
         order = torch.randperm(td.batch_size[0], generator=generator)
         for start in range(0, len(order), cfg.ppo.minibatch):
-            out = loss_module(td[order[start:start + cfg.ppo.minibatch]])
-            terms = dict(out.items())
-            if critic_only:
-                terms = {"loss_value": terms["loss_value"]}
+            mb = td[order[start:start + cfg.ppo.minibatch]]
+            out = loss_module.value_terms(mb) if critic_only else dict(loss_module(mb).items())
             optim.zero_grad(set_to_none=True)
-            sum_losses(terms).backward()
+            sum_losses(out).backward()
             gn_a = torch.nn.utils.clip_grad_norm_(actor_params, cfg.ppo.grad_clip) if not critic_only else torch.zeros(())
             gn_c = torch.nn.utils.clip_grad_norm_(critic_params, cfg.ppo.grad_clip)
             optim.step()

@@ -114,6 +114,12 @@ class ClosedLoopPPOLoss(LossModule):
 
     def forward(self, td: TensorDict) -> TensorDict:
         out = dict(self.chain_loss(td.select("chain", "action_log_prob", "advantage", "features")).items())
+        out.update(self.value_terms(td))
+        return TensorDict(out, batch_size=[])
+
+    def value_terms(self, td: TensorDict) -> dict[str, torch.Tensor]:
+        """``loss_value`` and the critic diagnostics alone (the critic-warm-up iterations)."""
+        out = {}
         feats = HMEFFeatures.from_tensors(dict(td["features"].items()))
         v = self.critic(feats)
         target, v_old = td["value_target"], td["state_value"]
@@ -126,7 +132,7 @@ class ClosedLoopPPOLoss(LossModule):
             var = target.var(unbiased=False)
             out["explained_variance"] = 1 - (target - v).var(unbiased=False) / var.clamp_min(1e-8)
             out["value_mean"] = v.mean()
-        return TensorDict(out, batch_size=[])
+        return out
 
 
 __all__ = ["ClosedLoopPPOLoss", "ValueHead", "critic_input_dim", "env_step_gae", "pooled_features"]
