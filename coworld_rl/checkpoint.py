@@ -30,7 +30,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import re
 import shutil
 import warnings
 from pathlib import Path
@@ -40,6 +39,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from coworld_rl import __version__
+from coworld_rl.data import clean_stale_tmp, fsync_path  # noqa: F401  (re-exported: the trainer and stages use them)
 
 
 class CheckpointError(RuntimeError):
@@ -70,48 +70,6 @@ _FAULT_COUNTS: dict[str, int] = {}
 
 
 # ----------------------------------------------------------------------------------- file system
-def fsync_path(path: Path) -> None:
-    """fsync a file or a folder (so a rename inside it survives a crash)."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-_TMP_RE = re.compile(r"^\..+\.(tmp|old)-(\d+)(\.[^.]*)?$")
-
-
-def clean_stale_tmp(folder: Path | str) -> list[Path]:
-    """Remove ``.NAME.tmp-PID`` / ``.NAME.old-PID`` files and folders in ``folder`` left by dead
-    processes (an ``.old`` folder is kept when it is the only copy of its checkpoint). Returns them."""
-    folder = Path(folder)
-    removed = []
-    if not folder.is_dir():
-        return removed
-    for p in folder.iterdir():
-        m = _TMP_RE.match(p.name)
-        if not m or int(m.group(2)) == os.getpid() or _pid_alive(int(m.group(2))):
-            continue
-        if m.group(1) == "old":
-            target = folder / p.name[1:].rsplit(".old-", 1)[0]
-            if not target.exists():
-                continue  # the only copy: recover_checkpoint moves it back
-        shutil.rmtree(p) if p.is_dir() else p.unlink()
-        removed.append(p)
-    return removed
-
-
 def _old_copies(path: Path) -> list[Path]:
     return sorted((p for p in path.parent.glob(f".{path.name}.old-*") if (p / "meta.json").is_file()),
                   key=lambda p: p.stat().st_mtime_ns, reverse=True)

@@ -25,6 +25,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import shutil
 import warnings
 import zipfile
 from dataclasses import dataclass
@@ -69,14 +71,49 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except OSError as e:  # e.g. ENOSPC: name the file (write() errors carry no filename)
         tmp.unlink(missing_ok=True)
         raise OSError(e.errno, f"cannot write {path}: {e.strerror or e}", str(path)) from e
-    try:  # the rename itself survives a crash once the folder is synced
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
+    fsync_path(path.parent)  # the rename itself survives a crash once the folder is synced
+
+
+def fsync_path(path: Path) -> None:
+    """fsync a file or a folder (so a rename inside it survives a crash)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+_TMP_RE = re.compile(r"^\..+\.(tmp|old)-(\d+)(\.[^.]*)?$")
+
+
+def clean_stale_tmp(folder: Path | str) -> list[Path]:
+    """Remove ``.NAME.tmp-PID`` / ``.NAME.old-PID`` files and folders in ``folder`` left by dead
+    processes (an ``.old`` folder is kept when it is the only copy of its checkpoint). Returns them."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        m = _TMP_RE.match(p.name)
+        if not m or int(m.group(2)) == os.getpid() or _pid_alive(int(m.group(2))):
+            continue
+        if m.group(1) == "old":
+            target = folder / p.name[1:].rsplit(".old-", 1)[0]
+            if not target.exists():
+                continue  # the only copy: recover_checkpoint moves it back
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+        removed.append(p)
+    return removed
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:

@@ -27,12 +27,12 @@ import os
 import sys
 import time
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from coworld_rl.checkpoint import clean_stale_tmp
-from coworld_rl.data import MANIFEST, read_manifest, sha256_file, write_manifest, write_shard
+from coworld_rl.data import MANIFEST, clean_stale_tmp, read_manifest, sha256_file, write_manifest, write_shard
 from coworld_rl.envs.cutting import CutConfig, cut_episode
 from coworld_rl.envs.render import RenderConfig
 from coworld_rl.envs.scenarios import ALL_VARIANTS, ScenarioConfig, run_episode, sample_variant
@@ -67,6 +67,10 @@ class CollectConfig:
     """Data directory (shards + manifest.json)."""
     workers: int = 2
     """Worker processes (0 = run in this process)."""
+    backend: str = "pool"
+    """``pool``: a local process pool (workers die with this process); ``ray``: Ray tasks, one per seed
+    range (``pip install coworld-rl[ray]``; a local Ray unless ``RAY_ADDRESS`` names a cluster, whose
+    nodes must share ``out``)."""
     scenes: int = 2000
     """Target train scenes: challenging ones when the filter runs, raw ones with --no-filter."""
     val_scenes: int = 300
@@ -107,6 +111,8 @@ class CollectConfig:
         self.out = Path(self.out)
         if self.workers < 0:
             raise ValueError(f"CollectConfig.workers must be >= 0, got {self.workers}")
+        if self.backend not in ("pool", "ray"):
+            raise ValueError(f"CollectConfig.backend must be 'pool' or 'ray', got {self.backend!r}")
         if min(self.scenes, self.val_scenes, self.test_scenes) < 0:
             raise ValueError(f"CollectConfig.scenes/val_scenes/test_scenes must be >= 0, got "
                              f"{self.scenes}, {self.val_scenes}, {self.test_scenes}")
@@ -143,7 +149,7 @@ class CollectConfig:
     def fingerprint(self) -> dict[str, Any]:
         """The settings that determine shard contents (must match to resume into a directory)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "workers", "scenes", "val_scenes", "test_scenes", "max_shards", "progress"):
+        for k in ("out", "workers", "backend", "scenes", "val_scenes", "test_scenes", "max_shards", "progress"):
             d.pop(k)
         return json.loads(json.dumps(d, default=str))
 
@@ -246,6 +252,67 @@ def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> d
 def _make_shard_job(args):
     cfg, split, index = args
     return make_shard(cfg, split, index)
+
+
+# ----------------------------------------------------------------------------------- backends
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool worker initializer: the worker is killed when the collect process dies (even by SIGKILL),
+    so no orphan goes on writing shards nobody lists."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    else:  # no prctl: a thread that watches the parent
+        import threading
+
+        def watch():
+            while os.getppid() == parent_pid:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+
+@contextmanager
+def _pool_backend(cfg: CollectConfig):
+    """``(submit(job) -> handle, wait(handles) -> [(handle, entry)])`` over a local spawn pool."""
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, initializer=_die_with_parent,
+                                initargs=(os.getpid(),)) as pool:
+        def wait(futures):
+            finished, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
+            return [(f, f.result()) for f in finished]
+
+        yield (lambda job: pool.submit(_make_shard_job, job)), wait
+
+
+@contextmanager
+def _ray_backend(cfg: CollectConfig):
+    """The same over Ray tasks (one seed range each): a local Ray with ``workers`` CPUs, or the
+    cluster named by ``RAY_ADDRESS``."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("collect: --backend ray needs Ray (pip install 'coworld-rl[ray]')") from None
+    started = not ray.is_initialized()
+    if started:
+        if os.environ.get("RAY_ADDRESS"):
+            ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
+        else:
+            ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
+    task = ray.remote(num_cpus=1, max_retries=2)(_make_shard_job)
+    try:
+        def wait(refs):
+            ready, _ = ray.wait(refs, num_returns=1)
+            return [(r, ray.get(r)) for r in ready]
+
+        yield (lambda job: task.remote(job)), wait
+    finally:
+        if started:
+            ray.shutdown()
 
 
 # ----------------------------------------------------------------------------------- manifest
@@ -417,9 +484,8 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
             submitted[sp].add(i)
             finish(make_shard(cfg, sp, i, filter_fns))
     else:
-        ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx) as pool:
-            futures: dict[cf.Future, tuple[str, int]] = {}
+        with (_ray_backend if cfg.backend == "ray" else _pool_backend)(cfg) as (submit, wait):
+            futures: dict[Any, tuple[str, int]] = {}
             while True:
                 while len(futures) < cfg.workers:
                     job = None
@@ -431,13 +497,12 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
                     if job is None:
                         break
                     submitted[job[0]].add(job[1])
-                    futures[pool.submit(_make_shard_job, (cfg, job[0], job[1]))] = job
+                    futures[submit((cfg, job[0], job[1]))] = job
                 if not futures:
                     break
-                finished, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
-                for fut in finished:
+                for fut, entry in wait(list(futures)):
                     futures.pop(fut)
-                    finish(fut.result())
+                    finish(entry)
     if bar is not None:
         bar.close()
 

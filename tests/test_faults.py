@@ -224,6 +224,65 @@ def test_smaller_data_set_than_manifest_is_an_error(tmp_path):
     tried()
 
 
+def _children(pid: int) -> set[int]:
+    out = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.add(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_killing_collect_kills_its_pool_workers(tmp_path):
+    """SIGKILL of the main collect process once its workers run: they die with it (PR_SET_PDEATHSIG),
+    so none goes on writing shards that no manifest lists."""
+    import signal
+    import time
+
+    out = tmp_path / "d"
+    code = ("import sys; sys.path.insert(0, %r)\n"
+            "if __name__ == '__main__':\n"
+            "    from test_faults import _collect_cfg\n"
+            "    from coworld_rl.envs.collect import collect\n"
+            "    collect(_collect_cfg(__import__('pathlib').Path(%r), workers=2, scenes=10_000))\n") % (str(TESTS), str(out))
+    script = tmp_path / "run_collect.py"
+    script.write_text(code)
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and not list(out.glob("*.npz")):  # workers are up and armed
+            assert p.poll() is None, "collect ended early"
+            time.sleep(0.2)
+        workers = _children(p.pid)
+        assert len(workers) >= 2
+        shards = set(out.glob("*.npz"))
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        time.sleep(2.0)
+
+        def alive():
+            return [w for w in workers if _running(w)]
+
+        assert not alive(), f"pool workers {alive()} outlived the killed collect"
+        time.sleep(6.0)  # a busy orphan would finish its 1-episode shard by now
+        assert set(out.glob("*.npz")) == shards, "a worker wrote a shard after collect was killed"
+        tried()
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
 if __name__ == "__main__":
     torch.set_num_threads(1)
     run_jobs(Path(sys.argv[1]))
