@@ -16,7 +16,7 @@ def _series(rows: Sequence[dict], key: str) -> tuple[list[int], list[float]]:
     return [p[0] for p in pts], [float(p[1]) for p in pts]
 
 
-def _panel(ax, rows, keys, title: str, log: bool = False, ylabel: str = "") -> bool:
+def _panel(ax, rows, keys, title: str, log: bool = False, xlabel: str = "step") -> bool:
     drawn = False
     for i, k in enumerate(keys):
         x, y = _series(rows, k)
@@ -28,9 +28,7 @@ def _panel(ax, rows, keys, title: str, log: bool = False, ylabel: str = "") -> b
         if log and all(v > 0 for k in keys for v in _series(rows, k)[1]):
             ax.set_yscale("log")
         ax.set_title(title)
-        ax.set_xlabel("iteration" if "rollout" in "".join(keys) else "step")
-        if ylabel:
-            ax.set_ylabel(ylabel)
+        ax.set_xlabel(xlabel)
         ax.legend(fontsize=7, ncol=2)
     return drawn
 
@@ -60,7 +58,8 @@ def training_curves(stage_dir: Path | str, path: Path | str, stage: str | None =
     if not panels or not rows:
         return None
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
-    drawn = [_panel(ax, rows, keys, title, log) for ax, (keys, title, log) in zip(axes[0], panels)]
+    xlabel = "iteration" if any(k.startswith("rollout/") for r in rows for k in r) else "step"
+    drawn = [_panel(ax, rows, keys, title, log, xlabel) for ax, (keys, title, log) in zip(axes[0], panels)]
     if not any(drawn):
         plt.close(fig)
         return None
