@@ -139,7 +139,10 @@ class RLConfig:
 
 
 def tiny() -> RLConfig:
-    return RLConfig()
+    # KL to the frozen base off (ReCogDrive's reference_kl_coeff 0 and DDV2 keep only the BC anchor):
+    # it costs one more no-grad pass over every trained step. Literature defaults otherwise
+    # (rl_diffusion_report §10.3): G 8, a 0.3, γ 0.8, ε 0.2, lr 1e-4, BC 0.1, one inner epoch.
+    return RLConfig(grpo=GRPOConfig(kl_coef=0.0))
 
 
 def full() -> RLConfig:
