@@ -243,6 +243,12 @@ class Scene:
         return dataclasses.replace(self, **changes)
 
 
+MAX_ABS_EGO = 1e5
+"""Largest absolute ego-frame position / velocity / acceleration a scene may hold (100 km): a range
+check that catches corrupted shards, far beyond any highway-env road."""
+_RANGE_CHECKED = ("history", "future", "velocity", "acceleration", "agents", "agents_velocity", "lanes", "lane_widths")
+
+
 def _check_fields(obj: Any, where: str) -> None:
     """Shape / dtype / finiteness checks of ``obj.SPECS`` plus the fields a Scene and an
     Observation share (scenario, command, finite scalars, history ending at the origin)."""
@@ -267,6 +273,9 @@ def _check_fields(obj: Any, where: str) -> None:
                     )
         if spec.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
             raise SceneValidationError(f"{where}: field {name!r} holds NaN or inf")
+        if name in _RANGE_CHECKED and value.size and np.abs(value).max() > MAX_ABS_EGO:
+            raise SceneValidationError(f"{where}: field {name!r} holds {np.abs(value).max():.3g}, beyond the ego-frame "
+                                       f"range ±{MAX_ABS_EGO:g} (m, m/s, m/s^2): corrupted data")
     for name in ("yaw_rate", "steering", "time"):
         if not np.isfinite(getattr(obj, name)):
             raise SceneValidationError(f"{where}: field {name!r} is not finite: {getattr(obj, name)!r}")
