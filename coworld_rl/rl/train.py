@@ -136,6 +136,8 @@ class RLConfig:
             raise ValueError(f"RLConfig.eval_split must be one of {EVAL_SPLITS}, got {self.eval_split!r}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"RLConfig.val_fraction must be in (0, 1), got {self.val_fraction}")
+        if not 0 < self.lr < float("inf"):
+            raise ValueError(f"RLConfig.lr must be > 0, got {self.lr}")
 
 
 def tiny() -> RLConfig:
