@@ -213,3 +213,13 @@ def test_frozen_features_are_computed_once_per_weights_and_scene(monkeypatch):
     H.compute_features_for(other, vlm, teachers, 4, "cpu")
     assert calls == [4, 2, 2]
     H.clear_feature_memo()
+
+
+def test_paired_seeds_remove_the_shared_seed_spread():
+    from coworld_rl.workflows.stats import diff_stats
+
+    rng = np.random.default_rng(1)
+    base = rng.uniform(0.4, 1.0, (1, 300)) + np.array([[0.0], [0.15]])  # two trained models, 15 points apart
+    better = base + 0.02  # the same two models, a small gain on every scene
+    assert not diff_stats(base, better, reps=500)["outside"]  # independent seeds: the model spread hides it
+    assert diff_stats(base, better, reps=500, paired_seeds=True)["outside"]

@@ -266,7 +266,8 @@ def run(cfg: AblateConfig) -> dict:
     titles = {"experts": "Table 4 (expert tokens, VLM only)", "planner": "Table 5 (representation x planner)",
               "steps": "Table 6 (denoising steps)", "seeds": "Appendix (inference seeds)"}
     rows = table_rows(cfg, cfg.split)
-    st = stats.table_stats(rows, reps=cfg.bootstrap)
+    # steps / seeds: every row is the same trained Stage 3 per seed, so its seed is paired across rows
+    st = stats.table_stats(rows, reps=cfg.bootstrap, paired_seeds=cfg.table in ("steps", "seeds"))
     text = stats.markdown_table(st, paper=PAPER[cfg.table], title=f"## {titles[cfg.table]}: ours, split `{cfg.split}`")
     text += "\n" + selection(cfg)
     if cfg.table == "seeds":

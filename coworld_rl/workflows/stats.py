@@ -62,14 +62,19 @@ def row_stats(x: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.9
             "seeds": [float(v) for v in per_seed], "n_seeds": int(x.shape[0]), "n_scenes": int(x.shape[1])}
 
 
-def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95) -> dict[str, float]:
-    """Interval of ``mean(b) - mean(a)``: seeds resampled per row, scenes paired. ``outside`` = 0 not in it."""
+def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95,
+               paired_seeds: bool = False) -> dict[str, float]:
+    """Interval of ``mean(b) - mean(a)``: scenes paired; seeds resampled per row, or together when
+    ``paired_seeds`` (both rows are the same trained models, e.g. one Stage 3 at 5 and 10 steps).
+    ``outside`` = 0 not in it."""
     a, b = np.atleast_2d(a), np.atleast_2d(b)
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"diff_stats: rows score different scene counts ({a.shape[1]} vs {b.shape[1]})")
+    if paired_seeds and a.shape[0] != b.shape[0]:
+        raise ValueError(f"diff_stats: paired seeds need equal seed counts ({a.shape[0]} vs {b.shape[0]})")
     rng = np.random.default_rng(seed)
     sa, ni = bootstrap_indices(a.shape[0], a.shape[1], reps, rng)
-    sb = rng.integers(0, b.shape[0], (reps, b.shape[0]))
+    sb = sa if paired_seeds else rng.integers(0, b.shape[0], (reps, b.shape[0]))
     rep = _replicates(b, sb, ni) - _replicates(a, sa, ni)
     q = (1 - level) / 2
     lo, hi = float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
@@ -77,8 +82,9 @@ def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, le
 
 
 def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequence[str] = METRICS, reps: int = 2000,
-                seed: int = 0, compare: str = "pdms") -> dict:
-    """Stats of every row and metric, plus adjacent-row differences of ``compare``.
+                seed: int = 0, compare: str = "pdms", paired_seeds: bool = False) -> dict:
+    """Stats of every row and metric, plus adjacent-row differences of ``compare``
+    (``paired_seeds``: seed s of every row is the same trained model, see :func:`diff_stats`).
 
     ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns
     ``{"rows": {name: {metric: row_stats}}, "pairs": [{"a", "b", **diff_stats}]}``.
@@ -87,7 +93,8 @@ def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequen
     out = {"rows": {n: {k: row_stats(m[k], reps, seed) for k in metrics} for n, m in mats.items()}, "pairs": []}
     names = list(rows)
     for a, b in zip(names, names[1:]):
-        out["pairs"].append({"a": a, "b": b, "metric": compare, **diff_stats(mats[a][compare], mats[b][compare], reps, seed)})
+        d = diff_stats(mats[a][compare], mats[b][compare], reps, seed, paired_seeds=paired_seeds)
+        out["pairs"].append({"a": a, "b": b, "metric": compare, "paired_seeds": paired_seeds, **d})
     return out
 
 
