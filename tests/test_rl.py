@@ -234,3 +234,16 @@ def test_first_minibatch_ratio_is_one_with_dropout_flat_rows():
     # only the last K' steps are recomputed when train_steps is set
     out2 = ChainGRPOLoss(policy, kl_coef=0.0, bc_coef=0.0, train_steps=2)(rows[perm])
     assert float(out2["ratio_dev_max"]) < 1e-5
+
+
+def test_config_differences_name_nested_fields():
+    from coworld_rl.checkpoint import to_jsonable
+    from coworld_rl.rl.train import GRPOConfig, RLConfig, config_differences
+
+    a = to_jsonable(RLConfig())
+    b = to_jsonable(RLConfig(lr=3e-4, iterations=7, grpo=GRPOConfig(clip_epsilon=0.1)))
+    assert config_differences(a, b) == ["grpo.clip_epsilon", "iterations", "lr"]
+    with pytest.raises(ValueError, match="eval_split"):
+        RLConfig(eval_split="train")
+    with pytest.raises(ValueError, match="gamma_denoise"):
+        GRPOConfig(gamma_denoise=0.0)
