@@ -1,12 +1,18 @@
-"""Scorer throughput: candidates scored per second, batched torch scorer vs the per-candidate loop.
+"""Scorer throughput: the per-candidate loop, the float64 reference path and the fast path, side by side.
 
-    python bench/scorer.py [--data DIR] [--scenes 8] [--groups 1 16 256 4096] [--threads 2]
+    python bench/scorer.py [--data DIR] [--scenes 8] [--groups 4 64 256 4096] [--threads 2]
+                           [--device cpu|cuda] [--check-float32 G]
 
 Scenes: the test split of ``--data`` (challenging subset when the manifest has one), else
 synthetic scenes; the metric cache is computed where missing. Candidates are the expert future
-plus seeded noise. The batched scorer reuses one prepared :class:`ScoringContext` (its build time
-is printed separately); the loop (``coworld_rl.rewards.loop_reference``) scores ``--loop-cap``
-candidates per scene at each G and its rate is per candidate, so the ratio compares like for like.
+plus seeded noise. Both batched paths reuse one prepared :class:`ScoringContext` (its build time
+is printed separately). Rates are candidates per wall-clock second and per CPU second (process
+time over all threads: steadier than wall time on a shared machine; ``/proc/loadavg`` is printed
+with the table). The loop (``coworld_rl.rewards.loop_reference``) scores ``--loop-cap``
+candidates per scene. The ``same`` column compares the fast path with the float64 path on every
+sub-metric (pass/fail values and EP / PDMS / EPDMS): ``identical`` or the number of differing values.
+``--check-float32 G`` scores the whole test split with G candidates per scene with the simulation
+in float32 and float64 and counts flipped sub-metrics (why ``FAST`` keeps float64).
 """
 
 from __future__ import annotations
@@ -17,20 +23,22 @@ import time
 import numpy as np
 import torch
 
+PASS_FAIL = ("nc", "dac", "ddc", "ttc", "ttc_v2", "comfort", "lk", "hc", "ec")
 
-def load(args) -> list:
+
+def load(args, limit: int | None) -> list:
     from coworld_rl.rewards import metric_cache
 
     if args.data:
         from coworld_rl.data import load_scenes, read_manifest
 
         subset = "challenging" if read_manifest(args.data).get("challenging") else "all"
-        scenes = load_scenes(args.data, "test", subset=subset, limit=args.scenes)
+        scenes = load_scenes(args.data, "test", subset=subset, limit=limit)
         print(f"scenes: {len(scenes)} from {args.data} (test, {subset})")
     else:
         from coworld_rl.testing import synthetic_scenes
 
-        scenes = synthetic_scenes(args.scenes, seed=0, split="test")
+        scenes = synthetic_scenes(limit or 8, seed=0, split="test")
         print(f"scenes: {len(scenes)} synthetic")
     missing = [i for i, s in enumerate(scenes) if np.isnan(s.reference_progress)]
     if missing:
@@ -51,44 +59,106 @@ def candidates(scenes, g: int, seed: int = 0) -> np.ndarray:
     return out
 
 
+def differences(a, b, keys=None) -> int:
+    """Number of (candidate, sub-metric) values that differ between two results (EP-type values
+    compared to 1e-9)."""
+    keys = keys or (*PASS_FAIL, "ep", "ep_v2", "pdms", "epdms")
+    n = 0
+    for k in keys:
+        x, y = a[k].cpu(), b[k].cpu()
+        n += int((x != y).sum()) if k in PASS_FAIL else int(((x - y).abs() > 1e-9).sum())
+    return n
+
+
+def timed(fn, repeats: int, device: str) -> tuple[float, float, object]:
+    """Best (wall, cpu) seconds over ``repeats`` calls, and the last result."""
+    best_w = best_c = float("inf")
+    res = None
+    for _ in range(repeats):
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        c0, t0 = time.process_time(), time.perf_counter()
+        res = fn()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        best_w, best_c = min(best_w, time.perf_counter() - t0), min(best_c, time.process_time() - c0)
+    return best_w, best_c, res
+
+
+def check_float32(args) -> None:
+    from coworld_rl.rewards import ScoringContext, score
+
+    scenes = load(args, None)
+    flips = dict.fromkeys(PASS_FAIL, 0)
+    ep = 0.0
+    n = 0
+    for start in range(0, len(scenes), 64):
+        chunk = scenes[start:start + 64]
+        ctx = ScoringContext.from_scenes(chunk, device=args.device)
+        traj = torch.as_tensor(candidates(chunk, args.check_float32, seed=start))
+        a = score(ctx, traj)
+        b = score(ctx, traj, sim_dtype=torch.float32)
+        for k in PASS_FAIL:
+            flips[k] += int((a[k] != b[k]).sum())
+        ep = max(ep, float((a["ep"] - b["ep"]).abs().max()))
+        n += a["pdms"].numel()
+    print(f"float32 simulation vs float64 on {len(scenes)} scenes x {args.check_float32} candidates ({n}): "
+          f"flipped {flips} (total {sum(flips.values())}); max |EP diff| {ep:.2e}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default=None, help="data directory (test split); synthetic scenes when omitted")
     p.add_argument("--scenes", type=int, default=8, help="scenes (B)")
-    p.add_argument("--groups", type=int, nargs="+", default=[1, 16, 256, 4096], help="candidates per scene (G)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (1: on a shared 2-core box, 2 threads are slower)")
-    p.add_argument("--loop-cap", type=int, default=4, help="candidates per scene the loop scores at each G")
-    p.add_argument("--repeats", type=int, default=2, help="timed repeats of the batched scorer (best kept)")
+    p.add_argument("--groups", type=int, nargs="+", default=[4, 64, 256, 4096], help="candidates per scene (G)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--device", default="cpu", help="scorer device (cpu, cuda)")
+    p.add_argument("--loop-cap", type=int, default=2, help="candidates per scene the loop scores at each G")
+    p.add_argument("--repeats", type=int, default=2, help="timed repeats of each batched path (best kept)")
+    p.add_argument("--check-float32", type=int, default=0, metavar="G",
+                   help="instead: count sub-metrics flipped by a float32 simulation on the whole test split")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("bench/scorer.py: --device cuda but torch sees no CUDA device")
+    if args.check_float32:
+        check_float32(args)
+        return 0
     from coworld_rl.rewards import ScoringContext, score
     from coworld_rl.rewards.loop_reference import score_loop
 
-    scenes = load(args)
+    scenes = load(args, args.scenes)
     t0 = time.perf_counter()
-    ctx = ScoringContext.from_scenes(scenes)
-    t_ctx = time.perf_counter() - t0
-    print(f"ScoringContext.from_scenes: {t_ctx * 1000:.0f} ms for {len(scenes)} scenes; torch threads {args.threads}")
-    score(ctx, torch.as_tensor(candidates(scenes, 2)))  # warm-up (filter matrices, human metrics)
-    rows = []
+    ctx = ScoringContext.from_scenes(scenes, device=args.device)
+    print(f"ScoringContext.from_scenes: {(time.perf_counter() - t0) * 1000:.0f} ms for {len(scenes)} scenes; "
+          f"device {args.device}; torch threads {args.threads}; loadavg {open('/proc/loadavg').read().split()[:3]}")
+    warm = torch.as_tensor(candidates(scenes, 2))
+    score(ctx, warm), score(ctx, warm, fast=True)  # filter matrices, human metrics, agent tables
+    rows, per_batch = [], {}
     for g in args.groups:
         traj = torch.as_tensor(candidates(scenes, g, seed=g))
-        best = float("inf")
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            res = score(ctx, traj)
-            best = min(best, time.perf_counter() - t0)
         n = len(scenes) * g
+        w64, c64, r64 = timed(lambda: score(ctx, traj), args.repeats, args.device)
+        wf, cf, rf = timed(lambda: score(ctx, traj, fast=True), args.repeats, args.device)
         gl = min(g, args.loop_cap)
         t0 = time.perf_counter()
         loop = score_loop(scenes, traj[:, :gl].numpy())
         t_loop = (time.perf_counter() - t0) / (len(scenes) * gl)
-        diff = float(np.abs(res["pdms"][:, :gl].numpy() - loop["pdms"]).max())
-        rows.append((g, n, n / best, 1.0 / t_loop, diff, float(res["pdms"].mean())))
-    print(f"\n| G | candidates | batched cand/s | loop cand/s | ratio | max |PDMS diff| | mean PDMS |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
-    for g, n, fast, slow, diff, mean in rows:
-        print(f"| {g} | {n} | {fast:,.0f} | {slow:,.1f} | {fast / slow:,.0f}x | {diff:.1e} | {mean:.3f} |")
+        loop_diff = float(np.abs(rf["pdms"][:, :gl].cpu().numpy() - loop["pdms"]).max())
+        diff = differences(r64, rf)
+        per_batch[g] = wf
+        rows.append((g, n, 1 / t_loop, n / w64, n / c64, n / wf, n / cf, "identical" if diff == 0 else f"{diff} differ",
+                     loop_diff, float(rf["pdms"].mean())))
+    print(f"\nloadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share them)\n")
+    print("| G | candidates | loop cand/s | float64 cand/s | float64 cand/CPU-s | fast cand/s | fast cand/CPU-s "
+          "| fast / float64 | fast / loop | fast vs float64 sub-metrics | max abs(PDMS - loop) | mean PDMS |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
+    for g, n, loop, f64, c64, fast, cf, same, ld, mean in rows:
+        print(f"| {g} | {n} | {loop:,.1f} | {f64:,.0f} | {c64:,.0f} | {fast:,.0f} | {cf:,.0f} | {fast / f64:.2f}x | "
+              f"{fast / loop:,.0f}x | {same} | {ld:.1e} | {mean:.3f} |")
+    if 4 in per_batch and 64 in per_batch:
+        print(f"\ncost of G=64 relative to G=4 (fast path, wall time per call): {per_batch[64] / per_batch[4]:.1f}x "
+              "for 16x the candidates")
     return 0
 
 

@@ -78,6 +78,12 @@ EC_LIMITS = {"acc": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_acc": 0.1}
 DT = 0.1
 CANDIDATE_CHUNK = 1024
 """Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
+FAST = {"chunk": 4096, "sim_dtype": torch.float64}
+"""``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops) and the tracker /
+bicycle precision. A float32 simulation flipped no pass/fail sub-metric on the tiny test split
+(``bench/scorer.py --check-float32 4``: 471 scenes x 4 candidates, EP within 6.2e-7) but was not
+measurably faster on the 2-core CPU, so it stays float64 and the fast path is bit-identical to the
+default; ``score(..., sim_dtype=torch.float32)`` tries it (e.g. on a GPU)."""
 
 METRIC_KEYS = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms")
 """The sub-metrics and aggregates every consumer reads (summary.json, rewards)."""
@@ -143,10 +149,12 @@ def _as_trajectories(trajectories, batch: int) -> torch.Tensor:
     return t
 
 
-def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor) -> dict[str, torch.Tensor]:
-    """``traj (B, G, T, 3)`` centre poses -> simulated rear-axle states, dict of ``(B, G, S)``."""
+def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dtype = torch.float64) -> dict[str, torch.Tensor]:
+    """``traj (B, G, T, 3)`` centre poses -> simulated rear-axle states, dict of ``(B, G, S)``
+    float64. ``dtype`` is the precision the tracker and bicycle run in (see :data:`FAST`)."""
     b, g = traj.shape[:2]
-    rep = lambda x: x[:, None].expand(b, g).reshape(-1)  # noqa: E731
+    traj = traj.to(dtype)
+    rep = lambda x: x[:, None].expand(b, g).reshape(-1).to(dtype)  # noqa: E731
     offset = rep(ctx.length / 2)
     ref = reference_poses(traj.reshape(b * g, T_PLAN, 3), offset)
     zero = torch.zeros_like(offset)
@@ -154,7 +162,7 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor) -> dict[str, to
     init.update(x=-offset, vx=rep(ctx.v0), ax=rep(ctx.ax0), ay=rep(ctx.ay0), steering=rep(ctx.steering0),
                 yaw_rate=rep(ctx.yaw_rate0))
     states = simulate(ref, init, rep(ctx.length))
-    return {k: v.reshape(b, g, -1) for k, v in states.items()}
+    return {k: v.reshape(b, g, -1).to(torch.float64) for k, v in states.items()}
 
 
 # ============================================================================== map queries
@@ -237,6 +245,22 @@ def candidate_agent_pairs(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> 
     return near.nonzero(as_tuple=True)
 
 
+def _agent_frame_tables(ctx: ScoringContext, s: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-scene work, done once per context: agent centre x, y and bounding radius at frame
+    t + k for every state t and TTC offset k, float32 ``(B, N, S, 4)`` each (invalid frames far
+    away), so the contact broad phase is one gather per candidate/agent pair."""
+    key = ("ttc_tables", s)
+    if key not in ctx.extras:
+        f32 = torch.float32
+        frame = torch.arange(s, device=ctx.agents.device)[:, None] + torch.tensor(TTC_OFFSETS, device=ctx.agents.device)[None]
+        far = torch.full_like(ctx.agents[..., 0], 1e9)
+        agx = torch.where(ctx.agents_valid, ctx.agents[..., 0], far).to(f32).transpose(1, 2)[:, :, frame]
+        agy = torch.where(ctx.agents_valid, ctx.agents[..., 1], far).to(f32).transpose(1, 2)[:, :, frame]
+        r_a = (0.5 * torch.hypot(ctx.agents[..., 3], ctx.agents[..., 4])).to(f32).transpose(1, 2)[:, :, frame]
+        ctx.extras[key] = (agx.contiguous(), agy.contiguous(), r_a.contiguous())
+    return ctx.extras[key]
+
+
 def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> torch.Tensor:
     """``(P, S, 4)`` bool for the P candidate/agent triples: the ego box at state t shifted by
     k * speed * heading (k = 0, 0.3, 0.6, 0.9 s) intersects the agent at frame t + k.
@@ -248,15 +272,11 @@ def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> 
     f32 = torch.float32
     k_steps = torch.tensor(TTC_OFFSETS, device=dev)
     delta = k_steps.to(torch.float64) * DT
-    shift = geo["speed"][tb, tg].to(f32)[..., None] * delta.to(f32)                 # (P, S, 4)
-    ex = geo["cx"][tb, tg].to(f32)[..., None] + shift * geo["cos"][tb, tg].to(f32)[..., None]
-    ey = geo["cy"][tb, tg].to(f32)[..., None] + shift * geo["sin"][tb, tg].to(f32)[..., None]
-    frame = torch.arange(s, device=dev)[:, None] + k_steps[None]                   # (S, 4)
-    # positions only (invalid frames moved far away); full boxes for the pairs that survive
-    far = torch.full_like(ctx.agents[..., 0], 1e9)
-    agx = torch.where(ctx.agents_valid, ctx.agents[..., 0], far).to(f32).transpose(1, 2)[tb, tn][:, frame]
-    agy = torch.where(ctx.agents_valid, ctx.agents[..., 1], far).to(f32).transpose(1, 2)[tb, tn][:, frame]
-    r_a = (0.5 * torch.hypot(ctx.agents[..., 3], ctx.agents[..., 4])).to(f32).transpose(1, 2)[tb, tn][:, frame]
+    # ego box centres at state t projected k * 0.1 s ahead, once per candidate: (B, G, S, 4)
+    shift = geo["speed"].to(f32)[..., None] * delta.to(f32)
+    ex = (geo["cx"].to(f32)[..., None] + shift * geo["cos"].to(f32)[..., None])[tb, tg]
+    ey = (geo["cy"].to(f32)[..., None] + shift * geo["sin"].to(f32)[..., None])[tb, tg]   # (P, S, 4)
+    agx, agy, r_a = (v[tb, tn] for v in _agent_frame_tables(ctx, s))                       # (P, S, 4)
     r_e = (0.5 * torch.hypot(ctx.length, ctx.width)).to(f32)[tb][:, None, None]
     dx, dy = agx - ex, agy - ey
     near = dx * dx + dy * dy <= (r_e + r_a + 0.01) ** 2
@@ -446,7 +466,8 @@ def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] 
         if prev[k].dim() != 3 or prev[k].shape[0] != b or prev[k].shape[1] not in (1, g) or prev[k].shape[2] != s:
             raise ValueError(f"score: previous_states[{k!r}] has shape {tuple(prev[k].shape)}, expected ({b}, {g} or 1, {s})")
     cur = _ec_features(st["ax"][..., :-overlap_shift], st["ay"][..., :-overlap_shift], st["heading"][..., :-overlap_shift])
-    p = {k: torch.as_tensor(prev[k], dtype=torch.float64)[..., overlap_shift:].expand(b, g, -1) for k in ("ax", "ay", "heading")}
+    p = {k: torch.as_tensor(prev[k], dtype=torch.float64, device=st["ax"].device)[..., overlap_shift:].expand(b, g, -1)
+         for k in ("ax", "ay", "heading")}
     old = _ec_features(p["ax"], p["ay"], p["heading"])
     ok = torch.ones(b, g, dtype=torch.bool, device=st["ax"].device)
     for k, limit in EC_LIMITS.items():
@@ -456,18 +477,19 @@ def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] 
 
 # ============================================================================== per-candidate metrics
 def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict | None = None,
-                keep_states: bool = False) -> dict[str, torch.Tensor]:
+                keep_states: bool = False, sim_dtype: torch.dtype = torch.float64) -> dict[str, torch.Tensor]:
     """Every sub-metric before aggregation, ``(B, G)`` each, for validated plans ``(B, G, T, 3)``."""
-    st = simulate_candidates(ctx, traj)
+    st = simulate_candidates(ctx, traj, sim_dtype)
     geo = ego_geometry(ctx, st)
     flags = area_flags(ctx, geo)
     out = collision_metrics(ctx, geo, flags)
     out["dac"] = (~flags["non_drivable"].any(-1)).to(torch.float64)
     out["ddc"] = driving_direction(geo, flags)
     b, g, s = geo["cx"].shape
-    proj = progress_along(ctx, torch.stack([geo["cx"][..., 0], geo["cx"][..., -1]], -1).reshape(b, -1),
-                          torch.stack([geo["cy"][..., 0], geo["cy"][..., -1]], -1).reshape(b, -1)).reshape(b, g, 2)
-    out["progress"] = (proj[..., 1] - proj[..., 0]).clamp_min(0.0)
+    # state 0 is the same for every candidate of a scene: project it once per scene
+    start = progress_along(ctx, geo["cx"][:, :1, 0], geo["cy"][:, :1, 0])                   # (B, 1)
+    end = progress_along(ctx, geo["cx"][..., -1], geo["cy"][..., -1])                       # (B, G)
+    out["progress"] = (end - start).clamp_min(0.0)
     out["comfort"] = comfort_v1(st["ax"], st["ay"], st["heading"])
     out["lk"] = lane_keeping(ctx, geo, flags)
     out["hc"] = history_comfort(ctx, st)
@@ -477,15 +499,17 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     return out
 
 
-def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_states: bool) -> dict[str, Any]:
+def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_states: bool,
+                 fast: bool = False, sim_dtype: torch.dtype | None = None) -> dict[str, Any]:
     b, g = traj.shape[:2]
-    step = max(1, CANDIDATE_CHUNK // b)
+    step = max(1, (FAST["chunk"] if fast else CANDIDATE_CHUNK) // b)
+    sim_dtype = sim_dtype or (FAST["sim_dtype"] if fast else torch.float64)
     parts = []
     for j in range(0, g, step):
         prev = None
         if previous_states is not None:
             prev = {k: (v if v.shape[1] == 1 else v[:, j:j + step]) for k, v in previous_states.items() if torch.is_tensor(v)}
-        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states))
+        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states, sim_dtype))
     out: dict[str, Any] = {}
     for k in parts[0]:
         if k == "states":
@@ -549,7 +573,8 @@ def previous_frame_states(previous_scenes: ScoringContext | Sequence[Scene] | An
 
 def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previous_states: dict | None = None,
           previous_plan: tuple | None = None, reference_progress=None, ep_mode: str = "reference",
-          human_filter: bool = True, return_states: bool = False) -> PDMSResult:
+          human_filter: bool = True, return_states: bool = False, fast: bool = False,
+          sim_dtype: torch.dtype | None = None) -> PDMSResult:
     """Score ``trajectories (B, G, T, 3)`` (centre poses, ego frame) on ``B`` scenes.
 
     ``scenes``: a :class:`ScoringContext` (fastest when reused), a list of scenes, or a
@@ -558,13 +583,17 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
     previous frame's simulated states for EC (see :func:`extended_comfort`); or pass
     ``previous_plan=(previous_scenes, previous_trajectories)`` and they are simulated here
     (:func:`previous_frame_states`). Without either, EC is 1. ``human_filter``:
-    NAVSIM v2.2's filter for EPDMS. Returns a :class:`PDMSResult` of ``(B, G)`` tensors.
+    NAVSIM v2.2's filter for EPDMS. ``fast``: the :data:`FAST` settings (same sub-metrics;
+    ``bench/scorer.py`` compares). ``sim_dtype`` overrides the simulation precision (experiments).
+    Runs on the context's device (``ScoringContext.from_scenes(..., device="cuda")``).
+    Returns a :class:`PDMSResult` of ``(B, G)`` tensors.
     """
     ctx = scenes if isinstance(scenes, ScoringContext) else ScoringContext.from_scenes(scenes)
-    traj = _as_trajectories(trajectories, len(ctx))
+    traj = _as_trajectories(trajectories, len(ctx)).to(ctx.length.device)
     ref = None
     if ep_mode == "reference":
-        ref = ctx.reference_progress if reference_progress is None else torch.as_tensor(reference_progress, dtype=torch.float64)
+        ref = ctx.reference_progress if reference_progress is None else torch.as_tensor(
+            reference_progress, dtype=torch.float64, device=ctx.length.device)
         if ref.shape != (len(ctx),):
             raise ValueError(f"score: reference_progress has shape {tuple(ref.shape)}, expected ({len(ctx)},)")
         if not torch.isfinite(ref).all():
@@ -575,7 +604,7 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
         if previous_states is not None:
             raise ValueError("score: pass previous_states or previous_plan, not both")
         previous_states = previous_frame_states(*previous_plan)
-    raw = _chunked_raw(ctx, traj, previous_states, return_states)
+    raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype)
     human_filter = human_filter and not ctx.extras.get("no_expert", False)  # from_arrays without an expert plan
     agg = aggregate(raw, ref, _human_metrics(ctx) if human_filter else None, ep_mode)
     vals = {k: raw[k] for k in ("nc", "dac", "ddc", "ttc", "comfort", "lk", "hc", "ec", "progress", "ttc_v2")}

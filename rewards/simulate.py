@@ -252,18 +252,22 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     cols = {key: [init[key]] for key in STATE_KEYS}
     x, y, h = init["x"], init["y"], init["heading"]
     v, acc, steer, yaw = init["vx"], init["ax"], init["steering"], init["yaw_rate"]
+    ref_t = ref[:, :n_steps].transpose(0, 1).contiguous()            # (40, M, 3): one row per step
+    ref_sin, ref_cos = torch.sin(ref_t[..., 2]), torch.cos(ref_t[..., 2])
+    v_ref_all = v_ref_all.T.contiguous()
+    k_feat_all = k_feat_all.transpose(0, 1).contiguous()
     for i in range(n_steps):
         # --- tracker (BatchLQRTracker.track_trajectory) ---
-        rx, ry, rh = ref[:, i, 0], ref[:, i, 1], ref[:, i, 2]
+        rx, ry, rh = ref_t[i, :, 0], ref_t[i, :, 1], ref_t[i, :, 2]
         dx, dy = x - rx, y - ry
-        e_lat = -dx * torch.sin(rh) + dy * torch.cos(rh)
+        e_lat = -dx * ref_sin[i] + dy * ref_cos[i]
         e_head = principal_value(h - rh)
-        v_ref = v_ref_all[:, i]
+        v_ref = v_ref_all[i]
         stop = (v_ref <= STOPPING_VELOCITY) & (v <= STOPPING_VELOCITY)
         b_long = HORIZON * dt
         a_lqr = -(b_long * Q_LONG) * (v - v_ref) / (b_long * Q_LONG * b_long + R_LONG)
         a_cmd = torch.where(stop, -STOPPING_GAIN * (v - v_ref), a_lqr)
-        sr_cmd = lateral_command(e_lat, e_head, steer, v, a_cmd, k_feat_all[:, i], wheelbase)
+        sr_cmd = lateral_command(e_lat, e_head, steer, v, a_cmd, k_feat_all[i], wheelbase)
         sr_cmd = torch.where(stop, torch.zeros_like(sr_cmd), sr_cmd)
         # --- bicycle (_update_commands + propagate_state), explicit Euler on the old state ---
         acc_new = acc + dt / (dt + ACCEL_TIME_CONSTANT) * (a_cmd - acc)

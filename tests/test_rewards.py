@@ -405,3 +405,38 @@ def test_centreline_square_step_join_and_check_failures():
     assert "folds back" in check_polyline(np.concatenate([ramp, ramp[::-1][1:]]))[0]
     loop = np.stack([30 * np.cos(np.linspace(0, 2.1 * np.pi, 80)), 30 * np.sin(np.linspace(0, 2.1 * np.pi, 80))], -1)
     assert any("revisits" in p for p in check_polyline(loop))
+
+
+# ------------------------------------------------------------------------------------ fast path, device
+def test_fast_path_and_float32_simulation_keep_every_sub_metric():
+    """Reduced CI version of bench/scorer.py's comparison (the bench runs it on the tiny test split)."""
+    scenes = metric_cache(synthetic_scenes(3, seed=21, split="test"))
+    rng = np.random.default_rng(0)
+    fut = np.stack([s.future for s in scenes]).astype(np.float64)[:, None]
+    traj = fut * rng.uniform(0.5, 1.3, (3, 24, 1, 1)) + rng.normal(0, 0.5, (3, 24, T_PLAN, 3)) * [1.0, 1.0, 0.05]
+    ctx = ScoringContext.from_scenes(scenes)
+    ref = score(ctx, torch.as_tensor(traj))
+    fast = score(ctx, torch.as_tensor(traj), fast=True)
+    f32 = score(ctx, torch.as_tensor(traj), sim_dtype=torch.float32)
+    for k in ref:
+        assert torch.equal(ref[k], fast[k]), k
+    for k in ("nc", "dac", "ddc", "ttc", "ttc_v2", "comfort", "lk", "hc", "ec"):
+        assert torch.equal(ref[k], f32[k]), k
+    assert torch.allclose(ref["pdms"], f32["pdms"], atol=1e-5)
+    assert 0.0 < float(ref["nc"].mean()) and float(ref["pdms"].std()) > 0.05  # the candidates do differ
+
+
+def test_scorer_runs_on_the_contexts_device():
+    """Tensors are created on the context's device (CUDA when given); CI checks the same code path
+    with an explicit CPU device, and CUDA against CPU where one is present."""
+    scenes = metric_cache(synthetic_scenes(2, seed=3, split="test"))
+    plans = torch.as_tensor(np.stack([s.future for s in scenes]), dtype=torch.float64)[:, None]
+    devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
+    base = score(ScoringContext.from_scenes(scenes), plans)
+    for dev in devices:
+        ctx = ScoringContext.from_scenes(scenes, device=dev)
+        assert all(v.device.type == dev.type for v in (ctx.agents, ctx.lanes["features"], ctx.centerline["start"]))
+        res = score(ctx, plans, return_states=True)
+        assert res["pdms"].device.type == dev.type and res.states["x"].device.type == dev.type
+        for k in base:
+            assert torch.allclose(base[k], res[k].cpu(), atol=1e-9), (dev, k)
