@@ -39,7 +39,7 @@ def metric_bars(rows: Mapping[str, Mapping[str, object]], path: Path | str, metr
     lo = min(_value(rows[n][m])[1] for n in names for m in metrics) * 100 if names and metrics else 0
     ax.set_ylim(max(0.0, lo - 10), 101)
     ax.set_ylabel("score x100")
-    ax.legend(fontsize=7, ncol=min(3, len(names)), loc="lower left", framealpha=0.9)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)  # beside, never over bars
     if title:
         ax.set_title(title)
     return save(fig, path)

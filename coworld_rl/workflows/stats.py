@@ -108,7 +108,8 @@ def markdown_table(stats: dict, metrics: Sequence[str] = ("nc", "dac", "ttc", "c
         cells = [name, str(st[metrics[0]]["n_seeds"])]
         for k in metrics:
             s = st[k]
-            cell = f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
+            spread = f" ± {100 * s['std']:.1f}" if s["n_seeds"] > 1 else ""  # one seed has no seed spread
+            cell = f"{100 * s['mean']:.1f}{spread} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
             cells.append(f"**{cell}**" if k == "pdms" else cell)
         if paper:
             p = paper.get(name, {}).get("pdms")
