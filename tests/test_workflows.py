@@ -155,6 +155,15 @@ def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage
     assert again["rows"]["pdms"]["pdms"]["mean"] == st["rows"]["pdms"]["pdms"]["mean"]
     with pytest.raises(ValueError, match="unknown gate"):
         sweep.SweepConfig(rewards="pdms,speed*(ep)")
+    # other settings: the stale trial folder is removed and the trial runs again
+    monkeypatch.undo()
+    from test_stage3 import use_fake_frozen_models
+
+    use_fake_frozen_models(monkeypatch)
+    cfg.rewards, cfg.seeds, cfg.rl.lr = "pdms", 1, 2e-4
+    sweep.run(cfg)
+    key = json.loads((tmp_path / "sweep" / "trials" / "pdms-s0" / "trial.json").read_text())["key"]
+    assert key["rl"]["lr"] == 2e-4
 
 
 def test_sweep_cli_takes_from():

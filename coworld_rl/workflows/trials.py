@@ -3,7 +3,8 @@ and keep those rows beside the trial so a re-run skips finished work.
 
 A finished trial is a folder with ``trial.json`` (``{"key": ..., "summary": ...}``) and
 ``scenes.csv`` (one row per scene, :func:`coworld_rl.eval.evaluate.write_csv`). The key is the
-JSON of everything that defines the trial; a different key re-runs it.
+JSON of everything that defines the trial; a different key deletes the folder and re-runs it (a
+folder without ``trial.json`` is an unfinished trial: it is left for the job to resume).
 """
 
 from __future__ import annotations
@@ -82,6 +83,11 @@ def run_trial(folder: Path, key: dict, work: Callable[[], Sequence[dict[str, Any
     if rows is not None:
         print(f"  {folder}: finished, skipped", flush=True)
         return rows
+    if (folder / "trial.json").is_file():  # finished with other settings: stale, start it afresh
+        import shutil
+
+        print(f"  {folder}: finished with other settings, re-running", flush=True)
+        shutil.rmtree(folder)
     rows = list(work())
     folder.mkdir(parents=True, exist_ok=True)
     write_csv(folder / "scenes.csv", rows)
