@@ -1,7 +1,7 @@
 """Faults a careful user would try, and what the library does with each (issue 12).
 
-FAULTS_TRIED faults are tried here (the count is asserted at the end of the file); in every one the
-data and the last good checkpoint survive and nothing is silently dropped or shrunk:
+25 faults are tried here (``test_zz_summary`` checks the count); in every one the data and the last
+good checkpoint survive and nothing is silently dropped or shrunk:
 
 * kills of real processes (SIGKILL, no clean-up) after a checkpoint and inside the checkpoint swap,
   for the shared trainer, the teachers and Stage 3: the resumed runs end bit-identical (weights and
@@ -178,6 +178,137 @@ def test_killed_jobs_resume_bit_exact(kill_data):
     assert ref["eval/ade"] == got["eval/ade"]
 
 
+# ============================================================================ trainer and checkpoints
+def _toy(tmp_path: Path, steps: int = 6, **kw):
+    cfg = OptimConfig(steps=steps, batch_size=8, lr=0.05, warmup_steps=0, log_every=2, ckpt_every=2, **kw)
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 1)
+
+    def batches(epoch):
+        g = torch.Generator().manual_seed(epoch)
+        for _ in range(3):
+            x = torch.randn(8, 3, generator=g)
+            yield x, x.sum(-1)
+
+    def loss(batch):
+        return {"loss_mse": ((model(batch[0]).squeeze(-1) - batch[1]) ** 2).mean()}
+
+    return model, cfg, batches, loss
+
+
+def test_resume_with_a_changed_config_is_refused_or_recorded(tmp_path):
+    model, cfg, batches, loss = _toy(tmp_path)
+    Trainer(model, cfg, tmp_path, stage="toy", config=cfg).fit(loss, batches)
+    changed = OptimConfig(**{**cfg.__dict__, "lr": 0.01, "steps": 8})
+    with pytest.raises(ConfigMismatch, match=r"lr 0\.05 -> 0\.01.*--optim.resume-override lr"):
+        Trainer(model, changed, tmp_path, stage="toy", config=changed)
+    tried()
+    allowed = OptimConfig(**{**changed.__dict__, "resume_override": ("lr",)})
+    Trainer(model, allowed, tmp_path, stage="toy", config=allowed).fit(loss, batches)
+    meta = json.loads((tmp_path / "checkpoint" / "meta.json").read_text())
+    assert meta["step"] == 8 and meta["resume_changes"][0]["changed"]["lr"] == [0.05, 0.01]
+    tried()
+
+
+def test_torn_metrics_line_and_stale_tmp_files(tmp_path):
+    model, cfg, batches, loss = _toy(tmp_path)
+    Trainer(model, cfg, tmp_path, stage="toy", config=cfg).fit(loss, batches)
+    with open(tmp_path / "metrics.jsonl", "a") as f:
+        f.write('{"step": 7, "lo')  # killed mid-write
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)  # a process that has exited
+    stale = [tmp_path / f".checkpoint.tmp-{pid}", tmp_path / f".config.json.tmp-{pid}"]
+    stale[0].mkdir()
+    stale[1].write_text("{")
+    longer = OptimConfig(**{**cfg.__dict__, "steps": 8})
+    with pytest.warns(UserWarning, match=r"metrics.jsonl: dropped a torn last line"):
+        Trainer(model, longer, tmp_path, stage="toy", config=longer).fit(loss, batches)
+    assert [r["step"] for r in read_metrics(tmp_path)] == [2, 4, 6, 8]
+    assert not any(p.exists() for p in stale)
+    tried(2)
+
+
+def test_damaged_trainer_state_missing_meta_and_full_disk(tmp_path, monkeypatch):
+    import errno
+
+    import coworld_rl.checkpoint as C
+
+    model, cfg, batches, loss = _toy(tmp_path)
+    Trainer(model, cfg, tmp_path / "a", stage="toy", config=cfg).fit(loss, batches)
+    pt = tmp_path / "a" / "checkpoint" / "trainer.pt"
+    pt.write_bytes(pt.read_bytes()[:200])
+    longer = OptimConfig(**{**cfg.__dict__, "steps": 8})
+    with pytest.raises(CheckpointError, match=r"trainer.pt: unreadable trainer state"):
+        Trainer(model, longer, tmp_path / "a", stage="toy", config=longer)
+    tried()
+    (tmp_path / "b").mkdir()
+    save_checkpoint(tmp_path / "b", state_dict={"x": torch.zeros(1)}, config={}, stage="s", step=1)
+    (tmp_path / "b" / "meta.json").unlink()
+    with pytest.raises(CheckpointError, match=r"b/meta.json: missing"):
+        find_checkpoint(tmp_path / "b")
+    tried()
+
+    def full_disk(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    good = load_checkpoint(tmp_path / "a" / "checkpoint").state_dict
+    monkeypatch.setattr(C, "save_file", full_disk)
+    with pytest.raises(OSError, match=r"cannot write checkpoint file .*model.safetensors: No space left") as e:
+        save_checkpoint(tmp_path / "a" / "checkpoint", state_dict={"weight": torch.ones(1, 3)}, config={}, stage="toy", step=9)
+    from coworld_rl.cli import one_line
+
+    assert "model.safetensors" in one_line(e.value) and "\n" not in one_line(e.value)
+    kept = load_checkpoint(tmp_path / "a" / "checkpoint").state_dict  # the last good checkpoint is untouched
+    assert all(torch.equal(good[k], kept[k]) for k in good) and not list((tmp_path / "a").glob(".checkpoint.tmp-*"))
+    tried()
+
+
+def test_nan_loss_is_skipped_then_stops_keeping_the_last_checkpoint(tmp_path):
+    model, cfg, batches, loss = _toy(tmp_path, steps=20, max_nonfinite=3)
+    calls = {"n": 0}
+
+    def poisoned(batch):
+        calls["n"] += 1
+        out = loss(batch)
+        if calls["n"] == 3 or calls["n"] >= 8:  # one NaN, then NaN for good
+            out["loss_mse"] = out["loss_mse"] * float("nan")
+        return out
+
+    tr = Trainer(model, cfg, tmp_path, stage="toy", config=cfg)
+    with pytest.warns(UserWarning, match="non-finite"), pytest.raises(TrainingDiverged, match=r"3 non-finite .* at step 7 .*\(step 6\)"):
+        tr.fit(poisoned, batches)
+    rows = read_metrics(tmp_path)
+    assert sum(r.get("skipped_nonfinite", 0) for r in rows) == 4
+    meta = json.loads((tmp_path / "checkpoint" / "meta.json").read_text())
+    assert meta["step"] == 6 and all(torch.isfinite(v).all() for v in load_checkpoint(tmp_path / "checkpoint").state_dict.values())
+    tried(2)
+
+
+def test_moved_and_copied_runs_keep_their_own_parents(tmp_path):
+    import shutil
+
+    a = tmp_path / "runA"
+    save_checkpoint(a / "stage2" / "checkpoint", state_dict={"w": torch.zeros(2)}, config={}, stage="stage2", step=1)
+    save_checkpoint(a / "stage3" / "checkpoint", state_dict={"w": torch.ones(2)}, config={}, stage="stage3", step=1,
+                    parent=a / "stage2" / "checkpoint")
+    assert json.loads((a / "stage3" / "checkpoint" / "meta.json").read_text())["parent"] == "../stage2/checkpoint"
+    b = tmp_path / "runB"
+    a.rename(b)  # moved
+    assert load_checkpoint(b / "stage3" / "checkpoint").meta["parent"] == str((b / "stage2" / "checkpoint").resolve())
+    c = tmp_path / "runC"
+    shutil.copytree(b, c)  # copied: points at its own copy, not the original
+    assert load_checkpoint(c / "stage3" / "checkpoint").meta["parent"] == str((c / "stage2" / "checkpoint").resolve())
+    save_checkpoint(c / "stage2" / "checkpoint", state_dict={"w": torch.full((2,), 5.0)}, config={}, stage="stage2", step=2)
+    with pytest.raises(CheckpointError, match=r"runC/stage3/checkpoint/meta.json: parent .*runC/stage2/checkpoint has different"):
+        load_checkpoint(c / "stage3" / "checkpoint")
+    meta = json.loads((b / "stage3" / "checkpoint" / "meta.json").read_text())  # an old meta: absolute, no checksum
+    meta.pop("parents")
+    meta["parent"] = "/old/place/stage2/checkpoint"
+    (b / "stage3" / "checkpoint" / "meta.json").write_text(json.dumps(meta))
+    assert load_checkpoint(b / "stage3" / "checkpoint").meta["parent"] == "/old/place/stage2/checkpoint"
+    tried(3)
+
+
 # ============================================================================ data: nothing lost
 def _collect_cfg(out: Path, **kw):
     from coworld_rl.envs.collect import CollectConfig
@@ -222,6 +353,72 @@ def test_smaller_data_set_than_manifest_is_an_error(tmp_path):
     with pytest.raises(SceneValidationError, match="counts"):
         load_scenes(cfg.out, "train")
     tried()
+
+
+def test_positions_of_1e9_in_a_shard_name_the_file_and_field(tmp_path):
+    from coworld_rl.data import read_shard, write_shard
+    from coworld_rl.testing import synthetic_scenes
+    from coworld_rl.types import SceneValidationError
+
+    path = tmp_path / "train-00000.npz"
+    write_shard(path, synthetic_scenes(2))
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["agents"][1, 5, 0, 0] = 1e9
+    np.savez(path, **arrays)
+    with pytest.raises(SceneValidationError, match=r"train-00000.npz: scene 1: .*field 'agents' holds 1e\+09"):
+        read_shard(path)
+    tried()
+
+
+def _fake_command(monkeypatch, exc: BaseException):
+    import types
+
+    from coworld_rl import cli
+
+    mod = types.ModuleType("fake_cmd")
+
+    def main(argv):
+        raise exc
+
+    mod.main = main
+    monkeypatch.setitem(sys.modules, "fake_cmd", mod)
+    monkeypatch.setitem(cli.COMMANDS, "boom", ("fake_cmd:main", "raises"))
+    return cli
+
+
+def test_cli_errors_are_one_line_unless_debug(monkeypatch, capsys):
+    import errno
+
+    cases = [CheckpointError("/r/stage3/checkpoint/trainer.pt: unreadable trainer state (truncated or corrupted)"),
+             OSError(errno.ENOSPC, "No space left on device", "/r/stage3/checkpoint/model.safetensors"),
+             ValueError("RLConfig.lr must be > 0, got -1.0")]
+    for exc in cases:
+        cli = _fake_command(monkeypatch, exc)
+        assert cli.main(["boom"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err and err.startswith("coworld-rl boom: ")
+        assert ("trainer.pt" in err) or ("model.safetensors: No space left" in err) or ("RLConfig.lr" in err)
+        tried()
+    with pytest.raises(ValueError, match="RLConfig.lr"):  # --debug: the traceback
+        cli.main(["boom", "--debug"])
+    cli = _fake_command(monkeypatch, KeyError("a bug"))
+    with pytest.raises(KeyError):  # not an input error: the traceback stays
+        cli.main(["boom"])
+
+
+def test_readme_bool_flags_and_rl_lr_validation():
+    from coworld_rl.config import cli
+    from coworld_rl.envs.collect import PRESETS as COLLECT
+    from coworld_rl.rl.train import PRESETS as RL
+    from coworld_rl.rl.train import RLConfig
+
+    assert cli(RL, ["--reward.use-dac", "False"]).reward.use_dac is False  # the README's own flag
+    assert cli(RL, ["--reward.use-dac=true"]).reward.use_dac is True
+    assert cli(COLLECT, ["--no-filter"]).filter is False and cli(COLLECT, ["--filter", "False"]).filter is False
+    with pytest.raises(ValueError, match="RLConfig.lr must be > 0, got -1"):
+        RLConfig(lr=-1.0)
+    tried(2)
 
 
 def _children(pid: int) -> set[int]:
@@ -281,6 +478,24 @@ def test_killing_collect_kills_its_pool_workers(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+FAULT_TESTS = {name for name, f in dict(globals()).items() if name.startswith("test_") and "tried(" in
+               __import__("inspect").getsource(f)}
+RAN: set[str] = set()
+
+
+@pytest.fixture(autouse=True)
+def _record(request):
+    yield
+    RAN.add(request.node.name)
+
+
+def test_zz_summary():
+    """Runs last: with every fault test run, the count in the module doc holds."""
+    if not FAULT_TESTS <= RAN:
+        pytest.skip("only part of the file ran")
+    assert FAULTS_TRIED == int(__doc__.split("faults are tried")[0].split()[-1])
 
 
 if __name__ == "__main__":
