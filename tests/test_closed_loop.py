@@ -48,3 +48,32 @@ def test_config_errors():
         cl.ClosedLoopConfig(episodes=0)
     with pytest.raises(ValueError, match="families"):
         cl.ClosedLoopConfig(families=("mars",))
+
+
+def test_sb3_baseline_saves_safetensors_and_plans(tmp_path):
+    import numpy as np
+    import torch
+
+    from coworld_rl.baselines import sb3
+    from coworld_rl.data import collate
+    from coworld_rl.envs.planning import PlanningEnv, to_observation
+    from coworld_rl.models.registry import planner_from_checkpoint
+
+    cfg = sb3.SB3Config(algo="ppo", out=tmp_path, steps=8, n_steps=8, batch_size=8, hidden=8, families=("highway",),
+                        horizon_s=1.0, ckpt_every=4, progress=False)
+    ckpt = sb3.train(cfg)
+    assert (ckpt / "model.safetensors").is_file() and not list(ckpt.glob("*.zip"))
+    planner = planner_from_checkpoint(ckpt)
+    model, _, meta = sb3.load_model(ckpt)
+    assert meta["step"] == 8
+    for k, v in model.policy.state_dict().items():
+        torch.testing.assert_close(v, planner.model.policy.state_dict()[k])
+    obs, _ = PlanningEnv(family="highway", variant="plain", horizon_s=1.0).reset(seed=10_000_001)
+    o = to_observation(obs)
+    plan = planner.plan(collate([o]))
+    assert plan.shape == (1, 8, 3) and torch.isfinite(plan).all()
+    # a zero residual is the constant-velocity plan
+    cv = sb3.to_plan(np.zeros((1, 24)), np.array([o.speed]))
+    np.testing.assert_allclose(cv[0, :, 0], o.speed * np.arange(1, 9) * 0.5, rtol=1e-6)
+    # resume: a finished run only re-saves
+    assert sb3.train(sb3.SB3Config(**{**cfg.__dict__, "resume": True})) == ckpt
