@@ -1,6 +1,6 @@
 """Closed-loop evaluation: planners drive :class:`~coworld_rl.envs.planning.PlanningEnv` on held-out seeds.
 
-    coworld-rl eval --closed-loop --episodes 4 --planner constant-velocity,pdm-closed,log-replay,RUN/stage3 --out DIR
+    coworld-rl eval --closed-loop --episodes 4 [--planner all|constant-velocity,pdm-closed,log-replay,RUN/stage3] --out DIR
 
 Every family gets ``--episodes`` episodes on the TEST seed range (``seed_start + i``; variants taken
 in turn), the same seeds for every planner. Planners (``--planner``, comma-separated):
@@ -58,8 +58,11 @@ TABLE_COLUMNS = (("collision", "coll. %"), ("offroad", "off-road %"), ("completi
 class ClosedLoopConfig:
     """``coworld-rl eval --closed-loop`` options."""
 
-    planner: str = "constant-velocity"
-    """Comma-separated: ``log-replay``, ``constant-velocity``, ``pdm-closed``, checkpoint / run directories."""
+    planner: str = "all"
+    """Comma-separated: ``log-replay``, ``constant-velocity``, ``pdm-closed``, checkpoint / run
+    directories; ``all`` = the three reference planners plus every planner run found in ``runs``."""
+    runs: str = "runs/tiny"
+    """Where ``all`` looks for planner runs (``stage2``, ``stage3``, ``rl``, ``rl-closed``, ``sb3-ppo``, ``sb3-sac``)."""
     episodes: int = 4
     """Episodes per family."""
     families: tuple[str, ...] = SCENARIO_FAMILIES
@@ -273,11 +276,26 @@ def _open_loop_pdms(out: Path) -> float | None:
         return None
 
 
+RUN_PLANNERS = ("stage2", "stage3", "rl", "rl-closed", "sb3-ppo", "sb3-sac")
+
+
+def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
+    """The ``--planner`` entries; ``all`` expands to the reference planners and the runs found."""
+    specs = []
+    for s in (x.strip() for x in cfg.planner.split(",")):
+        if s == "all":
+            specs += ["log-replay", "constant-velocity", "pdm-closed"]
+            specs += [str(Path(cfg.runs) / r) for r in RUN_PLANNERS if (Path(cfg.runs) / r / "checkpoint" / "meta.json").exists()]
+        elif s:
+            specs.append(s)
+    return specs
+
+
 def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
     import torch
 
     torch.set_num_threads(cfg.threads)
-    specs = [s.strip() for s in cfg.planner.split(",") if s.strip()]
+    specs = planner_specs(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     references: dict = {}
