@@ -89,6 +89,9 @@ class PPOConfig:
     """Gradient-norm clip (actor and critic separately)."""
     critic_warmup: int = 1
     """First iterations that train only the critic (a random critic gives random advantages)."""
+    target_kl: float = 0.0
+    """Stop an iteration's epochs once a minibatch's approx_kl (k3, per row and step) exceeds this
+    (DPPO's ``target_kl``; 0 = off)."""
 
     def __post_init__(self) -> None:
         for name in ("gamma", "lmbda", "gamma_denoise"):
@@ -99,7 +102,8 @@ class PPOConfig:
         for name in ("epochs", "minibatch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup"):
+        for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup",
+                     "target_kl"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -168,7 +172,10 @@ class ClosedLoopConfig:
 
 
 def tiny() -> ClosedLoopConfig:
-    return ClosedLoopConfig()
+    """The measured 2-core budget (a few minutes per seed): 3 iterations of 24 env steps, 10 s episodes,
+    in-process collection (spawning workers costs minutes on 2 loaded cores)."""
+    return ClosedLoopConfig(workers=0, iterations=3, frames_per_batch=24, env_kwargs='{"horizon_s": 10}',
+                            ppo=PPOConfig(lr=1e-4, epochs=3, minibatch=12, critic_warmup=0))
 
 
 def full() -> ClosedLoopConfig:
@@ -394,7 +401,10 @@ def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: Ten
     actor_params = [p for p in loss_module.chain_loss.policy.actor.parameters() if p.requires_grad]
     critic_params = list(loss_module.critic.parameters())
     sums: dict[str, list[float]] = {}
+    stop = False
     for _ in range(cfg.ppo.epochs):
+        if stop:
+            break
         order = torch.randperm(td.batch_size[0], generator=generator)
         for start in range(0, len(order), cfg.ppo.minibatch):
             mb = td[order[start:start + cfg.ppo.minibatch]]
@@ -408,7 +418,12 @@ def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: Ten
                 sums.setdefault(k, []).append(float(v.detach()))
             sums.setdefault("grad_norm_actor", []).append(float(gn_a))
             sums.setdefault("grad_norm_critic", []).append(float(gn_c))
-    return {f"train/{k}": sum(v) / len(v) for k, v in sums.items()}
+            if cfg.ppo.target_kl and not critic_only and float(out["approx_kl"]) > cfg.ppo.target_kl:
+                stop = True
+                break
+    logs = {f"train/{k}": sum(v) / len(v) for k, v in sums.items()}
+    logs["train/minibatches"] = float(len(sums["grad_norm_critic"]))
+    return logs
 
 
 # ----------------------------------------------------------------------------------- checkpoints
