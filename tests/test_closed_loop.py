@@ -27,6 +27,7 @@ def test_episode_score_gates_and_weights():
     assert cl.episode_score(row) == pytest.approx((5 + 5 + 1) / 12)
     assert cl.episode_score(dict(row, at_fault=True)) == 0.0
     assert cl.episode_score(dict(row, offroad=True)) == 0.0
+    assert cl.episode_score(dict(row, completion=0.1)) == 0.0  # standing still does not pay
 
 
 def test_eval_closed_loop_command_writes_json_and_table(tmp_path):

@@ -19,10 +19,12 @@ Per episode (``episodes`` rows of ``closed_loop.json``): steps, return, mean ste
 at-fault collision, off-road, goal reached, progress (m along the route), route completion, the
 fraction of steps whose plan passed ``ttc`` and ``comfort``, and the closed-loop score::
 
-    score = [no at-fault collision] * [no off-road] * (5 * completion + 5 * ttc_frac + 2 * comfort_frac) / 12
+    score = [no at-fault collision] * [no off-road] * [completion >= 0.2]
+            * (5 * completion + 5 * ttc_frac + 2 * comfort_frac) / 12
 
-(nuPlan's closed-loop score in spirit: multipliers for at-fault collisions and the drivable area, a
-weighted average of progress, TTC and comfort). ``completion`` is 1 when the route's goal is
+(nuPlan's closed-loop score in spirit: multipliers for at-fault collisions, the drivable area and
+"ego is making progress", a weighted average of progress, TTC and comfort; without the progress
+multiplier a planner that stands still would score 7/12). ``completion`` is 1 when the route's goal is
 reached, else ``min(1, progress / expert progress)`` where the expert progress is that of the
 expert IDM/MOBIL driving itself on the same seed and horizon (``reference`` in the JSON). The
 summary has the means overall and per family (rates for the booleans).
@@ -201,9 +203,13 @@ def run_episode(driver: Driver, family: str, variant: str, seed: int, horizon_s:
     return row
 
 
+MIN_PROGRESS = 0.2
+"""nuPlan's "ego is making progress" multiplier: a route completion below this scores 0."""
+
+
 def episode_score(row: dict) -> float:
     """nuPlan-style closed-loop score of one episode (module doc)."""
-    gate = (0.0 if row["at_fault"] else 1.0) * (0.0 if row["offroad"] else 1.0)
+    gate = (0.0 if row["at_fault"] else 1.0) * (0.0 if row["offroad"] else 1.0) * float(row["completion"] >= MIN_PROGRESS)
     return gate * (5 * row["completion"] + 5 * row["ttc"] + 2 * row["comfort"]) / 12
 
 
