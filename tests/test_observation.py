@@ -22,7 +22,7 @@ def _pair():
     """Two scenes (same map and ego state kinds) whose futures differ: one keeps the lane, one
     changes lane; the agents move differently after t0."""
     a = synthetic_scene(3, image_size=32, lane_change=0)
-    b = synthetic_scene(4, image_size=32, lane_change=-1, n_agents=3)
+    b = synthetic_scene(4, image_size=32, lane_change=-1, n_agents=3, speed=15.0)
     return a, b
 
 
