@@ -28,7 +28,8 @@ Distributed: under ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1) the trai
 process group (gloo on CPU, nccl on GPU), wraps the loss in DistributedDataParallel and gives each
 rank a rank-strided slice of every global batch (``batch_size`` stays the global batch and must
 divide by N); logged losses are averaged over ranks, and rank 0 alone logs and checkpoints.
-Ranks share the seed, so resume works the same way.
+Each rank offsets the torch seed (and every tracked generator) by its rank, and every rank's RNG
+state is gathered into ``trainer.pt``, so a resumed DDP run draws the same noise.
 """
 
 
@@ -327,6 +328,10 @@ class Trainer:
             clean_stale_tmp(self.run_dir)
         self._barrier()
         resumed = resume and (self.ckpt_dir / "trainer.pt").is_file()
+        if self.world_size > 1:  # each rank draws its own noise (its own slice of every batch)
+            torch.manual_seed(torch.initial_seed() + self.rank)
+            for g in self.generators.values():
+                g.manual_seed(g.initial_seed() + self.rank)
         if resumed:
             self._resume()
         if self.rank == 0:
@@ -366,7 +371,10 @@ class Trainer:
         self.batch_in_epoch = int(state.get("batch_in_epoch", 0))
         self.window = {k: v.tolist() for k, v in state.get("window", {}).items()}
         self.final_eval_done = bool(int(state.get("final_eval_done", 0)))
-        if isinstance(state.get("rng"), dict):
+        ranks = state.get("rng_ranks") or []
+        if len(ranks) == self.world_size > 1:
+            set_rng_state(ranks[self.rank], self.generators, str(self.ckpt_dir / "trainer.pt"))
+        elif isinstance(state.get("rng"), dict):
             set_rng_state(state["rng"], self.generators, str(self.ckpt_dir / "trainer.pt"))
         elif "rng" in state:  # an older trainer.pt: the torch CPU state only
             torch.set_rng_state(state["rng"])
@@ -378,8 +386,14 @@ class Trainer:
     def save(self) -> Path | None:
         """Write the checkpoint (rank 0; other ranks wait for it)."""
         path = None
+        rng_ranks = []
+        if self.world_size > 1:  # every rank's RNG, so a resumed DDP run draws what it would have
+            import torch.distributed as dist
+
+            rng_ranks = [None] * self.world_size
+            dist.all_gather_object(rng_ranks, rng_state(self.generators))
         if self.rank == 0:
-            state = {"optim": self.optim.state_dict(), "step": torch.tensor(self.step), "epoch": torch.tensor(self.epoch),
+            state = {"rng_ranks": rng_ranks, "optim": self.optim.state_dict(), "step": torch.tensor(self.step), "epoch": torch.tensor(self.epoch),
                      "batch_in_epoch": torch.tensor(self.batch_in_epoch), "rng": rng_state(self.generators),
                      "window": {k: torch.tensor(v, dtype=torch.float64) for k, v in self.window.items()},
                      "final_eval_done": torch.tensor(int(self.final_eval_done))}
