@@ -90,9 +90,9 @@ def old_iteration(policy, loss_module, optim, feats_all, scenes, futures, b, g, 
 
 
 def main(argv=None) -> int:
-    from coworld_rl.rl.train import RLConfig
+    from coworld_rl.rl.train import RLConfig, tiny
 
-    d = RLConfig()
+    d = tiny()  # the new loop's defaults are the tiny preset's
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--stage3", default="")
     ap.add_argument("--data", default="")
