@@ -133,17 +133,17 @@ def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage
     tmp_path, data = fake_stage3
     rl = RLConfig(subset="all", iterations=1, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
                   sde=SDEConfig(steps=4), feature_batch=8)
-    cfg = sweep.SweepConfig(rewards="pdms,collision-only,nc*(ep)", seeds=2, start=tmp_path / "runs" / "stage3", data=data,
+    cfg = sweep.SweepConfig(rewards="pdms,nc*(ep)", seeds=2, start=tmp_path / "runs" / "stage3", data=data,
                             out=tmp_path / "sweep", rl=rl, bootstrap=200)
     st = sweep.run(cfg)
-    assert list(st["rows"]) == ["w/o RL (start)", "pdms", "collision-only", "nc*(ep)"]
+    assert list(st["rows"]) == ["w/o RL (start)", "pdms", "nc*(ep)"]
     assert st["rows"]["pdms"]["pdms"]["n_seeds"] == 2 and st["rows"]["pdms"]["pdms"]["n_scenes"] == 6
     out = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
-    assert set(out["rows"]["collision-only"]) >= {"nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"}
+    assert set(out["rows"]["nc*(ep)"]) >= {"nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"}
     md = (tmp_path / "sweep" / "sweep.md").read_text()
     from coworld_rl.workflows.trials import has_split
 
-    assert "| collision-only | 2 |" in md and ("Chosen on `val`" if has_split(data, "val") else "No `val` split") in md
+    assert "| nc*(ep) | 2 |" in md and ("Chosen on `val`" if has_split(data, "val") else "No `val` split") in md
     assert (tmp_path / "sweep" / "plots" / "sweep.png").stat().st_size > 5000
     assert (tmp_path / "sweep" / "trials" / f"{sweep.slug('nc*(ep)')}-s1" / "rl" / "checkpoint").is_dir()
 
