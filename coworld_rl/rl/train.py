@@ -128,6 +128,9 @@ class RLConfig:
         for name in ("iterations", "scenes_per_iter", "group_size", "inner_epochs", "minibatch_scenes", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"RLConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("lr", "grad_clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RLConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.group_size < 2:
             raise ValueError(f"RLConfig.group_size must be >= 2 for group-relative advantages, got {self.group_size}")
         if self.subset not in SUBSETS:
