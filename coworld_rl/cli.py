@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain stage3": ("coworld_rl.pretrain.stage3:main", "train the HMEF diffusion planner (Stage 3)"),
     "generate": ("coworld_rl.pretrain.generate:main", "world-model strips and GIFs for test scenes"),
     "rl": ("coworld_rl.rl.train:main", "RL fine-tuning of the HMEF denoising chain"),
+    "rl-report": ("coworld_rl.rl.report:main", "w/o vs w/ RL over RL seeds, with a paired episode-clustered bootstrap"),
     "baseline sb3": ("coworld_rl.baselines.sb3:main", "stable-baselines3 PPO/SAC baseline trained in PlanningEnv"),
     "quickstart": ("coworld_rl.quickstart:main", "the whole pipeline on a preset, ending in a PDMS table"),
     "sweep": ("coworld_rl.workflows.sweep:main", "reward-ablation sweep: RL for every reward variant x seed, table + plot"),

@@ -111,7 +111,7 @@ def _eval(cfg: QuickstartConfig, folder: str, planner: str) -> None:
 
 def results_table(out: Path) -> tuple[str, dict]:
     """Table 1 / Table 2 rows from every ``OUT/eval/*/summary.json`` that exists."""
-    from coworld_rl.eval.tables import table1, table2
+    from coworld_rl.eval.tables import PRIVILEGED_NOTE, row_name, table1, table2
 
     rows, found = [], {}
     for name, folder, _ in ROWS:
@@ -123,12 +123,19 @@ def results_table(out: Path) -> tuple[str, dict]:
         metrics = dict(summary["overall"])
         if extras.is_file():
             metrics.update(json.loads(extras.read_text())["overall"])
+        name = row_name(name, bool(summary.get("privileged")))
         rows.append((name, metrics))
-        found[name] = {"count": summary["count"], **metrics}
+        found[name] = {"count": summary["count"], "episodes": summary.get("episodes"),
+                       "pdms_ci95": summary.get("pdms_ci95"), **metrics}
     n = next(iter(found.values()))["count"] if found else 0
-    text = (f"Tiny-preset results on the challenging test split ({n} scenes), values x100.\n\n"
+    episodes = next(iter(found.values())).get("episodes") if found else None
+    ci = "\n".join(f"- {name}: PDMS 95% interval [{100 * r['pdms_ci95'][0]:.1f}, {100 * r['pdms_ci95'][1]:.1f}]"
+                   for name, r in found.items() if r.get("pdms_ci95"))
+    where = f"{n} scenes" + (f" from {episodes} episodes" if episodes else "")
+    text = (f"Tiny-preset results on the challenging test split ({where}), values x100.\n\n"
             "## Table 1 layout (NAVSIM v1, PDMS)\n\n" + table1(rows)
-            + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n" + table2(rows) + "\n")
+            + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n" + table2(rows)
+            + f"\n\n{PRIVILEGED_NOTE}\n" + (f"\nEpisode-clustered bootstrap intervals:\n\n{ci}\n" if ci else ""))
     return text, found
 
 
