@@ -34,7 +34,7 @@ import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, ClassVar, Sequence
 
 import torch
 
@@ -49,33 +49,45 @@ EXTRA_KEYS = ("ep_v2", "ttc_v2", "tlc", "epdms_star", "progress")
 
 
 @dataclass
-class EvalConfig:
-    """``coworld-rl eval`` options."""
+class SplitJobConfig:
+    """Options shared by the commands that score scenes of one split (``eval``, ``score``);
+    ``COMMAND`` names the command in the one-line errors."""
 
-    planner: str = "log-replay"
-    """``log-replay``, ``constant-velocity``, ``pdm-closed``, or a checkpoint / run directory."""
+    COMMAND: ClassVar[str] = "eval"
+
     data: str = "data/tiny"
     """Data directory written by ``coworld-rl collect`` (manifest.json + shards)."""
     split: str = "test"
     """``train``, ``val`` or ``test`` (choose settings on ``val``; ``test`` is for the final rows)."""
     out: str = "runs/eval"
     """Output directory (created)."""
+    batch_size: int = 64
+    """Scenes scored (and, with a planner, planned) at once."""
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ValueError(f"{self.COMMAND}: split must be one of {SPLITS}, got {self.split!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"{self.COMMAND}: batch_size must be >= 1, got {self.batch_size}")
+
+
+@dataclass
+class EvalConfig(SplitJobConfig):
+    """``coworld-rl eval`` options."""
+
+    planner: str = "log-replay"
+    """``log-replay``, ``constant-velocity``, ``pdm-closed``, or a checkpoint / run directory."""
     subset: str = "challenging"
     """``challenging`` (NAVSIM-style filtered scenes, the default) or ``all``."""
-    batch_size: int = 64
-    """Scenes planned and scored at once."""
     limit: int = 0
     """Score at most this many scenes (0 = all)."""
     device: str = "cpu"
     """Device for checkpoint planners (the scorer runs on CPU)."""
 
     def __post_init__(self) -> None:
-        if self.split not in SPLITS:
-            raise ValueError(f"eval: split must be one of {SPLITS}, got {self.split!r}")
+        super().__post_init__()
         if self.subset not in ("challenging", "all"):
             raise ValueError(f"eval: subset must be 'challenging' or 'all', got {self.subset!r}")
-        if self.batch_size < 1:
-            raise ValueError(f"eval: batch_size must be >= 1, got {self.batch_size}")
         if self.limit < 0:
             raise ValueError(f"eval: limit must be >= 0, got {self.limit}")
 

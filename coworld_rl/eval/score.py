@@ -16,39 +16,30 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
 
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json, load_scenes
-from coworld_rl.types import SPLITS, T_PLAN
+from coworld_rl.eval.evaluate import SplitJobConfig
+from coworld_rl.types import T_PLAN
 
 
 @dataclass
-class ScoreConfig:
+class ScoreConfig(SplitJobConfig):
     """``coworld-rl score`` options."""
+
+    COMMAND: ClassVar[str] = "score"
 
     trajectories: str = ""
     """``.npz`` with ``scene_ids (B,)`` and ``trajectories (B, T, 3)`` or ``(B, G, T, 3)``."""
-    data: str = "data/tiny"
-    """Data directory written by ``coworld-rl collect``."""
-    split: str = "test"
-    """Split holding the scenes (``train``, ``val`` or ``test``)."""
     out: str = "runs/score"
-    """Output directory (created)."""
     name: str = ""
     """Row name in summary.json / tables.md (default: the npz file's stem)."""
-    batch_size: int = 64
-    """Scenes scored at once."""
     device: str = "cpu"
     """Scorer device (``cpu`` or ``cuda``)."""
-
-    def __post_init__(self) -> None:
-        if self.split not in SPLITS:
-            raise ValueError(f"score: split must be one of {SPLITS}, got {self.split!r}")
-        if self.batch_size < 1:
-            raise ValueError(f"score: batch_size must be >= 1, got {self.batch_size}")
 
 
 def tiny() -> ScoreConfig:
