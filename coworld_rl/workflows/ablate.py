@@ -28,7 +28,7 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, ClassVar
 
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
@@ -56,15 +56,13 @@ PAPER: dict[str, dict[str, dict[str, float]]] = {
 
 
 @dataclass
-class AblateConfig:
+class AblateConfig(trials.TableJobConfig):
     """One of the paper's ablation tables, with training seeds."""
+
+    SELECT_ON: ClassVar[tuple[str, ...]] = ("", "val", "test", "train")
 
     table: str = "steps"
     """``experts`` (Table 4), ``planner`` (Table 5), ``steps`` (Table 6) or ``seeds`` (appendix); positional."""
-    seeds: int = 2
-    """Training seeds per row (0 .. seeds-1)."""
-    data: Path = Path("data/tiny")
-    """Scene data directory."""
     out: Path = Path("runs/tiny/ablate")
     """Ablation folder (trials, tables, plots)."""
     teachers: Path = Path("runs/tiny/teachers")
@@ -81,26 +79,14 @@ class AblateConfig:
     """``steps`` table: Euler denoising steps at inference."""
     inference_seeds: str = "42,1,2,3,4,5"
     """``seeds`` table: inference-noise seeds (the paper's six)."""
-    split: str = "test"
-    """Split the table scores."""
-    select_on: str = "val"
-    """Split on which the row choice is made and reported (``""`` skips; skipped too when the data has no such split)."""
-    eval_limit: int = 0
-    """Score at most this many scenes per split (0 = all)."""
-    bootstrap: int = 2000
-    """Bootstrap replicates."""
-    threads: int = 1
-    """torch threads of every trial."""
     device: str = "cpu"
     """Torch device."""
 
     def __post_init__(self) -> None:
-        self.data, self.out, self.teachers, self.stage1, self.stage2 = (
-            Path(p) for p in (self.data, self.out, self.teachers, self.stage1, self.stage2))
+        super().__post_init__()
+        self.teachers, self.stage1, self.stage2 = (Path(p) for p in (self.teachers, self.stage1, self.stage2))
         if self.table not in TABLES:
             raise ValueError(f"AblateConfig.table must be one of {TABLES}, got {self.table!r}")
-        if self.seeds < 1:
-            raise ValueError(f"AblateConfig.seeds must be >= 1, got {self.seeds}")
         for name in ("denoise_steps", "inference_seeds"):
             try:
                 vals = [int(v) for v in getattr(self, name).split(",")]
@@ -108,8 +94,6 @@ class AblateConfig:
                 raise ValueError(f"AblateConfig.{name} must be comma-separated integers, got {getattr(self, name)!r}") from None
             if name == "denoise_steps" and min(vals) < 1:
                 raise ValueError(f"AblateConfig.denoise_steps must be >= 1, got {vals}")
-        if self.split not in ("val", "test") or self.select_on not in ("", "val", "test", "train"):
-            raise ValueError(f"AblateConfig: split must be val|test and select_on ''|val, got {self.split!r}, {self.select_on!r}")
 
     def ints(self, name: str) -> list[int]:
         return [int(v) for v in getattr(self, name).split(",")]

@@ -41,48 +41,32 @@ from coworld_rl.workflows import stats, trials
 
 
 @dataclass
-class SweepConfig:
+class SweepConfig(trials.TableJobConfig):
     """RL for every reward variant × training seed from one start checkpoint."""
 
     rewards: str = "pdms,ep-heavy,collision-only"
     """Comma-separated reward variants (``coworld_rl.rewards.shaping.VARIANTS``) or formulas such as ``nc*dac*(2*ep+ttc)``."""
     seeds: int = 3
-    """Training seeds per variant (0 .. seeds-1)."""
     start: Path = Path("runs/tiny/stage3")
     """Start checkpoint (a Stage 3 run or checkpoint folder); ``--from`` on the command line."""
-    data: Path = Path("data/tiny")
-    """Scene data directory."""
     out: Path = Path("runs/tiny/sweep")
     """Sweep folder: ``trials/``, ``sweep.json``, ``sweep.md``, ``plots/``."""
     rl: RLConfig = field(default_factory=rl_tiny)
     """RL settings of every trial (``--rl.iterations 10``); ``stage3``, ``data``, ``out``, ``seed``, ``reward`` are set per trial."""
-    split: str = "test"
-    """Split the table scores."""
-    select_on: str = "val"
-    """Split on which the best variant is named (``""`` skips; skipped too when the data has no such split)."""
-    eval_limit: int = 0
-    """Score at most this many scenes (0 = all)."""
     rl_check_scenes: int = 8
     """Test scenes of the RL job's own before/after check (the sweep scores every trial itself)."""
-    bootstrap: int = 2000
-    """Bootstrap replicates of the intervals."""
     ray_address: str = ""
     """``""`` in-process; ``local`` a local Ray instance; ``HOST:PORT`` a Ray cluster (Ray Tune trials)."""
     ray_cpus_per_trial: float = 1.0
     """CPUs Ray reserves per trial."""
-    threads: int = 1
-    """torch threads per trial."""
 
     def __post_init__(self) -> None:
-        self.start, self.data, self.out = Path(self.start), Path(self.data), Path(self.out)
-        if self.seeds < 1:
-            raise ValueError(f"SweepConfig.seeds must be >= 1, got {self.seeds}")
+        super().__post_init__()
+        self.start = Path(self.start)
         if not self.variants():
             raise ValueError(f"SweepConfig.rewards names no variant: {self.rewards!r}")
         for v in self.variants():
             reward_config(v)  # a bad name or formula fails here, before any training
-        if self.split not in ("val", "test") or self.select_on not in ("", "val", "test"):
-            raise ValueError(f"SweepConfig: split must be val|test and select_on ''|val|test, got {self.split!r}, {self.select_on!r}")
         if self.bootstrap < 100:
             raise ValueError(f"SweepConfig.bootstrap must be >= 100, got {self.bootstrap}")
 

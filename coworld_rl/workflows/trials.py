@@ -11,11 +11,48 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, ClassVar, Sequence
 
 from coworld_rl.checkpoint import to_jsonable
 from coworld_rl.data import atomic_write_json, load_scenes, resolve_subset
+
+
+@dataclass
+class TableJobConfig:
+    """Options every table of trained trials shares (``sweep``, ``ablate``): seeds, data, the
+    scored split and the choice split, bootstrap, threads. ``SELECT_ON`` lists the allowed
+    ``select_on`` values of the subclass."""
+
+    SELECT_ON: ClassVar[tuple[str, ...]] = ("", "val", "test")
+
+    seeds: int = 2
+    """Training seeds per row (0 .. seeds-1)."""
+    data: Path = Path("data/tiny")
+    """Scene data directory."""
+    out: Path = Path("runs/tiny/table")
+    """Job folder (trials, tables, plots)."""
+    split: str = "test"
+    """Split the table scores."""
+    select_on: str = "val"
+    """Split on which the best row is chosen and reported (``""`` skips; skipped too when the data has no such split)."""
+    eval_limit: int = 0
+    """Score at most this many scenes per split (0 = all)."""
+    bootstrap: int = 2000
+    """Bootstrap replicates of the intervals."""
+    threads: int = 1
+    """torch threads of every trial."""
+
+    def __post_init__(self) -> None:
+        self.data, self.out = Path(self.data), Path(self.out)
+        name = type(self).__name__
+        if self.seeds < 1:
+            raise ValueError(f"{name}.seeds must be >= 1, got {self.seeds}")
+        if self.split not in ("val", "test") or self.select_on not in self.SELECT_ON:
+            allowed = "|".join(v or "''" for v in self.SELECT_ON)
+            raise ValueError(f"{name}: split must be val|test and select_on {allowed}, "
+                             f"got {self.split!r}, {self.select_on!r}")
 
 
 def eval_scenes(data: Path | str, split: str, subset: str = "auto", limit: int = 0):
