@@ -10,6 +10,12 @@ lanes, agents, command) and the reward parts. The plan is the constant-velocity 
 is outside the timer; an episode that crashes is restarted on the next seed). The ratio is
 env time per step over raw time per step (target <= 1.3). CPU time (``process_time``) is reported
 beside wall time since the machine is shared; the load average is printed.
+
+``--compare`` also runs the env without its exact per-episode shortcuts (the renderer's near-road
+grid and box windows, ``TopDownRenderer.cache_road``; the ttc circumradius prefilter,
+``planning.TTC_PREFILTER``), interleaved seed by seed with the other two loops so that the load
+of a shared machine falls on all three alike, and checks that both give the same observations
+and rewards.
 """
 
 from __future__ import annotations
@@ -52,7 +58,7 @@ def raw(family: str, variant: str, seeds: list[int], steps: int) -> tuple[float,
     return wall, cpu, n
 
 
-def env(family: str, variant: str, seeds: list[int], steps: int) -> tuple[float, float, int]:
+def env(family: str, variant: str, seeds: list[int], steps: int, trace: list | None = None) -> tuple[float, float, int]:
     from coworld_rl.envs.planning import PlanningEnv
 
     e = PlanningEnv(family=family, variant=variant)
@@ -63,13 +69,29 @@ def env(family: str, variant: str, seeds: list[int], steps: int) -> tuple[float,
         for _ in range(steps):
             plan = _cv(obs)
             w, c = time.perf_counter(), time.process_time()
-            obs, _, term, trunc, _ = e.step(plan)
+            obs, r, term, trunc, _ = e.step(plan)
             wall += time.perf_counter() - w
             cpu += time.process_time() - c
             n += 1
+            if trace is not None:
+                trace.append((r, {k: np.array(v) for k, v in obs.items()}))
             if term or trunc:
                 break
     return wall, cpu, n
+
+
+def shortcuts(on: bool) -> None:
+    """Switch the env's exact per-episode shortcuts (module doc) on or off."""
+    from coworld_rl.envs import planning
+    from coworld_rl.envs.render import TopDownRenderer
+
+    TopDownRenderer.cache_road = on
+    planning.TTC_PREFILTER = on
+
+
+def _same(a: list, b: list) -> bool:
+    return len(a) == len(b) and all(ra == rb and all(np.array_equal(oa[k], ob[k]) for k in oa)
+                                    for (ra, oa), (rb, ob) in zip(a, b))
 
 
 def main() -> None:
@@ -79,6 +101,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--steps", type=int, default=16, help="env steps per seed (0.5 s each)")
     ap.add_argument("--seed0", type=int, default=10_000_000)
+    ap.add_argument("--compare", action="store_true", help="also time the env without its per-episode shortcuts")
     a = ap.parse_args()
     import torch
 
@@ -86,15 +109,35 @@ def main() -> None:
     seeds = list(range(a.seed0, a.seed0 + a.seeds))
     load = open("/proc/loadavg").read().split()[:3]
     env(a.family, a.variant, seeds[:1], 2)  # warm imports / caches
-    rw, rc, rn = raw(a.family, a.variant, seeds, a.steps)
-    ew, ec, en = env(a.family, a.variant, seeds, a.steps)
-    res = {"scenario": f"{a.family}/{a.variant}", "seeds": len(seeds), "loadavg": load,
+    loops = ["raw", "env"] + (["env_no_shortcuts"] if a.compare else [])
+    tot = {k: [0.0, 0.0, 0] for k in loops}
+    traces: dict[str, list] = {"env": [], "env_no_shortcuts": []}
+    for seed in seeds:  # interleaved: a load change hits every loop alike
+        for name in loops:
+            if name == "raw":
+                out = raw(a.family, a.variant, [seed], a.steps)
+            else:
+                shortcuts(name == "env")
+                out = env(a.family, a.variant, [seed], a.steps, traces[name] if a.compare else None)
+            tot[name] = [x + y for x, y in zip(tot[name], out)]
+    shortcuts(True)
+    (rw, rc, rn), (ew, ec, en) = tot["raw"], tot["env"]
+    load_end = open("/proc/loadavg").read().split()[:3]
+    res = {"scenario": f"{a.family}/{a.variant}", "seeds": len(seeds), "loadavg": load, "loadavg_end": load_end,
            "raw_steps": rn, "raw_steps_per_s_wall": rn / rw, "raw_steps_per_s_cpu": rn / rc,
            "env_steps": en, "env_steps_per_s_wall": en / ew, "env_steps_per_s_cpu": en / ec,
            "ratio_wall": (ew / en) / (rw / rn), "ratio_cpu": (ec / en) / (rc / rn)}
-    print(f"| scenario | raw steps/s (cpu) | env steps/s (cpu) | ratio cpu | ratio wall | load |\n|---|---:|---:|---:|---:|---|\n"
-          f"| {res['scenario']} | {res['raw_steps_per_s_cpu']:.1f} | {res['env_steps_per_s_cpu']:.1f} | "
-          f"{res['ratio_cpu']:.2f}x | {res['ratio_wall']:.2f}x | {' '.join(load)} |")
+    rows = [("env", ec / en, ew / en)]
+    if a.compare:
+        ow, oc, on = tot["env_no_shortcuts"]
+        res.update({"env_no_shortcuts_steps_per_s_cpu": on / oc, "ratio_cpu_no_shortcuts": (oc / on) / (rc / rn),
+                    "ratio_wall_no_shortcuts": (ow / on) / (rw / rn),
+                    "identical_observations_and_rewards": _same(traces["env"], traces["env_no_shortcuts"])})
+        rows.append(("env, no shortcuts", oc / on, ow / on))
+    print(f"| scenario | loop | steps/s (cpu) | ratio to raw (cpu) | ratio (wall) | load start / end |\n|---|---|---:|---:|---:|---|\n"
+          f"| {res['scenario']} | raw | {rn / rc:.1f} | 1 | 1 | {' '.join(load)} / {' '.join(load_end)} |")
+    for name, c, w in rows:
+        print(f"| {res['scenario']} | {name} | {1 / c:.1f} | {c / (rc / rn):.2f}x | {w / (rw / rn):.2f}x | |")
     print(json.dumps(res))
 
 

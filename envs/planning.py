@@ -99,6 +99,8 @@ OBS_BOUND = 1.0e4
 TICKS = int(round(DT_PLAN / DT_SIM))
 HIST_TICKS = (H_HIST - 1) * STEP
 REWARD_PARTS = ("nc", "dac", "ep", "ttc", "comfort")
+TTC_PREFILTER = True
+"""The ttc part's circumradius prefilter (:func:`plan_meets_forecast`; the same answer, off only to time it)."""
 
 
 @dataclass
@@ -220,6 +222,31 @@ def _polyline_progress(points: np.ndarray, cum: np.ndarray, p: np.ndarray) -> fl
     q = a + t[:, None] * d
     j = int(np.argmin(((q - p) ** 2).sum(1)))
     return float(cum[j] + t[j] * math.sqrt(ln2[j]))
+
+
+def plan_meets_forecast(ego: np.ndarray, length: float, width: float, agents: np.ndarray, velocity: np.ndarray,
+                        prefilter: bool = True) -> bool:
+    """Does the ego box at ``ego (n, 3)`` (centre poses at 0.1 ... n * 0.1 s, ego frame) overlap an
+    agent ``agents (A, 5)`` moved at constant ``velocity (A, 2)`` from t0 at the same times?
+
+    The scorer's box test (:func:`~coworld_rl.rewards.geometry.boxes_intersect`, torch) runs only
+    when some pair is closer than the sum of the boxes' circumradii (``prefilter``): a box lies
+    inside that circle, so the pairs left out cannot touch and the answer is the same."""
+    t = np.arange(1, len(ego) + 1) * DT_SIM
+    ax = agents[None, :, 0] + velocity[None, :, 0] * t[:, None]
+    ay = agents[None, :, 1] + velocity[None, :, 1] * t[:, None]
+    if prefilter:
+        reach = 0.5 * (math.hypot(length, width) + np.hypot(agents[:, 3], agents[:, 4])) + 1e-6
+        if not (np.hypot(ax - ego[:, None, 0], ay - ego[:, None, 1]) <= reach[None]).any():
+            return False
+    import torch
+
+    from coworld_rl.rewards.geometry import boxes_intersect
+
+    f = lambda x: torch.as_tensor(np.broadcast_to(x, ax.shape).copy())  # noqa: E731
+    hit = boxes_intersect(f(ego[:, None, 0]), f(ego[:, None, 1]), f(ego[:, None, 2]), f(length), f(width),
+                          f(ax), f(ay), f(agents[None, :, 2]), f(agents[None, :, 3]), f(agents[None, :, 4]))
+    return bool(hit.any())
 
 
 # ----------------------------------------------------------------------------------- the env
@@ -445,25 +472,15 @@ class PlanningEnv(gym.Env):
         return float(lane.speed_limit) if lane.speed_limit else 30.0
 
     def _ttc(self, centre: np.ndarray) -> float:
-        import torch
-
-        from coworld_rl.rewards.geometry import boxes_intersect
-
         obs = self.obs
         valid = obs["agents_valid"].astype(bool)
         if not valid.any():
             return 1.0
         n = int(round(self.cfg.ttc_horizon_s / DT_SIM))
-        t = np.arange(1, n + 1) * DT_SIM
-        a = obs["agents"][valid].astype(np.float64)
-        v = obs["agents_velocity"][valid].astype(np.float64)
-        ax, ay = a[None, :, 0] + v[None, :, 0] * t[:, None], a[None, :, 1] + v[None, :, 1] * t[:, None]
-        e = centre[1:n + 1]
         length, width = self.live.log.size[0]
-        f = lambda x: torch.as_tensor(np.broadcast_to(x, ax.shape).copy())  # noqa: E731
-        hit = boxes_intersect(f(e[:, None, 0]), f(e[:, None, 1]), f(e[:, None, 2]), f(length), f(width),
-                              f(ax), f(ay), f(a[None, :, 2]), f(a[None, :, 3]), f(a[None, :, 4]))
-        return 0.0 if bool(hit.any()) else 1.0
+        hit = plan_meets_forecast(centre[1:n + 1], float(length), float(width), obs["agents"][valid].astype(np.float64),
+                                  obs["agents_velocity"][valid].astype(np.float64), prefilter=TTC_PREFILTER)
+        return 0.0 if hit else 1.0
 
     def _comfort(self, st: dict) -> float:
         return comfort(st["ax"], st["heading"])

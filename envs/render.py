@@ -7,6 +7,15 @@ Road surface comes from a k-d tree over lane-centre samples (every 0.5 m): a pix
 lies within half a lane width of the nearest sample, and a lane marking when it lies near that
 half-width (boundaries between lanes and road edges). Agents are filled boxes.
 
+Per-episode cache (the frames stay bit-identical, ``tests/test_render.py``): the map is static, so
+a coarse world grid of the cells that can hold a road or marking pixel (lane samples dilated by the
+largest half-width + marking tolerance) is built once per map, and each frame queries the k-d tree
+only for its pixels in those cells (the others are off-road by construction: farther than any
+threshold from every sample). Each box is tested only on the pixel window around it. The k-d
+query of a pixel does not depend on the other pixels queried, so the subset gives the same
+distances and indices. ``TopDownRenderer.cache_road = False`` renders without it (``bench/env.py
+--no-cache`` measures both).
+
 Colours (RGB): off-road black; road grey, lanes on the route lighter and blue-tinted (when
 ``route_tint``); markings white; other vehicles blue; static obstacles red; the ego green.
 
@@ -20,7 +29,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
+from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
 OFFROAD = np.array([0, 0, 0], np.uint8)
@@ -50,11 +62,40 @@ class RenderConfig:
             raise ValueError(f"RenderConfig.meters_per_pixel must be in [0.05, 5], got {self.meters_per_pixel}")
 
 
+class NearRoadGrid:
+    """World cells (``cell`` metres) that may hold a point within ``reach`` of a sample: the cells
+    of the samples dilated by ``ceil(reach / cell) + 1`` cells (a point within ``reach`` of a
+    sample lies at most that many cells away in x and in y; the +1 absorbs rounding at cell edges).
+    Built once per map (a few ms); :meth:`near` is one floor and one gather per point."""
+
+    def __init__(self, points: np.ndarray, reach: float, cell: float = 2.0):
+        r = int(math.ceil(reach / cell)) + 1
+        self.cell = float(cell)
+        self.origin = points.min(0) - (r + 1) * cell
+        ij = np.floor((points - self.origin) / cell).astype(np.int64)
+        shape = tuple(ij.max(0) + r + 2)
+        occ = np.zeros(shape, bool)
+        occ[ij[:, 0], ij[:, 1]] = True
+        self.mask = binary_dilation(occ, np.ones((2 * r + 1, 2 * r + 1), bool))
+
+    def near(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``(P,)`` bool for world points ``x, y (P,)``: False means farther than ``reach`` from every sample."""
+        i = np.floor((x - self.origin[0]) / self.cell).astype(np.int64)
+        j = np.floor((y - self.origin[1]) / self.cell).astype(np.int64)
+        inside = (i >= 0) & (j >= 0) & (i < self.mask.shape[0]) & (j < self.mask.shape[1])
+        out = np.zeros(len(x), bool)
+        out[inside] = self.mask[i[inside], j[inside]]
+        return out
+
+
 class TopDownRenderer:
     """Renders frames of one episode's map.
 
     ``centre_points (M, 2)`` world lane-centre samples, ``half_width (M,)``, ``on_route (M,)`` bool.
     """
+
+    cache_road = True
+    """Build the per-map :class:`NearRoadGrid` and query only near-road pixels (bit-identical frames)."""
 
     def __init__(self, cfg: RenderConfig, centre_points: np.ndarray, half_width: np.ndarray, on_route: np.ndarray):
         self.cfg = cfg
@@ -68,6 +109,10 @@ class TopDownRenderer:
         ey = c[None, :].repeat(n, 0)
         self.grid = np.stack([ex.ravel(), ey.ravel()], -1)  # (n*n, 2) ego frame
         self.mark_tol = max(0.3, 0.5 * m)
+        # every pixel farther than this from all samples is off-road (road: <= hw, marking: <= hw + tol)
+        self.reach = float(np.max(half_width)) + self.mark_tol if len(half_width) else 0.0
+        self.cached = bool(self.cache_road)
+        self.near = NearRoadGrid(np.asarray(centre_points, float), self.reach) if self.cached and len(half_width) else None
 
     def frame(self, ego_pose: np.ndarray, boxes: np.ndarray, kinds: np.ndarray) -> np.ndarray:
         """One frame (3, n, n) uint8.
@@ -82,33 +127,64 @@ class TopDownRenderer:
         wx = ego_pose[0] + c * g[:, 0] - s * g[:, 1]
         wy = ego_pose[1] + s * g[:, 0] + c * g[:, 1]
         pts = np.stack([wx, wy], -1)
+        img = np.empty((n * n, 3), np.uint8)
+        img[:] = OFFROAD
+        if self.near is not None:  # only pixels that can be road or marking (same result, fewer queries)
+            sub = np.nonzero(self.near.near(wx, wy))[0]
+            self._road(img, sub, pts[sub])
+        else:
+            self._road(img, slice(None), pts)
+        if len(boxes):
+            self._boxes(img, pts, boxes, kinds, ego_pose)
+        return img.reshape(n, n, 3).transpose(2, 0, 1)
+
+    def _road(self, img: np.ndarray, where, pts: np.ndarray) -> None:
+        """Paint road, route and markings of the pixels ``img[where]`` at world points ``pts (P, 2)``."""
+        if not len(pts):
+            return
         dist, idx = self.tree.query(pts, k=1, distance_upper_bound=8.0)
         ok = np.isfinite(dist)
         idx = np.where(ok, idx, 0)
         hw = self.half_width[idx]
         road = ok & (dist <= hw)
         mark = ok & (np.abs(dist - hw) <= self.mark_tol)
-        img = np.empty((n * n, 3), np.uint8)
-        img[:] = OFFROAD
-        img[road] = ROAD
+        part = img[where]
+        part[road] = ROAD
         if self.cfg.route_tint:
-            img[road & self.on_route[idx]] = ROUTE
-        img[mark] = MARKING
-        if len(boxes):
-            self._boxes(img, pts, boxes, kinds, ego_pose)
-        return img.reshape(n, n, 3).transpose(2, 0, 1)
+            part[road & self.on_route[idx]] = ROUTE
+        part[mark] = MARKING
+        img[where] = part
 
     def _boxes(self, img: np.ndarray, pts: np.ndarray, boxes: np.ndarray, kinds: np.ndarray, ego_pose) -> None:
-        reach = self.cfg.image_size * self.cfg.meters_per_pixel * 0.75 + 5
+        n, m = self.cfg.image_size, self.cfg.meters_per_pixel
+        reach = n * m * 0.75 + 5
         near = np.hypot(boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]) < reach
         order = np.argsort(kinds == 2, kind="stable")  # ego last, on top
+        c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
         for i in order:
             if not near[i]:
                 continue
             x, y, psi, length, width = boxes[i]
-            dx, dy = pts[:, 0] - x, pts[:, 1] - y
+            if self.cached:  # test only the pixel window around the box (one pixel of margin)
+                dx0, dy0 = x - ego_pose[0], y - ego_pose[1]
+                bx, by = c * dx0 + s * dy0, -s * dx0 + c * dy0  # box centre, ego frame
+                r = 0.5 * math.hypot(length, width) + m
+                rows = _span(n / 2 - 0.5 - (bx + r) / m, n / 2 - 0.5 - (bx - r) / m, n)
+                cols = _span(n / 2 - 0.5 + (by - r) / m, n / 2 - 0.5 + (by + r) / m, n)
+                if not len(rows) or not len(cols):
+                    continue
+                flat = (rows[:, None] * n + cols[None, :]).ravel()
+                p = pts[flat]
+            else:
+                flat, p = slice(None), pts
+            dx, dy = p[:, 0] - x, p[:, 1] - y
             cs, sn = np.cos(psi), np.sin(psi)
             lon = cs * dx + sn * dy
             lat = -sn * dx + cs * dy
             inside = (np.abs(lon) <= length / 2) & (np.abs(lat) <= width / 2)
-            img[inside] = (VEHICLE, OBSTACLE, EGO)[int(kinds[i])]
+            img[flat[inside] if self.cached else inside] = (VEHICLE, OBSTACLE, EGO)[int(kinds[i])]
+
+
+def _span(lo: float, hi: float, n: int) -> np.ndarray:
+    """Integer indices in ``[floor(lo), ceil(hi)]`` clipped to ``[0, n)``."""
+    return np.arange(max(0, math.floor(lo)), min(n, math.ceil(hi) + 1))

@@ -137,3 +137,24 @@ def test_observation_has_no_future_and_rebuilds():
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="PlanningConfig.variant"):
         PlanningEnv(family="merge", variant="braking_leader")
+
+
+def test_ttc_prefilter_gives_the_box_test_answer():
+    """The circumradius prefilter of the ttc part never changes the answer of the box test."""
+    from coworld_rl.envs.planning import plan_meets_forecast
+
+    rng = np.random.default_rng(0)
+    hits = 0
+    for _ in range(300):
+        n, na = 20, int(rng.integers(1, 6))
+        t = np.arange(1, n + 1) * 0.1
+        v = rng.uniform(0, 20)
+        ego = np.stack([v * t, rng.normal(0, 0.3) * t, np.full(n, rng.normal(0, 0.05))], 1)
+        # agents placed so that many pass just beside the ego's path (boxes grazing / missing)
+        agents = np.column_stack([rng.uniform(-10, 50, na), rng.uniform(-6, 6, na), rng.uniform(-np.pi, np.pi, na),
+                                  rng.uniform(2, 12, na), rng.uniform(1, 3, na)])
+        vel = rng.normal(0, 8, (na, 2))
+        a = plan_meets_forecast(ego, 5.0, 2.0, agents, vel, prefilter=True)
+        assert a == plan_meets_forecast(ego, 5.0, 2.0, agents, vel, prefilter=False)
+        hits += a
+    assert 20 < hits < 280  # both answers occur
