@@ -52,7 +52,7 @@ from coworld_rl.types import S_STATES, T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import boxes_intersect, box_corners, cos_angle_to, lane_bits, lane_membership
 from coworld_rl.rewards.savgol import savgol
-from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate
+from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate, simulate_reference
 
 # --- NAVSIM scorer constants (PDMScorerConfig, v1 L35-58 / v2 L40-73) -------------------------
 PROGRESS_WEIGHT, TTC_WEIGHT, COMFORT_WEIGHT = 5.0, 5.0, 2.0
@@ -149,9 +149,11 @@ def _as_trajectories(trajectories, batch: int) -> torch.Tensor:
     return t
 
 
-def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dtype = torch.float64) -> dict[str, torch.Tensor]:
+def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dtype = torch.float64,
+                        reference: bool = False) -> dict[str, torch.Tensor]:
     """``traj (B, G, T, 3)`` centre poses -> simulated rear-axle states, dict of ``(B, G, S)``
-    float64. ``dtype`` is the precision the tracker and bicycle run in (see :data:`FAST`)."""
+    float64. ``dtype`` is the precision the tracker and bicycle run in (see :data:`FAST`);
+    ``reference``: NAVSIM's step-by-step form (:func:`~coworld_rl.rewards.simulate.simulate_reference`)."""
     b, g = traj.shape[:2]
     traj = traj.to(dtype)
     rep = lambda x: x[:, None].expand(b, g).reshape(-1).to(dtype)  # noqa: E731
@@ -161,7 +163,7 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dt
     init = {key: zero for key in STATE_KEYS}
     init.update(x=-offset, vx=rep(ctx.v0), ax=rep(ctx.ax0), ay=rep(ctx.ay0), steering=rep(ctx.steering0),
                 yaw_rate=rep(ctx.yaw_rate0))
-    states = simulate(ref, init, rep(ctx.length))
+    states = (simulate_reference if reference else simulate)(ref, init, rep(ctx.length))
     return {k: v.reshape(b, g, -1).to(torch.float64) for k, v in states.items()}
 
 
@@ -292,26 +294,129 @@ def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> 
     return out
 
 
+CONTACT_WINDOW = 8
+"""States per time window of the windowed contact broad phase (:func:`_windowed_contacts`)."""
+WINDOW_MARGIN = 0.05
+"""Metres added to the window bounding boxes: more than the 1 cm circle margin plus float32
+rounding, so the window test only ever keeps extra pairs (the contacts equal the full test's)."""
+
+
+def _window_reduce(x: torch.Tensor, s: int, ws: int, reduce: str) -> torch.Tensor:
+    """``x (..., S, K)`` -> ``(..., W)``: min or max over the states of each window of ``ws``
+    states (and over K); the last window is padded with the last state."""
+    w = -(-s // ws)
+    pad = w * ws - s
+    if pad:
+        x = torch.cat([x, x[..., -1:, :].expand(*x.shape[:-2], pad, x.shape[-1])], -2)
+    x = x.reshape(*x.shape[:-2], w, ws * x.shape[-1])
+    return x.amin(-1) if reduce == "min" else x.amax(-1)
+
+
+def _agent_window_bounds(ctx: ScoringContext, s: int, ws: int) -> torch.Tensor:
+    """Per-scene, cached: the agents' bounding box (centre +- bounding radius) over the frames
+    ``t + k`` of each window's states t and TTC offsets k, ``(4, B, N, W)`` float64 (x0, x1, y0,
+    y1; empty windows inverted)."""
+    key = ("agent_windows", s, ws)
+    if key not in ctx.extras:
+        dev = ctx.agents.device
+        frame = torch.arange(s, device=dev)[:, None] + torch.tensor(TTC_OFFSETS, device=dev)[None]   # (S, 4)
+        ag = ctx.agents.transpose(1, 2)[:, :, frame]                                   # (B, N, S, 4, 5)
+        valid = ctx.agents_valid.transpose(1, 2)[:, :, frame]
+        r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])
+        big = torch.finfo(torch.float64).max
+        out = []
+        for col in (0, 1):
+            lo = torch.where(valid, ag[..., col] - r_a, big)
+            hi = torch.where(valid, ag[..., col] + r_a, -big)
+            out += [_window_reduce(lo, s, ws, "min"), _window_reduce(hi, s, ws, "max")]
+        ctx.extras[key] = torch.stack(out)
+    return ctx.extras[key]
+
+
+def _ego_projection_tables(geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ego box centres at every state t projected k * 0.1 s ahead (k in :data:`TTC_OFFSETS`), in
+    the float32 arithmetic of :func:`_contacts`: ``x, y (B G S, 4)`` (one row per state)."""
+    f32 = torch.float32
+    delta = (torch.tensor(TTC_OFFSETS, device=geo["cx"].device, dtype=torch.float64) * DT).to(f32)
+    shift = geo["speed"].to(f32).reshape(-1, 1) * delta
+    return (geo["cx"].to(f32).reshape(-1, 1) + shift * geo["cos"].to(f32).reshape(-1, 1),
+            geo["cy"].to(f32).reshape(-1, 1) + shift * geo["sin"].to(f32).reshape(-1, 1))
+
+
+def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> tuple[torch.Tensor, ...]:
+    """:func:`_contacts` with a second broad phase per time window, keeping only the touching pairs.
+
+    For each candidate/agent pair and window of :data:`CONTACT_WINDOW` states, the ego's box
+    centres (and their 0.9 s projections) and the agent's frames get a bounding box; only the
+    overlapping (pair, window) cells go to the per-state circle test and then to the exact SAT,
+    in the same float32 / float64 arithmetic as :func:`_contacts`, so the contacts are equal.
+    Returns ``(tb, tg, tn, contact (P', S, 4))`` for the P' pairs that touch at least once (the
+    others never count for NC or TTC)."""
+    b, g, s = geo["cx"].shape
+    dev = geo["cx"].device
+    ws = CONTACT_WINDOW
+    reach = TTC_OFFSETS[-1] * DT * geo["speed"]
+    r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[:, None, None] + WINDOW_MARGIN
+    ego = []
+    for c, u in (("cx", "cos"), ("cy", "sin")):
+        both = torch.stack([geo[c], geo[c] + reach * geo[u]], -1)                          # (B, G, S, 2)
+        ego += [_window_reduce(both, s, ws, "min") - r_e, _window_reduce(both, s, ws, "max") + r_e]
+    e = torch.stack(ego)[:, tb, tg]                                                         # (4, P, W)
+    a = _agent_window_bounds(ctx, s, ws)[:, tb, tn]
+    ip, iw = ((e[0] <= a[1]) & (a[0] <= e[1]) & (e[2] <= a[3]) & (a[2] <= e[3])).nonzero(as_tuple=True)
+    contact = torch.zeros(len(tb), s, len(TTC_OFFSETS), dtype=torch.bool, device=dev)
+    if ip.numel():
+        n_ag = ctx.agents.shape[2]
+        t = (iw[:, None] * ws + torch.arange(ws, device=dev)).reshape(-1)               # (Q ws,)
+        t_ok = t < s
+        tc = t.clamp(max=s - 1)
+        qb = tb[ip].repeat_interleave(ws)
+        ego_rows = (qb * g + tg[ip].repeat_interleave(ws)) * s + tc
+        agent_rows = (qb * n_ag + tn[ip].repeat_interleave(ws)) * s + tc
+        ex, ey = (v.index_select(0, ego_rows) for v in _ego_projection_tables(geo))    # (Q ws, 4) float32
+        agx, agy, r_a = (v.view(-1, len(TTC_OFFSETS)).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
+        r_c = (0.5 * torch.hypot(ctx.length, ctx.width)).to(torch.float32).index_select(0, qb)[:, None]
+        dx, dy = agx - ex, agy - ey
+        near = (dx * dx + dy * dy <= (r_c + r_a + 0.01) ** 2) & t_ok[:, None]
+        iq, ik = near.nonzero(as_tuple=True)
+        if iq.numel():
+            pp, st = ip[iq // ws], t[iq]
+            bb, gg = tb[pp], tg[pp]
+            delta = torch.tensor(TTC_OFFSETS, device=dev, dtype=torch.float64) * DT
+            k_steps = torch.tensor(TTC_OFFSETS, device=dev)
+            sh = geo["speed"][bb, gg, st] * delta[ik]
+            ag = ctx.agents[bb, st + k_steps[ik], tn[pp]]
+            contact[pp, st, ik] = boxes_intersect(
+                geo["cx"][bb, gg, st] + sh * geo["cos"][bb, gg, st], geo["cy"][bb, gg, st] + sh * geo["sin"][bb, gg, st],
+                geo["h"][bb, gg, st], ctx.length[bb], ctx.width[bb], ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4])
+    keep = contact.flatten(1).any(1).nonzero(as_tuple=True)[0]
+    return tb[keep], tg[keep], tn[keep], contact[keep]
+
+
 def _first_true(mask: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(any, index of the first True) along ``dim``."""
     return mask.any(dim), mask.to(torch.uint8).argmax(dim)
 
 
-def collision_metrics(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]
-                      ) -> dict[str, torch.Tensor]:
+def collision_metrics(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor],
+                      reference: bool = False) -> dict[str, torch.Tensor]:
     """NC (§4.1) and TTC v1/v2 (§4.6) with NAVSIM's first-contact rules, ``(B, G)`` each.
 
     Per (candidate, agent): NC counts the agent iff its *first* contact is at fault; TTC fails iff
     its first non-skipped projected contact, in (t, k) order, is ahead (or not behind while the
     ego straddles lanes / is off road / has its rear axle in a junction). Equivalent to NAVSIM's
-    sequential loops with ignore lists (the loop reference keeps those)."""
+    sequential loops with ignore lists (the loop reference keeps those). ``reference``: test
+    every state of every broad-phase pair (:func:`_contacts`) instead of the windowed test."""
     b, g, s = geo["cx"].shape
     dev = geo["cx"].device
     tb, tg, tn = candidate_agent_pairs(ctx, geo)
     ones = torch.ones(b, g, dtype=torch.float64, device=dev)
+    if tb.numel() and not reference:
+        tb, tg, tn, contact = _windowed_contacts(ctx, geo, tb, tg, tn)
+    elif tb.numel():
+        contact = _contacts(ctx, geo, tb, tg, tn)                                    # (P, S, 4)
     if tb.numel() == 0:
         return {"nc": ones, "ttc": ones.clone(), "ttc_v2": ones.clone()}
-    contact = _contacts(ctx, geo, tb, tg, tn)                                        # (P, S, 4)
     lateral_fault = flags["multiple_lanes"] | flags["non_drivable"]
     # --- NC: classify each agent's first contact ---
     has, tf = _first_true(contact[..., 0], 1)                                        # (P,)
@@ -477,12 +582,14 @@ def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] 
 
 # ============================================================================== per-candidate metrics
 def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict | None = None,
-                keep_states: bool = False, sim_dtype: torch.dtype = torch.float64) -> dict[str, torch.Tensor]:
-    """Every sub-metric before aggregation, ``(B, G)`` each, for validated plans ``(B, G, T, 3)``."""
-    st = simulate_candidates(ctx, traj, sim_dtype)
+                keep_states: bool = False, sim_dtype: torch.dtype = torch.float64,
+                reference: bool = False) -> dict[str, torch.Tensor]:
+    """Every sub-metric before aggregation, ``(B, G)`` each, for validated plans ``(B, G, T, 3)``.
+    ``reference``: the step-by-step simulation and the full contact test (see :func:`score`)."""
+    st = simulate_candidates(ctx, traj, sim_dtype, reference)
     geo = ego_geometry(ctx, st)
     flags = area_flags(ctx, geo)
-    out = collision_metrics(ctx, geo, flags)
+    out = collision_metrics(ctx, geo, flags, reference)
     out["dac"] = (~flags["non_drivable"].any(-1)).to(torch.float64)
     out["ddc"] = driving_direction(geo, flags)
     b, g, s = geo["cx"].shape
@@ -500,7 +607,7 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
 
 
 def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_states: bool,
-                 fast: bool = False, sim_dtype: torch.dtype | None = None) -> dict[str, Any]:
+                 fast: bool = False, sim_dtype: torch.dtype | None = None, reference: bool = False) -> dict[str, Any]:
     b, g = traj.shape[:2]
     step = max(1, (FAST["chunk"] if fast else CANDIDATE_CHUNK) // b)
     sim_dtype = sim_dtype or (FAST["sim_dtype"] if fast else torch.float64)
@@ -509,7 +616,7 @@ def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_
         prev = None
         if previous_states is not None:
             prev = {k: (v if v.shape[1] == 1 else v[:, j:j + step]) for k, v in previous_states.items() if torch.is_tensor(v)}
-        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states, sim_dtype))
+        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states, sim_dtype, reference))
     out: dict[str, Any] = {}
     for k in parts[0]:
         if k == "states":
@@ -574,7 +681,7 @@ def previous_frame_states(previous_scenes: ScoringContext | Sequence[Scene] | An
 def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previous_states: dict | None = None,
           previous_plan: tuple | None = None, reference_progress=None, ep_mode: str = "reference",
           human_filter: bool = True, return_states: bool = False, fast: bool = False,
-          sim_dtype: torch.dtype | None = None) -> PDMSResult:
+          sim_dtype: torch.dtype | None = None, reference: bool = False) -> PDMSResult:
     """Score ``trajectories (B, G, T, 3)`` (centre poses, ego frame) on ``B`` scenes.
 
     ``scenes``: a :class:`ScoringContext` (fastest when reused), a list of scenes, or a
@@ -604,7 +711,7 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
         if previous_states is not None:
             raise ValueError("score: pass previous_states or previous_plan, not both")
         previous_states = previous_frame_states(*previous_plan)
-    raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype)
+    raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
     human_filter = human_filter and not ctx.extras.get("no_expert", False)  # from_arrays without an expert plan
     agg = aggregate(raw, ref, _human_metrics(ctx) if human_filter else None, ep_mode)
     vals = {k: raw[k] for k in ("nc", "dac", "ddc", "ttc", "comfort", "lk", "hc", "ec", "progress", "ttc_v2")}

@@ -158,21 +158,18 @@ def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     diag = v * v + 2 * q
     diag[:, 0] = v[:, 0] ** 2 + q + INITIAL_CURVATURE_PENALTY / dt**2
     diag[:, -1] = v[:, -1] ** 2 + q
-    rhs = v * dh
+    rhs = (v * dh).T.contiguous()   # (n, M): one contiguous row per unknown
+    diag = diag.T.contiguous()
     off = -q  # constant sub/super diagonal
-    cp = torch.empty_like(diag)
-    dp = torch.empty_like(diag)
-    cp[:, 0] = off / diag[:, 0]
-    dp[:, 0] = rhs[:, 0] / diag[:, 0]
+    cp, dp = [off / diag[0]], [rhs[0] / diag[0]]
     for i in range(1, n):  # Thomas forward sweep (over unknowns, vectorised over candidates)
-        m = diag[:, i] - off * cp[:, i - 1]
-        cp[:, i] = off / m
-        dp[:, i] = (rhs[:, i] - off * dp[:, i - 1]) / m
-    z = torch.empty_like(diag)
-    z[:, -1] = dp[:, -1]
+        m = diag[i] - off * cp[-1]
+        cp.append(off / m)
+        dp.append((rhs[i] - off * dp[-1]) / m)
+    z = [dp[-1]]
     for i in range(n - 2, -1, -1):
-        z[:, i] = dp[:, i] - cp[:, i] * z[:, i + 1]
-    return z / dt
+        z.append(dp[i] - cp[i] * z[-1])
+    return torch.stack(z[::-1], 1) / dt
 
 
 def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
@@ -196,6 +193,19 @@ def _lateral_coefficients(n: int = HORIZON, dt: float = DT_SIM) -> tuple[np.ndar
     sums = {"S": j.sum(), "Q": (j**2).sum(), "al": al.sum(), "be": be.sum(), "ga": ga.sum(),
             "jal": (j * al).sum(), "jbe": (j * be).sum(), "jga": (j * ga).sum()}
     return np.stack([al, be, ga, np.ones(n), j], -1), sums
+
+
+@lru_cache(maxsize=None)
+def _window_feature_matrix_np(n: int = S_STATES - 1) -> np.ndarray:
+    """``(5 n, n)``: row ``c n + i`` maps a curvature profile to feature c of step i's window
+    (:func:`curvature_window_features` of ``k[window[i]]``, written as one matrix)."""
+    w, _ = _lateral_coefficients()
+    _, window = _window_index(n)
+    out = np.zeros((5, n, n))
+    for i in range(n):
+        for j, t in enumerate(window[i]):
+            out[:, i, t] += w[j]
+    return out.reshape(5 * n, n)
 
 
 def curvature_window_features(curv_windows: torch.Tensor) -> torch.Tensor:
@@ -236,8 +246,10 @@ def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     return -btqe / (btqb + R_LAT)
 
 
-def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
-    """NAVSIM ``PDMSimulator.simulate_proposals``: 40 steps of LQR + kinematic bicycle at 10 Hz.
+def simulate_reference(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
+    """NAVSIM ``PDMSimulator.simulate_proposals``: 40 steps of LQR + kinematic bicycle at 10 Hz,
+    one step of the tracker and the bicycle after the other as NAVSIM writes them (the reference
+    for :func:`simulate`, ``score(..., reference=True)``).
 
     ``ref (M, S, 3)`` rear-axle reference poses; ``init`` holds ``(M,)`` tensors for every key of
     :data:`STATE_KEYS` (row 0); ``wheelbase (M,)``. Returns a dict of ``(M, S)`` float64 states.
@@ -288,3 +300,101 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
             cols[key].append(val)
         x, y, h, v, acc, steer, yaw = x_new, y_new, h_new, v_new, acc_new, steer_new, yaw_new
     return {key: torch.stack(val, 1) for key, val in cols.items()}
+
+
+def _wrap_(a: torch.Tensor) -> torch.Tensor:
+    """:func:`principal_value` in place as ``a - 2 pi floor((a + pi) / 2 pi)`` (what ``remainder``
+    computes, at a fifth of its cost on CPU; equal up to the rounding of the division)."""
+    turns = torch.add(a, math.pi).mul_(1.0 / (2 * math.pi)).floor_()
+    return a.add_(turns, alpha=-2 * math.pi)
+
+
+def _longitudinal(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The longitudinal half of the closed loop, which never reads the lateral state.
+
+    ``v_ref (n, M)`` per-step reference speeds, ``v0, acc0 (M,)``. Returns ``v, a_cmd, stop (n, M)``
+    at the start of each step and ``v_next, acc_next (n, M)`` after it."""
+    dt = DT_SIM
+    b_long = HORIZON * dt
+    gain = (b_long * Q_LONG) / (b_long * Q_LONG * b_long + R_LONG)
+    c_acc = dt / (dt + ACCEL_TIME_CONSTANT)
+    v, acc = v0, acc0
+    ref_slow = v_ref <= STOPPING_VELOCITY
+    vs, cmds, stops, vn, an = [], [], [], [], []
+    for i in range(v_ref.shape[0]):
+        err = v - v_ref[i]
+        stop = ref_slow[i] & (v <= STOPPING_VELOCITY)
+        a_cmd = stop.to(err.dtype).mul_(gain - STOPPING_GAIN).sub_(gain).mul_(err)  # -STOPPING_GAIN err if stopping, else -gain err
+        acc = torch.add(acc, a_cmd - acc, alpha=c_acc)
+        vs.append(v), cmds.append(a_cmd), stops.append(stop)
+        v = torch.add(v, acc, alpha=dt)
+        vn.append(v), an.append(acc)
+    return tuple(torch.stack(x) for x in (vs, cmds, stops, vn, an))
+
+
+def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
+    """:func:`simulate_reference` with the same equations, fused: fewer tensor ops per step.
+
+    The longitudinal loop (speed, acceleration, stop flag) does not depend on the lateral state,
+    so it runs first (:func:`_longitudinal`); every coefficient of the lateral LQR that depends only
+    on speed, command, curvature window and reference pose is then computed for all 40 steps at
+    once, and the remaining closed loop over ``x, y, heading, steering`` is ~20 fused in-place ops
+    per step (``addcmul``) instead of ~75. Same inputs and outputs as :func:`simulate_reference`;
+    the values agree to rounding (~1e-12 m; the tests and ``bench/scorer.py`` check that no
+    sub-metric changes).
+    """
+    dt, n_hor = DT_SIM, HORIZON
+    n = ref.shape[1] - 1
+    L = wheelbase
+    v_prof = fit_velocity_profile(ref)
+    k_prof = fit_curvature_profile(ref, v_prof)
+    ref_idx, window = _window_index(n)
+    kfeat = (torch.as_tensor(_window_feature_matrix_np(n), dtype=ref.dtype, device=ref.device)
+             @ k_prof.T.contiguous()).reshape(5, n, -1)                              # (5, n, M)
+    v_ref = v_prof[:, ref_idx].T                                                  # (n, M)
+    v, a_cmd, stop, v_next, acc_next = _longitudinal(v_ref, init["vx"], init["ax"])
+    # --- per-step coefficients of lateral_command (same polynomials, all steps at once) ---
+    _, c = _lateral_coefficients()
+    k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(0)
+    v2, va, a2 = v * v, v * a_cmd, a_cmd * a_cmd
+    a_sum = dt * (n_hor * v + dt * a_cmd * c["S"])
+    vt_sum = dt * (c["al"] * v2 + c["be"] * va + c["ga"] * a2)
+    lat_const = dt * dt * (k_al * v2 + k_be * va + k_ga * a2)
+    head_const = dt * (v * k_one + dt * a_cmd * k_j)
+    head_u = dt * dt / L * (v * c["S"] + dt * a_cmd * c["Q"])
+    lat_u = dt**3 / L * (c["jal"] * v2 + c["jbe"] * va + c["jga"] * a2)
+    q1, q2, _ = Q_LAT  # q3 = 0: the steering error does not enter the command
+    den = q1 * lat_u**2 + q2 * head_u**2 + R_LAT
+    c_steer = dt / (dt + STEERING_TIME_CONSTANT) * dt                             # steer_upd - steer per unit command
+    k_lat = torch.where(stop, 0.0, -c_steer * q1 * lat_u / den)                   # stop: zero steering-rate command
+    k_head = torch.where(stop, 0.0, -c_steer * q2 * head_u / den)
+    steer_gain, steer_head = dt / L * vt_sum, a_sum / L
+    rx, ry, rh = ref[:, :n].permute(2, 1, 0).contiguous()                        # (n, M) each: rows are contiguous
+    r_sin, r_cos = torch.sin(rh), torch.cos(rh)
+    lat_off = (lat_const + ry * r_cos - rx * r_sin).neg_()                        # e_lat = y cos - x sin - (ry cos - rx sin)
+    neg_sin = r_sin.neg()
+    v_dt, yaw_dt = v * dt, v * dt / L
+    rows = [t.unbind(0) for t in (rh, lat_off, r_cos, neg_sin, a_sum, steer_gain, steer_head, head_const, k_lat, k_head, v_dt, yaw_dt)]
+    # --- the lateral closed loop ---
+    x, y, h, steer = init["x"], init["y"], init["heading"], init["steering"]
+    xs, ys, hs, steers, upds = [x], [y], [h], [steer], []
+    for rh_i, off_i, cos_i, nsin_i, asum_i, sg_i, sh_i, hc_i, kl_i, kh_i, vdt_i, ydt_i in zip(*rows):
+        e_head = _wrap_(h - rh_i)
+        lat0 = torch.addcmul(off_i, y, cos_i).addcmul_(x, nsin_i).addcmul_(e_head, asum_i).addcmul_(steer, sg_i)
+        head_err = _wrap_(torch.addcmul(e_head, steer, sh_i).sub_(hc_i))
+        upd = torch.addcmul(steer, kl_i, lat0).addcmul_(kh_i, head_err)
+        x = torch.addcmul(x, vdt_i, torch.cos(h))
+        y = torch.addcmul(y, vdt_i, torch.sin(h))
+        h = _wrap_(torch.addcmul(h, ydt_i, torch.tan(steer)))
+        steer = upd.clamp(-MAX_STEERING, MAX_STEERING)
+        xs.append(x), ys.append(y), hs.append(h), steers.append(steer), upds.append(upd)
+    steer_all = torch.stack(steers, 1)
+    vx = torch.cat([init["vx"][:, None], v_next.T], 1)
+    yaw = torch.cat([init["yaw_rate"][:, None], v_next.T * torch.tan(steer_all[:, 1:]) / L[:, None]], 1)
+    zero = torch.zeros_like(vx)
+    vy, ay = zero.clone(), zero.clone()
+    vy[:, 0], ay[:, 0] = init["vy"], init["ay"]  # the initial row keeps the given state (as the reference)
+    sr = torch.cat([init["steering_rate"][:, None], (torch.stack(upds, 1) - steer_all[:, :-1]) / dt], 1)
+    return {"x": torch.stack(xs, 1), "y": torch.stack(ys, 1), "heading": torch.stack(hs, 1), "vx": vx,
+            "vy": vy, "ax": torch.cat([init["ax"][:, None], acc_next.T], 1), "ay": ay, "steering": steer_all,
+            "steering_rate": sr, "yaw_rate": yaw, "yaw_acc": torch.cat([torch.zeros_like(vx[:, :1]) + init["yaw_acc"][:, None], torch.diff(yaw, dim=1) / dt], 1)}

@@ -1,0 +1,74 @@
+"""The fast scorer path equals the float64 reference path (``score(..., reference=True)``).
+
+Reduced CI version of ``bench/scorer.py``'s comparison (which runs on the tiny test split): every
+pass/fail sub-metric identical, EP / PDMS / EPDMS / progress within 1e-9, on synthetic scenes with
+candidates that do collide, leave the road and stop."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from coworld_rl.rewards import ScoringContext, metric_cache, score
+from coworld_rl.rewards import scorer as S
+from coworld_rl.rewards import simulate as sim
+from coworld_rl.testing import synthetic_scenes
+from coworld_rl.types import T_PLAN
+
+PASS_FAIL = ("nc", "dac", "ddc", "ttc", "ttc_v2", "comfort", "lk", "hc", "ec")
+
+
+def _candidates(scenes, g: int, seed: int) -> torch.Tensor:
+    """(B, G, T, 3): the expert future scaled in speed (0 = stop ... 1.6 = rear-end), perturbed."""
+    rng = np.random.default_rng(seed)
+    fut = np.stack([s.future for s in scenes]).astype(np.float64)[:, None]
+    scale = rng.uniform(0.0, 1.6, (len(scenes), g, 1, 1))
+    noise = rng.normal(0, 0.6, (len(scenes), g, T_PLAN, 3)) * np.linspace(0.1, 1.0, T_PLAN)[:, None] * [1.0, 1.0, 0.05]
+    return torch.as_tensor(fut * np.concatenate([scale, scale, np.ones_like(scale)], -1) + noise)
+
+
+def test_fast_path_equals_reference_path():
+    scenes = metric_cache(synthetic_scenes(4, seed=7, split="test"))
+    ctx = ScoringContext.from_scenes(scenes)
+    traj = _candidates(scenes, 48, seed=1)
+    ref = score(ctx, traj, reference=True)
+    for new in (score(ctx, traj), score(ctx, traj, fast=True)):
+        for k in PASS_FAIL:
+            assert torch.equal(ref[k], new[k]), k
+        for k in ("ep", "ep_v2", "pdms", "epdms", "epdms_star", "progress"):
+            assert torch.allclose(ref[k], new[k], rtol=0, atol=1e-9), k
+    # the comparison has teeth: collisions, TTC failures, off-road and varied scores occur
+    assert float(ref["nc"].mean()) < 0.98 and float(ref["ttc"].mean()) < 0.98
+    assert float(ref["pdms"].std()) > 0.1
+
+
+def test_fused_simulation_equals_step_by_step():
+    rng = np.random.default_rng(3)
+    m = 64
+    v = rng.uniform(0.0, 25.0, m)
+    t = np.arange(1, T_PLAN + 1) * 0.5
+    plan = np.stack([v[:, None] * t + rng.normal(0, 1, (m, T_PLAN)).cumsum(1), rng.normal(0, 0.5, (m, T_PLAN)).cumsum(1),
+                     rng.normal(0, 0.05, (m, T_PLAN)).cumsum(1)], -1)
+    plan[:8] *= 0.01  # near-standstill plans: the stopping branch
+    ref = sim.reference_poses(torch.as_tensor(plan), torch.full((m,), 2.5, dtype=torch.float64))
+    init = {k: torch.as_tensor(rng.normal(0, 0.05, m)) for k in sim.STATE_KEYS}
+    init.update(x=torch.full((m,), -2.5, dtype=torch.float64), vx=torch.as_tensor(v * (np.arange(m) >= 8)),
+                y=torch.zeros(m, dtype=torch.float64), heading=torch.zeros(m, dtype=torch.float64))
+    wheelbase = torch.full((m,), 5.0, dtype=torch.float64)
+    a, b = sim.simulate_reference(ref, init, wheelbase), sim.simulate(ref, init, wheelbase)
+    for k in sim.STATE_KEYS:
+        assert a[k].shape == b[k].shape == (m, ref.shape[1]), k
+        assert torch.allclose(a[k], b[k], rtol=0, atol=1e-9), (k, float((a[k] - b[k]).abs().max()))
+
+
+def test_windowed_contacts_equal_full_contacts():
+    scenes = metric_cache(synthetic_scenes(3, seed=11, split="test"))
+    ctx = ScoringContext.from_scenes(scenes)
+    geo = S.ego_geometry(ctx, S.simulate_candidates(ctx, _candidates(scenes, 32, seed=2)))
+    tb, tg, tn = S.candidate_agent_pairs(ctx, geo)
+    full = S._contacts(ctx, geo, tb, tg, tn)
+    kb, kg, kn, win = S._windowed_contacts(ctx, geo, tb, tg, tn)
+    touching = full.flatten(1).any(1)
+    assert int(touching.sum()) == len(kb) > 0
+    assert torch.equal(torch.stack([tb, tg, tn])[:, touching], torch.stack([kb, kg, kn]))
+    assert torch.equal(full[touching], win)
