@@ -318,3 +318,24 @@ def find_checkpoint(path: Path | str) -> Path:
             raise CheckpointError(f"{cand / 'meta.json'}: missing (incomplete checkpoint)")
     raise CheckpointError(f"{path}: neither a checkpoint folder (meta.json, model.safetensors) nor a run folder "
                           "with checkpoint/ inside")
+
+
+def locate_recorded(recorded: str | Path | None, field: str, where: Path, run_root: Path,
+                    prefer: Sequence[Path] = ()) -> Path:
+    """A path a checkpoint recorded (a config or meta ``field`` of the file ``where``), found again
+    after its run folder was moved or copied: the first that exists of ``prefer`` (e.g. the
+    sha-checked relative parents of ``meta.json``), the recorded path itself, then its last one,
+    two and three parts below ``run_root`` (``runs/NAME/stage2`` for a Stage 3 checkpoint in
+    ``runs/NAME/stage3/checkpoint``). Raises one :class:`CheckpointError` line naming the field
+    and every path tried."""
+    tried = [Path(p) for p in prefer]
+    if recorded:
+        rec = Path(recorded)
+        tried.append(rec)
+        tails = (rec.parts[-k:] for k in range(1, min(3, len(rec.parts)) + 1))
+        tried += [run_root.joinpath(*t) for t in tails if t[0] != rec.anchor]  # never the root "/" itself
+    for p in tried:
+        if p.exists():
+            return p.resolve()
+    listed = ", ".join(dict.fromkeys(str(p) for p in tried)) or "nothing"
+    raise CheckpointError(f"{where}: field {field!r} is {str(recorded) if recorded else recorded!r}; none of these exists: {listed}")

@@ -197,7 +197,7 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     model = H.HMEF(cfg.model, dims).to(cfg.device)
     model.normalizer.fit(y_train, per_step=cfg.model.norm_per_step, margin=cfg.model.norm_margin)
     trainer = Trainer(model, cfg.optim, cfg.run_dir, stage=STAGE, config={"stage3": cfg, "inputs": dims},
-                      parent=find_checkpoint(cfg.stage2))
+                      parent=[find_checkpoint(cfg.stage2), find_checkpoint(cfg.teachers)])  # both, sha-checked
     bs = min(cfg.optim.batch_size, len(train_scenes))
     eval_fn = (lambda: ade_fde(model, f_val.to(cfg.device), y_val.to(cfg.device))) if f_val is not None else None
     metrics = trainer.fit(lambda b: model.loss(*b),

@@ -33,6 +33,7 @@ training split (:class:`ActionNormalizer`, saved as buffers in the checkpoint).
 
 from __future__ import annotations
 
+import json
 import math
 import zlib
 from dataclasses import dataclass, field, fields, replace
@@ -805,9 +806,15 @@ def _dataclass_from_dict(cls, d: dict[str, Any]):
 
 def load_hmef(path: Path | str, device: str = "cpu") -> tuple[HMEF, dict[str, Any]]:
     """HMEF head from a stage3 checkpoint folder; returns (model, the checkpoint's config dict)."""
-    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint
+    from coworld_rl.checkpoint import find_checkpoint, load_checkpoint
 
     ckpt = load_checkpoint(find_checkpoint(path), stage="stage3")
+    return _hmef_of(ckpt, device), ckpt.config
+
+
+def _hmef_of(ckpt, device: str) -> HMEF:
+    from coworld_rl.checkpoint import CheckpointError
+
     try:
         cfg = _dataclass_from_dict(HMEFConfig, ckpt.config["stage3"]["model"])
         dims = _dataclass_from_dict(InputDims, ckpt.config["inputs"])
@@ -820,22 +827,39 @@ def load_hmef(path: Path | str, device: str = "cpu") -> tuple[HMEF, dict[str, An
         raise CheckpointError(f"{ckpt.path / 'model.safetensors'}: weights do not fit HMEF (missing {missing[:5]}, unexpected {unexpected[:5]})")
     if not bool(model.normalizer.fitted):
         raise CheckpointError(f"{ckpt.path}: the action normaliser was never fitted")
-    return model.to(device).eval(), ckpt.config
+    return model.to(device).eval()
+
+
+def frozen_parents(ckpt) -> dict[str, Path]:
+    """The Stage 2 and teachers checkpoints a loaded Stage 3 checkpoint was trained on, found again
+    when its run folder was moved or copied: first ``meta.json``'s parents of that stage (relative
+    to the run, sha256-checked), then the absolute ``stage3.stage2`` / ``stage3.teachers`` of its
+    config, then those paths below the run folder (``runs/NAME/stage2`` beside ``runs/NAME/stage3``)."""
+    from coworld_rl.checkpoint import locate_recorded
+
+    def stage_of(p: Path) -> str | None:
+        for meta in (p / "meta.json", p / "checkpoint" / "meta.json"):
+            if meta.is_file():
+                return json.loads(meta.read_text()).get("stage")
+        return None
+
+    parents = [Path(p) for p in (ckpt.meta.get("parent") or "").split(";") if p]
+    run_root = ckpt.path.parent.parent  # runs/NAME for runs/NAME/stage3/checkpoint
+    return {name: locate_recorded(ckpt.config["stage3"].get(name), f"stage3.{name}", ckpt.path / "config.json", run_root,
+                                  prefer=[p for p in parents if p.exists() and stage_of(p) == name])
+            for name in ("stage2", "teachers")}
 
 
 def load_planner(path: Path | str, device: str = "cpu", steps: int | None = None, seed: int = 0) -> HMEFPlanner:
-    """Registry entry for stage "stage3": HMEF head + the frozen Stage 2 VLM and teachers it was trained on."""
-    from coworld_rl.checkpoint import CheckpointError
+    """Registry entry for stage "stage3": HMEF head + the frozen Stage 2 VLM and teachers it was
+    trained on (found by :func:`frozen_parents`, so a moved or copied run loads its own)."""
+    from coworld_rl.checkpoint import find_checkpoint, load_checkpoint
 
-    model, config = load_hmef(path, device)
-    run = config["stage3"]
-    vlm_path, teachers_path = run.get("stage2"), run.get("teachers")
-    for name, p in (("stage2", vlm_path), ("teachers", teachers_path)):
-        if not p or not Path(p).exists():
-            raise CheckpointError(f"{path}: config field 'stage3.{name}' points to {p!r}, which does not exist")
+    ckpt = load_checkpoint(find_checkpoint(path), stage="stage3")
+    model, frozen = _hmef_of(ckpt, device), frozen_parents(ckpt)
     from coworld_rl.models.teachers import Teachers
     from coworld_rl.models.vlm import ExpertVLM
 
-    vlm = ExpertVLM.from_checkpoint(vlm_path, device=device)
-    teachers = Teachers.from_checkpoint(teachers_path, device=device)
+    vlm = ExpertVLM.from_checkpoint(frozen["stage2"], device=device)
+    teachers = Teachers.from_checkpoint(frozen["teachers"], device=device)
     return HMEFPlanner(model, vlm, teachers, seed=seed, steps=steps).eval()
