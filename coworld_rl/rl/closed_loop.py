@@ -442,20 +442,10 @@ def _set_rng_state(s: dict) -> None:
 def load_planner(path: Path | str, device: str = "cpu"):
     """Registry entry for stage "rl-closed": the start checkpoint's planner (Stage 3 or rl, through
     the registry) with this checkpoint's fine-tuned HMEF weights."""
-    from coworld_rl.checkpoint import CheckpointError
     from coworld_rl.models.registry import planner_from_checkpoint
+    from coworld_rl.rl.policy import load_finetuned
 
-    ckpt = load_checkpoint(find_checkpoint(path), stage=STAGE)
-    parent = ckpt.meta.get("parent")
-    if not parent or not Path(parent).exists():
-        raise CheckpointError(f"{ckpt.path / 'meta.json'}: field 'parent' (the start checkpoint) is {parent!r}, which does not exist")
-    planner = planner_from_checkpoint(parent, device)
-    state = {k[len("actor."):]: v for k, v in ckpt.state_dict.items() if k.startswith("actor.")}
-    missing, unexpected = planner.hmef.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise CheckpointError(f"{ckpt.path / 'model.safetensors'}: weights do not fit the parent HMEF "
-                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    return planner.eval()
+    return load_finetuned(path, STAGE, planner_from_checkpoint, device)
 
 
 def closed_loop_eval(start: Path, result: Path, cfg: ClosedLoopConfig) -> dict:

@@ -298,24 +298,29 @@ def make_collector(env, actor: ChainActor, frames_per_batch: int, total_frames: 
     return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, **kwargs)
 
 
-def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
-    """Registry entry for stage "rl": the Stage 3 planner named by ``meta.json``'s parent, with
-    the fine-tuned HMEF weights of this checkpoint."""
-    from coworld_rl.checkpoint import CheckpointError, load_checkpoint
-    from coworld_rl.models.hmef import load_planner as load_stage3
+def load_finetuned(path: Path | str, stage: str, load_parent, device: str = "cpu"):
+    """A fine-tuned checkpoint's planner: ``load_parent(parent, device)`` on the checkpoint that
+    ``meta.json`` names as its parent (found again when the run was moved or copied, see
+    :func:`~coworld_rl.checkpoint.locate_recorded`), with this checkpoint's ``actor.*`` HMEF weights."""
+    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, locate_recorded
 
-    ckpt = load_checkpoint(path, stage="rl")
-    parent = ckpt.meta.get("parent")
-    if not parent or not Path(parent).exists():
-        raise CheckpointError(f"{ckpt.path / 'meta.json'}: field 'parent' (the Stage 3 checkpoint) is {parent!r}, which does not exist")
-    planner = load_stage3(parent, device)
+    ckpt = load_checkpoint(find_checkpoint(path), stage=stage)
+    parent = locate_recorded(ckpt.meta.get("parent"), "parent", ckpt.path / "meta.json", run_root=ckpt.path.parent.parent)
+    planner = load_parent(parent, device)
     state = {k[len("actor."):]: v for k, v in ckpt.state_dict.items() if k.startswith("actor.")}
     missing, unexpected = planner.hmef.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise CheckpointError(f"{ckpt.path / 'model.safetensors'}: weights do not fit the parent HMEF "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    planner.hmef.eval()
-    return planner
+    return planner.eval()
 
 
-__all__ = ["FEATURE_KEYS", "ChainActor", "FlowSDEPolicy", "SDEConfig", "encode_rows", "exact_mode", "make_collector", "gaussian_log_prob", "load_planner", "scene_noise", "sde_mean", "sigma_grid", "step_std"]
+def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
+    """Registry entry for stage "rl": the Stage 3 planner named by ``meta.json``'s parent, with
+    the fine-tuned HMEF weights of this checkpoint."""
+    from coworld_rl.models.hmef import load_planner as load_stage3
+
+    return load_finetuned(path, "rl", load_stage3, device)
+
+
+__all__ = ["FEATURE_KEYS", "ChainActor", "FlowSDEPolicy", "SDEConfig", "encode_rows", "exact_mode", "make_collector", "gaussian_log_prob", "load_finetuned", "load_planner", "scene_noise", "sde_mean", "sigma_grid", "step_std"]
