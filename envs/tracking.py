@@ -30,6 +30,14 @@ def _pv(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+class _Features(tuple):
+    """One step's curvature features as Python floats; ``lateral_command`` reads feature c as
+    ``kfeat[..., c]`` (its batched form), which this row answers without numpy's 0-d arrays."""
+
+    def __getitem__(self, key):
+        return tuple.__getitem__(self, key[-1] if type(key) is tuple else key)
+
+
 def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Same system as :func:`~coworld_rl.rewards.simulate.fit_curvature_profile` for one candidate."""
     dh = _pv(np.diff(ref[:, 2]))
@@ -66,23 +74,26 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
     wheelbase = float(length)
     x, y, hd = -length / 2, 0.0, 0.0
     v, acc, steer, yaw = (float(init[k]) for k in ("vx", "ax", "steering", "yaw_rate"))
+    # Python floats in the loop (the same IEEE doubles as numpy scalars, without numpy's scalar dispatch)
+    v_ref_list = v_prof[ref_idx].tolist()
+    ref_list = ref.tolist()
     out = {k: [0.0] for k in _KEYS}
     for key, val in (("x", x), ("y", y), ("heading", hd), ("vx", v), ("ax", acc), ("steering", steer),
                      ("yaw_rate", yaw)):
         out[key][0] = val
     for i in range(steps):
-        rx, ry, rh = ref[i]
+        rx, ry, rh = ref_list[i]
         dx, dy = x - rx, y - ry
         e_lat = -dx * math.sin(rh) + dy * math.cos(rh)
         e_head = _pv(hd - rh)
-        v_ref = v_prof[ref_idx[i]]
+        v_ref = v_ref_list[i]
         stop = v_ref <= sim.STOPPING_VELOCITY and v <= sim.STOPPING_VELOCITY
         b_long = sim.HORIZON * dt
         if stop:
             a_cmd, sr_cmd = -sim.STOPPING_GAIN * (v - v_ref), 0.0
         else:
             a_cmd = -(b_long * sim.Q_LONG) * (v - v_ref) / (b_long * sim.Q_LONG * b_long + sim.R_LONG)
-            kfeat = k_prof[window[i]] @ w5
+            kfeat = _Features((k_prof[window[i]] @ w5).tolist())
             sr_cmd = float(sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeat, wheelbase))
         # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags
         acc_new = acc + dt / (dt + sim.ACCEL_TIME_CONSTANT) * (a_cmd - acc)
