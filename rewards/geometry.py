@@ -260,8 +260,12 @@ def stack_lane_grids(grids: list[LaneGrid], n_lanes: int, device="cpu") -> dict[
         table = np.concatenate(inside)
         bits = (table.astype(np.int64) << np.arange(n_lanes, dtype=np.int64)).sum(-1) if n_lanes else np.zeros(len(table), np.int64)
     # float32 features: lane tests resolve ~1e-5 m at 150 m, far below LANE_TOLERANCE, at half the memory traffic
+    features = np.concatenate(feats) if seg_off else np.zeros((1, len(SEG_FEATURES)))
+    entries = np.concatenate(segs) if k_off else np.zeros(0, np.int64)
     return {
-        "features": torch.as_tensor(np.concatenate(feats) if seg_off else np.zeros((1, len(SEG_FEATURES))), dtype=torch.float32, device=device),
+        "features": torch.as_tensor(features, dtype=torch.float32, device=device),
+        # the features of every per-cell list entry, in list order: one gather per tested pair
+        "entry_features": torch.as_tensor(features[entries], dtype=torch.float32, device=device),
         "inside": torch.as_tensor(np.concatenate(inside), device=device),
         "starts": torch.as_tensor(np.concatenate(starts), device=device),
         "counts": torch.as_tensor(np.concatenate(counts), device=device),
@@ -276,12 +280,12 @@ def stack_lane_grids(grids: list[LaneGrid], n_lanes: int, device="cpu") -> dict[
 
 def _cells_of(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
     """Flat global cell index of every point ``(B, Q)`` -> ``(B*Q,)`` (the empty row when outside)."""
-    ix = torch.floor((px - grid["origin"][:, None, 0]) / GRID_CELL).long()
-    iy = torch.floor((py - grid["origin"][:, None, 1]) / GRID_CELL).long()
+    ix = torch.sub(px, grid["origin"][:, None, 0]).div_(GRID_CELL).floor_().long()
+    iy = torch.sub(py, grid["origin"][:, None, 1]).div_(GRID_CELL).floor_().long()
     nx, ny = grid["nx"][:, None], grid["ny"][:, None]
-    ok = (ix >= 0) & (iy >= 0) & (ix < nx) & (iy < ny)
-    empty = grid["inside"].shape[0] - 1
-    return torch.where(ok, grid["cell_offset"][:, None] + ix * ny + iy, torch.full_like(ix, empty)).reshape(-1)
+    outside = (ix < 0) | (iy < 0) | (ix >= nx) | (iy >= ny)
+    flat = ix.mul_(ny).add_(iy).add_(grid["cell_offset"][:, None])
+    return flat.masked_fill_(outside, grid["inside"].shape[0] - 1).reshape(-1)   # outside: the empty row
 
 
 def _boundary_hits(grid: dict[str, torch.Tensor], cell: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
@@ -299,7 +303,8 @@ def _boundary_hits(grid: dict[str, torch.Tensor], cell: torch.Tensor, px: torch.
     # position in the flat segment list: the cell's start + rank within the cell
     shift = grid["starts"].index_select(0, cell.index_select(0, sel)) - (torch.cumsum(c_sel, 0) - c_sel)
     pos = torch.repeat_interleave(shift, c_sel) + torch.arange(pair_pt.numel(), device=cell.device)
-    f = grid["features"].index_select(0, grid["segments"].index_select(0, pos))
+    f = grid["entry_features"].index_select(0, pos) if "entry_features" in grid else \
+        grid["features"].index_select(0, grid["segments"].index_select(0, pos))
     hit = _contains(f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype), py.reshape(-1).index_select(0, pair_pt).to(f.dtype))
     return pair_pt[hit], f[hit, 9].long()
 
