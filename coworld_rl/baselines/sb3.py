@@ -23,8 +23,11 @@ bounded symmetric box; a zero action drives straight on at the current speed).
 Saving: never SB3's zip (pickle). The policy's ``state_dict`` goes to ``model.safetensors`` with the
 config as JSON (:func:`coworld_rl.checkpoint.save_checkpoint`, atomic); the model is rebuilt from
 the config and the weights loaded. A checkpoint is written every ``ckpt_every`` env steps and at the
-end; ``--resume`` continues from the last one (policy weights and step count; the optimiser state
-and SAC's replay buffer start fresh).
+end; ``--resume`` continues from the last one: policy weights, step count, the optimiser states
+(SAC: actor, critic and entropy coefficient with its optimiser), SAC's replay buffer and the
+episode log, all in the checkpoint's ``trainer.pt`` (tensors, ``torch.load(weights_only=True)``),
+written atomically with the weights. SB3's own ``save`` / ``save_replay_buffer`` pickle, so they
+are not used. Not restored: the env's and the global RNG streams (a resumed run is not bit-exact).
 """
 
 from __future__ import annotations
@@ -234,12 +237,65 @@ def _config_dict(cfg: SB3Config) -> dict:
     return d
 
 
-def save(model, cfg: SB3Config, path: Path, metrics: dict | None = None) -> Path:
-    """Atomic checkpoint: policy weights (safetensors) + config/meta JSON; no pickle."""
+def save(model, cfg: SB3Config, path: Path, metrics: dict | None = None, episodes: list[dict] | None = None) -> Path:
+    """Atomic checkpoint: policy weights (safetensors) + config/meta JSON + the resume state
+    (:func:`training_state`, ``trainer.pt``); no pickle."""
     from coworld_rl.checkpoint import save_checkpoint
 
     return save_checkpoint(path, state_dict=model.policy.state_dict(), config=_config_dict(cfg), stage="sb3",
-                           step=int(model.num_timesteps), metrics=metrics or {}, meta_extra={"algo": cfg.algo})
+                           step=int(model.num_timesteps), metrics=metrics or {}, meta_extra={"algo": cfg.algo},
+                           trainer_state=training_state(model, episodes or []))
+
+
+def _buffer_arrays(buf) -> dict[str, np.ndarray]:
+    """The arrays of an SB3 (Dict)ReplayBuffer, by name (``observations/image``, ``actions``, ...)."""
+    out = {}
+    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        a = getattr(buf, name, None)
+        if isinstance(a, dict):
+            out.update({f"{name}/{k}": v for k, v in a.items()})
+        elif a is not None:
+            out[name] = a
+    return out
+
+
+def training_state(model, episodes: list[dict]) -> dict:
+    """What resuming needs beyond the policy weights, as tensors and plain values: every optimiser
+    state SB3 itself would save (``model.get_parameters()`` less the policy), its extra tensors
+    (SAC's ``log_ent_coef``), the filled part of the replay buffer, the update count, the episodes."""
+    import torch
+
+    _, tensors = model._get_torch_save_params()
+    state = {"optimizers": {k: v for k, v in model.get_parameters().items() if k != "policy"},
+             "tensors": {n: getattr(model, n).detach().clone() for n in tensors},
+             "n_updates": int(getattr(model, "_n_updates", 0)), "episodes": list(episodes)}
+    buf = getattr(model, "replay_buffer", None)
+    if buf is not None:
+        n = buf.buffer_size if buf.full else buf.pos
+        state["replay"] = {"pos": int(buf.pos), "full": bool(buf.full),
+                           "arrays": {k: torch.from_numpy(np.ascontiguousarray(a[:n])) for k, a in _buffer_arrays(buf).items()}}
+    return state
+
+
+def restore_training_state(model, state: dict, where: Path) -> list[dict]:
+    """Put :func:`training_state` back into a freshly built ``model``; returns the episode log."""
+    import torch
+
+    model.set_parameters(state["optimizers"], exact_match=False)
+    with torch.no_grad():
+        for n, t in state["tensors"].items():
+            getattr(model, n).copy_(t)
+    model._n_updates = state["n_updates"]
+    replay, buf = state.get("replay"), getattr(model, "replay_buffer", None)
+    if replay is not None and buf is not None:
+        arrays = _buffer_arrays(buf)
+        for k, t in replay["arrays"].items():
+            if k not in arrays or t.shape[1:] != arrays[k].shape[1:] or len(t) > len(arrays[k]):
+                raise SystemExit(f"baseline sb3: {where}: replay buffer array {k!r} of shape {tuple(t.shape)} does not "
+                                 f"fit this run's buffer {arrays[k].shape if k in arrays else 'without it'}")
+            arrays[k][:len(t)] = t.numpy()
+        buf.pos, buf.full = replay["pos"], replay["full"]
+    return list(state["episodes"])
 
 
 def load_model(path: Path | str):
@@ -294,14 +350,18 @@ def train(cfg: SB3Config) -> Path:
     ckpt = run_dir / "checkpoint"
     env = SB3PlanningEnv(cfg.families, cfg.train_seeds, seed=cfg.seed, horizon_s=cfg.horizon_s)
     model = build_model(cfg, env)
-    done = 0
+    done, episodes = 0, []
     if cfg.resume and (ckpt / "meta.json").exists():
-        old, _, meta = load_model(ckpt)
-        model.policy.load_state_dict(old.policy.state_dict())
-        done = int(meta["step"])
+        from coworld_rl.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(ckpt, stage="sb3")
+        model.policy.load_state_dict(ck.state_dict)
+        state = ck.trainer_state()
+        if state is not None:  # checkpoints before the resume state: weights and step count only
+            episodes = restore_training_state(model, state, ckpt)
+        done = int(ck.meta["step"])
         print(f"baseline sb3: resuming {ckpt} at step {done}", file=sys.stderr)
     model.num_timesteps = done
-    episodes: list[dict] = []
     run_dir.mkdir(parents=True, exist_ok=True)
 
     class Log(BaseCallback):
@@ -317,14 +377,14 @@ def train(cfg: SB3Config) -> Path:
                                      "offroad": bool(info.get("offroad"))})
             if self.num_timesteps - self.last >= cfg.ckpt_every:
                 self.last = self.num_timesteps
-                save(model, cfg, ckpt, _metrics(episodes))
+                save(model, cfg, ckpt, _metrics(episodes), episodes)
             return True
 
     remaining = cfg.steps - done
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=Log(), progress_bar=cfg.progress, reset_num_timesteps=False)
     metrics = _metrics(episodes)
-    save(model, cfg, ckpt, metrics)
+    save(model, cfg, ckpt, metrics, episodes)
     from coworld_rl.data import atomic_write_json
 
     atomic_write_json(run_dir / "episodes.json", episodes)
