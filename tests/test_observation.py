@@ -144,3 +144,18 @@ def test_swapping_futures_leaves_every_unprivileged_plan_unchanged():
     # the privileged log replay does see the future: the swap moves its plan
     lr = REFERENCE_PLANNERS["log-replay"]()
     assert not torch.equal(lr.plan(planner_batch(lr, [a, b])), lr.plan(planner_batch(lr, [a2, b2])))
+
+
+def test_scene_observation_and_scorer_records_declare_the_same_fields():
+    """Scene, Observation and the scorer's SceneArrays restate one field list (frozen and mutable
+    dataclasses cannot share a base): the same names and types, so the three cannot drift apart."""
+    from coworld_rl.rewards.standalone import SceneArrays
+    from coworld_rl.types import Scene
+
+    scene = {f.name: f.type for f in dataclasses.fields(Scene)}
+    after_t0 = {"future", "future_frames", "events", "expert_crashed", "variant", "reference_progress", "cv_pdms",
+                "expert_pdms", "split", "seed", "episode"}
+    assert {f.name: f.type for f in dataclasses.fields(Observation)} == {k: v for k, v in scene.items() if k not in after_t0}
+    scorer = {f.name: f.type for f in dataclasses.fields(SceneArrays)}
+    assert scorer == {k: scene[k] for k in scorer}
+    assert set(Observation.ARRAY_FIELDS) == {k for k, v in scene.items() if v == "np.ndarray"} - after_t0
