@@ -254,13 +254,6 @@ def update(loss_module: ChainGRPOLoss, optim: torch.optim.Optimizer, rb: TensorD
     return {**first, **{f"train/{k}": sum(v) / len(v) for k, v in sums.items()}, "train/minibatches": len(sums.get("grad_norm", []))}
 
 
-def result_tables(before: dict, after: dict) -> str:
-    from coworld_rl.eval.tables import table1, table2
-
-    rows = [("HMEF w/o RL", before["overall"]), ("HMEF w/ RL", after["overall"])]
-    return ("## Table 1 layout (PDMS)\n\n" + table1(rows) + "\n\n## Table 2 layout (EPDMS)\n\n" + table2(rows) + "\n")
-
-
 class _Timed:
     """Wraps a callable and accumulates its wall time (the sample / score split of a collector batch)."""
 
@@ -281,10 +274,78 @@ class _Timed:
         return s
 
 
+def make_learner(policy: FlowSDEPolicy, cfg: RLConfig) -> tuple[ChainGRPOLoss, torch.optim.Optimizer]:
+    """The chain loss and AdamW over the actor's trainable parameters."""
+    loss_module = ChainGRPOLoss(policy, cfg.grpo.clip_epsilon, cfg.grpo.kl_coef, cfg.grpo.bc_coef,
+                                cfg.grpo.gamma_denoise, cfg.grpo.train_steps)
+    optim = torch.optim.AdamW([p for p in policy.actor.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=0.0)
+    return loss_module, optim
+
+
+@dataclass
+class Rollouts:
+    """The TorchRL side of the loop: env, actor, collector and replay buffer, plus the sample /
+    score timers. ``futures (M, T, 3)`` are the ground-truth plans of the env's M scenes (BC)."""
+
+    env: object
+    actor: ChainActor
+    collector: object
+    rb: TensorDictReplayBuffer
+    futures: torch.Tensor
+    group: int
+    scenes: int
+    minibatch_rows: int
+    t_sample: _Timed
+    t_score: _Timed
+
+
+def make_rollouts(policy: FlowSDEPolicy, train: list, feats, cfg: RLConfig) -> Rollouts:
+    """SceneReplayEnv over ``train`` with its cached frozen ``feats``, the ChainActor (generator seeded
+    from ``cfg.seed``), a collector of B·G frames per batch, and a replay buffer of one batch."""
+    from coworld_rl.envs.replay import SceneReplayEnv
+
+    g, b = cfg.group_size, min(cfg.scenes_per_iter, len(train))
+    env = SceneReplayEnv(train, g, b, features=feats.tensors(), reward=cfg.reward, seed=cfg.seed, device=cfg.device)
+    actor = ChainActor(policy, torch.Generator().manual_seed(cfg.seed * 7919 + 1))
+    t_sample, t_score = _Timed(), _Timed()
+    actor.forward = t_sample.wrap(actor.forward)
+    env._step = t_score.wrap(env._step)
+    collector = make_collector(env, actor, frames_per_batch=b * g, total_frames=-1, reset_at_each_iter=True)
+    mb_rows = min(cfg.minibatch_scenes, b) * g
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(b * g), sampler=SamplerWithoutReplacement(), batch_size=mb_rows)
+    futures = torch.stack([torch.from_numpy(s.future) for s in train]).float()
+    return Rollouts(env, actor, collector, rb, futures, g, b, mb_rows, t_sample, t_score)
+
+
+def train_on_batch(batch: TensorDict, loss_module: ChainGRPOLoss, optim: torch.optim.Optimizer, ro: Rollouts,
+                   cfg: RLConfig) -> dict[str, float]:
+    """One collector batch ``[B·G]`` (rows b·G … b·G+G−1 are scene b's group) -> group advantages,
+    flat groups dropped, the replay buffer refilled, :func:`update`. Returns the rollout and update logs."""
+    g = ro.group
+    b = batch.shape[0] // g
+    adv, keep = group_advantages(batch["next", "reward"].reshape(b, g), cfg.grpo.std_floor)
+    logs = rollout_stats(batch, adv, keep, g)
+    rows = keep.repeat_interleave(g)
+    data = batch.select("chain", "action_log_prob", "scene_index", "features")
+    data["advantage"] = adv.reshape(-1)
+    data["future"] = ro.futures[batch["scene_index"]]
+    if bool(rows.any()):
+        ro.rb.empty()
+        ro.rb.extend(data[rows])
+        logs.update(update(loss_module, optim, ro.rb, int(rows.sum()), ro.minibatch_rows, cfg))
+    return logs
+
+
+def result_tables(before: dict, after: dict) -> str:
+    from coworld_rl.eval.tables import table1, table2
+
+    rows = [("HMEF w/o RL", before["overall"]), ("HMEF w/ RL", after["overall"])]
+    return ("## Table 1 layout (PDMS)\n\n" + table1(rows) + "\n\n## Table 2 layout (EPDMS)\n\n" + table2(rows) + "\n")
+
+
 # ----------------------------------------------------------------------------------- the loop
 def run(cfg: RLConfig) -> dict:
     """Fine-tune, evaluate before and after; returns ``{"stage3", "count", "before", "after", ...}``."""
-    from coworld_rl.envs.replay import SceneReplayEnv
     from coworld_rl.models.hmef import compute_features_for
     from coworld_rl.models.hmef import load_planner as load_stage3
 
@@ -297,9 +358,7 @@ def run(cfg: RLConfig) -> dict:
     planner = load_stage3(stage3, cfg.device)
     policy = FlowSDEPolicy(planner, cfg.sde).to(cfg.device)
     policy.actor.eval().requires_grad_(True)  # dropout off for the whole run (exact ratios)
-    loss_module = ChainGRPOLoss(policy, cfg.grpo.clip_epsilon, cfg.grpo.kl_coef, cfg.grpo.bc_coef,
-                                cfg.grpo.gamma_denoise, cfg.grpo.train_steps)
-    optim = torch.optim.AdamW([p for p in policy.actor.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=0.0)
+    loss_module, optim = make_learner(policy, cfg)
     train, evals = split_scenes(cfg)
 
     start, before, before_rows, state = 0, None, None, None
@@ -321,16 +380,8 @@ def run(cfg: RLConfig) -> dict:
         atomic_write_json(run_dir / "before_rows.json", before_rows)
 
     feats = compute_features_for(train, planner.vlm, planner.teachers, cfg.feature_batch, cfg.device, "rl features")
-    futures = torch.stack([torch.from_numpy(s.future) for s in train]).float()
-    g, b = cfg.group_size, min(cfg.scenes_per_iter, len(train))
-    env = SceneReplayEnv(train, g, b, features=feats.tensors(), reward=cfg.reward, seed=cfg.seed, device=cfg.device)
-    actor = ChainActor(policy, torch.Generator().manual_seed(cfg.seed * 7919 + 1))
-    t_sample, t_score = _Timed(), _Timed()
-    actor.forward = t_sample.wrap(actor.forward)
-    env._step = t_score.wrap(env._step)
-    collector = make_collector(env, actor, frames_per_batch=b * g, total_frames=-1, reset_at_each_iter=True)
-    mb_rows = min(cfg.minibatch_scenes, b) * g
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(b * g), sampler=SamplerWithoutReplacement(), batch_size=mb_rows)
+    ro = make_rollouts(policy, train, feats, cfg)
+    env, actor, collector, g, b = ro.env, ro.actor, ro.collector, ro.group, ro.scenes
     if state is not None:  # after the collector's own start-up draws: the run continues bit for bit
         torch.set_rng_state(state["rng_torch"])
         actor.generator.set_state(state["rng_actor"])
@@ -350,17 +401,8 @@ def run(cfg: RLConfig) -> dict:
         t0 = time.perf_counter()
         batch = next(batches).reshape(-1)  # [B·G]: rows b·G … b·G+G−1 are scene b's group
         t1 = time.perf_counter()
-        adv, keep = group_advantages(batch["next", "reward"].reshape(b, g), cfg.grpo.std_floor)
-        logs = rollout_stats(batch, adv, keep, g)
-        rows = keep.repeat_interleave(g)
-        data = batch.select("chain", "action_log_prob", "scene_index", "features")
-        data["advantage"] = adv.reshape(-1)
-        data["future"] = futures[batch["scene_index"]]
-        if bool(rows.any()):
-            rb.empty()
-            rb.extend(data[rows])
-            logs.update(update(loss_module, optim, rb, int(rows.sum()), mb_rows, cfg))
-        sample_s, score_s = t_sample.take(), t_score.take()
+        logs = train_on_batch(batch, loss_module, optim, ro, cfg)
+        sample_s, score_s = ro.t_sample.take(), ro.t_score.take()
         logs.update({"time/sample_s": sample_s, "time/score_s": score_s, "time/collect_s": t1 - t0,
                      "time/update_s": time.perf_counter() - t1,
                      "time/trajectories_per_s": b * g / max(time.perf_counter() - t0, 1e-9)})
