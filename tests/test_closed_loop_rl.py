@@ -120,17 +120,13 @@ def test_first_minibatch_ratio_is_one_and_the_denoising_spread_is_dppo():
 # ----------------------------------------------------------------------------------- the loop
 @pytest.fixture()
 def stage3_ckpt(tmp_path, monkeypatch):
-    from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
+    from test_stage3 import train_fake_stage3
 
-    from coworld_rl.pretrain import stage3
     from coworld_rl.testing import synthetic_scenes
 
     train = synthetic_scenes(16, seed=1, image_size=16)
     test = [s.replace(split="test") for s in synthetic_scenes(4, seed=2, image_size=16)]
-    data = write_data_and_fake_parents(tmp_path, train, test)
-    with pytest.warns(UserWarning):
-        stage3.train(_cfg(tmp_path, data, 2), FakeVLM.from_checkpoint(None), FakeTeachers())
-    use_fake_frozen_models(monkeypatch)
+    train_fake_stage3(tmp_path, monkeypatch, train, test, steps=2)
     return tmp_path / "runs" / "stage3"
 
 

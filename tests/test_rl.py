@@ -125,20 +125,16 @@ def test_rl_loop_end_to_end_exact_resume_and_loads(tmp_path, monkeypatch):
     """Stage 3 on fake frozen models -> TorchRL loop; 3 iterations straight == 1 + resume 2 (bit for
     bit); a resume with another config is refused naming the field; the rl planner loads."""
     from safetensors.torch import load_file
-    from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
+    from test_stage3 import train_fake_stage3
 
     from coworld_rl.data import collate
-    from coworld_rl.pretrain import stage3
     from coworld_rl.rewards import metric_cache
     from coworld_rl.rl.train import GRPOConfig, RLConfig, run
     from coworld_rl.testing import synthetic_scenes
 
     train = metric_cache(synthetic_scenes(24, seed=1))
     test = metric_cache([s.replace(split="test") for s in synthetic_scenes(6, seed=2)])
-    data = write_data_and_fake_parents(tmp_path, train, test)
-    with pytest.warns(UserWarning):
-        stage3.train(_cfg(tmp_path, data, 4), FakeVLM.from_checkpoint(None), FakeTeachers())
-    use_fake_frozen_models(monkeypatch)
+    data = train_fake_stage3(tmp_path, monkeypatch, train, test, steps=4)
 
     def cfg(iters, out, **kw):
         return RLConfig(stage3=tmp_path / "runs" / "stage3", data=data, out=tmp_path / out, subset="all",

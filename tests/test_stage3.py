@@ -82,6 +82,18 @@ def write_data_and_fake_parents(tmp_path: Path, train, test) -> Path:
     return data
 
 
+def train_fake_stage3(tmp_path: Path, monkeypatch, train, test, steps: int) -> Path:
+    """A Stage 3 run (``tmp_path/runs/stage3``) trained ``steps`` steps on fake frozen models, which
+    its loader then finds (the RL, sweep and closed-loop tests start from it); returns the data dir."""
+    from coworld_rl.pretrain import stage3
+
+    data = write_data_and_fake_parents(tmp_path, train, test)
+    with pytest.warns(UserWarning):
+        stage3.train(_cfg(tmp_path, data, steps), FakeVLM.from_checkpoint(None), FakeTeachers())
+    use_fake_frozen_models(monkeypatch)
+    return data
+
+
 def use_fake_frozen_models(monkeypatch) -> None:
     """Make Stage 3's loader find FakeVLM / FakeTeachers where it imports the real ones."""
     fake_vlm = types.ModuleType("coworld_rl.models.vlm")

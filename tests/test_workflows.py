@@ -110,19 +110,14 @@ def test_table_stats_aligns_scenes_by_id_and_renders_pairs():
 @pytest.fixture()
 def fake_stage3(tmp_path, monkeypatch):
     """Data + a Stage 3 run on fake frozen models (as the RL tests build it)."""
-    from test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
+    from test_stage3 import train_fake_stage3
 
-    from coworld_rl.pretrain import stage3
     from coworld_rl.rewards import metric_cache
     from coworld_rl.testing import synthetic_scenes
 
     train = metric_cache(synthetic_scenes(16, seed=1))
     test = metric_cache([s.replace(split="test") for s in synthetic_scenes(6, seed=2)])
-    data = write_data_and_fake_parents(tmp_path, train, test)
-    with pytest.warns(UserWarning):
-        stage3.train(_cfg(tmp_path, data, 4), FakeVLM.from_checkpoint(None), FakeTeachers())
-    use_fake_frozen_models(monkeypatch)
-    return tmp_path, data
+    return tmp_path, train_fake_stage3(tmp_path, monkeypatch, train, test, steps=4)
 
 
 def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage3, monkeypatch):
