@@ -13,6 +13,12 @@ One iteration::
 The actor runs with dropout off everywhere (:func:`~coworld_rl.rl.policy.exact_mode`), so the
 first minibatch of every iteration has ratio 1: ``metrics.jsonl`` logs it as ``first/ratio_*``.
 
+Cost (``bench/rl.py``): the loop is compute-bound in the HMEF denoiser: sampling is K forward passes
+over B·G rows, and the update is K′ forward + backward passes over the same rows (the tiny
+preset's HMEF: about 6 MFLOP forward per row and step, 13 backward). Only the trained steps are
+recomputed and the frozen base runs only when ``kl_coef > 0``. ``--grpo.train-steps K′`` is the
+big lever, and it changes the objective: the earlier steps are sampled but not trained.
+
 Before the first and after the last iteration the deterministic planner (ODE, fixed per-scene
 noise) is scored on the evaluation split (``test``, or ``val`` while tuning): the "w/o RL" and
 "w/ RL" rows of one run, written to ``OUT/rl/{summary.json, tables.md, per_scene.json}``.
