@@ -102,6 +102,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=16, help="env steps per seed (0.5 s each)")
     ap.add_argument("--seed0", type=int, default=10_000_000)
     ap.add_argument("--compare", action="store_true", help="also time the env without its per-episode shortcuts")
+    ap.add_argument("--repeat", type=int, default=1, help="run each seed's loops this many times, keep the fastest (a shared machine)")
     a = ap.parse_args()
     import torch
 
@@ -113,17 +114,23 @@ def main() -> None:
     tot = {k: [0.0, 0.0, 0] for k in loops}
     traces: dict[str, list] = {"env": [], "env_no_shortcuts": []}
     for seed in seeds:  # interleaved: a load change hits every loop alike
+        best: dict[str, tuple] = {}
+        for rep in range(a.repeat):
+            for name in loops:
+                if name == "raw":
+                    out = raw(a.family, a.variant, [seed], a.steps)
+                else:
+                    shortcuts(name == "env")
+                    keep = traces[name] if a.compare and rep == 0 else None
+                    out = env(a.family, a.variant, [seed], a.steps, keep)
+                if name not in best or out[1] < best[name][1]:
+                    best[name] = out  # the least loaded of the repeats (the same work each time)
         for name in loops:
-            if name == "raw":
-                out = raw(a.family, a.variant, [seed], a.steps)
-            else:
-                shortcuts(name == "env")
-                out = env(a.family, a.variant, [seed], a.steps, traces[name] if a.compare else None)
-            tot[name] = [x + y for x, y in zip(tot[name], out)]
+            tot[name] = [x + y for x, y in zip(tot[name], best[name])]
     shortcuts(True)
     (rw, rc, rn), (ew, ec, en) = tot["raw"], tot["env"]
     load_end = open("/proc/loadavg").read().split()[:3]
-    res = {"scenario": f"{a.family}/{a.variant}", "seeds": len(seeds), "loadavg": load, "loadavg_end": load_end,
+    res = {"scenario": f"{a.family}/{a.variant}", "seeds": len(seeds), "repeat": a.repeat, "loadavg": load, "loadavg_end": load_end,
            "raw_steps": rn, "raw_steps_per_s_wall": rn / rw, "raw_steps_per_s_cpu": rn / rc,
            "env_steps": en, "env_steps_per_s_wall": en / ew, "env_steps_per_s_cpu": en / ec,
            "ratio_wall": (ew / en) / (rw / rn), "ratio_cpu": (ec / en) / (rc / rn)}

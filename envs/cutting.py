@@ -205,6 +205,8 @@ class SceneCutter:
         sub = max(1, int(round(cfg.lane_step / 0.5)))
         self.poly = [ln.points[::sub] if (len(ln.points) - 1) % sub == 0 else np.vstack([ln.points[::sub], ln.points[-1:]])
                      for ln in self.lanes]
+        self._index_polylines()
+        self._centre: dict[tuple, set] = {}
         pts = np.concatenate([ln.points for ln in self.lanes])
         hw = np.concatenate([np.full(len(ln.points), ln.width / 2) for ln in self.lanes])
         on_route = np.concatenate([np.full(len(ln.points), self._on_route(ln)) for ln in self.lanes])
@@ -213,6 +215,17 @@ class SceneCutter:
         self.render_seconds = 0.0
         spd = log.speed[:, 0]
         self.ego_acc = np.concatenate([[0.0], np.diff(spd) / log.dt])
+
+    def _index_polylines(self) -> None:
+        """Every lane's polyline in one array (one transform per scene), with lane ids and lane ends."""
+        sizes = np.array([len(p) for p in self.poly], int)
+        self._poly_all = np.concatenate(self.poly) if self.poly else np.zeros((0, 2))
+        self._poly_lane = np.repeat(np.arange(len(self.poly)), sizes)
+        ends = np.cumsum(sizes)
+        self._poly_first = np.zeros(len(self._poly_all), bool)
+        self._poly_first[ends - sizes] = True
+        self._poly_last = np.zeros(len(self._poly_all), bool)
+        self._poly_last[ends - 1] = True
 
     def _on_route(self, ln: _Lane) -> bool:
         if ln.connects is not None:
@@ -288,9 +301,11 @@ class SceneCutter:
         )
         return scene
 
-    def _agents(self, k: int, origin: np.ndarray):
+    def _agents(self, k: int, origin: np.ndarray, ticks: int = FUT + 1):
+        """Agents over ticks ``k ... k + ticks - 1`` (a scene: all 41; the live env, which has no
+        future rows yet, only tick k: the same agents and order, its rows ``[0]``)."""
         log, cfg = self.log, self.cfg
-        sl = slice(k, k + FUT + 1)
+        sl = slice(k, k + ticks)
         pose = log.pose[sl]  # (S, V, 3)
         pres = log.present[sl].copy()
         pres[:, 0] = False
@@ -300,9 +315,9 @@ class SceneCutter:
         cand = np.nonzero(near)[0]
         order = cand[np.argsort(d[:, cand].min(0), kind="stable")][: cfg.max_agents]
         n = len(order)
-        agents = np.zeros((S_STATES, n, 5), np.float32)
+        agents = np.zeros((ticks, n, 5), np.float32)
         valid = pres[:, order]
-        vel = np.zeros((S_STATES, n, 2), np.float32)
+        vel = np.zeros((ticks, n, 2), np.float32)
         if n:
             p = np.nan_to_num(pose[:, order])
             ego_frame = world_to_ego_poses(p, origin)
@@ -318,23 +333,29 @@ class SceneCutter:
         return agents, valid, vel
 
     def _lanes(self, k: int, origin: np.ndarray) -> dict:
+        """Lane rows in the ego frame: for each lane, its longest run of points inside
+        ``lane_window`` (all lanes' points transformed at once; the runs found with array ops)."""
         cfg = self.cfg
         back, front, side = cfg.lane_window
         ego_lane = tuple(self.log.ego_lane[k])
-        centre = set(centerline_lanes(self.log, ego_lane, self.lanes_by_rb))
+        centre = self._centre.get(ego_lane)
+        if centre is None:  # the route's chain from a lane: static per map
+            centre = self._centre[ego_lane] = set(centerline_lanes(self.log, ego_lane, self.lanes_by_rb))
+        e = world_to_ego_points(self._poly_all, origin)
+        m = (e[:, 0] >= back) & (e[:, 0] <= front) & (np.abs(e[:, 1]) <= side)
+        first, last = self._poly_first, self._poly_last
+        run_start = np.nonzero(m & (first | ~np.roll(m, 1)))[0]
+        run_end = np.nonzero(m & (last | ~np.roll(m, -1)))[0] + 1  # runs never cross lanes (first / last)
+        lane_of = self._poly_lane[run_start]
+        # per lane, the longest run (the first of equal ones)
+        order = np.lexsort((run_start, -(run_end - run_start), lane_of))
+        keep = order[np.r_[True, lane_of[order][1:] != lane_of[order][:-1]]] if len(order) else order
         rows = []
-        for ln, poly in zip(self.lanes, self.poly):
-            e = world_to_ego_points(poly, origin)
-            m = (e[:, 0] >= back) & (e[:, 0] <= front) & (np.abs(e[:, 1]) <= side)
-            if m.sum() < 2:
+        for r in keep[np.argsort(lane_of[keep], kind="stable")]:
+            if run_end[r] - run_start[r] < 2:
                 continue
-            # longest contiguous run inside the window
-            edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
-            starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
-            j = int(np.argmax(ends - starts))
-            seg = e[starts[j]:ends[j]]
-            if len(seg) < 2:
-                continue
+            ln = self.lanes[int(lane_of[r])]
+            seg = e[run_start[r]:run_end[r]]
             rb = tuple(ln.index[:2])
             if ln.connects is not None:  # connectors: inside the junction, on the centreline between two of its lanes
                 on_centre = all(tuple(c) in centre or (c[0], c[1], None) in centre for c in ln.connects) or \

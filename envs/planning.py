@@ -351,7 +351,7 @@ class PlanningEnv(gym.Env):
         beta = math.atan(0.5 * math.tan(steer))
         yaw_rate = float(wrap_angle(log.pose[k, 0, 2] - log.pose[k - 1, 0, 2]) / DT_SIM)
         acc = (speed - float(log.speed[k - 1, 0])) / DT_SIM
-        agents, valid, avel = cut._agents(k, origin)
+        agents, valid, avel = cut._agents(k, origin, ticks=1)  # no future rows exist yet
         lanes = cut._lanes(k, origin)
         na, nl, npt = cfg.max_agents, cfg.max_lanes, cfg.max_points
         if len(lanes["lanes"]) > nl:  # keep the route's centreline, then the nearest lanes

@@ -142,7 +142,9 @@ class TopDownRenderer:
         """Paint road, route and markings of the pixels ``img[where]`` at world points ``pts (P, 2)``."""
         if not len(pts):
             return
-        dist, idx = self.tree.query(pts, k=1, distance_upper_bound=8.0)
+        # farther than ``reach`` is off-road whatever the distance: with the cache, the k-d search stops there
+        bound = min(8.0, self.reach * (1 + 1e-9) + 1e-9) if self.cached else 8.0
+        dist, idx = self.tree.query(pts, k=1, distance_upper_bound=bound)
         ok = np.isfinite(dist)
         idx = np.where(ok, idx, 0)
         hw = self.half_width[idx]
@@ -160,17 +162,21 @@ class TopDownRenderer:
         reach = n * m * 0.75 + 5
         near = np.hypot(boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]) < reach
         order = np.argsort(kinds == 2, kind="stable")  # ego last, on top
-        c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
+        if self.cached:  # box centres in the ego frame; a box is tested only on the pixel window around it
+            c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
+            dx0, dy0 = boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]
+            bx, by = (c * dx0 + s * dy0).tolist(), (-s * dx0 + c * dy0).tolist()
+            rad = (0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + m).tolist()  # circumradius + one pixel
+            half = n * m / 2
+            near &= (np.abs(bx) <= half + np.array(rad)) & (np.abs(by) <= half + np.array(rad))
         for i in order:
             if not near[i]:
                 continue
             x, y, psi, length, width = boxes[i]
-            if self.cached:  # test only the pixel window around the box (one pixel of margin)
-                dx0, dy0 = x - ego_pose[0], y - ego_pose[1]
-                bx, by = c * dx0 + s * dy0, -s * dx0 + c * dy0  # box centre, ego frame
-                r = 0.5 * math.hypot(length, width) + m
-                rows = _span(n / 2 - 0.5 - (bx + r) / m, n / 2 - 0.5 - (bx - r) / m, n)
-                cols = _span(n / 2 - 0.5 + (by - r) / m, n / 2 - 0.5 + (by + r) / m, n)
+            if self.cached:
+                r = rad[i]
+                rows = _span(n / 2 - 0.5 - (bx[i] + r) / m, n / 2 - 0.5 - (bx[i] - r) / m, n)
+                cols = _span(n / 2 - 0.5 + (by[i] - r) / m, n / 2 - 0.5 + (by[i] + r) / m, n)
                 if not len(rows) or not len(cols):
                     continue
                 flat = (rows[:, None] * n + cols[None, :]).ravel()

@@ -97,6 +97,67 @@ def test_scripted_events_tagged(scenes_by_family):
     assert any(abs(s.time - t0) < 1e-6 for s in tagged for t0 in starts)
 
 
+def _lanes_loop(cut: SceneCutter, k: int, origin: np.ndarray) -> list[tuple]:
+    """The lane rows as the per-lane loop computed them before the cutter's lanes were vectorised."""
+    from coworld_rl.envs.cutting import centerline_lanes
+
+    back, front, side = cut.cfg.lane_window
+    centre = set(centerline_lanes(cut.log, tuple(cut.log.ego_lane[k]), cut.lanes_by_rb))
+    rows = []
+    for ln, poly in zip(cut.lanes, cut.poly):
+        e = world_to_ego_points(poly, origin)
+        m = (e[:, 0] >= back) & (e[:, 0] <= front) & (np.abs(e[:, 1]) <= side)
+        if m.sum() < 2:
+            continue
+        edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
+        starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+        j = int(np.argmax(ends - starts))
+        seg = e[starts[j]:ends[j]]
+        if len(seg) < 2:
+            continue
+        rb = tuple(ln.index[:2])
+        if ln.connects is not None:
+            on_centre = all(tuple(c) in centre or (c[0], c[1], None) in centre for c in ln.connects) or \
+                (tuple(ln.connects[0]) in centre and ln.connects[1][:2] in {tuple(c[:2]) for c in centre})
+            rows.append((seg, ln.width, cut._on_route(ln), on_centre, True, ln.speed_limit))
+        else:
+            rows.append((seg, ln.width, rb in cut.route_rbs, tuple(ln.index) in centre,
+                         rb in cut.log.junction_roadblocks, ln.speed_limit))
+    return rows
+
+
+def test_vectorised_lanes_equal_the_per_lane_loop(scenes_by_family):
+    """The cutter's lane rows (one transform for all lanes, runs by array ops) are the loop's, bit for bit,
+    also with a window that cuts lanes into several runs."""
+    for cfg in (SMALL, CutConfig(lane_window=(-10.0, 25.0, 6.0), lane_step=0.5)):
+        for fam, (log, _) in scenes_by_family.items():
+            cut = SceneCutter(log, cfg, "train", 0)
+            for k in range(15, log.num_ticks, 9):
+                got, want = cut._lanes(k, log.pose[k, 0]), _lanes_loop(cut, k, log.pose[k, 0])
+                assert len(got["lanes"]) == len(want), (fam, k)
+                for i, (seg, width, route, centre, junction, limit) in enumerate(want):
+                    n = len(seg)
+                    np.testing.assert_array_equal(got["lanes"][i, :n], seg.astype(np.float32))
+                    assert got["lanes_valid"][i].sum() == n and got["lane_widths"][i, 0] == np.float32(width)
+                    assert (got["lane_on_route"][i], got["lane_on_centerline"][i], got["lane_in_junction"][i]) == \
+                        (route, centre, junction)
+                    assert got["lane_speed_limit"][i] == np.float32(limit)
+    # lanes that leave and re-enter the window (several runs, equal longest runs): wavy synthetic lanes
+    log, _ = scenes_by_family["highway"]
+    cut = SceneCutter(log, CutConfig(lane_window=(-40.0, 150.0, 3.0)), "train", 0)
+    x = np.arange(-60.0, 200.0, 2.0)
+    cut.poly = [np.stack([x, a * np.sin(x / p)], 1) for a, p in ((5.0, 7.0), (4.0, 3.0), (0.5, 5.0), (9.0, 11.0))]
+    cut.poly.append(np.stack([x[:1], x[:1]], 1))  # a one-point lane
+    cut.lanes = [dataclasses.replace(cut.lanes[0], points=p) for p in cut.poly]
+    cut._index_polylines()
+    origin = np.array([0.0, 0.0, 0.0])
+    got, want = cut._lanes(15, origin), _lanes_loop(cut, 15, origin)
+    assert len(want) == 4 and len(got["lanes"]) == 4
+    for i, row in enumerate(want):
+        np.testing.assert_array_equal(got["lanes"][i, :len(row[0])], row[0].astype(np.float32))
+        assert got["lanes_valid"][i].sum() == len(row[0])
+
+
 def test_determinism_same_seed_identical_scenes():
     a, _ = cut_episode(run_episode("highway", "cut_in", 3), SMALL, "train", 3)
     b, _ = cut_episode(run_episode("highway", "cut_in", 3), SMALL, "train", 3)

@@ -68,7 +68,8 @@ def test_near_road_grid_is_conservative():
 @pytest.mark.parametrize("family,variant", [("highway", "cut_in"), ("merge", "ramp"), ("intersection", "left"),
                                             ("roundabout", "right")])
 def test_env_observation_frames_equal_uncached(family, variant):
-    """Every frame of every observation of a short episode equals the plain renderer's frame."""
+    """Every frame of every observation of a short episode equals the plain renderer's frame, and
+    its agents (cut at tick k only) are the first rows of the scene cutter's 41-tick agents."""
     from coworld_rl.envs.planning import PlanningEnv
 
     env = PlanningEnv(family=family, variant=variant, horizon_s=2.0)
@@ -89,6 +90,11 @@ def test_env_observation_frames_equal_uncached(family, variant):
             cut.renderer = fast
             cut._frames.update(saved)
         np.testing.assert_array_equal(obs["frames"], ref)
+        agents, valid, vel = cut._agents(env.k, env.live.log.pose[env.k, 0])
+        n = len(valid[0])
+        assert n == int(obs["agents_valid"].sum()) and valid[0].all()
+        np.testing.assert_array_equal(obs["agents"][:n], agents[0])
+        np.testing.assert_array_equal(obs["agents_velocity"][:n], vel[0])
         seen += 1
         obs, _, term, trunc, _ = env.step(plan)
         done = term or trunc
