@@ -335,12 +335,14 @@ def _agent_window_bounds(ctx: ScoringContext, s: int, ws: int) -> torch.Tensor:
 
 def _ego_projection_tables(geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """Ego box centres at every state t projected k * 0.1 s ahead (k in :data:`TTC_OFFSETS`), in
-    the float32 arithmetic of :func:`_contacts`: ``x, y (B G S, 4)`` (one row per state)."""
+    the float32 arithmetic of :func:`_contacts`: ``x, y (B G S, 4)`` (one row per state), and the
+    heading's ``cos, sin (B G S,)`` in float32."""
     f32 = torch.float32
     delta = (torch.tensor(TTC_OFFSETS, device=geo["cx"].device, dtype=torch.float64) * DT).to(f32)
     shift = geo["speed"].to(f32).reshape(-1, 1) * delta
-    return (geo["cx"].to(f32).reshape(-1, 1) + shift * geo["cos"].to(f32).reshape(-1, 1),
-            geo["cy"].to(f32).reshape(-1, 1) + shift * geo["sin"].to(f32).reshape(-1, 1))
+    cos, sin = geo["cos"].to(f32).reshape(-1), geo["sin"].to(f32).reshape(-1)
+    return (geo["cx"].to(f32).reshape(-1, 1) + shift * cos[:, None], geo["cy"].to(f32).reshape(-1, 1) + shift * sin[:, None],
+            cos, sin)
 
 
 def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> tuple[torch.Tensor, ...]:
@@ -373,22 +375,31 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
         qb = tb[ip].repeat_interleave(ws)
         ego_rows = (qb * g + tg[ip].repeat_interleave(ws)) * s + tc
         agent_rows = (qb * n_ag + tn[ip].repeat_interleave(ws)) * s + tc
-        ex, ey = (v.index_select(0, ego_rows) for v in _ego_projection_tables(geo))    # (Q ws, 4) float32
+        ex, ey, e_cos, e_sin = _ego_projection_tables(geo)
+        ex, ey = ex.index_select(0, ego_rows), ey.index_select(0, ego_rows)              # (Q ws, 4) float32
+        e_cos, e_sin = e_cos.index_select(0, ego_rows)[:, None], e_sin.index_select(0, ego_rows)[:, None]
         agx, agy, r_a = (v.view(-1, len(TTC_OFFSETS)).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
-        r_c = (0.5 * torch.hypot(ctx.length, ctx.width)).to(torch.float32).index_select(0, qb)[:, None]
+        size = torch.stack([ctx.length, ctx.width, 0.5 * torch.hypot(ctx.length, ctx.width)], -1).to(torch.float32)
+        half_l, half_w, r_c = (0.5 * size[:, :2]).index_select(0, qb).unbind(-1) + (size[:, 2].index_select(0, qb),)
         dx, dy = agx - ex, agy - ey
-        near = (dx * dx + dy * dy <= (r_c + r_a + 0.01) ** 2) & t_ok[:, None]
+        # necessary for the SAT to pass (1 cm margin over float32 rounding): bounding circles
+        # apart, or the agent's bounding circle past the ego box along the ego's own axes
+        near = (dx * dx + dy * dy <= (r_c[:, None] + r_a + 0.01) ** 2) & t_ok[:, None]
+        near &= (dx * e_cos + dy * e_sin).abs_() <= half_l[:, None] + r_a + 0.01
+        near &= (dy * e_cos - dx * e_sin).abs_() <= half_w[:, None] + r_a + 0.01
         iq, ik = near.nonzero(as_tuple=True)
         if iq.numel():
             pp, st = ip[iq // ws], t[iq]
-            bb, gg = tb[pp], tg[pp]
+            bb = tb[pp]
+            rows = ((bb * g + tg[pp]) * s + st)
+            cx, cy, hh, sp, cs, sn = torch.stack([geo[k].reshape(-1) for k in ("cx", "cy", "h", "speed", "cos", "sin")]
+                                                 ).index_select(1, rows).unbind(0)
             delta = torch.tensor(TTC_OFFSETS, device=dev, dtype=torch.float64) * DT
             k_steps = torch.tensor(TTC_OFFSETS, device=dev)
-            sh = geo["speed"][bb, gg, st] * delta[ik]
+            sh = sp * delta[ik]
             ag = ctx.agents[bb, st + k_steps[ik], tn[pp]]
-            contact[pp, st, ik] = boxes_intersect(
-                geo["cx"][bb, gg, st] + sh * geo["cos"][bb, gg, st], geo["cy"][bb, gg, st] + sh * geo["sin"][bb, gg, st],
-                geo["h"][bb, gg, st], ctx.length[bb], ctx.width[bb], ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4])
+            contact[pp, st, ik] = boxes_intersect(cx + sh * cs, cy + sh * sn, hh, ctx.length[bb], ctx.width[bb],
+                                                  ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4])
     keep = contact.flatten(1).any(1).nonzero(as_tuple=True)[0]
     return tb[keep], tg[keep], tn[keep], contact[keep]
 
