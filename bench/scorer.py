@@ -1,18 +1,22 @@
 """Scorer throughput: the per-candidate loop, the float64 reference path and the fast path, side by side.
 
-    python bench/scorer.py [--data DIR] [--scenes 8] [--groups 4 64 256 4096] [--threads 2]
-                           [--device cpu|cuda] [--check-float32 G]
+    python bench/scorer.py [--data DIR] [--scenes 8] [--groups 4 64 256 4096] [--threads 1 2]
+                           [--device cpu|cuda] [--loop-cap 1] [--check-float32 G] [--check-reference G]
 
 Scenes: the test split of ``--data`` (challenging subset when the manifest has one), else
 synthetic scenes; the metric cache is computed where missing. Candidates are the expert future
 plus seeded noise. Both batched paths reuse one prepared :class:`ScoringContext` (its build time
-is printed separately). Rates are candidates per wall-clock second and per CPU second (process
-time over all threads: steadier than wall time on a shared machine; ``/proc/loadavg`` is printed
-with the table). The loop (``coworld_rl.rewards.loop_reference``) scores ``--loop-cap``
-candidates per scene. The ``same`` column compares the fast path with the float64 path on every
-sub-metric (pass/fail values and EP / PDMS / EPDMS): ``identical`` or the number of differing values.
-``--check-float32 G`` scores the whole test split with G candidates per scene with the simulation
-in float32 and float64 and counts flipped sub-metrics (why ``FAST`` keeps float64).
+is printed separately). The reference path is ``score(..., reference=True)``: NAVSIM's
+step-by-step tracker loop and the full per-state contact test, float64, default chunks; the fast
+path is ``score(..., fast=True)`` (fused tracker loop, windowed contact test, larger chunks).
+Rates are candidates per wall-clock second and per CPU second (process time over all threads:
+steadier than wall time on a shared machine; ``/proc/loadavg`` is printed with each table), one
+table per ``--threads`` value. The loop (``coworld_rl.rewards.loop_reference``) scores
+``--loop-cap`` candidates per scene (0: skip it). The ``same`` column and the ``flips`` line compare
+the fast path with the reference path on every sub-metric (pass/fail values exactly, EP / PDMS /
+EPDMS to 1e-9). ``--check-float32 G`` scores the whole test split with G candidates per scene with
+the simulation in float32 and float64 and counts flipped sub-metrics (why ``FAST`` keeps float64);
+``--check-reference G`` does the same for the fast path against the reference path.
 """
 
 from __future__ import annotations
@@ -85,6 +89,24 @@ def timed(fn, repeats: int, device: str) -> tuple[float, float, object]:
     return best_w, best_c, res
 
 
+def check_reference(args) -> None:
+    """Fast vs reference path on the whole test split, ``args.check_reference`` candidates per scene."""
+    from coworld_rl.rewards import ScoringContext, score
+
+    scenes = load(args, None)
+    flips, n, worst = 0, 0, 0.0
+    for start in range(0, len(scenes), 64):
+        chunk = scenes[start:start + 64]
+        ctx = ScoringContext.from_scenes(chunk, device=args.device)
+        traj = torch.as_tensor(candidates(chunk, args.check_reference, seed=start))
+        a, b = score(ctx, traj, reference=True), score(ctx, traj, fast=True)
+        flips += differences(a, b)
+        worst = max(worst, max(float((a[k] - b[k]).abs().max()) for k in a))
+        n += a["pdms"].numel()
+    print(f"flips: fast vs reference path on {len(scenes)} scenes x {args.check_reference} candidates ({n}): "
+          f"{flips} of {n * (len(PASS_FAIL) + 4)} sub-metric values differ; max |difference| over all keys {worst:.1e}")
+
+
 def check_float32(args) -> None:
     from coworld_rl.rewards import ScoringContext, score
 
@@ -106,59 +128,79 @@ def check_float32(args) -> None:
           f"flipped {flips} (total {sum(flips.values())}); max |EP diff| {ep:.2e}")
 
 
+def bench_table(args, scenes, ctx, threads: int) -> None:
+    """One table: every G, reference vs fast (and the loop), at ``threads`` torch threads."""
+    from coworld_rl.rewards import score
+    from coworld_rl.rewards.loop_reference import score_loop
+
+    torch.set_num_threads(threads)
+    rows, per_batch, flips, values = [], {}, 0, 0
+    for g in args.groups:
+        traj = torch.as_tensor(candidates(scenes, g, seed=g))
+        n = len(scenes) * g
+        wr, cr, rr = timed(lambda: score(ctx, traj, reference=True), args.repeats, args.device)
+        wf, cf, rf = timed(lambda: score(ctx, traj, fast=True), args.repeats, args.device)
+        gl = min(g, args.loop_cap)
+        loop_rate, loop_diff = float("nan"), float("nan")
+        if gl:
+            t0 = time.perf_counter()
+            loop = score_loop(scenes, traj[:, :gl].numpy())
+            loop_rate = len(scenes) * gl / (time.perf_counter() - t0)
+            loop_diff = float(np.abs(rf["pdms"][:, :gl].cpu().numpy() - loop["pdms"]).max())
+        diff = differences(rr, rf)
+        flips += diff
+        values += n * (len(PASS_FAIL) + 4)
+        per_batch[g] = wf
+        rows.append((g, n, loop_rate, n / wr, n / cr, n / wf, n / cf, "identical" if diff == 0 else f"{diff} differ",
+                     loop_diff, float(rf["pdms"].mean())))
+    print(f"\ntorch threads {threads}; loadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share them)\n")
+    print("| G | candidates | loop cand/s | reference cand/s | reference cand/CPU-s | fast cand/s | fast cand/CPU-s "
+          "| fast / reference (wall) | fast / reference (CPU) | fast vs reference sub-metrics | max abs(PDMS - loop) | mean PDMS |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
+    for g, n, loop, rw, rc, fw, fc, same, ld, mean in rows:
+        print(f"| {g} | {n} | {loop:,.2f} | {rw:,.0f} | {rc:,.0f} | {fw:,.0f} | {fc:,.0f} | {fw / rw:.2f}x | {fc / rc:.2f}x | "
+              f"{same} | {ld:.1e} | {mean:.3f} |")
+    print(f"\nflips: {flips} of {values} sub-metric values differ between the fast and the reference path "
+          f"({len(PASS_FAIL)} pass/fail + EP, EP v2, PDMS, EPDMS per candidate)")
+    if 4 in per_batch and 64 in per_batch:
+        print(f"cost of G=64 relative to G=4 (fast path, wall time per call): {per_batch[64] / per_batch[4]:.1f}x "
+              "for 16x the candidates")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default=None, help="data directory (test split); synthetic scenes when omitted")
     p.add_argument("--scenes", type=int, default=8, help="scenes (B)")
     p.add_argument("--groups", type=int, nargs="+", default=[4, 64, 256, 4096], help="candidates per scene (G)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--threads", type=int, nargs="+", default=[2], help="torch threads (one table each)")
     p.add_argument("--device", default="cpu", help="scorer device (cpu, cuda)")
-    p.add_argument("--loop-cap", type=int, default=2, help="candidates per scene the loop scores at each G")
+    p.add_argument("--loop-cap", type=int, default=1, help="candidates per scene the loop scores at each G (0: skip)")
     p.add_argument("--repeats", type=int, default=2, help="timed repeats of each batched path (best kept)")
     p.add_argument("--check-float32", type=int, default=0, metavar="G",
                    help="instead: count sub-metrics flipped by a float32 simulation on the whole test split")
+    p.add_argument("--check-reference", type=int, default=0, metavar="G",
+                   help="instead: count sub-metrics that differ between the fast and the reference path on the whole test split")
     args = p.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads[0])
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("bench/scorer.py: --device cuda but torch sees no CUDA device")
     if args.check_float32:
         check_float32(args)
         return 0
+    if args.check_reference:
+        check_reference(args)
+        return 0
     from coworld_rl.rewards import ScoringContext, score
-    from coworld_rl.rewards.loop_reference import score_loop
 
     scenes = load(args, args.scenes)
     t0 = time.perf_counter()
     ctx = ScoringContext.from_scenes(scenes, device=args.device)
     print(f"ScoringContext.from_scenes: {(time.perf_counter() - t0) * 1000:.0f} ms for {len(scenes)} scenes; "
-          f"device {args.device}; torch threads {args.threads}; loadavg {open('/proc/loadavg').read().split()[:3]}")
+          f"device {args.device}; loadavg {open('/proc/loadavg').read().split()[:3]}")
     warm = torch.as_tensor(candidates(scenes, 2))
-    score(ctx, warm), score(ctx, warm, fast=True)  # filter matrices, human metrics, agent tables
-    rows, per_batch = [], {}
-    for g in args.groups:
-        traj = torch.as_tensor(candidates(scenes, g, seed=g))
-        n = len(scenes) * g
-        w64, c64, r64 = timed(lambda: score(ctx, traj), args.repeats, args.device)
-        wf, cf, rf = timed(lambda: score(ctx, traj, fast=True), args.repeats, args.device)
-        gl = min(g, args.loop_cap)
-        t0 = time.perf_counter()
-        loop = score_loop(scenes, traj[:, :gl].numpy())
-        t_loop = (time.perf_counter() - t0) / (len(scenes) * gl)
-        loop_diff = float(np.abs(rf["pdms"][:, :gl].cpu().numpy() - loop["pdms"]).max())
-        diff = differences(r64, rf)
-        per_batch[g] = wf
-        rows.append((g, n, 1 / t_loop, n / w64, n / c64, n / wf, n / cf, "identical" if diff == 0 else f"{diff} differ",
-                     loop_diff, float(rf["pdms"].mean())))
-    print(f"\nloadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share them)\n")
-    print("| G | candidates | loop cand/s | float64 cand/s | float64 cand/CPU-s | fast cand/s | fast cand/CPU-s "
-          "| fast / float64 | fast / loop | fast vs float64 sub-metrics | max abs(PDMS - loop) | mean PDMS |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
-    for g, n, loop, f64, c64, fast, cf, same, ld, mean in rows:
-        print(f"| {g} | {n} | {loop:,.1f} | {f64:,.0f} | {c64:,.0f} | {fast:,.0f} | {cf:,.0f} | {fast / f64:.2f}x | "
-              f"{fast / loop:,.0f}x | {same} | {ld:.1e} | {mean:.3f} |")
-    if 4 in per_batch and 64 in per_batch:
-        print(f"\ncost of G=64 relative to G=4 (fast path, wall time per call): {per_batch[64] / per_batch[4]:.1f}x "
-              "for 16x the candidates")
+    score(ctx, warm, reference=True), score(ctx, warm, fast=True)  # filter matrices, human metrics, agent tables
+    for threads in args.threads:
+        bench_table(args, scenes, ctx, threads)
     return 0
 
 

@@ -79,11 +79,18 @@ DT = 0.1
 CANDIDATE_CHUNK = 1024
 """Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
 FAST = {"chunk": 4096, "sim_dtype": torch.float64}
-"""``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops) and the tracker /
-bicycle precision. A float32 simulation flipped no pass/fail sub-metric on the tiny test split
-(``bench/scorer.py --check-float32 4``: 471 scenes x 4 candidates, EP within 6.2e-7) but was not
-measurably faster on the 2-core CPU, so it stays float64 and the fast path is bit-identical to the
-default; ``score(..., sim_dtype=torch.float32)`` tries it (e.g. on a GPU)."""
+"""``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops; on the 2-core CPU
+1k-16k chunks timed the same) and the tracker / bicycle precision. A float32 simulation flipped no
+pass/fail sub-metric on the tiny test split (``bench/scorer.py --check-float32 4``) but was not
+measurably faster on the 2-core CPU, so it stays float64; ``score(..., sim_dtype=torch.float32)``
+tries it (e.g. on a GPU).
+
+The reference path, ``score(..., reference=True)``, runs NAVSIM's step-by-step tracker loop
+(:func:`~coworld_rl.rewards.simulate.simulate_reference`) and tests every state of every broad-phase
+candidate/agent pair (:func:`_contacts`); the default path runs the fused tracker loop and the
+windowed contact test. They agree on every sub-metric (``bench/scorer.py --check-reference 16``:
+669 challenging test scenes x 16 candidates, 0 of 139,152 values differ, largest difference
+2.8e-14); ``tests/test_scorer_speed_equiv.py`` checks it in CI."""
 
 METRIC_KEYS = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms")
 """The sub-metrics and aggregates every consumer reads (summary.json, rewards)."""
@@ -703,6 +710,7 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
     (:func:`previous_frame_states`). Without either, EC is 1. ``human_filter``:
     NAVSIM v2.2's filter for EPDMS. ``fast``: the :data:`FAST` settings (same sub-metrics;
     ``bench/scorer.py`` compares). ``sim_dtype`` overrides the simulation precision (experiments).
+    ``reference``: the step-by-step float64 reference path (same sub-metrics, slower; see :data:`FAST`).
     Runs on the context's device (``ScoringContext.from_scenes(..., device="cuda")``).
     Returns a :class:`PDMSResult` of ``(B, G)`` tensors.
     """
