@@ -85,6 +85,26 @@ def test_bootstrap_interval_covers_the_mean_and_widens_with_seed_spread():
     assert not diff_stats(tight, loose - 0.1, reps=500)["outside"]  # seed spread swamps a 0 mean shift
 
 
+def test_episode_clusters_widen_the_interval_of_correlated_scenes():
+    from coworld_rl.workflows.stats import diff_stats, row_stats
+
+    rng = np.random.default_rng(2)
+    episode = rng.uniform(0.3, 1.0, 40)
+    x = np.repeat(episode, 10)[None] + rng.normal(0, 0.01, (2, 400))  # 40 episodes of 10 near-identical scenes
+    keys = np.repeat(np.arange(40), 10)
+    plain, clustered = row_stats(x, reps=1000), row_stats(x, reps=1000, clusters=keys)
+    assert clustered["n_episodes"] == 40 and plain["n_episodes"] == 400
+    assert clustered["lo"] <= clustered["mean"] <= clustered["hi"]
+    # 40 independent draws, not 400: the interval is about sqrt(10) times wider
+    assert (clustered["hi"] - clustered["lo"]) > 2.5 * (plain["hi"] - plain["lo"])
+    # a per-episode gain that is real for a few episodes only is resolved scene by scene, not by episode
+    gain = np.repeat(np.where(np.arange(40) < 5, 0.08, -0.005), 10)[None]  # mean +0.0056: 4 scene SEs, 1.3 episode SEs
+    assert diff_stats(x, x + gain, reps=1000)["outside"]
+    assert not diff_stats(x, x + gain, reps=1000, clusters=keys)["outside"]
+    with pytest.raises(ValueError, match="cluster keys"):
+        row_stats(x, clusters=keys[:5])
+
+
 def test_table_stats_aligns_scenes_by_id_and_renders_pairs():
     from coworld_rl.workflows.stats import markdown_table, table_stats
 

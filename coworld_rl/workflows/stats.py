@@ -3,13 +3,16 @@ two-level bootstrap interval.
 
 Why not rliable's stratified bootstrap alone: it resamples runs within each task, so with the
 2–3 training seeds a CPU can afford it sees only seed noise and ignores that the test scenes are
-a sample too. Here every replicate resamples the seeds (with replacement) *and* the test scenes
-(with replacement, the same scenes for every seed and every row: a paired design), and takes the
-mean. The 95 % interval is the percentile interval of those replicates. A difference between two
+a sample too. Here every replicate resamples the seeds (with replacement) *and* the test episodes
+(with replacement, the same episodes for every seed and every row: a paired design), and takes the
+per-scene mean. Whole episodes are drawn because the scenes cut from one episode share its traffic
+and are correlated (as in ``eval``'s ``pdms_ci95``); rows without an episode key count each scene
+as its own episode. The 95 % interval is the percentile interval of those replicates. A difference between two
 rows is called *outside the interval* when the bootstrap interval of the difference (rows
 resampled independently over seeds, paired over scenes) excludes 0.
 
-Shapes: a row's scores are ``(S, N)`` — S training seeds × N test scenes, one metric.
+Shapes: a row's scores are ``(S, N)`` — S training seeds × N test scenes, one metric; ``clusters``
+is ``(N,)``, the episode key of each scene.
 """
 
 from __future__ import annotations
@@ -39,32 +42,49 @@ def score_matrix(runs: Sequence[Sequence[Mapping]], key: str) -> np.ndarray:
     return out
 
 
-def _replicates(x: np.ndarray, seed_idx: np.ndarray, scene_idx: np.ndarray) -> np.ndarray:
-    """Replicate means: x (S, N), seed_idx (R, S), scene_idx (R, N) -> (R,)."""
-    cols = x[:, scene_idx].mean(-1)  # (S, R): each seed's mean over the resampled scenes
+def _replicates(x: np.ndarray, seed_idx: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Replicate means: x (S, N), seed_idx (R, S), weights (R, N) scene draw counts -> (R,)."""
+    cols = (x @ weights.T) / weights.sum(1)  # (S, R): each seed's mean over the resampled scenes
     return cols.T[np.arange(len(seed_idx))[:, None], seed_idx].mean(-1)
 
 
-def bootstrap_indices(n_seeds: int, n_scenes: int, reps: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    return rng.integers(0, n_seeds, (reps, n_seeds)), rng.integers(0, n_scenes, (reps, n_scenes))
+def _cluster_ids(clusters, n_scenes: int) -> np.ndarray:
+    """``(N,)`` integer episode ids (each scene its own episode when ``clusters`` is None)."""
+    if clusters is None:
+        return np.arange(n_scenes)
+    if len(clusters) != n_scenes:
+        raise ValueError(f"stats: {len(clusters)} cluster keys for {n_scenes} scenes")
+    return np.unique(np.asarray([str(c) for c in clusters]), return_inverse=True)[1].reshape(-1)
 
 
-def row_stats(x: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95) -> dict[str, float]:
-    """``{mean, std, lo, hi, n_seeds, n_scenes}`` of one row's ``(S, N)`` scores; std over the seeds' means (ddof 1)."""
+def bootstrap_indices(n_seeds: int, cluster_ids: np.ndarray, reps: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Seed draws ``(R, S)`` and scene weights ``(R, N)``: how often each scene's episode was drawn."""
+    n_clusters = int(cluster_ids.max()) + 1
+    draw = rng.integers(0, n_clusters, (reps, n_clusters))
+    counts = np.zeros((reps, n_clusters))
+    np.add.at(counts, (np.arange(reps)[:, None], draw), 1.0)
+    return rng.integers(0, n_seeds, (reps, n_seeds)), counts[:, cluster_ids]
+
+
+def row_stats(x: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95, clusters=None) -> dict[str, float]:
+    """``{mean, std, lo, hi, n_seeds, n_scenes, n_episodes}`` of one row's ``(S, N)`` scores (``clusters (N,)``
+    episode keys, None: one per scene); std over the seeds' means (ddof 1)."""
     x = np.atleast_2d(np.asarray(x, dtype=float))
     rng = np.random.default_rng(seed)
-    si, ni = bootstrap_indices(*x.shape, reps, rng)
-    rep = _replicates(x, si, ni)
+    ids = _cluster_ids(clusters, x.shape[1])
+    si, w = bootstrap_indices(x.shape[0], ids, reps, rng)
+    rep = _replicates(x, si, w)
     q = (1 - level) / 2
     per_seed = x.mean(1)
     return {"mean": float(per_seed.mean()), "std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
             "lo": float(np.quantile(rep, q)), "hi": float(np.quantile(rep, 1 - q)),
-            "seeds": [float(v) for v in per_seed], "n_seeds": int(x.shape[0]), "n_scenes": int(x.shape[1])}
+            "seeds": [float(v) for v in per_seed], "n_seeds": int(x.shape[0]), "n_scenes": int(x.shape[1]),
+            "n_episodes": int(ids.max()) + 1}
 
 
 def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95,
-               paired_seeds: bool = False) -> dict[str, float]:
-    """Interval of ``mean(b) - mean(a)``: scenes paired; seeds resampled per row, or together when
+               paired_seeds: bool = False, clusters=None) -> dict[str, float]:
+    """Interval of ``mean(b) - mean(a)``: episodes (``clusters``) paired; seeds resampled per row, or together when
     ``paired_seeds`` (both rows are the same trained models, e.g. one Stage 3 at 5 and 10 steps).
     ``outside`` = 0 not in it."""
     a, b = np.atleast_2d(a), np.atleast_2d(b)
@@ -73,9 +93,9 @@ def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, le
     if paired_seeds and a.shape[0] != b.shape[0]:
         raise ValueError(f"diff_stats: paired seeds need equal seed counts ({a.shape[0]} vs {b.shape[0]})")
     rng = np.random.default_rng(seed)
-    sa, ni = bootstrap_indices(a.shape[0], a.shape[1], reps, rng)
+    sa, w = bootstrap_indices(a.shape[0], _cluster_ids(clusters, a.shape[1]), reps, rng)
     sb = sa if paired_seeds else rng.integers(0, b.shape[0], (reps, b.shape[0]))
-    rep = _replicates(b, sb, ni) - _replicates(a, sa, ni)
+    rep = _replicates(b, sb, w) - _replicates(a, sa, w)
     q = (1 - level) / 2
     lo, hi = float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
     return {"diff": float(b.mean(1).mean() - a.mean(1).mean()), "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
@@ -89,11 +109,16 @@ def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequen
     ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns
     ``{"rows": {name: {metric: row_stats}}, "pairs": [{"a", "b", **diff_stats}]}``.
     """
+    from coworld_rl.eval.evaluate import episode_key
+
     mats = {name: {k: score_matrix(runs, k) for k in metrics} for name, runs in rows.items()}
-    out = {"rows": {n: {k: row_stats(m[k], reps, seed) for k in metrics} for n, m in mats.items()}, "pairs": []}
+    first = next(iter(rows.values()))[0] if rows else []
+    clusters = [episode_key(r) for r in first]  # score_matrix aligns every row to the first row's scene order
+    out = {"rows": {n: {k: row_stats(m[k], reps, seed, clusters=clusters) for k in metrics} for n, m in mats.items()},
+           "pairs": []}
     names = list(rows)
     for a, b in zip(names, names[1:]):
-        d = diff_stats(mats[a][compare], mats[b][compare], reps, seed, paired_seeds=paired_seeds)
+        d = diff_stats(mats[a][compare], mats[b][compare], reps, seed, paired_seeds=paired_seeds, clusters=clusters)
         out["pairs"].append({"a": a, "b": b, "metric": compare, "paired_seeds": paired_seeds, **d})
     return out
 
@@ -115,9 +140,10 @@ def markdown_table(stats: dict, metrics: Sequence[str] = ("nc", "dac", "ttc", "c
             p = paper.get(name, {}).get("pdms")
             cells.append("" if p is None else f"{p:.1f}")
         lines.append("| " + " | ".join(cells) + " |")
-    n = next(iter(stats["rows"].values()))[metrics[0]]["n_scenes"] if stats["rows"] else 0
-    lines.append(f"\nValues x100 on {n} test scenes: mean ± std over training seeds, [95 % bootstrap interval over "
-                 "seeds and scenes].\n")
+    first = next(iter(stats["rows"].values()))[metrics[0]] if stats["rows"] else {}
+    n, e = first.get("n_scenes", 0), first.get("n_episodes", first.get("n_scenes", 0))
+    lines.append(f"\nValues x100 on {n} test scenes from {e} episodes: mean ± std over training seeds, [95 % bootstrap "
+                 "interval resampling seeds and whole episodes].\n")
     for p in stats["pairs"]:
         verdict = "outside the interval (a real difference)" if p["outside"] else "inside the interval (not resolved)"
         lines.append(f"- {p['b']} vs {p['a']}: {LABELS.get(p['metric'], p['metric'])} {100 * p['diff']:+.1f} "
