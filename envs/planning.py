@@ -448,10 +448,16 @@ class PlanningEnv(gym.Env):
 
     def _on_road(self, poses: np.ndarray) -> np.ndarray:
         """``(M,)`` bool: every corner of the ego box at each pose lies on a lane (+ tolerance)."""
-        r = self.cutter.renderer
-        dist, idx = r.tree.query(self._corners(poses).reshape(-1, 2), k=1, distance_upper_bound=12.0)
+        r, tol = self.cutter.renderer, self.cfg.offroad_tolerance
+        pts = self._corners(poses).reshape(-1, 2)
+        dist, idx = r.tree.query(pts, k=1, distance_upper_bound=12.0)
         ok = np.isfinite(dist)
-        ok &= dist <= r.half_width[np.where(ok, idx, 0)] + self.cfg.offroad_tolerance
+        ok &= dist <= r.half_width[np.where(ok, idx, 0)] + tol
+        # the nearest sample may belong to a narrower lane than one that still holds the corner (the
+        # roundabouts' 2 m wider connectors overlap the ring and sine lanes): recheck against every lane
+        for i in np.nonzero(~ok)[0]:
+            near = np.asarray(r.tree.query_ball_point(pts[i], float(r.half_width.max()) + tol), int)
+            ok[i] = bool(len(near)) and bool((np.hypot(*(r.tree.data[near] - pts[i]).T) <= r.half_width[near] + tol).any())
         return ok.reshape(-1, 4).all(1)
 
     def _at_fault(self) -> bool:

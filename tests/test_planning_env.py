@@ -158,3 +158,22 @@ def test_ttc_prefilter_gives_the_box_test_answer():
         assert a == plan_meets_forecast(ego, 5.0, 2.0, agents, vel, prefilter=False)
         hits += a
     assert 20 < hits < 280  # both answers occur
+
+
+def test_roundabout_expert_stays_on_road_through_the_entry_connector():
+    """Issue 11: the expert entering the ring (seed 10_000_005) drives inside the entry connector
+    (2 m wider than the lanes) while its nearest lane-centre sample is the ring's; the drivable-area
+    test is the union of all lanes, not the nearest sample's lane."""
+    env = PlanningEnv(family="roundabout", variant="right", ego_driver="expert", horizon_s=6.0)
+    env.reset(seed=10_000_005)
+    pose = np.array([[8.8, 24.86, -0.71]])  # the expert's own pose at 6.1 s, in the connector
+    r = env.cutter.renderer
+    d, i = r.tree.query(env._corners(pose).reshape(-1, 2), k=1)
+    assert (d > r.half_width[i] + env.cfg.offroad_tolerance).any()  # the nearest-sample rule flags it
+    assert env._on_road(pose).all()
+    assert not env._on_road(pose + [[4.0, 4.0, 0.0]]).any()  # 4 m further out is off the road
+    while True:
+        _, _, term, trunc, info = env.step(np.zeros((8, 3), np.float32))
+        if term or trunc:
+            break
+    assert trunc and not info["offroad"] and not info["crashed"], info
