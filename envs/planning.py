@@ -511,6 +511,14 @@ class PlanningEnv(gym.Env):
             ego = sim_road.vehicles[near.index(me)]
             ego.__class__ = ExpertVehicle
             rbs = [tuple(r[:2]) for r in (ego.route or [])]
+            if rbs and tuple(ego.lane_index[:2]) not in rbs:
+                # a tracked ego can lie nearer an off-route lane where lanes meet (the ring beside a
+                # roundabout exit): keep to the route's nearest lane rather than re-route from there
+                net = sim_road.network
+                best = min(((a, b, i) for a, b in rbs for i in range(len(net.graph[a][b]))),
+                           key=lambda li: net.get_lane(li).distance_with_heading(ego.position, ego.heading))
+                if net.get_lane(best).distance(ego.position) < 4.0:
+                    ego.lane_index = best
             if tuple(ego.lane_index[:2]) in rbs:
                 ego.route = list(ego.route[rbs.index(tuple(ego.lane_index[:2])):])
             elif ego.route:

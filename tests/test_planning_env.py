@@ -177,3 +177,17 @@ def test_roundabout_expert_stays_on_road_through_the_entry_connector():
         if term or trunc:
             break
     assert trunc and not info["offroad"] and not info["crashed"], info
+
+
+def test_roundabout_log_replay_takes_its_exit():
+    """Issue 11: the tracked expert (log replay) lags on the ring and, at the exit (seed 10_000_002,
+    ~10 s), lies nearer the ring lane than the exit lane; the expert's plan keeps to the route's
+    lane instead of re-routing around the ring, so the ego leaves by the exit, on the road."""
+    env = PlanningEnv(family="roundabout", variant="right", horizon_s=11.0)
+    env.reset(seed=10_000_002)
+    while True:
+        _, _, term, trunc, info = env.step(env.expert_plan())
+        if term or trunc:
+            break
+    assert not info["offroad"] and not info["crashed"], info
+    assert env.ep.ego.lane_index[:2] == ("ex", "exs"), env.ep.ego.lane_index
