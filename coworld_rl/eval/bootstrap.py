@@ -8,7 +8,8 @@ scene scores / their scene count), then takes the percentile interval.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import re
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -16,6 +17,19 @@ RESAMPLES = 2000
 """Bootstrap resamples used by ``eval``."""
 SEED = 0
 """Seed of the resampling generator used by ``eval`` (the interval is reproducible)."""
+
+
+def episode_key(row: Mapping[str, Any]) -> str:
+    """The episode a scene row comes from (its seed; parsed from the scene id for older rows)."""
+    if row.get("seed") not in (None, ""):
+        return str(int(float(row["seed"])))
+    m = re.search(r"-s(\d+)-e\d+-t", str(row["scene_id"]))
+    return m.group(1) if m else str(row["scene_id"])
+
+
+def cluster_index(clusters: Sequence[Any]) -> np.ndarray:
+    """``(M,)`` integer ids 0..n-1 of the distinct cluster keys (compared as strings)."""
+    return np.unique(np.asarray([str(c) for c in clusters]), return_inverse=True)[1].reshape(-1)
 
 
 def cluster_bootstrap_ci(values: Sequence[float], clusters: Sequence[Any], resamples: int = RESAMPLES,
@@ -32,7 +46,7 @@ def cluster_bootstrap_ci(values: Sequence[float], clusters: Sequence[Any], resam
         raise ValueError(f"cluster_bootstrap_ci: level in (0, 1) and resamples >= 1, got {level}, {resamples}")
     if len(v) == 0:
         return float("nan"), float("nan")
-    _, inv = np.unique(np.asarray([str(c) for c in clusters]), return_inverse=True)
+    inv = cluster_index(clusters)
     n = int(inv.max()) + 1
     sums = np.bincount(inv, weights=v, minlength=n)
     counts = np.bincount(inv, minlength=n).astype(float)
@@ -42,4 +56,4 @@ def cluster_bootstrap_ci(values: Sequence[float], clusters: Sequence[Any], resam
     return float(np.quantile(means, q)), float(np.quantile(means, 1 - q))
 
 
-__all__ = ["cluster_bootstrap_ci", "RESAMPLES", "SEED"]
+__all__ = ["cluster_bootstrap_ci", "cluster_index", "episode_key", "RESAMPLES", "SEED"]

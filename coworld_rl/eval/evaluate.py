@@ -30,7 +30,6 @@ import csv
 import io
 import json
 import math
-import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +39,7 @@ import torch
 
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate, load_scenes, read_manifest
-from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci
+from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci, episode_key
 from coworld_rl.eval.tables import PRIVILEGED_NOTE, row_name, table1, table2
 from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, Scene, is_privileged, observe
 
@@ -156,14 +155,6 @@ def score_planner(planner, scenes: Sequence[Scene], batch_size: int = 64, needs_
 
 def _means(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, float]:
     return {k: (sum(r[k] for r in rows) / len(rows) if rows else float("nan")) for k in keys}
-
-
-def episode_key(row: dict[str, Any]) -> str:
-    """The episode a scene row comes from (its seed; parsed from the scene id for older rows)."""
-    if row.get("seed") not in (None, ""):
-        return str(int(float(row["seed"])))
-    m = re.search(r"-s(\d+)-e\d+-t", str(row["scene_id"]))
-    return m.group(1) if m else str(row["scene_id"])
 
 
 def _ci(rows: Sequence[dict[str, Any]], key: str) -> list[float]:

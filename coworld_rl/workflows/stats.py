@@ -21,6 +21,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from coworld_rl.eval.bootstrap import cluster_index, episode_key
+
 METRICS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
 """Sub-metrics reported per row (the scorer's names; ``summary.json`` keys)."""
 LABELS = {"nc": "NC", "dac": "DAC", "ddc": "DDC", "ttc": "TTC", "comfort": "C", "ep": "EP", "pdms": "PDMS",
@@ -54,7 +56,7 @@ def _cluster_ids(clusters, n_scenes: int) -> np.ndarray:
         return np.arange(n_scenes)
     if len(clusters) != n_scenes:
         raise ValueError(f"stats: {len(clusters)} cluster keys for {n_scenes} scenes")
-    return np.unique(np.asarray([str(c) for c in clusters]), return_inverse=True)[1].reshape(-1)
+    return cluster_index(clusters)
 
 
 def bootstrap_indices(n_seeds: int, cluster_ids: np.ndarray, reps: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -109,8 +111,6 @@ def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequen
     ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns
     ``{"rows": {name: {metric: row_stats}}, "pairs": [{"a", "b", **diff_stats}]}``.
     """
-    from coworld_rl.eval.evaluate import episode_key
-
     mats = {name: {k: score_matrix(runs, k) for k in metrics} for name, runs in rows.items()}
     first = next(iter(rows.values()))[0] if rows else []
     clusters = [episode_key(r) for r in first]  # score_matrix aligns every row to the first row's scene order

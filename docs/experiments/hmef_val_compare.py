@@ -6,7 +6,7 @@ import csv, sys, statistics
 from pathlib import Path
 import numpy as np
 from coworld_rl.rl.report import paired_difference
-from coworld_rl.eval.evaluate import episode_key
+from coworld_rl.eval.bootstrap import episode_key
 
 R = Path(sys.argv[1])
 def rows(p):
