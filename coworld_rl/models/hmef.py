@@ -837,13 +837,13 @@ def frozen_parents(ckpt) -> dict[str, Path]:
     when its run folder was moved or copied: first ``meta.json``'s parents of that stage (relative
     to the run, sha256-checked), then the absolute ``stage3.stage2`` / ``stage3.teachers`` of its
     config, then those paths below the run folder (``runs/NAME/stage2`` beside ``runs/NAME/stage3``)."""
-    from coworld_rl.checkpoint import locate_recorded
+    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, locate_recorded
 
     def stage_of(p: Path) -> str | None:
-        for meta in (p / "meta.json", p / "checkpoint" / "meta.json"):
-            if meta.is_file():
-                return json.loads(meta.read_text()).get("stage")
-        return None
+        try:
+            return json.loads((find_checkpoint(p) / "meta.json").read_text()).get("stage")
+        except CheckpointError:
+            return None
 
     parents = [Path(p) for p in (ckpt.meta.get("parent") or "").split(";") if p]
     run_root = ckpt.path.parent.parent  # runs/NAME for runs/NAME/stage3/checkpoint
