@@ -90,6 +90,51 @@ def bool_values_to_flags(args: list[str], flags: set[str]) -> list[str]:
     return out
 
 
+def apply_overrides(obj: C, text: str, where: str = "overrides", frozen: Sequence[str] = ()) -> C:
+    """A copy of the dataclass ``obj`` with ``field=value`` overrides applied, e.g.
+    ``"sde.noise_level=0.5, grpo.train_steps=3, lr=3e-4"`` (dots reach nested dataclasses, dashes
+    read as underscores). Values are parsed as the field's current type (int, float, bool, str,
+    path), never evaluated. ``frozen`` names fields that may not be overridden. An unknown field
+    or a bad value raises ``ValueError`` naming ``where``, the field and the value."""
+    import dataclasses
+    from pathlib import Path
+
+    def parse(old, value: str, name: str):
+        if isinstance(old, bool):
+            if value.lower() not in _TRUE | _FALSE:
+                raise ValueError(f"{where}: {name} expects True or False, got {value!r}")
+            return value.lower() in _TRUE
+        if isinstance(old, (int, float)):
+            try:
+                return type(old)(value)
+            except ValueError:
+                raise ValueError(f"{where}: {name} expects {type(old).__name__}, got {value!r}") from None
+        if isinstance(old, Path):
+            return Path(value)
+        if isinstance(old, str) or old is None:
+            return value
+        raise ValueError(f"{where}: {name} ({type(old).__name__}) cannot be set from text")
+
+    def set_path(node, parts: list[str], value: str, name: str):
+        if not dataclasses.is_dataclass(node) or parts[0] not in {f.name for f in dataclasses.fields(node)}:
+            raise ValueError(f"{where}: {type(node).__name__} has no field {parts[0]!r} (in {name!r})")
+        old = getattr(node, parts[0])
+        new = set_path(old, parts[1:], value, name) if len(parts) > 1 else parse(old, value, name)
+        return dataclasses.replace(node, **{parts[0]: new})
+
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        name, eq, value = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not eq or not name:
+            raise ValueError(f"{where}: expected field=value, got {item!r}")
+        if name.split(".")[0] in frozen:
+            raise ValueError(f"{where}: {name} is set by the job itself and cannot be overridden")
+        obj = set_path(obj, name.split("."), value.strip(), name)
+    return obj
+
+
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch."""
     import torch

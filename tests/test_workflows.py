@@ -181,6 +181,52 @@ def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage
     assert key["rl"]["lr"] == 2e-4
 
 
+def test_apply_overrides_parses_by_field_type_and_names_bad_input():
+    from coworld_rl.config import apply_overrides
+    from coworld_rl.rl.train import RLConfig
+
+    base = RLConfig()
+    rl = apply_overrides(base, "sde.noise-level=0.5, grpo.train_steps=3, lr=3e-4, reward.use_dac=False")
+    assert (rl.sde.noise_level, rl.grpo.train_steps, rl.lr, rl.reward.use_dac) == (0.5, 3, 3e-4, False)
+    assert isinstance(rl.grpo.train_steps, int) and base.sde.noise_level == 0.3  # a copy: the base is untouched
+    for text, match in [("sde.noise=0.5", "no field 'noise'"), ("grpo.train_steps=1.5", "train_steps expects int"),
+                        ("lr", "expected field=value"), ("reward.use_dac=maybe", "True or False"),
+                        ("seed=3", "set by the job")]:
+        with pytest.raises(ValueError, match=match):
+            apply_overrides(base, text, frozen=("seed",))
+    with pytest.raises(ValueError, match="RLConfig"):  # the config's own validation still runs
+        apply_overrides(base, "group_size=0")
+
+
+def test_sweep_vary_crosses_rewards_with_knob_rows():
+    from coworld_rl.workflows import sweep
+
+    cfg = sweep.SweepConfig(rewards="pdms", vary="default; sde.noise_level=0.5; grpo.train_steps=3,lr=3e-4")
+    assert [n for n, _, _ in cfg.rows()] == ["default", "sde.noise_level=0.5", "grpo.train_steps=3, lr=3e-4"]
+    assert sweep.slug("pdms", "grpo.train_steps=3, lr=3e-4") == "pdms-grpo.train_steps-3+lr-3e-4"
+    two = sweep.SweepConfig(rewards="pdms,ep-heavy", vary="default;lr=3e-4")
+    assert [n for n, _, _ in two.rows()] == ["pdms default", "pdms lr=3e-4", "ep-heavy default", "ep-heavy lr=3e-4"]
+    assert [n for n, _, _ in sweep.SweepConfig(rewards="pdms,ep-heavy").rows()] == ["pdms", "ep-heavy"]
+    for vary, match in [("sde.noise=1", "no field"), ("seed=4", "set by the job"), ("lr=1e-4;lr=1e-4", "repeats")]:
+        with pytest.raises(ValueError, match=match):
+            sweep.SweepConfig(vary=vary)
+
+
+def test_table_stats_against_one_row():
+    from coworld_rl.workflows import stats
+
+    def runs(level):
+        return [[{"scene_id": f"s{i}", "scenario": "x", "variant": "y", "pdms": level + 0.01 * (i % 3)}
+                 for i in range(30)] for _ in range(2)]
+
+    st = stats.table_stats({"default": runs(0.5), "a": runs(0.6), "b": runs(0.5)}, metrics=("pdms",), reps=200,
+                           against="default")
+    assert [(p["a"], p["b"]) for p in st["pairs"]] == [("default", "a"), ("default", "b")]
+    assert st["pairs"][0]["outside"] and abs(st["pairs"][0]["diff"] - 0.1) < 1e-9 and not st["pairs"][1]["outside"]
+    with pytest.raises(ValueError, match="not a row"):
+        stats.table_stats({"a": runs(0.5)}, metrics=("pdms",), against="z")
+
+
 def test_sweep_cli_takes_from():
     from coworld_rl.config import cli
     from coworld_rl.workflows import sweep

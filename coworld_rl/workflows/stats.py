@@ -104,9 +104,10 @@ def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, le
 
 
 def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequence[str] = METRICS, reps: int = 2000,
-                seed: int = 0, compare: str = "pdms", paired_seeds: bool = False) -> dict:
-    """Stats of every row and metric, plus adjacent-row differences of ``compare``
-    (``paired_seeds``: seed s of every row is the same trained model, see :func:`diff_stats`).
+                seed: int = 0, compare: str = "pdms", paired_seeds: bool = False, against: str | None = None) -> dict:
+    """Stats of every row and metric, plus adjacent-row differences of ``compare``, or every row's
+    difference from the row named ``against`` (``paired_seeds``: seed s of every row is the same
+    trained model, see :func:`diff_stats`).
 
     ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns
     ``{"rows": {name: {metric: row_stats}}, "pairs": [{"a", "b", **diff_stats}]}``.
@@ -117,14 +118,17 @@ def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequen
     out = {"rows": {n: {k: row_stats(m[k], reps, seed, clusters=clusters) for k in metrics} for n, m in mats.items()},
            "pairs": []}
     names = list(rows)
-    for a, b in zip(names, names[1:]):
+    if against is not None and against not in rows:
+        raise ValueError(f"table_stats: against={against!r} is not a row ({names})")
+    pairs = [(against, b) for b in names if b != against] if against is not None else zip(names, names[1:])
+    for a, b in pairs:
         d = diff_stats(mats[a][compare], mats[b][compare], reps, seed, paired_seeds=paired_seeds, clusters=clusters)
         out["pairs"].append({"a": a, "b": b, "metric": compare, "paired_seeds": paired_seeds, **d})
     return out
 
 
 def markdown_table(stats: dict, metrics: Sequence[str] = ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"),
-                   paper: Mapping[str, Mapping[str, float]] | None = None, title: str = "") -> str:
+                   paper: Mapping[str, Mapping[str, float]] | None = None, title: str = "", split: str = "test") -> str:
     """Rows of ``mean ± std [lo, hi]`` x100, the paper's PDMS beside them, then the adjacent-pair verdicts."""
     paper = paper or {}
     head = ["row", "seeds"] + [LABELS[k] for k in metrics] + (["PDMS (paper)"] if paper else [])
@@ -142,7 +146,7 @@ def markdown_table(stats: dict, metrics: Sequence[str] = ("nc", "dac", "ttc", "c
         lines.append("| " + " | ".join(cells) + " |")
     first = next(iter(stats["rows"].values()))[metrics[0]] if stats["rows"] else {}
     n, e = first.get("n_scenes", 0), first.get("n_episodes", first.get("n_scenes", 0))
-    lines.append(f"\nValues x100 on {n} test scenes from {e} episodes: mean ± std over training seeds, [95 % bootstrap "
+    lines.append(f"\nValues x100 on {n} {split} scenes from {e} episodes: mean ± std over training seeds, [95 % bootstrap "
                  "interval resampling seeds and whole episodes].\n")
     for p in stats["pairs"]:
         verdict = "outside the interval (a real difference)" if p["outside"] else "inside the interval (not resolved)"

@@ -4,6 +4,12 @@
 
     coworld-rl sweep --rewards pdms,ep-heavy,collision-only --seeds 3 --from runs/tiny/stage3 \\
         [--data data/tiny] [--out runs/tiny/sweep] [--rl.iterations 10] [--ray-address local|HOST:PORT]
+    coworld-rl sweep --rewards pdms --vary "default; sde.noise_level=0.5; grpo.train_steps=3" --seeds 2
+
+``--vary`` makes it an RL-knob sweep: every reward is crossed with every row of overrides of the
+RL config (``;`` between rows, ``,`` between the fields of one row), and ``--select-on val``
+reports each row's val PDMS difference from the first row with its interval, so knobs are chosen
+on val and the test table only reports them.
 
 Every trial is the ordinary RL job (``coworld_rl.rl.train.run`` with a :class:`RLConfig` whose
 ``reward``, ``seed`` and ``out`` are the trial's), then its planner is scored on the test split
@@ -31,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from coworld_rl.checkpoint import find_checkpoint
-from coworld_rl.config import cli
+from coworld_rl.config import apply_overrides, cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
 from coworld_rl.rewards.shaping import reward_config
 from coworld_rl.rl.train import RLConfig
@@ -59,6 +65,8 @@ class SweepConfig(trials.TableJobConfig):
     """``""`` in-process; ``local`` a local Ray instance; ``HOST:PORT`` a Ray cluster (Ray Tune trials)."""
     ray_cpus_per_trial: float = 1.0
     """CPUs Ray reserves per trial."""
+    vary: str = ""
+    """RL-knob rows crossed with every reward: ``;``-separated rows of ``field=value`` overrides of the RL config, e.g. ``default; sde.noise_level=0.5; grpo.train_steps=3,lr=3e-4`` (``default`` is the unchanged config). Empty: one row per reward."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -67,11 +75,39 @@ class SweepConfig(trials.TableJobConfig):
             raise ValueError(f"SweepConfig.rewards names no variant: {self.rewards!r}")
         for v in self.variants():
             reward_config(v)  # a bad name or formula fails here, before any training
+        for knobs in self.knob_rows():
+            apply_overrides(self.rl, knobs, where="sweep --vary", frozen=PER_TRIAL)  # bad knobs fail here too
+        if len(set(self.knob_rows())) != len(self.knob_rows()):
+            raise ValueError(f"SweepConfig.vary repeats a row: {self.vary!r}")
         if self.bootstrap < 100:
             raise ValueError(f"SweepConfig.bootstrap must be >= 100, got {self.bootstrap}")
 
     def variants(self) -> list[str]:
         return [v.strip() for v in self.rewards.split(",") if v.strip()]
+
+    def knob_rows(self) -> list[str]:
+        """The ``--vary`` rows, normalised (``""`` is the unchanged config)."""
+        rows = [", ".join(t.strip() for t in r.split(",") if t.strip()) for r in self.vary.split(";")]
+        return [("" if r == "default" else r) for r in rows] if self.vary.strip() else [""]
+
+    def rows(self) -> list[tuple[str, str, str]]:
+        """``(name, reward, knobs)`` per table row: rewards x knob rows."""
+        knobs, rewards = self.knob_rows(), self.variants()
+        out = []
+        for r in rewards:
+            for k in knobs:
+                if not self.vary.strip():
+                    name = r
+                elif len(rewards) == 1:
+                    name = k or "default"
+                else:
+                    name = f"{r} {k or 'default'}"
+                out.append((name, r, k))
+        return out
+
+
+PER_TRIAL = ("stage3", "data", "out", "seed", "reward", "eval_limit", "threads")
+"""RL fields the sweep sets per trial (``--vary`` may not)."""
 
 
 def tiny() -> SweepConfig:
@@ -86,19 +122,25 @@ def full() -> SweepConfig:
 PRESETS = {"tiny": tiny, "full": full}
 
 
-def slug(variant: str) -> str:
-    """A folder name for a variant: the name itself, or ``formula-<hash>`` for a formula."""
-    if re.fullmatch(r"[a-z0-9-]+", variant):
-        return variant
-    return "formula-" + hashlib.sha256(variant.encode()).hexdigest()[:8]
+def slug(variant: str, knobs: str = "") -> str:
+    """A folder name for a row: the reward's name, or ``formula-<hash>`` for a formula, then
+    ``-<knobs>`` for ``--vary`` overrides (``=`` and ``,`` replaced; hashed when long)."""
+    name = variant if re.fullmatch(r"[a-z0-9-]+", variant) else "formula-" + hashlib.sha256(variant.encode()).hexdigest()[:8]
+    if not knobs:
+        return name
+    tail = re.sub(r"[^A-Za-z0-9._+-]+", "_", knobs.replace("=", "-").replace(", ", "+"))
+    if len(tail) > 60:
+        tail = "knobs-" + hashlib.sha256(knobs.encode()).hexdigest()[:8]
+    return f"{name}-{tail}"
 
 
-def trial_spec(cfg: SweepConfig, variant: str, seed: int) -> dict[str, Any]:
+def trial_spec(cfg: SweepConfig, name: str, variant: str, knobs: str, seed: int) -> dict[str, Any]:
     """Everything one trial needs, as plain data (Ray ships it to a worker)."""
-    folder = (cfg.out / "trials" / f"{slug(variant)}-s{seed}").resolve()
-    rl = replace(cfg.rl, stage3=find_checkpoint(cfg.start).resolve(), data=cfg.data.resolve(), out=folder, seed=seed,
+    folder = (cfg.out / "trials" / f"{slug(variant, knobs)}-s{seed}").resolve()
+    rl = apply_overrides(cfg.rl, knobs, where="sweep --vary", frozen=PER_TRIAL)
+    rl = replace(rl, stage3=find_checkpoint(cfg.start).resolve(), data=cfg.data.resolve(), out=folder, seed=seed,
                  reward=reward_config(variant), eval_limit=cfg.rl_check_scenes, threads=cfg.threads or cfg.rl.threads)
-    return {"folder": str(folder), "variant": variant, "seed": seed, "rl": rl, "split": cfg.split,
+    return {"folder": str(folder), "variant": name, "seed": seed, "rl": rl, "split": cfg.split,
             "eval_limit": cfg.eval_limit, "data": str(cfg.data.resolve())}
 
 
@@ -166,8 +208,9 @@ def run(cfg: SweepConfig) -> dict:
     from coworld_rl.models.registry import planner_from_checkpoint
     from coworld_rl.plots.bars import metric_bars
 
-    variants = cfg.variants()
-    specs = [trial_spec(cfg, v, s) for v in variants for s in range(cfg.seeds)]
+    rows = cfg.rows()
+    variants = [name for name, _, _ in rows]
+    specs = [trial_spec(cfg, name, r, k, s) for name, r, k in rows for s in range(cfg.seeds)]
     scenes = trials.eval_scenes(cfg.data, cfg.split, limit=cfg.eval_limit)
     start = find_checkpoint(cfg.start).resolve()
     base_key = trials.trial_key(kind="start", start=start, split=cfg.split, eval_limit=cfg.eval_limit, data=cfg.data.resolve())
@@ -178,20 +221,28 @@ def run(cfg: SweepConfig) -> dict:
     for i, v in enumerate(variants):
         table_rows[v] = rows_of[i * cfg.seeds:(i + 1) * cfg.seeds]
     st = stats.table_stats(table_rows, reps=cfg.bootstrap)
-    title = (f"Reward sweep from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
+    kind = "RL-knob sweep" if cfg.vary.strip() else "Reward sweep"
+    title = (f"{kind} from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
              f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`.")
-    text = stats.markdown_table(st, title=title)
+    text = stats.markdown_table(st, title=title, split=cfg.split)
+    selection = None
     if cfg.select_on and trials.has_split(cfg.data, cfg.select_on):
         picked = {v: [score_on(s, cfg.select_on) for s in specs[i * cfg.seeds:(i + 1) * cfg.seeds]]
                   for i, v in enumerate(variants)}
         text += "\n" + trials.pick_line(picked, cfg.select_on)
+        if len(picked) > 1:  # every row against the first on the choice split: is the pick resolved?
+            selection = stats.table_stats(picked, reps=cfg.bootstrap, against=variants[0])
+            text += "\n" + stats.markdown_table(selection, split=cfg.select_on,
+                                                 title=f"The same rows on `{cfg.select_on}` (the split that chooses):")
     elif cfg.select_on:
         text += f"\nNo `{cfg.select_on}` split in {cfg.data}: no variant is chosen.\n"
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg.out / "sweep.json", {"start": str(start), "variants": variants, "seeds": cfg.seeds,
-                                               "rl": trials.trial_key(rl=cfg.rl)["rl"], **st})
+                                               "vary": cfg.knob_rows() if cfg.vary.strip() else [],
+                                               "rl": trials.trial_key(rl=cfg.rl)["rl"], **st,
+                                               **({"selection": {"split": cfg.select_on, **selection}} if selection else {})})
     atomic_write_bytes(cfg.out / "sweep.md", text.encode())
-    metric_bars(st["rows"], cfg.out / "plots" / "sweep.png", title="Reward sweep: test sub-metrics per variant")
+    metric_bars(st["rows"], cfg.out / "plots" / "sweep.png", title=f"{kind}: {cfg.split} sub-metrics per row")
     print("\n" + text)
     return st
 
