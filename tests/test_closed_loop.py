@@ -44,11 +44,48 @@ def test_eval_closed_loop_command_writes_json_and_table(tmp_path):
     assert "| constant-velocity | all | 1 |" in (out / "closed_loop.md").read_text()
 
 
+def test_workers_give_the_same_rows_reruns_reuse_and_against_pairs_episodes(tmp_path, monkeypatch, capsys):
+    cfg = cl.ClosedLoopConfig(planner="constant-velocity,pdm-closed", episodes=2, families=("highway",),
+                              horizon_s=1.0, out=str(tmp_path / "a"), progress=False, against="constant-velocity",
+                              bootstrap=200)
+    serial = cl.run(cfg)
+    par = cl.run(cl.ClosedLoopConfig(**{**cfg.__dict__, "out": str(tmp_path / "b"), "workers": 2}))
+    for s, p in zip(serial, par):
+        assert s["episodes"] == p["episodes"] and s["reference"] == p["reference"]
+    ov = serial[1]["overall"]
+    assert ov["score_lo"] <= ov["score"] <= ov["score_hi"]
+    text = (tmp_path / "a" / "closed_loop.md").read_text()
+    assert "pdm-closed - constant-velocity:" in text and "over 2 episodes" in text
+
+    def no_driving(*a, **k):
+        raise AssertionError("a finished planner was driven again")
+
+    monkeypatch.setattr(cl, "evaluate", no_driving)
+    again = cl.run(cfg)
+    assert [r["episodes"] for r in again] == [r["episodes"] for r in serial]
+    with pytest.raises(SystemExit, match="--against 'log-replay' is not among"):
+        cl.run(cl.ClosedLoopConfig(**{**cfg.__dict__, "against": "log-replay"}))
+
+
+def test_paired_difference_pairs_by_episode():
+    def res(name, scores):
+        return {"planner": name, "episodes": [{"family": "highway", "variant": "v", "seed": i, "score": x}
+                                              for i, x in enumerate(scores)]}
+
+    d = cl.paired_difference(res("a", [0.2, 0.4, 0.6, 0.8]), res("b", [0.3, 0.5, 0.7, 0.9]), reps=200)
+    assert d["diff"] == pytest.approx(0.1) and d["lo"] == pytest.approx(0.1) and d["outside"] and d["episodes"] == 4
+    with pytest.raises(ValueError, match="no common episode"):
+        cl.paired_difference(res("a", [0.1]), {"planner": "c", "episodes": [{"family": "merge", "variant": "v",
+                                                                               "seed": 9, "score": 0.0}]})
+
+
 def test_config_errors():
     with pytest.raises(ValueError, match="episodes"):
         cl.ClosedLoopConfig(episodes=0)
     with pytest.raises(ValueError, match="families"):
         cl.ClosedLoopConfig(families=("mars",))
+    with pytest.raises(ValueError, match="workers"):
+        cl.ClosedLoopConfig(workers=0)
 
 
 def test_sb3_baseline_saves_safetensors_and_plans(tmp_path):

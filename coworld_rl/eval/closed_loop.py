@@ -81,8 +81,19 @@ class ClosedLoopConfig:
     """torch threads."""
     progress: bool = True
     """Show a progress bar."""
+    workers: int = 1
+    """Episode worker processes per planner (each loads the planner once; 1 = this process). Rows are the same either way."""
+    against: str = ""
+    """A planner's name (``stage3``, ``log-replay``, ...): every other planner's per-episode CL-score
+    difference from it, paired by seed, with a bootstrap 95 % interval ("" = none)."""
+    bootstrap: int = 2000
+    """Bootstrap replicates of the CL-score intervals (resampling episodes within each family)."""
 
     def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"closed-loop: workers must be >= 1, got {self.workers}")
+        if self.bootstrap < 100:
+            raise ValueError(f"closed-loop: bootstrap must be >= 100, got {self.bootstrap}")
         if self.episodes < 1:
             raise ValueError(f"closed-loop: episodes must be >= 1, got {self.episodes}")
         bad = [f for f in self.families if f not in SCENARIO_FAMILIES]
@@ -148,8 +159,13 @@ def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
     planner = planner_from_checkpoint(path, device)
     if hasattr(planner, "eval"):
         planner.eval()
-    name = path.name if path.name != "checkpoint" else path.parent.name
-    return name, planner_driver(planner), bool(getattr(planner, "privileged", False))
+    return make_name(spec), planner_driver(planner), bool(getattr(planner, "privileged", False))
+
+
+def make_name(spec: str) -> str:
+    """The table name of a ``--planner`` entry: the reference planner's name, or the run folder's."""
+    path = Path(spec)
+    return spec if not path.exists() else (path.name if path.name != "checkpoint" else path.parent.name)
 
 
 # ----------------------------------------------------------------------------------- episodes
@@ -221,6 +237,43 @@ def summarize(rows: list[dict]) -> dict:
     return {"overall": means(rows), "by_scenario": {f: means([r for r in rows if r["family"] == f]) for f in fams}}
 
 
+_WORKER: dict = {}
+"""The planner of an episode worker process (built once by :func:`_init_worker`)."""
+
+
+def _init_worker(spec: str, device: str, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    _WORKER["driver"] = make_driver(spec, device)[1]
+
+
+def _episode_task(task: tuple) -> tuple[dict, dict]:
+    """One episode in a worker: ``(row, expert reference)``; the reference is computed when not given."""
+    family, variant, seed, horizon_s, ref, overrides = task
+    ref = ref or expert_progress(family, variant, seed, horizon_s, **overrides)
+    return run_episode(_WORKER["driver"], family, variant, seed, horizon_s, ref, **overrides), ref
+
+
+def _episodes(spec: str, driver: Driver, plan: list[tuple[str, str, int]], cfg: ClosedLoopConfig,
+              references: dict, overrides: dict):
+    """``(row, reference)`` per episode of ``plan``, in order: in this process, or spread over
+    ``cfg.workers`` spawned processes (episodes are seeded and the planners deterministic, so the rows
+    are the same)."""
+    tasks = [(f, v, s, cfg.horizon_s, references.get(f"{f}/{v}/{s}"), overrides) for f, v, s in plan]
+    if cfg.workers == 1 or len(plan) == 1:
+        for f, v, s, h, ref, ov in tasks:
+            ref = ref or expert_progress(f, v, s, h, **ov)
+            yield run_episode(driver, f, v, s, h, ref, **ov), ref
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(cfg.workers, len(plan)), mp_context=mp.get_context("spawn"),
+                             initializer=_init_worker, initargs=(spec, cfg.device, cfg.threads)) as pool:
+        yield from pool.map(_episode_task, tasks)
+
+
 def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, **overrides) -> dict:
     """Closed-loop result of one planner: ``{planner, privileged, seeds, overall, by_scenario, episodes,
     reference}``; ``overrides`` are extra :class:`~coworld_rl.envs.planning.PlanningConfig` fields."""
@@ -233,19 +286,52 @@ def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, *
 
         bar = tqdm(total=len(plan), desc=f"closed-loop {name}", unit="episode", file=sys.stderr)
     rows = []
-    for family, variant, seed in plan:
-        key = f"{family}/{variant}/{seed}"
-        if key not in references:
-            references[key] = expert_progress(family, variant, seed, cfg.horizon_s, **overrides)
-        rows.append(run_episode(driver, family, variant, seed, cfg.horizon_s, references[key], **overrides))
+    for row, ref in _episodes(spec, driver, plan, cfg, references, overrides):
+        references[f"{row['family']}/{row['variant']}/{row['seed']}"] = ref
+        rows.append(row)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(score=f"{np.mean([r['score'] for r in rows]):.3f}")
     if bar is not None:
         bar.close()
+    summary = summarize(rows)
+    summary["overall"].update(score_interval(rows, cfg.bootstrap))
     return {"planner": name, "privileged": privileged, "episodes_per_family": cfg.episodes,
-            "seed_start": cfg.seed_start, "horizon_s": cfg.horizon_s, **summarize(rows), "episodes": rows,
+            "seed_start": cfg.seed_start, "horizon_s": cfg.horizon_s, **summary, "episodes": rows,
             "reference": {k: references[k] for k in sorted({f"{r['family']}/{r['variant']}/{r['seed']}" for r in rows})}}
+
+
+# ----------------------------------------------------------------------------------- intervals
+def _family_resamples(rows: list[dict], reps: int, seed: int = 0) -> np.ndarray:
+    """``(reps, n)`` episode indices, resampled within each family (the families keep their weight)."""
+    rng = np.random.default_rng(seed)
+    fams = np.array([r["family"] for r in rows])
+    cols = [rng.choice(np.flatnonzero(fams == f), size=(reps, int((fams == f).sum()))) for f in dict.fromkeys(fams)]
+    return np.concatenate(cols, axis=1)
+
+
+def score_interval(rows: list[dict], reps: int = 2000, level: float = 0.95) -> dict[str, float]:
+    """``{"score_lo", "score_hi"}``: bootstrap interval of the mean CL score."""
+    x = np.array([r["score"] for r in rows], float)
+    rep = x[_family_resamples(rows, reps)].mean(1)
+    q = (1 - level) / 2
+    return {"score_lo": float(np.quantile(rep, q)), "score_hi": float(np.quantile(rep, 1 - q))}
+
+
+def paired_difference(base: dict, other: dict, reps: int = 2000, level: float = 0.95) -> dict[str, Any]:
+    """``other - base`` CL score over the episodes both drove (same family, variant and seed),
+    with a bootstrap interval resampling episode pairs within each family."""
+    key = lambda r: (r["family"], r["variant"], r["seed"])  # noqa: E731
+    b = {key(r): r for r in base["episodes"]}
+    pairs = [(b[key(r)], r) for r in other["episodes"] if key(r) in b]
+    if not pairs:
+        raise ValueError(f"closed-loop: {other['planner']} and {base['planner']} drove no common episode")
+    d = np.array([o["score"] - a["score"] for a, o in pairs], float)
+    rep = d[_family_resamples([o for _, o in pairs], reps)].mean(1)
+    q = (1 - level) / 2
+    lo, hi = float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
+    return {"a": base["planner"], "b": other["planner"], "episodes": len(pairs), "diff": float(d.mean()),
+            "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
 
 
 # ----------------------------------------------------------------------------------- tables
@@ -262,6 +348,8 @@ def render_table(results: list[dict], open_loop: dict[str, float] | None = None)
             for key, _ in TABLE_COLUMNS:
                 v = m[key]
                 cells.append(f"{v:.3f}" if key == "mean_reward" else f"{100 * v:.1f}")
+                if key == "score" and "score_lo" in m:
+                    cells[-1] += f" [{100 * m['score_lo']:.1f}, {100 * m['score_hi']:.1f}]"
             ol = open_loop.get(res["planner"]) if fam == "all" else None
             lines.append(f"| {label} | {fam} | {m['episodes']} | " + " | ".join(cells) + f" | {'' if ol is None else f'{100 * ol:.1f}'} |")
     ranking = sorted(results, key=lambda r: -r["overall"]["score"])
@@ -297,6 +385,28 @@ def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
     return specs
 
 
+def result_key(spec: str, cfg: ClosedLoopConfig, overrides: dict) -> dict:
+    """What defines one planner's closed-loop result: the planner (a checkpoint by its weights'
+    sha256), the episodes and the env overrides. A stored result with the same key is reused."""
+    from coworld_rl.checkpoint import _weights_of, sha256_of, to_jsonable
+
+    planner: dict[str, Any] = {"spec": spec}
+    if Path(spec).exists():
+        weights = _weights_of(Path(spec))
+        planner = {"spec": str(Path(spec).resolve()), "sha256": sha256_of(weights) if weights.is_file() else None}
+    return json.loads(json.dumps(to_jsonable({"planner": planner, "episodes": cfg.episodes, "families": cfg.families,
+                                              "seed_start": cfg.seed_start, "horizon_s": cfg.horizon_s,
+                                              "overrides": overrides}), sort_keys=True))
+
+
+def _stored(path: Path, key: dict) -> dict | None:
+    try:
+        res = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return res if res.get("key") == key else None
+
+
 def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
     import torch
 
@@ -307,15 +417,33 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
     references: dict = {}
     results, open_loop = [], {}
     for spec in specs:
-        res = evaluate(spec, cfg, references, **overrides)
-        where = out if len(specs) == 1 else out / res["planner"]
-        where.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(where / "closed_loop.json", res)
+        key = result_key(spec, cfg, overrides)
+        where = out if len(specs) == 1 else out / make_name(spec)
+        res = _stored(where / "closed_loop.json", key)
+        if res is not None:  # finished before with the same planner and episodes: reuse it
+            print(f"closed-loop {res['planner']}: finished in {where}, reused", file=sys.stderr)
+        else:
+            res = evaluate(spec, cfg, references, **overrides) | {"key": key}
+            where.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(where / "closed_loop.json", res)
+        references.update(res["reference"])
         pdms = _open_loop_pdms(where)
         if pdms is not None:
             open_loop[res["planner"]] = pdms
         results.append(res)
     text = f"Closed loop: {cfg.episodes} episodes per family, test seeds from {cfg.seed_start}.\n\n" + render_table(results, open_loop)
+    if cfg.against:
+        base = [r for r in results if r["planner"] == cfg.against]
+        if not base:
+            raise SystemExit(f"closed-loop: --against {cfg.against!r} is not among the planners "
+                             f"({', '.join(r['planner'] for r in results)})")
+        text += f"\nCL score against {cfg.against}, paired by episode (95 % bootstrap within families):\n"
+        for r in results:
+            if r is not base[0]:
+                d = paired_difference(base[0], r, cfg.bootstrap)
+                verdict = "a real difference" if d["outside"] else "not resolved"
+                text += (f"- {d['b']} - {d['a']}: {100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] "
+                         f"over {d['episodes']} episodes, {verdict}\n")
     atomic_write_bytes(out / "closed_loop.md", text.encode())
     print(text)
     return results
