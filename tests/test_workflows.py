@@ -212,6 +212,27 @@ def test_sweep_vary_crosses_rewards_with_knob_rows():
             sweep.SweepConfig(vary=vary)
 
 
+def test_sweep_vary_runs_each_knob_row_with_its_overrides(fake_stage3):
+    from coworld_rl.rl.policy import SDEConfig
+    from coworld_rl.rl.train import RLConfig
+    from coworld_rl.workflows import sweep
+
+    tmp_path, data = fake_stage3
+    rl = RLConfig(subset="all", iterations=1, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
+                  sde=SDEConfig(steps=4), feature_batch=8)
+    cfg = sweep.SweepConfig(rewards="pdms", vary="default; grpo.train_steps=2, lr=2e-4", seeds=1,
+                            start=tmp_path / "runs" / "stage3", data=data, out=tmp_path / "knobs", rl=rl, bootstrap=200)
+    st = sweep.run(cfg)
+    assert list(st["rows"]) == ["w/o RL (start)", "default", "grpo.train_steps=2, lr=2e-4"]
+    assert [(p["a"], p["b"]) for p in st["pairs"]] == [("w/o RL (start)", "default"),
+                                                      ("default", "grpo.train_steps=2, lr=2e-4")]
+    key = json.loads((tmp_path / "knobs" / "trials" / "pdms-grpo.train_steps-2+lr-2e-4-s0" / "trial.json").read_text())["key"]
+    assert key["rl"]["lr"] == 2e-4 and key["rl"]["grpo"]["train_steps"] == 2
+    base = json.loads((tmp_path / "knobs" / "trials" / "pdms-s0" / "trial.json").read_text())["key"]
+    assert base["rl"]["lr"] == rl.lr and base["rl"]["grpo"]["train_steps"] == 0
+    assert json.loads((tmp_path / "knobs" / "sweep.json").read_text())["vary"] == ["", "grpo.train_steps=2, lr=2e-4"]
+
+
 def test_table_stats_against_one_row():
     from coworld_rl.workflows import stats
 
@@ -223,6 +244,10 @@ def test_table_stats_against_one_row():
                            against="default")
     assert [(p["a"], p["b"]) for p in st["pairs"]] == [("default", "a"), ("default", "b")]
     assert st["pairs"][0]["outside"] and abs(st["pairs"][0]["diff"] - 0.1) < 1e-9 and not st["pairs"][1]["outside"]
+    above = stats.table_stats({"start": runs(0.4), "default": runs(0.5), "a": runs(0.6)}, metrics=("pdms",), reps=200,
+                              against="default")
+    assert [(p["a"], p["b"]) for p in above["pairs"]] == [("start", "default"), ("default", "a")]
+    assert above["pairs"][0]["diff"] > 0
     with pytest.raises(ValueError, match="not a row"):
         stats.table_stats({"a": runs(0.5)}, metrics=("pdms",), against="z")
 

@@ -106,7 +106,7 @@ def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, le
 def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequence[str] = METRICS, reps: int = 2000,
                 seed: int = 0, compare: str = "pdms", paired_seeds: bool = False, against: str | None = None) -> dict:
     """Stats of every row and metric, plus adjacent-row differences of ``compare``, or every row's
-    difference from the row named ``against`` (``paired_seeds``: seed s of every row is the same
+    difference from the row named ``against`` (rows above it: its difference from them; ``paired_seeds``: seed s of every row is the same
     trained model, see :func:`diff_stats`).
 
     ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns
@@ -120,7 +120,11 @@ def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequen
     names = list(rows)
     if against is not None and against not in rows:
         raise ValueError(f"table_stats: against={against!r} is not a row ({names})")
-    pairs = [(against, b) for b in names if b != against] if against is not None else zip(names, names[1:])
+    if against is None:
+        pairs = list(zip(names, names[1:]))
+    else:  # rows above `against` lead to it, rows below are measured from it
+        at = names.index(against)
+        pairs = [(n, against) if i < at else (against, n) for i, n in enumerate(names) if n != against]
     for a, b in pairs:
         d = diff_stats(mats[a][compare], mats[b][compare], reps, seed, paired_seeds=paired_seeds, clusters=clusters)
         out["pairs"].append({"a": a, "b": b, "metric": compare, "paired_seeds": paired_seeds, **d})

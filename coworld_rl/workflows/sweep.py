@@ -220,7 +220,8 @@ def run(cfg: SweepConfig) -> dict:
     table_rows: dict[str, list] = {"w/o RL (start)": [base]}
     for i, v in enumerate(variants):
         table_rows[v] = rows_of[i * cfg.seeds:(i + 1) * cfg.seeds]
-    st = stats.table_stats(table_rows, reps=cfg.bootstrap)
+    # a knob sweep judges every row against its first (the default); a reward sweep reads down the rows
+    st = stats.table_stats(table_rows, reps=cfg.bootstrap, against=variants[0] if cfg.vary.strip() else None)
     kind = "RL-knob sweep" if cfg.vary.strip() else "Reward sweep"
     title = (f"{kind} from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
              f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`.")
