@@ -56,6 +56,10 @@ def test_workers_give_the_same_rows_reruns_reuse_and_against_pairs_episodes(tmp_
     assert ov["score_lo"] <= ov["score"] <= ov["score_hi"]
     text = (tmp_path / "a" / "closed_loop.md").read_text()
     assert "pdm-closed - constant-velocity:" in text and "over 2 episodes" in text
+    # an env horizon_s override (what `rl --mode closed-loop --env-kwargs '{"horizon_s": 10}'` passes) is the horizon
+    short = cl.run(cl.ClosedLoopConfig(planner="constant-velocity", episodes=1, families=("highway",),
+                                       out=str(tmp_path / "c"), progress=False), horizon_s=1.0)
+    assert short[0]["horizon_s"] == 1.0 and short[0]["episodes"][0]["steps"] == 2
 
     def no_driving(*a, **k):
         raise AssertionError("a finished planner was driven again")

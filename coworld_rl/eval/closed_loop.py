@@ -408,8 +408,17 @@ def _stored(path: Path, key: dict) -> dict | None:
 
 
 def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
+    """Drive every planner; ``overrides`` are extra PlanningConfig fields (an env ``horizon_s``
+    there becomes ``cfg.horizon_s``: the episodes and the expert reference share one horizon)."""
+    import dataclasses
+
     import torch
 
+    if "horizon_s" in overrides:
+        h = float(overrides.pop("horizon_s"))
+        if cfg.horizon_s and cfg.horizon_s != h:
+            raise ValueError(f"closed-loop: horizon_s {cfg.horizon_s} and the env override horizon_s {h} differ")
+        cfg = dataclasses.replace(cfg, horizon_s=h)
     torch.set_num_threads(cfg.threads)
     specs = planner_specs(cfg)
     out = Path(cfg.out)
