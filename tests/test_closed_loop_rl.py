@@ -177,6 +177,17 @@ def test_closed_loop_iterations_run_resume_exactly_and_load(stage3_ckpt, tmp_pat
     actor = chain_actor(FlowSDEPolicy(planner, SDEConfig(steps=3)))
     out = actor(td)
     assert out["action"].shape == (8, 3) and out["chain"].shape == (4, 8, 3) and out["action_log_prob"].shape == (3,)
+    # the job's own before/after evaluation in the live PlanningEnv, with an env horizon_s in env_kwargs
+    # (the tiny preset passes '{"horizon_s": 10}'; it once reached the evaluation twice and crashed)
+    import dataclasses
+
+    from coworld_rl.rl.closed_loop import closed_loop_eval
+
+    ecfg = dataclasses.replace(_cl_cfg(stage3_ckpt, tmp_path / "a", 2), eval_episodes=1, families=("highway",),
+                               env_kwargs='{"horizon_s": 1.0}')
+    res = closed_loop_eval(stage3_ckpt, tmp_path / "a" / "rl-closed", ecfg)
+    assert res["episodes_per_family"] == 1 and 0.0 <= res["before"]["score"] <= 1.0 and "score" in res["after"]
+    assert (tmp_path / "a" / "rl-closed" / "closed_loop" / "closed_loop.md").is_file()
 
 
 def test_rl_command_dispatches_closed_loop(capsys):

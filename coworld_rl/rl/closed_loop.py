@@ -450,14 +450,16 @@ def load_planner(path: Path | str, device: str = "cpu"):
 
 def closed_loop_eval(start: Path, result: Path, cfg: ClosedLoopConfig) -> dict:
     """The start and the result driven by ``coworld_rl.eval.closed_loop`` on the same held-out seeds
-    (``eval_seed_start + i`` per family); writes ``OUT/rl-closed/closed_loop/`` and returns
+    (``eval_seed_start + i`` per family; ``workers`` processes; the table pairs the result with the start); writes ``OUT/rl-closed/closed_loop/`` and returns
     ``{"before": overall, "after": overall}`` (CL score, collision, off-road, completion, ...)."""
     from coworld_rl.eval.closed_loop import ClosedLoopConfig as EvalConfig
+    from coworld_rl.eval.closed_loop import make_name
     from coworld_rl.eval.closed_loop import run as run_eval
 
     ecfg = EvalConfig(planner=f"{start},{result}", episodes=cfg.eval_episodes, families=cfg.families,
                       seed_start=cfg.eval_seed_start,
-                      out=str(Path(cfg.out) / STAGE / "closed_loop"), device=cfg.device, threads=cfg.threads or 1)
+                      out=str(Path(cfg.out) / STAGE / "closed_loop"), device=cfg.device, threads=cfg.threads or 1,
+                      workers=max(1, cfg.workers), against=make_name(str(start)))
     before, after = run_eval(ecfg, **json.loads(cfg.env_kwargs))
     return {"before": before["overall"], "after": after["overall"], "seed_start": cfg.eval_seed_start,
             "episodes_per_family": cfg.eval_episodes}
