@@ -280,6 +280,20 @@ def test_ablate_steps_trains_seeds_and_scores_each_step_count(fake_stage3, capsy
     assert f0.stat().st_ino == f1.stat().st_ino
 
 
+def test_seed_spread_reports_both_spreads_and_the_papers_in_pdms_points():
+    from coworld_rl.workflows import ablate
+
+    def run(p):
+        return [{"pdms": p}, {"pdms": p}]
+
+    # rows = inference seeds, each with one run per training seed (two trained models)
+    rows = {"inference seed 42": [run(0.60), run(0.70)], "inference seed 1": [run(0.62), run(0.72)]}
+    text = ablate.seed_spread(rows)
+    assert "seed 0: 1.414, seed 1: 1.414" in text  # std of (60, 62) and (70, 72), x100
+    assert "over training seeds (mean over inference seeds): 7.071" in text
+    assert "Paper: 0.013 over its six inference seeds" in text
+
+
 def test_frozen_features_are_computed_once_per_weights_and_scene(monkeypatch):
     from test_stage3 import FakeTeachers, FakeVLM
 

@@ -231,9 +231,11 @@ def seed_spread(rows: dict[str, list[list[dict]]]) -> str:
     per = np.array([[sum(r["pdms"] for r in run) / len(run) for run in rows[n]] for n in names])  # (inference, training)
     inf_std = per.std(0, ddof=1) if per.shape[0] > 1 else np.zeros(per.shape[1])
     train_std = float(per.mean(0).std(ddof=1)) if per.shape[1] > 1 else float("nan")
-    return ("PDMS std over inference seeds, per trained model: " + ", ".join(f"seed {s}: {100 * v:.3f}" for s, v in enumerate(inf_std))
+    paper_std = float(np.std([r["pdms"] for r in PAPER["seeds"].values()], ddof=1))  # already x100
+    return ("PDMS std (x100) over inference seeds, per trained model: "
+            + ", ".join(f"seed {s}: {100 * v:.3f}" for s, v in enumerate(inf_std))
             + f"; over training seeds (mean over inference seeds): {100 * train_std:.3f}. "
-            "Paper: 1.3 (x100: 0.013) over six inference seeds, training seeds not run.\n")
+            f"Paper: {paper_std:.3f} over its six inference seeds, training seeds not run.\n")
 
 
 def paper_table(table: str) -> str:
