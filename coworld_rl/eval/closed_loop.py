@@ -248,11 +248,16 @@ def _init_worker(spec: str, device: str, threads: int) -> None:
     _WORKER["driver"] = make_driver(spec, device)[1]
 
 
-def _episode_task(task: tuple) -> tuple[dict, dict]:
-    """One episode in a worker: ``(row, expert reference)``; the reference is computed when not given."""
+def _drive(driver: Driver, task: tuple) -> tuple[dict, dict]:
+    """One episode: ``(row, expert reference)``; the reference is computed when the task has none."""
     family, variant, seed, horizon_s, ref, overrides = task
     ref = ref or expert_progress(family, variant, seed, horizon_s, **overrides)
-    return run_episode(_WORKER["driver"], family, variant, seed, horizon_s, ref, **overrides), ref
+    return run_episode(driver, family, variant, seed, horizon_s, ref, **overrides), ref
+
+
+def _episode_task(task: tuple) -> tuple[dict, dict]:
+    """:func:`_drive` in a worker process, with the planner :func:`_init_worker` built."""
+    return _drive(_WORKER["driver"], task)
 
 
 def _episodes(spec: str, driver: Driver, plan: list[tuple[str, str, int]], cfg: ClosedLoopConfig,
@@ -262,9 +267,8 @@ def _episodes(spec: str, driver: Driver, plan: list[tuple[str, str, int]], cfg: 
     are the same)."""
     tasks = [(f, v, s, cfg.horizon_s, references.get(f"{f}/{v}/{s}"), overrides) for f, v, s in plan]
     if cfg.workers == 1 or len(plan) == 1:
-        for f, v, s, h, ref, ov in tasks:
-            ref = ref or expert_progress(f, v, s, h, **ov)
-            yield run_episode(driver, f, v, s, h, ref, **ov), ref
+        for task in tasks:
+            yield _drive(driver, task)
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -310,12 +314,17 @@ def _family_resamples(rows: list[dict], reps: int, seed: int = 0) -> np.ndarray:
     return np.concatenate(cols, axis=1)
 
 
+def _interval(values: np.ndarray, rows: list[dict], reps: int, level: float) -> tuple[float, float]:
+    """Percentile interval of the mean of ``values`` (one per row of ``rows``), resampled within families."""
+    rep = values[_family_resamples(rows, reps)].mean(1)
+    q = (1 - level) / 2
+    return float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
+
+
 def score_interval(rows: list[dict], reps: int = 2000, level: float = 0.95) -> dict[str, float]:
     """``{"score_lo", "score_hi"}``: bootstrap interval of the mean CL score."""
-    x = np.array([r["score"] for r in rows], float)
-    rep = x[_family_resamples(rows, reps)].mean(1)
-    q = (1 - level) / 2
-    return {"score_lo": float(np.quantile(rep, q)), "score_hi": float(np.quantile(rep, 1 - q))}
+    lo, hi = _interval(np.array([r["score"] for r in rows], float), rows, reps, level)
+    return {"score_lo": lo, "score_hi": hi}
 
 
 def paired_difference(base: dict, other: dict, reps: int = 2000, level: float = 0.95) -> dict[str, Any]:
@@ -327,9 +336,7 @@ def paired_difference(base: dict, other: dict, reps: int = 2000, level: float = 
     if not pairs:
         raise ValueError(f"closed-loop: {other['planner']} and {base['planner']} drove no common episode")
     d = np.array([o["score"] - a["score"] for a, o in pairs], float)
-    rep = d[_family_resamples([o for _, o in pairs], reps)].mean(1)
-    q = (1 - level) / 2
-    lo, hi = float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
+    lo, hi = _interval(d, [o for _, o in pairs], reps, level)
     return {"a": base["planner"], "b": other["planner"], "episodes": len(pairs), "diff": float(d.mean()),
             "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
 
