@@ -85,10 +85,15 @@ class SweepConfig(trials.TableJobConfig):
     def variants(self) -> list[str]:
         return [v.strip() for v in self.rewards.split(",") if v.strip()]
 
+    @property
+    def knob_sweep(self) -> bool:
+        """Whether ``--vary`` is given (rows are knob settings, judged against the first)."""
+        return bool(self.vary.strip())
+
     def knob_rows(self) -> list[str]:
         """The ``--vary`` rows, normalised (``""`` is the unchanged config)."""
         rows = [", ".join(t.strip() for t in r.split(",") if t.strip()) for r in self.vary.split(";")]
-        return [("" if r == "default" else r) for r in rows] if self.vary.strip() else [""]
+        return [("" if r == "default" else r) for r in rows] if self.knob_sweep else [""]
 
     def rows(self) -> list[tuple[str, str, str]]:
         """``(name, reward, knobs)`` per table row: rewards x knob rows."""
@@ -96,7 +101,7 @@ class SweepConfig(trials.TableJobConfig):
         out = []
         for r in rewards:
             for k in knobs:
-                if not self.vary.strip():
+                if not self.knob_sweep:
                     name = r
                 elif len(rewards) == 1:
                     name = k or "default"
@@ -221,8 +226,8 @@ def run(cfg: SweepConfig) -> dict:
     for i, v in enumerate(variants):
         table_rows[v] = rows_of[i * cfg.seeds:(i + 1) * cfg.seeds]
     # a knob sweep judges every row against its first (the default); a reward sweep reads down the rows
-    st = stats.table_stats(table_rows, reps=cfg.bootstrap, against=variants[0] if cfg.vary.strip() else None)
-    kind = "RL-knob sweep" if cfg.vary.strip() else "Reward sweep"
+    st = stats.table_stats(table_rows, reps=cfg.bootstrap, against=variants[0] if cfg.knob_sweep else None)
+    kind = "RL-knob sweep" if cfg.knob_sweep else "Reward sweep"
     title = (f"{kind} from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
              f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`.")
     text = stats.markdown_table(st, title=title, split=cfg.split)
@@ -239,7 +244,7 @@ def run(cfg: SweepConfig) -> dict:
         text += f"\nNo `{cfg.select_on}` split in {cfg.data}: no variant is chosen.\n"
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg.out / "sweep.json", {"start": str(start), "variants": variants, "seeds": cfg.seeds,
-                                               "vary": cfg.knob_rows() if cfg.vary.strip() else [],
+                                               "vary": cfg.knob_rows() if cfg.knob_sweep else [],
                                                "rl": trials.trial_key(rl=cfg.rl)["rl"], **st,
                                                **({"selection": {"split": cfg.select_on, **selection}} if selection else {})})
     atomic_write_bytes(cfg.out / "sweep.md", text.encode())
