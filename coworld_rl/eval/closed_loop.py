@@ -395,15 +395,15 @@ def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
 def result_key(spec: str, cfg: ClosedLoopConfig, overrides: dict) -> dict:
     """What defines one planner's closed-loop result: the planner (a checkpoint by its weights'
     sha256), the episodes and the env overrides. A stored result with the same key is reused."""
-    from coworld_rl.checkpoint import _weights_of, sha256_of, to_jsonable
+    from coworld_rl.checkpoint import _weights_of, sha256_of
+    from coworld_rl.workflows.trials import trial_key
 
     planner: dict[str, Any] = {"spec": spec}
     if Path(spec).exists():
         weights = _weights_of(Path(spec))
         planner = {"spec": str(Path(spec).resolve()), "sha256": sha256_of(weights) if weights.is_file() else None}
-    return json.loads(json.dumps(to_jsonable({"planner": planner, "episodes": cfg.episodes, "families": cfg.families,
-                                              "seed_start": cfg.seed_start, "horizon_s": cfg.horizon_s,
-                                              "overrides": overrides}), sort_keys=True))
+    return trial_key(planner=planner, episodes=cfg.episodes, families=cfg.families, seed_start=cfg.seed_start,
+                     horizon_s=cfg.horizon_s, overrides=overrides)
 
 
 def _stored(path: Path, key: dict) -> dict | None:
