@@ -1,12 +1,11 @@
 """Scale-out: the trainer under DDP (2 CPU processes, gloo on 127.0.0.1) matches one process on the
-same global batch; ``collect --backend ray`` makes the same shards as the local pool."""
+same global batch (the Ray paths are in ``test_ray.py``)."""
 
 from __future__ import annotations
 
 import json
 import os
 import socket
-import sys
 from pathlib import Path
 
 import pytest
@@ -75,17 +74,3 @@ def test_two_process_ddp_matches_one_process(tmp_path):
 
     w1, w2 = (load_file(str(tmp_path / d / "checkpoint" / "model.safetensors")) for d in ("single", "ddp"))
     assert all(torch.allclose(w1[k], w2[k], atol=1e-5) for k in w1)
-
-
-@pytest.mark.slow
-def test_ray_backend_makes_the_pool_shards(tmp_path):
-    """Slow: starting a local Ray takes tens of seconds on 2 loaded cores."""
-    pytest.importorskip("ray")
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_faults import _collect_cfg
-
-    from coworld_rl.envs.collect import collect
-
-    pool = collect(_collect_cfg(tmp_path / "pool", workers=2, scenes=8))
-    ray = collect(_collect_cfg(tmp_path / "ray", workers=2, scenes=8, backend="ray"))
-    assert ray["complete"] and [s["sha256"] for s in ray["shards"]] == [s["sha256"] for s in pool["shards"]]
