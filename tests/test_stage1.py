@@ -43,6 +43,17 @@ def test_encode_frames_one_latent_frame_per_frame(wm, clip):
     assert torch.allclose(wm.encode_frames(frames[:, :4]), zh, atol=1e-5)
 
 
+def test_encode_frames_channels_last_gives_the_default_layouts_bits(wm):
+    """encode_frames runs the VAE channels-last for speed; the latents are the plain call's, bit for bit."""
+    frames = torch.from_numpy(clip_frames(synthetic_scenes(3, image_size=32)))
+    x = frames.reshape(-1, 3, 1, 32, 32).float() / 127.5 - 1.0
+    with torch.no_grad():
+        plain = wm.vae.encode(x).latent_dist.mode()  # (B*F, C, 1, h', w')
+    plain = wm.normalise(plain.reshape(3, 12, *plain.shape[1:2], *plain.shape[-2:]).transpose(1, 2))
+    got = wm.encode_frames(frames)
+    assert torch.equal(got, plain)
+
+
 def test_per_token_timesteps_zero_on_history(wm, clip):
     zh, zf = clip
     t = wm.timesteps(zh, zf, torch.tensor([0.25, 0.5]))
