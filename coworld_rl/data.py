@@ -128,6 +128,33 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+# ----------------------------------------------------------------------------------- tensor caches
+def write_tensor_cache(path: Path | str, tensors: dict[str, Any], key: dict[str, str]) -> None:
+    """Store torch ``tensors`` at ``path`` (safetensors, written atomically) with ``key`` as its metadata."""
+    from safetensors.torch import save
+
+    atomic_write_bytes(Path(path), save({k: v.contiguous() for k, v in tensors.items()}, metadata=key))
+
+
+def read_tensor_cache(path: Path | str, key: dict[str, str]) -> tuple[dict[str, Any], dict[str, str]] | None:
+    """``(tensors, metadata)`` of the cache at ``path`` when its metadata matches every entry of ``key``;
+    None when it is missing, stale or unreadable (a torn file is recomputed, never trusted)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with safe_open(str(path), "pt") as f:
+            meta = f.metadata() or {}
+        if any(meta.get(k) != v for k, v in key.items()):
+            return None
+        return load_file(str(path)), meta
+    except (OSError, SafetensorError):
+        return None
+
+
 # ----------------------------------------------------------------------------------- shards
 def _pad(arr: np.ndarray, sizes: dict[int, int]) -> np.ndarray:
     width = [(0, 0)] * arr.ndim

@@ -8,7 +8,9 @@ The in-training flow loss is measured on ``val`` (``metrics.jsonl``: ``eval/val_
 it writes the test-split metrics (FD-VAE, PSNR / SSIM per step, true vs swapped prompts;
 :mod:`coworld_rl.models.wm_metrics`) to ``OUT/stage1/metrics.json``: the world model's final rows.
 
-Run folder ``OUT/stage1/``: config.json, metrics.jsonl, metrics.json, checkpoint/ (stage
+Run folder ``OUT/stage1/``: config.json, metrics.jsonl, metrics.json, ``latents-train.safetensors``
+(the raw training latents, keyed by the VAE's weights and the scene ids: a resume and Stage 2 read
+them instead of encoding every clip again), checkpoint/ (stage
 ``stage1``: VAE + DiT + normaliser weights, ``vae_config.json``, ``dit_config.json``; parent = the
 VAE checkpoint). Load it with :meth:`coworld_rl.models.world_model.WorldModel.from_checkpoint`.
 
@@ -22,6 +24,8 @@ FD 2.26, PSNR 17.1 dB; VAE reconstruction ceiling: FD 0.90, PSNR 19.9 dB).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +33,8 @@ from pathlib import Path
 import torch
 
 from coworld_rl.config import cli, seed_everything
-from coworld_rl.data import atomic_write_json, load_scenes
+from coworld_rl.checkpoint import find_checkpoint
+from coworld_rl.data import atomic_write_json, load_scenes, read_tensor_cache, write_tensor_cache
 from coworld_rl.models.text import TextEncoder, pad_states, scene_prompt
 from coworld_rl.models.wm_data import clip_frames, load_split
 from coworld_rl.models.world_model import (DiTConfig, VAEConfig, WorldModel, WorldModelConfig, build_vae,
@@ -113,11 +118,46 @@ def build_world_model(cfg: Stage1Config) -> tuple[WorldModel, str | None]:
 
 
 @torch.no_grad()
-def encode_clips(wm: WorldModel, scenes, batch_size: int = 32) -> torch.Tensor:
-    """``(N, C, H + T, h', w')`` latents of the scenes' clips (normalised with the current normaliser)."""
+def encode_clips(wm: WorldModel, scenes, batch_size: int = 32, normalise: bool = True) -> torch.Tensor:
+    """``(N, C, H + T, h', w')`` latents of the scenes' clips (normalised with the current normaliser
+    unless ``normalise=False``)."""
     dev = wm.latent_mean.device
-    return torch.cat([wm.encode_frames(torch.from_numpy(clip_frames(scenes[k:k + batch_size])).to(dev)).cpu()
-                      for k in range(0, len(scenes), batch_size)])
+    return torch.cat([wm.encode_frames(torch.from_numpy(clip_frames(scenes[k:k + batch_size])).to(dev),
+                                       normalise=normalise).cpu() for k in range(0, len(scenes), batch_size)])
+
+
+LATENTS = "latents-train.safetensors"
+"""The raw training latents in the Stage 1 run folder; Stage 2 reuses them (the VAE is the same, frozen)."""
+
+
+def vae_digest(vae: torch.nn.Module) -> str:
+    """sha256 of the VAE's weights: what decides the latents it makes (a cache's key)."""
+    h = hashlib.sha256()
+    for name, t in sorted(vae.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def train_latents(wm: WorldModel, scenes, run_dir: Path) -> torch.Tensor:
+    """Raw (un-normalised) clip latents ``(N, C, H + T, h', w')`` of ``scenes``, read from
+    ``run_dir/LATENTS`` when it holds these scenes under this VAE, else encoded and written there."""
+    key = {"vae": vae_digest(wm.vae), "scene_ids": json.dumps([s.scene_id for s in scenes])}
+    hit = read_tensor_cache(run_dir / LATENTS, key)
+    if hit is not None:
+        return hit[0]["latents"]
+    raw = encode_clips(wm, scenes, normalise=False)
+    write_tensor_cache(run_dir / LATENTS, {"latents": raw}, key)
+    return raw
+
+
+def cached_latents(stage1: Path | str, vae: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Scene id -> raw clip latents ``(C, H + T, h', w')`` from the Stage 1 run of ``stage1`` (a run or
+    checkpoint folder) when they were made by this VAE's weights; ``{}`` when there are none."""
+    hit = read_tensor_cache(find_checkpoint(stage1).parent / LATENTS, {"vae": vae_digest(vae)})
+    if hit is None:
+        return {}
+    return dict(zip(json.loads(hit[1]["scene_ids"]), hit[0]["latents"]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -137,8 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     if finished_run(run_dir, "stage1", cfg, cfg.optim.steps) and (run_dir / "metrics.json").is_file():
         print(f"stage1: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
         return 0
-    # 1. latents, once (the VAE is frozen); the normaliser comes from the training latents
-    raw = encode_clips(wm, train)
+    # 1. latents, once (the VAE is frozen: cached for a resume and for Stage 2); the normaliser comes
+    # from the training latents
+    raw = train_latents(wm, train, run_dir)
     wm.set_normaliser(raw.to(cfg.device))
     z_train = wm.normalise(raw.to(cfg.device)).cpu()
     z_val = encode_clips(wm, val) if val else None

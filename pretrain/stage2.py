@@ -169,6 +169,11 @@ def train_stage2(cfg: Stage2Config) -> Path:
                         int(world_model.cond_dim) if world_model is not None else None)
     model = Stage2Model(vlm, cfg.loss, targets, world_model).to(cfg.device)
     if world_model is not None:  # the VAE is frozen: encode every clip once, before the timed loop
+        from coworld_rl.pretrain.stage1 import cached_latents
+
+        ids = {s.scene_id for s in scenes}
+        reused = model.add_latents({k: v for k, v in cached_latents(cfg.stage1, world_model.vae).items() if k in ids})
+        print(f"stage2: {reused} of {len(scenes)} clips' latents from Stage 1's cache", flush=True)
         for b in iterate_batches(scenes, 32):
             model.latents(b.to(cfg.device))
 

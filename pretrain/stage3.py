@@ -20,15 +20,14 @@ included); its config names the Stage 2 and teachers checkpoints that
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from coworld_rl.checkpoint import clean_stale_tmp, find_checkpoint, fsync_path, to_jsonable
-from coworld_rl.data import atomic_write_json, load_scenes
+from coworld_rl.checkpoint import clean_stale_tmp, find_checkpoint, to_jsonable
+from coworld_rl.data import atomic_write_json, load_scenes, read_tensor_cache, write_tensor_cache
 from coworld_rl.models import hmef as H
 from coworld_rl.trainer import OptimConfig, Trainer
 
@@ -108,22 +107,13 @@ def _cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
 
 def cached_features(path: Path, scenes, vlm, teachers, cfg: Stage3Config, desc: str) -> H.HMEFFeatures:
     """Load the feature cache at ``path`` if it matches (scenes and source checkpoints), else compute and write it."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file, save_file
-
     key = _cache_key(scenes, cfg.stage2, cfg.teachers)
-    if cfg.cache_features and path.is_file():
-        with safe_open(str(path), "pt") as f:
-            stored = f.metadata() or {}
-        if all(stored.get(k) == v for k, v in key.items()):
-            return H.HMEFFeatures.from_tensors(load_file(str(path)))
+    hit = read_tensor_cache(path, key) if cfg.cache_features else None
+    if hit is not None:
+        return H.HMEFFeatures.from_tensors(hit[0])
     feats = H.compute_features_for(scenes, vlm, teachers, cfg.feature_batch, cfg.device, desc)
     if cfg.cache_features:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # atomic; stale ones are cleaned by the Trainer
-        save_file({k: v.contiguous() for k, v in feats.tensors().items()}, str(tmp), metadata=key)
-        fsync_path(tmp)
-        os.replace(tmp, path)
+        write_tensor_cache(path, feats.tensors(), key)
     return feats
 
 

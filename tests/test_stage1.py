@@ -239,6 +239,26 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     assert len(m["true"]["psnr_per_step"]) == 8 and np.isfinite(m["fd_vae"]) and np.isfinite(m["fd_vae_swapped"])
     wm = WorldModel.from_checkpoint(run)
     assert wm.cond_dim == 384 and wm.latent_std.ne(1).any()  # the normaliser was estimated and saved
+    # the raw training latents are cached, keyed by the VAE's weights: Stage 2 takes them as its own
+    import copy
+    import types
+
+    from coworld_rl.data import collate, load_scenes
+    from coworld_rl.models.vlm_stage2 import Stage2Model
+
+    train = load_scenes(data, "train", "all")
+    cached = stage1.cached_latents(run, wm.vae)
+    assert set(cached) == {s.scene_id for s in train} and (run / stage1.LATENTS).is_file()
+    batch = collate(train[:3])
+    own = Stage2Model.latents(types.SimpleNamespace(world_model=wm, _latents={}), batch)  # Stage 2 encoding itself
+    reuse = types.SimpleNamespace(world_model=wm, _latents={})
+    assert Stage2Model.add_latents(reuse, cached) == len(train)
+    for a, b in zip(Stage2Model.latents(reuse, batch), own):  # the VAE's convolutions round by batch size
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+    other = copy.deepcopy(wm.vae)
+    with torch.no_grad():
+        next(other.parameters()).add_(1e-3)
+    assert stage1.cached_latents(run, other) == {}  # another VAE: the cache is not used
     # a longer run resumes from step 4
     assert stage1.main([*args[:5], "6", *args[6:]]) == 0
     assert load_checkpoint(run / "checkpoint").meta["step"] == 6

@@ -186,6 +186,15 @@ class Stage2Model(nn.Module):
         zf = torch.stack([cache[s.scene_id][1] for s in batch.scenes]).to(dev)
         return zh, zf
 
+    def add_latents(self, raw: dict[str, Tensor]) -> int:
+        """Take precomputed raw clip latents (scene id -> ``(C, H + T, h', w')``, e.g. Stage 1's cache)
+        into the latent cache, normalised and split as :meth:`latents` stores them; returns how many."""
+        wm, n_hist = self.world_model, self.world_model.cfg.n_hist
+        for sid, z in raw.items():
+            z = wm.normalise(z[None].to(wm.latent_mean.device))[0].cpu()
+            self._latents[sid] = (z[:, :n_hist], z[:, n_hist:])
+        return len(raw)
+
     def loss(self, batch) -> dict[str, Tensor]:
         """Weighted ``loss_*`` terms of the enabled groups plus diagnostics (``traj_ade_m``, ``sem_cos``...)."""
         vlm, lc = self.vlm, self.loss_cfg

@@ -244,8 +244,9 @@ class WorldModel(nn.Module):
         return tuple(self.dit.config.patch_size[1:])
 
     @torch.no_grad()
-    def encode_frames(self, frames_u8: Tensor, chunk: int = 64) -> Tensor:
-        """``(B, F, 3, h, w)`` uint8 -> normalised latents ``(B, C, F, h', w')``; frames encoded one by one."""
+    def encode_frames(self, frames_u8: Tensor, chunk: int = 64, normalise: bool = True) -> Tensor:
+        """``(B, F, 3, h, w)`` uint8 -> latents ``(B, C, F, h', w')`` (normalised unless ``normalise=False``);
+        frames encoded one by one."""
         if frames_u8.ndim != 5 or frames_u8.shape[2] != 3 or frames_u8.dtype != torch.uint8:
             raise ValueError(f"encode_frames: expected (B, F, 3, h, w) uint8 frames, got {tuple(frames_u8.shape)} {frames_u8.dtype}")
         b, f = frames_u8.shape[:2]
@@ -255,7 +256,7 @@ class WorldModel(nn.Module):
         z = torch.cat([self.vae.encode(c.contiguous(memory_format=torch.channels_last_3d)).latent_dist.mode()
                        for c in x.split(chunk)]).contiguous()  # (B*F, C, 1, h', w')
         z = z.reshape(b, f, *z.shape[1:2], *z.shape[-2:]).transpose(1, 2)
-        return self.normalise(z)
+        return self.normalise(z) if normalise else z
 
     @torch.no_grad()
     def decode_latents(self, z: Tensor, chunk: int = 64) -> Tensor:
