@@ -46,8 +46,7 @@ def build_planner(args):
         return H.load_planner(args.planner, "cpu")
     from coworld_rl.data import collate
     from coworld_rl.models.teachers import Teachers, TeachersConfig
-    from coworld_rl.models.vlm import VLMConfig, build_vlm
-    from coworld_rl.models.vlm_text import batch_prompts
+    from coworld_rl.models.vlm import VLMConfig, batch_prompts, build_vlm
     from coworld_rl.testing import synthetic_scenes
 
     batch = collate(synthetic_scenes(8))

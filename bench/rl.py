@@ -49,8 +49,7 @@ def build(args):
     else:
         from coworld_rl.data import collate
         from coworld_rl.models.teachers import Teachers, TeachersConfig
-        from coworld_rl.models.vlm import VLMConfig, build_vlm
-        from coworld_rl.models.vlm_text import batch_prompts
+        from coworld_rl.models.vlm import VLMConfig, batch_prompts, build_vlm
         from coworld_rl.rewards import metric_cache
         from coworld_rl.testing import synthetic_scenes
 

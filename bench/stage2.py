@@ -31,9 +31,7 @@ import torch
 def bench_config(name: str, args) -> dict:
     from coworld_rl.data import collate
     from coworld_rl.models.teachers import Teachers, TeachersConfig
-    from coworld_rl.models.vlm import build_vlm
-    from coworld_rl.models.vlm_stage2 import Stage2Model, TargetCache
-    from coworld_rl.models.vlm_text import batch_prompts
+    from coworld_rl.models.vlm import Stage2Model, TargetCache, batch_prompts, build_vlm
     from coworld_rl.pretrain.stage2 import TABLE4, tiny
     from coworld_rl.testing import synthetic_scenes
 
@@ -49,7 +47,7 @@ def bench_config(name: str, args) -> dict:
         cache = TargetCache(teachers, cfg.vlm.n_tokens("sem"), cfg.vlm.n_tokens("geo"), {}).fill(scenes)
     wm = None
     if cfg.vlm.use_dyn:
-        from coworld_rl.models.world_model import WorldModel, WorldModelConfig
+        from coworld_rl.models.wm import WorldModel, WorldModelConfig
 
         wm = WorldModel(WorldModelConfig()).train()
         wm.requires_grad_(False)

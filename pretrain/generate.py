@@ -24,11 +24,8 @@ import torch
 from coworld_rl.checkpoint import find_checkpoint
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_json
-from coworld_rl.models.text import TextEncoder, scene_prompt
-from coworld_rl.models.wm_data import clip_frames, load_split
-from coworld_rl.models.wm_metrics import swap_partners
-from coworld_rl.models.wm_viz import strip_image, write_gif
-from coworld_rl.models.world_model import WorldModel
+from coworld_rl.models.wm import (TextEncoder, WorldModel, clip_frames, load_split, scene_prompt, strip_image,
+                                  swap_partners, write_gif)
 from coworld_rl.types import Command
 
 

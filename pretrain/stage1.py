@@ -6,11 +6,11 @@ normaliser, encodes the structured prompts with the frozen MiniLM (cached on dis
 Wan DiT by flow matching on the future latents with the shared :class:`~coworld_rl.trainer.Trainer`.
 The in-training flow loss is measured on ``val`` (``metrics.jsonl``: ``eval/val_flow``). At the end
 it writes the test-split metrics (FD-VAE, PSNR / SSIM per step, true vs swapped prompts;
-:mod:`coworld_rl.models.wm_metrics`) to ``OUT/stage1/metrics.json``: the world model's final rows.
+:mod:`coworld_rl.models.wm.metrics`) to ``OUT/stage1/metrics.json``: the world model's final rows.
 
 Run folder ``OUT/stage1/``: config.json, metrics.jsonl, metrics.json, checkpoint/ (stage
 ``stage1``: VAE + DiT + normaliser weights, ``vae_config.json``, ``dit_config.json``; parent = the
-VAE checkpoint). Load it with :meth:`coworld_rl.models.world_model.WorldModel.from_checkpoint`.
+VAE checkpoint). Load it with :meth:`coworld_rl.models.wm.WorldModel.from_checkpoint`.
 
 Measured (tiny preset, 64x64 highway-env scenes from `coworld-rl collect`: 695 train, metrics on
 the 84 challenging test scenes; 1 torch thread on the shared, oversubscribed 2-core machine, load
@@ -30,10 +30,8 @@ import torch
 
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.data import atomic_write_json, load_scenes
-from coworld_rl.models.text import TextEncoder, pad_states, scene_prompt
-from coworld_rl.models.wm_data import clip_frames, load_split
-from coworld_rl.models.world_model import (DiTConfig, VAEConfig, WorldModel, WorldModelConfig, build_vae,
-                                           vae_from_checkpoint)
+from coworld_rl.models.wm import (DiTConfig, TextEncoder, VAEConfig, WorldModel, WorldModelConfig, build_vae, clip_frames,
+                                  load_split, pad_states, scene_prompt, vae_from_checkpoint)
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 
 
@@ -186,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
               "final_train": {k: v for k, v in last.items() if not k.startswith("eval/")},
               "val_flow": last.get("eval/val_flow")}
     if cfg.eval_scenes:
-        from coworld_rl.models.wm_metrics import evaluate_world_model
+        from coworld_rl.models.wm import evaluate_world_model
 
         t2 = time.time()
         report["test"] = evaluate_world_model(wm, test[: cfg.eval_scenes], text)

@@ -5,7 +5,7 @@
     coworld-rl pretrain stage2 --data DIR --out runs/NAME [--teachers DIR] [--stage1 DIR] [--experts EgoT+Sem]
 
 Trains the expert-token VLM (:mod:`coworld_rl.models.vlm`) with the objective of
-:mod:`coworld_rl.models.vlm_stage2`. ``--teachers`` (a ``pretrain teachers`` run) is needed by the
+:mod:`coworld_rl.models.vlm.stage2`. ``--teachers`` (a ``pretrain teachers`` run) is needed by the
 sem/geo groups, ``--stage1`` (a Stage 1 run) by the dyn group; the world model trains with L_dyn.
 ``--experts`` picks a Table 4 configuration: ``EgoT``, ``EgoT+Geo``, ``EgoT+Sem``, ``EgoT+Sem+Dyn``,
 ``EgoT+Geo+Sem``, ``all`` (the default keeps the ``--vlm.use-*`` flags).
@@ -26,9 +26,8 @@ from coworld_rl.checkpoint import find_checkpoint
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.data import SUBSETS, collate, iterate_batches, load_scenes
 from coworld_rl.models.teachers import Teachers
-from coworld_rl.models.vlm import ExpertVLM, TextTokenizer, VLMConfig, build_vlm
-from coworld_rl.models.vlm_stage2 import Stage2LossConfig, Stage2Model, TargetCache
-from coworld_rl.models.vlm_text import driving_prompt
+from coworld_rl.models.vlm import (ExpertVLM, Stage2LossConfig, Stage2Model, TargetCache, TextTokenizer, VLMConfig,
+                                   build_vlm, driving_prompt)
 from coworld_rl.pretrain.teachers import load_train_scenes
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 from coworld_rl.types import observe
@@ -113,11 +112,11 @@ def full() -> Stage2Config:
 
 
 def load_world_model(stage1: Path, device: str):
-    """The Stage 1 world model (``coworld_rl.models.world_model.WorldModel``), trainable."""
+    """The Stage 1 world model (``coworld_rl.models.wm.WorldModel``), trainable."""
     try:
-        from coworld_rl.models.world_model import WorldModel
+        from coworld_rl.models.wm import WorldModel
     except ImportError as e:
-        raise SystemExit(f"--stage1 {stage1}: the Stage 1 world model (coworld_rl.models.world_model) is not "
+        raise SystemExit(f"--stage1 {stage1}: the Stage 1 world model (coworld_rl.models.wm) is not "
                          f"available: {e}") from e
     wm = WorldModel.from_checkpoint(stage1, device=device).train()
     wm.requires_grad_(False)

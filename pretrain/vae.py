@@ -2,7 +2,7 @@
 
 Every frame of the training scenes (4 history + 8 future per scene, uint8 ``(3, h, w)``) is one
 sample: frames are encoded one by one, without temporal compression (see
-:mod:`coworld_rl.models.world_model` on Wan's 1 + 4k packing). Loss: L1 + MSE reconstruction of
+:mod:`coworld_rl.models.wm.model` on Wan's 1 + 4k packing). Loss: L1 + MSE reconstruction of
 a posterior sample, plus a small KL to N(0, I) that keeps the latent space smooth for the DiT.
 
 Run folder ``OUT/vae/``: config.json, metrics.jsonl, checkpoint/ (stage ``vae``; weights under
@@ -21,8 +21,7 @@ from torch import nn
 
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.data import load_scenes
-from coworld_rl.models.wm_data import load_split
-from coworld_rl.models.world_model import VAE_CONFIG_FILE, VAEConfig, build_vae
+from coworld_rl.models.wm import VAE_CONFIG_FILE, VAEConfig, build_vae, load_split
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 
 

@@ -113,8 +113,7 @@ class _Teachers(torch.nn.Module):
 def _learned_planners(scenes):
     """A tiny Stage 2 VLM planner and a tiny HMEF planner on top of it (random weights)."""
     from coworld_rl.models import hmef as H
-    from coworld_rl.models.vlm import VLMConfig, VLMPlanner, build_vlm
-    from coworld_rl.models.vlm_text import batch_prompts
+    from coworld_rl.models.vlm import VLMConfig, VLMPlanner, batch_prompts, build_vlm
 
     tiny = dict(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, vision_depth=1, vision_hidden=32,
                 image_size=32, n_sem=2, n_geo=2, n_dyn=2, n_traj=2, head_hidden=32)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from coworld_rl.models.text import (SCENE_PROMPTS, TextEncoder, build_prompt, estimate_speed, scene_prompt,
-                                    speed_phrase)
+from coworld_rl.models.wm import (SCENE_PROMPTS, TextEncoder, build_prompt, estimate_speed, scene_prompt,
+                                  speed_phrase)
 from coworld_rl.testing import synthetic_scene
 from coworld_rl.types import T_PLAN, Command
 

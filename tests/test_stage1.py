@@ -8,9 +8,8 @@ import pytest
 import torch
 
 from coworld_rl.checkpoint import CheckpointError, save_checkpoint, to_jsonable
-from coworld_rl.models.wm_data import clip_frames, write_synthetic_data
-from coworld_rl.models.wm_metrics import frechet_distance, psnr, ssim, swap_partners
-from coworld_rl.models.world_model import DiTConfig, VAEConfig, WorldModel, WorldModelConfig, future_flow_loss
+from coworld_rl.models.wm import (DiTConfig, VAEConfig, WorldModel, WorldModelConfig, clip_frames, frechet_distance,
+                                  future_flow_loss, psnr, ssim, swap_partners, write_synthetic_data)
 from coworld_rl.testing import synthetic_scenes
 
 
@@ -250,7 +249,7 @@ def test_vae_training_decode_matches_diffusers_without_clamp(wm):
 
 
 def test_missing_pretrained_wan_vae_is_a_clear_error(tmp_path):
-    from coworld_rl.models.world_model import build_vae
+    from coworld_rl.models.wm import build_vae
 
     with pytest.raises(FileNotFoundError, match="cannot load a Wan VAE there"):
         build_vae(VAEConfig(pretrained=str(tmp_path)))  # an existing folder without a VAE: no hub access

@@ -11,9 +11,7 @@ from torch import nn
 from coworld_rl.data import collate, write_manifest, write_shard
 from coworld_rl.models.registry import planner_from_checkpoint
 from coworld_rl.models.teachers import Teachers
-from coworld_rl.models.vlm import VLMConfig, build_vlm
-from coworld_rl.models.vlm_stage2 import Stage2LossConfig, Stage2Model, TargetCache
-from coworld_rl.models.vlm_text import batch_prompts
+from coworld_rl.models.vlm import Stage2LossConfig, Stage2Model, TargetCache, VLMConfig, batch_prompts, build_vlm
 from coworld_rl.testing import synthetic_scenes
 from tests.test_teachers import SMALL
 from tests.test_vlm import TINY

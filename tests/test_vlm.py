@@ -5,8 +5,7 @@ import pytest
 import torch
 
 from coworld_rl.data import collate
-from coworld_rl.models.vlm import ExpertVLM, VLMConfig, build_vlm, load_planner
-from coworld_rl.models.vlm_text import batch_prompts, patchify_images
+from coworld_rl.models.vlm import ExpertVLM, VLMConfig, batch_prompts, build_vlm, load_planner, patchify_images
 from coworld_rl.testing import synthetic_scene, synthetic_scenes
 
 TINY = dict(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, vision_depth=1, vision_hidden=32,

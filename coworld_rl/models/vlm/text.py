@@ -7,7 +7,7 @@ Sequence of one sample (right-padded in a batch)::
 
 The K expert placeholders are the enabled groups in the order sem, geo, dyn, traj (causal attention:
 the trajectory tokens see every other token). Their input embeddings are replaced by learnable
-parameters in :class:`coworld_rl.models.vlm.ExpertVLM`.
+parameters in :class:`coworld_rl.models.vlm.model.ExpertVLM`.
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from coworld_rl.models.text import TextEncoder, scene_prompt
-from coworld_rl.models.wm_data import clip_frames
+from coworld_rl.models.wm.data import clip_frames
+from coworld_rl.models.wm.text import TextEncoder, scene_prompt
 from coworld_rl.types import Scene
 
 FD_POOL = (3, 2, 2)

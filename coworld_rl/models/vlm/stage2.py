@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from coworld_rl.data import iterate_batches
 from coworld_rl.models.teachers import Teachers, pool_tokens
-from coworld_rl.models.vlm import ExpertVLM
+from coworld_rl.models.vlm.model import ExpertVLM
 
 
 @dataclass

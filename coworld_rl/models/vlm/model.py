@@ -1,7 +1,7 @@
 """Stage 2's expert-token VLM (paper §3.3, appendix A.2) and its "VLM only" planner.
 
 Qwen3-VL (transformers) reads the current ego-centred top-down image ``batch.image`` and the driving
-prompt c_t (:func:`coworld_rl.models.vlm_text.driving_prompt`). Four groups of learnable expert
+prompt c_t (:func:`coworld_rl.models.vlm.text.driving_prompt`). Four groups of learnable expert
 tokens are appended after the text; the hidden states at their positions are H_sem, H_geo, H_dyn,
 H_traj; the image and text positions are H_ctx. An MLP head on H_traj[-1] regresses the (T, 3)
 trajectory in a normalised space; it is the planner of the "VLM only" rows (no future input).
@@ -26,8 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint
-from coworld_rl.models.vlm_text import (TextTokenizer, batch_prompts, build_sequences,
-                                        patchify_images)
+from coworld_rl.models.vlm.text import TextTokenizer, batch_prompts, build_sequences, patchify_images
 from coworld_rl.types import POSE_DIM, T_PLAN
 
 GROUPS = ("sem", "geo", "dyn", "traj")
@@ -358,7 +357,7 @@ class ExpertVLM(nn.Module):
 def build_vlm(cfg: VLMConfig, prompts: list[str] | None = None) -> ExpertVLM:
     """A fresh ExpertVLM: tiny -> train the offline BPE on ``prompts`` (plus a value sweep); full ->
     load ``cfg.model_id`` (weights and tokenizer)."""
-    from coworld_rl.models.vlm_text import tokenizer_corpus
+    from coworld_rl.models.vlm.text import tokenizer_corpus
 
     if cfg.model_id:
         tok = TextTokenizer.from_pretrained(cfg.model_id)
