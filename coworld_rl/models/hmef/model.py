@@ -1,0 +1,242 @@
+"""The trainable Stage 3 network :class:`HMEF`: scene / expert / ego conditioning, the denoiser with
+per-expert heads and α-fusion, the deterministic Euler ODE sampler and the training loss
+(flow convention and chain modes: see :mod:`coworld_rl.models.hmef`)."""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from coworld_rl.models.hmef.config import HMEFConfig, InputDims
+from coworld_rl.models.hmef.features import HMEFFeatures
+from coworld_rl.models.hmef.layers import (ActionNormalizer, ExpertEncoder, JointBlock, PerceiverCompressor, _mlp, _modulate,
+                                           timestep_embedding)
+from coworld_rl.types import H_HIST, POSE_DIM, T_PLAN
+
+# Fixed input scales for the ego MLPs (metres, m/s, m/s^2): keep raw telemetry near unit range.
+_HIST_SCALE, _VEL_SCALE, _ACC_SCALE = 30.0, 20.0, 3.0
+_N_COMMANDS = 4
+
+
+@dataclass
+class Condition:
+    """Per-scene conditioning, computed once by :meth:`HMEF.encode_condition` and reused for every
+    denoising step and every sample of a group. ``scene (B, Lc, d)`` the clean stream C,
+    ``expert (B, E, T, d)`` the per-step expert features F_{e,t}, ``ego (B, d)`` the fused ego vector."""
+
+    scene: torch.Tensor
+    expert: torch.Tensor
+    ego: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.ego.shape[0])
+
+    def repeat_interleave(self, g: int) -> "Condition":
+        """Scene b -> rows b·g … b·g+g−1 (for G samples per scene)."""
+        return Condition(*(t.repeat_interleave(g, 0) for t in (self.scene, self.expert, self.ego)))
+
+    def index(self, idx) -> "Condition":
+        return Condition(self.scene[idx], self.expert[idx], self.ego[idx])
+
+
+@dataclass
+class StepOutput:
+    """What one denoising step exposes (normalised action space, τ convention, see module doc).
+
+    ``x0_fused (B, T, 3)`` Ā = Σ α_e Â_e; ``velocity (B, T, 3)`` the step's velocity dx/dτ:
+    shared chain ``(Ā − x_τ)/(1−τ)``, per-expert chain the α-weighted mean of the expert
+    velocities; ``x0_per_expert (B, E, T, 3)``; ``velocity_per_expert (B, E, T, 3)``
+    ``(Â_e − x_{τ,e})/(1−τ)``; ``tau (B,)``.
+    """
+
+    x0_fused: torch.Tensor
+    velocity: torch.Tensor
+    x0_per_expert: torch.Tensor
+    velocity_per_expert: torch.Tensor
+    tau: torch.Tensor
+
+
+def time_grid(steps: int, device=None) -> torch.Tensor:
+    """(K+1,) uniform τ grid 0 = τ_0 < … < τ_K = 1; step k evaluates the model at τ_k."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    return torch.linspace(0.0, 1.0, steps + 1, device=device)
+
+
+def scene_noise(scene_ids: Sequence[str], seed: int, shape: tuple[int, ...], device=None) -> torch.Tensor:
+    """(B, *shape) standard normal noise, one seeded generator per scene (crc32 of its id + seed),
+    so a scene's plan does not depend on which batch it was planned in."""
+    out = []
+    for sid in scene_ids:
+        g = torch.Generator().manual_seed((zlib.crc32(sid.encode()) * 1000003 + int(seed)) % (2**63))
+        out.append(torch.randn(shape, generator=g))
+    return torch.stack(out).to(device)
+
+
+class HMEF(nn.Module):
+    """The trainable Stage 3 network on top of frozen features (:class:`HMEFFeatures`)."""
+
+    def __init__(self, cfg: HMEFConfig, dims: InputDims, horizon: int = T_PLAN):
+        super().__init__()
+        self.cfg, self.dims, self.horizon = cfg, dims, horizon
+        self.experts = tuple(e for e in cfg.experts if e in dims.experts)
+        self.sources = tuple(s for s in cfg.scene_sources if s in dims.scene_sources)
+        if not self.experts:
+            raise ValueError(f"HMEF: no active expert (config {cfg.experts}, Stage 2 provides {dims.experts})")
+        d = cfg.d_model
+        d_src = {"vlm": dims.d_vlm, "jepa": dims.d_jepa, "geo": dims.d_geo}
+        self.perceivers = nn.ModuleDict({s: PerceiverCompressor(d_src[s], d, cfg.n_latents, cfg.n_heads,
+                                                                cfg.perceiver_layers, cfg.mlp_ratio, cfg.dropout)
+                                         for s in self.sources})
+        self.source_emb = nn.Parameter(torch.randn(max(len(self.sources), 1), 1, d) * 0.02)
+        self.expert_enc = nn.ModuleDict({e: ExpertEncoder(dims.d_vlm, cfg, horizon) for e in self.experts})
+        self.hist_mlp = _mlp(H_HIST * POSE_DIM, d, d)
+        self.status_mlp = _mlp(2 + 2 + _N_COMMANDS, d, d)
+        self.ego_fuse = _mlp(2 * d, d, d)
+        self.act_in = nn.Linear(POSE_DIM, d)
+        self.t_mlp = _mlp(d, d, d)
+        self.step_pos = nn.Parameter(torch.randn(horizon, d) * 0.02)
+        self.expert_emb = nn.Parameter(torch.randn(len(self.experts), d) * 0.02)
+        self.r_norm = nn.LayerNorm(d)
+        self.blocks = nn.ModuleList(JointBlock(d, cfg.n_heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.n_layers))
+        self.final_norm = nn.LayerNorm(d, elementwise_affine=False)
+        self.final_ada = nn.Linear(d, 2 * d)
+        nn.init.zeros_(self.final_ada.weight)
+        nn.init.zeros_(self.final_ada.bias)
+        self.heads = nn.ModuleDict({e: nn.Linear(d, POSE_DIM) for e in self.experts})
+        self.fusion_logits = nn.Parameter(torch.zeros(len(self.experts)))  # w_raw; α uniform at init
+        self.normalizer = ActionNormalizer(horizon)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Parameter dtype; inputs are cast to it (float32 by default, float64 after ``.double()``)."""
+        return self.act_in.weight.dtype
+
+    # ------------------------------------------------------------------------------ fusion
+    @property
+    def alpha(self) -> torch.Tensor:
+        """(E,) fusion weights α = softmax(scale · w_raw), ordered as :attr:`experts`."""
+        return torch.softmax(self.cfg.fusion_logit_scale * self.fusion_logits, 0)
+
+    def alpha_dict(self) -> dict[str, float]:
+        return {e: float(a) for e, a in zip(self.experts, self.alpha.detach().cpu())}
+
+    def fuse(self, per_expert: torch.Tensor) -> torch.Tensor:
+        """(B, E, T, 3) -> (B, T, 3) Σ_e α_e · x_e."""
+        return torch.einsum("e,betd->btd", self.alpha.to(per_expert.dtype), per_expert)
+
+    # ------------------------------------------------------------------------------ conditioning
+    def encode_condition(self, feats: HMEFFeatures) -> Condition:
+        """Frozen features -> :class:`Condition` (everything that does not depend on x_τ or τ)."""
+        b = feats.batch_size
+        scene = []
+        for i, s in enumerate(self.sources):
+            tok, mask = {"vlm": (feats.ctx, feats.ctx_mask), "jepa": (feats.jepa, None), "geo": (feats.geo_scene, None)}[s]
+            if tok.shape[1] == 0:
+                raise ValueError(f"HMEF: scene source {s!r} has no tokens but the model was built with it")
+            scene.append(self.perceivers[s](tok.to(self.dtype), mask) + self.source_emb[i])
+        if not scene:  # no scene source enabled: C is one learned null token per scene
+            scene.append(self.source_emb[0].expand(b, 1, -1))
+        expert = []
+        for e in self.experts:
+            tok = getattr(feats, e)
+            if tok.shape[1] == 0:
+                raise ValueError(f"HMEF: expert group {e!r} is empty but the model was built with it")
+            expert.append(self.expert_enc[e](tok.to(self.dtype)))
+        dt = self.dtype
+        hist = self.hist_mlp((feats.history.to(dt) / _HIST_SCALE).flatten(1))
+        status = self.status_mlp(torch.cat([feats.velocity.to(dt) / _VEL_SCALE, feats.acceleration.to(dt) / _ACC_SCALE,
+                                            F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).to(dt)], -1))
+        ego = self.ego_fuse(torch.cat([hist, status], -1))
+        return Condition(torch.cat(scene, 1), torch.stack(expert, 1), ego)
+
+    # ------------------------------------------------------------------------------ denoiser
+    def predict_x0(self, x: torch.Tensor, tau: torch.Tensor, cond: Condition) -> torch.Tensor:
+        """Per-expert clean predictions Â_e.
+
+        ``x (B, T, 3)`` (shared chain) or ``(B, E, T, 3)`` (per-expert chain) normalised noisy
+        actions; ``tau (B,)`` or scalar; returns ``(B, E, T, 3)``.
+        """
+        b, e_n, t_n = cond.batch_size, len(self.experts), self.horizon
+        if x.ndim == 3:
+            x = x.unsqueeze(1).expand(-1, e_n, -1, -1)
+        if x.shape != (b, e_n, t_n, POSE_DIM):
+            raise ValueError(f"HMEF.predict_x0: x has shape {tuple(x.shape)}, expected ({b}, [{e_n},] {t_n}, {POSE_DIM})")
+        tau = torch.as_tensor(tau, dtype=self.dtype, device=x.device)
+        tau = tau.expand(b) if tau.ndim == 0 else tau
+        temb = self.t_mlp(timestep_embedding(tau, self.cfg.d_model))
+        r = (self.act_in(x.to(self.dtype)) + cond.expert + cond.ego[:, None, None] + temb[:, None, None]
+             + self.step_pos[None, None] + self.expert_emb[None, :, None])
+        r = self.r_norm(r).reshape(b, e_n * t_n, -1)
+        c = cond.scene
+        for blk in self.blocks:
+            c, r = blk(c, r, temb)
+        shift, scale = self.final_ada(F.silu(temb)).chunk(2, -1)
+        r = _modulate(self.final_norm(r), shift, scale).reshape(b, e_n, t_n, -1)
+        return torch.stack([self.heads[e](r[:, i]) for i, e in enumerate(self.experts)], 1)
+
+    def denoise_step(self, x: torch.Tensor, tau: torch.Tensor | float, cond: Condition) -> StepOutput:
+        """One model evaluation at (x_τ, τ): fused clean prediction and velocity (see :class:`StepOutput`).
+
+        ``x (B, T, 3)`` shared chain or ``(B, E, T, 3)`` per-expert chain; ``tau`` in [0, 1).
+        """
+        tau_b = torch.as_tensor(tau, dtype=self.dtype, device=x.device)
+        tau_b = tau_b.expand(x.shape[0]) if tau_b.ndim == 0 else tau_b
+        if (tau_b >= 1).any() or (tau_b < 0).any():
+            raise ValueError("denoise_step: tau must lie in [0, 1)")
+        x0 = self.predict_x0(x, tau_b, cond)
+        fused = self.fuse(x0)
+        inv = (1.0 / (1.0 - tau_b))[:, None, None]
+        xe = x.unsqueeze(1) if x.ndim == 3 else x
+        v_e = (x0 - xe) * inv[:, None]
+        v = (fused - x) * inv if x.ndim == 3 else self.fuse(v_e)
+        return StepOutput(fused, v, x0, v_e, tau_b)
+
+    @torch.no_grad()
+    def sample_from_condition(self, cond: Condition, noise: torch.Tensor, steps: int | None = None,
+                              return_chain: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Deterministic Euler ODE from ``noise`` (B, T, 3) [shared] or (B, E, T, 3) [per_expert].
+
+        Returns ``traj (B, T, 3)`` denormalised (ego frame, metres / rad) and, if asked,
+        ``chain (B, K+1, T, 3)`` (or ``(B, K+1, E, T, 3)``) of normalised states x_{τ_0} … x_{τ_K}.
+        """
+        grid = time_grid(steps or self.cfg.steps, noise.device)
+        x, chain = noise.float(), [noise.float()]
+        for k in range(len(grid) - 1):
+            out = self.denoise_step(x, grid[k], cond)
+            x = x + (grid[k + 1] - grid[k]) * (out.velocity if x.ndim == 3 else out.velocity_per_expert)
+            chain.append(x)
+        final = x if x.ndim == 3 else self.fuse(x)
+        return self.normalizer.denormalize(final), (torch.stack(chain, 1) if return_chain else None)
+
+    def noise_shape(self) -> tuple[int, ...]:
+        """Shape of one scene's initial noise for the configured chain mode."""
+        return ((len(self.experts),) if self.cfg.chain == "per_expert" else ()) + (self.horizon, POSE_DIM)
+
+    # ------------------------------------------------------------------------------ training
+    def loss(self, feats: HMEFFeatures, future: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """L_act = L_diff + λ_fusion · ‖Σ_e α_e sg(Â_e) − A_norm‖² for ``future (B, T, 3)`` ground truth.
+
+        Returns ``loss_diff``, ``loss_fusion`` (the weighted fusion term; its gradient reaches only
+        the fusion logits), and diagnostics: the unweighted fused MSE, per-expert MSEs, α per expert.
+        """
+        a = self.normalizer.normalize(future.float())
+        b = a.shape[0]
+        n = torch.randn(b, generator=generator, device=a.device) if generator is not None else torch.randn(b, device=a.device)
+        tau = torch.sigmoid(self.cfg.tau_mean + self.cfg.tau_std * n)
+        eps = torch.randn(a.shape, generator=generator, device=a.device) if generator is not None else torch.randn_like(a)
+        x = (1 - tau)[:, None, None] * eps + tau[:, None, None] * a
+        x0 = self.predict_x0(x, tau, self.encode_condition(feats))  # (B, E, T, 3)
+        per_expert = ((x0 - a[:, None]) ** 2).mean((0, 2, 3))  # (E,)
+        fused_mse = ((self.fuse(x0.detach()) - a) ** 2).mean()
+        out = {"loss_diff": per_expert.mean(), "loss_fusion": self.cfg.lambda_fusion * fused_mse, "fused_mse": fused_mse.detach()}
+        for e, m, al in zip(self.experts, per_expert.detach(), self.alpha.detach()):
+            out[f"mse_{e}"] = m
+            out[f"alpha_{e}"] = al
+        return out
