@@ -2,7 +2,7 @@
 
 Pipeline (one episode)::
 
-    run_episode(family, variant, seed, ScenarioConfig)   -> EpisodeLog   (scenarios.py, 10 Hz)
+    run_episode(family, variant, seed, ScenarioConfig)   -> EpisodeLog   (scenarios/, 10 Hz)
     cut_episode(log, CutConfig, split, episode)          -> [Scene]      (cutting.py, render.py)
     coworld_rl.rewards.metric_cache / is_challenging     -> filter        (collect.py)
     coworld_rl.data.write_shard / write_manifest         -> shards        (collect.py)

@@ -374,7 +374,7 @@ def test_roundabout_gaps_are_bridged():
     from highway_env.envs.roundabout_env import RoundaboutEnv
 
     from coworld_rl.envs.cutting import connectors
-    from coworld_rl.envs.scenarios import _holder
+    from coworld_rl.envs.scenarios.common import _holder
 
     h = _holder(RoundaboutEnv, np.random.default_rng(0))
     h._make_road()
