@@ -97,7 +97,9 @@ def full() -> Stage3Config:
 
 
 # ============================================================================================ data
-def _cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
+def feature_cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
+    """What a feature cache depends on: the scene ids and the Stage 2 / teachers checkpoints."""
+
     def meta(p: Path) -> str:
         ckpt = find_checkpoint(p)
         return f"{ckpt.resolve()}@{json.loads((ckpt / 'meta.json').read_text()).get('step')}:{(ckpt / 'model.safetensors').stat().st_mtime_ns}"
@@ -107,7 +109,7 @@ def _cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
 
 def cached_features(path: Path, scenes, vlm, teachers, cfg: Stage3Config, desc: str) -> H.HMEFFeatures:
     """Load the feature cache at ``path`` if it matches (scenes and source checkpoints), else compute and write it."""
-    key = _cache_key(scenes, cfg.stage2, cfg.teachers)
+    key = feature_cache_key(scenes, cfg.stage2, cfg.teachers)
     hit = read_tensor_cache(path, key) if cfg.cache_features else None
     if hit is not None:
         return H.HMEFFeatures.from_tensors(hit[0])
@@ -115,6 +117,14 @@ def cached_features(path: Path, scenes, vlm, teachers, cfg: Stage3Config, desc: 
     if cfg.cache_features:
         write_tensor_cache(path, feats.tensors(), key)
     return feats
+
+
+def stored_features(stage3: Path | str, scenes, stage2: Path, teachers: Path) -> H.HMEFFeatures | None:
+    """The train features a Stage 3 run cached, when they are of exactly these scenes under these
+    Stage 2 / teachers checkpoints (the RL job starts from them); else None."""
+    hit = read_tensor_cache(find_checkpoint(stage3).parent / "features" / "train.safetensors",
+                            feature_cache_key(scenes, stage2, teachers))
+    return H.HMEFFeatures.from_tensors(hit[0]) if hit is not None else None
 
 
 def feature_batches(feats: H.HMEFFeatures, future: torch.Tensor, batch_size: int, seed: int, epoch: int, device: str):

@@ -141,8 +141,14 @@ def test_rl_loop_end_to_end_exact_resume_and_loads(tmp_path, monkeypatch):
                         iterations=iters, scenes_per_iter=6, group_size=4, minibatch_scenes=3, ckpt_every=1,
                         sde=SDEConfig(steps=4), grpo=GRPOConfig(bc_coef=0.1), threads=1, feature_batch=8, **kw)
 
+    import coworld_rl.models.hmef as H_mod
+
+    descs, compute = [], H_mod.compute_features_for
+    monkeypatch.setattr(H_mod, "compute_features_for", lambda *a, **k: descs.append(a[-1]) or compute(*a, **k))
     straight = run(cfg(3, "a"))
     assert set(straight) >= {"before", "after"} and straight["count"] == 6
+    assert "rl features" not in descs  # the train features are Stage 3's cache, not computed again
+    assert (tmp_path / "runs" / "stage3" / "features" / "train.safetensors").is_file()
     rows = [json.loads(l) for l in (tmp_path / "a" / "rl" / "metrics.jsonl").read_text().splitlines()]
     it_rows = [r for r in rows if "rollout/reward" in r]
     assert [r["step"] for r in it_rows] == [1, 2, 3]
