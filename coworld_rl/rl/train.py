@@ -153,7 +153,9 @@ def tiny() -> RLConfig:
     # KL to the frozen base off (ReCogDrive's reference_kl_coeff 0 and DDV2 keep only the BC anchor):
     # it costs one more no-grad pass over every trained step. Literature defaults otherwise
     # (rl_diffusion_report §10.3): G 8, a 0.3, γ 0.8, ε 0.2, lr 1e-4, BC 0.1, one inner epoch.
-    return RLConfig(grpo=GRPOConfig(kl_coef=0.0))
+    # Only the last K′ = 3 of the 10 denoising steps train (DPPO): 1.83x faster per iteration, and on
+    # val (2 seeds, docs/experiments/rl_knobs_val.sh) +0.4 [-2.5, +4.0] PDMS against all ten.
+    return RLConfig(grpo=GRPOConfig(kl_coef=0.0, train_steps=3))
 
 
 def full() -> RLConfig:

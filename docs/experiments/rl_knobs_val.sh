@@ -10,7 +10,9 @@ STAGE3=$1; DATA=$2; OUT=$3; JOBS=${4:-2}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 ROWS=("default" "sde.noise_level=0.5" "sde.noise_level=0.15" "grpo.train_steps=3" "grpo.kl_coef=0.01" "lr=3e-4"
       "grpo.bc_coef=0" "grpo.clip_epsilon=0.05")
-sweep() { .venv/bin/coworld-rl sweep --rewards pdms --vary "$1" --seeds 2 --from "$STAGE3" --data "$DATA" --out "$OUT" --threads 1; }
+# the base is the preset as it was then, all ten denoising steps trained (the preset now trains K' = 3)
+sweep() { .venv/bin/coworld-rl sweep --rewards pdms --vary "$1" --seeds 2 --from "$STAGE3" --data "$DATA" --out "$OUT" --threads 1 \
+            --rl.grpo.train-steps 0; }
 # the start row is scored first, once, so the parallel passes do not race on it
 sweep "default"
 for ((j = 0; j < JOBS; j++)); do
