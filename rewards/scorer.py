@@ -52,6 +52,7 @@ from coworld_rl.types import S_STATES, T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import boxes_intersect, box_corners, cos_angle_to, lane_bits, lane_membership
 from coworld_rl.rewards.savgol import savgol
+from coworld_rl.rewards.subcells import lane_bits_fast, subcell_table
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate, simulate_reference
 
 # --- NAVSIM scorer constants (PDMScorerConfig, v1 L35-58 / v2 L40-73) -------------------------
@@ -190,17 +191,30 @@ def ego_geometry(ctx: ScoringContext, st: dict[str, torch.Tensor]) -> dict[str, 
             "speed": torch.hypot(st["vx"], st["vy"]), "corners": corners}
 
 
-def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def _grid_bits(ctx: ScoringContext, name: str, px: torch.Tensor, py: torch.Tensor, fast: bool) -> torch.Tensor:
+    """Lane bitmasks ``(B, Q)`` of points ``(B, Q)`` on the context's grid ``name`` (``"lanes"`` or
+    ``"centerline_grid"``); ``fast``: through the sub-cell table (same values, built once per
+    context: worth it only when many candidates are scored, hence the fast path only)."""
+    grid = getattr(ctx, name)
+    if not fast:
+        return lane_bits(grid, px, py)
+    key = ("subcells", name)
+    if key not in ctx.extras:
+        ctx.extras[key] = subcell_table(grid)
+    return lane_bits_fast(grid, ctx.extras[key], px, py)
+
+
+def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = False) -> dict[str, torch.Tensor]:
     """NAVSIM ``_calculate_ego_area`` per state (pdms_report §4.0), ``(B, G, S)`` bool each:
     ``non_drivable``, ``multiple_lanes``, ``oncoming`` (centre in no route lane), ``centre_junction``,
-    ``rear_junction``."""
+    ``rear_junction``. ``fast``: lane sets through the sub-cell table (:mod:`~coworld_rl.rewards.subcells`)."""
     b, g, s = geo["cx"].shape
     pts = torch.cat([geo["corners"], torch.stack([geo["cx"], geo["cy"]], -1)[..., None, :],
                      torch.stack([geo["rx"], geo["ry"]], -1)[..., None, :]], -2)  # (B, G, S, 6, 2)
     n_lanes = ctx.lane_on_route.shape[1]
     px, py = pts[..., 0].reshape(b, -1), pts[..., 1].reshape(b, -1)
     if "inside_bits" in ctx.lanes:  # lane sets as bitmasks: set algebra with integer ops
-        m = lane_bits(ctx.lanes, px, py).reshape(b, g, s, 6)
+        m = _grid_bits(ctx, "lanes", px, py, fast).reshape(b, g, s, 6)
         shifts = torch.arange(n_lanes, device=m.device)
         route = (ctx.lane_on_route.long() << shifts).sum(-1)[:, None, None]
         junction = (ctx.lane_in_junction.long() << shifts).sum(-1)[:, None, None]
@@ -496,12 +510,16 @@ def driving_direction(geo: dict[str, torch.Tensor], flags: dict[str, torch.Tenso
     return torch.where(worst < DDC_COMPLIANCE, 1.0, torch.where(worst < DDC_VIOLATION, 0.5, 0.0)).to(torch.float64)
 
 
-def lane_keeping(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]) -> torch.Tensor:
+def lane_keeping(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor],
+                 fast: bool = False) -> torch.Tensor:
     """LK (v2, §4.10): 0 if the centre is > 0.5 m off the centreline for 20 consecutive
-    non-junction states (junction states neither count nor reset)."""
+    non-junction states (junction states neither count nor reset). ``fast``: see :func:`area_flags`."""
     b, g, s = geo["cx"].shape
-    hits = _lane_hits(ctx.centerline_grid, geo["cx"].reshape(b, -1), geo["cy"].reshape(b, -1), 1)
-    off = ~hits[..., 0].reshape(b, g, s)
+    px, py = geo["cx"].reshape(b, -1), geo["cy"].reshape(b, -1)
+    if fast and "inside_bits" in ctx.centerline_grid:
+        off = (_grid_bits(ctx, "centerline_grid", px, py, True) == 0).reshape(b, g, s)
+    else:
+        off = ~_lane_hits(ctx.centerline_grid, px, py, 1)[..., 0].reshape(b, g, s)
     skip = flags["centre_junction"]
     count = torch.cumsum((off & ~skip).to(torch.int64), -1)
     reset = ~off & ~skip
@@ -601,12 +619,14 @@ def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] 
 # ============================================================================== per-candidate metrics
 def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict | None = None,
                 keep_states: bool = False, sim_dtype: torch.dtype = torch.float64,
-                reference: bool = False) -> dict[str, torch.Tensor]:
+                reference: bool = False, fast: bool = False) -> dict[str, torch.Tensor]:
     """Every sub-metric before aggregation, ``(B, G)`` each, for validated plans ``(B, G, T, 3)``.
-    ``reference``: the step-by-step simulation and the full contact test (see :func:`score`)."""
+    ``reference``: the step-by-step simulation and the full contact test (see :func:`score`);
+    ``fast``: the :data:`FAST` lookups (same values)."""
+    fast = fast and not reference
     st = simulate_candidates(ctx, traj, sim_dtype, reference)
     geo = ego_geometry(ctx, st)
-    flags = area_flags(ctx, geo)
+    flags = area_flags(ctx, geo, fast)
     out = collision_metrics(ctx, geo, flags, reference)
     out["dac"] = (~flags["non_drivable"].any(-1)).to(torch.float64)
     out["ddc"] = driving_direction(geo, flags)
@@ -616,7 +636,7 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     end = progress_along(ctx, geo["cx"][..., -1], geo["cy"][..., -1])                       # (B, G)
     out["progress"] = (end - start).clamp_min(0.0)
     out["comfort"] = comfort_v1(st["ax"], st["ay"], st["heading"])
-    out["lk"] = lane_keeping(ctx, geo, flags)
+    out["lk"] = lane_keeping(ctx, geo, flags, fast)
     out["hc"] = history_comfort(ctx, st)
     out["ec"] = extended_comfort(st, previous_states)
     if keep_states:
@@ -634,7 +654,7 @@ def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_
         prev = None
         if previous_states is not None:
             prev = {k: (v if v.shape[1] == 1 else v[:, j:j + step]) for k, v in previous_states.items() if torch.is_tensor(v)}
-        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states, sim_dtype, reference))
+        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states, sim_dtype, reference, fast))
     out: dict[str, Any] = {}
     for k in parts[0]:
         if k == "states":

@@ -1,0 +1,36 @@
+"""The sub-cell lane lookup of the fast path (:mod:`coworld_rl.rewards.subcells`) returns exactly
+the lane bits of the exact grid lookup (:func:`~coworld_rl.rewards.geometry.lane_bits`)."""
+
+from __future__ import annotations
+
+import torch
+
+from coworld_rl.rewards import ScoringContext, metric_cache
+from coworld_rl.rewards.geometry import lane_bits
+from coworld_rl.rewards.subcells import SUB, UNDECIDED, lane_bits_fast, subcell_table
+from coworld_rl.testing import synthetic_scenes
+
+
+def _points(ctx: ScoringContext, n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, n) points over each scene's grid extent (plus a margin outside it), and points within
+    a few millimetres of sub-cell corners, where a sub-cell rounding slip would show."""
+    g = torch.Generator().manual_seed(seed)
+    grid = ctx.lanes
+    lo = grid["origin"] - 2.0
+    span = torch.stack([grid["nx"], grid["ny"]], -1).to(torch.float64) + 4.0
+    u = torch.rand(len(ctx), n, 2, generator=g, dtype=torch.float64)
+    p = lo[:, None] + u * span[:, None]
+    snapped = torch.round((p - grid["origin"][:, None]) * SUB) / SUB + grid["origin"][:, None]
+    near = snapped + (torch.rand(p.shape, generator=g, dtype=torch.float64) - 0.5) * 4e-3
+    p = torch.cat([p, near], 1)
+    return p[..., 0].contiguous(), p[..., 1].contiguous()
+
+
+def test_subcell_lookup_equals_exact_lookup():
+    ctx = ScoringContext.from_scenes(metric_cache(synthetic_scenes(4, seed=5, split="test")))
+    for name in ("lanes", "centerline_grid"):
+        grid = getattr(ctx, name)
+        sub = subcell_table(grid)
+        assert (sub["sub_bits"] != UNDECIDED).float().mean() > 0.5   # the table decides most sub-cells
+        px, py = _points(ctx, 20000, seed=1)
+        assert torch.equal(lane_bits(grid, px, py), lane_bits_fast(grid, sub, px, py)), name
