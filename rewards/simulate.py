@@ -388,13 +388,20 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
         h = _wrap_(torch.addcmul(h, ydt_i, torch.tan(steer)))
         steer = upd.clamp(-MAX_STEERING, MAX_STEERING)
         xs.append(x), ys.append(y), hs.append(h), steers.append(steer), upds.append(upd)
-    steer_all = torch.stack(steers, 1)
-    vx = torch.cat([init["vx"][:, None], v_next.T], 1)
-    yaw = torch.cat([init["yaw_rate"][:, None], v_next.T * torch.tan(steer_all[:, 1:]) / L[:, None]], 1)
-    zero = torch.zeros_like(vx)
-    vy, ay = zero.clone(), zero.clone()
-    vy[:, 0], ay[:, 0] = init["vy"], init["ay"]  # the initial row keeps the given state (as the reference)
-    sr = torch.cat([init["steering_rate"][:, None], (torch.stack(upds, 1) - steer_all[:, :-1]) / dt], 1)
-    return {"x": torch.stack(xs, 1), "y": torch.stack(ys, 1), "heading": torch.stack(hs, 1), "vx": vx,
-            "vy": vy, "ax": torch.cat([init["ax"][:, None], acc_next.T], 1), "ay": ay, "steering": steer_all,
-            "steering_rate": sr, "yaw_rate": yaw, "yaw_acc": torch.cat([torch.zeros_like(vx[:, :1]) + init["yaw_acc"][:, None], torch.diff(yaw, dim=1) / dt], 1)}
+    # assemble time-major (S, M) rows (contiguous writes), then one transpose to (M, S) per key:
+    # stacking 41 (M,) columns along dim 1 costs several times more on CPU
+    buf = torch.empty(len(STATE_KEYS), n + 1, x.shape[0], dtype=x.dtype, device=x.device)
+    row = dict(zip(STATE_KEYS, buf.unbind(0)))
+    for key, steps in (("x", xs), ("y", ys), ("heading", hs), ("steering", steers)):
+        torch.stack(steps, out=row[key])
+    for key, first, rest in (("vx", init["vx"], v_next), ("ax", init["ax"], acc_next)):
+        row[key][0], row[key][1:] = first, rest
+    row["vy"].zero_()[0] = init["vy"]   # the initial row keeps the given state (as the reference)
+    row["ay"].zero_()[0] = init["ay"]
+    row["steering_rate"][0] = init["steering_rate"]
+    torch.stack(upds, out=row["steering_rate"][1:]).sub_(row["steering"][:-1]).div_(dt)
+    row["yaw_rate"][0] = init["yaw_rate"]
+    torch.mul(v_next, torch.tan(row["steering"][1:]), out=row["yaw_rate"][1:]).div_(L)
+    row["yaw_acc"][0] = init["yaw_acc"]
+    torch.diff(row["yaw_rate"], dim=0, out=row["yaw_acc"][1:]).div_(dt)
+    return dict(zip(STATE_KEYS, buf.transpose(1, 2).contiguous().unbind(0)))
