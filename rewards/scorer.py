@@ -387,42 +387,48 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     e = torch.stack(ego)[:, tb, tg]                                                         # (4, P, W)
     a = _agent_window_bounds(ctx, s, ws)[:, tb, tn]
     ip, iw = ((e[0] <= a[1]) & (a[0] <= e[1]) & (e[2] <= a[3]) & (a[2] <= e[3])).nonzero(as_tuple=True)
-    contact = torch.zeros(len(tb), s, len(TTC_OFFSETS), dtype=torch.bool, device=dev)
-    if ip.numel():
-        n_ag = ctx.agents.shape[2]
-        t = (iw[:, None] * ws + torch.arange(ws, device=dev)).reshape(-1)               # (Q ws,)
-        t_ok = t < s
-        tc = t.clamp(max=s - 1)
-        qb = tb[ip].repeat_interleave(ws)
-        ego_rows = (qb * g + tg[ip].repeat_interleave(ws)) * s + tc
-        agent_rows = (qb * n_ag + tn[ip].repeat_interleave(ws)) * s + tc
-        ex, ey, e_cos, e_sin = _ego_projection_tables(geo)
-        ex, ey = ex.index_select(0, ego_rows), ey.index_select(0, ego_rows)              # (Q ws, 4) float32
-        e_cos, e_sin = e_cos.index_select(0, ego_rows)[:, None], e_sin.index_select(0, ego_rows)[:, None]
-        agx, agy, r_a = (v.view(-1, len(TTC_OFFSETS)).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
-        size = torch.stack([ctx.length, ctx.width, 0.5 * torch.hypot(ctx.length, ctx.width)], -1).to(torch.float32)
-        half_l, half_w, r_c = (0.5 * size[:, :2]).index_select(0, qb).unbind(-1) + (size[:, 2].index_select(0, qb),)
-        dx, dy = agx - ex, agy - ey
-        # necessary for the SAT to pass (1 cm margin over float32 rounding): bounding circles
-        # apart, or the agent's bounding circle past the ego box along the ego's own axes
-        near = (dx * dx + dy * dy <= (r_c[:, None] + r_a + 0.01) ** 2) & t_ok[:, None]
-        near &= (dx * e_cos + dy * e_sin).abs_() <= half_l[:, None] + r_a + 0.01
-        near &= (dy * e_cos - dx * e_sin).abs_() <= half_w[:, None] + r_a + 0.01
-        iq, ik = near.nonzero(as_tuple=True)
-        if iq.numel():
-            pp, st = ip[iq // ws], t[iq]
-            bb = tb[pp]
-            rows = ((bb * g + tg[pp]) * s + st)
-            cx, cy, hh, sp, cs, sn = torch.stack([geo[k].reshape(-1) for k in ("cx", "cy", "h", "speed", "cos", "sin")]
-                                                 ).index_select(1, rows).unbind(0)
-            delta = torch.tensor(TTC_OFFSETS, device=dev, dtype=torch.float64) * DT
-            k_steps = torch.tensor(TTC_OFFSETS, device=dev)
-            sh = sp * delta[ik]
-            ag = ctx.agents[bb, st + k_steps[ik], tn[pp]]
-            contact[pp, st, ik] = boxes_intersect(cx + sh * cs, cy + sh * sn, hh, ctx.length[bb], ctx.width[bb],
-                                                  ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4])
-    keep = contact.flatten(1).any(1).nonzero(as_tuple=True)[0]
-    return tb[keep], tg[keep], tn[keep], contact[keep]
+    empty = torch.zeros(0, dtype=torch.int64, device=dev)
+    if not ip.numel():
+        return empty, empty, empty, torch.zeros(0, s, len(TTC_OFFSETS), dtype=torch.bool, device=dev)
+    n_ag = ctx.agents.shape[2]
+    t = (iw[:, None] * ws + torch.arange(ws, device=dev)).reshape(-1)                   # (Q ws,)
+    t_ok = t < s
+    tc = t.clamp(max=s - 1)
+    qb = tb[ip].repeat_interleave(ws)
+    ego_rows = (qb * g + tg[ip].repeat_interleave(ws)) * s + tc
+    agent_rows = (qb * n_ag + tn[ip].repeat_interleave(ws)) * s + tc
+    ex, ey, e_cos, e_sin = _ego_projection_tables(geo)
+    ex, ey = ex.index_select(0, ego_rows), ey.index_select(0, ego_rows)                  # (Q ws, 4) float32
+    e_cos, e_sin = e_cos.index_select(0, ego_rows)[:, None], e_sin.index_select(0, ego_rows)[:, None]
+    agx, agy, r_a = (v.view(-1, len(TTC_OFFSETS)).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
+    size = torch.stack([ctx.length, ctx.width, 0.5 * torch.hypot(ctx.length, ctx.width)], -1).to(torch.float32)
+    half_l, half_w, r_c = (0.5 * size[:, :2]).index_select(0, qb).unbind(-1) + (size[:, 2].index_select(0, qb),)
+    dx, dy = agx.sub_(ex), agy.sub_(ey)
+    r_a.add_(0.01)
+    # necessary for the SAT to pass (1 cm margin over float32 rounding): bounding circles
+    # apart, or the agent's bounding circle past the ego box along the ego's own axes
+    near = (dx * dx).addcmul_(dy, dy) <= (r_c[:, None] + r_a).square_()
+    near &= t_ok[:, None]
+    near &= (dx * e_cos).addcmul_(dy, e_sin).abs_() <= half_l[:, None] + r_a
+    near &= (dy * e_cos).addcmul_(dx, e_sin, value=-1.0).abs_() <= half_w[:, None] + r_a
+    iq, ik = near.nonzero(as_tuple=True)
+    pp, st = ip[iq // ws], t[iq]
+    bb = tb[pp]
+    rows = ((bb * g + tg[pp]) * s + st)
+    cx, cy, hh, sp, cs, sn = torch.stack([geo[k].reshape(-1) for k in ("cx", "cy", "h", "speed", "cos", "sin")]
+                                         ).index_select(1, rows).unbind(0)
+    delta = torch.tensor(TTC_OFFSETS, device=dev, dtype=torch.float64) * DT
+    k_steps = torch.tensor(TTC_OFFSETS, device=dev)
+    sh = sp * delta[ik]
+    ag = ctx.agents[bb, st + k_steps[ik], tn[pp]]
+    hit = boxes_intersect(cx + sh * cs, cy + sh * sn, hh, ctx.length[bb], ctx.width[bb],
+                          ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4])
+    # the contact table only for the pairs that touch (few): pair index -> row of the table
+    pair = ip[iq[hit] // ws]
+    keep, row = torch.unique(pair, sorted=True, return_inverse=True)
+    contact = torch.zeros(len(keep), s, len(TTC_OFFSETS), dtype=torch.bool, device=dev)
+    contact[row, st[hit], ik[hit]] = True
+    return tb[keep], tg[keep], tn[keep], contact
 
 
 def _first_true(mask: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
