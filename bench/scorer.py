@@ -198,7 +198,10 @@ def main(argv=None) -> int:
     print(f"ScoringContext.from_scenes: {(time.perf_counter() - t0) * 1000:.0f} ms for {len(scenes)} scenes; "
           f"device {args.device}; loadavg {open('/proc/loadavg').read().split()[:3]}")
     warm = torch.as_tensor(candidates(scenes, 2))
-    score(ctx, warm, reference=True), score(ctx, warm, fast=True)  # filter matrices, human metrics, agent tables
+    score(ctx, warm, reference=True)  # filter matrices, human metrics, agent tables
+    t0 = time.perf_counter()
+    score(ctx, warm, fast=True)  # + the fast path's per-context tables (lane sub-cells)
+    print(f"fast path's per-context tables (first fast call): {(time.perf_counter() - t0) * 1000:.0f} ms")
     for threads in args.threads:
         bench_table(args, scenes, ctx, threads)
     return 0
