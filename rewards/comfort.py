@@ -1,0 +1,107 @@
+"""Comfort sub-metrics on the simulated states (pdms_report §4.7-4.9): v1 comfort, v2 history
+comfort (HC) and two-frame extended comfort (EC), as Savitzky-Golay checks on ``(..., n)`` signals."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from coworld_rl.rewards.context import ScoringContext
+from coworld_rl.rewards.savgol import savgol
+from coworld_rl.types import DT_SIM as DT
+
+# comfort bounds (pdm_comfort_metrics.py)
+LON_ACC = (-4.05, 2.40)
+LAT_ACC = 4.89
+JERK = 8.37
+LON_JERK = 4.13
+YAW_ACC = 1.93
+YAW_RATE = 0.95
+EC_LIMITS = {"acc": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_acc": 0.1}
+
+
+def phase_unwrap(h: torch.Tensor) -> torch.Tensor:
+    """NAVSIM ``_phase_unwrap``: ``h - 2 pi cumsum(round(diff(h) / 2 pi))``."""
+    adj = torch.cumsum(torch.round(torch.diff(h, dim=-1) / (2 * math.pi)), -1)
+    return h - 2 * math.pi * torch.cat([torch.zeros_like(h[..., :1]), adj], -1)
+
+
+def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    return ((x > lo) & (x < hi)).all(-1)
+
+
+def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """v1 comfort (§4.7) on ``(..., n)`` signals -> ``(...)`` float64 in {0, 1}."""
+    n = ax.shape[-1]
+    lon = savgol(ax, n, 2)
+    lat = savgol(ay, n, 2)
+    jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), n, 2, deriv=1, delta=DT)
+    lon_jerk = savgol(savgol(ax, 8, 2), n, 2, deriv=1, delta=DT)
+    yaw = phase_unwrap(heading)
+    yaw_acc = savgol(yaw, 5, 3, deriv=2, delta=DT)   # window 5: NAVSIM drops the caller's window
+    yaw_rate = savgol(yaw, 5, 2, deriv=1, delta=DT)
+    ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
+          & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(yaw_acc, -YAW_ACC, YAW_ACC)
+          & _within(yaw_rate, -YAW_RATE, YAW_RATE))
+    return ok.to(torch.float64)
+
+
+def comfort_v2(ax, ay, heading, yaw_rate, yaw_acc, rear_to_centre) -> torch.Tensor:
+    """v2 comfort (history comfort's check, §4.8) on ``(..., n)`` signals -> ``(...)`` in {0, 1}.
+    Longitudinal acceleration is NAVSIM's "centre" value ``ax + d w^2 + d alpha`` (its sign
+    convention, kept), lateral is ``ay``; windows 8 / 15 / 5."""
+    d = rear_to_centre[..., None]
+    ax_c = ax + d * yaw_rate**2 + d * yaw_acc
+    lon = savgol(ax_c, 8, 2)
+    lat = savgol(ay, 8, 2)
+    jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), 15, 2, deriv=1, delta=DT)
+    lon_jerk = savgol(savgol(ax_c, 8, 2), 15, 2, deriv=1, delta=DT)
+    yaw = phase_unwrap(heading)
+    y_acc = savgol(yaw, 5, 3, deriv=2, delta=DT)
+    y_rate = savgol(yaw, 5, 2, deriv=1, delta=DT)
+    ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
+          & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(y_acc, -YAW_ACC, YAW_ACC)
+          & _within(y_rate, -YAW_RATE, YAW_RATE))
+    return ok.to(torch.float64)
+
+
+def history_comfort(ctx: ScoringContext, st: dict[str, torch.Tensor]) -> torch.Tensor:
+    """HC (§4.8): v2 comfort over the 14 past states + the 41 simulated states, ``(B, G)``."""
+    b, g, _ = st["ax"].shape
+    cat = {k: torch.cat([ctx.past[k][:, None].expand(b, g, -1), st[key]], -1)
+           for k, key in (("heading", "heading"), ("ax", "ax"), ("ay", "ay"), ("yaw_rate", "yaw_rate"), ("yaw_acc", "yaw_acc"))}
+    # the past headings live in the same (current ego) frame as the simulated ones
+    return comfort_v2(cat["ax"], cat["ay"], cat["heading"], cat["yaw_rate"], cat["yaw_acc"],
+                      (ctx.length / 2)[:, None].expand(b, g))
+
+
+def _ec_features(ax, ay, heading) -> dict[str, torch.Tensor]:
+    acc = savgol(torch.hypot(ax, ay), 8, 2)
+    yaw = phase_unwrap(heading)
+    return {"acc": acc, "jerk": savgol(acc, 15, 2, deriv=1, delta=DT),
+            "yaw_rate": savgol(yaw, 5, 2, deriv=1, delta=DT), "yaw_acc": savgol(yaw, 5, 2, deriv=2, delta=DT)}
+
+
+def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] | None, overlap_shift: int = 5) -> torch.Tensor:
+    """EC (§4.9): RMS differences of acceleration, jerk, yaw rate and yaw acceleration between
+    this frame's states ``[:-5]`` and the previous frame's ``[5:]`` (0.5 s earlier). ``prev``: dict
+    with ``ax, ay, heading`` of shape ``(B, G or 1, S)`` (e.g. the previous frame's
+    ``PDMSResult.states``); None gives 1. The four features do not change under a rigid change of
+    frame, so the previous states may stay in the previous frame's ego frame."""
+    b, g, s = st["ax"].shape
+    if prev is None:
+        return torch.ones(b, g, dtype=torch.float64, device=st["ax"].device)
+    for k in ("ax", "ay", "heading"):
+        if k not in prev:
+            raise ValueError(f"score: previous_states lacks key {k!r}")
+        if prev[k].dim() != 3 or prev[k].shape[0] != b or prev[k].shape[1] not in (1, g) or prev[k].shape[2] != s:
+            raise ValueError(f"score: previous_states[{k!r}] has shape {tuple(prev[k].shape)}, expected ({b}, {g} or 1, {s})")
+    cur = _ec_features(st["ax"][..., :-overlap_shift], st["ay"][..., :-overlap_shift], st["heading"][..., :-overlap_shift])
+    p = {k: torch.as_tensor(prev[k], dtype=torch.float64, device=st["ax"].device)[..., overlap_shift:].expand(b, g, -1)
+         for k in ("ax", "ay", "heading")}
+    old = _ec_features(p["ax"], p["ay"], p["heading"])
+    ok = torch.ones(b, g, dtype=torch.bool, device=st["ax"].device)
+    for k, limit in EC_LIMITS.items():
+        ok &= torch.sqrt(((cur[k] - old[k]) ** 2).mean(-1)) <= limit
+    return ok.to(torch.float64)
