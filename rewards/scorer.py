@@ -68,12 +68,19 @@ DDC_COMPLIANCE, DDC_VIOLATION = 2.0, 6.0
 LK_STEPS = 20
 CANDIDATE_CHUNK = 1024
 """Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
-FAST = {"chunk": 4096, "sim_dtype": torch.float64}
+FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1}
 """``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops; on the 2-core CPU
 1k-16k chunks timed the same) and the tracker / bicycle precision. A float32 simulation flipped no
 pass/fail sub-metric on the tiny test split (``bench/scorer.py --check-float32 4``) but was not
 measurably faster on the 2-core CPU, so it stays float64; ``score(..., sim_dtype=torch.float32)``
-tries it (e.g. on a GPU). The fast path also looks lane sets up through a per-context sub-cell
+tries it (e.g. on a GPU).
+
+``threads``: torch intra-op threads while a fast call runs (the caller's setting is restored
+after; None keeps it). Most of the scorer's ops are on tensors of 10^3-10^5 elements, where a
+second OpenMP thread adds more synchronisation than work: on the shared 2-core machine (load ~3
+from other jobs) the fast path at G = 256 ran 8.5k candidates/s on 1 thread and 0.6k on 2, whose
+spinning workers also burn the CPU time (``bench/scorer.py --threads 2 1``). To use more cores,
+score independent batches in separate processes. The fast path also looks lane sets up through a per-context sub-cell
 table (:mod:`~coworld_rl.rewards.subcells`, built on the first fast call: ~85 ms a scene, so not
 for one-off scoring such as the metric cache) and builds the six area points per state directly
 (:func:`_area_points`); both give the same values as the default path.
@@ -416,7 +423,8 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
     ``previous_plan=(previous_scenes, previous_trajectories)`` and they are simulated here
     (:func:`previous_frame_states`). Without either, EC is 1. ``human_filter``:
     NAVSIM v2.2's filter for EPDMS. ``fast``: the :data:`FAST` settings (same sub-metrics;
-    ``bench/scorer.py`` compares). ``sim_dtype`` overrides the simulation precision (experiments).
+    ``bench/scorer.py`` compares; runs on ``FAST["threads"]`` intra-op threads). ``sim_dtype``
+    overrides the simulation precision (experiments).
     ``reference``: the step-by-step float64 reference path (same sub-metrics, slower; see :data:`FAST`).
     Runs on the context's device (``ScoringContext.from_scenes(..., device="cuda")``).
     Returns a :class:`PDMSResult` of ``(B, G)`` tensors.
@@ -437,7 +445,15 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
         if previous_states is not None:
             raise ValueError("score: pass previous_states or previous_plan, not both")
         previous_states = previous_frame_states(*previous_plan)
-    raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
+    threads = torch.get_num_threads()
+    want = FAST["threads"] if fast and FAST["threads"] else threads
+    if want != threads:
+        torch.set_num_threads(want)
+    try:
+        raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
+    finally:
+        if want != threads:
+            torch.set_num_threads(threads)
     human_filter = human_filter and not ctx.extras.get("no_expert", False)  # from_arrays without an expert plan
     agg = aggregate(raw, ref, _human_metrics(ctx) if human_filter else None, ep_mode)
     vals = {k: raw[k] for k in ("nc", "dac", "ddc", "ttc", "comfort", "lk", "hc", "ec", "progress", "ttc_v2")}

@@ -72,3 +72,19 @@ def test_windowed_contacts_equal_full_contacts():
     assert int(touching.sum()) == len(kb) > 0
     assert torch.equal(torch.stack([tb, tg, tn])[:, touching], torch.stack([kb, kg, kn]))
     assert torch.equal(full[touching], win)
+
+
+def test_fast_path_runs_on_fast_threads_and_restores_the_setting():
+    scenes = metric_cache(synthetic_scenes(1, seed=3, split="test"))
+    ctx = ScoringContext.from_scenes(scenes)
+    before = torch.get_num_threads()
+    seen = []
+    real = S._chunked_raw
+    try:
+        torch.set_num_threads(2)
+        S._chunked_raw = lambda *a, **k: (seen.append(torch.get_num_threads()), real(*a, **k))[1]
+        score(ctx, _candidates(scenes, 2, seed=0), fast=True)
+        assert seen == [S.FAST["threads"]] and torch.get_num_threads() == 2
+    finally:
+        S._chunked_raw = real
+        torch.set_num_threads(before)
