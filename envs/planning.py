@@ -71,7 +71,9 @@ Termination: any collision, leaving the drivable area (``dac == 0``) or reaching
 (the scenario's goal: past the merge zone, 20–25 m down the exit lane of a junction, past the
 obstacle) terminate; the scenario's duration or ``horizon_s`` truncates. ``info`` also holds
 ``crashed``, ``at_fault``, ``offroad``, ``goal_reached``, ``progress`` (m along the route since
-reset), ``events`` (scripted events so far), ``family``, ``variant``, ``seed``.
+reset), ``events`` (scripted events so far), ``family``, ``variant``, ``seed``; with
+``expert_labels=True`` also ``expert_plan`` ((8, 3) float32, :meth:`PlanningEnv.expert_plan` in the
+ego frame of the returned observation: the DAgger label of that state; privileged, never in the observation).
 """
 
 from __future__ import annotations
@@ -123,6 +125,11 @@ class PlanningConfig:
     ego_driver: str = "plan"
     """``plan`` (the action drives) or ``expert`` (IDM/MOBIL drives itself, the action is ignored:
     the reference run of the closed-loop evaluation)."""
+    expert_labels: bool = False
+    """Also return ``info["expert_plan"]`` at every reset and step: :meth:`PlanningEnv.expert_plan`, an
+    ``(8, 3)`` float32 plan in the ego frame of the observation returned with it (labels for DAgger-style
+    imitation; privileged, so in ``info``, never in the observation). Each call simulates a copy of the
+    road for 4 s (the live episode is untouched): ~0.3 s on one CPU core, 5-7x the cost of a plain step."""
     cut: CutConfig = field(default_factory=CutConfig)
     """Agent range, lane window and frame geometry (the scenes' own settings)."""
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
@@ -432,10 +439,13 @@ class PlanningEnv(gym.Env):
 
     def _info(self, crashed, at_fault, offroad, goal, rewards) -> dict:
         ep = self.ep
-        return {"rewards": dict(rewards) if rewards else {k: 1.0 for k in REWARD_PARTS}, "crashed": bool(crashed),
+        info = {"rewards": dict(rewards) if rewards else {k: 1.0 for k in REWARD_PARTS}, "crashed": bool(crashed),
                 "at_fault": bool(at_fault), "offroad": bool(offroad), "goal_reached": bool(goal),
                 "progress": float(self.s - self.s0), "events": [e.name for e in ep.ctx.events],
                 "family": ep.family, "variant": ep.variant, "seed": ep.seed, "time": self.k * DT_SIM}
+        if self.cfg.expert_labels:  # the ego frame of self.k: the observation returned with this info
+            info["expert_plan"] = self.expert_plan()
+        return info
 
     # ------------------------------------------------------------------ reward parts
     def _corners(self, poses: np.ndarray) -> np.ndarray:

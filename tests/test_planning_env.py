@@ -191,3 +191,67 @@ def test_roundabout_log_replay_takes_its_exit():
             break
     assert not info["offroad"] and not info["crashed"], info
     assert env.ep.ego.lane_index[:2] == ("ex", "exs"), env.ep.ego.lane_index
+
+
+def _drift_plan(obs) -> np.ndarray:
+    """Constant velocity, edging 1 m to the left over 4 s (the expert's label then differs from it)."""
+    plan = cv_plan(obs)
+    plan[:, 1] = -np.linspace(0.125, 1.0, 8)
+    return plan
+
+
+def test_expert_labels_only_when_asked_and_the_episode_is_unchanged():
+    """Issue 11 (DAgger): ``expert_labels=True`` adds ``info["expert_plan"]`` ((8, 3) float32, the
+    ego frame of the observation returned with it) at reset and every step, and changes nothing else:
+    the same observations, rewards, ends, other info and RNG states as the same episode without it."""
+    import random
+
+    def episode(labels: bool):
+        np.random.seed(0)
+        random.seed(0)
+        env = PlanningEnv(family="merge", horizon_s=3.0, expert_labels=labels)
+        obs, info = env.reset(seed=SEED)
+        steps = [(obs, 0.0, False, False, info)]
+        while True:
+            if labels:  # the label is the plan of the current state, in its frame: the same as asking now
+                np.testing.assert_array_equal(info["expert_plan"], env.expert_plan())
+            obs, r, term, trunc, info = env.step(_drift_plan(obs))
+            steps.append((obs, r, term, trunc, info))
+            if term or trunc:
+                break
+        rngs = (np.random.get_state()[1].copy(), random.getstate(), env.np_random.bit_generator.state,
+                env.ep.road.np_random.bit_generator.state)
+        return steps, rngs
+
+    plain, rng_plain = episode(False)
+    labelled, rng_labelled = episode(True)
+    assert len(plain) == len(labelled) >= 4
+    for (o0, r0, t0, u0, i0), (o1, r1, t1, u1, i1) in zip(plain, labelled):
+        assert "expert_plan" not in i0
+        plan = i1.pop("expert_plan")
+        assert plan.shape == (8, 3) and plan.dtype == np.float32 and np.isfinite(plan).all()
+        assert (r0, t0, u0) == (r1, t1, u1) and i0 == i1
+        assert o0.keys() == o1.keys() and "expert_plan" not in o1
+        for k in o0:
+            np.testing.assert_array_equal(o0[k], o1[k], err_msg=k)
+    np.testing.assert_array_equal(rng_plain[0], rng_labelled[0])
+    assert rng_plain[1:] == rng_labelled[1:]
+
+
+def test_expert_label_is_in_the_frame_of_the_returned_observation():
+    """Driving the labels themselves (log replay): each step lands on the label's first pose, so the
+    label of the returned observation is in that observation's ego frame (a frame one step stale
+    would be ~speed·0.5 m off); in the ego frame the expert drives forwards (+x) along its lane."""
+    from coworld_rl.frames import world_to_ego_poses
+
+    env = small_env(horizon_s=2.5, expert_labels=True)
+    obs, info = env.reset(seed=SEED)
+    for _ in range(4):
+        plan = info["expert_plan"]
+        speed = float(np.hypot(*obs["velocity"]))
+        assert abs(plan[0, 0] - 0.5 * speed) < 2.0 and np.abs(plan[:, 1]).max() < 1.0 and np.abs(plan[:, 2]).max() < 0.1
+        origin = env.live.log.pose[env.k, 0].copy()
+        obs, _, term, trunc, info = env.step(plan)
+        got = world_to_ego_poses(env.live.log.pose[env.k, 0], origin)
+        assert np.hypot(*(got[:2] - plan[0, :2])) < 0.5, (got, plan[0])
+        assert not term
