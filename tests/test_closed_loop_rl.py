@@ -25,12 +25,14 @@ class TinyPlanningEnv(gym.Env):
 
     The ego drives along a straight lane at the plan's first-pose speed; reward = staying near the
     centreline (1 − |y|/4, clipped) — it terminates beyond |y| > 4 m and truncates after 6 steps.
+    ``expert_labels=True`` adds PlanningEnv's DAgger label ``info["expert_plan"]``: 10 m/s, back on
+    the centreline (ego frame: y = −y_now at every pose).
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, horizon: int = 6):
-        self.horizon = horizon
+    def __init__(self, horizon: int = 6, expert_labels: bool = False):
+        self.horizon, self.expert_labels = horizon, expert_labels
         self.observation_space = spaces.Dict({
             "history_frames": spaces.Box(0, 255, (4, 3, 16, 16), np.uint8),
             "history": spaces.Box(-np.inf, np.inf, (4, 3), np.float32),
@@ -46,10 +48,17 @@ class TinyPlanningEnv(gym.Env):
         return {"history_frames": frames, "history": hist, "velocity": np.array([self.v, 0.0], np.float32),
                 "acceleration": np.zeros(2, np.float32), "command": 1}
 
+    def _info(self, info: dict) -> dict:
+        if self.expert_labels:
+            plan = np.zeros((8, 3), np.float32)
+            plan[:, 0], plan[:, 1] = 5.0 * np.arange(1, 9), -self.y
+            info["expert_plan"] = plan
+        return info
+
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         self.t, self.y, self.v = 0, float(self.np_random.uniform(-1, 1)), float(self.np_random.uniform(5, 15))
-        return self._obs(), {}
+        return self._obs(), self._info({})
 
     def step(self, action):
         a = np.asarray(action, np.float32)
@@ -58,7 +67,7 @@ class TinyPlanningEnv(gym.Env):
         self.v = float(np.clip(a[0, 0] / 0.5, 0, 30))
         reward = float(np.clip(1 - abs(self.y) / 4, 0, 1))
         terminated = abs(self.y) > 4
-        return self._obs(), reward, terminated, self.t >= self.horizon, {"rewards": {"centre": reward}}
+        return self._obs(), reward, terminated, self.t >= self.horizon, self._info({"rewards": {"centre": reward}})
 
 
 if TINY_ID not in gym.registry:
@@ -115,6 +124,50 @@ def test_first_minibatch_ratio_is_one_and_the_denoising_spread_is_dppo():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.actor.parameters())
     assert all(p.grad is not None for p in critic.parameters())
     assert all(p.grad is None for p in policy.base.parameters())
+
+
+def test_dagger_term_trains_only_the_actor_and_falls_on_a_fixed_batch():
+    """Issue 11: dagger_coef > 0 adds loss_dagger (the Stage 3 loss on the expert's plans); its
+    gradient reaches the actor only (not the critic, not the frozen base), and AdamW steps on it
+    lower it on a fixed batch (same τ / noise draw each time)."""
+    feats = fake_features(6)
+    planner = H.HMEFPlanner(make_model(feats), steps=4)
+    policy = FlowSDEPolicy(planner, SDEConfig(steps=4, noise_level=0.3))
+    critic = ValueHead(policy.actor.dims)
+    _, chain, lp = policy.sample(feats, 1, generator=torch.Generator().manual_seed(0))
+    t = torch.arange(1, 9, dtype=torch.float32)
+    expert = torch.stack([torch.stack([v * 0.5 * t, torch.full((8,), y), torch.zeros(8)], -1)
+                          for v, y in zip(torch.linspace(4, 14, 6), torch.linspace(-1, 1, 6))])
+    td = TensorDict({"chain": chain[:, 0], "action_log_prob": lp[:, 0], "advantage": torch.randn(6),
+                     "value_target": torch.randn(6), "state_value": torch.zeros(6),
+                     "features": TensorDict(feats.tensors(), [6]), "expert_plan": expert}, [6])
+    off = ClosedLoopPPOLoss(policy, critic)(td)
+    assert "loss_dagger" not in off.keys()
+    loss = ClosedLoopPPOLoss(policy, critic, dagger_coef=0.5)
+    torch.manual_seed(0)
+    out = loss(td)
+    assert {"loss_dagger", "dagger_bc", "dagger_fused_mse", "loss_policy", "loss_value"} <= set(out.keys())
+    assert float(out["loss_dagger"].detach()) == pytest.approx(0.5 * float(out["dagger_bc"]), rel=1e-5)
+    out["loss_dagger"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.actor.parameters())
+    assert all(p.grad is None for p in critic.parameters())
+    assert all(p.grad is None for p in policy.base.parameters())
+    with pytest.raises(KeyError, match="expert_plan"):
+        loss(td.exclude("expert_plan"))
+
+    opt = torch.optim.AdamW([p for p in policy.actor.parameters() if p.requires_grad], lr=3e-3, weight_decay=0.0)
+
+    def dagger() -> torch.Tensor:
+        torch.manual_seed(1)
+        return loss.dagger_terms(td)["loss_dagger"]
+
+    first = float(dagger().detach())
+    for _ in range(15):
+        opt.zero_grad(set_to_none=True)
+        dagger().backward()
+        opt.step()
+    last = float(dagger().detach())
+    assert last < 0.7 * first, (first, last)
 
 
 # ----------------------------------------------------------------------------------- the loop
@@ -200,3 +253,62 @@ def test_rl_command_dispatches_closed_loop(capsys):
 
     with pytest.raises(ValueError, match="env_kwargs"):
         ClosedLoopConfig(env_kwargs="[1]")
+
+
+def test_training_env_carries_expert_labels_only_when_asked():
+    """Issue 11: make_env(expert_labels=True) keeps info["expert_plan"] in the tensordict (root: the
+    label of the root's observation; next: of the next one), for the live PlanningEnv and a stand-in
+    env; without it no label is asked for or kept."""
+    from coworld_rl.rl.closed_loop import LABEL_KEY, PLANNING_ID, make_env
+
+    for env_id, kw, n in ((PLANNING_ID, '{"horizon_s": 1.0}', 2), (TINY_ID, "{}", 8)):
+        plain = make_env(env_id, kw, 1, ("highway",))
+        assert LABEL_KEY not in plain.reset().keys() and LABEL_KEY not in plain.observation_spec.keys()
+        env = make_env(env_id, kw, 1, ("highway",), expert_labels=True)
+        env.set_seed(0)
+        ro = env.rollout(n, break_when_any_done=False)  # the stand-in's 8 steps cross a reset (horizon 6)
+        assert ro[LABEL_KEY].shape == ro["next", LABEL_KEY].shape == (n, 8, 3)
+        assert ro[LABEL_KEY].dtype == torch.float32 and torch.isfinite(ro[LABEL_KEY]).all()
+        if not bool(ro["next", "done"][0]):  # the next row's root label is this row's next label
+            torch.testing.assert_close(ro[1][LABEL_KEY], ro[0]["next", LABEL_KEY])
+        if env_id == TINY_ID:  # the stand-in's label returns to the centreline from the observed y
+            assert bool(ro["next", "done"].any())
+            torch.testing.assert_close(ro[LABEL_KEY][:, :, 1], -ro["history"][:, -1:, 1].expand(n, 8))
+
+
+def _cli_args(start, out, *extra):
+    return ["--mode", "closed-loop", "--start", str(start), "--out", str(out), "--env-id", TINY_ID,
+            "--env-kwargs", "{}", "--workers", "0", "--frames-per-batch", "8", "--sde.steps", "3", "--ppo.epochs", "1",
+            "--ppo.minibatch", "4", "--ppo.critic-warmup", "1", "--ppo.lr", "1e-3", "--feature-batch", "4",
+            "--threads", "1", "--seed", "3", *extra]
+
+
+def test_closed_loop_dagger_runs_from_the_command_line_and_resumes_exactly(stage3_ckpt, tmp_path, capsys):
+    """Issue 11: ``--ppo.dagger-coef 0.5`` trains 2 iterations end to end (loss_dagger after the critic
+    warm-up, rollout/dagger_ade logged), a run stopped after 1 resumes to the same weights, and a
+    resume with another dagger_coef is refused."""
+    from coworld_rl.checkpoint import load_checkpoint
+    from coworld_rl.rl.train import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--mode", "closed-loop", "--help"])
+    assert e.value.code == 0 and "--ppo.dagger-coef" in capsys.readouterr().out
+
+    assert main(_cli_args(stage3_ckpt, tmp_path / "a", "--iterations", "2", "--ppo.dagger-coef", "0.5")) == 0
+    rows = [r for r in _rows(tmp_path / "a" / "rl-closed") if "rollout/step_reward" in r]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert "train/loss_dagger" not in rows[0] and rows[-1]["train/loss_dagger"] > 0  # iteration 1: critic only
+    assert rows[-1]["train/dagger_bc"] == pytest.approx(2 * rows[-1]["train/loss_dagger"], rel=1e-5)
+    assert all(r["rollout/dagger_ade"] > 0 for r in rows)
+
+    assert main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "1", "--ppo.dagger-coef", "0.5")) == 0
+    assert main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "2", "--ppo.dagger-coef", "0.5")) == 0
+    a = load_checkpoint(tmp_path / "a" / "rl-closed" / "checkpoint", stage="rl-closed")
+    b = load_checkpoint(tmp_path / "b" / "rl-closed" / "checkpoint", stage="rl-closed")
+    assert a.meta["step"] == b.meta["step"] == 2
+    for k, v in a.state_dict.items():
+        torch.testing.assert_close(b.state_dict[k], v, rtol=0, atol=0, msg=f"resumed weights differ at {k}")
+    rows_b = [r for r in _rows(tmp_path / "b" / "rl-closed") if "rollout/step_reward" in r]
+    assert rows_b[-1]["train/loss_dagger"] == rows[-1]["train/loss_dagger"]
+    with pytest.raises(SystemExit, match="dagger_coef"):
+        main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "3", "--ppo.dagger-coef", "0.25"))

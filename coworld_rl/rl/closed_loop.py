@@ -12,7 +12,8 @@ tracks its first 0.5 s, and the env pays a PDMS-shaped step reward. One iteratio
     features of s_t and s_{t+1} (frozen, no grad) -> critic V -> GAE over env steps (value.py)
     env-step advantage A_t -> per denoising step A_t·γ_d^{K−1−k} (DPPO's two-level MDP, value.py)
     epochs × minibatches of env steps: ClosedLoopPPOLoss (clipped chain ratio + KL to the frozen
-    start + value loss), AdamW on the actor and the critic (two learning rates)
+    start + value loss [+ DAgger: the Stage 3 loss on the expert's plans of the visited states]),
+    AdamW on the actor and the critic (two learning rates)
     -> collector.update_policy_weights_()
 
 The env never imports models: observations reach the models only through :func:`observation_batch`.
@@ -51,6 +52,7 @@ from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
 from coworld_rl.runlog import MetricsLogger
 from coworld_rl.trainer import sum_losses
+from coworld_rl.types import POSE_DIM, T_PLAN
 
 STAGE = "rl-closed"
 
@@ -92,6 +94,12 @@ class PPOConfig:
     target_kl: float = 0.0
     """Stop an iteration's epochs once a minibatch's approx_kl (k3, per row and step) exceeds this
     (DPPO's ``target_kl``; 0 = off)."""
+    dagger_coef: float = 0.0
+    """DAgger-style imitation (0 = off, and no labels are requested): > 0 asks the env for the expert's
+    plan at every visited state (``info["expert_plan"]``, PlanningEnv's ``expert_labels``: an extra 4 s
+    IDM/MOBIL simulation per env step) and adds ``loss_dagger`` = this × the Stage 3 loss (diffusion +
+    fusion) of the actor on the rollout's frozen features and those plans, in the iterations that train
+    the actor (after ``critic_warmup``). Its effect on the closed-loop score is not measured yet."""
 
     def __post_init__(self) -> None:
         for name in ("gamma", "lmbda", "gamma_denoise"):
@@ -103,7 +111,7 @@ class PPOConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup",
-                     "target_kl"):
+                     "target_kl", "dagger_coef"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -243,6 +251,9 @@ def chain_actor(policy: FlowSDEPolicy) -> ChainActor:
 PLANNING_ID = "coworld/Planning-v0"
 INFO_KEYS = ("r_nc", "r_dac", "r_ep", "r_ttc", "r_comfort", "crashed", "offroad", "goal_reached")
 """Per-step info entries the collector keeps (the reward parts of ``info["rewards"]`` as ``r_*``)."""
+LABEL_KEY = "expert_plan"
+"""The DAgger label (``info["expert_plan"]``, (8, 3) ego frame of the returned observation), kept only
+when labels are asked for (``PPOConfig.dagger_coef > 0``)."""
 POLICY_KEYS = ("frames", "history", "velocity", "acceleration", "command")
 """The PlanningEnv observation keys the HMEF policy reads (the learner keeps only these: the map
 and agent arrays are large and the frozen models see the scene through the frames)."""
@@ -253,7 +264,8 @@ class TrainingEnv(gym.Env):
     ([low, high)) at every reset; ``reset(seed=s)`` re-seeds that draw (so ``collector.set_seed``
     fixes the sequence of episodes). One PlanningEnv per family is kept and reused. The observation
     keeps :data:`POLICY_KEYS`; ``info`` is flattened to :data:`INFO_KEYS` floats (torchrl's info
-    reader keeps them per step)."""
+    reader keeps them per step), plus :data:`LABEL_KEY` when ``expert_labels=True`` (passed on to
+    PlanningEnv)."""
 
     metadata = {"render_modes": []}
 
@@ -287,22 +299,38 @@ class TrainingEnv(gym.Env):
     def _flat(info: dict) -> dict[str, float]:
         out = {f"r_{k}": float(v) for k, v in info.get("rewards", {}).items()}
         out.update({k: float(info.get(k, 0.0)) for k in ("crashed", "offroad", "goal_reached")})
-        return {k: np.asarray(out.get(k, 0.0), np.float32) for k in INFO_KEYS}
+        flat = {k: np.asarray(out.get(k, 0.0), np.float32) for k in INFO_KEYS}
+        if LABEL_KEY in info:
+            flat[LABEL_KEY] = np.asarray(info[LABEL_KEY], np.float32)
+        return flat
 
 
 def make_env(env_id: str, env_kwargs: str, threads: int = 1, families: tuple[str, ...] = ("highway",),
-             seeds: tuple[int, int] = (0, 5_000_000)):
-    """TorchRL env on the Gymnasium env (runs in the collector worker; imports no models)."""
+             seeds: tuple[int, int] = (0, 5_000_000), expert_labels: bool = False):
+    """TorchRL env on the Gymnasium env (runs in the collector worker; imports no models).
+
+    ``expert_labels``: pass ``expert_labels=True`` to the env and keep its ``info["expert_plan"]``
+    ((8, 3) float32) as :data:`LABEL_KEY` in the tensordict (root: the label of the observation
+    there; ``next``: of the next one). Any other env id must accept that keyword too."""
+    from torchrl.data import Unbounded
     from torchrl.envs import GymWrapper
     from torchrl.envs.libs.gym import default_info_dict_reader
 
     if threads:
         torch.set_num_threads(threads)
+    kw = json.loads(env_kwargs)
+    label_spec = {LABEL_KEY: Unbounded((T_PLAN, POSE_DIM), dtype=torch.float32)} if expert_labels else {}
+    if expert_labels:
+        kw["expert_labels"] = True
     if env_id == PLANNING_ID:
-        env = GymWrapper(TrainingEnv(families, seeds, **json.loads(env_kwargs)))
-        env.set_info_dict_reader(default_info_dict_reader(list(INFO_KEYS)))
+        env = GymWrapper(TrainingEnv(families, seeds, **kw))
+        spec = {k: Unbounded(()) for k in INFO_KEYS} | label_spec
+        env.set_info_dict_reader(default_info_dict_reader(list(spec), spec=spec))
         return env
-    return GymWrapper(gym.make(env_id, **json.loads(env_kwargs)))
+    env = GymWrapper(gym.make(env_id, **kw))
+    if expert_labels:
+        env.set_info_dict_reader(default_info_dict_reader([LABEL_KEY], spec=label_spec))
+    return env
 
 
 def iteration_seed(seed: int, iteration: int) -> int:
@@ -315,7 +343,8 @@ def make_collector(cfg: ClosedLoopConfig, actor, total_frames: int, seed: int):
 
     from coworld_rl.rl.policy import make_collector as in_process_collector
 
-    env_fn = functools.partial(make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds)
+    env_fn = functools.partial(make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds,
+                               cfg.ppo.dagger_coef > 0)
     common = dict(reset_at_each_iter=True, max_frames_per_traj=cfg.max_frames_per_traj or None)
     if cfg.workers == 0:
         collector = in_process_collector(env_fn(), actor, cfg.frames_per_batch, total_frames, **common)
@@ -346,7 +375,9 @@ def rollout_tensordict(batch: TensorDict, policy: FlowSDEPolicy, critic: ValueHe
     """Collected batch ``[..., T]`` -> the flat ``[N]`` training TensorDict of ClosedLoopPPOLoss.
 
     Computes the frozen features of every s_t (and of the s_{t+1} that are not the next row's s_t),
-    V, GAE over env steps, and (optionally) standardised advantages.
+    V, GAE over env steps, and (optionally) standardised advantages. With ``ppo.dagger_coef > 0`` it
+    also keeps the expert's plan of every s_t (:data:`LABEL_KEY`) and logs ``rollout/dagger_ade``: the
+    mean distance (m) between the sampled plan and the expert's, over the 8 poses.
     """
     shape = batch.batch_size
     flat = batch.reshape(-1)
@@ -370,6 +401,13 @@ def rollout_tensordict(batch: TensorDict, policy: FlowSDEPolicy, critic: ValueHe
                      "value_target": batch["value_target"].reshape(-1), "state_value": v.reshape(-1),
                      "features": TensorDict(feats.tensors(), batch_size=[flat.batch_size[0]])},
                     batch_size=[flat.batch_size[0]])
+    if cfg.ppo.dagger_coef > 0:  # the label of s_t (the root's observation), reused with s_t's features
+        if LABEL_KEY not in flat.keys():
+            raise KeyError(f"closed loop: ppo.dagger_coef > 0 needs the env's info[{LABEL_KEY!r}] (an env that "
+                           f"accepts expert_labels=True); the rollout holds {sorted(map(str, flat.keys()))}")
+        label = flat[LABEL_KEY].float()
+        td.set(LABEL_KEY, label)
+        logs["rollout/dagger_ade"] = float((flat["action"][..., :2].float() - label[..., :2]).norm(dim=-1).mean())
     return td, logs
 
 
@@ -439,6 +477,24 @@ def _set_rng_state(s: dict) -> None:
     np.random.set_state(("MT19937", s["numpy_keys"].numpy().astype(np.uint32), s["numpy_pos"], 0, 0.0))
 
 
+RESUME_MAY_DIFFER = frozenset({"iterations", "ckpt_every", "threads", "eval_episodes", "eval_seed_start"})
+"""ClosedLoopConfig fields a resume may change (extend the run, checkpoint cadence, threads, the
+post-training evaluation); any other change is refused."""
+
+
+def check_resume_config(ckpt_dir: Path, cfg: ClosedLoopConfig) -> None:
+    """Refuse to resume ``ckpt_dir`` with a config that differs outside :data:`RESUME_MAY_DIFFER`
+    (a field the checkpoint's config lacks, from an older version, is not a difference)."""
+    from coworld_rl.trainer import config_changes
+
+    saved = json.loads((ckpt_dir / "config.json").read_text())
+    changes = {k: v for k, v in config_changes(saved, cfg).items() if k not in RESUME_MAY_DIFFER}
+    if changes:
+        shown = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in list(changes.items())[:6])
+        raise SystemExit(f"{STAGE}: {ckpt_dir} was written with a different config ({shown}); "
+                         "use another --out or the same settings")
+
+
 def load_planner(path: Path | str, device: str = "cpu"):
     """Registry entry for stage "rl-closed": the start checkpoint's planner (Stage 3 or rl, through
     the registry) with this checkpoint's fine-tuned HMEF weights."""
@@ -480,15 +536,18 @@ def run(cfg: ClosedLoopConfig) -> dict:
     policy.actor.eval().requires_grad_(True)  # eval: no dropout, so stored log-probs are exact
     critic = ValueHead(policy.actor.dims).to(cfg.device)
     loss_module = ClosedLoopPPOLoss(policy, critic, cfg.ppo.clip_epsilon, cfg.ppo.kl_coef, cfg.ppo.gamma_denoise,
-                                    cfg.ppo.vf_coef, cfg.ppo.value_clip, cfg.ppo.train_steps)
+                                    cfg.ppo.vf_coef, cfg.ppo.value_clip, cfg.ppo.train_steps, cfg.ppo.dagger_coef)
     optim = torch.optim.AdamW([{"params": [p for p in policy.actor.parameters() if p.requires_grad], "lr": cfg.ppo.lr},
                                {"params": list(critic.parameters()), "lr": cfg.ppo.critic_lr}], weight_decay=0.0)
     gen = torch.Generator().manual_seed(cfg.seed)
+    resuming = (ckpt_dir / "trainer.pt").is_file()
+    if resuming:  # before config.json is rewritten, so a refused resume leaves the run as it was
+        check_resume_config(ckpt_dir, cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n")
 
     start = 0
-    if (ckpt_dir / "trainer.pt").is_file():
+    if resuming:
         ck = load_checkpoint(ckpt_dir, stage=STAGE)
         policy.actor.load_state_dict({k[6:]: v for k, v in ck.state_dict.items() if k.startswith("actor.")})
         critic.load_state_dict({k[7:]: v for k, v in ck.state_dict.items() if k.startswith("critic.")})
@@ -511,7 +570,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     obs_keys = None
     if start < cfg.iterations:
         probe = make_env(cfg.env_id, cfg.env_kwargs, 0, cfg.families, cfg.train_seeds)
-        obs_keys = [k for k in probe.observation_spec.keys() if isinstance(k, str)]
+        obs_keys = [k for k in probe.observation_spec.keys() if isinstance(k, str)]  # probed without labels
         probe.close()
         actor = chain_actor(policy)
         total = (cfg.iterations - start) * cfg.frames_per_batch

@@ -24,7 +24,10 @@ the frozen features of the observation (the frozen VLM and teachers; never the a
 :class:`ClosedLoopPPOLoss` is the open-loop :class:`~coworld_rl.rl.loss.ChainGRPOLoss` (clipped
 per-step surrogate + exact KL to the frozen base) with G = 1 and the GAE advantage in place of
 the group advantage, plus ``loss_value`` = c_v · ½·(V_φ(s_t) − R_t)² (optionally clipped around the
-rollout's value, as PPO2).
+rollout's value, as PPO2), and optionally ``loss_dagger`` = c_D · L_act(features of s_t, expert plan of s_t):
+HMEF's Stage 3 loss (diffusion + fusion, :meth:`HMEF.loss`) on the expert's plans of the states the
+rollout visited (DAgger-style imitation; the open-loop loss's ``bc_coef`` term, on these labels
+instead of a scene's logged future).
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from torchrl.objectives.value import GAE
 
 from coworld_rl.models.hmef import EXPERTS, HMEFFeatures, InputDims
 from coworld_rl.rl.loss import ChainGRPOLoss
-from coworld_rl.rl.policy import FlowSDEPolicy
+from coworld_rl.rl.policy import FlowSDEPolicy, exact_mode
 from coworld_rl.types import H_HIST, POSE_DIM
 
 _N_COMMANDS = 4
@@ -99,23 +102,42 @@ class ClosedLoopPPOLoss(LossModule):
     wanted), ``value_target (N,)``, ``state_value (N,)`` (the rollout's critic value) and
     ``features`` (the HMEFFeatures tensors of s_t).
 
-    Returns ``loss_policy``, ``loss_kl`` (if kl_coef > 0), ``loss_value`` and diagnostics
-    (ChainGRPOLoss's ``approx_kl``, ``clip_fraction``, ``ratio_*``, ``kl_base``; and
-    ``explained_variance``, ``value_mean``). ``train_steps`` K′ > 0 trains only the last K′ steps.
+    With ``dagger_coef`` > 0 it also reads ``expert_plan (N, T, 3)`` (metres, ego frame of s_t).
+
+    Returns ``loss_policy``, ``loss_kl`` (if kl_coef > 0), ``loss_value``, ``loss_dagger`` (if
+    dagger_coef > 0) and diagnostics (ChainGRPOLoss's ``approx_kl``, ``clip_fraction``, ``ratio_*``,
+    ``kl_base``; ``explained_variance``, ``value_mean``; ``dagger_bc``, the unweighted Stage 3 loss on
+    the expert plans, and ``dagger_fused_mse``, its fused prediction's normalised MSE).
+    ``train_steps`` K′ > 0 trains only the last K′ steps (the DAgger term trains the whole model, as Stage 3).
     """
 
     def __init__(self, policy: FlowSDEPolicy, critic: ValueHead, clip_epsilon: float = 0.2, kl_coef: float = 0.01,
-                 gamma_denoise: float = 0.8, vf_coef: float = 0.5, value_clip: float = 0.0, train_steps: int = 0):
+                 gamma_denoise: float = 0.8, vf_coef: float = 0.5, value_clip: float = 0.0, train_steps: int = 0,
+                 dagger_coef: float = 0.0):
         super().__init__()
         self.chain_loss = ChainGRPOLoss(policy, clip_epsilon=clip_epsilon, kl_coef=kl_coef, bc_coef=0.0,
                                         gamma_denoise=gamma_denoise, train_steps=train_steps)
         self.critic = critic
-        self.vf_coef, self.value_clip = vf_coef, value_clip
+        self.vf_coef, self.value_clip, self.dagger_coef = vf_coef, value_clip, dagger_coef
 
     def forward(self, td: TensorDict) -> TensorDict:
         out = dict(self.chain_loss(td.select("chain", "action_log_prob", "advantage", "features")).items())
+        if self.dagger_coef > 0:
+            out.update(self.dagger_terms(td))
         out.update(self.value_terms(td))
         return TensorDict(out, batch_size=[])
+
+    def dagger_terms(self, td: TensorDict) -> dict[str, torch.Tensor]:
+        """``loss_dagger`` = c_D · (L_diff + L_fusion) of the actor on (features of s_t, expert plan of s_t).
+        The features are frozen tensors, so the gradient reaches the actor's weights only."""
+        if "expert_plan" not in td.keys():
+            raise KeyError("ClosedLoopPPOLoss: dagger_coef > 0 needs td['expert_plan'] (the expert's plan of each s_t)")
+        actor = self.chain_loss.policy.actor
+        feats = HMEFFeatures.from_tensors(dict(td["features"].items()))
+        with exact_mode(actor):
+            bc = actor.loss(feats, td["expert_plan"])
+        raw = bc["loss_diff"] + bc["loss_fusion"]
+        return {"loss_dagger": self.dagger_coef * raw, "dagger_bc": raw.detach(), "dagger_fused_mse": bc["fused_mse"]}
 
     def value_terms(self, td: TensorDict) -> dict[str, torch.Tensor]:
         """``loss_value`` and the critic diagnostics alone (the critic-warm-up iterations)."""
