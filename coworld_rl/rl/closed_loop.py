@@ -477,9 +477,10 @@ def _set_rng_state(s: dict) -> None:
     np.random.set_state(("MT19937", s["numpy_keys"].numpy().astype(np.uint32), s["numpy_pos"], 0, 0.0))
 
 
-RESUME_MAY_DIFFER = frozenset({"iterations", "ckpt_every", "threads", "eval_episodes", "eval_seed_start"})
-"""ClosedLoopConfig fields a resume may change (extend the run, checkpoint cadence, threads, the
-post-training evaluation); any other change is refused."""
+RESUME_MAY_DIFFER = frozenset({"iterations", "ckpt_every", "threads", "workers", "eval_episodes", "eval_seed_start"})
+"""ClosedLoopConfig fields a resume may change (extend the run, checkpoint cadence, threads, collector
+processes — with workers a run is reproducible only statistically anyway — and the post-training
+evaluation); any other change is refused."""
 
 
 def check_resume_config(ckpt_dir: Path, cfg: ClosedLoopConfig) -> None:
