@@ -447,7 +447,7 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
         if pdms is not None:
             open_loop[res["planner"]] = pdms
         results.append(res)
-    text = f"Closed loop: {cfg.episodes} episodes per family, test seeds from {cfg.seed_start}.\n\n" + render_table(results, open_loop)
+    text = f"Closed loop: {cfg.episodes} episodes per family, seeds from {cfg.seed_start}.\n\n" + render_table(results, open_loop)
     if cfg.against:
         base = [r for r in results if r["planner"] == cfg.against]
         if not base:
