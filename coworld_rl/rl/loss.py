@@ -42,6 +42,15 @@ def step_discount(steps: int, gamma: float, device=None) -> torch.Tensor:
     return gamma ** torch.arange(steps - 1, -1, -1, dtype=torch.float32, device=device)
 
 
+def imitation_loss(actor, feats, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """HMEF's Stage 3 loss L_diff + L_fusion of ``actor`` on ``target`` plans ``(N, T, 3)`` (metres, ego
+    frame), with dropout off (:func:`exact_mode`); returns ``(L, the loss dict)``. The open-loop BC
+    term (the logged future) and the closed-loop DAgger term (the expert's plans) both use it."""
+    with exact_mode(actor):
+        parts = actor.loss(feats, target)
+    return parts["loss_diff"] + parts["loss_fusion"], parts
+
+
 class ChainGRPOLoss(LossModule):
     """Clipped surrogate over denoising steps + KL to the frozen base + optional BC.
 
@@ -121,9 +130,7 @@ class ChainGRPOLoss(LossModule):
         if self.bc_coef > 0:
             if future is None:
                 raise KeyError("ChainGRPOLoss: bc_coef > 0 needs td['future'] (the ground-truth plan)")
-            with exact_mode(self.policy.actor):
-                bc = self.policy.actor.loss(feats, future)
-            out["loss_bc"] = self.bc_coef * (bc["loss_diff"] + bc["loss_fusion"])
+            out["loss_bc"] = self.bc_coef * imitation_loss(self.policy.actor, feats, future)[0]
         with torch.no_grad():
             dev = (ratio - 1).abs()
             out["approx_kl"] = ((ratio - 1) - log_ratio).mean()  # k3 estimator, >= 0

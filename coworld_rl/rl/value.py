@@ -39,8 +39,8 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.value import GAE
 
 from coworld_rl.models.hmef import EXPERTS, HMEFFeatures, InputDims
-from coworld_rl.rl.loss import ChainGRPOLoss
-from coworld_rl.rl.policy import FlowSDEPolicy, exact_mode
+from coworld_rl.rl.loss import ChainGRPOLoss, imitation_loss
+from coworld_rl.rl.policy import FlowSDEPolicy
 from coworld_rl.types import H_HIST, POSE_DIM
 
 _N_COMMANDS = 4
@@ -132,11 +132,8 @@ class ClosedLoopPPOLoss(LossModule):
         The features are frozen tensors, so the gradient reaches the actor's weights only."""
         if "expert_plan" not in td.keys():
             raise KeyError("ClosedLoopPPOLoss: dagger_coef > 0 needs td['expert_plan'] (the expert's plan of each s_t)")
-        actor = self.chain_loss.policy.actor
         feats = HMEFFeatures.from_tensors(dict(td["features"].items()))
-        with exact_mode(actor):
-            bc = actor.loss(feats, td["expert_plan"])
-        raw = bc["loss_diff"] + bc["loss_fusion"]
+        raw, bc = imitation_loss(self.chain_loss.policy.actor, feats, td["expert_plan"])
         return {"loss_dagger": self.dagger_coef * raw, "dagger_bc": raw.detach(), "dagger_fused_mse": bc["fused_mse"]}
 
     def value_terms(self, td: TensorDict) -> dict[str, torch.Tensor]:
