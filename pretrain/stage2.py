@@ -171,9 +171,9 @@ def train_stage2(cfg: Stage2Config) -> Path:
         from coworld_rl.pretrain.stage1 import cached_latents
 
         ids = {s.scene_id for s in scenes}
-        reused = model.add_latents({k: v for k, v in cached_latents(cfg.stage1, world_model.vae).items() if k in ids})
-        print(f"stage2: {reused} of {len(scenes)} clips' latents from Stage 1's cache", flush=True)
-        for b in iterate_batches(scenes, 32):
+        cached = {k: v for k, v in cached_latents(cfg.stage1, world_model.vae).items() if k in ids}
+        print(f"stage2: {model.add_latents(cached)} of {len(scenes)} clips' latents from Stage 1's cache", flush=True)
+        for b in iterate_batches([s for s in scenes if s.scene_id not in cached], 32):
             model.latents(b.to(cfg.device))
 
     trainer = Trainer(model, cfg.optim, run_dir, stage=ExpertVLM.STAGE, config=cfg,
