@@ -18,7 +18,6 @@ the front / rear half of future frame k). Targets never change during Stage 2 (f
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -27,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from coworld_rl.data import iterate_batches
+from coworld_rl.data import iterate_batches, write_tensor_cache
 from coworld_rl.models.teachers import Teachers, pool_tokens
 from coworld_rl.models.vlm.model import ExpertVLM
 
@@ -128,14 +127,8 @@ class TargetCache:
                 None if geo is None else self._standardise("geo", geo))
 
     def _save(self, path: Path) -> None:
-        from safetensors.torch import save_file
-
-        tensors = {f"sem/{k}": v.contiguous() for k, v in self.sem.items()}
-        tensors.update({f"geo/{k}": v.contiguous() for k, v in self.geo.items()})
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # per process: concurrent runs never share it
-        save_file(tensors, str(tmp), metadata={"__meta__": json.dumps(self.meta, sort_keys=True)})
-        tmp.replace(path)
+        tensors = {f"sem/{k}": v for k, v in self.sem.items()} | {f"geo/{k}": v for k, v in self.geo.items()}
+        write_tensor_cache(path, tensors, {"__meta__": json.dumps(self.meta, sort_keys=True)})
 
     def _load(self, path: Path) -> bool:
         from safetensors import safe_open
