@@ -354,7 +354,7 @@ def result_tables(before: dict, after: dict) -> str:
 # ----------------------------------------------------------------------------------- the loop
 def run(cfg: RLConfig) -> dict:
     """Fine-tune, evaluate before and after; returns ``{"stage3", "count", "before", "after", ...}``."""
-    from coworld_rl.models.hmef import compute_features_for, frozen_parents
+    from coworld_rl.models.hmef import compute_features_for
     from coworld_rl.models.hmef import load_planner as load_stage3
     from coworld_rl.pretrain.stage3 import stored_features
 
@@ -388,7 +388,7 @@ def run(cfg: RLConfig) -> dict:
         before, before_rows = evaluate(planner, evals)
         atomic_write_json(run_dir / "before_rows.json", before_rows)
 
-    feats = stored_features(stage3, train, **frozen_parents(load_checkpoint(stage3, stage="stage3")))  # Stage 3's cache
+    feats = stored_features(stage3, train, **planner.parents) if planner.parents else None  # Stage 3's cache
     if feats is None:
         feats = compute_features_for(train, planner.vlm, planner.teachers, cfg.feature_batch, cfg.device, "rl features")
     ro = make_rollouts(policy, train, feats, cfg)

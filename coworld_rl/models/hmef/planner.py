@@ -23,13 +23,15 @@ class HMEFPlanner(nn.Module):
     ``plan(batch) -> (B, T, 3)`` is deterministic (per-scene noise seeded by ``seed`` and the scene
     id); ``batch`` is a collated batch of :class:`~coworld_rl.types.Observation` s (``eval`` and the
     envs hand it nothing else; a Scene batch works too, only its t0 fields are read). The RL side uses :meth:`encode_condition`, :meth:`denoise_step` and :meth:`sample`.
-    ``vlm`` / ``teachers`` may be ``None`` when only cached features are used.
+    ``vlm`` / ``teachers`` may be ``None`` when only cached features are used. ``parents``: the
+    ``{"stage2", "teachers"}`` checkpoints they were loaded from (:func:`load_planner` sets it).
     """
 
     def __init__(self, hmef: HMEF, vlm: Any = None, teachers: Any = None, seed: int = 0, steps: int | None = None):
         super().__init__()
         self.hmef, self.vlm, self.teachers = hmef, vlm, teachers
         self.seed, self.steps = int(seed), steps or hmef.cfg.steps
+        self.parents: dict[str, Path] = {}
         for m in (vlm, teachers):
             if isinstance(m, nn.Module):
                 m.eval().requires_grad_(False)
@@ -160,4 +162,6 @@ def load_planner(path: Path | str, device: str = "cpu", steps: int | None = None
 
     vlm = ExpertVLM.from_checkpoint(frozen["stage2"], device=device)
     teachers = Teachers.from_checkpoint(frozen["teachers"], device=device)
-    return HMEFPlanner(model, vlm, teachers, seed=seed, steps=steps).eval()
+    planner = HMEFPlanner(model, vlm, teachers, seed=seed, steps=steps).eval()
+    planner.parents = frozen
+    return planner
