@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 import pytest
 
 from coworld_rl.eval import closed_loop as cl
@@ -119,3 +121,46 @@ def test_sb3_baseline_saves_safetensors_and_plans(tmp_path):
     np.testing.assert_allclose(cv[0, :, 0], o.speed * np.arange(1, 9) * 0.5, rtol=1e-6)
     # resume: a finished run only re-saves
     assert sb3.train(sb3.SB3Config(**{**cfg.__dict__, "resume": True})) == ckpt
+
+
+def _result(name, scores, families=("highway",)):
+    rows = [{"family": families[i % len(families)], "variant": "v", "seed": i, "score": x} | {k: 0.0 for k in cl.SUMMARY_KEYS if k != "score"}
+            for i, x in enumerate(scores)]
+    return {"planner": name, "privileged": False, "episodes_per_family": len(scores), "seed_start": 0, "horizon_s": 0.0,
+            **cl.summarize(rows), "episodes": rows}
+
+
+def test_pooled_seeds_row_and_its_paired_difference():
+    rng = np.random.default_rng(0)
+    base = _result("base", rng.uniform(0, 0.5, 24), ("highway", "merge"))
+    same = [_result(f"s{i}", [r["score"] for r in base["episodes"]], ("highway", "merge")) for i in range(3)]
+    # three identical seeds: the same mean, no seed spread, and the single planner's interval exactly
+    pooled = cl.pool_seeds("recipe", same, reps=500)
+    assert pooled["overall"]["score"] == pytest.approx(base["overall"]["score"]) and pooled["overall"]["score_std"] == 0.0
+    single = cl.score_interval(base["episodes"], 500)
+    assert (pooled["overall"]["score_lo"], pooled["overall"]["score_hi"]) == pytest.approx((single["score_lo"], single["score_hi"]))
+    # seeds that differ: mean of the seeds, their std, and a wider interval than one seed's
+    up = [_result(f"s{i}", [r["score"] + d for r in base["episodes"]], ("highway", "merge")) for i, d in enumerate((0.0, 0.1, 0.2))]
+    p2 = cl.pool_seeds("recipe", up, reps=500)
+    assert p2["overall"]["score"] == pytest.approx(base["overall"]["score"] + 0.1)
+    assert p2["overall"]["score_std"] == pytest.approx(0.1) and p2["seed_scores"][2] == pytest.approx(base["overall"]["score"] + 0.2)
+    d = cl.paired_difference(base, p2, reps=500)
+    assert d["diff"] == pytest.approx(0.1) and d["seeds"] == [1, 3] and d["episodes"] == 24
+    # a constant shift per seed: only the seed draw moves it, between the lowest and the highest seed's shift
+    assert -1e-12 <= d["lo"] < 0.05 and 0.15 < d["hi"] <= 0.2 + 1e-12
+    with pytest.raises(ValueError, match="drove different episodes"):
+        cl.pool_seeds("bad", [base, _result("short", [0.1, 0.2])])
+
+
+def test_run_pools_a_seeds_row(tmp_path):
+    cfg = cl.ClosedLoopConfig(planner="constant-velocity,cv=constant-velocity+constant-velocity", episodes=1,
+                              families=("highway",), out=str(tmp_path), progress=False, horizon_s=1.0,
+                              against="constant-velocity", bootstrap=200)
+    single, pooled = cl.run(cfg)
+    assert pooled["planner"] == "cv" and pooled["overall"]["seeds"] == 2 and len(pooled["runs"]) == 2
+    assert pooled["overall"]["score"] == pytest.approx(single["overall"]["score"])
+    assert (tmp_path / "cv" / "seed1" / "closed_loop.json").is_file() and (tmp_path / "cv" / "closed_loop.json").is_file()
+    text = (tmp_path / "closed_loop.md").read_text()
+    assert "| cv (2 seeds) | all |" in text and "seed1 (constant-velocity)" in text and "- cv - constant-velocity: +0.0" in text
+    with pytest.raises(ValueError, match="NAME=RUN_A"):
+        cl.planner_rows(cl.ClosedLoopConfig(planner="a/b=x+y"))

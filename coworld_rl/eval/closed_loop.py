@@ -29,6 +29,13 @@ reached, else ``min(1, progress / expert progress)`` where the expert progress i
 expert IDM/MOBIL driving itself on the same seed and horizon (``reference`` in the JSON). The
 summary has the means overall and per family (rates for the booleans).
 
+Training seeds: ``NAME=RUN_A+RUN_B+RUN_C`` is one row of several trained models (e.g. one RL recipe
+run with three seeds). Each member drives the same episodes (``--out/NAME/seed<i>/closed_loop.json``);
+the row pools them (``--out/NAME/closed_loop.json``): the CL score is the mean over seeds ± the std of
+the seeds' scores, and its interval resamples the seeds and the episodes (within families), as
+``coworld-rl sweep`` and ``ablate`` do; ``--against`` differences resample each row's seeds and pair
+the episodes.
+
 Writes ``closed_loop.json`` and ``closed_loop.md`` into ``--out`` (beside the open-loop
 ``summary.json``; with several planners, ``--out/<planner>/closed_loop.json`` each and one
 combined ``--out/closed_loop.md``). Where an open-loop ``summary.json`` lies beside, its PDMS is
@@ -62,7 +69,8 @@ class ClosedLoopConfig:
 
     planner: str = "all"
     """Comma-separated: ``log-replay``, ``constant-velocity``, ``pdm-closed``, checkpoint / run
-    directories; ``all`` = the three reference planners plus every planner run found in ``runs``."""
+    directories; ``all`` = the three reference planners plus every planner run found in ``runs``;
+    ``NAME=RUN_A+RUN_B`` = one row over several training seeds (module doc)."""
     runs: str = "runs/tiny"
     """Where ``all`` looks for planner runs (``stage2``, ``stage3``, ``rl``, ``rl-closed``, ``sb3-ppo``, ``sb3-sac``)."""
     episodes: int = 4
@@ -314,31 +322,80 @@ def _family_resamples(rows: list[dict], reps: int, seed: int = 0) -> np.ndarray:
     return np.concatenate(cols, axis=1)
 
 
-def _interval(values: np.ndarray, rows: list[dict], reps: int, level: float) -> tuple[float, float]:
-    """Percentile interval of the mean of ``values`` (one per row of ``rows``), resampled within families."""
-    rep = values[_family_resamples(rows, reps)].mean(1)
+def _replicates(x: np.ndarray, idx: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``(R,)`` replicate means of ``x (S, N)`` (S training seeds x N episodes): the episodes
+    ``idx (R, N)``, and with S > 1 the seeds drawn with replacement too."""
+    per = x[:, idx].mean(-1)  # (S, R): each seed's mean over the resampled episodes
+    if len(x) == 1:
+        return per[0]
+    draw = rng.integers(0, len(x), (idx.shape[0], len(x)))
+    return per[draw, np.arange(idx.shape[0])[:, None]].mean(-1)
+
+
+def _quantiles(rep: np.ndarray, level: float) -> tuple[float, float]:
     q = (1 - level) / 2
     return float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
 
 
-def score_interval(rows: list[dict], reps: int = 2000, level: float = 0.95) -> dict[str, float]:
-    """``{"score_lo", "score_hi"}``: bootstrap interval of the mean CL score."""
-    lo, hi = _interval(np.array([r["score"] for r in rows], float), rows, reps, level)
+def _key(row: dict) -> tuple:
+    return row["family"], row["variant"], row["seed"]
+
+
+def seed_runs(res: dict) -> list[list[dict]]:
+    """A result's episode rows per training seed (one list for a single planner)."""
+    return res.get("runs") or [res["episodes"]]
+
+
+def _score_matrix(runs: list[list[dict]], keys: list[tuple]) -> np.ndarray:
+    """``(S, N)`` CL scores of the episodes ``keys`` (S = len(runs))."""
+    by_key = [{_key(r): float(r["score"]) for r in rows} for rows in runs]
+    return np.array([[b[k] for k in keys] for b in by_key], float)
+
+
+def score_interval(rows: list[dict], reps: int = 2000, level: float = 0.95, runs: list[list[dict]] | None = None) -> dict[str, float]:
+    """``{"score_lo", "score_hi"}``: bootstrap interval of the mean CL score of ``rows`` (or of
+    several training seeds' ``runs`` over the same episodes, seeds resampled as well)."""
+    runs = runs or [rows]
+    keys = [_key(r) for r in runs[0]]
+    x = _score_matrix(runs, keys)
+    lo, hi = _quantiles(_replicates(x, _family_resamples(runs[0], reps), np.random.default_rng(1)), level)
     return {"score_lo": lo, "score_hi": hi}
 
 
 def paired_difference(base: dict, other: dict, reps: int = 2000, level: float = 0.95) -> dict[str, Any]:
     """``other - base`` CL score over the episodes both drove (same family, variant and seed),
-    with a bootstrap interval resampling episode pairs within each family."""
-    key = lambda r: (r["family"], r["variant"], r["seed"])  # noqa: E731
-    b = {key(r): r for r in base["episodes"]}
-    pairs = [(b[key(r)], r) for r in other["episodes"] if key(r) in b]
-    if not pairs:
+    with a bootstrap interval resampling episode pairs within each family (and each row's training
+    seeds, for pooled rows)."""
+    a_runs, b_runs = seed_runs(base), seed_runs(other)
+    common = set.intersection(*({_key(r) for r in rows} for rows in a_runs + b_runs))
+    rows = [r for r in b_runs[0] if _key(r) in common]
+    if not rows:
         raise ValueError(f"closed-loop: {other['planner']} and {base['planner']} drove no common episode")
-    d = np.array([o["score"] - a["score"] for a, o in pairs], float)
-    lo, hi = _interval(d, [o for _, o in pairs], reps, level)
-    return {"a": base["planner"], "b": other["planner"], "episodes": len(pairs), "diff": float(d.mean()),
-            "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
+    keys = [_key(r) for r in rows]
+    xa, xb = _score_matrix(a_runs, keys), _score_matrix(b_runs, keys)
+    idx, rng = _family_resamples(rows, reps), np.random.default_rng(1)
+    rep_b = _replicates(xb, idx, rng)
+    lo, hi = _quantiles(rep_b - _replicates(xa, idx, rng), level)
+    return {"a": base["planner"], "b": other["planner"], "episodes": len(rows), "seeds": [len(xa), len(xb)],
+            "diff": float(xb.mean() - xa.mean()), "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
+
+
+def pool_seeds(name: str, members: list[dict], reps: int = 2000, specs: list[str] | None = None) -> dict:
+    """One row from several training seeds' results on the same episodes: means over all their
+    episodes (= the mean of the seeds' means), the seeds' CL scores and their std, and the
+    seed-and-episode interval. ``specs``: the members' ``--planner`` entries (default: their names)."""
+    keys = [{_key(r) for r in m["episodes"]} for m in members]
+    if any(k != keys[0] for k in keys):
+        raise ValueError(f"closed-loop: the seeds of {name} drove different episodes")
+    runs = [m["episodes"] for m in members]
+    summary = summarize([r for rows in runs for r in rows])
+    scores = [m["overall"]["score"] for m in members]
+    summary["overall"].update(score_interval(runs[0], reps, runs=runs), score_std=float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0,
+                              seeds=len(members))
+    return {"planner": name, "privileged": any(m["privileged"] for m in members), "members": specs or [m["planner"] for m in members],
+            "seed_scores": scores, "episodes_per_family": members[0]["episodes_per_family"],
+            "seed_start": members[0]["seed_start"], "horizon_s": members[0]["horizon_s"], **summary,
+            "runs": runs, "episodes": [r for rows in runs for r in rows]}
 
 
 # ----------------------------------------------------------------------------------- tables
@@ -350,16 +407,26 @@ def render_table(results: list[dict], open_loop: dict[str, float] | None = None)
     lines = []
     for res in results:
         label = res["planner"] + (" (privileged)" if res["privileged"] else "")
+        if res.get("members"):
+            label += f" ({len(res['members'])} seeds)"
         for fam, m in [("all", res["overall"])] + list(res["by_scenario"].items()):
             cells = []
             for key, _ in TABLE_COLUMNS:
                 v = m[key]
                 cells.append(f"{v:.3f}" if key == "mean_reward" else f"{100 * v:.1f}")
+                if key == "score" and "score_std" in m:
+                    cells[-1] += f" ± {100 * m['score_std']:.1f}"
                 if key == "score" and "score_lo" in m:
                     cells[-1] += f" [{100 * m['score_lo']:.1f}, {100 * m['score_hi']:.1f}]"
             ol = open_loop.get(res["planner"]) if fam == "all" else None
             lines.append(f"| {label} | {fam} | {m['episodes']} | " + " | ".join(cells) + f" | {'' if ol is None else f'{100 * ol:.1f}'} |")
     ranking = sorted(results, key=lambda r: -r["overall"]["score"])
+    pooled = [r for r in results if r.get("members")]
+    if pooled:  # the seeds behind each pooled row
+        lines.append("\nCL score ± std over training seeds [95 % bootstrap over seeds and episodes]; per seed:")
+        lines += [f"- {r['planner']}: " + ", ".join(f"seed{i} ({make_name(m)}) {100 * v:.1f}"
+                                                    for i, (m, v) in enumerate(zip(r["members"], r["seed_scores"])))
+                  for r in pooled]
     text = head + "\n".join(lines) + "\n\nClosed-loop ranking (CL score): " + " > ".join(r["planner"] for r in ranking)
     known = [r for r in results if r["planner"] in open_loop]
     if len(known) > 1:
@@ -390,6 +457,23 @@ def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
         elif s:
             specs.append(s)
     return specs
+
+
+def planner_rows(cfg: ClosedLoopConfig) -> list[tuple[str | None, list[str]]]:
+    """``(name, member specs)`` per table row: ``NAME=A+B`` is one row of several training seeds;
+    any other entry is its own row (name None: the planner's own name)."""
+    rows: list[tuple[str | None, list[str]]] = []
+    for spec in planner_specs(cfg):
+        if "=" not in spec or Path(spec).exists():
+            rows.append((None, [spec]))
+            continue
+        name, members = (x.strip() for x in spec.split("=", 1))
+        parts = [m.strip() for m in members.split("+")]
+        if not name or "/" in name or not all(parts):
+            raise ValueError(f"closed-loop: --planner entry {spec!r} must read NAME=RUN_A+RUN_B (a name without '/', "
+                             "then one or more planners joined by '+')")
+        rows.append((name, parts))
+    return rows
 
 
 def result_key(spec: str, cfg: ClosedLoopConfig, overrides: dict) -> dict:
@@ -427,14 +511,14 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
             raise ValueError(f"closed-loop: horizon_s {cfg.horizon_s} and the env override horizon_s {h} differ")
         cfg = dataclasses.replace(cfg, horizon_s=h)
     torch.set_num_threads(cfg.threads)
-    specs = planner_specs(cfg)
+    rows = planner_rows(cfg)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     references: dict = {}
     results, open_loop = [], {}
-    for spec in specs:
+
+    def drive(spec: str, where: Path) -> dict:
         key = result_key(spec, cfg, overrides)
-        where = out if len(specs) == 1 else out / make_name(spec)
         res = _stored(where / "closed_loop.json", key)
         if res is not None:  # finished before with the same planner and episodes: reuse it
             print(f"closed-loop {res['planner']}: finished in {where}, reused", file=sys.stderr)
@@ -443,9 +527,19 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
             where.mkdir(parents=True, exist_ok=True)
             atomic_write_json(where / "closed_loop.json", res)
         references.update(res["reference"])
-        pdms = _open_loop_pdms(where)
-        if pdms is not None:
-            open_loop[res["planner"]] = pdms
+        return res
+
+    for name, members in rows:
+        if name is None:
+            where = out if len(rows) == 1 else out / make_name(members[0])
+            res = drive(members[0], where)
+            pdms = _open_loop_pdms(where)
+            if pdms is not None:
+                open_loop[res["planner"]] = pdms
+        else:
+            seeds = [drive(spec, out / name / f"seed{i}") for i, spec in enumerate(members)]
+            res = pool_seeds(name, seeds, cfg.bootstrap, specs=members)
+            atomic_write_json(out / name / "closed_loop.json", res)
         results.append(res)
     text = f"Closed loop: {cfg.episodes} episodes per family, seeds from {cfg.seed_start}.\n\n" + render_table(results, open_loop)
     if cfg.against:
