@@ -136,6 +136,19 @@ def config_changes(saved: dict[str, Any], config: Any) -> dict[str, tuple[Any, A
     return {k: (a[k], b[k]) for k in sorted(a.keys() & b.keys()) if a[k] != b[k]}
 
 
+def check_resume_config(ckpt_dir: Path, config: Any, may_differ: Iterable[str], job: str) -> None:
+    """Refuse to resume ``ckpt_dir`` with a config that differs outside ``may_differ`` (dotted field
+    names): a one-line ``SystemExit`` naming the fields and both values. A field the checkpoint's
+    config lacks (written by an older version) is not a difference (:func:`config_changes`)."""
+    saved = json.loads((Path(ckpt_dir) / "config.json").read_text())
+    may_differ = set(may_differ)
+    changes = {k: v for k, v in config_changes(saved, config).items() if k not in may_differ}
+    if changes:
+        shown = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in list(changes.items())[:6])
+        raise SystemExit(f"{job}: {ckpt_dir} was written with a different config ({shown}); "
+                         "use another --out or the same settings")
+
+
 def refused_changes(changes: dict[str, Any], override: Iterable[str] = ()) -> list[str]:
     """The changed fields neither resume-safe nor overridden (``override`` entries match a dotted
     field exactly or as its suffix)."""

@@ -158,7 +158,7 @@ def test_rl_loop_end_to_end_exact_resume_and_loads(tmp_path, monkeypatch):
     assert any(r["train/grad_norm"] > 0 for r in kept)  # the actor was updated (so the resume check means something)
     assert all(r["time/score_s"] > 0 and r["time/sample_s"] > 0 for r in it_rows)
     run(cfg(1, "b"))
-    with pytest.raises(SystemExit, match=r"\(lr, seed\)"):
+    with pytest.raises(SystemExit, match=r"different config \(lr .* -> 0\.0003, seed 0 -> 1\)"):
         run(cfg(3, "b", lr=3e-4, seed=1))
     run(cfg(3, "b"))  # resumes at iteration 1
     wa = load_file(tmp_path / "a" / "rl" / "checkpoint" / "model.safetensors")
@@ -238,13 +238,14 @@ def test_first_minibatch_ratio_is_one_with_dropout_flat_rows():
     assert float(out2["ratio_dev_max"]) < 1e-5
 
 
-def test_config_differences_name_nested_fields():
+def test_config_changes_name_nested_fields():
     from coworld_rl.checkpoint import to_jsonable
-    from coworld_rl.rl.train import GRPOConfig, RLConfig, config_differences
+    from coworld_rl.rl.train import GRPOConfig, RLConfig
+    from coworld_rl.trainer import config_changes
 
     a = to_jsonable(RLConfig())
-    b = to_jsonable(RLConfig(lr=3e-4, iterations=7, grpo=GRPOConfig(clip_epsilon=0.1)))
-    assert config_differences(a, b) == ["grpo.clip_epsilon", "iterations", "lr"]
+    changes = config_changes(a, RLConfig(lr=3e-4, iterations=7, grpo=GRPOConfig(clip_epsilon=0.1)))
+    assert list(changes) == ["grpo.clip_epsilon", "iterations", "lr"] and changes["lr"][1] == 3e-4
     with pytest.raises(ValueError, match="eval_split"):
         RLConfig(eval_split="train")
     with pytest.raises(ValueError, match="gamma_denoise"):

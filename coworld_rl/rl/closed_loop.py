@@ -51,7 +51,7 @@ from coworld_rl.models.hmef import HMEFFeatures, concat_features
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
 from coworld_rl.runlog import MetricsLogger
-from coworld_rl.trainer import sum_losses
+from coworld_rl.trainer import check_resume_config, sum_losses
 from coworld_rl.types import POSE_DIM, T_PLAN
 
 STAGE = "rl-closed"
@@ -483,19 +483,6 @@ processes — with workers a run is reproducible only statistically anyway — a
 evaluation); any other change is refused."""
 
 
-def check_resume_config(ckpt_dir: Path, cfg: ClosedLoopConfig) -> None:
-    """Refuse to resume ``ckpt_dir`` with a config that differs outside :data:`RESUME_MAY_DIFFER`
-    (a field the checkpoint's config lacks, from an older version, is not a difference)."""
-    from coworld_rl.trainer import config_changes
-
-    saved = json.loads((ckpt_dir / "config.json").read_text())
-    changes = {k: v for k, v in config_changes(saved, cfg).items() if k not in RESUME_MAY_DIFFER}
-    if changes:
-        shown = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in list(changes.items())[:6])
-        raise SystemExit(f"{STAGE}: {ckpt_dir} was written with a different config ({shown}); "
-                         "use another --out or the same settings")
-
-
 def load_planner(path: Path | str, device: str = "cpu"):
     """Registry entry for stage "rl-closed": the start checkpoint's planner (Stage 3 or rl, through
     the registry) with this checkpoint's fine-tuned HMEF weights."""
@@ -543,7 +530,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed)
     resuming = (ckpt_dir / "trainer.pt").is_file()
     if resuming:  # before config.json is rewritten, so a refused resume leaves the run as it was
-        check_resume_config(ckpt_dir, cfg)
+        check_resume_config(ckpt_dir, cfg, RESUME_MAY_DIFFER, STAGE)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n")
 

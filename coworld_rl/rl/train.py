@@ -49,7 +49,7 @@ from coworld_rl.rewards.shaping import RewardConfig
 from coworld_rl.rl.loss import ChainGRPOLoss, group_advantages
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig, make_collector
 from coworld_rl.runlog import MetricsLogger
-from coworld_rl.trainer import sum_losses
+from coworld_rl.trainer import check_resume_config, sum_losses
 
 RESUME_MAY_DIFFER = ("iterations", "ckpt_every", "threads")
 """Config fields a resume may change (extend the run, checkpoint more often, other thread count)."""
@@ -205,27 +205,6 @@ def evaluate(planner, scenes, batch_size: int = 64) -> tuple[dict, list[dict]]:
     return summary, rows
 
 
-def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """Dotted names of the fields whose values differ between two ``to_jsonable`` configs."""
-    out = []
-    for k in sorted(set(saved) | set(current)):
-        a, b = saved.get(k, "<missing>"), current.get(k, "<missing>")
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += config_differences(a, b, f"{prefix}{k}.")
-        elif a != b:
-            out.append(f"{prefix}{k}")
-    return out
-
-
-def check_resume_config(ckpt_dir: Path, cfg: RLConfig) -> None:
-    """Refuse to resume a checkpoint written with another config (fields in RESUME_MAY_DIFFER aside)."""
-    saved = json.loads((ckpt_dir / "config.json").read_text())
-    diff = [d for d in config_differences(saved, to_jsonable(cfg)) if d not in RESUME_MAY_DIFFER]
-    if diff:
-        raise SystemExit(f"rl: {ckpt_dir} was written with a different config ({', '.join(diff)}); "
-                         "use another --out or the same settings")
-
-
 def rollout_stats(batch: TensorDict, adv: torch.Tensor, keep: torch.Tensor, group: int) -> dict[str, float]:
     """Per-iteration rollout logs: mean of every sub-metric, best-of-G, kept groups, advantage
     spread and the endpoint spread (metres) of each scene's G samples."""
@@ -372,7 +351,7 @@ def run(cfg: RLConfig) -> dict:
 
     start, before, before_rows, state = 0, None, None, None
     if (ckpt_dir / "trainer.pt").is_file():
-        check_resume_config(ckpt_dir, cfg)
+        check_resume_config(ckpt_dir, cfg, RESUME_MAY_DIFFER, "rl")
         ck = load_checkpoint(ckpt_dir, stage="rl")
         policy.actor.load_state_dict({k[len("actor."):]: v for k, v in ck.state_dict.items() if k.startswith("actor.")})
         state = ck.trainer_state()
