@@ -99,7 +99,7 @@ class PPOConfig:
     plan at every visited state (``info["expert_plan"]``, PlanningEnv's ``expert_labels``: an extra 4 s
     IDM/MOBIL simulation per env step) and adds ``loss_dagger`` = this × the Stage 3 loss (diffusion +
     fusion) of the actor on the rollout's frozen features and those plans, in the iterations that train
-    the actor (after ``critic_warmup``). Its effect on the closed-loop score is not measured yet."""
+    the actor (after ``critic_warmup``). The presets use :data:`DAGGER_COEF`."""
 
     def __post_init__(self) -> None:
         for name in ("gamma", "lmbda", "gamma_denoise"):
@@ -179,16 +179,25 @@ class ClosedLoopConfig:
             raise ValueError(f"ClosedLoopConfig.env_kwargs must be a JSON object, got {self.env_kwargs!r}")
 
 
+DAGGER_COEF = 0.5
+"""The presets' ``ppo.dagger_coef``, chosen on val seeds (README, "Closed loop"): without the DAgger
+term closed-loop PPO did not move the closed-loop score."""
+
+
 def tiny() -> ClosedLoopConfig:
-    """The measured 2-core budget (a few minutes per seed): 3 iterations of 24 env steps, 10 s episodes,
-    in-process collection (spawning workers costs minutes on 2 loaded cores)."""
-    return ClosedLoopConfig(workers=0, iterations=3, frames_per_batch=24, env_kwargs='{"horizon_s": 10}',
-                            ppo=PPOConfig(lr=1e-4, epochs=3, minibatch=12, critic_warmup=0))
+    """The measured 2-core recipe (README, "Closed loop"; about 30 min per seed on one core): 40
+    iterations of 48 env steps (10 s episodes) from Stage 3, in-process collection (spawning workers
+    costs minutes on 2 loaded cores), the DAgger term, a small clipped and KL-stopped PPO step, and the
+    closed-loop evaluation of the start and the result on 8 val-seed episodes per family."""
+    return ClosedLoopConfig(workers=0, iterations=40, frames_per_batch=48, env_kwargs='{"horizon_s": 10}', eval_episodes=8,
+                            ppo=PPOConfig(lr=1e-4, epochs=2, minibatch=12, clip_epsilon=0.1, target_kl=0.05,
+                                          critic_warmup=2, dagger_coef=DAGGER_COEF))
 
 
 def full() -> ClosedLoopConfig:
     return ClosedLoopConfig(start=Path("runs/full/stage3"), out=Path("runs/full"), workers=8, iterations=200,
-                            frames_per_batch=256, ppo=PPOConfig(minibatch=64, epochs=4), device="cuda", threads=0)
+                            frames_per_batch=256, ppo=PPOConfig(minibatch=64, epochs=4, dagger_coef=DAGGER_COEF),
+                            device="cuda", threads=0)
 
 
 PRESETS = {"tiny": tiny, "full": full}
