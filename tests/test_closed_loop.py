@@ -137,6 +137,7 @@ def test_pooled_seeds_row_and_its_paired_difference():
     # three identical seeds: the same mean, no seed spread, and the single planner's interval exactly
     pooled = cl.pool_seeds("recipe", same, reps=500)
     assert pooled["overall"]["score"] == pytest.approx(base["overall"]["score"]) and pooled["overall"]["score_std"] == 0.0
+    assert pooled["overall"]["episodes"] == 24 and pooled["by_scenario"]["merge"]["episodes"] == 12  # per seed
     single = cl.score_interval(base["episodes"], 500)
     assert (pooled["overall"]["score_lo"], pooled["overall"]["score_hi"]) == pytest.approx((single["score_lo"], single["score_hi"]))
     # seeds that differ: mean of the seeds, their std, and a wider interval than one seed's
@@ -162,5 +163,6 @@ def test_run_pools_a_seeds_row(tmp_path):
     assert (tmp_path / "cv" / "seed1" / "closed_loop.json").is_file() and (tmp_path / "cv" / "closed_loop.json").is_file()
     text = (tmp_path / "closed_loop.md").read_text()
     assert "| cv (2 seeds) | all |" in text and "seed1 (constant-velocity)" in text and "- cv - constant-velocity: +0.0" in text
+    assert "over 1 episodes and 1 vs 2 training seeds" in text
     with pytest.raises(ValueError, match="NAME=RUN_A"):
         cl.planner_rows(cl.ClosedLoopConfig(planner="a/b=x+y"))

@@ -389,6 +389,8 @@ def pool_seeds(name: str, members: list[dict], reps: int = 2000, specs: list[str
         raise ValueError(f"closed-loop: the seeds of {name} drove different episodes")
     runs = [m["episodes"] for m in members]
     summary = summarize([r for rows in runs for r in rows])
+    for m in [summary["overall"], *summary["by_scenario"].values()]:
+        m["episodes"] //= len(members)  # episodes per seed: every seed drove the same ones
     scores = [m["overall"]["score"] for m in members]
     summary["overall"].update(score_interval(runs[0], reps, runs=runs), score_std=float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0,
                               seeds=len(members))
@@ -552,8 +554,9 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
             if r is not base[0]:
                 d = paired_difference(base[0], r, cfg.bootstrap)
                 verdict = "a real difference" if d["outside"] else "not resolved"
+                seeds = f" and {d['seeds'][0]} vs {d['seeds'][1]} training seeds" if max(d["seeds"]) > 1 else ""
                 text += (f"- {d['b']} - {d['a']}: {100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] "
-                         f"over {d['episodes']} episodes, {verdict}\n")
+                         f"over {d['episodes']} episodes{seeds}, {verdict}\n")
     atomic_write_bytes(out / "closed_loop.md", text.encode())
     print(text)
     return results
