@@ -30,14 +30,6 @@ def _pv(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-class _Features(tuple):
-    """One step's curvature features as Python floats; ``lateral_command`` reads feature c as
-    ``kfeat[..., c]`` (its batched form), which this row answers without numpy's 0-d arrays."""
-
-    def __getitem__(self, key):
-        return tuple.__getitem__(self, key[-1] if type(key) is tuple else key)
-
-
 def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Same system as :func:`~coworld_rl.rewards.simulate.fit_curvature_profile` for one candidate."""
     dh = _pv(np.diff(ref[:, 2]))
@@ -50,6 +42,38 @@ def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
     ab = np.empty((3, n))
     ab[0], ab[1], ab[2] = -q, diag, -q
     return solve_banded((1, 1), ab, v * dh) / dt
+
+
+def _lateral_constants() -> tuple:
+    """:func:`~coworld_rl.rewards.simulate.lateral_command`'s constants as Python floats (the same
+    doubles; ``math`` and float arithmetic give the same IEEE results as numpy's scalars)."""
+    _, c = sim._lateral_coefficients()
+    q1, q2, q3 = sim.Q_LAT
+    return (float(c["S"]), float(c["Q"]), float(c["al"]), float(c["be"]), float(c["ga"]), float(c["jal"]),
+            float(c["jbe"]), float(c["jga"]), float(q1), float(q2), float(q3), float(sim.R_LAT), int(sim.HORIZON))
+
+
+def lateral_command(e_lat: float, e_head: float, steer: float, v: float, acc: float, kfeat: list, wheelbase: float,
+                    consts: tuple) -> float:
+    """:func:`coworld_rl.rewards.simulate.lateral_command` for one candidate on Python floats: the
+    same expressions in the same order (so the same doubles; ``tests/test_planning_env.py`` checks
+    it bit for bit against the scorer's), without numpy's scalar dispatch, which was ~40 % of
+    :func:`track`. ``kfeat`` is the window's 5 curvature features, ``consts`` :func:`_lateral_constants`."""
+    dt = DT_SIM
+    c_s, c_q, c_al, c_be, c_ga, c_jal, c_jbe, c_jga, q1, q2, q3, r_lat, n = consts
+    k_al, k_be, k_ga, k_one, k_j = kfeat
+    v2, va, a2 = v * v, v * acc, acc * acc
+    a_sum = dt * (n * v + dt * acc * c_s)
+    vt_sum = dt * (c_al * v2 + c_be * va + c_ga * a2)
+    lat0 = e_lat + e_head * a_sum + steer * dt / wheelbase * vt_sum - dt * dt * (k_al * v2 + k_be * va + k_ga * a2)
+    head0 = e_head + steer * a_sum / wheelbase - dt * (v * k_one + dt * acc * k_j)
+    head_u = dt * dt / wheelbase * (v * c_s + dt * acc * c_q)
+    lat_u = dt**3 / wheelbase * (c_jal * v2 + c_jbe * va + c_jga * a2)
+    steer_u = n * dt
+    err_lat, err_head, err_steer = lat0, _pv(head0), _pv(steer)
+    btqe = q1 * lat_u * err_lat + q2 * head_u * err_head + q3 * steer_u * err_steer
+    btqb = q1 * lat_u**2 + q2 * head_u**2 + q3 * steer_u**2
+    return -btqe / (btqb + r_lat)
 
 
 def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = S_STATES - 1) -> dict[str, np.ndarray]:
@@ -69,47 +93,65 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
     fit = sim.velocity_fit_matrix_np() @ (disp[:, 0] * np.cos(h) + disp[:, 1] * np.sin(h))
     v_prof = np.concatenate([fit[:1], fit[0] + dt * np.cumsum(fit[1:])])
     k_prof = _curvature_profile(ref, v_prof)
-    ref_idx, window = sim._window_index(n)
-    w5, _ = sim._lateral_coefficients()
+    ref_idx, window = _window_index(n)
+    w5 = _W5
+    consts = _LAT
     wheelbase = float(length)
     x, y, hd = -length / 2, 0.0, 0.0
     v, acc, steer, yaw = (float(init[k]) for k in ("vx", "ax", "steering", "yaw_rate"))
-    # Python floats in the loop (the same IEEE doubles as numpy scalars, without numpy's scalar dispatch)
+    # Python floats in the loop (the same IEEE doubles as numpy scalars, without numpy's scalar
+    # dispatch); the constant factors are hoisted, each expression keeps the scorer's order
     v_ref_list = v_prof[ref_idx].tolist()
     ref_list = ref.tolist()
-    out = {k: [0.0] for k in _KEYS}
-    for key, val in (("x", x), ("y", y), ("heading", hd), ("vx", v), ("ax", acc), ("steering", steer),
-                     ("yaw_rate", yaw)):
-        out[key][0] = val
+    stop_v, stop_gain, max_steer = sim.STOPPING_VELOCITY, sim.STOPPING_GAIN, sim.MAX_STEERING
+    b_long = sim.HORIZON * dt
+    long_gain = -(b_long * sim.Q_LONG)
+    long_den = b_long * sim.Q_LONG * b_long + sim.R_LONG
+    acc_lag = dt / (dt + sim.ACCEL_TIME_CONSTANT)
+    steer_lag = dt / (dt + sim.STEERING_TIME_CONSTANT)
+    pi, two_pi = math.pi, 2 * math.pi
+    sin, cos, tan = math.sin, math.cos, math.tan
+    xs, ys, hs, vs, accs, steers, srs, yaws, yaw_accs = [x], [y], [hd], [v], [acc], [steer], [0.0], [yaw], [0.0]
     for i in range(steps):
         rx, ry, rh = ref_list[i]
         dx, dy = x - rx, y - ry
-        e_lat = -dx * math.sin(rh) + dy * math.cos(rh)
-        e_head = _pv(hd - rh)
+        e_lat = -dx * sin(rh) + dy * cos(rh)
+        e_head = (hd - rh + pi) % two_pi - pi
         v_ref = v_ref_list[i]
-        stop = v_ref <= sim.STOPPING_VELOCITY and v <= sim.STOPPING_VELOCITY
-        b_long = sim.HORIZON * dt
-        if stop:
-            a_cmd, sr_cmd = -sim.STOPPING_GAIN * (v - v_ref), 0.0
+        if v_ref <= stop_v and v <= stop_v:
+            a_cmd, sr_cmd = -stop_gain * (v - v_ref), 0.0
         else:
-            a_cmd = -(b_long * sim.Q_LONG) * (v - v_ref) / (b_long * sim.Q_LONG * b_long + sim.R_LONG)
-            kfeat = _Features((k_prof[window[i]] @ w5).tolist())
-            sr_cmd = float(sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeat, wheelbase))
+            a_cmd = long_gain * (v - v_ref) / long_den
+            # the window's features with the scorer's own vector-matrix product (the same rounding)
+            kfeat = (k_prof[window[i]] @ w5).tolist()
+            sr_cmd = lateral_command(e_lat, e_head, steer, v, a_cmd, kfeat, wheelbase, consts)
         # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags
-        acc_new = acc + dt / (dt + sim.ACCEL_TIME_CONSTANT) * (a_cmd - acc)
-        steer_upd = steer + dt / (dt + sim.STEERING_TIME_CONSTANT) * (steer + dt * sr_cmd - steer)
+        acc_new = acc + acc_lag * (a_cmd - acc)
+        steer_upd = steer + steer_lag * (steer + dt * sr_cmd - steer)
         sr = (steer_upd - steer) / dt
-        x, y = x + v * math.cos(hd) * dt, y + v * math.sin(hd) * dt
-        hd = _pv(hd + v * math.tan(steer) / wheelbase * dt)
+        x, y = x + v * cos(hd) * dt, y + v * sin(hd) * dt
+        hd = (hd + v * tan(steer) / wheelbase * dt + pi) % two_pi - pi
         v = v + acc_new * dt
-        steer_new = min(max(steer + sr * dt, -sim.MAX_STEERING), sim.MAX_STEERING)
-        yaw_new = v * math.tan(steer_new) / wheelbase
+        steer_new = min(max(steer + sr * dt, -max_steer), max_steer)
+        yaw_new = v * tan(steer_new) / wheelbase
         yaw_acc = (yaw_new - yaw) / dt
         acc, steer, yaw = acc_new, steer_new, yaw_new
-        for key, val in (("x", x), ("y", y), ("heading", hd), ("vx", v), ("ax", acc), ("steering", steer),
-                         ("steering_rate", sr), ("yaw_rate", yaw), ("yaw_acc", yaw_acc)):
-            out[key].append(val)
-    return {k: np.asarray(val) for k, val in out.items()}
+        xs.append(x), ys.append(y), hs.append(hd), vs.append(v), accs.append(acc), steers.append(steer)
+        srs.append(sr), yaws.append(yaw), yaw_accs.append(yaw_acc)
+    cols = (xs, ys, hs, vs, accs, steers, srs, yaws, yaw_accs)
+    return {k: np.asarray(col) for k, col in zip(_KEYS, cols)}
+
+
+_W5 = sim._lateral_coefficients()[0]
+_LAT = _lateral_constants()
+_WINDOWS: dict[int, tuple] = {}
+
+
+def _window_index(n: int) -> tuple:
+    """The scorer's window indices for ``n`` steps (cached: the same arrays every step)."""
+    if n not in _WINDOWS:
+        _WINDOWS[n] = sim._window_index(n)
+    return _WINDOWS[n]
 
 
 def rear_to_centre(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: float) -> np.ndarray:
