@@ -102,7 +102,7 @@ TICKS = int(round(DT_PLAN / DT_SIM))
 HIST_TICKS = (H_HIST - 1) * STEP
 REWARD_PARTS = ("nc", "dac", "ep", "ttc", "comfort")
 TTC_PREFILTER = True
-"""The ttc part's circumradius prefilter (:func:`plan_meets_forecast`; the same answer, off only to time it)."""
+"""The ttc part's exact shortcuts (:func:`plan_meets_forecast`; the same answer, off only to time it)."""
 
 
 @dataclass
@@ -231,20 +231,52 @@ def _polyline_progress(points: np.ndarray, cum: np.ndarray, p: np.ndarray) -> fl
     return float(cum[j] + t[j] * math.sqrt(ln2[j]))
 
 
+SAT_MARGIN = 1e-6
+"""Metres: a box pair whose numpy separating-axis gap is farther than this from the scorer's
+threshold is decided without the torch test (float64 rounding differs by ~1e-13 m here)."""
+
+
+def _sat_gap(ex, ey, eh, el, ew, ax, ay, ah, al, aw) -> np.ndarray:
+    """The scorer's separating-axis test (:func:`~coworld_rl.rewards.geometry.boxes_intersect`,
+    box A = ego, box B = agent) in numpy float64, as a signed gap: the largest, over the four axes,
+    of ``|projection| - (bound + eps)``. The scorer calls a pair intersecting when every axis has
+    ``|projection| <= bound + eps``, i.e. when this gap is ``<= 0``."""
+    dx, dy = ax - ex, ay - ey
+    ca, sa = np.cos(eh), np.sin(eh)
+    cb, sb = np.cos(ah), np.sin(ah)
+    c = np.abs(ca * cb + sa * sb)
+    s = np.abs(sa * cb - ca * sb)
+    a1, a2, b1, b2 = el / 2, ew / 2, al / 2, aw / 2
+    eps = 1e-9
+    gaps = (np.abs(dx * ca + dy * sa) - (a1 + b1 * c + b2 * s + eps),
+            np.abs(-dx * sa + dy * ca) - (a2 + b1 * s + b2 * c + eps),
+            np.abs(dx * cb + dy * sb) - (b1 + a1 * c + a2 * s + eps),
+            np.abs(-dx * sb + dy * cb) - (b2 + a1 * s + a2 * c + eps))
+    return np.maximum(np.maximum(gaps[0], gaps[1]), np.maximum(gaps[2], gaps[3]))
+
+
 def plan_meets_forecast(ego: np.ndarray, length: float, width: float, agents: np.ndarray, velocity: np.ndarray,
                         prefilter: bool = True) -> bool:
     """Does the ego box at ``ego (n, 3)`` (centre poses at 0.1 ... n * 0.1 s, ego frame) overlap an
     agent ``agents (A, 5)`` moved at constant ``velocity (A, 2)`` from t0 at the same times?
 
-    The scorer's box test (:func:`~coworld_rl.rewards.geometry.boxes_intersect`, torch) runs only
-    when some pair is closer than the sum of the boxes' circumradii (``prefilter``): a box lies
-    inside that circle, so the pairs left out cannot touch and the answer is the same."""
+    The answer is the scorer's box test (:func:`~coworld_rl.rewards.geometry.boxes_intersect`,
+    torch). With ``prefilter`` two exact shortcuts decide first: no pair closer than the sum of the
+    boxes' circumradii (a box lies inside that circle, so no pair can touch), then the same test
+    in numpy, trusted where every pair's gap is farther than :data:`SAT_MARGIN` from the threshold
+    (on either side; the torch test runs only on a closer call, so the answer is the same)."""
     t = np.arange(1, len(ego) + 1) * DT_SIM
     ax = agents[None, :, 0] + velocity[None, :, 0] * t[:, None]
     ay = agents[None, :, 1] + velocity[None, :, 1] * t[:, None]
     if prefilter:
         reach = 0.5 * (math.hypot(length, width) + np.hypot(agents[:, 3], agents[:, 4])) + 1e-6
         if not (np.hypot(ax - ego[:, None, 0], ay - ego[:, None, 1]) <= reach[None]).any():
+            return False
+        gap = _sat_gap(ego[:, None, 0], ego[:, None, 1], ego[:, None, 2], length, width,
+                       ax, ay, agents[None, :, 2], agents[None, :, 3], agents[None, :, 4])
+        if (gap < -SAT_MARGIN).any():
+            return True
+        if (gap > SAT_MARGIN).all():
             return False
     import torch
 
