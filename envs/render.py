@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
 OFFROAD = np.array([0, 0, 0], np.uint8)
@@ -42,6 +42,8 @@ MARKING = np.array([220, 220, 220], np.uint8)
 VEHICLE = np.array([40, 110, 255], np.uint8)
 OBSTACLE = np.array([255, 60, 30], np.uint8)
 EGO = np.array([30, 230, 60], np.uint8)
+PALETTE = np.stack([OFFROAD, ROAD, ROUTE, MARKING])
+"""Colours of the road codes 0 off-road, 1 road, 2 route, 3 marking (:meth:`TopDownRenderer._road`)."""
 
 
 @dataclass
@@ -76,7 +78,10 @@ class NearRoadGrid:
         shape = tuple(ij.max(0) + r + 2)
         occ = np.zeros(shape, bool)
         occ[ij[:, 0], ij[:, 1]] = True
-        self.mask = binary_dilation(occ, np.ones((2 * r + 1, 2 * r + 1), bool))
+        # the square dilation as a row pass then a column pass (the same mask: a square is the
+        # Minkowski sum of the two segments), each a running maximum (linear in the grid's size)
+        rows = maximum_filter1d(occ.view(np.uint8), 2 * r + 1, axis=0, mode="constant", cval=0)
+        self.mask = maximum_filter1d(rows, 2 * r + 1, axis=1, mode="constant", cval=0).view(bool)
 
     def near(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """``(P,)`` bool for world points ``x, y (P,)``: False means farther than ``reach`` from every sample."""
@@ -96,6 +101,9 @@ class TopDownRenderer:
 
     cache_road = True
     """Build the per-map :class:`NearRoadGrid` and query only near-road pixels (bit-identical frames)."""
+    near_cell = 0.5
+    """Cell of the near-road grid (m): a finer grid leaves fewer far pixels to the k-d query (a 2 m
+    grid queried ~1.6x the pixels a 0.5 m one does on a highway) and costs a few ms per map."""
 
     def __init__(self, cfg: RenderConfig, centre_points: np.ndarray, half_width: np.ndarray, on_route: np.ndarray):
         self.cfg = cfg
@@ -112,7 +120,8 @@ class TopDownRenderer:
         # every pixel farther than this from all samples is off-road (road: <= hw, marking: <= hw + tol)
         self.reach = float(np.max(half_width)) + self.mark_tol if len(half_width) else 0.0
         self.cached = bool(self.cache_road)
-        self.near = NearRoadGrid(np.asarray(centre_points, float), self.reach) if self.cached and len(half_width) else None
+        self.near = NearRoadGrid(np.asarray(centre_points, float), self.reach, self.near_cell) \
+            if self.cached and len(half_width) else None
 
     def frame(self, ego_pose: np.ndarray, boxes: np.ndarray, kinds: np.ndarray) -> np.ndarray:
         """One frame (3, n, n) uint8.
@@ -127,21 +136,22 @@ class TopDownRenderer:
         wx = ego_pose[0] + c * g[:, 0] - s * g[:, 1]
         wy = ego_pose[1] + s * g[:, 0] + c * g[:, 1]
         pts = np.stack([wx, wy], -1)
-        img = np.empty((n * n, 3), np.uint8)
-        img[:] = OFFROAD
+        code = np.zeros(n * n, np.uint8)  # road codes, 0 = off-road (see PALETTE)
         if self.near is not None:  # only pixels that can be road or marking (same result, fewer queries)
             sub = np.nonzero(self.near.near(wx, wy))[0]
-            self._road(img, sub, pts[sub])
+            code[sub] = self._road(pts[sub])
         else:
-            self._road(img, slice(None), pts)
+            code[:] = self._road(pts)
+        img = PALETTE[code]  # one gather instead of painting each class in turn (the same pixels)
         if len(boxes):
             self._boxes(img, pts, boxes, kinds, ego_pose)
         return img.reshape(n, n, 3).transpose(2, 0, 1)
 
-    def _road(self, img: np.ndarray, where, pts: np.ndarray) -> None:
-        """Paint road, route and markings of the pixels ``img[where]`` at world points ``pts (P, 2)``."""
+    def _road(self, pts: np.ndarray) -> np.ndarray:
+        """``(P,)`` uint8 road codes (:data:`PALETTE`) of world points ``pts (P, 2)``: road, then the
+        route's tint over road, then markings over both (the painting order of the classes)."""
         if not len(pts):
-            return
+            return np.zeros(0, np.uint8)
         # farther than ``reach`` is off-road whatever the distance: with the cache, the k-d search stops there
         bound = min(8.0, self.reach * (1 + 1e-9) + 1e-9) if self.cached else 8.0
         dist, idx = self.tree.query(pts, k=1, distance_upper_bound=bound)
@@ -150,12 +160,11 @@ class TopDownRenderer:
         hw = self.half_width[idx]
         road = ok & (dist <= hw)
         mark = ok & (np.abs(dist - hw) <= self.mark_tol)
-        part = img[where]
-        part[road] = ROAD
+        code = road.astype(np.uint8)
         if self.cfg.route_tint:
-            part[road & self.on_route[idx]] = ROUTE
-        part[mark] = MARKING
-        img[where] = part
+            code[road & self.on_route[idx]] = 2
+        code[mark] = 3
+        return code
 
     def _boxes(self, img: np.ndarray, pts: np.ndarray, boxes: np.ndarray, kinds: np.ndarray, ego_pose) -> None:
         n, m = self.cfg.image_size, self.cfg.meters_per_pixel
