@@ -220,15 +220,59 @@ def _pad(a: np.ndarray, shape: tuple, dtype) -> np.ndarray:
     return out
 
 
-def _polyline_progress(points: np.ndarray, cum: np.ndarray, p: np.ndarray) -> float:
-    """Arclength of the projection of ``p (2,)`` on the polyline ``points (M, 2)`` (nearest segment)."""
-    a, b = points[:-1], points[1:]
+def _polyline_progress(points: np.ndarray, cum: np.ndarray, p: np.ndarray, seg: np.ndarray | None = None) -> float:
+    """Arclength of the projection of ``p (2,)`` on the polyline ``points (M, 2)`` (nearest segment,
+    the first of equally near ones). ``seg``: the sorted indices of the segments to search (all when
+    None); :class:`_RouteLine` passes a superset of the nearest ones, which gives the same answer
+    (every value below is per segment, so a subset's are the same doubles)."""
+    if seg is None:
+        a, b, base = points[:-1], points[1:], 0
+    else:
+        a, b, base = points[seg], points[seg + 1], seg
     d = b - a
     ln2 = np.maximum((d * d).sum(1), 1e-12)
     t = np.clip(((p - a) * d).sum(1) / ln2, 0.0, 1.0)
     q = a + t[:, None] * d
-    j = int(np.argmin(((q - p) ** 2).sum(1)))
-    return float(cum[j] + t[j] * math.sqrt(ln2[j]))
+    i = int(np.argmin(((q - p) ** 2).sum(1)))
+    j = i if seg is None else int(seg[i])
+    return float(cum[j] + t[i] * math.sqrt(ln2[i]))
+
+
+class _RouteLine:
+    """The route's centreline (a polyline) and the exact progress of a point along it.
+
+    Only the segments that can be the nearest are searched. The segments are cut into chunks of
+    :attr:`CHUNK`, each inside a circle; a chunk's vertices lie within ``|p - centre| + radius`` of
+    ``p`` and its segments no nearer than ``|p - centre| - radius``, so the nearest segment lies in
+    a chunk whose lower bound is at most the smallest upper bound (1e-6 m of slack for rounding).
+    A highway route holds ~2,000 segments; ~100 are searched."""
+
+    CHUNK = 32
+    MIN_CHUNKS = 32
+    """Shorter routes (junctions, merges: < 1,024 segments) are searched whole, which costs no more."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = points
+        self.cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
+        n = len(points) - 1  # segments
+        self.starts = np.arange(0, max(n, 0), self.CHUNK)
+        centres, radii = [], []
+        for s0 in self.starts:
+            ends = points[s0:min(s0 + self.CHUNK, n) + 1]  # the chunk's vertices
+            c = 0.5 * (ends.min(0) + ends.max(0))
+            centres.append(c)
+            radii.append(float(np.hypot(*(ends - c).T).max()) + 1e-9)
+        self.centres = np.asarray(centres, float).reshape(-1, 2)
+        self.radii = np.asarray(radii, float)
+        self.segments = [np.arange(s0, min(s0 + self.CHUNK, n)) for s0 in self.starts]
+
+    def progress(self, p: np.ndarray) -> float:
+        if len(self.starts) < self.MIN_CHUNKS:
+            return _polyline_progress(self.points, self.cum, p)
+        d = np.hypot(self.centres[:, 0] - p[0], self.centres[:, 1] - p[1])
+        near = np.nonzero(d - self.radii <= (d + self.radii).min() + 1e-6)[0]
+        seg = np.concatenate([self.segments[c] for c in near.tolist()])
+        return _polyline_progress(self.points, self.cum, p, seg)
 
 
 SAT_MARGIN = 1e-6
@@ -374,12 +418,10 @@ class PlanningEnv(gym.Env):
         cut = self.cutter
         chain = centerline_lanes(self.live.log, tuple(self.live.log.ego_lane[self.k]), cut.lanes_by_rb)
         by_index = {tuple(ln.index): ln for ln in cut.lanes}
-        pts = np.concatenate([by_index[c].points for c in chain if c in by_index])
-        self.route_points = pts
-        self.route_cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+        self.route = _RouteLine(np.concatenate([by_index[c].points for c in chain if c in by_index]))
 
     def _progress(self, p: np.ndarray) -> float:
-        return _polyline_progress(self.route_points, self.route_cum, np.asarray(p, float))
+        return self.route.progress(np.asarray(p, float))
 
     # ------------------------------------------------------------------ observation
     def _observation(self) -> dict:
