@@ -42,6 +42,8 @@ MARKING = np.array([220, 220, 220], np.uint8)
 VEHICLE = np.array([40, 110, 255], np.uint8)
 OBSTACLE = np.array([255, 60, 30], np.uint8)
 EGO = np.array([30, 230, 60], np.uint8)
+BOX_COLOURS = np.stack([VEHICLE, OBSTACLE, EGO])
+"""Colours of the box kinds 0 vehicle, 1 obstacle, 2 ego."""
 PALETTE = np.stack([OFFROAD, ROAD, ROUTE, MARKING])
 """Colours of the road codes 0 off-road, 1 road, 2 route, 3 marking (:meth:`TopDownRenderer._road`)."""
 
@@ -171,33 +173,60 @@ class TopDownRenderer:
         reach = n * m * 0.75 + 5
         near = np.hypot(boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]) < reach
         order = np.argsort(kinds == 2, kind="stable")  # ego last, on top
-        if self.cached:  # box centres in the ego frame; a box is tested only on the pixel window around it
-            c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
-            dx0, dy0 = boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]
-            bx, by = (c * dx0 + s * dy0).tolist(), (-s * dx0 + c * dy0).tolist()
-            rad = (0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + m).tolist()  # circumradius + one pixel
-            half = n * m / 2
-            near &= (np.abs(bx) <= half + np.array(rad)) & (np.abs(by) <= half + np.array(rad))
+        if self.cached:
+            self._boxes_windowed(img, pts, boxes, kinds, ego_pose, near, order)
+            return
         for i in order:
             if not near[i]:
                 continue
             x, y, psi, length, width = boxes[i]
-            if self.cached:
-                r = rad[i]
-                rows = _span(n / 2 - 0.5 - (bx[i] + r) / m, n / 2 - 0.5 - (bx[i] - r) / m, n)
-                cols = _span(n / 2 - 0.5 + (by[i] - r) / m, n / 2 - 0.5 + (by[i] + r) / m, n)
-                if not len(rows) or not len(cols):
-                    continue
-                flat = (rows[:, None] * n + cols[None, :]).ravel()
-                p = pts[flat]
-            else:
-                flat, p = slice(None), pts
-            dx, dy = p[:, 0] - x, p[:, 1] - y
+            dx, dy = pts[:, 0] - x, pts[:, 1] - y
             cs, sn = np.cos(psi), np.sin(psi)
             lon = cs * dx + sn * dy
             lat = -sn * dx + cs * dy
             inside = (np.abs(lon) <= length / 2) & (np.abs(lat) <= width / 2)
-            img[flat[inside] if self.cached else inside] = (VEHICLE, OBSTACLE, EGO)[int(kinds[i])]
+            img[inside] = BOX_COLOURS[int(kinds[i])]
+
+    def _boxes_windowed(self, img, pts, boxes, kinds, ego_pose, near, order) -> None:
+        """The boxes of :meth:`_boxes`, each tested only on the pixel window around it, all windows
+        at once: the same per-pixel arithmetic (per-box scalars repeated over the box's pixels),
+        and a pixel takes the colour of the last box in painting order that holds it."""
+        n, m = self.cfg.image_size, self.cfg.meters_per_pixel
+        c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
+        dx0, dy0 = boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]
+        bx, by = (c * dx0 + s * dy0).tolist(), (-s * dx0 + c * dy0).tolist()  # box centres, ego frame
+        rad = (0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + m).tolist()  # circumradius + one pixel
+        half = n * m / 2
+        near &= (np.abs(bx) <= half + np.array(rad)) & (np.abs(by) <= half + np.array(rad))
+        flats, owners = [], []
+        for i in order.tolist():
+            if not near[i]:
+                continue
+            r = rad[i]
+            rows = _span(n / 2 - 0.5 - (bx[i] + r) / m, n / 2 - 0.5 - (bx[i] - r) / m, n)
+            cols = _span(n / 2 - 0.5 + (by[i] - r) / m, n / 2 - 0.5 + (by[i] + r) / m, n)
+            if len(rows) and len(cols):
+                flats.append((rows[:, None] * n + cols[None, :]).ravel())
+                owners.append(i)
+        if not owners:
+            return
+        sizes = [len(f) for f in flats]
+        flat = np.concatenate(flats)
+        own = np.repeat(owners, sizes)
+        b = boxes[own]
+        # np.cos / np.sin of each box's heading as a scalar, as the one-box-at-a-time loop takes them
+        cs = np.repeat([np.cos(boxes[i, 2]) for i in owners], sizes)
+        sn = np.repeat([np.sin(boxes[i, 2]) for i in owners], sizes)
+        p = pts[flat]
+        dx, dy = p[:, 0] - b[:, 0], p[:, 1] - b[:, 1]
+        lon = cs * dx + sn * dy
+        lat = -sn * dx + cs * dy
+        inside = (np.abs(lon) <= b[:, 3] / 2) & (np.abs(lat) <= b[:, 4] / 2)
+        hit, who = flat[inside], own[inside]
+        # the entries run in painting order: keep each pixel's last one (the box drawn on top)
+        _, first_rev = np.unique(hit[::-1], return_index=True)
+        top = len(hit) - 1 - first_rev
+        img[hit[top]] = BOX_COLOURS[kinds[who[top]].astype(np.int64)]
 
 
 def _span(lo: float, hi: float, n: int) -> np.ndarray:
