@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 from scipy.linalg import solve_banded
+from scipy.linalg.lapack import dgtsv as _GTSV
 
 from coworld_rl.rewards import simulate as sim
 from coworld_rl.rewards.loop_reference import reference
@@ -38,10 +39,18 @@ def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
     diag = v * v + 2 * q
     diag[0] = v[0] ** 2 + q + sim.INITIAL_CURVATURE_PENALTY / dt**2
     diag[-1] = v[-1] ** 2 + q
-    n = len(diag)
-    ab = np.empty((3, n))
-    ab[0], ab[1], ab[2] = -q, diag, -q
-    return solve_banded((1, 1), ab, v * dh) / dt
+    rhs = v * dh
+    if not (np.isfinite(diag).all() and np.isfinite(rhs).all()):
+        n = len(diag)
+        ab = np.empty((3, n))
+        ab[0], ab[1], ab[2] = -q, diag, -q
+        return solve_banded((1, 1), ab, rhs) / dt  # raises on non-finite input, as it always did
+    # LAPACK's gtsv, which solve_banded((1, 1), ...) calls with these same bands, without its checks
+    off = np.full(len(diag) - 1, -q)
+    _, _, _, x, info = _GTSV(off, diag, off, rhs)
+    if info != 0:
+        raise np.linalg.LinAlgError("singular curvature system")
+    return x / dt
 
 
 def _lateral_constants() -> tuple:
