@@ -140,12 +140,13 @@ def test_config_errors_name_the_field():
 
 
 def test_ttc_prefilter_gives_the_box_test_answer():
-    """The circumradius prefilter of the ttc part never changes the answer of the box test."""
+    """The ttc part's shortcuts (circumradius prefilter, numpy separating axes with a margin) never
+    change the answer of the scorer's torch box test, also for boxes that exactly touch."""
     from coworld_rl.envs.planning import plan_meets_forecast
 
     rng = np.random.default_rng(0)
     hits = 0
-    for _ in range(300):
+    for i in range(300):
         n, na = 20, int(rng.integers(1, 6))
         t = np.arange(1, n + 1) * 0.1
         v = rng.uniform(0, 20)
@@ -154,10 +155,48 @@ def test_ttc_prefilter_gives_the_box_test_answer():
         agents = np.column_stack([rng.uniform(-10, 50, na), rng.uniform(-6, 6, na), rng.uniform(-np.pi, np.pi, na),
                                   rng.uniform(2, 12, na), rng.uniform(1, 3, na)])
         vel = rng.normal(0, 8, (na, 2))
+        if i % 3 == 0:  # an agent abreast, its side exactly on the ego's side (or 1e-7 m off) at t = 0.5 s
+            k = 4
+            agents[0] = (ego[k, 0], ego[k, 1] + 2.0 + rng.choice([0.0, 1e-7, -1e-7]), ego[k, 2], 5.0, 2.0)
+            agents[0, :2] -= (ego[k + 1, :2] - ego[k, :2]) / 0.1 * t[k]
+            vel[0] = (ego[k + 1, :2] - ego[k, :2]) / 0.1
         a = plan_meets_forecast(ego, 5.0, 2.0, agents, vel, prefilter=True)
         assert a == plan_meets_forecast(ego, 5.0, 2.0, agents, vel, prefilter=False)
         hits += a
     assert 20 < hits < 280  # both answers occur
+
+
+def test_tracker_lateral_command_is_the_scorers_bit_for_bit():
+    """The tracker's Python-float lateral LQR equals the scorer's ``lateral_command`` exactly."""
+    from coworld_rl.envs.tracking import _LAT, lateral_command
+    from coworld_rl.rewards.simulate import lateral_command as scorer_lateral
+
+    class Row(tuple):  # the scorer indexes kfeat[..., i]
+        def __getitem__(self, key):
+            return tuple.__getitem__(self, key[-1] if type(key) is tuple else key)
+
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        e_lat, e_head, steer, v, acc = (rng.normal(size=5) * rng.choice([1e-3, 1.0, 30.0], 5)).tolist()
+        kfeat, wheelbase = (rng.normal(size=5) * 0.05).tolist(), float(rng.uniform(3, 6))
+        ours = lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase, _LAT)
+        assert ours == float(scorer_lateral(e_lat, e_head, steer, v, acc, Row(kfeat), wheelbase))
+
+
+def test_route_progress_searches_only_near_chunks_with_the_same_answer():
+    """Progress along a highway route (searched by chunks) equals the search over every segment,
+    at random points, on vertices and on segment midpoints."""
+    from coworld_rl.envs.planning import _polyline_progress
+
+    env = PlanningEnv(family="highway", variant="cut_in", horizon_s=1.0)
+    env.reset(seed=SEED)
+    route, rng = env.route, np.random.default_rng(0)
+    pts = route.points
+    assert len(route.starts) >= route.MIN_CHUNKS  # the chunked search runs
+    q = pts[rng.integers(0, len(pts), 400)] + rng.normal(0, 1, (400, 2)) * rng.choice([0.01, 1.0, 10.0], (400, 1))
+    q = np.concatenate([q, pts[::97], 0.5 * (pts[:-1] + pts[1:])[::89]])
+    for p in q:
+        assert route.progress(p) == _polyline_progress(pts, route.cum, p)
 
 
 def test_roundabout_expert_stays_on_road_through_the_entry_connector():
