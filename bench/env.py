@@ -12,8 +12,8 @@ env time per step over raw time per step (target <= 1.3). CPU time (``process_ti
 beside wall time since the machine is shared; the load average is printed.
 
 ``--compare`` also runs the env without its exact per-episode shortcuts (the renderer's near-road
-grid and box windows, ``TopDownRenderer.cache_road``; the ttc circumradius prefilter,
-``planning.TTC_PREFILTER``), interleaved seed by seed with the other two loops so that the load
+grid and box windows, ``TopDownRenderer.cache_road``; the ttc circumradius prefilter and numpy
+separating-axis test, ``planning.TTC_PREFILTER``), interleaved seed by seed with the other two loops so that the load
 of a shared machine falls on all three alike, and checks that both give the same observations
 and rewards.
 """

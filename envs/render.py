@@ -8,10 +8,11 @@ lies within half a lane width of the nearest sample, and a lane marking when it 
 half-width (boundaries between lanes and road edges). Agents are filled boxes.
 
 Per-episode cache (the frames stay bit-identical, ``tests/test_render.py``): the map is static, so
-a coarse world grid of the cells that can hold a road or marking pixel (lane samples dilated by the
+a 0.5 m world grid of the cells that can hold a road or marking pixel (lane samples dilated by the
 largest half-width + marking tolerance) is built once per map, and each frame queries the k-d tree
 only for its pixels in those cells (the others are off-road by construction: farther than any
-threshold from every sample). Each box is tested only on the pixel window around it. The k-d
+threshold from every sample). Each box is tested only on the pixel window around it (all windows
+in one pass). The k-d
 query of a pixel does not depend on the other pixels queried, so the subset gives the same
 distances and indices. ``TopDownRenderer.cache_road = False`` renders without it (``bench/env.py
 --no-cache`` measures both).

@@ -2,11 +2,12 @@
 
 :func:`coworld_rl.rewards.simulate.simulate` is batched torch: for a single candidate its ~3,000
 tiny tensor ops cost ~70 ms of CPU, more than the traffic simulation of an env step. This module
-runs the same equations on numpy scalars, reusing the scorer's constants, its precomputed
-velocity-fit matrix, its closed-form lateral LQR (:func:`~coworld_rl.rewards.simulate.lateral_command`,
-which is array-agnostic) and the same tridiagonal curvature system (solved with
-``scipy.linalg.solve_banded`` instead of the vectorised Thomas sweep). ``tests/test_planning_env.py``
-checks it against ``simulate`` to 1e-9.
+runs the same equations on Python floats, reusing the scorer's constants, its precomputed
+velocity-fit matrix, its closed-form lateral LQR (:func:`lateral_command` here is
+:func:`~coworld_rl.rewards.simulate.lateral_command` written out on floats, the same expressions
+in the same order) and the same tridiagonal curvature system (solved with LAPACK's ``gtsv``
+instead of the vectorised Thomas sweep). ``tests/test_planning_env.py`` checks it against
+``simulate`` to 1e-9, and the lateral command against the scorer's bit for bit.
 
 Frames: the plan's ego frame (origin at the ego centre at replanning time, +y to the driver's
 right). States are rear-axle quantities as in the scorer (rear axle at ``(-L/2, 0, 0)`` at t0).
