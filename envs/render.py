@@ -8,10 +8,11 @@ lies within half a lane width of the nearest sample, and a lane marking when it 
 half-width (boundaries between lanes and road edges). Agents are filled boxes.
 
 Per-episode cache (the frames stay bit-identical, ``tests/test_render.py``): the map is static, so
-a coarse world grid of the cells that can hold a road or marking pixel (lane samples dilated by the
+a 0.5 m world grid of the cells that can hold a road or marking pixel (lane samples dilated by the
 largest half-width + marking tolerance) is built once per map, and each frame queries the k-d tree
 only for its pixels in those cells (the others are off-road by construction: farther than any
-threshold from every sample). Each box is tested only on the pixel window around it. The k-d
+threshold from every sample). Each box is tested only on the pixel window around it (all windows
+in one pass). The k-d
 query of a pixel does not depend on the other pixels queried, so the subset gives the same
 distances and indices. ``TopDownRenderer.cache_road = False`` renders without it (``bench/env.py
 --no-cache`` measures both).
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
 OFFROAD = np.array([0, 0, 0], np.uint8)
@@ -42,6 +43,10 @@ MARKING = np.array([220, 220, 220], np.uint8)
 VEHICLE = np.array([40, 110, 255], np.uint8)
 OBSTACLE = np.array([255, 60, 30], np.uint8)
 EGO = np.array([30, 230, 60], np.uint8)
+BOX_COLOURS = np.stack([VEHICLE, OBSTACLE, EGO])
+"""Colours of the box kinds 0 vehicle, 1 obstacle, 2 ego."""
+PALETTE = np.stack([OFFROAD, ROAD, ROUTE, MARKING])
+"""Colours of the road codes 0 off-road, 1 road, 2 route, 3 marking (:meth:`TopDownRenderer._road`)."""
 
 
 @dataclass
@@ -76,7 +81,10 @@ class NearRoadGrid:
         shape = tuple(ij.max(0) + r + 2)
         occ = np.zeros(shape, bool)
         occ[ij[:, 0], ij[:, 1]] = True
-        self.mask = binary_dilation(occ, np.ones((2 * r + 1, 2 * r + 1), bool))
+        # the square dilation as a row pass then a column pass (the same mask: a square is the
+        # Minkowski sum of the two segments), each a running maximum (linear in the grid's size)
+        rows = maximum_filter1d(occ.view(np.uint8), 2 * r + 1, axis=0, mode="constant", cval=0)
+        self.mask = maximum_filter1d(rows, 2 * r + 1, axis=1, mode="constant", cval=0).view(bool)
 
     def near(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """``(P,)`` bool for world points ``x, y (P,)``: False means farther than ``reach`` from every sample."""
@@ -96,6 +104,9 @@ class TopDownRenderer:
 
     cache_road = True
     """Build the per-map :class:`NearRoadGrid` and query only near-road pixels (bit-identical frames)."""
+    near_cell = 0.5
+    """Cell of the near-road grid (m): a finer grid leaves fewer far pixels to the k-d query (a 2 m
+    grid queried ~1.6x the pixels a 0.5 m one does on a highway) and costs a few ms per map."""
 
     def __init__(self, cfg: RenderConfig, centre_points: np.ndarray, half_width: np.ndarray, on_route: np.ndarray):
         self.cfg = cfg
@@ -112,7 +123,8 @@ class TopDownRenderer:
         # every pixel farther than this from all samples is off-road (road: <= hw, marking: <= hw + tol)
         self.reach = float(np.max(half_width)) + self.mark_tol if len(half_width) else 0.0
         self.cached = bool(self.cache_road)
-        self.near = NearRoadGrid(np.asarray(centre_points, float), self.reach) if self.cached and len(half_width) else None
+        self.near = NearRoadGrid(np.asarray(centre_points, float), self.reach, self.near_cell) \
+            if self.cached and len(half_width) else None
 
     def frame(self, ego_pose: np.ndarray, boxes: np.ndarray, kinds: np.ndarray) -> np.ndarray:
         """One frame (3, n, n) uint8.
@@ -127,21 +139,22 @@ class TopDownRenderer:
         wx = ego_pose[0] + c * g[:, 0] - s * g[:, 1]
         wy = ego_pose[1] + s * g[:, 0] + c * g[:, 1]
         pts = np.stack([wx, wy], -1)
-        img = np.empty((n * n, 3), np.uint8)
-        img[:] = OFFROAD
+        code = np.zeros(n * n, np.uint8)  # road codes, 0 = off-road (see PALETTE)
         if self.near is not None:  # only pixels that can be road or marking (same result, fewer queries)
             sub = np.nonzero(self.near.near(wx, wy))[0]
-            self._road(img, sub, pts[sub])
+            code[sub] = self._road(pts[sub])
         else:
-            self._road(img, slice(None), pts)
+            code[:] = self._road(pts)
+        img = PALETTE[code]  # one gather instead of painting each class in turn (the same pixels)
         if len(boxes):
             self._boxes(img, pts, boxes, kinds, ego_pose)
         return img.reshape(n, n, 3).transpose(2, 0, 1)
 
-    def _road(self, img: np.ndarray, where, pts: np.ndarray) -> None:
-        """Paint road, route and markings of the pixels ``img[where]`` at world points ``pts (P, 2)``."""
+    def _road(self, pts: np.ndarray) -> np.ndarray:
+        """``(P,)`` uint8 road codes (:data:`PALETTE`) of world points ``pts (P, 2)``: road, then the
+        route's tint over road, then markings over both (the painting order of the classes)."""
         if not len(pts):
-            return
+            return np.zeros(0, np.uint8)
         # farther than ``reach`` is off-road whatever the distance: with the cache, the k-d search stops there
         bound = min(8.0, self.reach * (1 + 1e-9) + 1e-9) if self.cached else 8.0
         dist, idx = self.tree.query(pts, k=1, distance_upper_bound=bound)
@@ -150,45 +163,71 @@ class TopDownRenderer:
         hw = self.half_width[idx]
         road = ok & (dist <= hw)
         mark = ok & (np.abs(dist - hw) <= self.mark_tol)
-        part = img[where]
-        part[road] = ROAD
+        code = road.astype(np.uint8)
         if self.cfg.route_tint:
-            part[road & self.on_route[idx]] = ROUTE
-        part[mark] = MARKING
-        img[where] = part
+            code[road & self.on_route[idx]] = 2
+        code[mark] = 3
+        return code
 
     def _boxes(self, img: np.ndarray, pts: np.ndarray, boxes: np.ndarray, kinds: np.ndarray, ego_pose) -> None:
         n, m = self.cfg.image_size, self.cfg.meters_per_pixel
         reach = n * m * 0.75 + 5
         near = np.hypot(boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]) < reach
         order = np.argsort(kinds == 2, kind="stable")  # ego last, on top
-        if self.cached:  # box centres in the ego frame; a box is tested only on the pixel window around it
-            c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
-            dx0, dy0 = boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]
-            bx, by = (c * dx0 + s * dy0).tolist(), (-s * dx0 + c * dy0).tolist()
-            rad = (0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + m).tolist()  # circumradius + one pixel
-            half = n * m / 2
-            near &= (np.abs(bx) <= half + np.array(rad)) & (np.abs(by) <= half + np.array(rad))
+        if self.cached:
+            self._boxes_windowed(img, pts, boxes, kinds, ego_pose, near, order)
+            return
         for i in order:
             if not near[i]:
                 continue
             x, y, psi, length, width = boxes[i]
-            if self.cached:
-                r = rad[i]
-                rows = _span(n / 2 - 0.5 - (bx[i] + r) / m, n / 2 - 0.5 - (bx[i] - r) / m, n)
-                cols = _span(n / 2 - 0.5 + (by[i] - r) / m, n / 2 - 0.5 + (by[i] + r) / m, n)
-                if not len(rows) or not len(cols):
-                    continue
-                flat = (rows[:, None] * n + cols[None, :]).ravel()
-                p = pts[flat]
-            else:
-                flat, p = slice(None), pts
-            dx, dy = p[:, 0] - x, p[:, 1] - y
+            dx, dy = pts[:, 0] - x, pts[:, 1] - y
             cs, sn = np.cos(psi), np.sin(psi)
             lon = cs * dx + sn * dy
             lat = -sn * dx + cs * dy
             inside = (np.abs(lon) <= length / 2) & (np.abs(lat) <= width / 2)
-            img[flat[inside] if self.cached else inside] = (VEHICLE, OBSTACLE, EGO)[int(kinds[i])]
+            img[inside] = BOX_COLOURS[int(kinds[i])]
+
+    def _boxes_windowed(self, img, pts, boxes, kinds, ego_pose, near, order) -> None:
+        """The boxes of :meth:`_boxes`, each tested only on the pixel window around it, all windows
+        at once: the same per-pixel arithmetic (per-box scalars repeated over the box's pixels),
+        and a pixel takes the colour of the last box in painting order that holds it."""
+        n, m = self.cfg.image_size, self.cfg.meters_per_pixel
+        c, s = math.cos(ego_pose[2]), math.sin(ego_pose[2])
+        dx0, dy0 = boxes[:, 0] - ego_pose[0], boxes[:, 1] - ego_pose[1]
+        bx, by = (c * dx0 + s * dy0).tolist(), (-s * dx0 + c * dy0).tolist()  # box centres, ego frame
+        rad = (0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + m).tolist()  # circumradius + one pixel
+        half = n * m / 2
+        near &= (np.abs(bx) <= half + np.array(rad)) & (np.abs(by) <= half + np.array(rad))
+        flats, owners = [], []
+        for i in order.tolist():
+            if not near[i]:
+                continue
+            r = rad[i]
+            rows = _span(n / 2 - 0.5 - (bx[i] + r) / m, n / 2 - 0.5 - (bx[i] - r) / m, n)
+            cols = _span(n / 2 - 0.5 + (by[i] - r) / m, n / 2 - 0.5 + (by[i] + r) / m, n)
+            if len(rows) and len(cols):
+                flats.append((rows[:, None] * n + cols[None, :]).ravel())
+                owners.append(i)
+        if not owners:
+            return
+        sizes = [len(f) for f in flats]
+        flat = np.concatenate(flats)
+        own = np.repeat(owners, sizes)
+        b = boxes[own]
+        # np.cos / np.sin of each box's heading as a scalar, as the one-box-at-a-time loop takes them
+        cs = np.repeat([np.cos(boxes[i, 2]) for i in owners], sizes)
+        sn = np.repeat([np.sin(boxes[i, 2]) for i in owners], sizes)
+        p = pts[flat]
+        dx, dy = p[:, 0] - b[:, 0], p[:, 1] - b[:, 1]
+        lon = cs * dx + sn * dy
+        lat = -sn * dx + cs * dy
+        inside = (np.abs(lon) <= b[:, 3] / 2) & (np.abs(lat) <= b[:, 4] / 2)
+        hit, who = flat[inside], own[inside]
+        # the entries run in painting order: keep each pixel's last one (the box drawn on top)
+        _, first_rev = np.unique(hit[::-1], return_index=True)
+        top = len(hit) - 1 - first_rev
+        img[hit[top]] = BOX_COLOURS[kinds[who[top]].astype(np.int64)]
 
 
 def _span(lo: float, hi: float, n: int) -> np.ndarray:
