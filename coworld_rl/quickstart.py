@@ -29,7 +29,10 @@ from coworld_rl.data import atomic_write_bytes, atomic_write_json
 
 STEPS = ("collect", "baselines", "vae", "stage1", "teachers", "stage2", "stage3", "rl", "eval", "plots")
 
-# (row name, eval folder under OUT/eval, --planner value relative to OUT or a reference name)
+# (row name, eval folder under OUT/eval, --planner value relative to OUT or a reference name). The
+# eval step scores every run folder below that exists: the pipeline trains stage2, stage3 and rl;
+# closed-loop RL and the SB3 baselines get their rows once trained into OUT
+# (`coworld-rl rl --mode closed-loop`, `coworld-rl baseline sb3`), by `quickstart --steps eval`.
 ROWS = (
     ("Log replay (human)", "log-replay", "log-replay"),
     ("Constant velocity", "constant-velocity", "constant-velocity"),
@@ -37,6 +40,9 @@ ROWS = (
     ("VLM only (Stage 2)", "stage2", "@stage2"),
     ("HMEF w/o RL (Stage 3)", "stage3", "@stage3"),
     ("HMEF w/ RL", "rl", "@rl"),
+    ("HMEF w/ closed-loop RL", "rl-closed", "@rl-closed"),
+    ("SB3 PPO (from scratch)", "sb3-ppo", "@sb3-ppo"),
+    ("SB3 SAC (from scratch)", "sb3-sac", "@sb3-sac"),
 )
 
 
@@ -172,7 +178,7 @@ def run(cfg: QuickstartConfig) -> dict:
                 _eval(cfg, folder, planner)
         elif step == "eval":
             for _, folder, planner in ROWS[3:]:
-                if (cfg.out / planner[1:]).exists():
+                if (cfg.out / planner[1:] / "checkpoint" / "meta.json").is_file():  # a trained run (not a killed first step)
                     _eval(cfg, folder, planner)
         elif step == "plots":
             _plots(cfg)

@@ -23,13 +23,14 @@ def test_step_flags_parse_with_the_steps_own_cli(step, tmp_path):
 
 def test_results_table_reads_eval_summaries(tmp_path):
     keys = ["nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms"]
-    for folder, v in (("log-replay", 0.95), ("constant-velocity", 0.3)):
+    for folder, v in (("log-replay", 0.95), ("constant-velocity", 0.3), ("sb3-ppo", 0.2)):
         d = tmp_path / "eval" / folder
         d.mkdir(parents=True)
         (d / "summary.json").write_text(json.dumps({"count": 7, "overall": {k: v for k in keys}}))
     text, found = results_table(tmp_path)
     assert "| Log replay (human) | 95.0 | 95.0 |" in text and "| Constant velocity | 30.0 |" in text
-    assert "(7 scenes)" in text and set(found) == {"Log replay (human)", "Constant velocity"}
+    assert "| SB3 PPO (from scratch) | 20.0 |" in text  # a baseline trained into the run gets its row
+    assert "(7 scenes)" in text and set(found) == {"Log replay (human)", "Constant velocity", "SB3 PPO (from scratch)"}
 
 
 def test_unknown_step_is_rejected():
