@@ -50,7 +50,7 @@ import torch
 from coworld_rl.types import T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
-from coworld_rl.rewards.subcells import lane_bits_fast, subcell_table
+from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate, simulate_reference
 from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.X stays valid)
     COS_AHEAD, COS_BEHIND, CONTACT_WINDOW, STOPPED_EGO_SPEED, TTC_OFFSETS, TTC_STOPPED_SPEED, TTC_V2_LAST_STEP,
@@ -193,50 +193,71 @@ def ego_geometry(ctx: ScoringContext, st: dict[str, torch.Tensor], corners: bool
     return geo
 
 
-def _area_points(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+def _area_points(ctx: ScoringContext, geo: dict[str, torch.Tensor], scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The six points :func:`area_flags` looks up per state (corners FL, RL, RR, FR, centre, rear
-    axle), ``px, py (B, G S 6)``: the corners in :func:`~coworld_rl.rewards.geometry.box_corners`'
-    arithmetic (same values), straight into the flat layout without the corner stack and copies."""
-    b = geo["cx"].shape[0]
-    half_l, half_w = (ctx.length / 2)[:, None], (ctx.width / 2)[:, None]
-    zero = torch.zeros_like(half_l)
-    dl = torch.cat([half_l, -half_l, -half_l, half_l, zero, zero], 1)[:, None, None]     # (B, 1, 1, 6)
-    dw = torch.cat([half_w, half_w, -half_w, -half_w, zero, zero], 1)[:, None, None]
-    c, s = geo["cos"][..., None], geo["sin"][..., None]
-    px = (dl * c).add_(geo["cx"][..., None]).sub_(dw * s)    # (x + dl c) - dw s, as box_corners (a + b == b + a exactly)
-    py = (dl * s).add_(geo["cy"][..., None]).add_(dw * c)
-    px[..., 4], py[..., 4] = geo["cx"], geo["cy"]
-    px[..., 5], py[..., 5] = geo["rx"], geo["ry"]
-    return px.reshape(b, -1), py.reshape(b, -1)
+    axle) times ``scale`` (a power of two: exact), ``px, py (B, 6 G S)`` in point-major layout
+    (point k of every state is the contiguous block ``[:, k G S:(k + 1) G S]``): the corners in
+    :func:`~coworld_rl.rewards.geometry.box_corners`' arithmetic (same values, scaled), without
+    the corner stack and copies."""
+    b, g, s = geo["cx"].shape
+    half_l, half_w = (ctx.length * (scale / 2))[:, None], (ctx.width * (scale / 2))[:, None]
+    dl = torch.cat([half_l, -half_l, -half_l, half_l], 1)[:, :, None, None]          # (B, 4, 1, 1)
+    dw = torch.cat([half_w, half_w, -half_w, -half_w], 1)[:, :, None, None]
+    c, sn = geo["cos"][:, None], geo["sin"][:, None]                                   # (B, 1, G, S)
+    out = []
+    for centre, rear, u, v, sign in (("cx", "rx", c, sn, -1.0), ("cy", "ry", sn, c, 1.0)):
+        pts = torch.empty(b, 6, g, s, dtype=c.dtype, device=c.device)
+        torch.mul(dl, u, out=pts[:, :4]).add_(geo[centre][:, None] * scale)           # x + dl c (a + b == b + a exactly)
+        pts[:, :4].add_(dw * v, alpha=sign)                                            # - dw s (x) / + dw c (y), as box_corners
+        torch.mul(geo[centre], scale, out=pts[:, 4])
+        torch.mul(geo[rear], scale, out=pts[:, 5])
+        out.append(pts.reshape(b, -1))
+    return out[0], out[1]
 
 
-def _grid_bits(ctx: ScoringContext, name: str, px: torch.Tensor, py: torch.Tensor, fast: bool) -> torch.Tensor:
+def _grid_bits(ctx: ScoringContext, name: str, px: torch.Tensor, py: torch.Tensor, fast: bool,
+               scaled: bool = False) -> torch.Tensor:
     """Lane bitmasks ``(B, Q)`` of points ``(B, Q)`` on the context's grid ``name`` (``"lanes"`` or
-    ``"centerline_grid"``); ``fast``: through the sub-cell table (same values, built once per
-    context: worth it only when many candidates are scored, hence the fast path only)."""
+    ``"centerline_grid"``); ``fast``: through the flat fine table (or, where it does not apply,
+    the two-level sub-cell table; same values, built once per context: worth it only when many
+    candidates are scored, hence the fast path only). ``scaled``: the points are given times
+    :data:`~coworld_rl.rewards.subcells.SUB` (exact), as the fine lookup takes them."""
     grid = getattr(ctx, name)
     if not fast:
-        return lane_bits(grid, px, py)
+        return lane_bits(grid, px / SUB if scaled else px, py / SUB if scaled else py)
     key = ("subcells", name)
     if key not in ctx.extras:
-        ctx.extras[key] = subcell_table(grid)
-    return lane_bits_fast(grid, ctx.extras[key], px, py)
+        sub = subcell_table(grid)
+        ctx.extras[key] = (sub, fine_table(grid, sub))
+    sub, fine = ctx.extras[key]
+    if fine is not None:
+        return lane_bits_fine(grid, fine, px if scaled else px * SUB, py if scaled else py * SUB)
+    return lane_bits_fast(grid, sub, px / SUB if scaled else px, py / SUB if scaled else py)
 
 
 def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = False) -> dict[str, torch.Tensor]:
     """NAVSIM ``_calculate_ego_area`` per state (pdms_report §4.0), ``(B, G, S)`` bool each:
     ``non_drivable``, ``multiple_lanes``, ``oncoming`` (centre in no route lane), ``centre_junction``,
-    ``rear_junction``. ``fast``: lane sets through the sub-cell table (:mod:`~coworld_rl.rewards.subcells`)."""
+    ``rear_junction``. ``fast``: lane sets through the fine sub-cell table (:mod:`~coworld_rl.rewards.subcells`),
+    with the points built point-major and pre-scaled (:func:`_area_points`)."""
     b, g, s = geo["cx"].shape
-    if "corners" in geo:
+    n_lanes = ctx.lane_on_route.shape[1]
+    use_bits = "inside_bits" in ctx.lanes
+    state_major = "corners" in geo
+    if state_major:
         pts = torch.cat([geo["corners"], torch.stack([geo["cx"], geo["cy"]], -1)[..., None, :],
                          torch.stack([geo["rx"], geo["ry"]], -1)[..., None, :]], -2)  # (B, G, S, 6, 2)
         px, py = pts[..., 0].reshape(b, -1), pts[..., 1].reshape(b, -1)
-    else:
-        px, py = _area_points(ctx, geo)
-    n_lanes = ctx.lane_on_route.shape[1]
-    if "inside_bits" in ctx.lanes:  # lane sets as bitmasks: set algebra with integer ops
-        m = _grid_bits(ctx, "lanes", px, py, fast).reshape(b, g, s, 6)
+    else:  # point-major, pre-scaled for the fine lookup
+        px, py = _area_points(ctx, geo, SUB if use_bits else 1.0)
+
+    def per_point(x: torch.Tensor) -> torch.Tensor:  # (B, Q, ...) -> (B, G, S, 6, ...)
+        if state_major:
+            return x.reshape(b, g, s, 6, *x.shape[2:])
+        return x.reshape(b, 6, g, s, *x.shape[2:]).movedim(1, 3)
+
+    if use_bits:  # lane sets as bitmasks: set algebra with integer ops
+        m = per_point(_grid_bits(ctx, "lanes", px, py, fast, scaled=not state_major))
         shifts = torch.arange(n_lanes, device=m.device)
         route = (ctx.lane_on_route.long() << shifts).sum(-1)[:, None, None]
         junction = (ctx.lane_in_junction.long() << shifts).sum(-1)[:, None, None]
@@ -249,7 +270,7 @@ def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = F
             "centre_junction": (centre & junction) != 0,
             "rear_junction": (rear & junction) != 0,
         }
-    hits = _lane_hits(ctx.lanes, px, py, n_lanes).reshape(b, g, s, 6, n_lanes)
+    hits = per_point(_lane_hits(ctx.lanes, px, py, n_lanes))                     # (B, G, S, 6, L)
     corners = hits[..., :4, :]
     in_any = corners.any(-1)                                     # (B, G, S, 4)
     any_corner = corners.any(-2)                                 # (B, G, S, L)

@@ -138,3 +138,102 @@ def lane_bits_fast(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor], 
             first[1:] = key[1:] != key[:-1]       # a lane's segments are adjacent: one hit per lane
             out.index_add_(0, hard.index_select(0, pt[first]), torch.ones_like(lane[first]) << lane[first])
     return out.reshape(b, q)
+
+
+# ------------------------------------------------------------------------- the flat fine table
+FINE_MAX_ENTRIES = 1 << 26
+"""Largest fine table (sub-cells over all scenes of a context, 1-2 bytes each) :func:`fine_table`
+builds; larger grids keep the two-level lookup (:func:`lane_bits_fast`)."""
+
+
+def _border_empty(grid: dict[str, torch.Tensor]) -> bool:
+    """Whether every scene's outermost ring of cells is empty (no lane, no partial segment), so a
+    point clamped onto the ring gets the lane bits of a point outside the grid (none).
+    :func:`~coworld_rl.rewards.geometry.build_lane_grid` leaves such a ring by construction."""
+    counts, bits = grid["counts"].cpu().numpy(), grid["inside_bits"].cpu().numpy()
+    for off, nx, ny in zip(*(grid[k].cpu().numpy() for k in ("cell_offset", "nx", "ny"))):
+        cells = np.arange(nx * ny).reshape(nx, ny) + off
+        ring = np.concatenate([cells[0], cells[-1], cells[:, 0], cells[:, -1]])
+        if counts[ring].any() or bits[ring].any():
+            return False
+    return True
+
+
+def fine_table(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
+    """The sub-cell lane bits of *every* cell as one flat per-scene raster, for a single-gather
+    lookup (:func:`lane_bits_fine`), or None where it does not apply (over :data:`FINE_MAX_ENTRIES`
+    sub-cells, more than 32767 distinct lane sets, or a grid without an empty border ring).
+
+    Scene b's raster is ``(8 nx, 8 ny)`` sub-cells (x-major) from ``fine_offset[b]``; each entry
+    indexes ``palette`` (int64 lane bits; entry 0 is :data:`UNDECIDED`, the sub-cells a lane edge
+    may cross). Whole cells repeat their bits over their 64 sub-cells; a partly covered cell's
+    decided sub-cells hold the cell's whole-lane bits plus the sub-cell's (disjoint sets)."""
+    nx, ny, offsets = (grid[k].cpu().numpy() for k in ("nx", "ny", "cell_offset"))
+    if int((nx * ny).sum()) * SUB * SUB > FINE_MAX_ENTRIES or "inside_bits" not in grid or not _border_empty(grid):
+        return None
+    bits = grid["inside_bits"].cpu().numpy()
+    base = sub["sub_base"].cpu().numpy()
+    sub_bits = sub["sub_bits"].cpu().numpy().reshape(-1, SUB * SUB)
+    rasters, fine_off, total = [], [], 0
+    for off, x, y in zip(offsets, nx, ny):
+        cells = np.arange(x * y) + off
+        vals = np.repeat(bits[cells][:, None], SUB * SUB, 1)                   # (x y, SUB^2)
+        part = base[cells] >= 0
+        rows = sub_bits[base[cells][part] // (SUB * SUB)]
+        vals[part] = np.where(rows == UNDECIDED, UNDECIDED, rows | bits[cells][part][:, None])
+        rasters.append(vals.reshape(x, y, SUB, SUB).transpose(0, 2, 1, 3).reshape(-1))   # (SUB x, SUB y) x-major
+        fine_off.append(total)
+        total += len(rasters[-1])
+    values = np.concatenate(rasters)
+    palette, index = np.unique(values, return_inverse=True)
+    if palette[0] != UNDECIDED:                                                # entry 0 is UNDECIDED
+        palette, index = np.concatenate([[UNDECIDED], palette]), index + 1
+    if len(palette) > np.iinfo(np.int16).max:
+        return None
+    dev = grid["counts"].device
+    f64 = lambda v: torch.as_tensor(np.asarray(v, np.float64)[:, None], device=dev)  # noqa: E731  (B, 1) columns
+    origin = grid["origin"].cpu().numpy() * SUB
+    return {
+        "index": torch.as_tensor(index.astype(np.uint8 if len(palette) <= 255 else np.int16), device=dev),
+        "palette": torch.as_tensor(palette.astype(np.int64), device=dev),
+        "origin_x": f64(origin[:, 0]), "origin_y": f64(origin[:, 1]),
+        "zero": f64(np.zeros(len(nx))), "max_x": f64(nx * SUB - 1), "max_y": f64(ny * SUB - 1),
+        "fine_offset": f64(fine_off), "fine_ny": f64(ny * SUB),
+    }
+
+
+def lane_bits_fine(grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor], px: torch.Tensor,
+                   py: torch.Tensor) -> torch.Tensor:
+    """:func:`~coworld_rl.rewards.geometry.lane_bits` (same values) through the flat fine table
+    (:func:`fine_table`): points ``px, py (B, Q)`` float64 given **times** :data:`SUB` (an exact
+    rescaling: ``SUB px - SUB origin == SUB (px - origin)``) -> int64 bitmasks ``(B, Q)``.
+
+    Points off the grid are clamped onto its empty border ring (no lane), so the sub-cell index
+    is a handful of float64 ops and one gather; only the points in undecided sub-cells (~1.5%
+    on the test split) are tested exactly against their cell's segments."""
+    b, q = px.shape
+    fx = torch.sub(px, fine["origin_x"]).floor_().clamp_(fine["zero"], fine["max_x"])
+    fy = torch.sub(py, fine["origin_y"]).floor_().clamp_(fine["zero"], fine["max_y"])
+    pos = fy.add_(fine["fine_offset"]).addcmul_(fx, fine["fine_ny"]).reshape(-1)   # exact integers in float64
+    pos = pos.to(torch.int32 if fine["index"].numel() < 2**31 else torch.int64)
+    entry = fine["index"].index_select(0, pos)
+    out = fine["palette"].index_select(0, entry.to(torch.int32))
+    hard = torch.nonzero(entry == 0, as_tuple=True)[0]
+    if not hard.numel():
+        return out.reshape(b, q)
+    # undecided sub-cells: the cell's whole-lane bits plus the exact test of its partial segments
+    scene = torch.div(hard, q, rounding_mode="floor")
+    local = pos.index_select(0, hard).long() - fine["fine_offset"][:, 0].long().index_select(0, scene)
+    ny_f = fine["fine_ny"][:, 0].long().index_select(0, scene)
+    shift = int(math.log2(SUB))
+    cell = (torch.div(local, ny_f, rounding_mode="floor") >> shift) * grid["ny"].index_select(0, scene) \
+        + (torch.remainder(local, ny_f) >> shift) + grid["cell_offset"].index_select(0, scene)
+    out.index_copy_(0, hard, grid["inside_bits"].index_select(0, cell))
+    pt, lane = _boundary_hits(grid, cell, px.reshape(-1).index_select(0, hard)[None] / SUB,
+                              py.reshape(-1).index_select(0, hard)[None] / SUB)
+    if pt.numel():
+        key = pt * 64 + lane
+        first = torch.ones_like(key, dtype=torch.bool)
+        first[1:] = key[1:] != key[:-1]       # a lane's segments are adjacent: one hit per lane
+        out.index_add_(0, hard.index_select(0, pt[first]), torch.ones_like(lane[first]) << lane[first])
+    return out.reshape(b, q)

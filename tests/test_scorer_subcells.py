@@ -7,7 +7,7 @@ import torch
 
 from coworld_rl.rewards import ScoringContext, metric_cache
 from coworld_rl.rewards.geometry import lane_bits
-from coworld_rl.rewards.subcells import SUB, UNDECIDED, lane_bits_fast, subcell_table
+from coworld_rl.rewards.subcells import SUB, UNDECIDED, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
 from coworld_rl.testing import synthetic_scenes
 
 
@@ -34,3 +34,13 @@ def test_subcell_lookup_equals_exact_lookup():
         assert (sub["sub_bits"] != UNDECIDED).float().mean() > 0.5   # the table decides most sub-cells
         px, py = _points(ctx, 20000, seed=1)
         assert torch.equal(lane_bits(grid, px, py), lane_bits_fast(grid, sub, px, py)), name
+
+
+def test_fine_table_lookup_equals_exact_lookup():
+    ctx = ScoringContext.from_scenes(metric_cache(synthetic_scenes(4, seed=5, split="test")))
+    for name in ("lanes", "centerline_grid"):
+        grid = getattr(ctx, name)
+        fine = fine_table(grid, subcell_table(grid))
+        assert fine is not None, name
+        px, py = _points(ctx, 20000, seed=2)
+        assert torch.equal(lane_bits(grid, px, py), lane_bits_fine(grid, fine, px * SUB, py * SUB)), name
