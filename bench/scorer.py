@@ -174,6 +174,8 @@ def main(argv=None) -> int:
     p.add_argument("--groups", type=int, nargs="+", default=[4, 64, 256, 4096], help="candidates per scene (G)")
     p.add_argument("--threads", type=int, nargs="+", default=[2], help="torch threads (one table each)")
     p.add_argument("--device", default="cpu", help="scorer device (cpu, cuda)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes per fast call (FAST['workers']: the caller + workers - 1 spawned; default: FAST's)")
     p.add_argument("--loop-cap", type=int, default=1, help="candidates per scene the loop scores at each G (0: skip)")
     p.add_argument("--repeats", type=int, default=2, help="timed repeats of each batched path (best kept)")
     p.add_argument("--check-float32", type=int, default=0, metavar="G",
@@ -182,6 +184,10 @@ def main(argv=None) -> int:
                    help="instead: count sub-metrics that differ between the fast and the reference path on the whole test split")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads[0])
+    if args.workers is not None:
+        from coworld_rl.rewards import scorer as scorer_module
+
+        scorer_module.FAST["workers"] = args.workers
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("bench/scorer.py: --device cuda but torch sees no CUDA device")
     if args.check_float32:
@@ -202,6 +208,13 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     score(ctx, warm, fast=True)  # + the fast path's per-context tables (lane sub-cells)
     print(f"fast path's per-context tables (first fast call): {(time.perf_counter() - t0) * 1000:.0f} ms")
+    from coworld_rl.rewards.scorer import FAST
+
+    if FAST["workers"] > 1:  # start the worker processes and send them the context (and let them build its tables)
+        t0 = time.perf_counter()
+        score(ctx, torch.as_tensor(candidates(scenes, max(FAST["workers"], -(-FAST["min_parallel"] // len(scenes))))), fast=True)
+        print(f"fast path with {FAST['workers']} processes, first call (worker start, context transfer, their tables): "
+              f"{(time.perf_counter() - t0) * 1000:.0f} ms")
     for threads in args.threads:
         bench_table(args, scenes, ctx, threads)
     return 0

@@ -68,7 +68,7 @@ DDC_COMPLIANCE, DDC_VIOLATION = 2.0, 6.0
 LK_STEPS = 20
 CANDIDATE_CHUNK = 1024
 """Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
-FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1}
+FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1, "workers": 1, "min_parallel": 1024}
 """``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops; on the 2-core CPU
 1k-16k chunks timed the same) and the tracker / bicycle precision. A float32 simulation flipped no
 pass/fail sub-metric on the tiny test split (``bench/scorer.py --check-float32 4``) but was not
@@ -80,7 +80,12 @@ after; None keeps it). Most of the scorer's ops are on tensors of 10^3-10^5 elem
 second OpenMP thread adds more synchronisation than work: on the shared 2-core machine (load ~3
 from other jobs) the fast path at G = 256 ran 8.5k candidates/s on 1 thread and 0.6k on 2, whose
 spinning workers also burn the CPU time (``bench/scorer.py --threads 2 1``). To use more cores,
-score independent batches in separate processes. The fast path also looks lane sets up through a per-context sub-cell
+score independent batches in separate processes, or set ``workers``.
+
+``workers``: processes that share one fast call's candidates (:mod:`~coworld_rl.rewards.pool`:
+the caller plus ``workers - 1`` persistent spawned processes, same sub-metrics); 1 scores in the
+caller only. Calls with fewer than ``min_parallel`` candidates (B x G) or G < ``workers`` stay
+in the caller. The fast path also looks lane sets up through a per-context sub-cell
 table (:mod:`~coworld_rl.rewards.subcells`, built on the first fast call: ~85 ms a scene, so not
 for one-off scoring such as the metric cache) and builds the six area points per state directly
 (:func:`_area_points`); both give the same values as the default path.
@@ -471,7 +476,13 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
     if want != threads:
         torch.set_num_threads(want)
     try:
-        raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
+        n_procs = FAST["workers"] if fast and not reference else 1
+        if n_procs > 1 and traj.shape[1] >= n_procs and traj.shape[0] * traj.shape[1] >= FAST["min_parallel"]:
+            from coworld_rl.rewards.pool import parallel_raw
+
+            raw = parallel_raw(ctx, traj, previous_states, return_states, sim_dtype, n_procs, _chunked_raw)
+        else:
+            raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
     finally:
         if want != threads:
             torch.set_num_threads(threads)

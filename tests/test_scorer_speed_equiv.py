@@ -88,3 +88,32 @@ def test_fast_path_runs_on_fast_threads_and_restores_the_setting():
     finally:
         S._chunked_raw = real
         torch.set_num_threads(before)
+
+
+def test_worker_processes_give_the_same_scores():
+    """FAST["workers"] = 2 splits a fast call's candidates with a spawned process (coworld_rl.rewards.pool):
+    the same sub-metrics and states as one process, the context sent once, small calls kept local."""
+    from coworld_rl.rewards import pool
+
+    scenes = metric_cache(synthetic_scenes(3, seed=7, split="test"))
+    ctx = ScoringContext.from_scenes(scenes)
+    traj = _candidates(scenes, 40, seed=4)
+    prev = score(ctx, _candidates(scenes, 40, seed=5), fast=True, return_states=True).states
+    one = score(ctx, traj, fast=True, return_states=True, previous_states=prev)
+    saved = dict(S.FAST)
+    try:
+        S.FAST.update(workers=2, min_parallel=16)
+        for _ in range(2):  # the second call reuses the worker's cached context
+            two = score(ctx, traj, fast=True, return_states=True, previous_states=prev)
+            for k in one:
+                assert torch.equal(two[k], one[k]), k
+            for k in one.states:
+                assert torch.equal(two.states[k], one.states[k]), k
+        assert len(pool._pool) == 1 and list(pool._pool[0][2]) == [ctx.extras["_pool_token"]]
+        pool.shutdown()
+        S.FAST.update(min_parallel=10**9)   # below the threshold: scored in the caller, no worker started
+        assert torch.equal(score(ctx, traj, fast=True, previous_states=prev)["pdms"], one["pdms"]) and pool._pool is None
+    finally:
+        S.FAST.clear()
+        S.FAST.update(saved)
+        pool.shutdown()
