@@ -28,7 +28,12 @@ def phase_unwrap(h: torch.Tensor) -> torch.Tensor:
 
 
 def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
-    return ((x > lo) & (x < hi)).all(-1)
+    """``((x > lo) & (x < hi)).all(-1)`` through the extremes (the same values, NaN included:
+    it fails every comparison): two reductions instead of four full-size ops, one for a
+    symmetric range (``|x| < hi``)."""
+    if lo == -hi:
+        return x.abs().amax(-1) < hi
+    return (x.amin(-1) > lo) & (x.amax(-1) < hi)
 
 
 def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:

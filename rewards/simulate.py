@@ -172,6 +172,33 @@ def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.stack(z[::-1], 1) / dt
 
 
+def _fit_curvature_fused(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """:func:`fit_curvature_profile` (the same system and sweep) with fused ops: each step of the
+    Thomas sweep is ``add(alpha=)`` / ``addcmul`` into preallocated rows, ~40% fewer ops (same
+    values up to rounding). Returns the profile time-major, ``(S-1, M)``."""
+    dh = _wrap_(torch.diff(ref[..., 2], dim=1))
+    n = dh.shape[1]
+    dt = DT_SIM
+    q = CURVATURE_RATE_PENALTY / dt**4
+    vt = v.T.contiguous()                                                       # (n, M): one row per unknown
+    diag = torch.mul(vt, vt).add_(2 * q)
+    diag[0] = vt[0] * vt[0] + q + INITIAL_CURVATURE_PENALTY / dt**2
+    diag[-1] = vt[-1] * vt[-1] + q
+    rhs = torch.mul(vt, dh.T)
+    off = -q  # constant sub/super diagonal
+    cp, dp = torch.empty_like(diag), torch.empty_like(diag)
+    torch.div(off, diag[0], out=cp[0])
+    torch.div(rhs[0], diag[0], out=dp[0])
+    for i in range(1, n):  # forward sweep: m = diag - off cp, cp = off / m, dp = (rhs - off dp) / m
+        m = torch.add(diag[i], cp[i - 1], alpha=-off)
+        torch.div(off, m, out=cp[i])
+        torch.add(rhs[i], dp[i - 1], alpha=-off, out=dp[i]).div_(m)
+    z = dp  # back substitution in place: z_i = dp_i - cp_i z_{i+1}
+    for i in range(n - 2, -1, -1):
+        z[i].addcmul_(cp[i], z[i + 1], value=-1.0)
+    return z.div_(dt)
+
+
 def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
     steps = np.arange(n)
     ref_idx = np.minimum(steps + horizon, n - 1)
@@ -309,6 +336,14 @@ def _wrap_(a: torch.Tensor) -> torch.Tensor:
     return a.add_(turns, alpha=-2 * math.pi)
 
 
+def _wrap_round_(a: torch.Tensor, scratch: torch.Tensor) -> torch.Tensor:
+    """In-place wrap ``a - 2 pi round(a / 2 pi)`` into ``[-pi, pi]`` using ``scratch`` (same shape):
+    three ops and no allocation (:func:`_wrap_`'s value except at exactly +-pi, where it may
+    return +pi; the loop's heading errors never sit there)."""
+    torch.mul(a, 1.0 / (2 * math.pi), out=scratch).round_()
+    return a.add_(scratch, alpha=-2 * math.pi)
+
+
 def _longitudinal(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """The longitudinal half of the closed loop, which never reads the lateral state.
 
@@ -347,10 +382,10 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     n = ref.shape[1] - 1
     L = wheelbase
     v_prof = fit_velocity_profile(ref)
-    k_prof = fit_curvature_profile(ref, v_prof)
+    k_rows = _fit_curvature_fused(ref, v_prof)                                   # (n, M)
     ref_idx, window = _window_index(n)
     kfeat = (torch.as_tensor(_window_feature_matrix_np(n), dtype=ref.dtype, device=ref.device)
-             @ k_prof.T.contiguous()).reshape(5, n, -1)                              # (5, n, M)
+             @ k_rows).reshape(5, n, -1)                                          # (5, n, M)
     v_ref = v_prof[:, ref_idx].T                                                  # (n, M)
     v, a_cmd, stop, v_next, acc_next = _longitudinal(v_ref, init["vx"], init["ax"])
     # --- per-step coefficients of lateral_command (same polynomials, all steps at once) ---
@@ -374,32 +409,31 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     lat_off = (lat_const + ry * r_cos - rx * r_sin).neg_()                        # e_lat = y cos - x sin - (ry cos - rx sin)
     neg_sin = r_sin.neg()
     v_dt, yaw_dt = v * dt, v * dt / L
-    rows = [t.unbind(0) for t in (rh, lat_off, r_cos, neg_sin, a_sum, steer_gain, steer_head, head_const, k_lat, k_head, v_dt, yaw_dt)]
-    # --- the lateral closed loop ---
-    x, y, h, steer = init["x"], init["y"], init["heading"], init["steering"]
-    xs, ys, hs, steers, upds = [x], [y], [h], [steer], []
-    for rh_i, off_i, cos_i, nsin_i, asum_i, sg_i, sh_i, hc_i, kl_i, kh_i, vdt_i, ydt_i in zip(*rows):
-        e_head = _wrap_(h - rh_i)
-        lat0 = torch.addcmul(off_i, y, cos_i).addcmul_(x, nsin_i).addcmul_(e_head, asum_i).addcmul_(steer, sg_i)
-        head_err = _wrap_(torch.addcmul(e_head, steer, sh_i).sub_(hc_i))
-        upd = torch.addcmul(steer, kl_i, lat0).addcmul_(kh_i, head_err)
-        x = torch.addcmul(x, vdt_i, torch.cos(h))
-        y = torch.addcmul(y, vdt_i, torch.sin(h))
-        h = _wrap_(torch.addcmul(h, ydt_i, torch.tan(steer)))
-        steer = upd.clamp(-MAX_STEERING, MAX_STEERING)
-        xs.append(x), ys.append(y), hs.append(h), steers.append(steer), upds.append(upd)
-    # assemble time-major (S, M) rows (contiguous writes), then one transpose to (M, S) per key:
-    # stacking 41 (M,) columns along dim 1 costs several times more on CPU
-    buf = torch.empty(len(STATE_KEYS), n + 1, x.shape[0], dtype=x.dtype, device=x.device)
+    # --- the lateral closed loop, written straight into the time-major (S, M) state rows ---
+    m = rh.shape[1]
+    buf = torch.empty(len(STATE_KEYS), n + 1, m, dtype=rh.dtype, device=rh.device)
     row = dict(zip(STATE_KEYS, buf.unbind(0)))
-    for key, steps in (("x", xs), ("y", ys), ("heading", hs), ("steering", steers)):
-        torch.stack(steps, out=row[key])
+    xs, ys, hs, steers, upds = row["x"], row["y"], row["heading"], row["steering"], row["steering_rate"]
+    for key in ("x", "y", "heading", "steering"):
+        row[key][0] = init[key]
+    e_head, lat0, head_err, trig, turns = (torch.empty(m, dtype=rh.dtype, device=rh.device) for _ in range(5))
+    for i in range(n):
+        x, y, h, steer = xs[i], ys[i], hs[i], steers[i]
+        _wrap_round_(torch.sub(h, rh[i], out=e_head), turns)
+        torch.addcmul(lat_off[i], y, r_cos[i], out=lat0).addcmul_(x, neg_sin[i]).addcmul_(e_head, a_sum[i]).addcmul_(steer, steer_gain[i])
+        _wrap_round_(torch.addcmul(e_head, steer, steer_head[i], out=head_err).sub_(head_const[i]), turns)
+        upd = torch.addcmul(steer, k_lat[i], lat0, out=upds[i + 1]).addcmul_(k_head[i], head_err)
+        torch.addcmul(x, v_dt[i], torch.cos(h, out=trig), out=xs[i + 1])
+        torch.addcmul(y, v_dt[i], torch.sin(h, out=trig), out=ys[i + 1])
+        torch.addcmul(h, yaw_dt[i], torch.tan(steer, out=trig), out=hs[i + 1])   # wrapped once, after the loop
+        torch.clamp(upd, -MAX_STEERING, MAX_STEERING, out=steers[i + 1])
+    _wrap_(hs[1:])
     for key, first, rest in (("vx", init["vx"], v_next), ("ax", init["ax"], acc_next)):
         row[key][0], row[key][1:] = first, rest
     row["vy"].zero_()[0] = init["vy"]   # the initial row keeps the given state (as the reference)
     row["ay"].zero_()[0] = init["ay"]
-    row["steering_rate"][0] = init["steering_rate"]
-    torch.stack(upds, out=row["steering_rate"][1:]).sub_(row["steering"][:-1]).div_(dt)
+    upds[0] = init["steering_rate"]
+    upds[1:].sub_(steers[:-1]).div_(dt)
     row["yaw_rate"][0] = init["yaw_rate"]
     torch.mul(v_next, torch.tan(row["steering"][1:]), out=row["yaw_rate"][1:]).div_(L)
     row["yaw_acc"][0] = init["yaw_acc"]
