@@ -172,29 +172,27 @@ def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.stack(z[::-1], 1) / dt
 
 
-def _fit_curvature_fused(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """:func:`fit_curvature_profile` (the same system and sweep) with fused ops: each step of the
-    Thomas sweep is ``add(alpha=)`` / ``addcmul`` into preallocated rows, ~40% fewer ops (same
-    values up to rounding). Returns the profile time-major, ``(S-1, M)``."""
-    dh = _wrap_(torch.diff(ref[..., 2], dim=1))
-    n = dh.shape[1]
+def _fit_curvature_fused(dh: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """:func:`fit_curvature_profile` (the same system and sweep) time-major and with fused ops:
+    ``dh, v (S-1, M)`` heading steps and velocity profile -> curvature profile ``(S-1, M)``. Each
+    step of the Thomas sweep is one ``add(alpha=)`` / ``addcmul`` into preallocated rows, ~40%
+    fewer ops (same values up to rounding)."""
     dt = DT_SIM
     q = CURVATURE_RATE_PENALTY / dt**4
-    vt = v.T.contiguous()                                                       # (n, M): one row per unknown
-    diag = torch.mul(vt, vt).add_(2 * q)
-    diag[0] = vt[0] * vt[0] + q + INITIAL_CURVATURE_PENALTY / dt**2
-    diag[-1] = vt[-1] * vt[-1] + q
-    rhs = torch.mul(vt, dh.T)
+    diag = torch.mul(v, v).add_(2 * q)
+    diag[0] = v[0] * v[0] + q + INITIAL_CURVATURE_PENALTY / dt**2
+    diag[-1] = v[-1] * v[-1] + q
+    rhs = torch.mul(v, dh)
     off = -q  # constant sub/super diagonal
     cp, dp = torch.empty_like(diag), torch.empty_like(diag)
     torch.div(off, diag[0], out=cp[0])
     torch.div(rhs[0], diag[0], out=dp[0])
-    for i in range(1, n):  # forward sweep: m = diag - off cp, cp = off / m, dp = (rhs - off dp) / m
+    for i in range(1, len(v)):  # forward sweep: m = diag - off cp, cp = off / m, dp = (rhs - off dp) / m
         m = torch.add(diag[i], cp[i - 1], alpha=-off)
         torch.div(off, m, out=cp[i])
         torch.add(rhs[i], dp[i - 1], alpha=-off, out=dp[i]).div_(m)
     z = dp  # back substitution in place: z_i = dp_i - cp_i z_{i+1}
-    for i in range(n - 2, -1, -1):
+    for i in range(len(v) - 2, -1, -1):
         z[i].addcmul_(cp[i], z[i + 1], value=-1.0)
     return z.div_(dt)
 
@@ -344,6 +342,68 @@ def _wrap_round_(a: torch.Tensor, scratch: torch.Tensor) -> torch.Tensor:
     return a.add_(scratch, alpha=-2 * math.pi)
 
 
+STOP_MARGIN = 1e-9
+"""m/s: candidates whose linear-recursion speed comes this close to :data:`STOPPING_VELOCITY`
+(where the reference speed is that low too) take the step loop (the rounding is ~1e-14)."""
+
+
+@lru_cache(maxsize=None)
+def _longitudinal_matrix_np(n: int = S_STATES - 1) -> np.ndarray:
+    """``(2n, n + 2)``: ``[v_1..v_n, acc_1..acc_n] = P [v_0, acc_0, v_ref_0..v_ref_{n-1}]`` for
+    the longitudinal loop without its stopping branch (a linear recursion), built by running
+    :func:`_longitudinal`'s update on the unit inputs."""
+    dt = DT_SIM
+    b_long = HORIZON * dt
+    gain = (b_long * Q_LONG) / (b_long * Q_LONG * b_long + R_LONG)
+    c_acc = dt / (dt + ACCEL_TIME_CONSTANT)
+    unit = np.eye(n + 2)
+    v, acc, v_ref = unit[0], unit[1], unit[2:]
+    vs, accs = [], []
+    for i in range(n):
+        acc = acc + c_acc * (-gain * (v - v_ref[i]) - acc)
+        v = v + dt * acc
+        vs.append(v), accs.append(acc)
+    return np.stack(vs + accs)
+
+
+def _longitudinal_fast(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """:func:`_longitudinal` (same outputs up to rounding): one matrix product for the candidates
+    that never take the stopping branch (reference speed and speed both at most
+    :data:`STOPPING_VELOCITY`), the step loop only for the others."""
+    n = v_ref.shape[0]
+    p = torch.as_tensor(_longitudinal_matrix_np(n), dtype=v_ref.dtype, device=v_ref.device)
+    out = p[:, :2] @ torch.stack([v0, acc0]) + p[:, 2:] @ v_ref                  # (2n, M)
+    v_next, acc_next = out[:n], out[n:]
+    v = torch.cat([v0[None], v_next[:-1]])
+    b_long = HORIZON * DT_SIM
+    a_cmd = (v - v_ref).mul_(-(b_long * Q_LONG) / (b_long * Q_LONG * b_long + R_LONG))
+    stop = torch.zeros_like(v_ref, dtype=torch.bool)
+    # until its first stop the loop is this linear recursion (up to rounding, << the margin): a
+    # candidate can stop only where both speeds come within the margin of the threshold
+    near = (v_ref <= STOPPING_VELOCITY) & (v <= STOPPING_VELOCITY + STOP_MARGIN)
+    slow = torch.nonzero(near.any(0), as_tuple=True)[0]
+    if slow.numel():
+        for full, part in zip((v, a_cmd, stop, v_next, acc_next),
+                              _longitudinal(v_ref[:, slow], v0[slow], acc0[slow])):
+            full[:, slow] = part
+    return v, a_cmd, stop, v_next, acc_next
+
+
+@lru_cache(maxsize=None)
+def _velocity_rows_np(n: int = S_STATES - 1) -> np.ndarray:
+    """``(2n, n)``: the velocity profile ``v_0..v_{n-1}`` (rows ``:n``) and the tracker's reference
+    speeds ``v[ref_idx]`` (rows ``n:``) from the projected displacements ``p``, i.e.
+    :func:`fit_velocity_profile`'s solve and cumulative sum folded into one matrix."""
+    w = velocity_fit_matrix_np(n)
+    cum = np.zeros((n, n))
+    cum[:, 0] = 1.0
+    for j in range(1, n):
+        cum[j, 1:j + 1] = DT_SIM
+    prof = cum @ w
+    ref_idx, _ = _window_index(n)
+    return np.concatenate([prof, prof[ref_idx]])
+
+
 def _longitudinal(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """The longitudinal half of the closed loop, which never reads the lateral state.
 
@@ -381,13 +441,17 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     dt, n_hor = DT_SIM, HORIZON
     n = ref.shape[1] - 1
     L = wheelbase
-    v_prof = fit_velocity_profile(ref)
-    k_rows = _fit_curvature_fused(ref, v_prof)                                   # (n, M)
-    ref_idx, window = _window_index(n)
+    # time-major from here on: (steps, M) rows are contiguous, no per-fit transposes
+    rx_all, ry_all, rh_all = ref.permute(2, 1, 0).contiguous()                   # (S, M) each
+    rx, ry, rh = rx_all[:n], ry_all[:n], rh_all[:n]
+    r_sin, r_cos = torch.sin(rh), torch.cos(rh)
+    p = torch.diff(rx_all, dim=0).mul_(r_cos).addcmul_(torch.diff(ry_all, dim=0), r_sin)   # displacement along the heading
+    vv = torch.as_tensor(_velocity_rows_np(n), dtype=ref.dtype, device=ref.device) @ p
+    v_prof, v_ref = vv[:n], vv[n:]                                                # (n, M) each
+    k_rows = _fit_curvature_fused(_wrap_(torch.diff(rh_all, dim=0)), v_prof)      # (n, M)
     kfeat = (torch.as_tensor(_window_feature_matrix_np(n), dtype=ref.dtype, device=ref.device)
              @ k_rows).reshape(5, n, -1)                                          # (5, n, M)
-    v_ref = v_prof[:, ref_idx].T                                                  # (n, M)
-    v, a_cmd, stop, v_next, acc_next = _longitudinal(v_ref, init["vx"], init["ax"])
+    v, a_cmd, stop, v_next, acc_next = _longitudinal_fast(v_ref, init["vx"], init["ax"])
     # --- per-step coefficients of lateral_command (same polynomials, all steps at once) ---
     _, c = _lateral_coefficients()
     k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(0)
@@ -404,8 +468,6 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     k_lat = torch.where(stop, 0.0, -c_steer * q1 * lat_u / den)                   # stop: zero steering-rate command
     k_head = torch.where(stop, 0.0, -c_steer * q2 * head_u / den)
     steer_gain, steer_head = dt / L * vt_sum, a_sum / L
-    rx, ry, rh = ref[:, :n].permute(2, 1, 0).contiguous()                        # (n, M) each: rows are contiguous
-    r_sin, r_cos = torch.sin(rh), torch.cos(rh)
     lat_off = (lat_const + ry * r_cos - rx * r_sin).neg_()                        # e_lat = y cos - x sin - (ry cos - rx sin)
     neg_sin = r_sin.neg()
     v_dt, yaw_dt = v * dt, v * dt / L
