@@ -137,15 +137,39 @@ def _agent_window_bounds(ctx: ScoringContext, s: int, ws: int) -> torch.Tensor:
 
 
 def _ego_projection_tables(geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ego box centres at every state t projected k * 0.1 s ahead (k in :data:`TTC_OFFSETS`), in
-    the float32 arithmetic of :func:`_contacts`: ``x, y (B G S, 4)`` (one row per state), and the
-    heading's ``cos, sin (B G S,)`` in float32."""
+    """Ego box centres at every state t projected k * 0.1 s ahead (k in :data:`TTC_OFFSETS`) in
+    float32: ``x, y (B G S, 4)`` (one row per state), and the heading's ``cos, sin (B G S,)``
+    (conservative filters only: the 1 cm margins cover the float32 rounding)."""
     f32 = torch.float32
     delta = (torch.tensor(TTC_OFFSETS, device=geo["cx"].device, dtype=torch.float64) * DT).to(f32)
-    shift = geo["speed"].to(f32).reshape(-1, 1) * delta
-    cos, sin = geo["cos"].to(f32).reshape(-1), geo["sin"].to(f32).reshape(-1)
-    return (geo["cx"].to(f32).reshape(-1, 1) + shift * cos[:, None], geo["cy"].to(f32).reshape(-1, 1) + shift * sin[:, None],
-            cos, sin)
+    cx, cy, speed, cos, sin = (geo[k].reshape(-1).to(f32) for k in ("cx", "cy", "speed", "cos", "sin"))
+    shift = speed[:, None] * delta
+    return torch.addcmul(cx[:, None], shift, cos[:, None]), torch.addcmul(cy[:, None], shift, sin[:, None]), cos, sin
+
+
+def _window_extremes(x: torch.Tensor, ws: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x (..., S)`` -> min and max over each window of ``ws`` states, ``(..., W)`` each (the
+    last window holds the remaining states; the same windows as :func:`_window_reduce`'s)."""
+    s = x.shape[-1]
+    full = s // ws
+    lo, hi = torch.aminmax(x[..., :full * ws].reshape(*x.shape[:-1], full, ws), dim=-1)
+    if full * ws < s:
+        t_lo, t_hi = torch.aminmax(x[..., full * ws:], dim=-1, keepdim=True)
+        lo, hi = torch.cat([lo, t_lo], -1), torch.cat([hi, t_hi], -1)
+    return lo, hi
+
+
+def _ego_window_bounds(ctx: ScoringContext, geo: dict[str, torch.Tensor], ws: int) -> torch.Tensor:
+    """The ego's bounding box (centre and its 0.9 s projection, +- bounding radius + margin) over
+    each window, ``(4, B, G, W)`` float64 (x0, x1, y0, y1)."""
+    reach = TTC_OFFSETS[-1] * DT * geo["speed"]
+    r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[:, None, None] + WINDOW_MARGIN
+    out = []
+    for c, u in (("cx", "cos"), ("cy", "sin")):
+        lo, hi = _window_extremes(geo[c], ws)
+        p_lo, p_hi = _window_extremes(torch.addcmul(geo[c], reach, geo[u]), ws)
+        out += [torch.minimum(lo, p_lo).sub_(r_e), torch.maximum(hi, p_hi).add_(r_e)]
+    return torch.stack(out)
 
 
 def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> tuple[torch.Tensor, ...]:
@@ -153,50 +177,49 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
 
     For each candidate/agent pair and window of :data:`CONTACT_WINDOW` states, the ego's box
     centres (and their 0.9 s projections) and the agent's frames get a bounding box; only the
-    overlapping (pair, window) cells go to the per-state circle test and then to the exact SAT,
-    in the same float32 / float64 arithmetic as :func:`_contacts`, so the contacts are equal.
-    Returns ``(tb, tg, tn, contact (P', S, 4))`` for the P' pairs that touch at least once (the
-    others never count for NC or TTC)."""
+    states of overlapping (pair, window) cells go to the per-state bounding-circle test (float32,
+    1 cm margin), the (state, offset) cells that pass it to the test of the agent's circle
+    against the ego box's own axes, and those to the exact float64 SAT of :func:`_contacts`.
+    Every filter only ever keeps extra cells, so the contacts are equal. Returns ``(tb, tg, tn,
+    contact (P', S, 4))`` for the P' pairs that touch at least once (the others never count for
+    NC or TTC)."""
     b, g, s = geo["cx"].shape
     dev = geo["cx"].device
-    ws = CONTACT_WINDOW
-    reach = TTC_OFFSETS[-1] * DT * geo["speed"]
-    r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[:, None, None] + WINDOW_MARGIN
-    ego = []
-    for c, u in (("cx", "cos"), ("cy", "sin")):
-        both = torch.stack([geo[c], geo[c] + reach * geo[u]], -1)                          # (B, G, S, 2)
-        ego += [_window_reduce(both, s, ws, "min") - r_e, _window_reduce(both, s, ws, "max") + r_e]
-    e = torch.stack(ego)[:, tb, tg]                                                         # (4, P, W)
-    a = _agent_window_bounds(ctx, s, ws)[:, tb, tn]
-    ip, iw = ((e[0] <= a[1]) & (a[0] <= e[1]) & (e[2] <= a[3]) & (a[2] <= e[3])).nonzero(as_tuple=True)
+    ws, n_k = CONTACT_WINDOW, len(TTC_OFFSETS)
+    n_ag = ctx.agents.shape[2]
+    e = _ego_window_bounds(ctx, geo, ws).flatten(1, 2).index_select(1, tb * g + tg)          # (4, P, W)
+    a = _agent_window_bounds(ctx, s, ws).flatten(1, 2).index_select(1, tb * n_ag + tn)
+    overlap = (e[0] <= a[1]) & (a[0] <= e[1]) & (e[2] <= a[3]) & (a[2] <= e[3])       # (P, W)
+    # the states of the overlapping windows (those past the last state left out): (pair, state) rows
+    states = torch.arange(overlap.shape[1] * ws, device=dev).reshape(-1, ws) < s      # (W, ws)
+    ip, t = (overlap[..., None] & states).reshape(len(tb), -1).nonzero(as_tuple=True)
     empty = torch.zeros(0, dtype=torch.int64, device=dev)
     if not ip.numel():
-        return empty, empty, empty, torch.zeros(0, s, len(TTC_OFFSETS), dtype=torch.bool, device=dev)
-    n_ag = ctx.agents.shape[2]
-    t = (iw[:, None] * ws + torch.arange(ws, device=dev)).reshape(-1)                   # (Q ws,)
-    t_ok = t < s
-    tc = t.clamp(max=s - 1)
-    qb = tb[ip].repeat_interleave(ws)
-    ego_rows = (qb * g + tg[ip].repeat_interleave(ws)) * s + tc
-    agent_rows = (qb * n_ag + tn[ip].repeat_interleave(ws)) * s + tc
+        return empty, empty, empty, torch.zeros(0, s, n_k, dtype=torch.bool, device=dev)
+    qb = tb.index_select(0, ip)
+    ego_rows = (qb * g + tg.index_select(0, ip)) * s + t
+    agent_rows = (qb * n_ag + tn.index_select(0, ip)) * s + t
     ex, ey, e_cos, e_sin = _ego_projection_tables(geo)
-    ex, ey = ex.index_select(0, ego_rows), ey.index_select(0, ego_rows)                  # (Q ws, 4) float32
-    e_cos, e_sin = e_cos.index_select(0, ego_rows)[:, None], e_sin.index_select(0, ego_rows)[:, None]
-    agx, agy, r_a = (v.view(-1, len(TTC_OFFSETS)).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
+    agx, agy, r_a = (v.view(-1, n_k).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
     size = torch.stack([ctx.length, ctx.width, 0.5 * torch.hypot(ctx.length, ctx.width)], -1).to(torch.float32)
-    half_l, half_w, r_c = (0.5 * size[:, :2]).index_select(0, qb).unbind(-1) + (size[:, 2].index_select(0, qb),)
-    dx, dy = agx.sub_(ex), agy.sub_(ey)
+    r_c = size[:, 2].index_select(0, qb)
+    dx, dy = agx.sub_(ex.index_select(0, ego_rows)), agy.sub_(ey.index_select(0, ego_rows))   # (R, 4) float32
     r_a.add_(0.01)
-    # necessary for the SAT to pass (1 cm margin over float32 rounding): bounding circles
-    # apart, or the agent's bounding circle past the ego box along the ego's own axes
-    near = (dx * dx).addcmul_(dy, dy) <= (r_c[:, None] + r_a).square_()
-    near &= t_ok[:, None]
-    near &= (dx * e_cos).addcmul_(dy, e_sin).abs_() <= half_l[:, None] + r_a
-    near &= (dy * e_cos).addcmul_(dx, e_sin, value=-1.0).abs_() <= half_w[:, None] + r_a
-    iq, ik = near.nonzero(as_tuple=True)
-    pp, st = ip[iq // ws], t[iq]
+    # necessary for the SAT to pass (1 cm margin over float32 rounding): bounding circles apart ...
+    iq, ik = ((dx * dx).addcmul_(dy, dy) <= (r_a + r_c[:, None]).square_()).nonzero(as_tuple=True)
+    # ... or, for the few (state, offset) cells left, the agent's circle past the ego box along its axes
+    cell = iq * n_k + ik
+    cdx, cdy, cr = dx.view(-1).index_select(0, cell), dy.view(-1).index_select(0, cell), r_a.view(-1).index_select(0, cell)
+    rows_q = ego_rows.index_select(0, iq)
+    c_cos, c_sin = e_cos.index_select(0, rows_q), e_sin.index_select(0, rows_q)
+    half_l, half_w = (0.5 * size[:, :2]).index_select(0, qb.index_select(0, iq)).unbind(-1)
+    near = (cdx * c_cos).addcmul_(cdy, c_sin).abs_() <= half_l + cr
+    near &= (cdy * c_cos).addcmul_(cdx, c_sin, value=-1.0).abs_() <= half_w + cr
+    keep = near.nonzero(as_tuple=True)[0]
+    iq, ik = iq.index_select(0, keep), ik.index_select(0, keep)
+    pp, st = ip.index_select(0, iq), t.index_select(0, iq)
     bb = tb[pp]
-    rows = ((bb * g + tg[pp]) * s + st)
+    rows = rows_q.index_select(0, keep)
     cx, cy, hh, sp, cs, sn = torch.stack([geo[k].reshape(-1) for k in ("cx", "cy", "h", "speed", "cos", "sin")]
                                          ).index_select(1, rows).unbind(0)
     delta = torch.tensor(TTC_OFFSETS, device=dev, dtype=torch.float64) * DT
@@ -206,11 +229,11 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     hit = boxes_intersect(cx + sh * cs, cy + sh * sn, hh, ctx.length[bb], ctx.width[bb],
                           ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4])
     # the contact table only for the pairs that touch (few): pair index -> row of the table
-    pair = ip[iq[hit] // ws]
-    keep, row = torch.unique(pair, sorted=True, return_inverse=True)
-    contact = torch.zeros(len(keep), s, len(TTC_OFFSETS), dtype=torch.bool, device=dev)
+    pair = pp[hit]
+    kept, row = torch.unique(pair, sorted=True, return_inverse=True)
+    contact = torch.zeros(len(kept), s, n_k, dtype=torch.bool, device=dev)
     contact[row, st[hit], ik[hit]] = True
-    return tb[keep], tg[keep], tn[keep], contact
+    return tb[kept], tg[kept], tn[kept], contact
 
 
 def _first_true(mask: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
