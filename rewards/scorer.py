@@ -51,7 +51,7 @@ from coworld_rl.types import T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
 from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
-from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate, simulate_reference
+from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate, simulate_reference, simulate_rows
 from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.X stays valid)
     COS_AHEAD, COS_BEHIND, CONTACT_WINDOW, STOPPED_EGO_SPEED, TTC_OFFSETS, TTC_STOPPED_SPEED, TTC_V2_LAST_STEP,
     WINDOW_MARGIN, _contacts, _windowed_contacts, candidate_agent_pairs, collision_metrics)
@@ -170,12 +170,15 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dt
     traj = traj.to(dtype)
     rep = lambda x: x[:, None].expand(b, g).reshape(-1).to(dtype)  # noqa: E731
     offset = rep(ctx.length / 2)
-    ref = reference_poses(traj.reshape(b * g, T_PLAN, 3), offset)
     zero = torch.zeros_like(offset)
     init = {key: zero for key in STATE_KEYS}
     init.update(x=-offset, vx=rep(ctx.v0), ax=rep(ctx.ax0), ay=rep(ctx.ay0), steering=rep(ctx.steering0),
                 yaw_rate=rep(ctx.yaw_rate0))
-    states = (simulate_reference if reference else simulate)(ref, init, rep(ctx.length))
+    plan = traj.reshape(b * g, T_PLAN, 3)
+    if reference:
+        states = simulate_reference(reference_poses(plan, offset), init, rep(ctx.length))
+    else:  # the fused simulation runs time-major from the reference poses on
+        states = simulate_rows(reference_rows(plan, offset), init, rep(ctx.length))
     return {k: v.reshape(b, g, -1).to(torch.float64) for k, v in states.items()}
 
 

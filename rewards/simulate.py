@@ -113,6 +113,24 @@ def reference_poses(plan: torch.Tensor, rear_offset: torch.Tensor) -> torch.Tens
     return torch.cat([xy, h[..., None]], -1)
 
 
+def reference_rows(plan: torch.Tensor, rear_offset: torch.Tensor) -> torch.Tensor:
+    """:func:`reference_poses` time-major for the fused simulation: ``(3, S, M)`` rows of rear-axle
+    x, y and heading (same values up to rounding: the wraps use :func:`_wrap_`)."""
+    m = plan.shape[0]
+    poses = torch.cat([torch.zeros(m, 1, 3, dtype=plan.dtype, device=plan.device), plan], 1).permute(2, 1, 0)  # (3, T+1, M)
+    c, s = torch.cos(poses[2]), torch.sin(poses[2])
+    x, y = torch.addcmul(poses[0], rear_offset, c, value=-1.0), torch.addcmul(poses[1], rear_offset, s, value=-1.0)
+    d = torch.diff(poses[2], dim=0)                                              # np.unwrap along time
+    dd = _wrap_(d.clone())
+    dd = torch.where((dd == -math.pi) & (d > 0), math.pi, dd)
+    corr = torch.where(d.abs() < math.pi, 0.0, dd - d)
+    heading = torch.cat([poses[2][:1], torch.cumsum(d + corr, 0).add_(poses[2][:1])])
+    w = torch.as_tensor(interpolation_matrix_np(), dtype=plan.dtype, device=plan.device)
+    out = w @ torch.stack([x, y, heading])                                       # (3, S, M)
+    _wrap_(out[2])
+    return out
+
+
 @lru_cache(maxsize=None)
 def _integration_matrix_np(n: int = S_STATES - 1, dt: float = DT_SIM) -> np.ndarray:
     """``L (n, n)``: row j = ``[dt, dt^2 (j ones), 0...]`` (NAVSIM's fit design, unit headings)."""
@@ -438,11 +456,18 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     the values agree to rounding (~1e-12 m; the tests and ``bench/scorer.py`` check that no
     sub-metric changes).
     """
+    return simulate_rows(ref.permute(2, 1, 0).contiguous(), init, wheelbase)
+
+
+def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
+    """:func:`simulate` on time-major reference rows ``(3, S, M)`` (x, y, heading; as
+    :func:`reference_rows` returns them)."""
     dt, n_hor = DT_SIM, HORIZON
-    n = ref.shape[1] - 1
+    n = ref_rows.shape[1] - 1
     L = wheelbase
-    # time-major from here on: (steps, M) rows are contiguous, no per-fit transposes
-    rx_all, ry_all, rh_all = ref.permute(2, 1, 0).contiguous()                   # (S, M) each
+    ref = ref_rows
+    # time-major throughout: (steps, M) rows are contiguous, no per-fit transposes
+    rx_all, ry_all, rh_all = ref_rows.unbind(0)                                  # (S, M) each
     rx, ry, rh = rx_all[:n], ry_all[:n], rh_all[:n]
     r_sin, r_cos = torch.sin(rh), torch.cos(rh)
     p = torch.diff(rx_all, dim=0).mul_(r_cos).addcmul_(torch.diff(ry_all, dim=0), r_sin)   # displacement along the heading

@@ -117,3 +117,11 @@ def test_worker_processes_give_the_same_scores():
         S.FAST.clear()
         S.FAST.update(saved)
         pool.shutdown()
+
+
+def test_reference_rows_equal_reference_poses():
+    rng = np.random.default_rng(5)
+    plan = torch.as_tensor(rng.normal(0, 1, (32, T_PLAN, 3)).cumsum(1) * [4.0, 1.0, 1.5])   # headings past +-pi
+    offset = torch.as_tensor(rng.uniform(2.0, 3.0, 32))
+    rows = sim.reference_rows(plan, offset)
+    assert torch.allclose(rows.permute(2, 1, 0), sim.reference_poses(plan, offset), rtol=0, atol=1e-12)
