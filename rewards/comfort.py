@@ -8,7 +8,7 @@ import math
 import torch
 
 from coworld_rl.rewards.context import ScoringContext
-from coworld_rl.rewards.savgol import savgol
+from coworld_rl.rewards.savgol import savgol, savgol_many
 from coworld_rl.types import DT_SIM as DT
 
 # comfort bounds (pdm_comfort_metrics.py)
@@ -33,7 +33,8 @@ def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
     symmetric range (``|x| < hi``)."""
     if lo == -hi:
         return x.abs().amax(-1) < hi
-    return (x.amin(-1) > lo) & (x.amax(-1) < hi)
+    low, high = torch.aminmax(x, dim=-1)
+    return (low > lo) & (high < hi)
 
 
 def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
@@ -43,9 +44,8 @@ def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> tor
     lat = savgol(ay, n, 2)
     jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), n, 2, deriv=1, delta=DT)
     lon_jerk = savgol(savgol(ax, 8, 2), n, 2, deriv=1, delta=DT)
-    yaw = phase_unwrap(heading)
-    yaw_acc = savgol(yaw, 5, 3, deriv=2, delta=DT)   # window 5: NAVSIM drops the caller's window
-    yaw_rate = savgol(yaw, 5, 2, deriv=1, delta=DT)
+    # window 5: NAVSIM drops the caller's window
+    yaw_acc, yaw_rate = savgol_many(phase_unwrap(heading), (5, 3, 2, DT), (5, 2, 1, DT))
     ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
           & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(yaw_acc, -YAW_ACC, YAW_ACC)
           & _within(yaw_rate, -YAW_RATE, YAW_RATE))
@@ -61,10 +61,8 @@ def comfort_v2(ax, ay, heading, yaw_rate, yaw_acc, rear_to_centre) -> torch.Tens
     lon = savgol(ax_c, 8, 2)
     lat = savgol(ay, 8, 2)
     jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), 15, 2, deriv=1, delta=DT)
-    lon_jerk = savgol(savgol(ax_c, 8, 2), 15, 2, deriv=1, delta=DT)
-    yaw = phase_unwrap(heading)
-    y_acc = savgol(yaw, 5, 3, deriv=2, delta=DT)
-    y_rate = savgol(yaw, 5, 2, deriv=1, delta=DT)
+    lon_jerk = savgol(lon, 15, 2, deriv=1, delta=DT)             # lon is savgol(ax_c, 8, 2)
+    y_acc, y_rate = savgol_many(phase_unwrap(heading), (5, 3, 2, DT), (5, 2, 1, DT))
     ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
           & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(y_acc, -YAW_ACC, YAW_ACC)
           & _within(y_rate, -YAW_RATE, YAW_RATE))

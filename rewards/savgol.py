@@ -43,3 +43,15 @@ def savgol(y: torch.Tensor, window: int, poly: int, deriv: int = 0, delta: float
     m = savgol_matrix(y.shape[-1], window, poly, deriv, delta, y.dtype, y.device)
     out = y @ m.T
     return torch.round(out, decimals=decimals) if decimals is not None else out
+
+
+def savgol_many(y: torch.Tensor, *specs: tuple, decimals: int | None = 8) -> tuple[torch.Tensor, ...]:
+    """Several filters ``(window, poly, deriv, delta)`` of the same signal ``y (..., n)`` as one
+    matrix product (the columns side by side) and one rounding; the same values as one
+    :func:`savgol` call each."""
+    n = y.shape[-1]
+    m = torch.cat([savgol_matrix(n, *spec, dtype=y.dtype, device=y.device).T for spec in specs], 1)   # (n, k n)
+    out = y @ m
+    if decimals is not None:
+        out = torch.round(out, decimals=decimals)
+    return tuple(out.split(n, -1))
