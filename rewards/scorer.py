@@ -85,10 +85,13 @@ score independent batches in separate processes, or set ``workers``.
 ``workers``: processes that share one fast call's candidates (:mod:`~coworld_rl.rewards.pool`:
 the caller plus ``workers - 1`` persistent spawned processes, same sub-metrics); 1 scores in the
 caller only. Calls with fewer than ``min_parallel`` candidates (B x G) or G < ``workers`` stay
-in the caller. The fast path also looks lane sets up through a per-context sub-cell
-table (:mod:`~coworld_rl.rewards.subcells`, built on the first fast call: ~85 ms a scene, so not
-for one-off scoring such as the metric cache) and builds the six area points per state directly
-(:func:`_area_points`); both give the same values as the default path.
+in the caller; ``bench/scorer.py --workers 2`` measures it (a gain needs an idle second core).
+
+The fast path also looks lane sets up through a per-context raster of 1/8 m sub-cells
+(:func:`~coworld_rl.rewards.subcells.fine_table`: one gather per point, the exact lane test only
+where a lane edge crosses the sub-cell; built on the first fast call, ~0.1 s a scene, so not for
+one-off scoring such as the metric cache) and builds the six area points per state directly,
+pre-scaled and point-major (:func:`_area_points`); both give the same values as the default path.
 
 The reference path, ``score(..., reference=True)``, runs NAVSIM's step-by-step tracker loop
 (:func:`~coworld_rl.rewards.simulate.simulate_reference`) and tests every state of every broad-phase
