@@ -51,7 +51,7 @@ from coworld_rl.types import T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
 from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
-from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate, simulate_reference, simulate_rows
+from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate_reference, simulate_rows
 from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.X stays valid)
     COS_AHEAD, COS_BEHIND, CONTACT_WINDOW, STOPPED_EGO_SPEED, TTC_OFFSETS, TTC_STOPPED_SPEED, TTC_V2_LAST_STEP,
     WINDOW_MARGIN, _contacts, _windowed_contacts, candidate_agent_pairs, collision_metrics)

@@ -448,13 +448,17 @@ def _longitudinal(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> 
 def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
     """:func:`simulate_reference` with the same equations, fused: fewer tensor ops per step.
 
-    The longitudinal loop (speed, acceleration, stop flag) does not depend on the lateral state,
-    so it runs first (:func:`_longitudinal`); every coefficient of the lateral LQR that depends only
-    on speed, command, curvature window and reference pose is then computed for all 40 steps at
-    once, and the remaining closed loop over ``x, y, heading, steering`` is ~20 fused in-place ops
-    per step (``addcmul``) instead of ~75. Same inputs and outputs as :func:`simulate_reference`;
-    the values agree to rounding (~1e-12 m; the tests and ``bench/scorer.py`` check that no
-    sub-metric changes).
+    Everything runs time-major (``(steps, M)`` rows). The velocity fit, its cumulative sum and
+    the tracker's reference speeds are one matrix product (:func:`_velocity_rows_np`); the
+    curvature fit is the same Thomas sweep with fused ops (:func:`_fit_curvature_fused`). The
+    longitudinal loop (speed, acceleration, stop flag) does not depend on the lateral state, so it
+    runs first, as one matrix product for the candidates that never reach the stopping branch
+    (:func:`_longitudinal_fast`); every coefficient of the lateral LQR that depends only on speed,
+    command, curvature window and reference pose is then computed for all 40 steps at once, and
+    the remaining closed loop over ``x, y, heading, steering`` is ~22 fused ops per step
+    (``addcmul``, written into the state rows; the heading is wrapped once after the loop)
+    instead of ~75. Same inputs and outputs as :func:`simulate_reference`; the values agree to
+    rounding (~1e-13 m; the tests and ``bench/scorer.py`` check that no sub-metric changes).
     """
     return simulate_rows(ref.permute(2, 1, 0).contiguous(), init, wheelbase)
 
@@ -465,7 +469,7 @@ def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelba
     dt, n_hor = DT_SIM, HORIZON
     n = ref_rows.shape[1] - 1
     L = wheelbase
-    ref = ref_rows
+    ref = ref_rows  # dtype / device
     # time-major throughout: (steps, M) rows are contiguous, no per-fit transposes
     rx_all, ry_all, rh_all = ref_rows.unbind(0)                                  # (S, M) each
     rx, ry, rh = rx_all[:n], ry_all[:n], rh_all[:n]
