@@ -98,7 +98,7 @@ The reference path, ``score(..., reference=True)``, runs NAVSIM's step-by-step t
 candidate/agent pair (:func:`_contacts`); the default path runs the fused tracker loop and the
 windowed contact test. They agree on every sub-metric (``bench/scorer.py --check-reference 16``:
 669 challenging test scenes x 16 candidates, 0 of 139,152 values differ, largest difference
-2.8e-14); ``tests/test_scorer_speed_equiv.py`` checks it in CI."""
+8.5e-14); ``tests/test_scorer_speed_equiv.py`` checks it in CI."""
 
 METRIC_KEYS = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms")
 """The sub-metrics and aggregates every consumer reads (summary.json, rewards)."""
