@@ -50,8 +50,8 @@ import torch
 from coworld_rl.types import T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
-from coworld_rl.rewards.subcells import lane_bits_fast, subcell_table
-from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, simulate, simulate_reference
+from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
+from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate_reference, simulate_rows
 from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.X stays valid)
     COS_AHEAD, COS_BEHIND, CONTACT_WINDOW, STOPPED_EGO_SPEED, TTC_OFFSETS, TTC_STOPPED_SPEED, TTC_V2_LAST_STEP,
     WINDOW_MARGIN, _contacts, _windowed_contacts, candidate_agent_pairs, collision_metrics)
@@ -68,7 +68,7 @@ DDC_COMPLIANCE, DDC_VIOLATION = 2.0, 6.0
 LK_STEPS = 20
 CANDIDATE_CHUNK = 1024
 """Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
-FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1}
+FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1, "workers": 1, "min_parallel": 1024}
 """``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops; on the 2-core CPU
 1k-16k chunks timed the same) and the tracker / bicycle precision. A float32 simulation flipped no
 pass/fail sub-metric on the tiny test split (``bench/scorer.py --check-float32 4``) but was not
@@ -80,17 +80,25 @@ after; None keeps it). Most of the scorer's ops are on tensors of 10^3-10^5 elem
 second OpenMP thread adds more synchronisation than work: on the shared 2-core machine (load ~3
 from other jobs) the fast path at G = 256 ran 8.5k candidates/s on 1 thread and 0.6k on 2, whose
 spinning workers also burn the CPU time (``bench/scorer.py --threads 2 1``). To use more cores,
-score independent batches in separate processes. The fast path also looks lane sets up through a per-context sub-cell
-table (:mod:`~coworld_rl.rewards.subcells`, built on the first fast call: ~85 ms a scene, so not
-for one-off scoring such as the metric cache) and builds the six area points per state directly
-(:func:`_area_points`); both give the same values as the default path.
+score independent batches in separate processes, or set ``workers``.
+
+``workers``: processes that share one fast call's candidates (:mod:`~coworld_rl.rewards.pool`:
+the caller plus ``workers - 1`` persistent spawned processes, same sub-metrics); 1 scores in the
+caller only. Calls with fewer than ``min_parallel`` candidates (B x G) or G < ``workers`` stay
+in the caller; ``bench/scorer.py --workers 2`` measures it (a gain needs an idle second core).
+
+The fast path also looks lane sets up through a per-context raster of 1/8 m sub-cells
+(:func:`~coworld_rl.rewards.subcells.fine_table`: one gather per point, the exact lane test only
+where a lane edge crosses the sub-cell; built on the first fast call, ~0.1 s a scene, so not for
+one-off scoring such as the metric cache) and builds the six area points per state directly,
+pre-scaled and point-major (:func:`_area_points`); both give the same values as the default path.
 
 The reference path, ``score(..., reference=True)``, runs NAVSIM's step-by-step tracker loop
 (:func:`~coworld_rl.rewards.simulate.simulate_reference`) and tests every state of every broad-phase
 candidate/agent pair (:func:`_contacts`); the default path runs the fused tracker loop and the
 windowed contact test. They agree on every sub-metric (``bench/scorer.py --check-reference 16``:
 669 challenging test scenes x 16 candidates, 0 of 139,152 values differ, largest difference
-2.8e-14); ``tests/test_scorer_speed_equiv.py`` checks it in CI."""
+8.5e-14); ``tests/test_scorer_speed_equiv.py`` checks it in CI."""
 
 METRIC_KEYS = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms")
 """The sub-metrics and aggregates every consumer reads (summary.json, rewards)."""
@@ -165,12 +173,15 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dt
     traj = traj.to(dtype)
     rep = lambda x: x[:, None].expand(b, g).reshape(-1).to(dtype)  # noqa: E731
     offset = rep(ctx.length / 2)
-    ref = reference_poses(traj.reshape(b * g, T_PLAN, 3), offset)
     zero = torch.zeros_like(offset)
     init = {key: zero for key in STATE_KEYS}
     init.update(x=-offset, vx=rep(ctx.v0), ax=rep(ctx.ax0), ay=rep(ctx.ay0), steering=rep(ctx.steering0),
                 yaw_rate=rep(ctx.yaw_rate0))
-    states = (simulate_reference if reference else simulate)(ref, init, rep(ctx.length))
+    plan = traj.reshape(b * g, T_PLAN, 3)
+    if reference:
+        states = simulate_reference(reference_poses(plan, offset), init, rep(ctx.length))
+    else:  # the fused simulation runs time-major from the reference poses on
+        states = simulate_rows(reference_rows(plan, offset), init, rep(ctx.length))
     return {k: v.reshape(b, g, -1).to(torch.float64) for k, v in states.items()}
 
 
@@ -193,50 +204,71 @@ def ego_geometry(ctx: ScoringContext, st: dict[str, torch.Tensor], corners: bool
     return geo
 
 
-def _area_points(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+def _area_points(ctx: ScoringContext, geo: dict[str, torch.Tensor], scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The six points :func:`area_flags` looks up per state (corners FL, RL, RR, FR, centre, rear
-    axle), ``px, py (B, G S 6)``: the corners in :func:`~coworld_rl.rewards.geometry.box_corners`'
-    arithmetic (same values), straight into the flat layout without the corner stack and copies."""
-    b = geo["cx"].shape[0]
-    half_l, half_w = (ctx.length / 2)[:, None], (ctx.width / 2)[:, None]
-    zero = torch.zeros_like(half_l)
-    dl = torch.cat([half_l, -half_l, -half_l, half_l, zero, zero], 1)[:, None, None]     # (B, 1, 1, 6)
-    dw = torch.cat([half_w, half_w, -half_w, -half_w, zero, zero], 1)[:, None, None]
-    c, s = geo["cos"][..., None], geo["sin"][..., None]
-    px = (dl * c).add_(geo["cx"][..., None]).sub_(dw * s)    # (x + dl c) - dw s, as box_corners (a + b == b + a exactly)
-    py = (dl * s).add_(geo["cy"][..., None]).add_(dw * c)
-    px[..., 4], py[..., 4] = geo["cx"], geo["cy"]
-    px[..., 5], py[..., 5] = geo["rx"], geo["ry"]
-    return px.reshape(b, -1), py.reshape(b, -1)
+    axle) times ``scale`` (a power of two: exact), ``px, py (B, 6 G S)`` in point-major layout
+    (point k of every state is the contiguous block ``[:, k G S:(k + 1) G S]``): the corners in
+    :func:`~coworld_rl.rewards.geometry.box_corners`' arithmetic (same values, scaled), without
+    the corner stack and copies."""
+    b, g, s = geo["cx"].shape
+    half_l, half_w = (ctx.length * (scale / 2))[:, None], (ctx.width * (scale / 2))[:, None]
+    dl = torch.cat([half_l, -half_l, -half_l, half_l], 1)[:, :, None, None]          # (B, 4, 1, 1)
+    dw = torch.cat([half_w, half_w, -half_w, -half_w], 1)[:, :, None, None]
+    c, sn = geo["cos"][:, None], geo["sin"][:, None]                                   # (B, 1, G, S)
+    out = []
+    for centre, rear, u, v, sign in (("cx", "rx", c, sn, -1.0), ("cy", "ry", sn, c, 1.0)):
+        pts = torch.empty(b, 6, g, s, dtype=c.dtype, device=c.device)
+        torch.mul(dl, u, out=pts[:, :4]).add_(geo[centre][:, None] * scale)           # x + dl c (a + b == b + a exactly)
+        pts[:, :4].add_(dw * v, alpha=sign)                                            # - dw s (x) / + dw c (y), as box_corners
+        torch.mul(geo[centre], scale, out=pts[:, 4])
+        torch.mul(geo[rear], scale, out=pts[:, 5])
+        out.append(pts.reshape(b, -1))
+    return out[0], out[1]
 
 
-def _grid_bits(ctx: ScoringContext, name: str, px: torch.Tensor, py: torch.Tensor, fast: bool) -> torch.Tensor:
+def _grid_bits(ctx: ScoringContext, name: str, px: torch.Tensor, py: torch.Tensor, fast: bool,
+               scaled: bool = False) -> torch.Tensor:
     """Lane bitmasks ``(B, Q)`` of points ``(B, Q)`` on the context's grid ``name`` (``"lanes"`` or
-    ``"centerline_grid"``); ``fast``: through the sub-cell table (same values, built once per
-    context: worth it only when many candidates are scored, hence the fast path only)."""
+    ``"centerline_grid"``); ``fast``: through the flat fine table (or, where it does not apply,
+    the two-level sub-cell table; same values, built once per context: worth it only when many
+    candidates are scored, hence the fast path only). ``scaled``: the points are given times
+    :data:`~coworld_rl.rewards.subcells.SUB` (exact), as the fine lookup takes them."""
     grid = getattr(ctx, name)
     if not fast:
-        return lane_bits(grid, px, py)
+        return lane_bits(grid, px / SUB if scaled else px, py / SUB if scaled else py)
     key = ("subcells", name)
     if key not in ctx.extras:
-        ctx.extras[key] = subcell_table(grid)
-    return lane_bits_fast(grid, ctx.extras[key], px, py)
+        sub = subcell_table(grid)
+        ctx.extras[key] = (sub, fine_table(grid, sub))
+    sub, fine = ctx.extras[key]
+    if fine is not None:
+        return lane_bits_fine(grid, fine, px if scaled else px * SUB, py if scaled else py * SUB)
+    return lane_bits_fast(grid, sub, px / SUB if scaled else px, py / SUB if scaled else py)
 
 
 def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = False) -> dict[str, torch.Tensor]:
     """NAVSIM ``_calculate_ego_area`` per state (pdms_report §4.0), ``(B, G, S)`` bool each:
     ``non_drivable``, ``multiple_lanes``, ``oncoming`` (centre in no route lane), ``centre_junction``,
-    ``rear_junction``. ``fast``: lane sets through the sub-cell table (:mod:`~coworld_rl.rewards.subcells`)."""
+    ``rear_junction``. ``fast``: lane sets through the fine sub-cell table (:mod:`~coworld_rl.rewards.subcells`),
+    with the points built point-major and pre-scaled (:func:`_area_points`)."""
     b, g, s = geo["cx"].shape
-    if "corners" in geo:
+    n_lanes = ctx.lane_on_route.shape[1]
+    use_bits = "inside_bits" in ctx.lanes
+    state_major = "corners" in geo
+    if state_major:
         pts = torch.cat([geo["corners"], torch.stack([geo["cx"], geo["cy"]], -1)[..., None, :],
                          torch.stack([geo["rx"], geo["ry"]], -1)[..., None, :]], -2)  # (B, G, S, 6, 2)
         px, py = pts[..., 0].reshape(b, -1), pts[..., 1].reshape(b, -1)
-    else:
-        px, py = _area_points(ctx, geo)
-    n_lanes = ctx.lane_on_route.shape[1]
-    if "inside_bits" in ctx.lanes:  # lane sets as bitmasks: set algebra with integer ops
-        m = _grid_bits(ctx, "lanes", px, py, fast).reshape(b, g, s, 6)
+    else:  # point-major, pre-scaled for the fine lookup
+        px, py = _area_points(ctx, geo, SUB if use_bits else 1.0)
+
+    def per_point(x: torch.Tensor) -> torch.Tensor:  # (B, Q, ...) -> (B, G, S, 6, ...)
+        if state_major:
+            return x.reshape(b, g, s, 6, *x.shape[2:])
+        return x.reshape(b, 6, g, s, *x.shape[2:]).movedim(1, 3)
+
+    if use_bits:  # lane sets as bitmasks: set algebra with integer ops
+        m = per_point(_grid_bits(ctx, "lanes", px, py, fast, scaled=not state_major))
         shifts = torch.arange(n_lanes, device=m.device)
         route = (ctx.lane_on_route.long() << shifts).sum(-1)[:, None, None]
         junction = (ctx.lane_in_junction.long() << shifts).sum(-1)[:, None, None]
@@ -249,7 +281,7 @@ def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = F
             "centre_junction": (centre & junction) != 0,
             "rear_junction": (rear & junction) != 0,
         }
-    hits = _lane_hits(ctx.lanes, px, py, n_lanes).reshape(b, g, s, 6, n_lanes)
+    hits = per_point(_lane_hits(ctx.lanes, px, py, n_lanes))                     # (B, G, S, 6, L)
     corners = hits[..., :4, :]
     in_any = corners.any(-1)                                     # (B, G, S, 4)
     any_corner = corners.any(-2)                                 # (B, G, S, L)
@@ -450,7 +482,13 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
     if want != threads:
         torch.set_num_threads(want)
     try:
-        raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
+        n_procs = FAST["workers"] if fast and not reference else 1
+        if n_procs > 1 and traj.shape[1] >= n_procs and traj.shape[0] * traj.shape[1] >= FAST["min_parallel"]:
+            from coworld_rl.rewards.pool import parallel_raw
+
+            raw = parallel_raw(ctx, traj, previous_states, return_states, sim_dtype, n_procs, _chunked_raw)
+        else:
+            raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
     finally:
         if want != threads:
             torch.set_num_threads(threads)

@@ -113,6 +113,24 @@ def reference_poses(plan: torch.Tensor, rear_offset: torch.Tensor) -> torch.Tens
     return torch.cat([xy, h[..., None]], -1)
 
 
+def reference_rows(plan: torch.Tensor, rear_offset: torch.Tensor) -> torch.Tensor:
+    """:func:`reference_poses` time-major for the fused simulation: ``(3, S, M)`` rows of rear-axle
+    x, y and heading (same values up to rounding: the wraps use :func:`_wrap_`)."""
+    m = plan.shape[0]
+    poses = torch.cat([torch.zeros(m, 1, 3, dtype=plan.dtype, device=plan.device), plan], 1).permute(2, 1, 0)  # (3, T+1, M)
+    c, s = torch.cos(poses[2]), torch.sin(poses[2])
+    x, y = torch.addcmul(poses[0], rear_offset, c, value=-1.0), torch.addcmul(poses[1], rear_offset, s, value=-1.0)
+    d = torch.diff(poses[2], dim=0)                                              # np.unwrap along time
+    dd = _wrap_(d.clone())
+    dd = torch.where((dd == -math.pi) & (d > 0), math.pi, dd)
+    corr = torch.where(d.abs() < math.pi, 0.0, dd - d)
+    heading = torch.cat([poses[2][:1], torch.cumsum(d + corr, 0).add_(poses[2][:1])])
+    w = torch.as_tensor(interpolation_matrix_np(), dtype=plan.dtype, device=plan.device)
+    out = w @ torch.stack([x, y, heading])                                       # (3, S, M)
+    _wrap_(out[2])
+    return out
+
+
 @lru_cache(maxsize=None)
 def _integration_matrix_np(n: int = S_STATES - 1, dt: float = DT_SIM) -> np.ndarray:
     """``L (n, n)``: row j = ``[dt, dt^2 (j ones), 0...]`` (NAVSIM's fit design, unit headings)."""
@@ -170,6 +188,31 @@ def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     for i in range(n - 2, -1, -1):
         z.append(dp[i] - cp[i] * z[-1])
     return torch.stack(z[::-1], 1) / dt
+
+
+def _fit_curvature_fused(dh: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """:func:`fit_curvature_profile` (the same system and sweep) time-major and with fused ops:
+    ``dh, v (S-1, M)`` heading steps and velocity profile -> curvature profile ``(S-1, M)``. Each
+    step of the Thomas sweep is one ``add(alpha=)`` / ``addcmul`` into preallocated rows, ~40%
+    fewer ops (same values up to rounding)."""
+    dt = DT_SIM
+    q = CURVATURE_RATE_PENALTY / dt**4
+    diag = torch.mul(v, v).add_(2 * q)
+    diag[0] = v[0] * v[0] + q + INITIAL_CURVATURE_PENALTY / dt**2
+    diag[-1] = v[-1] * v[-1] + q
+    rhs = torch.mul(v, dh)
+    off = -q  # constant sub/super diagonal
+    cp, dp = torch.empty_like(diag), torch.empty_like(diag)
+    torch.div(off, diag[0], out=cp[0])
+    torch.div(rhs[0], diag[0], out=dp[0])
+    for i in range(1, len(v)):  # forward sweep: m = diag - off cp, cp = off / m, dp = (rhs - off dp) / m
+        m = torch.add(diag[i], cp[i - 1], alpha=-off)
+        torch.div(off, m, out=cp[i])
+        torch.add(rhs[i], dp[i - 1], alpha=-off, out=dp[i]).div_(m)
+    z = dp  # back substitution in place: z_i = dp_i - cp_i z_{i+1}
+    for i in range(len(v) - 2, -1, -1):
+        z[i].addcmul_(cp[i], z[i + 1], value=-1.0)
+    return z.div_(dt)
 
 
 def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
@@ -309,6 +352,76 @@ def _wrap_(a: torch.Tensor) -> torch.Tensor:
     return a.add_(turns, alpha=-2 * math.pi)
 
 
+def _wrap_round_(a: torch.Tensor, scratch: torch.Tensor) -> torch.Tensor:
+    """In-place wrap ``a - 2 pi round(a / 2 pi)`` into ``[-pi, pi]`` using ``scratch`` (same shape):
+    three ops and no allocation (:func:`_wrap_`'s value except at exactly +-pi, where it may
+    return +pi; the loop's heading errors never sit there)."""
+    torch.mul(a, 1.0 / (2 * math.pi), out=scratch).round_()
+    return a.add_(scratch, alpha=-2 * math.pi)
+
+
+STOP_MARGIN = 1e-9
+"""m/s: candidates whose linear-recursion speed comes this close to :data:`STOPPING_VELOCITY`
+(where the reference speed is that low too) take the step loop (the rounding is ~1e-14)."""
+
+
+@lru_cache(maxsize=None)
+def _longitudinal_matrix_np(n: int = S_STATES - 1) -> np.ndarray:
+    """``(2n, n + 2)``: ``[v_1..v_n, acc_1..acc_n] = P [v_0, acc_0, v_ref_0..v_ref_{n-1}]`` for
+    the longitudinal loop without its stopping branch (a linear recursion), built by running
+    :func:`_longitudinal`'s update on the unit inputs."""
+    dt = DT_SIM
+    b_long = HORIZON * dt
+    gain = (b_long * Q_LONG) / (b_long * Q_LONG * b_long + R_LONG)
+    c_acc = dt / (dt + ACCEL_TIME_CONSTANT)
+    unit = np.eye(n + 2)
+    v, acc, v_ref = unit[0], unit[1], unit[2:]
+    vs, accs = [], []
+    for i in range(n):
+        acc = acc + c_acc * (-gain * (v - v_ref[i]) - acc)
+        v = v + dt * acc
+        vs.append(v), accs.append(acc)
+    return np.stack(vs + accs)
+
+
+def _longitudinal_fast(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """:func:`_longitudinal` (same outputs up to rounding): one matrix product for the candidates
+    that never take the stopping branch (reference speed and speed both at most
+    :data:`STOPPING_VELOCITY`), the step loop only for the others."""
+    n = v_ref.shape[0]
+    p = torch.as_tensor(_longitudinal_matrix_np(n), dtype=v_ref.dtype, device=v_ref.device)
+    out = p[:, :2] @ torch.stack([v0, acc0]) + p[:, 2:] @ v_ref                  # (2n, M)
+    v_next, acc_next = out[:n], out[n:]
+    v = torch.cat([v0[None], v_next[:-1]])
+    b_long = HORIZON * DT_SIM
+    a_cmd = (v - v_ref).mul_(-(b_long * Q_LONG) / (b_long * Q_LONG * b_long + R_LONG))
+    stop = torch.zeros_like(v_ref, dtype=torch.bool)
+    # until its first stop the loop is this linear recursion (up to rounding, << the margin): a
+    # candidate can stop only where both speeds come within the margin of the threshold
+    near = (v_ref <= STOPPING_VELOCITY) & (v <= STOPPING_VELOCITY + STOP_MARGIN)
+    slow = torch.nonzero(near.any(0), as_tuple=True)[0]
+    if slow.numel():
+        for full, part in zip((v, a_cmd, stop, v_next, acc_next),
+                              _longitudinal(v_ref[:, slow], v0[slow], acc0[slow])):
+            full[:, slow] = part
+    return v, a_cmd, stop, v_next, acc_next
+
+
+@lru_cache(maxsize=None)
+def _velocity_rows_np(n: int = S_STATES - 1) -> np.ndarray:
+    """``(2n, n)``: the velocity profile ``v_0..v_{n-1}`` (rows ``:n``) and the tracker's reference
+    speeds ``v[ref_idx]`` (rows ``n:``) from the projected displacements ``p``, i.e.
+    :func:`fit_velocity_profile`'s solve and cumulative sum folded into one matrix."""
+    w = velocity_fit_matrix_np(n)
+    cum = np.zeros((n, n))
+    cum[:, 0] = 1.0
+    for j in range(1, n):
+        cum[j, 1:j + 1] = DT_SIM
+    prof = cum @ w
+    ref_idx, _ = _window_index(n)
+    return np.concatenate([prof, prof[ref_idx]])
+
+
 def _longitudinal(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """The longitudinal half of the closed loop, which never reads the lateral state.
 
@@ -335,24 +448,39 @@ def _longitudinal(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> 
 def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
     """:func:`simulate_reference` with the same equations, fused: fewer tensor ops per step.
 
-    The longitudinal loop (speed, acceleration, stop flag) does not depend on the lateral state,
-    so it runs first (:func:`_longitudinal`); every coefficient of the lateral LQR that depends only
-    on speed, command, curvature window and reference pose is then computed for all 40 steps at
-    once, and the remaining closed loop over ``x, y, heading, steering`` is ~20 fused in-place ops
-    per step (``addcmul``) instead of ~75. Same inputs and outputs as :func:`simulate_reference`;
-    the values agree to rounding (~1e-12 m; the tests and ``bench/scorer.py`` check that no
-    sub-metric changes).
+    Everything runs time-major (``(steps, M)`` rows). The velocity fit, its cumulative sum and
+    the tracker's reference speeds are one matrix product (:func:`_velocity_rows_np`); the
+    curvature fit is the same Thomas sweep with fused ops (:func:`_fit_curvature_fused`). The
+    longitudinal loop (speed, acceleration, stop flag) does not depend on the lateral state, so it
+    runs first, as one matrix product for the candidates that never reach the stopping branch
+    (:func:`_longitudinal_fast`); every coefficient of the lateral LQR that depends only on speed,
+    command, curvature window and reference pose is then computed for all 40 steps at once, and
+    the remaining closed loop over ``x, y, heading, steering`` is ~22 fused ops per step
+    (``addcmul``, written into the state rows; the heading is wrapped once after the loop)
+    instead of ~75. Same inputs and outputs as :func:`simulate_reference`; the values agree to
+    rounding (~1e-13 m; the tests and ``bench/scorer.py`` check that no sub-metric changes).
     """
+    return simulate_rows(ref.permute(2, 1, 0).contiguous(), init, wheelbase)
+
+
+def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
+    """:func:`simulate` on time-major reference rows ``(3, S, M)`` (x, y, heading; as
+    :func:`reference_rows` returns them)."""
     dt, n_hor = DT_SIM, HORIZON
-    n = ref.shape[1] - 1
+    n = ref_rows.shape[1] - 1
     L = wheelbase
-    v_prof = fit_velocity_profile(ref)
-    k_prof = fit_curvature_profile(ref, v_prof)
-    ref_idx, window = _window_index(n)
+    ref = ref_rows  # dtype / device
+    # time-major throughout: (steps, M) rows are contiguous, no per-fit transposes
+    rx_all, ry_all, rh_all = ref_rows.unbind(0)                                  # (S, M) each
+    rx, ry, rh = rx_all[:n], ry_all[:n], rh_all[:n]
+    r_sin, r_cos = torch.sin(rh), torch.cos(rh)
+    p = torch.diff(rx_all, dim=0).mul_(r_cos).addcmul_(torch.diff(ry_all, dim=0), r_sin)   # displacement along the heading
+    vv = torch.as_tensor(_velocity_rows_np(n), dtype=ref.dtype, device=ref.device) @ p
+    v_prof, v_ref = vv[:n], vv[n:]                                                # (n, M) each
+    k_rows = _fit_curvature_fused(_wrap_(torch.diff(rh_all, dim=0)), v_prof)      # (n, M)
     kfeat = (torch.as_tensor(_window_feature_matrix_np(n), dtype=ref.dtype, device=ref.device)
-             @ k_prof.T.contiguous()).reshape(5, n, -1)                              # (5, n, M)
-    v_ref = v_prof[:, ref_idx].T                                                  # (n, M)
-    v, a_cmd, stop, v_next, acc_next = _longitudinal(v_ref, init["vx"], init["ax"])
+             @ k_rows).reshape(5, n, -1)                                          # (5, n, M)
+    v, a_cmd, stop, v_next, acc_next = _longitudinal_fast(v_ref, init["vx"], init["ax"])
     # --- per-step coefficients of lateral_command (same polynomials, all steps at once) ---
     _, c = _lateral_coefficients()
     k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(0)
@@ -369,37 +497,34 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     k_lat = torch.where(stop, 0.0, -c_steer * q1 * lat_u / den)                   # stop: zero steering-rate command
     k_head = torch.where(stop, 0.0, -c_steer * q2 * head_u / den)
     steer_gain, steer_head = dt / L * vt_sum, a_sum / L
-    rx, ry, rh = ref[:, :n].permute(2, 1, 0).contiguous()                        # (n, M) each: rows are contiguous
-    r_sin, r_cos = torch.sin(rh), torch.cos(rh)
     lat_off = (lat_const + ry * r_cos - rx * r_sin).neg_()                        # e_lat = y cos - x sin - (ry cos - rx sin)
     neg_sin = r_sin.neg()
     v_dt, yaw_dt = v * dt, v * dt / L
-    rows = [t.unbind(0) for t in (rh, lat_off, r_cos, neg_sin, a_sum, steer_gain, steer_head, head_const, k_lat, k_head, v_dt, yaw_dt)]
-    # --- the lateral closed loop ---
-    x, y, h, steer = init["x"], init["y"], init["heading"], init["steering"]
-    xs, ys, hs, steers, upds = [x], [y], [h], [steer], []
-    for rh_i, off_i, cos_i, nsin_i, asum_i, sg_i, sh_i, hc_i, kl_i, kh_i, vdt_i, ydt_i in zip(*rows):
-        e_head = _wrap_(h - rh_i)
-        lat0 = torch.addcmul(off_i, y, cos_i).addcmul_(x, nsin_i).addcmul_(e_head, asum_i).addcmul_(steer, sg_i)
-        head_err = _wrap_(torch.addcmul(e_head, steer, sh_i).sub_(hc_i))
-        upd = torch.addcmul(steer, kl_i, lat0).addcmul_(kh_i, head_err)
-        x = torch.addcmul(x, vdt_i, torch.cos(h))
-        y = torch.addcmul(y, vdt_i, torch.sin(h))
-        h = _wrap_(torch.addcmul(h, ydt_i, torch.tan(steer)))
-        steer = upd.clamp(-MAX_STEERING, MAX_STEERING)
-        xs.append(x), ys.append(y), hs.append(h), steers.append(steer), upds.append(upd)
-    # assemble time-major (S, M) rows (contiguous writes), then one transpose to (M, S) per key:
-    # stacking 41 (M,) columns along dim 1 costs several times more on CPU
-    buf = torch.empty(len(STATE_KEYS), n + 1, x.shape[0], dtype=x.dtype, device=x.device)
+    # --- the lateral closed loop, written straight into the time-major (S, M) state rows ---
+    m = rh.shape[1]
+    buf = torch.empty(len(STATE_KEYS), n + 1, m, dtype=rh.dtype, device=rh.device)
     row = dict(zip(STATE_KEYS, buf.unbind(0)))
-    for key, steps in (("x", xs), ("y", ys), ("heading", hs), ("steering", steers)):
-        torch.stack(steps, out=row[key])
+    xs, ys, hs, steers, upds = row["x"], row["y"], row["heading"], row["steering"], row["steering_rate"]
+    for key in ("x", "y", "heading", "steering"):
+        row[key][0] = init[key]
+    e_head, lat0, head_err, trig, turns = (torch.empty(m, dtype=rh.dtype, device=rh.device) for _ in range(5))
+    for i in range(n):
+        x, y, h, steer = xs[i], ys[i], hs[i], steers[i]
+        _wrap_round_(torch.sub(h, rh[i], out=e_head), turns)
+        torch.addcmul(lat_off[i], y, r_cos[i], out=lat0).addcmul_(x, neg_sin[i]).addcmul_(e_head, a_sum[i]).addcmul_(steer, steer_gain[i])
+        _wrap_round_(torch.addcmul(e_head, steer, steer_head[i], out=head_err).sub_(head_const[i]), turns)
+        upd = torch.addcmul(steer, k_lat[i], lat0, out=upds[i + 1]).addcmul_(k_head[i], head_err)
+        torch.addcmul(x, v_dt[i], torch.cos(h, out=trig), out=xs[i + 1])
+        torch.addcmul(y, v_dt[i], torch.sin(h, out=trig), out=ys[i + 1])
+        torch.addcmul(h, yaw_dt[i], torch.tan(steer, out=trig), out=hs[i + 1])   # wrapped once, after the loop
+        torch.clamp(upd, -MAX_STEERING, MAX_STEERING, out=steers[i + 1])
+    _wrap_(hs[1:])
     for key, first, rest in (("vx", init["vx"], v_next), ("ax", init["ax"], acc_next)):
         row[key][0], row[key][1:] = first, rest
     row["vy"].zero_()[0] = init["vy"]   # the initial row keeps the given state (as the reference)
     row["ay"].zero_()[0] = init["ay"]
-    row["steering_rate"][0] = init["steering_rate"]
-    torch.stack(upds, out=row["steering_rate"][1:]).sub_(row["steering"][:-1]).div_(dt)
+    upds[0] = init["steering_rate"]
+    upds[1:].sub_(steers[:-1]).div_(dt)
     row["yaw_rate"][0] = init["yaw_rate"]
     torch.mul(v_next, torch.tan(row["steering"][1:]), out=row["yaw_rate"][1:]).div_(L)
     row["yaw_acc"][0] = init["yaw_acc"]
