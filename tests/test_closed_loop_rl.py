@@ -312,3 +312,19 @@ def test_closed_loop_dagger_runs_from_the_command_line_and_resumes_exactly(stage
     assert rows_b[-1]["train/loss_dagger"] == rows[-1]["train/loss_dagger"]
     with pytest.raises(SystemExit, match="dagger_coef"):
         main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "3", "--ppo.dagger-coef", "0.25"))
+
+
+@pytest.mark.slow
+def test_closed_loop_dagger_labels_reach_the_loss_through_collector_workers(stage3_ckpt, tmp_path):
+    """Issue 11: with ``--workers 1`` (TorchRL's MultiAsyncCollector, the env in a spawned process)
+    the expert labels still come through the info reader into the DAgger term. ``slow``: 2 min on an
+    idle 2-core machine (the spawned worker and its collector), too much for the default run."""
+    from coworld_rl.rl.train import main
+
+    args = _cli_args(stage3_ckpt, tmp_path / "w", "--iterations", "2", "--ppo.dagger-coef", "0.5")
+    args[args.index("--workers") + 1] = "1"
+    args[args.index("--env-id") + 1] = f"test_closed_loop_rl:{TINY_ID}"  # the worker imports the stand-in env
+    assert main(args) == 0
+    rows = [r for r in _rows(tmp_path / "w" / "rl-closed") if "rollout/step_reward" in r]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert rows[-1]["train/loss_dagger"] > 0 and all(r["rollout/dagger_ade"] > 0 for r in rows)
