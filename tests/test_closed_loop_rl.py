@@ -280,7 +280,7 @@ def _cli_args(start, out, *extra):
     return ["--mode", "closed-loop", "--start", str(start), "--out", str(out), "--env-id", TINY_ID,
             "--env-kwargs", "{}", "--workers", "0", "--frames-per-batch", "8", "--sde.steps", "3", "--ppo.epochs", "1",
             "--ppo.minibatch", "4", "--ppo.critic-warmup", "1", "--ppo.lr", "1e-3", "--feature-batch", "4",
-            "--threads", "1", "--seed", "3", *extra]
+            "--threads", "1", "--seed", "3", "--eval-episodes", "0", *extra]  # the preset's val evaluation drives real episodes
 
 
 def test_closed_loop_dagger_runs_from_the_command_line_and_resumes_exactly(stage3_ckpt, tmp_path, capsys):
@@ -314,11 +314,9 @@ def test_closed_loop_dagger_runs_from_the_command_line_and_resumes_exactly(stage
         main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "3", "--ppo.dagger-coef", "0.25"))
 
 
-@pytest.mark.slow
 def test_closed_loop_dagger_labels_reach_the_loss_through_collector_workers(stage3_ckpt, tmp_path):
     """Issue 11: with ``--workers 1`` (TorchRL's MultiAsyncCollector, the env in a spawned process)
-    the expert labels still come through the info reader into the DAgger term. ``slow``: 2 min on an
-    idle 2-core machine (the spawned worker and its collector), too much for the default run."""
+    the expert labels still come through the info reader into the DAgger term."""
     from coworld_rl.rl.train import main
 
     args = _cli_args(stage3_ckpt, tmp_path / "w", "--iterations", "2", "--ppo.dagger-coef", "0.5")
