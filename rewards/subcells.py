@@ -108,6 +108,17 @@ def subcell_table(grid: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {"sub_base": torch.as_tensor(base, device=dev), "sub_bits": torch.as_tensor(table.reshape(-1), device=dev)}
 
 
+def _add_hit_lanes(out: torch.Tensor, rows: torch.Tensor, pt: torch.Tensor, lane: torch.Tensor) -> None:
+    """Add lane ``lane[i]``'s bit to ``out[rows[pt[i]]]`` once per (point, lane): the exact test's
+    hits (:func:`_boundary_hits`) list a lane's segments next to each other."""
+    if not pt.numel():
+        return
+    key = pt * 64 + lane
+    first = torch.ones_like(key, dtype=torch.bool)
+    first[1:] = key[1:] != key[:-1]
+    out.index_add_(0, rows.index_select(0, pt[first]), torch.ones_like(lane[first]) << lane[first])
+
+
 def lane_bits_fast(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor], px: torch.Tensor,
                    py: torch.Tensor) -> torch.Tensor:
     """:func:`~coworld_rl.rewards.geometry.lane_bits` (same values) through the sub-cell table
@@ -132,11 +143,7 @@ def lane_bits_fast(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor], 
     if hard.numel():
         pt, lane = _boundary_hits(grid, cell.index_select(0, hard), px.reshape(-1).index_select(0, hard)[None],
                                   py.reshape(-1).index_select(0, hard)[None])
-        if pt.numel():
-            key = pt * 64 + lane
-            first = torch.ones_like(key, dtype=torch.bool)
-            first[1:] = key[1:] != key[:-1]       # a lane's segments are adjacent: one hit per lane
-            out.index_add_(0, hard.index_select(0, pt[first]), torch.ones_like(lane[first]) << lane[first])
+        _add_hit_lanes(out, hard, pt, lane)
     return out.reshape(b, q)
 
 
@@ -231,9 +238,5 @@ def lane_bits_fine(grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor],
     out.index_copy_(0, hard, grid["inside_bits"].index_select(0, cell))
     pt, lane = _boundary_hits(grid, cell, px.reshape(-1).index_select(0, hard)[None] / SUB,
                               py.reshape(-1).index_select(0, hard)[None] / SUB)
-    if pt.numel():
-        key = pt * 64 + lane
-        first = torch.ones_like(key, dtype=torch.bool)
-        first[1:] = key[1:] != key[:-1]       # a lane's segments are adjacent: one hit per lane
-        out.index_add_(0, hard.index_select(0, pt[first]), torch.ones_like(lane[first]) << lane[first])
+    _add_hit_lanes(out, hard, pt, lane)
     return out.reshape(b, q)
