@@ -3,9 +3,8 @@
 :func:`coworld_rl.rewards.simulate.simulate` is batched torch: for a single candidate its ~3,000
 tiny tensor ops cost ~70 ms of CPU, more than the traffic simulation of an env step. This module
 runs the same equations on Python floats, reusing the scorer's constants, its precomputed
-velocity-fit matrix, its closed-form lateral LQR (:func:`lateral_command` here is
-:func:`~coworld_rl.rewards.simulate.lateral_command` written out on floats, the same expressions
-in the same order) and the same tridiagonal curvature system (solved with LAPACK's ``gtsv``
+velocity-fit matrix, its closed-form lateral LQR (:func:`~coworld_rl.rewards.simulate.lateral_command`
+itself, which is array-agnostic, called on floats) and the same tridiagonal curvature system (solved with LAPACK's ``gtsv``
 instead of the vectorised Thomas sweep). ``tests/test_planning_env.py`` checks it against
 ``simulate`` to 1e-9, and the lateral command against the scorer's bit for bit.
 
@@ -54,38 +53,6 @@ def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
     return x / dt
 
 
-def _lateral_constants() -> tuple:
-    """:func:`~coworld_rl.rewards.simulate.lateral_command`'s constants as Python floats (the same
-    doubles; ``math`` and float arithmetic give the same IEEE results as numpy's scalars)."""
-    _, c = sim._lateral_coefficients()
-    q1, q2, q3 = sim.Q_LAT
-    return (float(c["S"]), float(c["Q"]), float(c["al"]), float(c["be"]), float(c["ga"]), float(c["jal"]),
-            float(c["jbe"]), float(c["jga"]), float(q1), float(q2), float(q3), float(sim.R_LAT), int(sim.HORIZON))
-
-
-def lateral_command(e_lat: float, e_head: float, steer: float, v: float, acc: float, kfeat: list, wheelbase: float,
-                    consts: tuple) -> float:
-    """:func:`coworld_rl.rewards.simulate.lateral_command` for one candidate on Python floats: the
-    same expressions in the same order (so the same doubles; ``tests/test_planning_env.py`` checks
-    it bit for bit against the scorer's), without numpy's scalar dispatch, which was ~40 % of
-    :func:`track`. ``kfeat`` is the window's 5 curvature features, ``consts`` :func:`_lateral_constants`."""
-    dt = DT_SIM
-    c_s, c_q, c_al, c_be, c_ga, c_jal, c_jbe, c_jga, q1, q2, q3, r_lat, n = consts
-    k_al, k_be, k_ga, k_one, k_j = kfeat
-    v2, va, a2 = v * v, v * acc, acc * acc
-    a_sum = dt * (n * v + dt * acc * c_s)
-    vt_sum = dt * (c_al * v2 + c_be * va + c_ga * a2)
-    lat0 = e_lat + e_head * a_sum + steer * dt / wheelbase * vt_sum - dt * dt * (k_al * v2 + k_be * va + k_ga * a2)
-    head0 = e_head + steer * a_sum / wheelbase - dt * (v * k_one + dt * acc * k_j)
-    head_u = dt * dt / wheelbase * (v * c_s + dt * acc * c_q)
-    lat_u = dt**3 / wheelbase * (c_jal * v2 + c_jbe * va + c_jga * a2)
-    steer_u = n * dt
-    err_lat, err_head, err_steer = lat0, _pv(head0), _pv(steer)
-    btqe = q1 * lat_u * err_lat + q2 * head_u * err_head + q3 * steer_u * err_steer
-    btqb = q1 * lat_u**2 + q2 * head_u**2 + q3 * steer_u**2
-    return -btqe / (btqb + r_lat)
-
-
 def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = S_STATES - 1) -> dict[str, np.ndarray]:
     """Track ``plan (T, 3)`` centre poses (0.5 ... 4 s, ego frame) for ``steps`` 0.1 s steps.
 
@@ -105,7 +72,6 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
     k_prof = _curvature_profile(ref, v_prof)
     ref_idx, window = _window_index(n)
     w5 = _W5
-    consts = _LAT
     wheelbase = float(length)
     x, y, hd = -length / 2, 0.0, 0.0
     v, acc, steer, yaw = (float(init[k]) for k in ("vx", "ax", "steering", "yaw_rate"))
@@ -134,7 +100,7 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
             a_cmd = long_gain * (v - v_ref) / long_den
             # the window's features with the scorer's own vector-matrix product (the same rounding)
             kfeat = (k_prof[window[i]] @ w5).tolist()
-            sr_cmd = lateral_command(e_lat, e_head, steer, v, a_cmd, kfeat, wheelbase, consts)
+            sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeat, wheelbase)
         # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags
         acc_new = acc + acc_lag * (a_cmd - acc)
         steer_upd = steer + steer_lag * (steer + dt * sr_cmd - steer)
@@ -153,7 +119,6 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
 
 
 _W5 = sim._lateral_coefficients()[0]
-_LAT = _lateral_constants()
 _WINDOWS: dict[int, tuple] = {}
 
 

@@ -257,12 +257,22 @@ def curvature_window_features(curv_windows: torch.Tensor) -> torch.Tensor:
     return curv_windows @ torch.as_tensor(w, dtype=curv_windows.dtype, device=curv_windows.device)
 
 
+@lru_cache(maxsize=None)
+def lateral_constants() -> tuple[float, ...]:
+    """:func:`_lateral_coefficients`' scalar sums ``(S, Q, al, be, ga, jal, jbe, jga)`` as Python
+    floats (the same doubles): on the env's one-plan path numpy scalars cost more than the math."""
+    _, c = _lateral_coefficients()
+    return tuple(float(c[k]) for k in ("S", "Q", "al", "be", "ga", "jal", "jbe", "jga"))
+
+
 def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     """One-step lateral LQR (nuPlan ``_lateral_lqr_controller`` + ``_solve_one_step_lqr``).
 
     ``e_lat, e_head, steer (M,)`` initial lateral state; the linearisation velocities are
-    ``v + k dt acc`` (k = 0..N-1, ``v, acc (M,)``); ``kfeat (M, 5)`` = :func:`curvature_window_features`
-    of the horizon's curvatures; ``wheelbase (M,)``. Returns the steering-rate command ``(M,)``.
+    ``v + k dt acc`` (k = 0..N-1, ``v, acc (M,)``); ``kfeat`` = the 5 features of
+    :func:`curvature_window_features` of the horizon's curvatures, a sequence of ``(M,)``;
+    ``wheelbase (M,)``. Returns the steering-rate command ``(M,)``. Array-agnostic: torch tensors
+    for the scorer, Python floats for the env's tracker (:mod:`coworld_rl.envs.tracking`).
 
     NAVSIM composes ``A <- M_k A, B <- M_k B + b, g <- M_k g + c_k`` over the 10 steps with
     ``M_k = I + [[0, v_k dt, 0], [0, 0, v_k dt / L], [0, 0, 0]]``; the products are unit upper
@@ -270,17 +280,17 @@ def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     constant coefficients (the per-candidate loop reference keeps the literal matrix products).
     """
     dt, n = DT_SIM, HORIZON
-    _, c = _lateral_coefficients()
-    k_al, k_be, k_ga, k_one, k_j = (kfeat[..., i] for i in range(5))  # torch or numpy (the env's scalar path)
+    c_s, c_q, c_al, c_be, c_ga, c_jal, c_jbe, c_jga = lateral_constants()
+    k_al, k_be, k_ga, k_one, k_j = kfeat
     v2, va, a2 = v * v, v * acc, acc * acc
-    a_sum = dt * (n * v + dt * acc * c["S"])                       # sum_k v_k dt
-    vt_sum = dt * (c["al"] * v2 + c["be"] * va + c["ga"] * a2)     # sum_j v_j T_j
+    a_sum = dt * (n * v + dt * acc * c_s)                       # sum_k v_k dt
+    vt_sum = dt * (c_al * v2 + c_be * va + c_ga * a2)           # sum_j v_j T_j
     # zero input: lat_N = e_lat + e_head sum a_k + sum_j (b_j steer + c_j) T_j, head_N = e_head + sum inc_j
     lat0 = e_lat + e_head * a_sum + steer * dt / wheelbase * vt_sum - dt * dt * (k_al * v2 + k_be * va + k_ga * a2)
     head0 = e_head + steer * a_sum / wheelbase - dt * (v * k_one + dt * acc * k_j)
     # unit steering-rate input from a zero state
-    head_u = dt * dt / wheelbase * (v * c["S"] + dt * acc * c["Q"])
-    lat_u = dt**3 / wheelbase * (c["jal"] * v2 + c["jbe"] * va + c["jga"] * a2)
+    head_u = dt * dt / wheelbase * (v * c_s + dt * acc * c_q)
+    lat_u = dt**3 / wheelbase * (c_jal * v2 + c_jbe * va + c_jga * a2)
     steer_u = n * dt
     err_lat, err_head, err_steer = lat0, principal_value(head0), principal_value(steer)
     q1, q2, q3 = Q_LAT
@@ -322,7 +332,7 @@ def simulate_reference(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelba
         b_long = HORIZON * dt
         a_lqr = -(b_long * Q_LONG) * (v - v_ref) / (b_long * Q_LONG * b_long + R_LONG)
         a_cmd = torch.where(stop, -STOPPING_GAIN * (v - v_ref), a_lqr)
-        sr_cmd = lateral_command(e_lat, e_head, steer, v, a_cmd, k_feat_all[i], wheelbase)
+        sr_cmd = lateral_command(e_lat, e_head, steer, v, a_cmd, k_feat_all[i].unbind(-1), wheelbase)
         sr_cmd = torch.where(stop, torch.zeros_like(sr_cmd), sr_cmd)
         # --- bicycle (_update_commands + propagate_state), explicit Euler on the old state ---
         acc_new = acc + dt / (dt + ACCEL_TIME_CONSTANT) * (a_cmd - acc)

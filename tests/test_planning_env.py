@@ -167,20 +167,18 @@ def test_ttc_prefilter_gives_the_box_test_answer():
 
 
 def test_tracker_lateral_command_is_the_scorers_bit_for_bit():
-    """The tracker's Python-float lateral LQR equals the scorer's ``lateral_command`` exactly."""
-    from coworld_rl.envs.tracking import _LAT, lateral_command
-    from coworld_rl.rewards.simulate import lateral_command as scorer_lateral
-
-    class Row(tuple):  # the scorer indexes kfeat[..., i]
-        def __getitem__(self, key):
-            return tuple.__getitem__(self, key[-1] if type(key) is tuple else key)
+    """The lateral LQR on the tracker's Python floats gives the doubles of numpy float64 scalars
+    (the scorer's ``lateral_command`` on numpy, what the tracker called before it went to floats)."""
+    from coworld_rl.rewards.simulate import lateral_command
 
     rng = np.random.default_rng(0)
     for _ in range(2000):
         e_lat, e_head, steer, v, acc = (rng.normal(size=5) * rng.choice([1e-3, 1.0, 30.0], 5)).tolist()
         kfeat, wheelbase = (rng.normal(size=5) * 0.05).tolist(), float(rng.uniform(3, 6))
-        ours = lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase, _LAT)
-        assert ours == float(scorer_lateral(e_lat, e_head, steer, v, acc, Row(kfeat), wheelbase))
+        ours = lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase)
+        f = np.float64
+        on_numpy = lateral_command(f(e_lat), f(e_head), f(steer), f(v), f(acc), [f(k) for k in kfeat], f(wheelbase))
+        assert type(ours) is float and ours == float(on_numpy)
 
 
 def test_route_progress_searches_only_near_chunks_with_the_same_answer():
