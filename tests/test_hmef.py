@@ -171,13 +171,15 @@ def test_per_expert_chain_option():
     torch.testing.assert_close(traj, m.normalizer.denormalize(m.fuse(chain[:, -1])))
 
 
-def test_training_reduces_loss():
-    """Tokens that encode the target: a few dozen steps must cut the denoising loss."""
+@pytest.mark.parametrize("planner", ["hmef", "ae"])
+def test_training_reduces_loss(planner):
+    """Tokens that encode the target: a few dozen steps must cut the denoising loss (HMEF, and the
+    action expert, which reads the same tokens as plain context)."""
     torch.manual_seed(0)
     f = fake_features(32)
     fut = torch.randn(32, 8, 3) * torch.tensor([10.0, 2.0, 0.1])
     f.traj[:, :8, :3] = (fut / torch.tensor([10.0, 2.0, 0.1]))  # token t carries step t's pose
-    m = H.HMEF(small_cfg(), H.input_dims(f))
+    m = H.HMEF(small_cfg(planner=planner), H.input_dims(f))
     m.normalizer.fit(fut)
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
@@ -202,3 +204,31 @@ def test_config_validation():
         H.HMEFConfig(experts=("sem", "bogus"))
     with pytest.raises(ValueError):
         H.HMEFConfig(chain="both")
+    with pytest.raises(ValueError, match="planner"):
+        H.HMEFConfig(planner="dit")
+
+
+def test_action_expert_reads_the_vlm_sequence_only():
+    """Table 5's VLM+AE: one branch, no expert features, every VLM token in one Perceiver, no teachers."""
+    f = fake_features(4)
+    m = make_model(f, planner="ae").eval()
+    assert m.experts == ("ae",) and m.sources == ("vlm",) and len(m.expert_enc) == 0 and set(m.perceivers) == {"vlm"}
+    cond = m.encode_condition(f)
+    assert cond.scene.shape == (4, 3, 32) and cond.expert.shape == (4, 1, 8, 32) and not cond.expert.any()
+    x = torch.randn(4, 8, 3)
+    base = m.denoise_step(x, 0.4, cond)
+    assert base.x0_per_expert.shape == (4, 1, 8, 3) and m.alpha_dict() == {"ae": 1.0}
+    torch.testing.assert_close(base.x0_fused, base.x0_per_expert[:, 0])
+
+    def moved(**change):
+        g = H.HMEFFeatures(**{**f.tensors(), **change})
+        return (m.denoise_step(x, 0.4, m.encode_condition(g)).x0_fused - base.x0_fused).abs().max()
+
+    assert moved(sem=f.sem + 1.0) > 1e-4 and moved(traj=f.traj + 1.0) > 1e-4  # expert tokens are plain context
+    assert moved(jepa=f.jepa + 1.0) == 0 and moved(geo_scene=f.geo_scene + 1.0) == 0  # teachers are not read
+    # an EgoT-only Stage 2 (empty expert groups) still conditions the action expert
+    egot = fake_features(4, sizes={"traj": 16})
+    assert torch.isfinite(make_model(egot, planner="ae").encode_condition(egot).scene).all()
+    traj, _ = m.sample_from_condition(cond, torch.randn(4, 8, 3), steps=4)
+    assert traj.shape == (4, 8, 3) and torch.isfinite(traj).all()
+

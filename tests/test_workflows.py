@@ -332,3 +332,37 @@ def test_paired_seeds_remove_the_shared_seed_spread():
     better = base + 0.02  # the same two models, a small gain on every scene
     assert not diff_stats(base, better, reps=500)["outside"]  # independent seeds: the model spread hides it
     assert diff_stats(base, better, reps=500, paired_seeds=True)["outside"]
+
+
+def test_ablate_planner_has_the_papers_five_rows_with_the_action_expert(fake_stage3, monkeypatch):
+    """Table 5 on fakes: the Stage 2 trials are the fake Stage 2 (their training is Stage 2's own test),
+    the VLM-only rows a stand-in planner; the three Stage 3 rows really train, the AE with --model.planner ae."""
+    import torch
+
+    from coworld_rl.models.hmef import load_hmef
+    from coworld_rl.workflows import ablate
+
+    tmp_path, data = fake_stage3
+
+    class Straight:
+        def plan(self, batch):
+            traj = torch.zeros(batch.history.shape[0], 8, 3)
+            traj[..., 0] = torch.arange(1, 9) * 5.0
+            return traj
+
+    monkeypatch.setattr(ablate, "stage2_trial", lambda cfg, experts, seed: tmp_path / "stage2")
+    monkeypatch.setattr(ablate, "_vlm", lambda cfg, run: Straight)
+    cfg = ablate.AblateConfig(table="planner", seeds=1, data=data, out=tmp_path / "abl", teachers=tmp_path / "teachers",
+                              stage3_steps=2, bootstrap=100, select_on="")
+    st = ablate.run(cfg)
+    assert list(st["rows"]) == list(ablate.PAPER["planner"]) == [
+        "EgoT only / VLM only", "Full experts / VLM only", "Full experts / VLM+AE", "EgoT only / VLM+HMEF",
+        "Full experts / VLM+HMEF"]
+    root = tmp_path / "abl" / "stage3"
+    ae, _ = load_hmef(root / "all-ae-s0" / "stage3")
+    hmef, _ = load_hmef(root / "all-s0" / "stage3")
+    assert ae.cfg.planner == "ae" and ae.experts == ("ae",) and hmef.cfg.planner == "hmef" and len(hmef.experts) > 1
+    # the action expert reused the HMEF trial's frozen features on the same Stage 2 (hard link)
+    f_ae, f_hmef = (root / n / "stage3" / "features" / "train.safetensors" for n in ("all-ae-s0", "all-s0"))
+    assert f_ae.stat().st_ino == f_hmef.stat().st_ino
+    assert "| Full experts / VLM+AE | 1 |" in (tmp_path / "abl" / "planner.md").read_text()

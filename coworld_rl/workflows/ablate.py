@@ -3,7 +3,7 @@
 ::
 
     coworld-rl ablate experts --seeds 2   # Table 4: six expert-token configurations, VLM only (Stage 2 x seeds)
-    coworld-rl ablate planner --seeds 2   # Table 5: EgoT only vs Full experts  x  VLM only vs VLM+HMEF
+    coworld-rl ablate planner --seeds 2   # Table 5: EgoT only vs Full experts  x  VLM only / VLM+AE / VLM+HMEF
     coworld-rl ablate steps   --seeds 2   # Table 6: 5 / 10 / 20 Euler denoising steps of HMEF (Stage 3 x seeds)
     coworld-rl ablate seeds   --seeds 2   # appendix: six inference seeds of each trained Stage 3
 
@@ -16,8 +16,9 @@ reported and the row it picks is named; ``test`` only scores.
 
 Trials live under ``OUT/<stage>/<name>-s<seed>`` and each scoring under ``.../eval-<split>-<row>``;
 finished ones are skipped on re-run. Stage 2 runs read ``--teachers`` and ``--stage1``; the
-``steps`` and ``seeds`` tables train Stage 3 on ``--stage2``. VLM+AE (ReCogDrive's action expert)
-is not implemented: Table 5 has four of the paper's five rows.
+``steps`` and ``seeds`` tables train Stage 3 on ``--stage2``. Table 5's VLM+AE row trains Stage 3
+with ``--model.planner ae`` (a ReCogDrive-style action expert on the same frozen VLM, see
+:class:`~coworld_rl.models.hmef.HMEFConfig`), so the paper's five rows are all there.
 
 Outputs: ``OUT/<table>.md``, ``OUT/<table>.json``, ``OUT/plots/<table>.png``.
 """
@@ -45,14 +46,14 @@ PAPER: dict[str, dict[str, dict[str, float]]] = {
         "EgoT+Geo+Sem": (98.4, 95.6, 95.0, 100, 81.9, 87.7), "all": (98.4, 96.5, 95.3, 100, 82.3, 88.7)}.items()},
     "planner": {n: dict(zip(_COLS, v)) for n, v in {
         "EgoT only / VLM only": (97.7, 92.7, 92.7, 100, 78.5, 83.7), "Full experts / VLM only": (98.4, 96.5, 95.3, 100, 82.3, 88.7),
-        "EgoT only / VLM+HMEF": (98.3, 96.8, 95.0, 100, 83.2, 88.9), "Full experts / VLM+HMEF": (99.1, 97.0, 96.5, 100, 84.0, 90.0)}.items()},
+        "Full experts / VLM+AE": (98.5, 96.9, 95.4, 100, 83.2, 89.1), "EgoT only / VLM+HMEF": (98.3, 96.8, 95.0, 100, 83.2, 88.9), "Full experts / VLM+HMEF": (99.1, 97.0, 96.5, 100, 84.0, 90.0)}.items()},
     "steps": {n: dict(zip(_COLS, v)) for n, v in {
         "Step = 5": (99.0, 96.8, 95.9, 100, 83.6, 89.5), "Step = 10": (99.1, 97.0, 96.5, 100, 84.0, 90.0),
         "Step = 20": (99.1, 96.7, 96.4, 100, 83.5, 89.7)}.items()},
     "seeds": {f"inference seed {s}": {"pdms": p, "epdms": e} for s, p, e in zip(
         (42, 1, 2, 3, 4, 5), (89.964, 89.975, 89.986, 89.971, 89.982, 90.000), (89.979, 89.989, 89.961, 89.983, 90.000, 89.997))},
 }
-"""Paper Tables 4, 5 (less VLM+AE: 89.1), 6 and the appendix inference-seed table."""
+"""Paper Tables 4, 5, 6 and the appendix inference-seed table."""
 
 
 @dataclass
@@ -147,15 +148,20 @@ def _share_features(folder: Path, siblings: list[Path]) -> None:
             return
 
 
-def stage3_trial(cfg: AblateConfig, stage2: Path, name: str, seed: int) -> Path:
-    """Stage 3 (HMEF) on a frozen Stage 2 with one seed: its run folder."""
+def stage3_trial(cfg: AblateConfig, stage2: Path, name: str, seed: int, planner: str = "hmef",
+                 share: str | None = None) -> Path:
+    """Stage 3 (HMEF, or the ``ae`` action expert) on a frozen Stage 2 with one seed: its run folder.
+    ``share``: glob of the trials whose feature cache it may reuse (default: the other seeds of ``name``;
+    a cache of another Stage 2 fails its key check and is recomputed, so a wrong guess costs time only)."""
     folder = cfg.out / "stage3" / f"{name}-s{seed}"
     if not (folder / "stage3" / "checkpoint" / "meta.json").is_file():
-        _share_features(folder, sorted((cfg.out / "stage3").glob(f"{name}-s*")))
+        _share_features(folder, sorted((cfg.out / "stage3").glob(share or f"{name}-s*")))
     argv = ["--data", str(cfg.data), "--stage2", str(stage2), "--teachers", str(cfg.teachers), "--out", str(folder),
             "--optim.seed", str(seed), "--threads", str(cfg.threads), "--device", cfg.device]
     if cfg.stage3_steps:
         argv += ["--optim.steps", str(cfg.stage3_steps)]
+    if planner != "hmef":
+        argv += ["--model.planner", planner]
     done = folder / "stage3" / "summary.json"
     if not done.is_file():
         _call("coworld_rl.pretrain.stage3:main", argv)
@@ -202,9 +208,12 @@ def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
         label = {"EgoT": "EgoT only", "all": "Full experts"}
         for e in ("EgoT", "all"):
             rows[f"{label[e]} / VLM only"] = [score(cfg, r, "vlm", split, _vlm(cfg, r)) for r in s2[e]]
+        hmef = {e: [stage3_trial(cfg, r, e, s) for s, r in zip(seeds, s2[e])] for e in ("EgoT", "all")}
+        # the action expert reads the same frozen features as HMEF on that Stage 2 (shared cache)
+        ae = [stage3_trial(cfg, r, "all-ae", s, planner="ae", share=f"all-s{s}") for s, r in zip(seeds, s2["all"])]
+        rows["Full experts / VLM+AE"] = [score(cfg, r, "ae", split, _hmef(cfg, r)) for r in ae]  # the paper's order
         for e in ("EgoT", "all"):
-            runs = [stage3_trial(cfg, r, e.replace("+", "_"), s) for s, r in zip(seeds, s2[e])]
-            rows[f"{label[e]} / VLM+HMEF"] = [score(cfg, r, "hmef", split, _hmef(cfg, r)) for r in runs]
+            rows[f"{label[e]} / VLM+HMEF"] = [score(cfg, r, "hmef", split, _hmef(cfg, r)) for r in hmef[e]]
         return rows
     runs = [stage3_trial(cfg, cfg.stage2, "base", s) for s in seeds]
     if cfg.table == "steps":

@@ -27,6 +27,11 @@ policy needs (one log-density per step, fusion is inside the mean). ``chain="per
 one chain per expert (x of shape (B, E, T, 3), each stepped with its own Â_e); the plan is the
 α-fusion of the final states. Training is the same in both modes.
 
+The action expert (``HMEFConfig.planner = "ae"``, Table 5's "VLM+AE"): the same network with one
+branch named ``ae``. C is one Perceiver over the VLM's whole hidden-state sequence (ctx, then every
+expert group's tokens); there are no per-step expert features (F = 0), no teacher sources and α = 1.
+It stands in for ReCogDrive's action expert on the same frozen VLM, so Table 5 compares conditionings.
+
 Everything in the action space is normalised to [−1, 1] per coordinate with ranges from the
 training split (:class:`ActionNormalizer`, saved as buffers in the checkpoint).
 

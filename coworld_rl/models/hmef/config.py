@@ -9,6 +9,10 @@ EXPERTS: tuple[str, ...] = ("sem", "geo", "dyn", "traj")
 """Expert groups, in the order used for α and per-expert outputs."""
 SCENE_SOURCES: tuple[str, ...] = ("vlm", "jepa", "geo")
 """Scene-context sources: non-action VLM tokens, current-frame JEPA tokens, current-frame geometric tokens."""
+PLANNERS: tuple[str, ...] = ("hmef", "ae")
+"""Planner heads on the frozen features: HMEF, or the ReCogDrive-style action expert (``HMEFConfig.planner``)."""
+AE_BRANCH = "ae"
+"""The action expert's one branch name (where HMEF has one branch per expert)."""
 
 
 @dataclass
@@ -58,6 +62,13 @@ class HMEFConfig:
     """Ranges are widened by this fraction of their span on each side (headroom for test scenes)."""
     dropout: float = 0.0
     """Dropout in attention and feed-forward layers."""
+    planner: str = "hmef"
+    """``hmef``: the paper's hierarchical multi-expert fusion. ``ae``: the Table 5 baseline "VLM+AE",
+    a ReCogDrive-style action expert: one pose stream conditioned on the VLM's hidden states as a
+    plain token sequence (the non-action context and every expert token, one Perceiver), with no
+    expert branches, no per-step expert features, no α-fusion and no teacher tokens. It keeps the
+    same denoiser blocks, ego MLPs, flow loss and sampler, so the table isolates the conditioning.
+    ``experts`` and ``scene_sources`` are ignored."""
 
     def __post_init__(self) -> None:
         self.experts, self.scene_sources = tuple(self.experts), tuple(self.scene_sources)
@@ -73,6 +84,8 @@ class HMEFConfig:
         bad = [s for s in self.scene_sources if s not in SCENE_SOURCES]
         if bad or len(set(self.scene_sources)) != len(self.scene_sources):
             raise ValueError(f"HMEFConfig.scene_sources={self.scene_sources}: need distinct names from {SCENE_SOURCES}")
+        if self.planner not in PLANNERS:
+            raise ValueError(f"HMEFConfig.planner must be one of {PLANNERS}, got {self.planner!r}")
         if self.chain not in ("shared", "per_expert"):
             raise ValueError(f"HMEFConfig.chain must be 'shared' or 'per_expert', got {self.chain!r}")
         if self.lambda_fusion < 0 or self.fusion_logit_scale <= 0 or self.tau_std <= 0 or self.norm_margin < 0:

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coworld_rl.models.hmef.config import HMEFConfig, InputDims
+from coworld_rl.models.hmef.config import AE_BRANCH, EXPERTS, HMEFConfig, InputDims
 from coworld_rl.models.hmef.features import HMEFFeatures
 from coworld_rl.models.hmef.layers import (ActionNormalizer, ExpertEncoder, JointBlock, PerceiverCompressor, _mlp, _modulate,
                                            timestep_embedding)
@@ -85,8 +85,11 @@ class HMEF(nn.Module):
     def __init__(self, cfg: HMEFConfig, dims: InputDims, horizon: int = T_PLAN):
         super().__init__()
         self.cfg, self.dims, self.horizon = cfg, dims, horizon
-        self.experts = tuple(e for e in cfg.experts if e in dims.experts)
-        self.sources = tuple(s for s in cfg.scene_sources if s in dims.scene_sources)
+        if cfg.planner == "ae":  # one branch on the VLM's hidden states (see HMEFConfig.planner)
+            self.experts, self.sources = (AE_BRANCH,), ("vlm",)
+        else:
+            self.experts = tuple(e for e in cfg.experts if e in dims.experts)
+            self.sources = tuple(s for s in cfg.scene_sources if s in dims.scene_sources)
         if not self.experts:
             raise ValueError(f"HMEF: no active expert (config {cfg.experts}, Stage 2 provides {dims.experts})")
         d = cfg.d_model
@@ -95,7 +98,7 @@ class HMEF(nn.Module):
                                                                 cfg.perceiver_layers, cfg.mlp_ratio, cfg.dropout)
                                          for s in self.sources})
         self.source_emb = nn.Parameter(torch.randn(max(len(self.sources), 1), 1, d) * 0.02)
-        self.expert_enc = nn.ModuleDict({e: ExpertEncoder(dims.d_vlm, cfg, horizon) for e in self.experts})
+        self.expert_enc = nn.ModuleDict({e: ExpertEncoder(dims.d_vlm, cfg, horizon) for e in self.experts if e in EXPERTS})
         self.hist_mlp = _mlp(H_HIST * POSE_DIM, d, d)
         self.status_mlp = _mlp(2 + 2 + _N_COMMANDS, d, d)
         self.ego_fuse = _mlp(2 * d, d, d)
@@ -132,12 +135,22 @@ class HMEF(nn.Module):
         return torch.einsum("e,betd->btd", self.alpha.to(per_expert.dtype), per_expert)
 
     # ------------------------------------------------------------------------------ conditioning
+    def _vlm_tokens(self, feats: HMEFFeatures) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The VLM scene source: HMEF reads the non-action context; the action expert reads the
+        whole hidden-state sequence, context then every expert group (B, L_ctx + Σ n_e, d_vlm)."""
+        if self.cfg.planner != "ae":
+            return feats.ctx, feats.ctx_mask
+        groups = [getattr(feats, e) for e in EXPERTS]
+        tok = torch.cat([feats.ctx, *groups], 1)
+        ones = feats.ctx_mask.new_ones(feats.batch_size, tok.shape[1] - feats.ctx.shape[1])
+        return tok, torch.cat([feats.ctx_mask, ones], 1)
+
     def encode_condition(self, feats: HMEFFeatures) -> Condition:
         """Frozen features -> :class:`Condition` (everything that does not depend on x_τ or τ)."""
         b = feats.batch_size
         scene = []
         for i, s in enumerate(self.sources):
-            tok, mask = {"vlm": (feats.ctx, feats.ctx_mask), "jepa": (feats.jepa, None), "geo": (feats.geo_scene, None)}[s]
+            tok, mask = {"vlm": self._vlm_tokens(feats), "jepa": (feats.jepa, None), "geo": (feats.geo_scene, None)}[s]
             if tok.shape[1] == 0:
                 raise ValueError(f"HMEF: scene source {s!r} has no tokens but the model was built with it")
             scene.append(self.perceivers[s](tok.to(self.dtype), mask) + self.source_emb[i])
@@ -145,6 +158,9 @@ class HMEF(nn.Module):
             scene.append(self.source_emb[0].expand(b, 1, -1))
         expert = []
         for e in self.experts:
+            if e == AE_BRANCH:  # no per-step expert features: the pose stream reads the scene stream only
+                expert.append(scene[0].new_zeros(b, self.horizon, self.cfg.d_model))
+                continue
             tok = getattr(feats, e)
             if tok.shape[1] == 0:
                 raise ValueError(f"HMEF: expert group {e!r} is empty but the model was built with it")
