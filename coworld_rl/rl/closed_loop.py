@@ -541,7 +541,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     if resuming:  # before config.json is rewritten, so a refused resume leaves the run as it was
         check_resume_config(ckpt_dir, cfg, RESUME_MAY_DIFFER, STAGE)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n")
+    atomic_write_json(run_dir / "config.json", to_jsonable(cfg))  # a kill mid-write must not break the resume check
 
     start = 0
     if resuming:
