@@ -21,7 +21,7 @@ from highway_env.road.lane import StraightLane
 from coworld_rl.envs.render import EGO, RenderConfig, TopDownRenderer
 from coworld_rl.envs.scenarios import EpisodeLog
 from coworld_rl.frames import world_to_ego_points, world_to_ego_poses, world_to_ego_vectors, wrap_angle
-from coworld_rl.types import DT_PLAN, H_HIST, S_STATES, T_PLAN, Command, Scene
+from coworld_rl.types import AGENT_RANGE, DT_PLAN, H_HIST, S_STATES, T_PLAN, Command, Scene
 
 STEP = int(round(DT_PLAN / 0.1))  # ticks per 0.5 s
 FUT = (S_STATES - 1)  # ticks in 4 s
@@ -32,8 +32,9 @@ HIST = (H_HIST - 1) * STEP
 class CutConfig:
     """How scenes are cut from an episode."""
 
-    agent_range: float = 80.0
-    """Objects closer than this to the ego at any of the 41 states are agents (m)."""
+    agent_range: float = AGENT_RANGE
+    """Objects closer than this to the ego at any of the 41 states are agents (m); a planner's
+    Observation keeps those this close at t0 (:data:`~coworld_rl.types.AGENT_RANGE`)."""
     max_agents: int = 32
     """At most this many agents per scene (nearest first)."""
     lane_window: tuple[float, float, float] = (-40.0, 150.0, 50.0)
@@ -302,8 +303,11 @@ class SceneCutter:
         return scene
 
     def _agents(self, k: int, origin: np.ndarray, ticks: int = FUT + 1):
-        """Agents over ticks ``k ... k + ticks - 1`` (a scene: all 41; the live env, which has no
-        future rows yet, only tick k: the same agents and order, its rows ``[0]``)."""
+        """Agents over ticks ``k ... k + ticks - 1``, nearest approach first. A scene passes all 41
+        ticks: the scorer needs every object that comes near. The live env, which has no future rows
+        yet, passes tick k only: the objects in range now, nearest first, which is exactly what
+        :meth:`~coworld_rl.types.Observation.from_scene` keeps of a scene (so the open-loop and
+        closed-loop planners see the same agents)."""
         log, cfg = self.log, self.cfg
         sl = slice(k, k + ticks)
         pose = log.pose[sl]  # (S, V, 3)

@@ -80,7 +80,9 @@ def test_planner_reaches_no_future_field():
     with pytest.raises(ValueError):
         obs.history[0, 0] = 1.0  # arrays are read-only views
     assert scenes[0].history[0, 0] == obs.history[0, 0]  # ... of the scene's own data
-    np.testing.assert_array_equal(obs.agents[0], scenes[0].agents[0])
+    a0 = scenes[0].agents[0]
+    assert scenes[0].agents_valid[0].all() and np.hypot(a0[:, 0], a0[:, 1]).max() < 80  # all observed, nearest first
+    np.testing.assert_array_equal(obs.agents[0], a0[np.argsort(np.hypot(a0[:, 0], a0[:, 1]), kind="stable")])
 
 
 def test_reference_planners_privilege_flags():
@@ -158,3 +160,34 @@ def test_scene_observation_and_scorer_records_declare_the_same_fields():
     scorer = {f.name: f.type for f in dataclasses.fields(SceneArrays)}
     assert scorer == {k: scene[k] for k in scorer}
     assert set(Observation.ARRAY_FIELDS) == {k for k, v in scene.items() if v == "np.ndarray"} - after_t0
+
+
+
+def test_observation_agents_are_chosen_and_ordered_at_t0_only():
+    """A Scene lists every object that comes within range in 4 s, by closest approach; an
+    Observation must reveal neither: it keeps the objects present in range at t0, nearest first."""
+    from coworld_rl.types import AGENT_RANGE
+
+    base = synthetic_scene(5, image_size=32, n_agents=4)
+    agents = np.zeros((base.agents.shape[0], 4, 5), np.float32)
+    agents[..., 3:] = (4.5, 1.8)
+    agents[:, 0, :2] = (30.0, 0.0)              # in range now, drives away
+    agents[:, 1, :2] = (10.0, 4.0)              # nearest now
+    agents[:, 2, :2] = (AGENT_RANGE + 20, 0.0)  # beyond range now, closes in later
+    agents[10:, 2, :2] = (5.0, 0.0)
+    agents[:, 3, :2] = (20.0, -4.0)             # not there at t0, appears later
+    valid = np.ones(agents.shape[:2], bool)
+    valid[0, 3] = False
+    vel = np.zeros((*agents.shape[:2], 2), np.float32)
+    vel[0, :, 0] = (1.0, 2.0, 3.0, 4.0)
+    o = base.replace(agents=agents, agents_valid=valid, agents_velocity=vel).observation()
+    np.testing.assert_array_equal(o.agents[0, :, :2], [[10.0, 4.0], [30.0, 0.0]])
+    np.testing.assert_array_equal(o.agents_velocity[0, :, 0], [2.0, 1.0])
+    assert o.agents_valid.shape == (1, 2) and o.agents_valid.all()
+    # the same t0 in another slot order, with other futures: the same Observation
+    perm = [3, 2, 0, 1]
+    agents2, vel2 = agents[:, perm].copy(), vel[:, perm].copy()
+    agents2[1:, :, :2] += 7.0
+    o2 = base.replace(agents=agents2, agents_valid=valid[:, perm], agents_velocity=vel2).observation()
+    for name in ("agents", "agents_valid", "agents_velocity"):
+        np.testing.assert_array_equal(getattr(o2, name), getattr(o, name))
