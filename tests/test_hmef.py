@@ -214,7 +214,9 @@ def test_action_expert_reads_the_vlm_sequence_only():
     m = make_model(f, planner="ae").eval()
     assert m.experts == ("ae",) and m.sources == ("vlm",) and len(m.expert_enc) == 0 and set(m.perceivers) == {"vlm"}
     cond = m.encode_condition(f)
-    assert cond.scene.shape == (4, 3, 32) and cond.expert.shape == (4, 1, 8, 32) and not cond.expert.any()
+    hmef = make_model(f).encode_condition(f)
+    assert cond.scene.shape == hmef.scene.shape == (4, 3 * 3, 32)  # the width of HMEF's C
+    assert cond.expert.shape == (4, 1, 8, 32) and not cond.expert.any()
     x = torch.randn(4, 8, 3)
     base = m.denoise_step(x, 0.4, cond)
     assert base.x0_per_expert.shape == (4, 1, 8, 3) and m.alpha_dict() == {"ae": 1.0}

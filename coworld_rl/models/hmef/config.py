@@ -65,7 +65,8 @@ class HMEFConfig:
     planner: str = "hmef"
     """``hmef``: the paper's hierarchical multi-expert fusion. ``ae``: the Table 5 baseline "VLM+AE",
     a ReCogDrive-style action expert: one pose stream conditioned on the VLM's hidden states as a
-    plain token sequence (the non-action context and every expert token, one Perceiver), with no
+    plain token sequence (the non-action context and every expert token, one Perceiver with
+    ``n_latents`` x 3 latents: the width of HMEF's C), with no
     expert branches, no per-step expert features, no α-fusion and no teacher tokens. It keeps the
     same denoiser blocks, ego MLPs, flow loss and sampler, so the table isolates the conditioning.
     ``experts`` and ``scene_sources`` are ignored."""

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coworld_rl.models.hmef.config import AE_BRANCH, EXPERTS, HMEFConfig, InputDims
+from coworld_rl.models.hmef.config import AE_BRANCH, EXPERTS, SCENE_SOURCES, HMEFConfig, InputDims
 from coworld_rl.models.hmef.features import HMEFFeatures
 from coworld_rl.models.hmef.layers import (ActionNormalizer, ExpertEncoder, JointBlock, PerceiverCompressor, _mlp, _modulate,
                                            timestep_embedding)
@@ -94,7 +94,9 @@ class HMEF(nn.Module):
             raise ValueError(f"HMEF: no active expert (config {cfg.experts}, Stage 2 provides {dims.experts})")
         d = cfg.d_model
         d_src = {"vlm": dims.d_vlm, "jepa": dims.d_jepa, "geo": dims.d_geo}
-        self.perceivers = nn.ModuleDict({s: PerceiverCompressor(d_src[s], d, cfg.n_latents, cfg.n_heads,
+        # the action expert's one source gets as many latents as HMEF's sources together: the same width of C
+        n_lat = cfg.n_latents * (len(SCENE_SOURCES) if cfg.planner == "ae" else 1)
+        self.perceivers = nn.ModuleDict({s: PerceiverCompressor(d_src[s], d, n_lat, cfg.n_heads,
                                                                 cfg.perceiver_layers, cfg.mlp_ratio, cfg.dropout)
                                          for s in self.sources})
         self.source_emb = nn.Parameter(torch.randn(max(len(self.sources), 1), 1, d) * 0.02)
