@@ -71,7 +71,10 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
     v_prof = np.concatenate([fit[:1], fit[0] + dt * np.cumsum(fit[1:])])
     k_prof = _curvature_profile(ref, v_prof)
     ref_idx, window = _window_index(n)
-    w5 = _W5
+    # every step's window features in one product (one product per step cost 0.2 ms a plan; the
+    # rounding differs from it in the last bits, as the scorer's batched products do: the tracker
+    # test holds the states to the scorer's within 1e-9)
+    kfeats = (k_prof[window[:steps]] @ _W5).tolist()
     wheelbase = float(length)
     x, y, hd = -length / 2, 0.0, 0.0
     v, acc, steer, yaw = (float(init[k]) for k in ("vx", "ax", "steering", "yaw_rate"))
@@ -98,9 +101,7 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
             a_cmd, sr_cmd = -stop_gain * (v - v_ref), 0.0
         else:
             a_cmd = long_gain * (v - v_ref) / long_den
-            # the window's features with the scorer's own vector-matrix product (the same rounding)
-            kfeat = (k_prof[window[i]] @ w5).tolist()
-            sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeat, wheelbase)
+            sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeats[i], wheelbase)
         # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags
         acc_new = acc + acc_lag * (a_cmd - acc)
         steer_upd = steer + steer_lag * (steer + dt * sr_cmd - steer)
