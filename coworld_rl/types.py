@@ -40,9 +40,10 @@ DT_SIM = 0.1
 POSE_DIM = 3
 """(x, y, psi)."""
 AGENT_RANGE = 80.0
-"""Metres: the objects an Observation holds are those within this distance of the ego at t0 (the
-live env's rule, ``CutConfig.agent_range``). A Scene keeps every object that comes this close at
-any of its 41 states, which the scorer needs but a planner must not see."""
+"""Metres: the objects an Observation holds are those within this distance of the ego at t0, from a
+Scene (:meth:`Observation.from_scene`) and from the live env alike. A Scene keeps every object
+that comes within ``CutConfig.agent_range`` (at least this) at any of its 41 states, which the
+scorer needs but a planner must not see."""
 
 
 class Command(enum.IntEnum):
@@ -369,18 +370,18 @@ class Observation:
         _check_fields(self, f"observation {self.scene_id!r}")
 
     @classmethod
-    def from_scene(cls, scene: Scene, agent_range: float = AGENT_RANGE) -> "Observation":
+    def from_scene(cls, scene: Scene) -> "Observation":
         """The t0 part of ``scene`` (read-only views, no copies of the frames).
 
         The Scene's agents are the objects that come within range at any state, ordered by their
         closest approach: both set and order would tell a planner the future. The Observation keeps
-        those present within ``agent_range`` at t0, ordered by their distance at t0, as
+        those present within :data:`AGENT_RANGE` at t0, ordered by their distance at t0, as
         :class:`~coworld_rl.envs.planning.PlanningEnv` observes them live."""
         arrays = {name: _frozen_view(getattr(scene, name)) for name in cls.ARRAY_FIELDS
                   if name not in ("agents", "agents_valid", "agents_velocity")}
         a0 = scene.agents[0]
         dist = np.hypot(a0[:, 0].astype(np.float64), a0[:, 1].astype(np.float64))
-        seen = np.nonzero(scene.agents_valid[0] & (dist < agent_range))[0]
+        seen = np.nonzero(scene.agents_valid[0] & (dist < AGENT_RANGE))[0]
         order = seen[np.argsort(dist[seen], kind="stable")]
         for name in ("agents", "agents_valid", "agents_velocity"):
             arrays[name] = _frozen_view(getattr(scene, name)[:1, order])

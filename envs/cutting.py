@@ -33,8 +33,11 @@ class CutConfig:
     """How scenes are cut from an episode."""
 
     agent_range: float = AGENT_RANGE
-    """Objects closer than this to the ego at any of the 41 states are agents (m); a planner's
-    Observation keeps those this close at t0 (:data:`~coworld_rl.types.AGENT_RANGE`)."""
+    """Objects closer than this to the ego at any of the 41 states are a scene's agents (m), the
+    ones the scorer checks. At least :data:`~coworld_rl.types.AGENT_RANGE`: a planner's
+    Observation, from a scene or from the live env, keeps the objects within ``AGENT_RANGE`` at t0,
+    and a scene must hold all of them (a shorter range would keep only the far objects that come
+    near later, which tells the future)."""
     max_agents: int = 32
     """At most this many agents per scene (nearest first)."""
     lane_window: tuple[float, float, float] = (-40.0, 150.0, 50.0)
@@ -49,8 +52,11 @@ class CutConfig:
     stopped ego on a merge lane still gets the lane change its route needs (see ``Scene.command``)."""
 
     def __post_init__(self) -> None:
-        if self.agent_range <= 0 or self.max_agents < 1:
-            raise ValueError(f"CutConfig: agent_range must be > 0 and max_agents >= 1, got {self.agent_range}, {self.max_agents}")
+        if self.agent_range < AGENT_RANGE:
+            raise ValueError(f"CutConfig.agent_range must be >= AGENT_RANGE ({AGENT_RANGE} m, the Observation's range), "
+                             f"got {self.agent_range}")
+        if self.max_agents < 1:
+            raise ValueError(f"CutConfig.max_agents must be >= 1, got {self.max_agents}")
         b, f, side = self.lane_window
         if not (b < 0 < f and side > 0):
             raise ValueError(f"CutConfig.lane_window must be (back < 0, front > 0, side > 0), got {self.lane_window}")
@@ -302,20 +308,22 @@ class SceneCutter:
         )
         return scene
 
-    def _agents(self, k: int, origin: np.ndarray, ticks: int = FUT + 1):
+    def _agents(self, k: int, origin: np.ndarray, ticks: int = FUT + 1, agent_range: float | None = None):
         """Agents over ticks ``k ... k + ticks - 1``, nearest approach first. A scene passes all 41
         ticks: the scorer needs every object that comes near. The live env, which has no future rows
         yet, passes tick k only: the objects in range now, nearest first, which is exactly what
         :meth:`~coworld_rl.types.Observation.from_scene` keeps of a scene (so the open-loop and
-        closed-loop planners see the same agents)."""
+        closed-loop planners see the same agents). ``agent_range``: the distance rule (default
+        ``CutConfig.agent_range``)."""
         log, cfg = self.log, self.cfg
+        agent_range = cfg.agent_range if agent_range is None else agent_range
         sl = slice(k, k + ticks)
         pose = log.pose[sl]  # (S, V, 3)
         pres = log.present[sl].copy()
         pres[:, 0] = False
         d = np.hypot(pose[..., 0] - pose[:, :1, 0], pose[..., 1] - pose[:, :1, 1])
         d = np.where(pres, d, np.inf)
-        near = (d < cfg.agent_range).any(0)
+        near = (d < agent_range).any(0)
         cand = np.nonzero(near)[0]
         order = cand[np.argsort(d[:, cand].min(0), kind="stable")][: cfg.max_agents]
         n = len(order)

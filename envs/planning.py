@@ -91,7 +91,7 @@ from coworld_rl.envs.scenarios import VARIANTS, Episode, EpisodeLog, ScenarioCon
 from coworld_rl.envs.tracking import comfort, rear_to_centre, track
 from coworld_rl.envs.vehicles import ExpertVehicle, is_vehicle
 from coworld_rl.frames import ego_to_world_poses, world_to_ego_poses, wrap_angle
-from coworld_rl.types import DT_PLAN, DT_SIM, H_HIST, S_STATES, SCENARIO_FAMILIES, T_PLAN, Observation, Scene
+from coworld_rl.types import AGENT_RANGE, DT_PLAN, DT_SIM, H_HIST, S_STATES, SCENARIO_FAMILIES, T_PLAN, Observation, Scene
 
 ACTION_LOW = np.tile(np.array([-20.0, -40.0, -math.pi], np.float32), (T_PLAN, 1))
 ACTION_HIGH = np.tile(np.array([160.0, 40.0, math.pi], np.float32), (T_PLAN, 1))
@@ -432,7 +432,8 @@ class PlanningEnv(gym.Env):
         beta = math.atan(0.5 * math.tan(steer))
         yaw_rate = float(wrap_angle(log.pose[k, 0, 2] - log.pose[k - 1, 0, 2]) / DT_SIM)
         acc = (speed - float(log.speed[k - 1, 0])) / DT_SIM
-        agents, valid, avel = cut._agents(k, origin, ticks=1)  # no future rows exist yet
+        # no future rows exist yet; the range is Observation.from_scene's, whatever range cuts scenes
+        agents, valid, avel = cut._agents(k, origin, ticks=1, agent_range=AGENT_RANGE)
         lanes = cut._lanes(k, origin)
         na, nl, npt = cfg.max_agents, cfg.max_lanes, cfg.max_points
         if len(lanes["lanes"]) > nl:  # keep the route's centreline, then the nearest lanes

@@ -134,6 +134,29 @@ def test_observation_has_no_future_and_rebuilds():
     np.testing.assert_allclose(sc.agents[10, :, :2], o.agents[0, :, :2] + 1.0 * o.agents_velocity[0], atol=1e-4)
 
 
+def test_live_observation_keeps_the_agents_within_agent_range_whatever_range_cuts_scenes():
+    """One rule for both paths: Observation.from_scene keeps the objects within AGENT_RANGE at t0,
+    so the live env does too, even when a longer CutConfig.agent_range cuts the scenes; a shorter
+    one is refused (its scenes would hold only the far objects that come near later)."""
+    from coworld_rl.envs.cutting import CutConfig
+    from coworld_rl.types import AGENT_RANGE
+
+    env = PlanningEnv(family="highway", variant="plain", cut=CutConfig(agent_range=AGENT_RANGE + 120))
+    obs, _ = env.reset(seed=SEED)
+    beyond = 0
+    for _ in range(4):
+        valid = obs["agents_valid"].astype(bool)
+        assert valid.any()
+        assert (np.hypot(*obs["agents"][valid, :2].T) < AGENT_RANGE).all()
+        log, k = env.live.log, env.k
+        d = np.hypot(*(log.pose[k, 1:, :2] - log.pose[k, 0, :2]).T)
+        beyond += int((log.present[k, 1:] & (d >= AGENT_RANGE) & (d < AGENT_RANGE + 120)).sum())
+        obs, *_ = env.step(cv_plan(obs))
+    assert beyond > 0  # the longer range had objects to leak
+    with pytest.raises(ValueError, match="CutConfig.agent_range"):
+        CutConfig(agent_range=AGENT_RANGE - 20)
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="PlanningConfig.variant"):
         PlanningEnv(family="merge", variant="braking_leader")
