@@ -7,8 +7,10 @@ collection runs): the expert drives, ``record(); advance()`` five times per 0.5 
 observation. *Env* is ``PlanningEnv.step`` on the same seeds (same road, traffic and scripts):
 LQR tracking of the plan, the five ticks, the observation (one new 64x64 frame rendered per step,
 lanes, agents, command) and the reward parts. The plan is the constant-velocity plan (computing it
-is outside the timer; an episode that crashes is restarted on the next seed). The ratio is
-env time per step over raw time per step (target <= 1.3). CPU time (``process_time``) is reported
+is outside the timer; an episode that crashes ends there). Raw runs as many steps of each seed
+as the env made on it, so both loops time the same ticks of the same traffic (a crashed
+constant-velocity ego ends an obstacle episode within a few steps, and early ticks cost less than
+later ones). The ratio is env time per step over raw time per step (target <= 1.3). CPU time (``process_time``) is reported
 beside wall time since the machine is shared; the load average is printed.
 
 ``--compare`` also runs the env without its exact per-episode shortcuts (the renderer's near-road
@@ -115,14 +117,16 @@ def main() -> None:
     traces: dict[str, list] = {"env": [], "env_no_shortcuts": []}
     for seed in seeds:  # interleaved: a load change hits every loop alike
         best: dict[str, tuple] = {}
+        n_env = a.steps
         for rep in range(a.repeat):
-            for name in loops:
+            for name in loops[1:] + loops[:1]:  # raw last: it runs the env's step count of this seed
                 if name == "raw":
-                    out = raw(a.family, a.variant, [seed], a.steps)
+                    out = raw(a.family, a.variant, [seed], n_env)
                 else:
                     shortcuts(name == "env")
                     keep = traces[name] if a.compare and rep == 0 else None
                     out = env(a.family, a.variant, [seed], a.steps, keep)
+                    n_env = out[2]
                 if name not in best or out[1] < best[name][1]:
                     best[name] = out  # the least loaded of the repeats (the same work each time)
         for name in loops:
