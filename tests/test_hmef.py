@@ -171,7 +171,7 @@ def test_per_expert_chain_option():
     torch.testing.assert_close(traj, m.normalizer.denormalize(m.fuse(chain[:, -1])))
 
 
-@pytest.mark.parametrize("planner", ["hmef", "ae"])
+@pytest.mark.parametrize("planner", ["hmef", "ae", "ae-seq"])
 def test_training_reduces_loss(planner):
     """Tokens that encode the target: a few dozen steps must cut the denoising loss (HMEF, and the
     action expert, which reads the same tokens as plain context)."""
@@ -195,6 +195,36 @@ def test_training_reduces_loss(planner):
         (out["loss_diff"] + out["loss_fusion"]).backward()
         opt.step()
     assert eval_loss() < 0.6 * before
+
+
+def test_uncompressed_action_expert_reads_every_real_token_and_no_padding():
+    """``ae-seq``: C is the VLM sequence itself (ctx then every expert group), one token each; the
+    joint attention hides the ctx padding, so a padded token's value moves nothing, a real one does."""
+    f = fake_features(4)
+    m = make_model(f, planner="ae-seq").eval()
+    assert m.experts == ("ae",) and len(m.perceivers) == 0 and m.seq_in is not None
+    cond = m.encode_condition(f)
+    n_tok = f.ctx.shape[1] + sum(getattr(f, e).shape[1] for e in H.EXPERTS)
+    assert cond.scene.shape == (4, n_tok, 32) and cond.scene_mask.shape == (4, n_tok)
+    assert torch.equal(cond.scene_mask[:, :f.ctx.shape[1]], f.ctx_mask) and cond.scene_mask[:, f.ctx.shape[1]:].all()
+    x = torch.randn(4, 8, 3)
+    base = m.denoise_step(x, 0.4, cond).x0_fused
+
+    def moved(**change):
+        g = H.HMEFFeatures(**{**f.tensors(), **change})
+        return (m.denoise_step(x, 0.4, m.encode_condition(g)).x0_fused - base).abs().max()
+
+    pad = ~f.ctx_mask
+    assert pad.any() and f.ctx_mask.any()
+    noise = lambda t: t + torch.randn(t.shape, generator=torch.Generator().manual_seed(3))  # noqa: E731  (a constant shift would vanish in the LayerNorm)
+    assert moved(ctx=torch.where(pad[..., None], noise(f.ctx), f.ctx)) == 0            # padding: hidden
+    assert moved(ctx=torch.where(f.ctx_mask[..., None], noise(f.ctx), f.ctx)) > 1e-3  # real context tokens are read
+    assert moved(sem=noise(f.sem)) > 1e-3 and moved(jepa=noise(f.jepa)) == 0
+    # a shared condition expanded over G samples keeps its mask
+    rep = cond.repeat_interleave(3)
+    assert torch.equal(rep.scene_mask, cond.scene_mask.repeat_interleave(3, 0))
+    traj, _ = m.sample_from_condition(rep, torch.randn(12, 8, 3), steps=3)
+    assert traj.shape == (12, 8, 3) and torch.isfinite(traj).all()
 
 
 def test_config_validation():

@@ -334,9 +334,11 @@ def test_paired_seeds_remove_the_shared_seed_spread():
     assert diff_stats(base, better, reps=500, paired_seeds=True)["outside"]
 
 
-def test_ablate_planner_has_the_papers_five_rows_with_the_action_expert(fake_stage3, monkeypatch):
+@pytest.mark.parametrize("head,trial", [("ae", "all-ae"), ("ae-seq", "all-aeseq")])
+def test_ablate_planner_has_the_papers_five_rows_with_the_action_expert(fake_stage3, monkeypatch, head, trial):
     """Table 5 on fakes: the Stage 2 trials are the fake Stage 2 (their training is Stage 2's own test),
-    the VLM-only rows a stand-in planner; the three Stage 3 rows really train, the AE with --model.planner ae."""
+    the VLM-only rows a stand-in planner; the three Stage 3 rows really train, the AE with
+    --model.planner ae (or ae-seq, the uncompressed one, with --action-expert ae-seq)."""
     import torch
 
     from coworld_rl.models.hmef import load_hmef
@@ -353,16 +355,16 @@ def test_ablate_planner_has_the_papers_five_rows_with_the_action_expert(fake_sta
     monkeypatch.setattr(ablate, "stage2_trial", lambda cfg, experts, seed: tmp_path / "stage2")
     monkeypatch.setattr(ablate, "_vlm", lambda cfg, run: Straight)
     cfg = ablate.AblateConfig(table="planner", seeds=1, data=data, out=tmp_path / "abl", teachers=tmp_path / "teachers",
-                              stage3_steps=2, bootstrap=100, select_on="")
+                              stage3_steps=2, bootstrap=100, select_on="", action_expert=head)
     st = ablate.run(cfg)
     assert list(st["rows"]) == list(ablate.PAPER["planner"]) == [
         "EgoT only / VLM only", "Full experts / VLM only", "Full experts / VLM+AE", "EgoT only / VLM+HMEF",
         "Full experts / VLM+HMEF"]
     root = tmp_path / "abl" / "stage3"
-    ae, _ = load_hmef(root / "all-ae-s0" / "stage3")
+    ae, _ = load_hmef(root / f"{trial}-s0" / "stage3")
     hmef, _ = load_hmef(root / "all-s0" / "stage3")
-    assert ae.cfg.planner == "ae" and ae.experts == ("ae",) and hmef.cfg.planner == "hmef" and len(hmef.experts) > 1
+    assert ae.cfg.planner == head and ae.experts == ("ae",) and hmef.cfg.planner == "hmef" and len(hmef.experts) > 1
     # the action expert reused the HMEF trial's frozen features on the same Stage 2 (hard link)
-    f_ae, f_hmef = (root / n / "stage3" / "features" / "train.safetensors" for n in ("all-ae-s0", "all-s0"))
+    f_ae, f_hmef = (root / n / "stage3" / "features" / "train.safetensors" for n in (f"{trial}-s0", "all-s0"))
     assert f_ae.stat().st_ino == f_hmef.stat().st_ino
     assert "| Full experts / VLM+AE | 1 |" in (tmp_path / "abl" / "planner.md").read_text()

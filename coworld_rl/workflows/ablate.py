@@ -18,7 +18,8 @@ Trials live under ``OUT/<stage>/<name>-s<seed>`` and each scoring under ``.../ev
 finished ones are skipped on re-run. Stage 2 runs read ``--teachers`` and ``--stage1``; the
 ``steps`` and ``seeds`` tables train Stage 3 on ``--stage2``. Table 5's VLM+AE row trains Stage 3
 with ``--model.planner ae`` (a ReCogDrive-style action expert on the same frozen VLM, see
-:class:`~coworld_rl.models.hmef.HMEFConfig`), so the paper's five rows are all there.
+:class:`~coworld_rl.models.hmef.HMEFConfig`; ``--action-expert ae-seq`` for the uncompressed one),
+so the paper's five rows are all there.
 
 Outputs: ``OUT/<table>.md``, ``OUT/<table>.json``, ``OUT/plots/<table>.png``.
 """
@@ -80,6 +81,10 @@ class AblateConfig(trials.TableJobConfig):
     """``steps`` table: Euler denoising steps at inference."""
     inference_seeds: str = "42,1,2,3,4,5"
     """``seeds`` table: inference-noise seeds (the paper's six)."""
+    action_expert: str = "ae"
+    """``planner`` table: the VLM+AE row's head, ``ae`` (one Perceiver, 3 x ``n_latents`` tokens) or
+    ``ae-seq`` (the VLM's whole hidden-state sequence, uncompressed, its padding masked); see
+    ``HMEFConfig.planner``."""
     device: str = "cpu"
     """Torch device."""
 
@@ -88,6 +93,10 @@ class AblateConfig(trials.TableJobConfig):
         self.teachers, self.stage1, self.stage2 = (Path(p) for p in (self.teachers, self.stage1, self.stage2))
         if self.table not in TABLES:
             raise ValueError(f"AblateConfig.table must be one of {TABLES}, got {self.table!r}")
+        from coworld_rl.models.hmef.config import AE_PLANNERS
+
+        if self.action_expert not in AE_PLANNERS:
+            raise ValueError(f"AblateConfig.action_expert must be one of {AE_PLANNERS}, got {self.action_expert!r}")
         for name in ("denoise_steps", "inference_seeds"):
             try:
                 vals = [int(v) for v in getattr(self, name).split(",")]
@@ -210,8 +219,9 @@ def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
             rows[f"{label[e]} / VLM only"] = [score(cfg, r, "vlm", split, _vlm(cfg, r)) for r in s2[e]]
         hmef = {e: [stage3_trial(cfg, r, e, s) for s, r in zip(seeds, s2[e])] for e in ("EgoT", "all")}
         # the action expert reads the same frozen features as HMEF on that Stage 2 (shared cache)
-        ae = [stage3_trial(cfg, r, "all-ae", s, planner="ae", share=f"all-s{s}") for s, r in zip(seeds, s2["all"])]
-        rows["Full experts / VLM+AE"] = [score(cfg, r, "ae", split, _hmef(cfg, r)) for r in ae]  # the paper's order
+        name = {"ae": "all-ae", "ae-seq": "all-aeseq"}[cfg.action_expert]
+        ae = [stage3_trial(cfg, r, name, s, planner=cfg.action_expert, share=f"all-s{s}") for s, r in zip(seeds, s2["all"])]
+        rows["Full experts / VLM+AE"] = [score(cfg, r, cfg.action_expert, split, _hmef(cfg, r)) for r in ae]  # the paper's order
         for e in ("EgoT", "all"):
             rows[f"{label[e]} / VLM+HMEF"] = [score(cfg, r, "hmef", split, _hmef(cfg, r)) for r in hmef[e]]
         return rows

@@ -9,9 +9,11 @@ EXPERTS: tuple[str, ...] = ("sem", "geo", "dyn", "traj")
 """Expert groups, in the order used for α and per-expert outputs."""
 SCENE_SOURCES: tuple[str, ...] = ("vlm", "jepa", "geo")
 """Scene-context sources: non-action VLM tokens, current-frame JEPA tokens, current-frame geometric tokens."""
-PLANNERS: tuple[str, ...] = ("hmef", "ae")
+PLANNERS: tuple[str, ...] = ("hmef", "ae", "ae-seq")
 """Planner heads on the frozen features: HMEF, or the ReCogDrive-style action expert (``HMEFConfig.planner``)."""
 AE_BRANCH = "ae"
+AE_PLANNERS: tuple[str, ...] = ("ae", "ae-seq")
+"""The action-expert heads (one branch, no expert features, no teachers)."""
 """The action expert's one branch name (where HMEF has one branch per expert)."""
 
 
@@ -69,7 +71,9 @@ class HMEFConfig:
     ``n_latents`` x 3 latents: the width of HMEF's C), with no
     expert branches, no per-step expert features, no α-fusion and no teacher tokens. It keeps the
     same denoiser blocks, ego MLPs, flow loss and sampler, so the table isolates the conditioning.
-    ``experts`` and ``scene_sources`` are ignored."""
+    ``ae-seq``: the same action expert without the compression, as ReCogDrive's DiT reads the VLM:
+    C is the hidden-state sequence itself (one LayerNorm + Linear to ``d_model`` per token) and the
+    joint attention masks its padding. ``experts`` and ``scene_sources`` are ignored by both."""
 
     def __post_init__(self) -> None:
         self.experts, self.scene_sources = tuple(self.experts), tuple(self.scene_sources)

@@ -157,7 +157,10 @@ class JointBlock(nn.Module):
                 "ada": ada, "q_norm": nn.LayerNorm(d // n_heads), "k_norm": nn.LayerNorm(d // n_heads),
             })
 
-    def forward(self, c: torch.Tensor, r: torch.Tensor, temb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, c: torch.Tensor, r: torch.Tensor, temb: torch.Tensor,
+                c_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``c (B, Lc, d)``, ``r (B, Lr, d)``, ``temb (B, d)``; ``c_mask (B, Lc)`` bool (True = real
+        token) hides C's padding as keys (None: every token is real). Returns the new ``(c, r)``."""
         b, h = c.shape[0], self.n_heads
         mods, qs, ks, vs = {}, [], [], []
         for s, x in (("c", c), ("r", r)):
@@ -166,7 +169,10 @@ class JointBlock(nn.Module):
             q, k, v = p["qkv"](_modulate(p["ln1"](x), mods[s][0], mods[s][1])).chunk(3, -1)
             q, k, v = (t.reshape(b, t.shape[1], h, -1).transpose(1, 2) for t in (q, k, v))
             qs.append(p["q_norm"](q)); ks.append(p["k_norm"](k)); vs.append(v)
-        att = F.scaled_dot_product_attention(torch.cat(qs, 2), torch.cat(ks, 2), torch.cat(vs, 2),
+        keep = None
+        if c_mask is not None:  # (B, 1, 1, Lc + Lr): every query sees the real C tokens and all of R
+            keep = torch.cat([c_mask.bool(), c_mask.new_ones(b, r.shape[1], dtype=torch.bool)], 1)[:, None, None]
+        att = F.scaled_dot_product_attention(torch.cat(qs, 2), torch.cat(ks, 2), torch.cat(vs, 2), attn_mask=keep,
                                              dropout_p=self.dropout if self.training else 0.0)
         att = att.transpose(1, 2).reshape(b, att.shape[2], -1)
         outs = []

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coworld_rl.models.hmef.config import AE_BRANCH, EXPERTS, SCENE_SOURCES, HMEFConfig, InputDims
+from coworld_rl.models.hmef.config import AE_BRANCH, AE_PLANNERS, EXPERTS, SCENE_SOURCES, HMEFConfig, InputDims
 from coworld_rl.models.hmef.features import HMEFFeatures
 from coworld_rl.models.hmef.layers import (ActionNormalizer, ExpertEncoder, JointBlock, PerceiverCompressor, _mlp, _modulate,
                                            timestep_embedding)
@@ -27,11 +27,14 @@ _N_COMMANDS = 4
 class Condition:
     """Per-scene conditioning, computed once by :meth:`HMEF.encode_condition` and reused for every
     denoising step and every sample of a group. ``scene (B, Lc, d)`` the clean stream C,
-    ``expert (B, E, T, d)`` the per-step expert features F_{e,t}, ``ego (B, d)`` the fused ego vector."""
+    ``expert (B, E, T, d)`` the per-step expert features F_{e,t}, ``ego (B, d)`` the fused ego vector;
+    ``scene_mask (B, Lc)`` bool, True = real token (only ``ae-seq``'s uncompressed C has padding; None
+    elsewhere)."""
 
     scene: torch.Tensor
     expert: torch.Tensor
     ego: torch.Tensor
+    scene_mask: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -39,10 +42,11 @@ class Condition:
 
     def repeat_interleave(self, g: int) -> "Condition":
         """Scene b -> rows b·g … b·g+g−1 (for G samples per scene)."""
-        return Condition(*(t.repeat_interleave(g, 0) for t in (self.scene, self.expert, self.ego)))
+        return Condition(*(None if t is None else t.repeat_interleave(g, 0)
+                           for t in (self.scene, self.expert, self.ego, self.scene_mask)))
 
     def index(self, idx) -> "Condition":
-        return Condition(self.scene[idx], self.expert[idx], self.ego[idx])
+        return Condition(*(None if t is None else t[idx] for t in (self.scene, self.expert, self.ego, self.scene_mask)))
 
 
 @dataclass
@@ -85,7 +89,7 @@ class HMEF(nn.Module):
     def __init__(self, cfg: HMEFConfig, dims: InputDims, horizon: int = T_PLAN):
         super().__init__()
         self.cfg, self.dims, self.horizon = cfg, dims, horizon
-        if cfg.planner == "ae":  # one branch on the VLM's hidden states (see HMEFConfig.planner)
+        if cfg.planner in AE_PLANNERS:  # one branch on the VLM's hidden states (see HMEFConfig.planner)
             self.experts, self.sources = (AE_BRANCH,), ("vlm",)
         else:
             self.experts = tuple(e for e in cfg.experts if e in dims.experts)
@@ -98,7 +102,9 @@ class HMEF(nn.Module):
         n_lat = cfg.n_latents * (len(SCENE_SOURCES) if cfg.planner == "ae" else 1)
         self.perceivers = nn.ModuleDict({s: PerceiverCompressor(d_src[s], d, n_lat, cfg.n_heads,
                                                                 cfg.perceiver_layers, cfg.mlp_ratio, cfg.dropout)
-                                         for s in self.sources})
+                                         for s in self.sources if cfg.planner != "ae-seq"})
+        # ae-seq: no compression, each VLM token projected to the model width
+        self.seq_in = nn.Sequential(nn.LayerNorm(dims.d_vlm), nn.Linear(dims.d_vlm, d)) if cfg.planner == "ae-seq" else None
         self.source_emb = nn.Parameter(torch.randn(max(len(self.sources), 1), 1, d) * 0.02)
         self.expert_enc = nn.ModuleDict({e: ExpertEncoder(dims.d_vlm, cfg, horizon) for e in self.experts if e in EXPERTS})
         self.hist_mlp = _mlp(H_HIST * POSE_DIM, d, d)
@@ -140,7 +146,7 @@ class HMEF(nn.Module):
     def _vlm_tokens(self, feats: HMEFFeatures) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The VLM scene source: HMEF reads the non-action context; the action expert reads the
         whole hidden-state sequence, context then every expert group (B, L_ctx + Σ n_e, d_vlm)."""
-        if self.cfg.planner != "ae":
+        if self.cfg.planner not in AE_PLANNERS:
             return feats.ctx, feats.ctx_mask
         groups = [getattr(feats, e) for e in EXPERTS]
         tok = torch.cat([feats.ctx, *groups], 1)
@@ -150,8 +156,12 @@ class HMEF(nn.Module):
     def encode_condition(self, feats: HMEFFeatures) -> Condition:
         """Frozen features -> :class:`Condition` (everything that does not depend on x_τ or τ)."""
         b = feats.batch_size
-        scene = []
-        for i, s in enumerate(self.sources):
+        scene, scene_mask = [], None
+        if self.seq_in is not None:  # ae-seq: C is the VLM sequence itself, its padding masked
+            tok, scene_mask = self._vlm_tokens(feats)
+            scene.append(self.seq_in(tok.to(self.dtype)) + self.source_emb[0])
+            scene_mask = scene_mask.bool()
+        for i, s in enumerate(s for s in self.sources if s in self.perceivers):
             tok, mask = {"vlm": self._vlm_tokens(feats), "jepa": (feats.jepa, None), "geo": (feats.geo_scene, None)}[s]
             if tok.shape[1] == 0:
                 raise ValueError(f"HMEF: scene source {s!r} has no tokens but the model was built with it")
@@ -172,7 +182,7 @@ class HMEF(nn.Module):
         status = self.status_mlp(torch.cat([feats.velocity.to(dt) / _VEL_SCALE, feats.acceleration.to(dt) / _ACC_SCALE,
                                             F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).to(dt)], -1))
         ego = self.ego_fuse(torch.cat([hist, status], -1))
-        return Condition(torch.cat(scene, 1), torch.stack(expert, 1), ego)
+        return Condition(torch.cat(scene, 1), torch.stack(expert, 1), ego, scene_mask)
 
     # ------------------------------------------------------------------------------ denoiser
     def predict_x0(self, x: torch.Tensor, tau: torch.Tensor, cond: Condition) -> torch.Tensor:
@@ -194,7 +204,7 @@ class HMEF(nn.Module):
         r = self.r_norm(r).reshape(b, e_n * t_n, -1)
         c = cond.scene
         for blk in self.blocks:
-            c, r = blk(c, r, temb)
+            c, r = blk(c, r, temb, cond.scene_mask)
         shift, scale = self.final_ada(F.silu(temb)).chunk(2, -1)
         r = _modulate(self.final_norm(r), shift, scale).reshape(b, e_n, t_n, -1)
         return torch.stack([self.heads[e](r[:, i]) for i, e in enumerate(self.experts)], 1)
