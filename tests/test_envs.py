@@ -176,6 +176,26 @@ def test_fast_roads_match_highway_env():
         np.testing.assert_allclose(np.nan_to_num(a.pose), np.nan_to_num(b.pose), atol=1e-9)
 
 
+def test_recorder_gives_every_object_its_own_slot():
+    """Intersections despawn and spawn traffic. The recorder keys objects by ``id``; a freed
+    vehicle's address taken by a new one used to hand the new one the old slot (its track jumped,
+    and the log depended on the process's allocation history). Each slot must hold one object:
+    a weak reference is the same object for the same live object and a new one after a free."""
+    import weakref
+
+    from coworld_rl.envs.scenarios import Episode
+
+    for seed in range(3):
+        ep = Episode("intersection", "straight", seed)
+        owner: dict[int, weakref.ref] = {}
+        for _ in range(ep.max_ticks - 1):
+            ep.record()
+            for obj in ep.road.vehicles + ep.road.objects:
+                ref = weakref.ref(obj)
+                assert owner.setdefault(ep.rec.key(obj), ref) is ref, f"seed {seed}: slot {ep.rec.key(obj)} reused"
+            ep.advance()
+
+
 def test_intersection_does_not_change_idm_globally():
     from highway_env.vehicle.behavior import IDMVehicle
 

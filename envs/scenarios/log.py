@@ -81,12 +81,18 @@ class EpisodeLog:
 
 
 class _Recorder:
-    """Collects per-tick states of every object, keyed by a stable id set on first sight."""
+    """Collects per-tick states of every object, keyed by a stable id set on first sight.
+
+    Keys are looked up by ``id(obj)``, so every keyed object is kept alive here (``_keyed``): a
+    vehicle that leaves the road would otherwise be freed, and a vehicle spawned later could get
+    its address, hence its slot (intersections despawn and spawn traffic; the log then depended on
+    the process's allocation history)."""
 
     def __init__(self, road: Road, ego):
         self.road = road
         self.ego = ego
         self.ids: dict[int, int] = {id(ego): 0}
+        self._keyed: list = [ego]
         self.size = [(ego.LENGTH, ego.WIDTH)]
         self.obstacle = [False]
         self.rows: list[list[tuple]] = []
@@ -96,6 +102,7 @@ class _Recorder:
         k = self.ids.get(id(obj))
         if k is None:
             k = self.ids[id(obj)] = len(self.size)
+            self._keyed.append(obj)
             self.size.append((obj.LENGTH, obj.WIDTH))
             self.obstacle.append(not is_vehicle(obj))
         return k
@@ -103,6 +110,7 @@ class _Recorder:
     def alias(self, new, old) -> None:
         """``new`` replaces ``old`` (scripted take-over): keep the id."""
         self.ids[id(new)] = self.ids[id(old)]
+        self._keyed.append(new)
 
     def record(self) -> None:
         row = []
