@@ -168,12 +168,33 @@ def test_determinism_same_seed_identical_scenes():
             np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
 
 
-def test_fast_roads_match_highway_env():
-    for fam, var in [("highway", "braking_leader"), ("merge", "ramp")]:
+def test_fast_roads_and_kernels_match_highway_env_bit_for_bit():
+    """The fast path (vectorised road queries, scalar clip, Python-float kernels) against
+    highway-env's own code, in every family: the same logs, exactly."""
+    for fam, var in [("highway", "braking_leader"), ("merge", "ramp"), ("intersection", "left"), ("roundabout", "right")]:
         a = run_episode(fam, var, 2, fast=True)
         b = run_episode(fam, var, 2, fast=False)
-        np.testing.assert_array_equal(a.present, b.present)
-        np.testing.assert_allclose(np.nan_to_num(a.pose), np.nan_to_num(b.pose), atol=1e-9)
+        np.testing.assert_array_equal(a.present, b.present, err_msg=fam)
+        np.testing.assert_array_equal(a.pose, b.pose, err_msg=fam)
+        np.testing.assert_array_equal(a.speed, b.speed, err_msg=fam)
+        np.testing.assert_array_equal(a.steering, b.steering, err_msg=fam)
+
+
+def test_fast_kernels_are_restored_after_the_block():
+    from highway_env.road.lane import StraightLane
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    from coworld_rl.envs.kernels import KERNELS, fast_kernels
+
+    before = [cls.__dict__[name] for cls, name, _ in KERNELS]
+    with pytest.raises(RuntimeError):
+        with fast_kernels():
+            with fast_kernels():  # re-entrant: the inner exit keeps them
+                pass
+            assert StraightLane.local_coordinates is dict((n, f) for c, n, f in KERNELS if c is StraightLane)["local_coordinates"]
+            assert IDMVehicle.acceleration is not before[[n for _, n, _ in KERNELS].index("acceleration")]
+            raise RuntimeError("leave the block by an exception")
+    assert [cls.__dict__[name] for cls, name, _ in KERNELS] == before
 
 
 def test_recorder_gives_every_object_its_own_slot():

@@ -9,6 +9,7 @@ import numpy as np
 from highway_env.road.road import Road
 
 from coworld_rl.envs.fastroad import scalar_clip
+from coworld_rl.envs.kernels import fast_kernels
 from coworld_rl.envs.scenarios.common import _FAST
 from coworld_rl.envs.scenarios.config import VARIANTS, ScenarioConfig
 from coworld_rl.envs.scenarios.highway import _build_highway
@@ -83,6 +84,7 @@ class Episode:
         stack.enter_context(guard_idm_class_attrs())
         if self.fast:
             stack.enter_context(scalar_clip())
+            stack.enter_context(fast_kernels())
         return stack
 
     @property

@@ -1,0 +1,202 @@
+"""highway-env's per-lane and per-vehicle hot functions on Python floats: the same values, bit for bit.
+
+After :mod:`~coworld_rl.envs.fastroad` took the road-level scans, most of a highway-env tick is
+spent in small functions that each run a handful of numpy operations on 2-vectors and scalars
+(lane coordinates, IDM, the steering controller, the bicycle step, the closest-lane search's
+distance). numpy's per-call dispatch costs far more than the arithmetic. The versions here do the
+same IEEE operations in the same order on Python floats: ``+ - * /`` are the same doubles, a
+2-element ``np.dot`` is ``a0 * b0 + a1 * b1``, and ``math.sin/cos/tan/atan/asin/atan2/sqrt``
+give what numpy's float64 scalars give on the machines we run (``tests/test_envs.py`` runs whole
+episodes of every family with and without :func:`fast_kernels` and compares their logs exactly;
+``bench/collect.py`` times both).
+
+:func:`fast_kernels` swaps them into highway-env's classes for the duration of a simulation block
+(``Episode.simulating``) and restores the originals after it, like
+:class:`~coworld_rl.envs.fastroad.scalar_clip`, so code outside the block, and any other user of
+highway-env in the process, sees highway-env unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import RoadObject
+
+_PI, _TWO_PI = math.pi, 2 * math.pi
+
+
+def _wrap(x: float) -> float:
+    """``utils.wrap_to_pi``: Python's float ``%`` is numpy's float64 remainder (fmod, sign of the divisor)."""
+    return ((x + _PI) % _TWO_PI) - _PI
+
+
+def _not_zero(x: float, eps: float = 1e-2) -> float:
+    if abs(x) > eps:
+        return x
+    return eps if x >= 0 else -eps
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return min(max(x, lo), hi)
+
+
+# ----------------------------------------------------------------------------------- lanes
+def _frame(lane: StraightLane) -> tuple[float, ...]:
+    """``(start, direction, direction_lateral)`` of a straight lane as six floats (lanes never move)."""
+    f = lane.__dict__.get("_kernel_frame")
+    if f is None:
+        f = lane.__dict__["_kernel_frame"] = (*map(float, lane.start), *map(float, lane.direction),
+                                              *map(float, lane.direction_lateral))
+    return f
+
+
+def straight_local_coordinates(self, position) -> tuple[float, float]:
+    sx, sy, dx_, dy_, lx, ly = _frame(self)
+    dx, dy = float(position[0]) - sx, float(position[1]) - sy
+    return dx * dx_ + dy * dy_, dx * lx + dy * ly
+
+
+def straight_position(self, longitudinal: float, lateral: float) -> np.ndarray:
+    sx, sy, dx_, dy_, lx, ly = _frame(self)
+    return np.array([sx + longitudinal * dx_ + lateral * lx, sy + longitudinal * dy_ + lateral * ly])
+
+
+def sine_local_coordinates(self, position) -> tuple[float, float]:
+    lon, lat = straight_local_coordinates(self, position)
+    return lon, lat - self.amplitude * math.sin(self.pulsation * lon + self.phase)
+
+
+def sine_heading_at(self, longitudinal: float) -> float:
+    return self.heading + math.atan(self.amplitude * self.pulsation * math.cos(self.pulsation * longitudinal + self.phase))
+
+
+def circular_local_coordinates(self, position) -> tuple[float, float]:
+    cx, cy = self.__dict__.get("_kernel_centre") or self.__dict__.setdefault("_kernel_centre", tuple(map(float, self.center)))
+    dx, dy = float(position[0]) - cx, float(position[1]) - cy
+    phi = math.atan2(dy, dx)
+    phi = self.start_phase + _wrap(phi - self.start_phase)
+    r = math.sqrt(dx * dx + dy * dy)  # np.linalg.norm of a 2-vector: sqrt(x . x)
+    return self.direction * (phi - self.start_phase) * self.radius, self.direction * (self.radius - r)
+
+
+def distance_with_heading(self, position, heading, heading_weight: float = 1.0):
+    if heading is None:
+        return self.distance(position)
+    s, r = self.local_coordinates(position)
+    angle = abs(_wrap(heading - self.heading_at(s)))
+    return abs(r) + max(s - self.length, 0) + max(0 - s, 0) + heading_weight * angle
+
+
+def on_lane(self, position, longitudinal=None, lateral=None, margin: float = 0) -> bool:
+    if longitudinal is None or lateral is None:
+        longitudinal, lateral = self.local_coordinates(position)
+    return abs(lateral) <= self.width_at(longitudinal) / 2 + margin and \
+        -self.VEHICLE_LENGTH <= longitudinal < self.length + self.VEHICLE_LENGTH
+
+
+# ----------------------------------------------------------------------------------- vehicles
+def direction(self) -> np.ndarray:
+    return np.array([math.cos(self.heading), math.sin(self.heading)])
+
+
+def idm_acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+    if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+        return 0
+    target = getattr(ego_vehicle, "target_speed", 0)
+    lane = ego_vehicle.lane
+    if lane and lane.speed_limit is not None:
+        target = _clip(target, 0, lane.speed_limit)
+    acc = self.COMFORT_ACC_MAX * (1 - np.power(max(ego_vehicle.speed, 0) / abs(_not_zero(target)), self.DELTA))
+    if front_vehicle:
+        d = ego_vehicle.lane_distance_to(front_vehicle)
+        g = self.desired_gap(ego_vehicle, front_vehicle) / _not_zero(d)
+        acc -= self.COMFORT_ACC_MAX * (g * g)  # np.power(g, 2) squares (x ** 2 is C's pow: not always g * g)
+    return acc
+
+
+def idm_desired_gap(self, ego_vehicle, front_vehicle=None, projected: bool = True) -> float:
+    ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+    v = ego_vehicle.speed
+    if projected:
+        # np.dot(v_e * dir_e - v_f * dir_f, dir_e), element by element
+        ce, se = math.cos(ego_vehicle.heading), math.sin(ego_vehicle.heading)
+        vf, hf = front_vehicle.speed, front_vehicle.heading
+        dv = (v * ce - vf * math.cos(hf)) * ce + (v * se - vf * math.sin(hf)) * se
+    else:
+        dv = v - front_vehicle.speed
+    return self.DISTANCE_WANTED + v * self.TIME_WANTED + v * dv / (2 * math.sqrt(ab))
+
+
+def steering_control(self, target_lane_index) -> float:
+    lane = self.road.network.get_lane(target_lane_index)
+    lon, lat = lane.local_coordinates(self.position)
+    future_heading = lane.heading_at(lon + self.speed * self.TAU_PURSUIT)
+    heading_command = math.asin(_clip(-self.KP_LATERAL * lat / _not_zero(self.speed), -1, 1))
+    heading_ref = future_heading + _clip(heading_command, -_PI / 4, _PI / 4)
+    heading_rate = self.KP_HEADING * _wrap(heading_ref - self.heading)
+    slip = math.asin(_clip(self.LENGTH / 2 / _not_zero(self.speed) * heading_rate, -1, 1))
+    return float(_clip(math.atan(2 * math.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
+
+def vehicle_step(self, dt: float) -> None:
+    self.clip_actions()
+    beta = math.atan(1 / 2 * math.tan(self.action["steering"]))
+    h, v = self.heading + beta, self.speed
+    p = self.position  # in place, as ``position += v * dt``
+    p[0] = p[0] + v * math.cos(h) * dt
+    p[1] = p[1] + v * math.sin(h) * dt
+    if self.impact is not None:
+        self.position += self.impact
+        self.crashed = True
+        self.impact = None
+    self.heading += self.speed * np.sin(beta) / (self.LENGTH / 2) * dt  # np.sin: heading stays np.float64
+    self.speed += self.action["acceleration"] * dt
+    self.on_state_update()
+
+
+# (class, attribute, fast function); properties are wrapped as properties
+KERNELS = (
+    (StraightLane, "local_coordinates", straight_local_coordinates),
+    (StraightLane, "position", straight_position),
+    (SineLane, "local_coordinates", sine_local_coordinates),
+    (SineLane, "heading_at", sine_heading_at),
+    (CircularLane, "local_coordinates", circular_local_coordinates),
+    (AbstractLane, "distance_with_heading", distance_with_heading),
+    (AbstractLane, "on_lane", on_lane),
+    (RoadObject, "direction", property(direction)),
+    (IDMVehicle, "acceleration", idm_acceleration),
+    (IDMVehicle, "desired_gap", idm_desired_gap),
+    (ControlledVehicle, "steering_control", steering_control),
+    (Vehicle, "step", vehicle_step),
+)
+
+
+class fast_kernels:
+    """Context manager: the :data:`KERNELS` in place of highway-env's own for the block (re-entrant;
+    the originals come back when the outermost block ends)."""
+
+    enabled = True
+    """False leaves highway-env's own functions in place (``bench/sim.py`` times both)."""
+    _depth = 0
+    _saved: list = []
+
+    def __enter__(self):
+        if fast_kernels._depth == 0 and fast_kernels.enabled:
+            fast_kernels._saved = [(cls, name, cls.__dict__[name]) for cls, name, _ in KERNELS]
+            for cls, name, fn in KERNELS:
+                setattr(cls, name, fn)
+        fast_kernels._depth += 1
+        return self
+
+    def __exit__(self, *exc):
+        fast_kernels._depth -= 1
+        if fast_kernels._depth == 0:
+            for cls, name, orig in fast_kernels._saved:
+                setattr(cls, name, orig)
+            fast_kernels._saved = []
+        return False
