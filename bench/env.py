@@ -4,7 +4,10 @@
 
 *Raw* is the scenario's own simulation loop (:class:`coworld_rl.envs.scenarios.Episode`, what
 collection runs): the expert drives, ``record(); advance()`` five times per 0.5 s, no frames, no
-observation. *Env* is ``PlanningEnv.step`` on the same seeds (same road, traffic and scripts):
+observation, on the same fast simulation path as the env (vectorised roads, scalar clip, the
+Python-float kernels of :mod:`coworld_rl.envs.kernels`). The table also times raw on highway-env's
+own code (``Episode(fast=False)``, the same traffic bit for bit), which is what a plain highway-env
+user pays per step. *Env* is ``PlanningEnv.step`` on the same seeds (same road, traffic and scripts):
 LQR tracking of the plan, the five ticks, the observation (one new 64x64 frame rendered per step,
 lanes, agents, command) and the reward parts. The plan is the constant-velocity plan (computing it
 is outside the timer; an episode that crashes ends there). Raw runs as many steps of each seed
@@ -36,13 +39,13 @@ def _cv(obs) -> np.ndarray:
     return p
 
 
-def raw(family: str, variant: str, seeds: list[int], steps: int) -> tuple[float, float, int]:
+def raw(family: str, variant: str, seeds: list[int], steps: int, fast: bool = True) -> tuple[float, float, int]:
     from coworld_rl.envs.scenarios import Episode
 
     wall = cpu = 0.0
     n = 0
     for seed in seeds:
-        ep = Episode(family, variant, seed)
+        ep = Episode(family, variant, seed, fast=fast)
         for _ in range(int(round(ep.built.warmup_s / 0.1))):
             ep.record()
             ep.advance()
@@ -112,16 +115,16 @@ def main() -> None:
     seeds = list(range(a.seed0, a.seed0 + a.seeds))
     load = open("/proc/loadavg").read().split()[:3]
     env(a.family, a.variant, seeds[:1], 2)  # warm imports / caches
-    loops = ["raw", "env"] + (["env_no_shortcuts"] if a.compare else [])
+    loops = ["raw", "env", "highway_env"] + (["env_no_shortcuts"] if a.compare else [])
     tot = {k: [0.0, 0.0, 0] for k in loops}
     traces: dict[str, list] = {"env": [], "env_no_shortcuts": []}
     for seed in seeds:  # interleaved: a load change hits every loop alike
         best: dict[str, tuple] = {}
         n_env = a.steps
         for rep in range(a.repeat):
-            for name in loops[1:] + loops[:1]:  # raw last: it runs the env's step count of this seed
-                if name == "raw":
-                    out = raw(a.family, a.variant, [seed], n_env)
+            for name in loops[1:2] + loops[3:] + loops[:1] + loops[2:3]:  # the raw loops last: they run the env's step count
+                if name in ("raw", "highway_env"):
+                    out = raw(a.family, a.variant, [seed], n_env, fast=name == "raw")
                 else:
                     shortcuts(name == "env")
                     keep = traces[name] if a.compare and rep == 0 else None
@@ -132,12 +135,13 @@ def main() -> None:
         for name in loops:
             tot[name] = [x + y for x, y in zip(tot[name], best[name])]
     shortcuts(True)
-    (rw, rc, rn), (ew, ec, en) = tot["raw"], tot["env"]
+    (rw, rc, rn), (ew, ec, en), (hw, hc, hn) = tot["raw"], tot["env"], tot["highway_env"]
     load_end = open("/proc/loadavg").read().split()[:3]
     res = {"scenario": f"{a.family}/{a.variant}", "seeds": len(seeds), "repeat": a.repeat, "loadavg": load, "loadavg_end": load_end,
            "raw_steps": rn, "raw_steps_per_s_wall": rn / rw, "raw_steps_per_s_cpu": rn / rc,
            "env_steps": en, "env_steps_per_s_wall": en / ew, "env_steps_per_s_cpu": en / ec,
-           "ratio_wall": (ew / en) / (rw / rn), "ratio_cpu": (ec / en) / (rc / rn)}
+           "ratio_wall": (ew / en) / (rw / rn), "ratio_cpu": (ec / en) / (rc / rn),
+           "highway_env_steps_per_s_cpu": hn / hc, "ratio_cpu_to_highway_env": (ec / en) / (hc / hn)}
     rows = [("env", ec / en, ew / en)]
     if a.compare:
         ow, oc, on = tot["env_no_shortcuts"]
@@ -149,6 +153,8 @@ def main() -> None:
           f"| {res['scenario']} | raw | {rn / rc:.1f} | 1 | 1 | {' '.join(load)} / {' '.join(load_end)} |")
     for name, c, w in rows:
         print(f"| {res['scenario']} | {name} | {1 / c:.1f} | {c / (rc / rn):.2f}x | {w / (rw / rn):.2f}x | |")
+    print(f"| {res['scenario']} | raw, highway-env's own code | {hn / hc:.1f} | {(hc / hn) / (rc / rn):.2f}x | "
+          f"{(hw / hn) / (rw / rn):.2f}x | env / it: {res['ratio_cpu_to_highway_env']:.2f}x (cpu) |")
     print(json.dumps(res))
 
 

@@ -29,7 +29,10 @@ highway-env pitfalls handled here: we step ``road.act(); road.step(0.1)`` oursel
 ``env.step``: no ``int(sim/policy)`` truncation, no merge/roundabout ``_rewards`` crash with
 continuous actions), intersection IDM parameters are written on a private subclass and restored
 (:func:`~coworld_rl.envs.vehicles.guard_idm_class_attrs`), and frames keep highway-env's y-right
-handedness (:mod:`coworld_rl.frames`).
+handedness (:mod:`coworld_rl.frames`). The simulation runs highway-env's own rules on a faster
+path that gives the same logs bit for bit (``Episode(fast=False)`` is the plain library, and the
+tests compare the two): vectorised road queries (:mod:`~coworld_rl.envs.fastroad`) and the
+per-lane and per-vehicle functions on Python floats (:mod:`~coworld_rl.envs.kernels`).
 
 Map: every lane of the road network, sampled every 2 m and cropped to a window around the ego
 (highway lanes are 10 km long), plus straight *connector* lanes over the 5.6–7.7 m gaps that
