@@ -136,13 +136,14 @@ def _agent_window_bounds(ctx: ScoringContext, s: int, ws: int) -> torch.Tensor:
     return ctx.extras[key]
 
 
-def _ego_projection_tables(geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ego box centres at every state t projected k * 0.1 s ahead (k in :data:`TTC_OFFSETS`) in
-    float32: ``x, y (B G S, 4)`` (one row per state), and the heading's ``cos, sin (B G S,)``
-    (conservative filters only: the 1 cm margins cover the float32 rounding)."""
+def _ego_projection_tables(geo: dict[str, torch.Tensor], rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Ego box centres at the states ``rows`` (flat ``(b G + g) S + t`` indices) projected k * 0.1 s
+    ahead (k in :data:`TTC_OFFSETS`) in float32: ``x, y (R, 4)``, and the heading's ``cos, sin (R,)``
+    (conservative filters only: the 1 cm margins cover the float32 rounding). Gathered before the
+    arithmetic (elementwise: the same values as computing every state and gathering after)."""
     f32 = torch.float32
     delta = (torch.tensor(TTC_OFFSETS, device=geo["cx"].device, dtype=torch.float64) * DT).to(f32)
-    cx, cy, speed, cos, sin = (geo[k].reshape(-1).to(f32) for k in ("cx", "cy", "speed", "cos", "sin"))
+    cx, cy, speed, cos, sin = (geo[k].reshape(-1).index_select(0, rows).to(f32) for k in ("cx", "cy", "speed", "cos", "sin"))
     shift = speed[:, None] * delta
     return torch.addcmul(cx[:, None], shift, cos[:, None]), torch.addcmul(cy[:, None], shift, sin[:, None]), cos, sin
 
@@ -199,11 +200,11 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     qb = tb.index_select(0, ip)
     ego_rows = (qb * g + tg.index_select(0, ip)) * s + t
     agent_rows = (qb * n_ag + tn.index_select(0, ip)) * s + t
-    ex, ey, e_cos, e_sin = _ego_projection_tables(geo)
+    ex, ey, e_cos, e_sin = _ego_projection_tables(geo, ego_rows)                     # (R, 4), (R,)
     agx, agy, r_a = (v.view(-1, n_k).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
     size = torch.stack([ctx.length, ctx.width, 0.5 * torch.hypot(ctx.length, ctx.width)], -1).to(torch.float32)
     r_c = size[:, 2].index_select(0, qb)
-    dx, dy = agx.sub_(ex.index_select(0, ego_rows)), agy.sub_(ey.index_select(0, ego_rows))   # (R, 4) float32
+    dx, dy = agx.sub_(ex), agy.sub_(ey)                                              # (R, 4) float32
     r_a.add_(0.01)
     # necessary for the SAT to pass (1 cm margin over float32 rounding): bounding circles apart ...
     iq, ik = ((dx * dx).addcmul_(dy, dy) <= (r_a + r_c[:, None]).square_()).nonzero(as_tuple=True)
@@ -211,7 +212,7 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     cell = iq * n_k + ik
     cdx, cdy, cr = dx.view(-1).index_select(0, cell), dy.view(-1).index_select(0, cell), r_a.view(-1).index_select(0, cell)
     rows_q = ego_rows.index_select(0, iq)
-    c_cos, c_sin = e_cos.index_select(0, rows_q), e_sin.index_select(0, rows_q)
+    c_cos, c_sin = e_cos.index_select(0, iq), e_sin.index_select(0, iq)
     half_l, half_w = (0.5 * size[:, :2]).index_select(0, qb.index_select(0, iq)).unbind(-1)
     near = (cdx * c_cos).addcmul_(cdy, c_sin).abs_() <= half_l + cr
     near &= (cdy * c_cos).addcmul_(cdx, c_sin, value=-1.0).abs_() <= half_w + cr
@@ -220,8 +221,7 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     pp, st = ip.index_select(0, iq), t.index_select(0, iq)
     bb = tb[pp]
     rows = rows_q.index_select(0, keep)
-    cx, cy, hh, sp, cs, sn = torch.stack([geo[k].reshape(-1) for k in ("cx", "cy", "h", "speed", "cos", "sin")]
-                                         ).index_select(1, rows).unbind(0)
+    cx, cy, hh, sp, cs, sn = (geo[k].reshape(-1).index_select(0, rows) for k in ("cx", "cy", "h", "speed", "cos", "sin"))
     delta = torch.tensor(TTC_OFFSETS, device=dev, dtype=torch.float64) * DT
     k_steps = torch.tensor(TTC_OFFSETS, device=dev)
     sh = sp * delta[ik]

@@ -37,6 +37,10 @@ def _worker(conn) -> None:
     from coworld_rl.rewards.scorer import FAST, _chunked_raw
 
     torch.set_num_threads(FAST["threads"] or 1)
+    if FAST["keep_heap"]:
+        from coworld_rl.rewards.heap import keep_freed_heap
+
+        keep_freed_heap(FAST["keep_heap"])
     contexts: OrderedDict = OrderedDict()
     while True:
         msg = conn.recv()

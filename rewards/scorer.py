@@ -50,6 +50,7 @@ import torch
 from coworld_rl.types import T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
+from coworld_rl.rewards.heap import keep_freed_heap
 from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate_reference, simulate_rows
 from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.X stays valid)
@@ -68,7 +69,7 @@ DDC_COMPLIANCE, DDC_VIOLATION = 2.0, 6.0
 LK_STEPS = 20
 CANDIDATE_CHUNK = 1024
 """Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
-FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1, "workers": 1, "min_parallel": 1024}
+FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1, "workers": 1, "min_parallel": 1024, "keep_heap": 256 << 20}
 """``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops; on the 2-core CPU
 1k-16k chunks timed the same) and the tracker / bicycle precision. A float32 simulation flipped no
 pass/fail sub-metric on the tiny test split (``bench/scorer.py --check-float32 4``) but was not
@@ -81,6 +82,11 @@ second OpenMP thread adds more synchronisation than work: on the shared 2-core m
 from other jobs) the fast path at G = 256 ran 8.5k candidates/s on 1 thread and 0.6k on 2, whose
 spinning workers also burn the CPU time (``bench/scorer.py --threads 2 1``). To use more cores,
 score independent batches in separate processes, or set ``workers``.
+
+``keep_heap``: bytes of freed heap the process keeps for reuse (glibc's trim threshold, set on
+the first fast call; :func:`~coworld_rl.rewards.heap.keep_freed_heap`). Without it glibc returns
+the heap top after every chunk and the next chunk faults it back in: at G = 4096 that was ~16 % of
+the CPU time. Process-wide and one-way; 0 or None leaves malloc alone.
 
 ``workers``: processes that share one fast call's candidates (:mod:`~coworld_rl.rewards.pool`:
 the caller plus ``workers - 1`` persistent spawned processes, same sub-metrics); 1 scores in the
@@ -481,6 +487,8 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
     want = FAST["threads"] if fast and FAST["threads"] else threads
     if want != threads:
         torch.set_num_threads(want)
+    if fast and not reference and FAST["keep_heap"]:
+        keep_freed_heap(FAST["keep_heap"])
     try:
         n_procs = FAST["workers"] if fast and not reference else 1
         if n_procs > 1 and traj.shape[1] >= n_procs and traj.shape[0] * traj.shape[1] >= FAST["min_parallel"]:
