@@ -170,11 +170,17 @@ def _as_trajectories(trajectories, batch: int) -> torch.Tensor:
     return t
 
 
+SCORED_KEYS = ("x", "y", "heading", "vx", "vy", "ax", "ay", "yaw_rate", "yaw_acc")
+"""The state keys the sub-metrics read (:func:`raw_metrics` asks the fused simulation for these only
+unless the states are returned)."""
+
+
 def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dtype = torch.float64,
-                        reference: bool = False) -> dict[str, torch.Tensor]:
+                        reference: bool = False, keys: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
     """``traj (B, G, T, 3)`` centre poses -> simulated rear-axle states, dict of ``(B, G, S)``
     float64. ``dtype`` is the precision the tracker and bicycle run in (see :data:`FAST`);
-    ``reference``: NAVSIM's step-by-step form (:func:`~coworld_rl.rewards.simulate.simulate_reference`)."""
+    ``reference``: NAVSIM's step-by-step form (:func:`~coworld_rl.rewards.simulate.simulate_reference`);
+    ``keys``: the fused simulation returns only these (default all)."""
     b, g = traj.shape[:2]
     traj = traj.to(dtype)
     rep = lambda x: x[:, None].expand(b, g).reshape(-1).to(dtype)  # noqa: E731
@@ -187,7 +193,7 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dt
     if reference:
         states = simulate_reference(reference_poses(plan, offset), init, rep(ctx.length))
     else:  # the fused simulation runs time-major from the reference poses on
-        states = simulate_rows(reference_rows(plan, offset), init, rep(ctx.length))
+        states = simulate_rows(reference_rows(plan, offset), init, rep(ctx.length), keys)
     return {k: v.reshape(b, g, -1).to(torch.float64) for k, v in states.items()}
 
 
@@ -356,7 +362,7 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     ``reference``: the step-by-step simulation and the full contact test (see :func:`score`);
     ``fast``: the :data:`FAST` lookups (same values)."""
     fast = fast and not reference
-    st = simulate_candidates(ctx, traj, sim_dtype, reference)
+    st = simulate_candidates(ctx, traj, sim_dtype, reference, None if keep_states else SCORED_KEYS)
     geo = ego_geometry(ctx, st, corners=not fast)
     flags = area_flags(ctx, geo, fast)
     out = collision_metrics(ctx, geo, flags, reference)

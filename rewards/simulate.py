@@ -473,9 +473,11 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     return simulate_rows(ref.permute(2, 1, 0).contiguous(), init, wheelbase)
 
 
-def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
+def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor,
+                  keys: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
     """:func:`simulate` on time-major reference rows ``(3, S, M)`` (x, y, heading; as
-    :func:`reference_rows` returns them)."""
+    :func:`reference_rows` returns them). ``keys``: the state keys to return (default all of
+    :data:`STATE_KEYS`; each is one ``(M, S)`` transpose, so callers leave out what they never read)."""
     dt, n_hor = DT_SIM, HORIZON
     n = ref_rows.shape[1] - 1
     L = wheelbase
@@ -491,52 +493,86 @@ def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelba
     kfeat = (torch.as_tensor(_window_feature_matrix_np(n), dtype=ref.dtype, device=ref.device)
              @ k_rows).reshape(5, n, -1)                                          # (5, n, M)
     v, a_cmd, stop, v_next, acc_next = _longitudinal_fast(v_ref, init["vx"], init["ax"])
-    # --- per-step coefficients of lateral_command (same polynomials, all steps at once) ---
-    _, c = _lateral_coefficients()
-    k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(0)
-    v2, va, a2 = v * v, v * a_cmd, a_cmd * a_cmd
-    a_sum = dt * (n_hor * v + dt * a_cmd * c["S"])
-    vt_sum = dt * (c["al"] * v2 + c["be"] * va + c["ga"] * a2)
-    lat_const = dt * dt * (k_al * v2 + k_be * va + k_ga * a2)
-    head_const = dt * (v * k_one + dt * a_cmd * k_j)
-    head_u = dt * dt / L * (v * c["S"] + dt * a_cmd * c["Q"])
-    lat_u = dt**3 / L * (c["jal"] * v2 + c["jbe"] * va + c["jga"] * a2)
-    q1, q2, _ = Q_LAT  # q3 = 0: the steering error does not enter the command
-    den = q1 * lat_u**2 + q2 * head_u**2 + R_LAT
-    c_steer = dt / (dt + STEERING_TIME_CONSTANT) * dt                             # steer_upd - steer per unit command
-    k_lat = torch.where(stop, 0.0, -c_steer * q1 * lat_u / den)                   # stop: zero steering-rate command
-    k_head = torch.where(stop, 0.0, -c_steer * q2 * head_u / den)
-    steer_gain, steer_head = dt / L * vt_sum, a_sum / L
-    lat_off = (lat_const + ry * r_cos - rx * r_sin).neg_()                        # e_lat = y cos - x sin - (ry cos - rx sin)
-    neg_sin = r_sin.neg()
-    v_dt, yaw_dt = v * dt, v * dt / L
-    # --- the lateral closed loop, written straight into the time-major (S, M) state rows ---
+    c = _lateral_coefficients()[1]
+    coef = _lateral_rows(v, a_cmd, stop, kfeat, rx, ry, r_sin, r_cos, L, c)
     m = rh.shape[1]
-    buf = torch.empty(len(STATE_KEYS), n + 1, m, dtype=rh.dtype, device=rh.device)
-    row = dict(zip(STATE_KEYS, buf.unbind(0)))
-    xs, ys, hs, steers, upds = row["x"], row["y"], row["heading"], row["steering"], row["steering_rate"]
+    keys = STATE_KEYS if keys is None else keys
+    loop_keys = ("x", "y", "heading", "steering", "steering_rate", "vx", "ax", "yaw_rate", "yaw_acc")
+    buf = torch.empty(len(loop_keys), n + 1, m, dtype=rh.dtype, device=rh.device)
+    row = dict(zip(loop_keys, buf.unbind(0)))
     for key in ("x", "y", "heading", "steering"):
         row[key][0] = init[key]
-    e_head, lat0, head_err, trig, turns = (torch.empty(m, dtype=rh.dtype, device=rh.device) for _ in range(5))
-    for i in range(n):
+    tans = torch.empty(n + 1, m, dtype=rh.dtype, device=rh.device)   # tan(steering) per state, kept for the yaw rate
+    _lateral_loop(row, tans, rh, r_sin, r_cos, coef)
+    _wrap_(row["heading"][1:])
+    for key, first, rest in (("vx", init["vx"], v_next), ("ax", init["ax"], acc_next)):
+        row[key][0], row[key][1:] = first, rest
+    upds, steers = row["steering_rate"], row["steering"]
+    upds[0] = init["steering_rate"]
+    upds[1:].sub_(steers[:-1]).div_(dt)
+    row["yaw_rate"][0] = init["yaw_rate"]
+    torch.tan(steers[n], out=tans[n])
+    torch.mul(v_next, tans[1:], out=row["yaw_rate"][1:]).div_(L)
+    row["yaw_acc"][0] = init["yaw_acc"]
+    torch.diff(row["yaw_rate"], dim=0, out=row["yaw_acc"][1:]).div_(dt)
+    out = {}
+    for key in keys:  # candidate-major (M, S): torch's blocked 2-D transpose, one key at a time
+        if key in row:
+            out[key] = row[key].T.contiguous()
+        else:  # vy, ay: zero after the initial row (the initial row keeps the given state, as the reference)
+            out[key] = torch.zeros(m, n + 1, dtype=rh.dtype, device=rh.device)
+            out[key][:, 0] = init[key]
+    return out
+
+
+def _lateral_rows(v, a_cmd, stop, kfeat, rx, ry, r_sin, r_cos, wheelbase, c: dict) -> dict[str, torch.Tensor]:
+    """Every coefficient of :func:`lateral_command` that depends only on speed, command, curvature
+    window and reference pose, for all steps at once: ``(n, M)`` rows each (``v, a_cmd, stop``
+    from :func:`_longitudinal_fast`, ``kfeat (5, n, M)``, ``rx, ry, r_sin, r_cos (n, M)``,
+    ``wheelbase (M,)``, ``c`` the scalar sums of :func:`_lateral_coefficients`). The same
+    polynomials as :func:`lateral_command`, factored into fused in-place ops (~40 instead of ~65;
+    equal up to rounding)."""
+    dt, n_hor = DT_SIM, HORIZON
+    L = wheelbase
+    k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(0)
+    v2, va, a2 = v * v, v * a_cmd, a_cmd * a_cmd
+    a_sum = torch.add(v, a_cmd, alpha=dt * c["S"] / n_hor).mul_(dt * n_hor)                  # sum_k v_k dt
+    steer_gain = torch.mul(v2, c["al"]).add_(va, alpha=c["be"]).add_(a2, alpha=c["ga"]).mul_(dt * dt).div_(L)   # dt / L sum_j v_j T_j
+    # e_lat - lat0 terms: -(dt^2 (k_al v2 + k_be va + k_ga a2) + ry cos - rx sin)
+    lat_off = torch.mul(k_al, v2).addcmul_(k_be, va).addcmul_(k_ga, a2).mul_(dt * dt)
+    lat_off.addcmul_(ry, r_cos).addcmul_(rx, r_sin, value=-1.0).neg_()
+    head_const = torch.mul(v, k_one).addcmul_(a_cmd, k_j, value=dt).mul_(dt)
+    head_u = torch.add(v, a_cmd, alpha=dt * c["Q"] / c["S"]).mul_(dt * dt * c["S"]).div_(L)
+    lat_u = torch.mul(v2, c["jal"]).add_(va, alpha=c["jbe"]).add_(a2, alpha=c["jga"]).mul_(dt**3).div_(L)
+    q1, q2, _ = Q_LAT  # q3 = 0: the steering error does not enter the command
+    den = torch.mul(lat_u, lat_u).mul_(q1).addcmul_(head_u, head_u, value=q2).add_(R_LAT)
+    c_steer = dt / (dt + STEERING_TIME_CONSTANT) * dt                             # steer_upd - steer per unit command
+    k_lat = lat_u.div_(den).mul_(-c_steer * q1).masked_fill_(stop, 0.0)           # stop: zero steering-rate command
+    k_head = head_u.div_(den).mul_(-c_steer * q2).masked_fill_(stop, 0.0)
+    v_dt = v * dt
+    return {"lat_off": lat_off, "a_sum": a_sum, "steer_gain": steer_gain, "steer_head": a_sum / L,
+            "head_const": head_const, "k_lat": k_lat, "k_head": k_head, "v_dt": v_dt, "yaw_dt": v_dt / L}
+
+
+def _lateral_loop(row: dict[str, torch.Tensor], tans: torch.Tensor, rh: torch.Tensor, r_sin: torch.Tensor,
+                  r_cos: torch.Tensor, coef: dict[str, torch.Tensor]) -> None:
+    """The lateral closed loop over ``x, y, heading, steering`` (state rows ``(S, M)``, row 0 set),
+    ~12 fused ops per step written straight into the rows; ``steering_rate`` rows ``1:`` get the
+    unclamped steering, ``tans`` rows ``:n`` the tangent of each step's steering. The heading is
+    left unwrapped (the caller wraps it once). Rows are unbound once: per-step Python indexing
+    costs more than the ops at small M."""
+    xs, ys, hs, steers, upds = (row[k].unbind(0) for k in ("x", "y", "heading", "steering", "steering_rate"))
+    tan_r, rh_r, sin_r, cos_r = tans.unbind(0), rh.unbind(0), r_sin.unbind(0), r_cos.unbind(0)
+    lat_off, a_sum, steer_gain, steer_head, head_const, k_lat, k_head, v_dt, yaw_dt = (
+        coef[k].unbind(0) for k in ("lat_off", "a_sum", "steer_gain", "steer_head", "head_const", "k_lat", "k_head", "v_dt", "yaw_dt"))
+    e_head, lat0, head_err, trig, turns = (torch.empty_like(xs[0]) for _ in range(5))
+    for i in range(len(rh_r)):
         x, y, h, steer = xs[i], ys[i], hs[i], steers[i]
-        _wrap_round_(torch.sub(h, rh[i], out=e_head), turns)
-        torch.addcmul(lat_off[i], y, r_cos[i], out=lat0).addcmul_(x, neg_sin[i]).addcmul_(e_head, a_sum[i]).addcmul_(steer, steer_gain[i])
+        _wrap_round_(torch.sub(h, rh_r[i], out=e_head), turns)
+        torch.addcmul(lat_off[i], y, cos_r[i], out=lat0).addcmul_(x, sin_r[i], value=-1.0).addcmul_(e_head, a_sum[i]).addcmul_(steer, steer_gain[i])
         _wrap_round_(torch.addcmul(e_head, steer, steer_head[i], out=head_err).sub_(head_const[i]), turns)
         upd = torch.addcmul(steer, k_lat[i], lat0, out=upds[i + 1]).addcmul_(k_head[i], head_err)
         torch.addcmul(x, v_dt[i], torch.cos(h, out=trig), out=xs[i + 1])
         torch.addcmul(y, v_dt[i], torch.sin(h, out=trig), out=ys[i + 1])
-        torch.addcmul(h, yaw_dt[i], torch.tan(steer, out=trig), out=hs[i + 1])   # wrapped once, after the loop
+        torch.addcmul(h, yaw_dt[i], torch.tan(steer, out=tan_r[i]), out=hs[i + 1])   # wrapped once, after the loop
         torch.clamp(upd, -MAX_STEERING, MAX_STEERING, out=steers[i + 1])
-    _wrap_(hs[1:])
-    for key, first, rest in (("vx", init["vx"], v_next), ("ax", init["ax"], acc_next)):
-        row[key][0], row[key][1:] = first, rest
-    row["vy"].zero_()[0] = init["vy"]   # the initial row keeps the given state (as the reference)
-    row["ay"].zero_()[0] = init["ay"]
-    upds[0] = init["steering_rate"]
-    upds[1:].sub_(steers[:-1]).div_(dt)
-    row["yaw_rate"][0] = init["yaw_rate"]
-    torch.mul(v_next, torch.tan(row["steering"][1:]), out=row["yaw_rate"][1:]).div_(L)
-    row["yaw_acc"][0] = init["yaw_acc"]
-    torch.diff(row["yaw_rate"], dim=0, out=row["yaw_acc"][1:]).div_(dt)
-    return dict(zip(STATE_KEYS, buf.transpose(1, 2).contiguous().unbind(0)))
