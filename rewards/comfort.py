@@ -27,22 +27,44 @@ def phase_unwrap(h: torch.Tensor) -> torch.Tensor:
     return h - 2 * math.pi * torch.cat([torch.zeros_like(h[..., :1]), adj], -1)
 
 
+def hypot_head(x: torch.Tensor, y: torch.Tensor, k: int) -> torch.Tensor:
+    """``torch.hypot(x, y)`` for ``y`` that is zero past its first ``k`` entries along the last
+    axis (the simulated ``vy``, ``ay``: only the initial state's is non-zero), checked: ``|x|``
+    there, since ``hypot(x, +-0) == |x|`` exactly, and hypot only on the head (hypot costs ~15
+    abs on CPU). Any other ``y`` gets the plain hypot; the values are the same either way."""
+    if y.shape[-1] <= k or bool(y[..., k:].any()):
+        return torch.hypot(x, y)
+    out = x.abs()
+    if k:
+        out[..., :k] = torch.hypot(x[..., :k], y[..., :k])
+    return out
+
+
+def shared_rows(x: torch.Tensor) -> torch.Tensor:
+    """``x (..., G, n)`` -> ``x[..., :1, :]`` when every candidate's signal equals the first one's
+    (checked; the simulated ``ay`` is the scene's initial value then zeros), else ``x``: a filter
+    along the last axis then runs once per scene, and its ``(..., 1)`` verdict broadcasts."""
+    if x.dim() >= 2 and x.shape[-2] > 1 and bool((x == x[..., :1, :]).all()):
+        return x[..., :1, :]
+    return x
+
+
 def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
     """``((x > lo) & (x < hi)).all(-1)`` through the extremes (the same values, NaN included:
-    it fails every comparison): two reductions instead of four full-size ops, one for a
-    symmetric range (``|x| < hi``)."""
+    it fails every comparison and the reductions propagate it): two reductions instead of four
+    full-size ops, one for a symmetric range (``|x| < hi``). ``amin`` and ``amax`` apart cost
+    half of one ``aminmax`` on CPU."""
     if lo == -hi:
         return x.abs().amax(-1) < hi
-    low, high = torch.aminmax(x, dim=-1)
-    return (low > lo) & (high < hi)
+    return (x.amin(-1) > lo) & (x.amax(-1) < hi)
 
 
 def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
     """v1 comfort (§4.7) on ``(..., n)`` signals -> ``(...)`` float64 in {0, 1}."""
     n = ax.shape[-1]
     lon = savgol(ax, n, 2)
-    lat = savgol(ay, n, 2)
-    jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), n, 2, deriv=1, delta=DT)
+    lat = savgol(shared_rows(ay), n, 2)
+    jerk = savgol(savgol(hypot_head(ax, ay, 1), 8, 2), n, 2, deriv=1, delta=DT)
     lon_jerk = savgol(savgol(ax, 8, 2), n, 2, deriv=1, delta=DT)
     # window 5: NAVSIM drops the caller's window
     yaw_acc, yaw_rate = savgol_many(phase_unwrap(heading), (5, 3, 2, DT), (5, 2, 1, DT))
@@ -52,15 +74,16 @@ def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> tor
     return ok.to(torch.float64)
 
 
-def comfort_v2(ax, ay, heading, yaw_rate, yaw_acc, rear_to_centre) -> torch.Tensor:
+def comfort_v2(ax, ay, heading, yaw_rate, yaw_acc, rear_to_centre, ay_head: int = 0) -> torch.Tensor:
     """v2 comfort (history comfort's check, §4.8) on ``(..., n)`` signals -> ``(...)`` in {0, 1}.
     Longitudinal acceleration is NAVSIM's "centre" value ``ax + d w^2 + d alpha`` (its sign
-    convention, kept), lateral is ``ay``; windows 8 / 15 / 5."""
+    convention, kept), lateral is ``ay``; windows 8 / 15 / 5. ``ay_head``: entries of ``ay`` that
+    may be non-zero (:func:`hypot_head`; checked)."""
     d = rear_to_centre[..., None]
     ax_c = ax + d * yaw_rate**2 + d * yaw_acc
     lon = savgol(ax_c, 8, 2)
-    lat = savgol(ay, 8, 2)
-    jerk = savgol(savgol(torch.hypot(ax, ay), 8, 2), 15, 2, deriv=1, delta=DT)
+    lat = savgol(shared_rows(ay), 8, 2)
+    jerk = savgol(savgol(hypot_head(ax, ay, ay_head), 8, 2), 15, 2, deriv=1, delta=DT)
     lon_jerk = savgol(lon, 15, 2, deriv=1, delta=DT)             # lon is savgol(ax_c, 8, 2)
     y_acc, y_rate = savgol_many(phase_unwrap(heading), (5, 3, 2, DT), (5, 2, 1, DT))
     ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
@@ -72,11 +95,12 @@ def comfort_v2(ax, ay, heading, yaw_rate, yaw_acc, rear_to_centre) -> torch.Tens
 def history_comfort(ctx: ScoringContext, st: dict[str, torch.Tensor]) -> torch.Tensor:
     """HC (§4.8): v2 comfort over the 14 past states + the 41 simulated states, ``(B, G)``."""
     b, g, _ = st["ax"].shape
-    cat = {k: torch.cat([ctx.past[k][:, None].expand(b, g, -1), st[key]], -1)
-           for k, key in (("heading", "heading"), ("ax", "ax"), ("ay", "ay"), ("yaw_rate", "yaw_rate"), ("yaw_acc", "yaw_acc"))}
+    # ay once per scene where every candidate's is the same (the simulation's; shared_rows)
+    sim = {k: shared_rows(st[k]) if k == "ay" else st[k] for k in ("heading", "ax", "ay", "yaw_rate", "yaw_acc")}
+    cat = {k: torch.cat([ctx.past[k][:, None].expand(b, v.shape[1], -1), v], -1) for k, v in sim.items()}
     # the past headings live in the same (current ego) frame as the simulated ones
     return comfort_v2(cat["ax"], cat["ay"], cat["heading"], cat["yaw_rate"], cat["yaw_acc"],
-                      (ctx.length / 2)[:, None].expand(b, g))
+                      (ctx.length / 2)[:, None].expand(b, g), ay_head=ctx.past["ay"].shape[-1] + 1)
 
 
 def _ec_features(ax, ay, heading) -> dict[str, torch.Tensor]:

@@ -58,7 +58,7 @@ from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.
     WINDOW_MARGIN, _contacts, _windowed_contacts, candidate_agent_pairs, collision_metrics)
 from coworld_rl.rewards.comfort import (  # noqa: F401
     DT, EC_LIMITS, JERK, LAT_ACC, LON_ACC, LON_JERK, YAW_ACC, YAW_RATE, comfort_v1, comfort_v2, extended_comfort,
-    history_comfort, phase_unwrap)
+    history_comfort, hypot_head, phase_unwrap)
 
 # --- NAVSIM scorer constants (PDMScorerConfig, v1 L35-58 / v2 L40-73) -------------------------
 PROGRESS_WEIGHT, TTC_WEIGHT, COMFORT_WEIGHT = 5.0, 5.0, 2.0
@@ -210,7 +210,7 @@ def ego_geometry(ctx: ScoringContext, st: dict[str, torch.Tensor], corners: bool
     c, s = torch.cos(st["heading"]), torch.sin(st["heading"])
     cx, cy = st["x"] + d * c, st["y"] + d * s
     geo = {"cx": cx, "cy": cy, "rx": st["x"], "ry": st["y"], "h": st["heading"], "cos": c, "sin": s,
-           "speed": torch.hypot(st["vx"], st["vy"])}
+           "speed": hypot_head(st["vx"], st["vy"], 1)}
     if corners:
         geo["corners"] = box_corners(cx, cy, st["heading"], ctx.length[:, None, None], ctx.width[:, None, None])
     return geo
@@ -324,6 +324,22 @@ def progress_along(ctx: ScoringContext, px: torch.Tensor, py: torch.Tensor) -> t
     return (cl["cumlen"][:, None].expand_as(d2).gather(-1, j) + sc.gather(-1, j))[..., 0]
 
 
+def progress_along_fast(ctx: ScoringContext, px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
+    """:func:`progress_along` in fused in-place ops on the ``(B, Q, K)`` point/segment table (8
+    passes instead of 15; equal up to rounding, and where two segments tie for the nearest, at a
+    shared vertex, both give the same progress to rounding)."""
+    cl = ctx.centerline
+    sx, sy = cl["start"][:, None, :, 0], cl["start"][:, None, :, 1]
+    ux, uy = cl["direction"][:, None, :, 0], cl["direction"][:, None, :, 1]
+    rx, ry = px[..., None] - sx, py[..., None] - sy
+    sc = torch.mul(rx, ux).addcmul_(ry, uy).clamp_min_(0.0)
+    sc = torch.minimum(sc, cl["length"][:, None], out=sc)
+    d2 = rx.addcmul_(sc, ux, value=-1.0).square_()
+    d2.addcmul_(ry.addcmul_(sc, uy, value=-1.0), ry).masked_fill_(~(cl["radius0"] > 0)[:, None], float("inf"))
+    j = d2.argmin(-1, keepdim=True)
+    return (cl["cumlen"][:, None].expand_as(d2).gather(-1, j) + sc.gather(-1, j))[..., 0]
+
+
 def driving_direction(geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]) -> torch.Tensor:
     """DDC (v2, §4.3): ``(B, G)`` in {0, 0.5, 1}."""
     step = torch.hypot(torch.diff(geo["cx"], dim=-1), torch.diff(geo["cy"], dim=-1))
@@ -370,8 +386,9 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     out["ddc"] = driving_direction(geo, flags)
     b, g, s = geo["cx"].shape
     # state 0 is the same for every candidate of a scene: project it once per scene
-    start = progress_along(ctx, geo["cx"][:, :1, 0], geo["cy"][:, :1, 0])                   # (B, 1)
-    end = progress_along(ctx, geo["cx"][..., -1], geo["cy"][..., -1])                       # (B, G)
+    project = progress_along_fast if fast else progress_along
+    start = project(ctx, geo["cx"][:, :1, 0], geo["cy"][:, :1, 0])                          # (B, 1)
+    end = project(ctx, geo["cx"][..., -1], geo["cy"][..., -1])                              # (B, G)
     out["progress"] = (end - start).clamp_min(0.0)
     out["comfort"] = comfort_v1(st["ax"], st["ay"], st["heading"])
     out["lk"] = lane_keeping(ctx, geo, flags, fast)
