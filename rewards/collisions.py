@@ -150,14 +150,16 @@ def _ego_projection_tables(geo: dict[str, torch.Tensor], rows: torch.Tensor) -> 
 
 def _window_extremes(x: torch.Tensor, ws: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``x (..., S)`` -> min and max over each window of ``ws`` states, ``(..., W)`` each (the
-    last window holds the remaining states; the same windows as :func:`_window_reduce`'s)."""
+    last window holds the remaining states; the same windows as :func:`_window_reduce`'s).
+    Reduced time-major, ``(W, ws, rows)`` over the middle axis (vectorised along the rows; 8-wide
+    reductions along the last axis cost ~2.5x), the last window padded with the last state."""
     s = x.shape[-1]
-    full = s // ws
-    lo, hi = torch.aminmax(x[..., :full * ws].reshape(*x.shape[:-1], full, ws), dim=-1)
-    if full * ws < s:
-        t_lo, t_hi = torch.aminmax(x[..., full * ws:], dim=-1, keepdim=True)
-        lo, hi = torch.cat([lo, t_lo], -1), torch.cat([hi, t_hi], -1)
-    return lo, hi
+    w = -(-s // ws)
+    xt = x.reshape(-1, s).T                                                       # (S, rows) view
+    if w * ws > s:
+        xt = torch.cat([xt, xt[-1:].expand(w * ws - s, -1)])
+    v = xt.reshape(w, ws, -1)
+    return v.amin(1).T.reshape(*x.shape[:-1], w), v.amax(1).T.reshape(*x.shape[:-1], w)
 
 
 def _ego_window_bounds(ctx: ScoringContext, geo: dict[str, torch.Tensor], ws: int) -> torch.Tensor:
@@ -227,7 +229,7 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     sh = sp * delta[ik]
     ag = ctx.agents[bb, st + k_steps[ik], tn[pp]]
     hit = boxes_intersect(cx + sh * cs, cy + sh * sn, hh, ctx.length[bb], ctx.width[bb],
-                          ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4])
+                          ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4], a_trig=(cs, sn))   # geo's cos, sin of hh
     # the contact table only for the pairs that touch (few): pair index -> row of the table
     pair = pp[hit]
     kept, row = torch.unique(pair, sorted=True, return_inverse=True)

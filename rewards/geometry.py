@@ -51,16 +51,17 @@ def box_corners(x, y, h, length, width):
     return torch.stack([cx, cy], -1)
 
 
-def boxes_intersect(ax, ay, ah, al, aw, bx, by, bh, bl, bw):
+def boxes_intersect(ax, ay, ah, al, aw, bx, by, bh, bl, bw, a_trig=None, b_trig=None):
     """Exact intersection test of two oriented rectangles by the separating-axis theorem.
 
     All arguments broadcast to a common shape; ``*l, *w`` are full length/width. Touching counts as
     intersecting (shapely's ``intersects``). A zero length gives a segment (used for the bumper).
-    Returns a bool tensor.
+    ``a_trig``, ``b_trig``: ``(cos, sin)`` of ``ah`` / ``bh`` where the caller has them (the same
+    values as computing them here). Returns a bool tensor.
     """
     dx, dy = bx - ax, by - ay
-    ca, sa = torch.cos(ah), torch.sin(ah)
-    cb, sb = torch.cos(bh), torch.sin(bh)
+    ca, sa = a_trig if a_trig is not None else (torch.cos(ah), torch.sin(ah))
+    cb, sb = b_trig if b_trig is not None else (torch.cos(bh), torch.sin(bh))
     c = (ca * cb + sa * sb).abs()  # |cos(bh - ah)|
     s = (sa * cb - ca * sb).abs()  # |sin(bh - ah)|
     a1, a2, b1, b2 = al / 2, aw / 2, bl / 2, bw / 2
