@@ -32,6 +32,19 @@ MAX_BIT_LANES = 62
 """Scenes with at most this many lanes get int64 lane bitmasks (the fast path of area_flags)."""
 
 
+def nonzero_sparse(mask: torch.Tensor) -> torch.Tensor:
+    """``mask.reshape(-1).nonzero()[:, 0]`` (the same indices, ascending) for a mask with few
+    True values: the bytes are scanned eight at a time as int64 words, and only the words that
+    hold a True are expanded (torch's CPU nonzero costs ~1.2 ns a byte; a word scan ~1/8 of that)."""
+    flat = mask.reshape(-1)
+    n = flat.numel()
+    if n < 4096 or n % 8 or not flat.is_contiguous() or flat.device.type != "cpu":
+        return flat.nonzero(as_tuple=True)[0]
+    words = torch.nonzero(flat.view(torch.uint8).view(torch.int64), as_tuple=True)[0]
+    cand = words.mul_(8)[:, None].add(torch.arange(8, device=flat.device)).reshape(-1)
+    return cand[flat.index_select(0, cand)]
+
+
 # ----------------------------------------------------------------------------------------- boxes
 def box_corners(x, y, h, length, width):
     """Corners of oriented boxes, in NAVSIM's ring order FL, RL, RR, FR.

@@ -19,7 +19,7 @@ import math
 import numpy as np
 import torch
 
-from coworld_rl.rewards.geometry import GRID_CELL, _boundary_hits, _contains_np
+from coworld_rl.rewards.geometry import GRID_CELL, _boundary_hits, _contains_np, nonzero_sparse
 
 SUB = 8
 """Sub-cells per cell side (0.125 m sub-cells); a power of two, so the sub-cell index of a point
@@ -219,13 +219,14 @@ def lane_bits_fine(grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor],
     is a handful of float64 ops and one gather; only the points in undecided sub-cells (~1.5%
     on the test split) are tested exactly against their cell's segments."""
     b, q = px.shape
-    fx = torch.sub(px, fine["origin_x"]).floor_().clamp_(fine["zero"], fine["max_x"])
-    fy = torch.sub(py, fine["origin_y"]).floor_().clamp_(fine["zero"], fine["max_y"])
+    # clamp_min_ then clamp_max_: clamp_'s value; a tensor pair of bounds runs ~3x slower on CPU
+    fx = torch.sub(px, fine["origin_x"]).floor_().clamp_min_(0.0).clamp_max_(fine["max_x"])
+    fy = torch.sub(py, fine["origin_y"]).floor_().clamp_min_(0.0).clamp_max_(fine["max_y"])
     pos = fy.add_(fine["fine_offset"]).addcmul_(fx, fine["fine_ny"]).reshape(-1)   # exact integers in float64
     pos = pos.to(torch.int32 if fine["index"].numel() < 2**31 else torch.int64)
     entry = fine["index"].index_select(0, pos)
     out = fine["palette"].index_select(0, entry.to(torch.int32))
-    hard = torch.nonzero(entry == 0, as_tuple=True)[0]
+    hard = nonzero_sparse(entry == 0)
     if not hard.numel():
         return out.reshape(b, q)
     # undecided sub-cells: the cell's whole-lane bits plus the exact test of its partial segments
