@@ -203,16 +203,17 @@ def _fit_curvature_fused(dh: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     rhs = torch.mul(v, dh)
     off = -q  # constant sub/super diagonal
     cp, dp = torch.empty_like(diag), torch.empty_like(diag)
-    torch.div(off, diag[0], out=cp[0])
-    torch.div(rhs[0], diag[0], out=dp[0])
+    # rows unbound once (per-step Python indexing costs more than the ops at small M)
+    diag_r, rhs_r, cp_r, dp_r = diag.unbind(0), rhs.unbind(0), cp.unbind(0), dp.unbind(0)
+    torch.div(off, diag_r[0], out=cp_r[0])
+    torch.div(rhs_r[0], diag_r[0], out=dp_r[0])
     for i in range(1, len(v)):  # forward sweep: m = diag - off cp, cp = off / m, dp = (rhs - off dp) / m
-        m = torch.add(diag[i], cp[i - 1], alpha=-off)
-        torch.div(off, m, out=cp[i])
-        torch.add(rhs[i], dp[i - 1], alpha=-off, out=dp[i]).div_(m)
-    z = dp  # back substitution in place: z_i = dp_i - cp_i z_{i+1}
-    for i in range(len(v) - 2, -1, -1):
-        z[i].addcmul_(cp[i], z[i + 1], value=-1.0)
-    return z.div_(dt)
+        m = torch.add(diag_r[i], cp_r[i - 1], alpha=-off)
+        torch.div(off, m, out=cp_r[i])
+        torch.add(rhs_r[i], dp_r[i - 1], alpha=-off, out=dp_r[i]).div_(m)
+    for i in range(len(v) - 2, -1, -1):  # back substitution in place: z_i = dp_i - cp_i z_{i+1}
+        dp_r[i].addcmul_(cp_r[i], dp_r[i + 1], value=-1.0)
+    return dp.div_(dt)
 
 
 def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:
