@@ -152,14 +152,17 @@ def _window_extremes(x: torch.Tensor, ws: int) -> tuple[torch.Tensor, torch.Tens
     """``x (..., S)`` -> min and max over each window of ``ws`` states, ``(..., W)`` each (the
     last window holds the remaining states; the same windows as :func:`_window_reduce`'s).
     Reduced time-major, ``(W, ws, rows)`` over the middle axis (vectorised along the rows; 8-wide
-    reductions along the last axis cost ~2.5x), the last window padded with the last state."""
+    reductions along the last axis cost ~2.5x), after one blocked 2-D transpose."""
     s = x.shape[-1]
-    w = -(-s // ws)
-    xt = x.reshape(-1, s).T                                                       # (S, rows) view
-    if w * ws > s:
-        xt = torch.cat([xt, xt[-1:].expand(w * ws - s, -1)])
-    v = xt.reshape(w, ws, -1)
-    return v.amin(1).T.reshape(*x.shape[:-1], w), v.amax(1).T.reshape(*x.shape[:-1], w)
+    full = s // ws
+    xt = x.reshape(-1, s).T.contiguous()                                          # (S, rows)
+    v = xt[:full * ws].view(full, ws, xt.shape[1])
+    lo, hi = v.amin(1), v.amax(1)
+    if full * ws < s:
+        lo = torch.cat([lo, xt[full * ws:].amin(0, keepdim=True)])
+        hi = torch.cat([hi, xt[full * ws:].amax(0, keepdim=True)])
+    w = lo.shape[0]
+    return lo.T.reshape(*x.shape[:-1], w), hi.T.reshape(*x.shape[:-1], w)
 
 
 def _ego_window_bounds(ctx: ScoringContext, geo: dict[str, torch.Tensor], ws: int) -> torch.Tensor:

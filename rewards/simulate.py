@@ -401,7 +401,9 @@ def _longitudinal_fast(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor
     :data:`STOPPING_VELOCITY`), the step loop only for the others."""
     n = v_ref.shape[0]
     p = torch.as_tensor(_longitudinal_matrix_np(n), dtype=v_ref.dtype, device=v_ref.device)
-    out = p[:, :2] @ torch.stack([v0, acc0]) + p[:, 2:] @ v_ref                  # (2n, M)
+    # the rank-2 initial-state part as two broadcast products: MKL's (2n, 2) @ (2, M) product
+    # ran ~20x slower than its arithmetic
+    out = (p[:, 2:] @ v_ref).addcmul_(p[:, :1], v0).addcmul_(p[:, 1:2], acc0)      # (2n, M)
     v_next, acc_next = out[:n], out[n:]
     v = torch.cat([v0[None], v_next[:-1]])
     b_long = HORIZON * DT_SIM
