@@ -35,8 +35,8 @@ def hypot_head(x: torch.Tensor, y: torch.Tensor, k: int) -> torch.Tensor:
     if y.shape[-1] <= k or bool(y[..., k:].any()):
         return torch.hypot(x, y)
     out = x.abs()
-    if k:
-        out[..., :k] = torch.hypot(x[..., :k], y[..., :k])
+    if k:  # contiguous operands: torch's strided hypot is a scalar loop that can differ by an ulp
+        out[..., :k] = torch.hypot(x[..., :k].contiguous(), y[..., :k].contiguous())
     return out
 
 
@@ -116,9 +116,9 @@ def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] 
     with ``ax, ay, heading`` of shape ``(B, G or 1, S)`` (e.g. the previous frame's
     ``PDMSResult.states``); None gives 1. The four features do not change under a rigid change of
     frame, so the previous states may stay in the previous frame's ego frame."""
-    b, g, s = st["ax"].shape
+    b, g, s = st["heading"].shape  # (the fast path's states hold ax, ay only when prev is given)
     if prev is None:
-        return torch.ones(b, g, dtype=torch.float64, device=st["ax"].device)
+        return torch.ones(b, g, dtype=torch.float64, device=st["heading"].device)
     for k in ("ax", "ay", "heading"):
         if k not in prev:
             raise ValueError(f"score: previous_states lacks key {k!r}")

@@ -50,6 +50,7 @@ import torch
 from coworld_rl.types import T_PLAN, Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
+from coworld_rl.rewards.comfort_rows import comfort_v1_rows, history_comfort_rows
 from coworld_rl.rewards.heap import keep_freed_heap
 from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate_reference, simulate_rows
@@ -173,14 +174,18 @@ def _as_trajectories(trajectories, batch: int) -> torch.Tensor:
 SCORED_KEYS = ("x", "y", "heading", "vx", "vy", "ax", "ay", "yaw_rate", "yaw_acc")
 """The state keys the sub-metrics read (:func:`raw_metrics` asks the fused simulation for these only
 unless the states are returned)."""
+GEOMETRY_KEYS = ("x", "y", "heading", "vx", "vy")
+"""The keys the fast path needs candidate-major (its comfort checks read the time-major rows)."""
 
 
 def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dtype = torch.float64,
-                        reference: bool = False, keys: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
+                        reference: bool = False, keys: tuple[str, ...] | None = None,
+                        rows_out: dict | None = None) -> dict[str, torch.Tensor]:
     """``traj (B, G, T, 3)`` centre poses -> simulated rear-axle states, dict of ``(B, G, S)``
     float64. ``dtype`` is the precision the tracker and bicycle run in (see :data:`FAST`);
     ``reference``: NAVSIM's step-by-step form (:func:`~coworld_rl.rewards.simulate.simulate_reference`);
-    ``keys``: the fused simulation returns only these (default all)."""
+    ``keys``: the fused simulation returns only these (default all); ``rows_out``: receives its
+    time-major ``(S, B G)`` rows (:func:`~coworld_rl.rewards.simulate.simulate_rows`)."""
     b, g = traj.shape[:2]
     traj = traj.to(dtype)
     rep = lambda x: x[:, None].expand(b, g).reshape(-1).to(dtype)  # noqa: E731
@@ -193,7 +198,7 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dt
     if reference:
         states = simulate_reference(reference_poses(plan, offset), init, rep(ctx.length))
     else:  # the fused simulation runs time-major from the reference poses on
-        states = simulate_rows(reference_rows(plan, offset), init, rep(ctx.length), keys)
+        states = simulate_rows(reference_rows(plan, offset), init, rep(ctx.length), keys, rows_out)
     return {k: v.reshape(b, g, -1).to(torch.float64) for k, v in states.items()}
 
 
@@ -378,7 +383,9 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     ``reference``: the step-by-step simulation and the full contact test (see :func:`score`);
     ``fast``: the :data:`FAST` lookups (same values)."""
     fast = fast and not reference
-    st = simulate_candidates(ctx, traj, sim_dtype, reference, None if keep_states else SCORED_KEYS)
+    rows: dict | None = {} if fast else None  # fast: comfort and HC on the time-major rows (comfort_rows)
+    keys = None if keep_states else (GEOMETRY_KEYS + ("ax", "ay") * (previous_states is not None) if fast else SCORED_KEYS)
+    st = simulate_candidates(ctx, traj, sim_dtype, reference, keys, rows)
     geo = ego_geometry(ctx, st, corners=not fast)
     flags = area_flags(ctx, geo, fast)
     out = collision_metrics(ctx, geo, flags, reference)
@@ -390,9 +397,9 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     start = project(ctx, geo["cx"][:, :1, 0], geo["cy"][:, :1, 0])                          # (B, 1)
     end = project(ctx, geo["cx"][..., -1], geo["cy"][..., -1])                              # (B, G)
     out["progress"] = (end - start).clamp_min(0.0)
-    out["comfort"] = comfort_v1(st["ax"], st["ay"], st["heading"])
+    out["comfort"] = comfort_v1_rows(rows, b) if fast else comfort_v1(st["ax"], st["ay"], st["heading"])
     out["lk"] = lane_keeping(ctx, geo, flags, fast)
-    out["hc"] = history_comfort(ctx, st)
+    out["hc"] = history_comfort_rows(ctx, rows, b) if fast else history_comfort(ctx, st)
     out["ec"] = extended_comfort(st, previous_states)
     if keep_states:
         out["states"] = st

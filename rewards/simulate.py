@@ -477,10 +477,12 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
 
 
 def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor,
-                  keys: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
+                  keys: tuple[str, ...] | None = None, rows_out: dict | None = None) -> dict[str, torch.Tensor]:
     """:func:`simulate` on time-major reference rows ``(3, S, M)`` (x, y, heading; as
     :func:`reference_rows` returns them). ``keys``: the state keys to return (default all of
-    :data:`STATE_KEYS`; each is one ``(M, S)`` transpose, so callers leave out what they never read)."""
+    :data:`STATE_KEYS`; each is one ``(M, S)`` transpose, so callers leave out what they never read).
+    ``rows_out``: a dict that receives the time-major ``(S, M)`` state rows (every key but ``vy``,
+    ``ay``, which are zero after the initial row) and ``"ay0" (M,)``, the initial ``ay``."""
     dt, n_hor = DT_SIM, HORIZON
     n = ref_rows.shape[1] - 1
     L = wheelbase
@@ -518,6 +520,8 @@ def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelba
     torch.mul(v_next, tans[1:], out=row["yaw_rate"][1:]).div_(L)
     row["yaw_acc"][0] = init["yaw_acc"]
     torch.diff(row["yaw_rate"], dim=0, out=row["yaw_acc"][1:]).div_(dt)
+    if rows_out is not None:
+        rows_out.update(row, ay0=init["ay"])
     out = {}
     for key in keys:  # candidate-major (M, S): torch's blocked 2-D transpose, one key at a time
         if key in row:

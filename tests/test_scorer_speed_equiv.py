@@ -125,3 +125,43 @@ def test_reference_rows_equal_reference_poses():
     offset = torch.as_tensor(rng.uniform(2.0, 3.0, 32))
     rows = sim.reference_rows(plan, offset)
     assert torch.allclose(rows.permute(2, 1, 0), sim.reference_poses(plan, offset), rtol=0, atol=1e-12)
+
+
+def test_time_major_comfort_equals_candidate_major():
+    """comfort_rows (the fast path's v1 comfort and HC on the simulation's time-major rows, lateral
+    checks once per scene) gives comfort_v1's and history_comfort's values, on plans noisy enough
+    that both pass and fail often; the fused simulation's scored keys match its full output."""
+    from coworld_rl.rewards.comfort import comfort_v1, history_comfort
+    from coworld_rl.rewards.comfort_rows import comfort_v1_rows, history_comfort_rows
+
+    scenes = metric_cache(synthetic_scenes(3, seed=5, split="test"))
+    ctx = ScoringContext.from_scenes(scenes)
+    traj = _candidates(scenes, 64, seed=6)
+    noise = torch.randn(traj.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    traj = traj + noise * 0.15 * torch.linspace(0, 1, T_PLAN, dtype=torch.float64)[:, None]
+    rows: dict = {}
+    full = S.simulate_candidates(ctx, traj, rows_out=rows)
+    part = S.simulate_candidates(ctx, traj, keys=S.GEOMETRY_KEYS)
+    assert set(part) == set(S.GEOMETRY_KEYS) and all(torch.equal(part[k], full[k]) for k in part)
+    v1, hc = comfort_v1(full["ax"], full["ay"], full["heading"]), history_comfort(ctx, full)
+    assert 0.1 < float(v1.mean()) < 0.97 and 0.1 < float(hc.mean()) < 0.97, (float(v1.mean()), float(hc.mean()))
+    assert torch.equal(comfort_v1_rows(rows, len(scenes)), v1)
+    assert torch.equal(history_comfort_rows(ctx, rows, len(scenes)), hc)
+
+
+def test_hypot_head_shared_rows_and_nonzero_sparse_are_exact():
+    from coworld_rl.rewards.comfort import hypot_head, shared_rows
+    from coworld_rl.rewards.geometry import nonzero_sparse
+
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(4, 9, 41, dtype=torch.float64, generator=gen)
+    y = torch.zeros_like(x)
+    y[..., :3] = torch.randn(4, 9, 3, dtype=torch.float64, generator=gen)
+    assert torch.equal(hypot_head(x, y, 3), torch.hypot(x, y))
+    y[0, 0, 20] = 1.0   # not zero past the head: the plain hypot
+    assert torch.equal(hypot_head(x, y, 3), torch.hypot(x, y))
+    same = x[:, :1].expand(4, 9, 41)
+    assert shared_rows(same).shape == (4, 1, 41) and shared_rows(x) is x
+    for p in (0.0, 0.01, 0.5):
+        mask = torch.rand(6 * 41 * 64, generator=gen) < p
+        assert torch.equal(nonzero_sparse(mask), mask.nonzero()[:, 0])
