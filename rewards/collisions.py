@@ -26,28 +26,52 @@ COS_AHEAD = math.cos(math.radians(30.0))
 COS_BEHIND = math.cos(math.radians(150.0))
 
 
-def candidate_agent_pairs(ctx: ScoringContext, geo: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+def candidate_agent_pairs(ctx: ScoringContext, geo: dict[str, torch.Tensor],
+                          extremes: dict[str, tuple[torch.Tensor, ...]] | None = None) -> tuple[torch.Tensor, ...]:
     """Broad phase: the (scene, candidate, agent) triples whose swept bounding boxes overlap (the
     ego over its 41 states and their 0.9 s TTC projections, the agent over its 50 frames). Only
-    these can ever touch; returns index tensors ``(tb, tg, tn)``."""
-    b, g, s = geo["cx"].shape
-    reach = TTC_OFFSETS[-1] * DT * geo["speed"]
-    px, py = geo["cx"] + reach * geo["cos"], geo["cy"] + reach * geo["sin"]
+    these can ever touch; returns index tensors ``(tb, tg, tn)``. ``extremes``: the per-window
+    extremes of :func:`_ego_swept_extremes`, whose minima / maxima over the windows are the same
+    values as over the states (min and max are exact)."""
     r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[:, None]
-    ex0 = torch.minimum(geo["cx"].amin(-1), px.amin(-1)) - r_e
-    ex1 = torch.maximum(geo["cx"].amax(-1), px.amax(-1)) + r_e
-    ey0 = torch.minimum(geo["cy"].amin(-1), py.amin(-1)) - r_e
-    ey1 = torch.maximum(geo["cy"].amax(-1), py.amax(-1)) + r_e               # (B, G)
-    ag, valid = ctx.agents, ctx.agents_valid                                # (B, F, N, 5), (B, F, N)
-    r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])
-    big = torch.finfo(ag.dtype).max
-    ax0 = torch.where(valid, ag[..., 0] - r_a, torch.full_like(r_a, big)).amin(1)
-    ax1 = torch.where(valid, ag[..., 0] + r_a, torch.full_like(r_a, -big)).amax(1)
-    ay0 = torch.where(valid, ag[..., 1] - r_a, torch.full_like(r_a, big)).amin(1)
-    ay1 = torch.where(valid, ag[..., 1] + r_a, torch.full_like(r_a, -big)).amax(1)  # (B, N)
+    if extremes is None:
+        reach = TTC_OFFSETS[-1] * DT * geo["speed"]
+        px, py = geo["cx"] + reach * geo["cos"], geo["cy"] + reach * geo["sin"]
+        lo_x, hi_x = torch.minimum(geo["cx"].amin(-1), px.amin(-1)), torch.maximum(geo["cx"].amax(-1), px.amax(-1))
+        lo_y, hi_y = torch.minimum(geo["cy"].amin(-1), py.amin(-1)), torch.maximum(geo["cy"].amax(-1), py.amax(-1))
+    else:
+        (lo_c, hi_c, lo_p, hi_p), (lo_cy, hi_cy, lo_py, hi_py) = extremes["x"], extremes["y"]
+        lo_x, hi_x = torch.minimum(lo_c.amin(-1), lo_p.amin(-1)), torch.maximum(hi_c.amax(-1), hi_p.amax(-1))
+        lo_y, hi_y = torch.minimum(lo_cy.amin(-1), lo_py.amin(-1)), torch.maximum(hi_cy.amax(-1), hi_py.amax(-1))
+    ex0, ex1, ey0, ey1 = lo_x - r_e, hi_x + r_e, lo_y - r_e, hi_y + r_e           # (B, G)
+    ax0, ax1, ay0, ay1 = _agent_bounds(ctx)                                       # (B, N)
     near = ((ex0[..., None] <= ax1[:, None]) & (ax0[:, None] <= ex1[..., None])
             & (ey0[..., None] <= ay1[:, None]) & (ay0[:, None] <= ey1[..., None]))
     return near.nonzero(as_tuple=True)
+
+
+def _agent_bounds(ctx: ScoringContext) -> tuple[torch.Tensor, ...]:
+    """Per-scene, cached: each agent's bounding box over its valid frames (centre +- bounding
+    radius), ``x0, x1, y0, y1 (B, N)``."""
+    if "agent_bounds" not in ctx.extras:
+        ag, valid = ctx.agents, ctx.agents_valid                                # (B, F, N, 5), (B, F, N)
+        r_a = 0.5 * torch.hypot(ag[..., 3], ag[..., 4])
+        big = torch.finfo(ag.dtype).max
+        ctx.extras["agent_bounds"] = (
+            torch.where(valid, ag[..., 0] - r_a, torch.full_like(r_a, big)).amin(1),
+            torch.where(valid, ag[..., 0] + r_a, torch.full_like(r_a, -big)).amax(1),
+            torch.where(valid, ag[..., 1] - r_a, torch.full_like(r_a, big)).amin(1),
+            torch.where(valid, ag[..., 1] + r_a, torch.full_like(r_a, -big)).amax(1))
+    return ctx.extras["agent_bounds"]
+
+
+def _ego_swept_extremes(geo: dict[str, torch.Tensor], ws: int) -> dict[str, tuple[torch.Tensor, ...]]:
+    """Per window of ``ws`` states, the min and max of the ego centre and of its 0.9 s projection
+    (:func:`candidate_agent_pairs`' arithmetic): ``{"x": (lo, hi, proj_lo, proj_hi), "y": ...}``,
+    ``(B, G, W)`` each; shared by both broad phases."""
+    reach = TTC_OFFSETS[-1] * DT * geo["speed"]
+    return {axis: (*_window_extremes(geo[c], ws), *_window_extremes(geo[c] + reach * geo[u], ws))
+            for axis, c, u in (("x", "cx", "cos"), ("y", "cy", "sin"))}
 
 
 def _agent_frame_tables(ctx: ScoringContext, s: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -165,20 +189,18 @@ def _window_extremes(x: torch.Tensor, ws: int) -> tuple[torch.Tensor, torch.Tens
     return lo.T.reshape(*x.shape[:-1], w), hi.T.reshape(*x.shape[:-1], w)
 
 
-def _ego_window_bounds(ctx: ScoringContext, geo: dict[str, torch.Tensor], ws: int) -> torch.Tensor:
+def _ego_window_bounds(ctx: ScoringContext, extremes: dict[str, tuple[torch.Tensor, ...]]) -> torch.Tensor:
     """The ego's bounding box (centre and its 0.9 s projection, +- bounding radius + margin) over
-    each window, ``(4, B, G, W)`` float64 (x0, x1, y0, y1)."""
-    reach = TTC_OFFSETS[-1] * DT * geo["speed"]
+    each window, ``(4, B, G, W)`` float64 (x0, x1, y0, y1), from :func:`_ego_swept_extremes`."""
     r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[:, None, None] + WINDOW_MARGIN
     out = []
-    for c, u in (("cx", "cos"), ("cy", "sin")):
-        lo, hi = _window_extremes(geo[c], ws)
-        p_lo, p_hi = _window_extremes(torch.addcmul(geo[c], reach, geo[u]), ws)
+    for lo, hi, p_lo, p_hi in (extremes["x"], extremes["y"]):
         out += [torch.minimum(lo, p_lo).sub_(r_e), torch.maximum(hi, p_hi).add_(r_e)]
     return torch.stack(out)
 
 
-def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> tuple[torch.Tensor, ...]:
+def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn,
+                       extremes: dict | None = None) -> tuple[torch.Tensor, ...]:
     """:func:`_contacts` with a second broad phase per time window, keeping only the touching pairs.
 
     For each candidate/agent pair and window of :data:`CONTACT_WINDOW` states, the ego's box
@@ -193,7 +215,8 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     dev = geo["cx"].device
     ws, n_k = CONTACT_WINDOW, len(TTC_OFFSETS)
     n_ag = ctx.agents.shape[2]
-    e = _ego_window_bounds(ctx, geo, ws).flatten(1, 2).index_select(1, tb * g + tg)          # (4, P, W)
+    extremes = _ego_swept_extremes(geo, ws) if extremes is None else extremes
+    e = _ego_window_bounds(ctx, extremes).flatten(1, 2).index_select(1, tb * g + tg)          # (4, P, W)
     a = _agent_window_bounds(ctx, s, ws).flatten(1, 2).index_select(1, tb * n_ag + tn)
     overlap = (e[0] <= a[1]) & (a[0] <= e[1]) & (e[2] <= a[3]) & (a[2] <= e[3])       # (P, W)
     # the states of the overlapping windows (those past the last state left out): (pair, state) rows
@@ -257,10 +280,11 @@ def collision_metrics(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: 
     every state of every broad-phase pair (:func:`_contacts`) instead of the windowed test."""
     b, g, s = geo["cx"].shape
     dev = geo["cx"].device
-    tb, tg, tn = candidate_agent_pairs(ctx, geo)
+    extremes = None if reference else _ego_swept_extremes(geo, CONTACT_WINDOW)     # both broad phases' min / max
+    tb, tg, tn = candidate_agent_pairs(ctx, geo, extremes)
     ones = torch.ones(b, g, dtype=torch.float64, device=dev)
     if tb.numel() and not reference:
-        tb, tg, tn, contact = _windowed_contacts(ctx, geo, tb, tg, tn)
+        tb, tg, tn, contact = _windowed_contacts(ctx, geo, tb, tg, tn, extremes)
     elif tb.numel():
         contact = _contacts(ctx, geo, tb, tg, tn)                                    # (P, S, 4)
     if tb.numel() == 0:

@@ -66,6 +66,11 @@ def test_windowed_contacts_equal_full_contacts():
     ctx = ScoringContext.from_scenes(scenes)
     geo = S.ego_geometry(ctx, S.simulate_candidates(ctx, _candidates(scenes, 32, seed=2)))
     tb, tg, tn = S.candidate_agent_pairs(ctx, geo)
+    from coworld_rl.rewards.collisions import _ego_swept_extremes
+
+    # the broad phase from the per-window extremes (the default path's) keeps the same pairs
+    same = S.candidate_agent_pairs(ctx, geo, _ego_swept_extremes(geo, S.CONTACT_WINDOW))
+    assert all(torch.equal(u, v) for u, v in zip(same, (tb, tg, tn)))
     full = S._contacts(ctx, geo, tb, tg, tn)
     kb, kg, kn, win = S._windowed_contacts(ctx, geo, tb, tg, tn)
     touching = full.flatten(1).any(1)
