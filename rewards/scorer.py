@@ -346,13 +346,22 @@ def progress_along_fast(ctx: ScoringContext, px: torch.Tensor, py: torch.Tensor)
 
 
 def driving_direction(geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor]) -> torch.Tensor:
-    """DDC (v2, §4.3): ``(B, G)`` in {0, 0.5, 1}."""
-    step = torch.hypot(torch.diff(geo["cx"], dim=-1), torch.diff(geo["cy"], dim=-1))
-    step = torch.cat([torch.zeros_like(step[..., :1]), step], -1)
-    step = step * (flags["oncoming"] & ~flags["centre_junction"])
-    csum = torch.cumsum(step, -1)
-    lagged = torch.cat([torch.zeros_like(csum[..., :DDC_HORIZON + 1]), csum[..., :-(DDC_HORIZON + 1)]], -1)
-    worst = (csum - lagged).amax(-1)
+    """DDC (v2, §4.3): ``(B, G)`` in {0, 0.5, 1}. Only the candidates with a state in no route
+    lane (outside a junction) drive any counted distance, so the steps are computed for those rows
+    only (the others' worst window is 0; same values: hypot on contiguous rows either way)."""
+    counted = flags["oncoming"] & ~flags["centre_junction"]
+    b, g, s = counted.shape
+    worst = torch.zeros(b * g, dtype=geo["cx"].dtype, device=counted.device)
+    rows = torch.nonzero(counted.reshape(b * g, s).any(-1), as_tuple=True)[0]
+    if rows.numel():
+        cx, cy = (geo[k].reshape(b * g, s).index_select(0, rows) for k in ("cx", "cy"))
+        step = torch.hypot(torch.diff(cx, dim=-1), torch.diff(cy, dim=-1))
+        step = torch.cat([torch.zeros_like(step[..., :1]), step], -1)
+        step = step * counted.reshape(b * g, s).index_select(0, rows)
+        csum = torch.cumsum(step, -1)
+        lagged = torch.cat([torch.zeros_like(csum[..., :DDC_HORIZON + 1]), csum[..., :-(DDC_HORIZON + 1)]], -1)
+        worst.index_copy_(0, rows, (csum - lagged).amax(-1))
+    worst = worst.reshape(b, g)
     return torch.where(worst < DDC_COMPLIANCE, 1.0, torch.where(worst < DDC_VIOLATION, 0.5, 0.0)).to(torch.float64)
 
 

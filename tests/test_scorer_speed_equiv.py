@@ -170,3 +170,19 @@ def test_hypot_head_shared_rows_and_nonzero_sparse_are_exact():
     for p in (0.0, 0.01, 0.5):
         mask = torch.rand(6 * 41 * 64, generator=gen) < p
         assert torch.equal(nonzero_sparse(mask), mask.nonzero()[:, 0])
+
+
+def test_driving_direction_on_counted_rows_equals_dense_formula():
+    scenes = metric_cache(synthetic_scenes(2, seed=9, split="test"))
+    ctx = ScoringContext.from_scenes(scenes)
+    geo = S.ego_geometry(ctx, S.simulate_candidates(ctx, _candidates(scenes, 32, seed=3)))
+    flags = S.area_flags(ctx, geo)
+    gen = torch.Generator().manual_seed(2)
+    for p in (0.0, 0.05, 0.6):
+        f = dict(flags, oncoming=torch.rand(flags["oncoming"].shape, generator=gen) < p)
+        step = torch.hypot(torch.diff(geo["cx"], dim=-1), torch.diff(geo["cy"], dim=-1))
+        step = torch.cat([torch.zeros_like(step[..., :1]), step], -1) * (f["oncoming"] & ~f["centre_junction"])
+        csum = torch.cumsum(step, -1)
+        worst = (csum - torch.cat([torch.zeros_like(csum[..., :S.DDC_HORIZON + 1]), csum[..., :-(S.DDC_HORIZON + 1)]], -1)).amax(-1)
+        dense = torch.where(worst < S.DDC_COMPLIANCE, 1.0, torch.where(worst < S.DDC_VIOLATION, 0.5, 0.0)).double()
+        assert torch.equal(S.driving_direction(geo, f), dense), p
