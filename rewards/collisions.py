@@ -90,6 +90,15 @@ def _agent_frame_tables(ctx: ScoringContext, s: int) -> tuple[torch.Tensor, torc
     return ctx.extras[key]
 
 
+def _agent_frame_tables_t(ctx: ScoringContext, s: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_agent_frame_tables` offset-major, ``(K, B N S)`` each (cached): one gather of
+    contiguous rows per (pair, state) list."""
+    key = ("ttc_tables_t", s)
+    if key not in ctx.extras:
+        ctx.extras[key] = tuple(v.reshape(-1, len(TTC_OFFSETS)).T.contiguous() for v in _agent_frame_tables(ctx, s))
+    return ctx.extras[key]
+
+
 def _contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg, tn) -> torch.Tensor:
     """``(P, S, 4)`` bool for the P candidate/agent triples: the ego box at state t shifted by
     k * speed * heading (k = 0, 0.3, 0.6, 0.9 s) intersects the agent at frame t + k.
@@ -162,14 +171,15 @@ def _agent_window_bounds(ctx: ScoringContext, s: int, ws: int) -> torch.Tensor:
 
 def _ego_projection_tables(geo: dict[str, torch.Tensor], rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Ego box centres at the states ``rows`` (flat ``(b G + g) S + t`` indices) projected k * 0.1 s
-    ahead (k in :data:`TTC_OFFSETS`) in float32: ``x, y (R, 4)``, and the heading's ``cos, sin (R,)``
+    ahead (k in :data:`TTC_OFFSETS`) in float32: ``x, y (K, R)``, and the heading's ``cos, sin (R,)``
     (conservative filters only: the 1 cm margins cover the float32 rounding). Gathered before the
     arithmetic (elementwise: the same values as computing every state and gathering after)."""
     f32 = torch.float32
     delta = (torch.tensor(TTC_OFFSETS, device=geo["cx"].device, dtype=torch.float64) * DT).to(f32)
-    cx, cy, speed, cos, sin = (geo[k].reshape(-1).index_select(0, rows).to(f32) for k in ("cx", "cy", "speed", "cos", "sin"))
-    shift = speed[:, None] * delta
-    return torch.addcmul(cx[:, None], shift, cos[:, None]), torch.addcmul(cy[:, None], shift, sin[:, None]), cos, sin
+    # converted, then gathered (the same values; ~3x faster than gathering float64 first on CPU)
+    cx, cy, speed, cos, sin = (geo[k].reshape(-1).to(f32).index_select(0, rows) for k in ("cx", "cy", "speed", "cos", "sin"))
+    shift = delta[:, None] * speed                                                  # (K, R): rows along the fast axis
+    return torch.addcmul(cx, shift, cos), torch.addcmul(cy, shift, sin), cos, sin
 
 
 def _window_extremes(x: torch.Tensor, ws: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,25 +229,31 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     e = _ego_window_bounds(ctx, extremes).flatten(1, 2).index_select(1, tb * g + tg)          # (4, P, W)
     a = _agent_window_bounds(ctx, s, ws).flatten(1, 2).index_select(1, tb * n_ag + tn)
     overlap = (e[0] <= a[1]) & (a[0] <= e[1]) & (e[2] <= a[3]) & (a[2] <= e[3])       # (P, W)
-    # the states of the overlapping windows (those past the last state left out): (pair, state) rows
-    states = torch.arange(overlap.shape[1] * ws, device=dev).reshape(-1, ws) < s      # (W, ws)
-    ip, t = (overlap[..., None] & states).reshape(len(tb), -1).nonzero(as_tuple=True)
+    # the states of the overlapping windows (those past the last state left out): (pair, state)
+    # rows, in (pair, state) order; found per window, then expanded to its states
+    ip, iw = overlap.nonzero(as_tuple=True)
+    t = (iw[:, None] * ws + torch.arange(ws, device=dev)).reshape(-1)
+    ip = ip[:, None].expand(-1, ws).reshape(-1)
+    if s % ws:  # the last window's states past the last one
+        inside = torch.nonzero(t < s, as_tuple=True)[0]
+        ip, t = ip.index_select(0, inside), t.index_select(0, inside)
     empty = torch.zeros(0, dtype=torch.int64, device=dev)
     if not ip.numel():
         return empty, empty, empty, torch.zeros(0, s, n_k, dtype=torch.bool, device=dev)
     qb = tb.index_select(0, ip)
     ego_rows = (qb * g + tg.index_select(0, ip)) * s + t
     agent_rows = (qb * n_ag + tn.index_select(0, ip)) * s + t
-    ex, ey, e_cos, e_sin = _ego_projection_tables(geo, ego_rows)                     # (R, 4), (R,)
-    agx, agy, r_a = (v.view(-1, n_k).index_select(0, agent_rows) for v in _agent_frame_tables(ctx, s))
+    # offset-major (K, R) float32 cells: the rows run along the vectorised axis
+    ex, ey, e_cos, e_sin = _ego_projection_tables(geo, ego_rows)                     # (K, R), (R,)
+    agx, agy, r_a = (v.index_select(1, agent_rows) for v in _agent_frame_tables_t(ctx, s))
     size = torch.stack([ctx.length, ctx.width, 0.5 * torch.hypot(ctx.length, ctx.width)], -1).to(torch.float32)
     r_c = size[:, 2].index_select(0, qb)
-    dx, dy = agx.sub_(ex), agy.sub_(ey)                                              # (R, 4) float32
+    dx, dy = agx.sub_(ex), agy.sub_(ey)                                              # (K, R) float32
     r_a.add_(0.01)
     # necessary for the SAT to pass (1 cm margin over float32 rounding): bounding circles apart ...
-    iq, ik = ((dx * dx).addcmul_(dy, dy) <= (r_a + r_c[:, None]).square_()).nonzero(as_tuple=True)
+    ik, iq = ((dx * dx).addcmul_(dy, dy) <= (r_a + r_c).square_()).nonzero(as_tuple=True)
     # ... or, for the few (state, offset) cells left, the agent's circle past the ego box along its axes
-    cell = iq * n_k + ik
+    cell = ik * len(ego_rows) + iq
     cdx, cdy, cr = dx.view(-1).index_select(0, cell), dy.view(-1).index_select(0, cell), r_a.view(-1).index_select(0, cell)
     rows_q = ego_rows.index_select(0, iq)
     c_cos, c_sin = e_cos.index_select(0, iq), e_sin.index_select(0, iq)
