@@ -99,6 +99,8 @@ The fast path also looks lane sets up through a per-context raster of 1/8 m sub-
 where a lane edge crosses the sub-cell; built on the first fast call, ~0.1 s a scene, so not for
 one-off scoring such as the metric cache) and builds the six area points per state directly,
 pre-scaled and point-major (:func:`_area_points`); both give the same values as the default path.
+It runs v1 comfort and HC on the simulation's time-major rows (:mod:`~coworld_rl.rewards.comfort_rows`)
+and asks the simulation for the candidate-major geometry keys only (:data:`GEOMETRY_KEYS`).
 
 The reference path, ``score(..., reference=True)``, runs NAVSIM's step-by-step tracker loop
 (:func:`~coworld_rl.rewards.simulate.simulate_reference`) and tests every state of every broad-phase
