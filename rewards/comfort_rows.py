@@ -36,9 +36,12 @@ def _savgol_many_rows(y: torch.Tensor, *specs: tuple) -> tuple[torch.Tensor, ...
 
 
 def _phase_unwrap_rows(h: torch.Tensor) -> torch.Tensor:
-    """:func:`~coworld_rl.rewards.comfort.phase_unwrap` along the first axis (the same ops)."""
-    adj = torch.cumsum(torch.round(torch.diff(h, dim=0) / (2 * math.pi)), 0)
-    return h - 2 * math.pi * torch.cat([torch.zeros_like(h[:1]), adj], 0)
+    """:func:`~coworld_rl.rewards.comfort.phase_unwrap` along the first axis (the same ops); ``h``
+    itself where no step jumps (``h - 2 pi 0 == h``)."""
+    jumps = torch.round(torch.diff(h, dim=0) / (2 * math.pi))
+    if not bool(jumps.any()):
+        return h
+    return h - 2 * math.pi * torch.cat([torch.zeros_like(h[:1]), torch.cumsum(jumps, 0)], 0)
 
 
 def _within_rows(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:

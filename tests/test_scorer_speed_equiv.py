@@ -170,6 +170,12 @@ def test_hypot_head_shared_rows_and_nonzero_sparse_are_exact():
     for p in (0.0, 0.01, 0.5):
         mask = torch.rand(6 * 41 * 64, generator=gen) < p
         assert torch.equal(nonzero_sparse(mask), mask.nonzero()[:, 0])
+    from coworld_rl.rewards.comfort import phase_unwrap
+    from coworld_rl.rewards.comfort_rows import _phase_unwrap_rows
+
+    smooth = torch.cumsum(torch.randn(41, 50, dtype=torch.float64, generator=gen) * 0.05, 0)
+    for h in (smooth, torch.remainder(smooth * 40 + 3.0, 2 * torch.pi) - torch.pi):   # without and with wraps
+        assert torch.equal(_phase_unwrap_rows(h), phase_unwrap(h.T).T)
 
 
 def test_driving_direction_on_counted_rows_equals_dense_formula():
