@@ -319,8 +319,9 @@ def _boundary_hits(grid: dict[str, torch.Tensor], cell: torch.Tensor, px: torch.
     pos = torch.repeat_interleave(shift, c_sel) + torch.arange(pair_pt.numel(), device=cell.device)
     f = grid["entry_features"].index_select(0, pos) if "entry_features" in grid else \
         grid["features"].index_select(0, grid["segments"].index_select(0, pos))
-    hit = _contains(f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype), py.reshape(-1).index_select(0, pair_pt).to(f.dtype))
-    return pair_pt[hit], f[hit, 9].long()
+    hit = torch.nonzero(_contains(f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype),
+                                  py.reshape(-1).index_select(0, pair_pt).to(f.dtype)), as_tuple=True)[0]
+    return pair_pt.index_select(0, hit), f[:, 9].index_select(0, hit).long()
 
 
 def lane_bits(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor) -> torch.Tensor:
