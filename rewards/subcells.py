@@ -116,7 +116,9 @@ def _add_hit_lanes(out: torch.Tensor, rows: torch.Tensor, pt: torch.Tensor, lane
     key = pt * 64 + lane
     first = torch.ones_like(key, dtype=torch.bool)
     first[1:] = key[1:] != key[:-1]
-    out.index_add_(0, rows.index_select(0, pt[first]), torch.ones_like(lane[first]) << lane[first])
+    first = torch.nonzero(first, as_tuple=True)[0]   # one nonzero for the three selections
+    lane = lane.index_select(0, first)
+    out.index_add_(0, rows.index_select(0, pt.index_select(0, first)), torch.ones_like(lane) << lane)
 
 
 def lane_bits_fast(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor], px: torch.Tensor,
