@@ -273,10 +273,10 @@ def _windowed_contacts(ctx: ScoringContext, geo: dict[str, torch.Tensor], tb, tg
     hit = boxes_intersect(cx + sh * cs, cy + sh * sn, hh, ctx.length[bb], ctx.width[bb],
                           ag[:, 0], ag[:, 1], ag[:, 2], ag[:, 3], ag[:, 4], a_trig=(cs, sn))   # geo's cos, sin of hh
     # the contact table only for the pairs that touch (few): pair index -> row of the table
-    pair = pp[hit]
-    kept, row = torch.unique(pair, sorted=True, return_inverse=True)
+    hit = torch.nonzero(hit, as_tuple=True)[0]   # one nonzero for the three selections
+    kept, row = torch.unique(pp.index_select(0, hit), sorted=True, return_inverse=True)
     contact = torch.zeros(len(kept), s, n_k, dtype=torch.bool, device=dev)
-    contact[row, st[hit], ik[hit]] = True
+    contact[row, st.index_select(0, hit), ik.index_select(0, hit)] = True
     return tb[kept], tg[kept], tn[kept], contact
 
 
