@@ -294,7 +294,8 @@ def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = F
         c0, c1, c2, c3, centre, rear = m.unbind(-1)
         any_c, all_c = c0 | c1 | c2 | c3, c0 & c1 & c2 & c3
         return {
-            "non_drivable": (c0 == 0) | (c1 == 0) | (c2 == 0) | (c3 == 0),
+            # a corner in no lane: the least of the four sets is empty (lane bitmasks are >= 0)
+            "non_drivable": torch.minimum(torch.minimum(c0, c1), torch.minimum(c2, c3)) == 0,
             "multiple_lanes": ((any_c & (any_c - 1)) != 0) & (all_c == 0),
             "oncoming": (centre & route) == 0,
             "centre_junction": (centre & junction) != 0,
