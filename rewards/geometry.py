@@ -45,6 +45,24 @@ def nonzero_sparse(mask: torch.Tensor) -> torch.Tensor:
     return cand[flat.index_select(0, cand)]
 
 
+_BYTE_LO, _BYTE_HI = 0x0101010101010101, 0x8080808080808080 - (1 << 64)   # as int64
+
+
+def zero_bytes(x: torch.Tensor) -> torch.Tensor:
+    """``nonzero_sparse(x == 0)`` for a uint8 tensor with few zeros, without the byte-wise compare:
+    the classic word test ``(w - 0x01..01) & ~w & 0x80..80 != 0`` (exactly: w holds a zero byte)
+    finds the int64 words with a zero, and only their eight bytes are compared."""
+    flat = x.reshape(-1)
+    n = flat.numel()
+    if flat.dtype != torch.uint8 or n < 4096 or n % 8 or not flat.is_contiguous() or flat.device.type != "cpu":
+        return nonzero_sparse(flat == 0)
+    w = flat.view(torch.int64)
+    has = torch.sub(w, _BYTE_LO).bitwise_and_(torch.bitwise_not(w)).bitwise_and_(_BYTE_HI)   # int64 wraps
+    words = torch.nonzero(has, as_tuple=True)[0]
+    cand = words.mul_(8)[:, None].add(torch.arange(8, device=flat.device)).reshape(-1)
+    return cand[flat.index_select(0, cand) == 0]
+
+
 # ----------------------------------------------------------------------------------------- boxes
 def box_corners(x, y, h, length, width):
     """Corners of oriented boxes, in NAVSIM's ring order FL, RL, RR, FR.

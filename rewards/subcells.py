@@ -19,7 +19,7 @@ import math
 import numpy as np
 import torch
 
-from coworld_rl.rewards.geometry import GRID_CELL, _boundary_hits, _contains_np, nonzero_sparse
+from coworld_rl.rewards.geometry import GRID_CELL, _boundary_hits, _contains_np, zero_bytes
 
 SUB = 8
 """Sub-cells per cell side (0.125 m sub-cells); a power of two, so the sub-cell index of a point
@@ -228,7 +228,7 @@ def lane_bits_fine(grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor],
     pos = pos.to(torch.int32 if fine["index"].numel() < 2**31 else torch.int64)
     entry = fine["index"].index_select(0, pos)
     out = fine["palette"].index_select(0, entry.to(torch.int32))
-    hard = nonzero_sparse(entry == 0)
+    hard = zero_bytes(entry)
     if not hard.numel():
         return out.reshape(b, q)
     # undecided sub-cells: the cell's whole-lane bits plus the exact test of its partial segments

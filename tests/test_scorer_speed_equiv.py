@@ -170,6 +170,12 @@ def test_hypot_head_shared_rows_and_nonzero_sparse_are_exact():
     for p in (0.0, 0.01, 0.5):
         mask = torch.rand(6 * 41 * 64, generator=gen) < p
         assert torch.equal(nonzero_sparse(mask), mask.nonzero()[:, 0])
+    from coworld_rl.rewards.geometry import zero_bytes
+
+    for p in (0.0, 0.01, 0.5):
+        code = torch.randint(1, 256, (6 * 41 * 64,), dtype=torch.uint8, generator=gen)
+        code[torch.rand(code.shape, generator=gen) < p] = 0
+        assert torch.equal(zero_bytes(code), (code == 0).nonzero()[:, 0])
     from coworld_rl.rewards.comfort import phase_unwrap
     from coworld_rl.rewards.comfort_rows import _phase_unwrap_rows
 
