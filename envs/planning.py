@@ -91,6 +91,7 @@ from coworld_rl.envs.scenarios import VARIANTS, Episode, EpisodeLog, ScenarioCon
 from coworld_rl.envs.tracking import comfort, rear_to_centre, track
 from coworld_rl.envs.vehicles import ExpertVehicle, is_vehicle
 from coworld_rl.frames import ego_to_world_poses, world_to_ego_poses, wrap_angle
+from coworld_rl.rewards.geometry import sat_axes
 from coworld_rl.types import AGENT_RANGE, DT_PLAN, DT_SIM, H_HIST, S_STATES, SCENARIO_FAMILIES, T_PLAN, Observation, Scene
 
 ACTION_LOW = np.tile(np.array([-20.0, -40.0, -math.pi], np.float32), (T_PLAN, 1))
@@ -281,21 +282,11 @@ threshold is decided without the torch test (float64 rounding differs by ~1e-13 
 
 
 def _sat_gap(ex, ey, eh, el, ew, ax, ay, ah, al, aw) -> np.ndarray:
-    """The scorer's separating-axis test (:func:`~coworld_rl.rewards.geometry.boxes_intersect`,
-    box A = ego, box B = agent) in numpy float64, as a signed gap: the largest, over the four axes,
-    of ``|projection| - (bound + eps)``. The scorer calls a pair intersecting when every axis has
-    ``|projection| <= bound + eps``, i.e. when this gap is ``<= 0``."""
-    dx, dy = ax - ex, ay - ey
-    ca, sa = np.cos(eh), np.sin(eh)
-    cb, sb = np.cos(ah), np.sin(ah)
-    c = np.abs(ca * cb + sa * sb)
-    s = np.abs(sa * cb - ca * sb)
-    a1, a2, b1, b2 = el / 2, ew / 2, al / 2, aw / 2
-    eps = 1e-9
-    gaps = (np.abs(dx * ca + dy * sa) - (a1 + b1 * c + b2 * s + eps),
-            np.abs(-dx * sa + dy * ca) - (a2 + b1 * s + b2 * c + eps),
-            np.abs(dx * cb + dy * sb) - (b1 + a1 * c + a2 * s + eps),
-            np.abs(-dx * sb + dy * cb) - (b2 + a1 * s + a2 * c + eps))
+    """The scorer's separating-axis test (:func:`~coworld_rl.rewards.geometry.sat_axes`, box A =
+    ego, box B = agent) in numpy float64, as a signed gap: the largest, over the four axes, of
+    ``|projection| - bound``. The scorer calls a pair intersecting when every axis has
+    ``|projection| <= bound``, i.e. when this gap is ``<= 0``."""
+    gaps = [p - q for p, q in sat_axes(ax - ex, ay - ey, np.cos(eh), np.sin(eh), np.cos(ah), np.sin(ah), el, ew, al, aw)]
     return np.maximum(np.maximum(gaps[0], gaps[1]), np.maximum(gaps[2], gaps[3]))
 
 

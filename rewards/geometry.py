@@ -82,6 +82,22 @@ def box_corners(x, y, h, length, width):
     return torch.stack([cx, cy], -1)
 
 
+def sat_axes(dx, dy, ca, sa, cb, sb, al, aw, bl, bw) -> tuple:
+    """The separating-axis test's four ``(|projection|, bound)`` pairs for box A at the origin and
+    box B at ``(dx, dy)``; ``ca, sa`` / ``cb, sb`` the cos and sin of their headings, ``*l, *w`` full
+    length / width. Array-agnostic (torch for the scorer, numpy for the env's ttc test,
+    :func:`coworld_rl.envs.planning._sat_gap`): the same expressions either way. The boxes touch
+    or overlap when every projection is ``<=`` its bound."""
+    c = abs(ca * cb + sa * sb)  # |cos(bh - ah)|
+    s = abs(sa * cb - ca * sb)  # |sin(bh - ah)|
+    a1, a2, b1, b2 = al / 2, aw / 2, bl / 2, bw / 2
+    eps = 1e-9
+    return ((abs(dx * ca + dy * sa), a1 + b1 * c + b2 * s + eps),    # axes of box A
+            (abs(-dx * sa + dy * ca), a2 + b1 * s + b2 * c + eps),
+            (abs(dx * cb + dy * sb), b1 + a1 * c + a2 * s + eps),    # axes of box B
+            (abs(-dx * sb + dy * cb), b2 + a1 * s + a2 * c + eps))
+
+
 def boxes_intersect(ax, ay, ah, al, aw, bx, by, bh, bl, bw, a_trig=None, b_trig=None):
     """Exact intersection test of two oriented rectangles by the separating-axis theorem.
 
@@ -90,19 +106,12 @@ def boxes_intersect(ax, ay, ah, al, aw, bx, by, bh, bl, bw, a_trig=None, b_trig=
     ``a_trig``, ``b_trig``: ``(cos, sin)`` of ``ah`` / ``bh`` where the caller has them (the same
     values as computing them here). Returns a bool tensor.
     """
-    dx, dy = bx - ax, by - ay
     ca, sa = a_trig if a_trig is not None else (torch.cos(ah), torch.sin(ah))
     cb, sb = b_trig if b_trig is not None else (torch.cos(bh), torch.sin(bh))
-    c = (ca * cb + sa * sb).abs()  # |cos(bh - ah)|
-    s = (sa * cb - ca * sb).abs()  # |sin(bh - ah)|
-    a1, a2, b1, b2 = al / 2, aw / 2, bl / 2, bw / 2
-    eps = 1e-9
-    # axes of box A
-    ok = (dx * ca + dy * sa).abs() <= a1 + b1 * c + b2 * s + eps
-    ok &= (-dx * sa + dy * ca).abs() <= a2 + b1 * s + b2 * c + eps
-    # axes of box B
-    ok &= (dx * cb + dy * sb).abs() <= b1 + a1 * c + a2 * s + eps
-    ok &= (-dx * sb + dy * cb).abs() <= b2 + a1 * s + a2 * c + eps
+    (p0, q0), *rest = sat_axes(bx - ax, by - ay, ca, sa, cb, sb, al, aw, bl, bw)
+    ok = p0 <= q0
+    for p, q in rest:
+        ok &= p <= q
     return ok
 
 
