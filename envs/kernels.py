@@ -5,10 +5,10 @@ spent in small functions that each run a handful of numpy operations on 2-vector
 (lane coordinates, IDM, the steering controller, the bicycle step, the closest-lane search's
 distance). numpy's per-call dispatch costs far more than the arithmetic. The versions here do the
 same IEEE operations in the same order on Python floats: ``+ - * /`` are the same doubles, a
-2-element ``np.dot`` is ``a0 * b0 + a1 * b1``, and ``math.sin/cos/tan/atan/asin/atan2/sqrt``
-give what numpy's float64 scalars give on the machines we run (``tests/test_envs.py`` runs whole
-episodes of every family with and without :func:`fast_kernels` and compares their logs exactly;
-``bench/collect.py`` times both).
+2-element ``np.dot`` is ``a0 * b0 + a1 * b1``, the trigonometry is numpy's own scalar ufuncs
+(whatever kernels numpy picks on the CPU, highway-env gets the same), and square roots are
+correctly rounded either way (``tests/test_envs.py`` runs whole episodes of every family with and
+without the fast path and compares their logs exactly; ``bench/sim.py`` times both).
 
 :func:`fast_kernels` swaps them into highway-env's classes for the duration of a simulation block
 (``Episode.simulating``) and restores the originals after it, like
@@ -28,6 +28,11 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
 _PI, _TWO_PI = math.pi, 2 * math.pi
+# numpy's own scalar functions for everything transcendental: numpy may dispatch float64 sin, cos,
+# tan, arctan, arcsin, arctan2 to SIMD (SVML) kernels on some CPUs, which need not equal libm's
+# (``math``); called on one float they return what highway-env's scalar calls return on any CPU.
+# ``math.sqrt`` stays: IEEE square roots are correctly rounded everywhere.
+_sin, _cos, _tan, _atan, _asin, _atan2 = np.sin, np.cos, np.tan, np.arctan, np.arcsin, np.arctan2
 
 
 def _wrap(x: float) -> float:
@@ -68,17 +73,17 @@ def straight_position(self, longitudinal: float, lateral: float) -> np.ndarray:
 
 def sine_local_coordinates(self, position) -> tuple[float, float]:
     lon, lat = straight_local_coordinates(self, position)
-    return lon, lat - self.amplitude * math.sin(self.pulsation * lon + self.phase)
+    return lon, lat - self.amplitude * _sin(self.pulsation * lon + self.phase)
 
 
 def sine_heading_at(self, longitudinal: float) -> float:
-    return self.heading + math.atan(self.amplitude * self.pulsation * math.cos(self.pulsation * longitudinal + self.phase))
+    return self.heading + _atan(self.amplitude * self.pulsation * _cos(self.pulsation * longitudinal + self.phase))
 
 
 def circular_local_coordinates(self, position) -> tuple[float, float]:
     cx, cy = self.__dict__.get("_kernel_centre") or self.__dict__.setdefault("_kernel_centre", tuple(map(float, self.center)))
     dx, dy = float(position[0]) - cx, float(position[1]) - cy
-    phi = math.atan2(dy, dx)
+    phi = _atan2(dy, dx)
     phi = self.start_phase + _wrap(phi - self.start_phase)
     r = math.sqrt(dx * dx + dy * dy)  # np.linalg.norm of a 2-vector: sqrt(x . x)
     return self.direction * (phi - self.start_phase) * self.radius, self.direction * (self.radius - r)
@@ -101,7 +106,7 @@ def on_lane(self, position, longitudinal=None, lateral=None, margin: float = 0) 
 
 # ----------------------------------------------------------------------------------- vehicles
 def direction(self) -> np.ndarray:
-    return np.array([math.cos(self.heading), math.sin(self.heading)])
+    return np.array([_cos(self.heading), _sin(self.heading)])
 
 
 def idm_acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
@@ -124,9 +129,9 @@ def idm_desired_gap(self, ego_vehicle, front_vehicle=None, projected: bool = Tru
     v = ego_vehicle.speed
     if projected:
         # np.dot(v_e * dir_e - v_f * dir_f, dir_e), element by element
-        ce, se = math.cos(ego_vehicle.heading), math.sin(ego_vehicle.heading)
+        ce, se = _cos(ego_vehicle.heading), _sin(ego_vehicle.heading)
         vf, hf = front_vehicle.speed, front_vehicle.heading
-        dv = (v * ce - vf * math.cos(hf)) * ce + (v * se - vf * math.sin(hf)) * se
+        dv = (v * ce - vf * _cos(hf)) * ce + (v * se - vf * _sin(hf)) * se
     else:
         dv = v - front_vehicle.speed
     return self.DISTANCE_WANTED + v * self.TIME_WANTED + v * dv / (2 * math.sqrt(ab))
@@ -136,25 +141,25 @@ def steering_control(self, target_lane_index) -> float:
     lane = self.road.network.get_lane(target_lane_index)
     lon, lat = lane.local_coordinates(self.position)
     future_heading = lane.heading_at(lon + self.speed * self.TAU_PURSUIT)
-    heading_command = math.asin(_clip(-self.KP_LATERAL * lat / _not_zero(self.speed), -1, 1))
+    heading_command = _asin(_clip(-self.KP_LATERAL * lat / _not_zero(self.speed), -1, 1))
     heading_ref = future_heading + _clip(heading_command, -_PI / 4, _PI / 4)
     heading_rate = self.KP_HEADING * _wrap(heading_ref - self.heading)
-    slip = math.asin(_clip(self.LENGTH / 2 / _not_zero(self.speed) * heading_rate, -1, 1))
-    return float(_clip(math.atan(2 * math.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+    slip = _asin(_clip(self.LENGTH / 2 / _not_zero(self.speed) * heading_rate, -1, 1))
+    return float(_clip(_atan(2 * _tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
 
 def vehicle_step(self, dt: float) -> None:
     self.clip_actions()
-    beta = math.atan(1 / 2 * math.tan(self.action["steering"]))
+    beta = _atan(1 / 2 * _tan(self.action["steering"]))
     h, v = self.heading + beta, self.speed
     p = self.position  # in place, as ``position += v * dt``
-    p[0] = p[0] + v * math.cos(h) * dt
-    p[1] = p[1] + v * math.sin(h) * dt
+    p[0] = p[0] + v * _cos(h) * dt
+    p[1] = p[1] + v * _sin(h) * dt
     if self.impact is not None:
         self.position += self.impact
         self.crashed = True
         self.impact = None
-    self.heading += self.speed * np.sin(beta) / (self.LENGTH / 2) * dt  # np.sin: heading stays np.float64
+    self.heading += self.speed * _sin(beta) / (self.LENGTH / 2) * dt
     self.speed += self.action["acceleration"] * dt
     self.on_state_update()
 

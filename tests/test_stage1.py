@@ -42,15 +42,17 @@ def test_encode_frames_one_latent_frame_per_frame(wm, clip):
     assert torch.allclose(wm.encode_frames(frames[:, :4]), zh, atol=1e-5)
 
 
-def test_encode_frames_channels_last_gives_the_default_layouts_bits(wm):
-    """encode_frames runs the VAE channels-last for speed; the latents are the plain call's, bit for bit."""
+def test_encode_frames_channels_last_gives_the_default_layouts_latents(wm):
+    """encode_frames runs the VAE channels-last for speed; the latents are the plain call's to float32
+    rounding. On the Intel AVX-512 machine they were equal bit for bit; on an AMD EPYC 84 % of them
+    differ, by at most 1.8e-7 (oneDNN picks other kernels per layout and CPU)."""
     frames = torch.from_numpy(clip_frames(synthetic_scenes(3, image_size=32)))
     x = frames.reshape(-1, 3, 1, 32, 32).float() / 127.5 - 1.0
     with torch.no_grad():
         plain = wm.vae.encode(x).latent_dist.mode()  # (B*F, C, 1, h', w')
     plain = wm.normalise(plain.reshape(3, 12, *plain.shape[1:2], *plain.shape[-2:]).transpose(1, 2))
     got = wm.encode_frames(frames)
-    assert torch.equal(got, plain)
+    torch.testing.assert_close(got, plain, rtol=1e-5, atol=1e-6)
 
 
 def test_per_token_timesteps_zero_on_history(wm, clip):

@@ -251,8 +251,9 @@ class WorldModel(nn.Module):
             raise ValueError(f"encode_frames: expected (B, F, 3, h, w) uint8 frames, got {tuple(frames_u8.shape)} {frames_u8.dtype}")
         b, f = frames_u8.shape[:2]
         x = frames_u8.reshape(b * f, 3, 1, *frames_u8.shape[-2:]).to(self.latent_mean.device).float() / 127.5 - 1.0
-        # channels-last: the VAE's RMS norms reduce over contiguous channels (1.7x faster on CPU, the same bits;
-        # the decoder's bits change in that layout, so decode_latents keeps the default one)
+        # channels-last: the VAE's RMS norms reduce over contiguous channels (1.7x faster on CPU; the same
+        # bits on an Intel AVX-512 CPU, float32 rounding apart on an AMD EPYC; the decoder's outputs move
+        # more in that layout, so decode_latents keeps the default one)
         z = torch.cat([self.vae.encode(c.contiguous(memory_format=torch.channels_last_3d)).latent_dist.mode()
                        for c in x.split(chunk)]).contiguous()  # (B*F, C, 1, h', w')
         z = z.reshape(b, f, *z.shape[1:2], *z.shape[-2:]).transpose(1, 2)
