@@ -21,10 +21,13 @@ YAW_RATE = 0.95
 EC_LIMITS = {"acc": 0.7, "jerk": 0.5, "yaw_rate": 0.1, "yaw_acc": 0.1}
 
 
-def phase_unwrap(h: torch.Tensor) -> torch.Tensor:
-    """NAVSIM ``_phase_unwrap``: ``h - 2 pi cumsum(round(diff(h) / 2 pi))``."""
-    adj = torch.cumsum(torch.round(torch.diff(h, dim=-1) / (2 * math.pi)), -1)
-    return h - 2 * math.pi * torch.cat([torch.zeros_like(h[..., :1]), adj], -1)
+def phase_unwrap(h: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """NAVSIM ``_phase_unwrap`` along ``dim``: ``h - 2 pi cumsum(round(diff(h) / 2 pi))``; ``h``
+    itself where no step jumps (``h - 2 pi 0 == h``)."""
+    jumps = torch.round(torch.diff(h, dim=dim) / (2 * math.pi))
+    if not bool(jumps.any()):
+        return h
+    return h - 2 * math.pi * torch.cat([torch.zeros_like(h.narrow(dim, 0, 1)), torch.cumsum(jumps, dim)], dim)
 
 
 def hypot_head(x: torch.Tensor, y: torch.Tensor, k: int) -> torch.Tensor:
@@ -49,14 +52,14 @@ def shared_rows(x: torch.Tensor) -> torch.Tensor:
     return x
 
 
-def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
-    """``((x > lo) & (x < hi)).all(-1)`` through the extremes (the same values, NaN included:
+def _within(x: torch.Tensor, lo: float, hi: float, dim: int = -1) -> torch.Tensor:
+    """``((x > lo) & (x < hi)).all(dim)`` through the extremes (the same values, NaN included:
     it fails every comparison and the reductions propagate it): two reductions instead of four
     full-size ops, one for a symmetric range (``|x| < hi``). ``amin`` and ``amax`` apart cost
     half of one ``aminmax`` on CPU."""
     if lo == -hi:
-        return x.abs().amax(-1) < hi
-    return (x.amin(-1) > lo) & (x.amax(-1) < hi)
+        return x.abs().amax(dim) < hi
+    return (x.amin(dim) > lo) & (x.amax(dim) < hi)
 
 
 def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:

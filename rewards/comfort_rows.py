@@ -14,11 +14,10 @@ MKL's sums before the 8-decimal rounding (tests and ``bench/scorer.py --check-re
 
 from __future__ import annotations
 
-import math
 
 import torch
 
-from coworld_rl.rewards.comfort import JERK, LAT_ACC, LON_ACC, LON_JERK, YAW_ACC, YAW_RATE
+from coworld_rl.rewards.comfort import JERK, LAT_ACC, LON_ACC, LON_JERK, YAW_ACC, YAW_RATE, _within, phase_unwrap
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.savgol import savgol_matrix
 from coworld_rl.types import DT_SIM as DT
@@ -35,26 +34,9 @@ def _savgol_many_rows(y: torch.Tensor, *specs: tuple) -> tuple[torch.Tensor, ...
     return tuple(torch.round(m @ y, decimals=8).split(n, 0))
 
 
-def _phase_unwrap_rows(h: torch.Tensor) -> torch.Tensor:
-    """:func:`~coworld_rl.rewards.comfort.phase_unwrap` along the first axis (the same ops); ``h``
-    itself where no step jumps (``h - 2 pi 0 == h``)."""
-    jumps = torch.round(torch.diff(h, dim=0) / (2 * math.pi))
-    if not bool(jumps.any()):
-        return h
-    return h - 2 * math.pi * torch.cat([torch.zeros_like(h[:1]), torch.cumsum(jumps, 0)], 0)
-
-
-def _within_rows(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
-    """``((x > lo) & (x < hi)).all(0)`` through the extremes over rows (NaN fails, as in
-    :func:`~coworld_rl.rewards.comfort._within`)."""
-    if lo == -hi:
-        return x.abs().amax(0) < hi
-    return (x.amin(0) > lo) & (x.amax(0) < hi)
-
-
 def _yaw_ok(heading: torch.Tensor) -> torch.Tensor:
-    yaw_acc, yaw_rate = _savgol_many_rows(_phase_unwrap_rows(heading), (5, 3, 2, DT), (5, 2, 1, DT))
-    return _within_rows(yaw_acc, -YAW_ACC, YAW_ACC) & _within_rows(yaw_rate, -YAW_RATE, YAW_RATE)
+    yaw_acc, yaw_rate = _savgol_many_rows(phase_unwrap(heading, dim=0), (5, 3, 2, DT), (5, 2, 1, DT))
+    return _within(yaw_acc, -YAW_ACC, YAW_ACC, dim=0) & _within(yaw_rate, -YAW_RATE, YAW_RATE, dim=0)
 
 
 def _lateral_ok(ay_head: torch.Tensor, n: int, window: int, b: int) -> torch.Tensor:
@@ -66,7 +48,7 @@ def _lateral_ok(ay_head: torch.Tensor, n: int, window: int, b: int) -> torch.Ten
         ay_head = per[..., 0]                                                     # (k, B): once per scene
     y = torch.zeros(n, ay_head.shape[1], dtype=ay_head.dtype, device=ay_head.device)
     y[:k] = ay_head
-    return _within_rows(savgol_rows(y, window, 2), -LAT_ACC, LAT_ACC).view(b, -1)
+    return _within(savgol_rows(y, window, 2), -LAT_ACC, LAT_ACC, dim=0).view(b, -1)
 
 
 def _hypot_head_rows(x: torch.Tensor, y_head: torch.Tensor) -> torch.Tensor:
@@ -84,9 +66,9 @@ def comfort_v1_rows(rows: dict[str, torch.Tensor], b: int) -> torch.Tensor:
     ax, heading = rows["ax"].to(torch.float64), rows["heading"].to(torch.float64)
     ay0 = rows["ay0"].to(torch.float64)[None]
     n = ax.shape[0]
-    ok = _within_rows(savgol_rows(ax, n, 2), *LON_ACC)
-    ok &= _within_rows(savgol_rows(savgol_rows(_hypot_head_rows(ax, ay0), 8, 2), n, 2, deriv=1, delta=DT), -JERK, JERK)
-    ok &= _within_rows(savgol_rows(savgol_rows(ax, 8, 2), n, 2, deriv=1, delta=DT), -LON_JERK, LON_JERK)
+    ok = _within(savgol_rows(ax, n, 2), *LON_ACC, dim=0)
+    ok &= _within(savgol_rows(savgol_rows(_hypot_head_rows(ax, ay0), 8, 2), n, 2, deriv=1, delta=DT), -JERK, JERK, dim=0)
+    ok &= _within(savgol_rows(savgol_rows(ax, 8, 2), n, 2, deriv=1, delta=DT), -LON_JERK, LON_JERK, dim=0)
     ok &= _yaw_ok(heading)
     return (ok.view(b, -1) & _lateral_ok(ay0, n, n, b)).to(torch.float64)
 
@@ -111,8 +93,8 @@ def history_comfort_rows(ctx: ScoringContext, rows: dict[str, torch.Tensor], b: 
     d = (ctx.length / 2)[:, None].expand(b, m // b).reshape(1, m)                 # rear axle -> centre
     ax_c = ax + d * yaw_rate**2 + d * yaw_acc                                       # comfort_v2's centre value
     lon = savgol_rows(ax_c, 8, 2)
-    ok = _within_rows(lon, *LON_ACC)
-    ok &= _within_rows(savgol_rows(savgol_rows(_hypot_head_rows(ax, ay_head), 8, 2), 15, 2, deriv=1, delta=DT), -JERK, JERK)
-    ok &= _within_rows(savgol_rows(lon, 15, 2, deriv=1, delta=DT), -LON_JERK, LON_JERK)
+    ok = _within(lon, *LON_ACC, dim=0)
+    ok &= _within(savgol_rows(savgol_rows(_hypot_head_rows(ax, ay_head), 8, 2), 15, 2, deriv=1, delta=DT), -JERK, JERK, dim=0)
+    ok &= _within(savgol_rows(lon, 15, 2, deriv=1, delta=DT), -LON_JERK, LON_JERK, dim=0)
     ok &= _yaw_ok(heading)
     return (ok.view(b, -1) & _lateral_ok(ay_head, n, 8, b)).to(torch.float64)

@@ -6,6 +6,8 @@ candidates that do collide, leave the road and stop."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -177,11 +179,12 @@ def test_hypot_head_shared_rows_and_nonzero_sparse_are_exact():
         code[torch.rand(code.shape, generator=gen) < p] = 0
         assert torch.equal(zero_bytes(code), (code == 0).nonzero()[:, 0])
     from coworld_rl.rewards.comfort import phase_unwrap
-    from coworld_rl.rewards.comfort_rows import _phase_unwrap_rows
 
     smooth = torch.cumsum(torch.randn(41, 50, dtype=torch.float64, generator=gen) * 0.05, 0)
     for h in (smooth, torch.remainder(smooth * 40 + 3.0, 2 * torch.pi) - torch.pi):   # without and with wraps
-        assert torch.equal(_phase_unwrap_rows(h), phase_unwrap(h.T).T)
+        literal = h - 2 * math.pi * torch.cat([torch.zeros_like(h[:1]), torch.cumsum(torch.round(torch.diff(h, dim=0) / (2 * math.pi)), 0)])
+        assert torch.equal(phase_unwrap(h, dim=0), literal)          # the time-major rows' call
+        assert torch.equal(phase_unwrap(h.T).T, literal)             # the candidate-major call
 
 
 def test_driving_direction_on_counted_rows_equals_dense_formula():
