@@ -115,14 +115,15 @@ def main() -> None:
     seeds = list(range(a.seed0, a.seed0 + a.seeds))
     load = open("/proc/loadavg").read().split()[:3]
     env(a.family, a.variant, seeds[:1], 2)  # warm imports / caches
-    loops = ["raw", "env", "highway_env"] + (["env_no_shortcuts"] if a.compare else [])
+    env_loops = ["env"] + (["env_no_shortcuts"] if a.compare else [])
+    loops = env_loops + ["raw", "highway_env"]  # the raw loops last: they run the env's step count of the seed
     tot = {k: [0.0, 0.0, 0] for k in loops}
     traces: dict[str, list] = {"env": [], "env_no_shortcuts": []}
     for seed in seeds:  # interleaved: a load change hits every loop alike
         best: dict[str, tuple] = {}
         n_env = a.steps
         for rep in range(a.repeat):
-            for name in loops[1:2] + loops[3:] + loops[:1] + loops[2:3]:  # the raw loops last: they run the env's step count
+            for name in loops:
                 if name in ("raw", "highway_env"):
                     out = raw(a.family, a.variant, [seed], n_env, fast=name == "raw")
                 else:

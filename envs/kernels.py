@@ -22,12 +22,13 @@ import math
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
+from highway_env.utils import not_zero, wrap_to_pi  # plain Python on floats: called as they are
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
-_PI, _TWO_PI = math.pi, 2 * math.pi
+_PI = math.pi
 # numpy's own scalar functions for everything transcendental: numpy may dispatch float64 sin, cos,
 # tan, arctan, arcsin, arctan2 to SIMD (SVML) kernels on some CPUs, which need not equal libm's
 # (``math``); called on one float they return what highway-env's scalar calls return on any CPU.
@@ -35,29 +36,23 @@ _PI, _TWO_PI = math.pi, 2 * math.pi
 _sin, _cos, _tan, _atan, _asin, _atan2 = np.sin, np.cos, np.tan, np.arctan, np.arcsin, np.arctan2
 
 
-def _wrap(x: float) -> float:
-    """``utils.wrap_to_pi``: Python's float ``%`` is numpy's float64 remainder (fmod, sign of the divisor)."""
-    return ((x + _PI) % _TWO_PI) - _PI
-
-
-def _not_zero(x: float, eps: float = 1e-2) -> float:
-    if abs(x) > eps:
-        return x
-    return eps if x >= 0 else -eps
-
-
 def _clip(x: float, lo: float, hi: float) -> float:
     return min(max(x, lo), hi)
 
 
 # ----------------------------------------------------------------------------------- lanes
-def _frame(lane: StraightLane) -> tuple[float, ...]:
-    """``(start, direction, direction_lateral)`` of a straight lane as six floats (lanes never move)."""
-    f = lane.__dict__.get("_kernel_frame")
+def _floats(lane, *names: str) -> tuple[float, ...]:
+    """The lane's 2-vectors ``names`` as one tuple of floats, cached on the lane (lanes never move)."""
+    key = "_kernel_" + "_".join(names)
+    f = lane.__dict__.get(key)
     if f is None:
-        f = lane.__dict__["_kernel_frame"] = (*map(float, lane.start), *map(float, lane.direction),
-                                              *map(float, lane.direction_lateral))
+        f = lane.__dict__[key] = tuple(float(x) for name in names for x in getattr(lane, name))
     return f
+
+
+def _frame(lane: StraightLane) -> tuple[float, ...]:
+    """``(start, direction, direction_lateral)`` of a straight lane as six floats."""
+    return _floats(lane, "start", "direction", "direction_lateral")
 
 
 def straight_local_coordinates(self, position) -> tuple[float, float]:
@@ -81,10 +76,10 @@ def sine_heading_at(self, longitudinal: float) -> float:
 
 
 def circular_local_coordinates(self, position) -> tuple[float, float]:
-    cx, cy = self.__dict__.get("_kernel_centre") or self.__dict__.setdefault("_kernel_centre", tuple(map(float, self.center)))
+    cx, cy = _floats(self, "center")
     dx, dy = float(position[0]) - cx, float(position[1]) - cy
     phi = _atan2(dy, dx)
-    phi = self.start_phase + _wrap(phi - self.start_phase)
+    phi = self.start_phase + wrap_to_pi(phi - self.start_phase)
     r = math.sqrt(dx * dx + dy * dy)  # np.linalg.norm of a 2-vector: sqrt(x . x)
     return self.direction * (phi - self.start_phase) * self.radius, self.direction * (self.radius - r)
 
@@ -93,7 +88,7 @@ def distance_with_heading(self, position, heading, heading_weight: float = 1.0):
     if heading is None:
         return self.distance(position)
     s, r = self.local_coordinates(position)
-    angle = abs(_wrap(heading - self.heading_at(s)))
+    angle = abs(wrap_to_pi(heading - self.heading_at(s)))
     return abs(r) + max(s - self.length, 0) + max(0 - s, 0) + heading_weight * angle
 
 
@@ -116,10 +111,10 @@ def idm_acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -
     lane = ego_vehicle.lane
     if lane and lane.speed_limit is not None:
         target = _clip(target, 0, lane.speed_limit)
-    acc = self.COMFORT_ACC_MAX * (1 - np.power(max(ego_vehicle.speed, 0) / abs(_not_zero(target)), self.DELTA))
+    acc = self.COMFORT_ACC_MAX * (1 - np.power(max(ego_vehicle.speed, 0) / abs(not_zero(target)), self.DELTA))
     if front_vehicle:
         d = ego_vehicle.lane_distance_to(front_vehicle)
-        g = self.desired_gap(ego_vehicle, front_vehicle) / _not_zero(d)
+        g = self.desired_gap(ego_vehicle, front_vehicle) / not_zero(d)
         acc -= self.COMFORT_ACC_MAX * (g * g)  # np.power(g, 2) squares (x ** 2 is C's pow: not always g * g)
     return acc
 
@@ -141,10 +136,10 @@ def steering_control(self, target_lane_index) -> float:
     lane = self.road.network.get_lane(target_lane_index)
     lon, lat = lane.local_coordinates(self.position)
     future_heading = lane.heading_at(lon + self.speed * self.TAU_PURSUIT)
-    heading_command = _asin(_clip(-self.KP_LATERAL * lat / _not_zero(self.speed), -1, 1))
+    heading_command = _asin(_clip(-self.KP_LATERAL * lat / not_zero(self.speed), -1, 1))
     heading_ref = future_heading + _clip(heading_command, -_PI / 4, _PI / 4)
-    heading_rate = self.KP_HEADING * _wrap(heading_ref - self.heading)
-    slip = _asin(_clip(self.LENGTH / 2 / _not_zero(self.speed) * heading_rate, -1, 1))
+    heading_rate = self.KP_HEADING * wrap_to_pi(heading_ref - self.heading)
+    slip = _asin(_clip(self.LENGTH / 2 / not_zero(self.speed) * heading_rate, -1, 1))
     return float(_clip(_atan(2 * _tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
 
