@@ -40,9 +40,13 @@ def nonzero_sparse(mask: torch.Tensor) -> torch.Tensor:
     n = flat.numel()
     if n < 4096 or n % 8 or not flat.is_contiguous() or flat.device.type != "cpu":
         return flat.nonzero(as_tuple=True)[0]
-    words = torch.nonzero(flat.view(torch.uint8).view(torch.int64), as_tuple=True)[0]
-    cand = words.mul_(8)[:, None].add(torch.arange(8, device=flat.device)).reshape(-1)
+    cand = _word_bytes(torch.nonzero(flat.view(torch.uint8).view(torch.int64), as_tuple=True)[0])
     return cand[flat.index_select(0, cand)]
+
+
+def _word_bytes(words: torch.Tensor) -> torch.Tensor:
+    """Byte indices ``(8 W,)`` of int64 word indices ``words (W,)`` (ascending stays ascending)."""
+    return words.mul_(8)[:, None].add(torch.arange(8, device=words.device)).reshape(-1)
 
 
 _BYTE_LO, _BYTE_HI = 0x0101010101010101, 0x8080808080808080 - (1 << 64)   # as int64
@@ -58,8 +62,7 @@ def zero_bytes(x: torch.Tensor) -> torch.Tensor:
         return nonzero_sparse(flat == 0)
     w = flat.view(torch.int64)
     has = torch.sub(w, _BYTE_LO).bitwise_and_(torch.bitwise_not(w)).bitwise_and_(_BYTE_HI)   # int64 wraps
-    words = torch.nonzero(has, as_tuple=True)[0]
-    cand = words.mul_(8)[:, None].add(torch.arange(8, device=flat.device)).reshape(-1)
+    cand = _word_bytes(torch.nonzero(has, as_tuple=True)[0])
     return cand[flat.index_select(0, cand) == 0]
 
 

@@ -206,7 +206,7 @@ def fine_table(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor]) -> d
         "index": torch.as_tensor(index.astype(np.uint8 if len(palette) <= 255 else np.int16), device=dev),
         "palette": torch.as_tensor(palette.astype(np.int64), device=dev),
         "origin_x": f64(origin[:, 0]), "origin_y": f64(origin[:, 1]),
-        "zero": f64(np.zeros(len(nx))), "max_x": f64(nx * SUB - 1), "max_y": f64(ny * SUB - 1),
+        "max_x": f64(nx * SUB - 1), "max_y": f64(ny * SUB - 1),
         "fine_offset": f64(fine_off), "fine_ny": f64(ny * SUB),
     }
 
