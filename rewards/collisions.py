@@ -32,17 +32,13 @@ def candidate_agent_pairs(ctx: ScoringContext, geo: dict[str, torch.Tensor],
     ego over its 41 states and their 0.9 s TTC projections, the agent over its 50 frames). Only
     these can ever touch; returns index tensors ``(tb, tg, tn)``. ``extremes``: the per-window
     extremes of :func:`_ego_swept_extremes`, whose minima / maxima over the windows are the same
-    values as over the states (min and max are exact)."""
+    values as over the states (min and max are exact); None: one window of all the states."""
     r_e = (0.5 * torch.hypot(ctx.length, ctx.width))[:, None]
     if extremes is None:
-        reach = TTC_OFFSETS[-1] * DT * geo["speed"]
-        px, py = geo["cx"] + reach * geo["cos"], geo["cy"] + reach * geo["sin"]
-        lo_x, hi_x = torch.minimum(geo["cx"].amin(-1), px.amin(-1)), torch.maximum(geo["cx"].amax(-1), px.amax(-1))
-        lo_y, hi_y = torch.minimum(geo["cy"].amin(-1), py.amin(-1)), torch.maximum(geo["cy"].amax(-1), py.amax(-1))
-    else:
-        (lo_c, hi_c, lo_p, hi_p), (lo_cy, hi_cy, lo_py, hi_py) = extremes["x"], extremes["y"]
-        lo_x, hi_x = torch.minimum(lo_c.amin(-1), lo_p.amin(-1)), torch.maximum(hi_c.amax(-1), hi_p.amax(-1))
-        lo_y, hi_y = torch.minimum(lo_cy.amin(-1), lo_py.amin(-1)), torch.maximum(hi_cy.amax(-1), hi_py.amax(-1))
+        extremes = _ego_swept_extremes(geo, geo["cx"].shape[-1])
+    (lo_c, hi_c, lo_p, hi_p), (lo_cy, hi_cy, lo_py, hi_py) = extremes["x"], extremes["y"]
+    lo_x, hi_x = torch.minimum(lo_c.amin(-1), lo_p.amin(-1)), torch.maximum(hi_c.amax(-1), hi_p.amax(-1))
+    lo_y, hi_y = torch.minimum(lo_cy.amin(-1), lo_py.amin(-1)), torch.maximum(hi_cy.amax(-1), hi_py.amax(-1))
     ex0, ex1, ey0, ey1 = lo_x - r_e, hi_x + r_e, lo_y - r_e, hi_y + r_e           # (B, G)
     ax0, ax1, ay0, ay1 = _agent_bounds(ctx)                                       # (B, N)
     near = ((ex0[..., None] <= ax1[:, None]) & (ax0[:, None] <= ex1[..., None])
