@@ -463,7 +463,6 @@ def test_killing_collect_kills_its_pool_workers(tmp_path):
             time.sleep(0.2)
         workers = _children(p.pid)
         assert len(workers) >= 2
-        shards = set(out.glob("*.npz"))
         p.send_signal(signal.SIGKILL)
         p.wait()
         time.sleep(2.0)
@@ -472,7 +471,10 @@ def test_killing_collect_kills_its_pool_workers(tmp_path):
             return [w for w in workers if _running(w)]
 
         assert not alive(), f"pool workers {alive()} outlived the killed collect"
-        time.sleep(6.0)  # a busy orphan would finish its 1-episode shard by now
+        # Counted once the workers are dead: a worker may finish a shard in the instant between the
+        # kill and its own death signal, which is no orphan at work.
+        shards = set(out.glob("*.npz"))
+        time.sleep(6.0)  # a busy orphan (one _children missed) would finish its 1-episode shard by now
         assert set(out.glob("*.npz")) == shards, "a worker wrote a shard after collect was killed"
         tried()
     finally:
