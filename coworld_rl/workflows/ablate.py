@@ -219,7 +219,7 @@ def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
             rows[f"{label[e]} / VLM only"] = [score(cfg, r, "vlm", split, _vlm(cfg, r)) for r in s2[e]]
         hmef = {e: [stage3_trial(cfg, r, e, s) for s, r in zip(seeds, s2[e])] for e in ("EgoT", "all")}
         # the action expert reads the same frozen features as HMEF on that Stage 2 (shared cache)
-        name = {"ae": "all-ae", "ae-seq": "all-aeseq"}[cfg.action_expert]
+        name = "all-" + cfg.action_expert.replace("-", "")  # trial folders all-ae, all-aeseq
         ae = [stage3_trial(cfg, r, name, s, planner=cfg.action_expert, share=f"all-s{s}") for s, r in zip(seeds, s2["all"])]
         rows["Full experts / VLM+AE"] = [score(cfg, r, cfg.action_expert, split, _hmef(cfg, r)) for r in ae]  # the paper's order
         for e in ("EgoT", "all"):
