@@ -185,8 +185,8 @@ term closed-loop PPO did not move the closed-loop score."""
 
 
 def tiny() -> ClosedLoopConfig:
-    """The measured 2-core recipe (README, "Closed loop"; about 30 min per seed on one core): 40
-    iterations of 48 env steps (10 s episodes) from Stage 3, in-process collection (spawning workers
+    """The measured 2-core recipe (README, "Closed loop"; about 11 min per seed on one core since the
+    kernels of 0e0d895, 30 before): 40 iterations of 48 env steps (10 s episodes) from Stage 3, in-process collection (spawning workers
     costs minutes on 2 loaded cores), the DAgger term, a small clipped and KL-stopped PPO step, and the
     closed-loop evaluation of the start and the result on 8 val-seed episodes per family."""
     return ClosedLoopConfig(workers=0, iterations=40, frames_per_batch=48, env_kwargs='{"horizon_s": 10}', eval_episodes=8,
