@@ -180,8 +180,9 @@ class ClosedLoopConfig:
 
 
 DAGGER_COEF = 0.5
-"""The presets' ``ppo.dagger_coef``, chosen on val seeds (README, "Closed loop"): without the DAgger
-term closed-loop PPO did not move the closed-loop score."""
+"""The presets' ``ppo.dagger_coef``, chosen on val seeds on the data collected before fc00e41 (README,
+"Closed loop"): without the DAgger term closed-loop PPO did not move the closed-loop score. On the
+current data it does not raise it over Stage 3 either (val and test)."""
 
 
 def tiny() -> ClosedLoopConfig:
