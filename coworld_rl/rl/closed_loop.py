@@ -187,9 +187,10 @@ current data it does not raise it over Stage 3 either (val and test)."""
 
 def tiny() -> ClosedLoopConfig:
     """The measured 2-core recipe (README, "Closed loop"; about 11 min per seed on one core since the
-    kernels of 0e0d895, 30 before): 40 iterations of 48 env steps (10 s episodes) from Stage 3, in-process collection (spawning workers
-    costs minutes on 2 loaded cores), the DAgger term, a small clipped and KL-stopped PPO step, and the
-    closed-loop evaluation of the start and the result on 8 val-seed episodes per family."""
+    kernels of 0e0d895, 30 before): 40 iterations of 48 env steps (10 s episodes) from Stage 3,
+    in-process collection (spawning workers costs minutes on 2 loaded cores), the DAgger term, a
+    small clipped and KL-stopped PPO step, and the closed-loop evaluation of the start and the
+    result on 8 val-seed episodes per family."""
     return ClosedLoopConfig(workers=0, iterations=40, frames_per_batch=48, env_kwargs='{"horizon_s": 10}', eval_episodes=8,
                             ppo=PPOConfig(lr=1e-4, epochs=2, minibatch=12, clip_epsilon=0.1, target_kl=0.05,
                                           critic_warmup=2, dagger_coef=DAGGER_COEF))
