@@ -568,6 +568,17 @@ class PlanningEnv(gym.Env):
         return comfort(st["ax"], st["heading"])
 
     # ------------------------------------------------------------------ privileged helpers
+    def observation_id(self) -> str:
+        """An id of the current observation, unique per episode and tick, in the collected scenes'
+        form (``family-variant-sSEED-tMS``): a planner that seeds its sampling noise by scene id
+        (HMEF, :func:`~coworld_rl.models.hmef.model.scene_noise`) then draws fresh noise at every
+        replanning step, as it does for every scene of the open-loop test split, and the same noise
+        when the same episode is driven again. :func:`to_observation`'s default id is one constant,
+        which would repeat a single draw at every step of every episode."""
+        if self.ep is None:
+            raise RuntimeError("PlanningEnv.observation_id before reset")
+        return f"{self.ep.family}-{self.ep.variant}-s{self.ep.seed}-t{int(round(self.k * DT_SIM * 1000))}"
+
     def expert_plan(self, reach: float = 100.0) -> np.ndarray:
         """The expert's plan (8, 3) in the current ego frame: IDM/MOBIL drives the ego for 4 s in a
         copy of the live road holding the traffic within ``reach`` metres (reactive). Privileged: it

@@ -24,6 +24,28 @@ def test_constant_velocity_collides_with_a_braking_leader_the_expert_does_not():
     assert row["score"] == 0.0 and ref["progress"] > 0
 
 
+def test_planner_driver_gives_every_step_its_own_scene_id():
+    """A planner that seeds its noise by scene id (HMEF) must not see one id at every step of
+    every episode: ids differ between steps and episodes and repeat when an episode is re-driven."""
+    seen = []
+
+    class Recorder:
+        def plan(self, batch):
+            import torch
+
+            seen.append(batch.scenes[0].scene_id)
+            return torch.zeros(1, 8, 3)
+
+    drive = cl.planner_driver(Recorder())
+    for seed in (BRAKING_SEED, BRAKING_SEED + 1, BRAKING_SEED):
+        cl.run_episode(drive, "highway", "plain", seed, horizon_s=1.0, reference={"progress": 1.0})
+    first, second, again = seen[:2], seen[2:4], seen[4:]
+    assert len(set(first)) == 2 and not set(first) & set(second) and again == first
+    prefix = f"highway-plain-s{BRAKING_SEED}-t"
+    ms = [int(i[len(prefix):]) for i in first]
+    assert all(i.startswith(prefix) for i in first) and ms[1] - ms[0] == 500  # replanning every 0.5 s
+
+
 def test_episode_score_gates_and_weights():
     row = {"at_fault": False, "offroad": False, "completion": 1.0, "ttc": 1.0, "comfort": 0.5}
     assert cl.episode_score(row) == pytest.approx((5 + 5 + 1) / 12)

@@ -142,7 +142,8 @@ def planner_driver(planner) -> Driver:
     scene_based = isinstance(planner, PDMClosedPlanner)
 
     def drive(env, obs) -> np.ndarray:
-        rec = to_scene(obs) if scene_based else to_observation(obs)
+        sid = env.unwrapped.observation_id()  # per step: a noise-seeded planner draws afresh at each replan
+        rec = to_scene(obs, sid) if scene_based else to_observation(obs, sid)
         with torch.no_grad():
             plan = planner.plan([rec] if scene_based else collate([rec]))
         return np.asarray(torch.as_tensor(plan).detach().cpu()[0], np.float32)
