@@ -182,7 +182,8 @@ class ClosedLoopConfig:
 DAGGER_COEF = 0.5
 """The presets' ``ppo.dagger_coef``, chosen on val seeds on the data collected before fc00e41 (README,
 "Closed loop"): without the DAgger term closed-loop PPO did not move the closed-loop score. On the
-current data it does not raise it over Stage 3 either (val and test)."""
+current data, evaluated with a noise draw per replanning step (e9572bd), seven seeds score above
+Stage 3 on test (+3.3 CL, interval [-0.6, +6.8]) and val (+1.6, [-3.8, +7.0]), not resolved."""
 
 
 def tiny() -> ClosedLoopConfig:
