@@ -533,7 +533,9 @@ def _trim(obs: dict) -> tuple[int, int, int]:
 
 
 def to_observation(obs: dict, scene_id: str = "planning-env") -> Observation:
-    """The planner's :class:`~coworld_rl.types.Observation` from one (unbatched) env observation."""
+    """The planner's :class:`~coworld_rl.types.Observation` from one (unbatched) env observation.
+    Pass ``scene_id=env.observation_id()`` when driving a planner that seeds its noise by scene id
+    (HMEF): with the default id every step would replan from the same draw."""
     n, nl, npt = _trim(obs)
     a = lambda key, dtype=np.float32: np.asarray(obs[key]).astype(dtype)  # noqa: E731
     return Observation(
