@@ -18,10 +18,7 @@ def _polyline_progress(points: np.ndarray, cum: np.ndarray, p: np.ndarray, seg: 
     the first of equally near ones). ``seg``: the sorted indices of the segments to search (all when
     None); :class:`RouteLine` passes a superset of the nearest ones, which gives the same answer
     (every value below is per segment, so a subset's are the same doubles)."""
-    if seg is None:
-        a, b, base = points[:-1], points[1:], 0
-    else:
-        a, b, base = points[seg], points[seg + 1], seg
+    a, b = (points[:-1], points[1:]) if seg is None else (points[seg], points[seg + 1])
     d = b - a
     ln2 = np.maximum((d * d).sum(1), 1e-12)
     t = np.clip(((p - a) * d).sum(1) / ln2, 0.0, 1.0)
