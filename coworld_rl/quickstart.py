@@ -64,11 +64,18 @@ class QuickstartConfig:
     """Extra flags per step, e.g. ``{"rl": ["--iterations", "10"]}``."""
     tensorboard: bool = False
     """Also write TensorBoard logs (``OUT/<stage>/tensorboard``) from every training step."""
+    lanes: int = 2
+    """1 runs the steps one after another; 2 runs ``teachers``, ``baselines`` and Stage 1's text
+    encoding in a second process beside ``vae`` and ``stage1`` (one torch thread per lane; its
+    output goes to ``OUT/quickstart-lane2.log``). Nothing on either lane reads the other's work
+    before ``stage2``."""
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.steps if s not in STEPS]
         if unknown:
             raise ValueError(f"QuickstartConfig.steps has unknown step(s) {unknown}; choose from {STEPS}")
+        if self.lanes not in (1, 2):
+            raise ValueError(f"QuickstartConfig.lanes must be 1 or 2, got {self.lanes}")
 
 
 def tiny() -> QuickstartConfig:
@@ -159,8 +166,66 @@ def _plots(cfg: QuickstartConfig) -> None:
     run_plots(PlotConfig(run=cfg.out, data=cfg.data, device=cfg.device))
 
 
+LANE2 = ("text", "teachers", "baselines")
+"""What ``lanes=2`` runs in the second process while the first runs vae then Stage 1's training:
+``text`` (Stage 1's prompt states into the text cache; Stage 1 waits for it), then the two steps
+that read only the data; then, beside stage2, ``stage1-metrics`` (Stage 1's test rows)."""
+
+
+def _step(cfg: QuickstartConfig, step: str) -> None:
+    if step == "baselines":
+        for _, folder, planner in ROWS[:3]:
+            _eval(cfg, folder, planner)
+    elif step == "eval":
+        for _, folder, planner in ROWS[3:]:
+            if (cfg.out / planner[1:] / "checkpoint" / "meta.json").is_file():  # a trained run (not a killed first step)
+                _eval(cfg, folder, planner)
+    elif step == "plots":
+        _plots(cfg)
+    elif step in ("text", "stage1-train", "stage1-metrics"):
+        func = {"text": "warm_text", "stage1-train": "train_main", "stage1-metrics": "metrics_main"}[step]
+        _call(f"coworld_rl.pretrain.stage1:{func}", _argv(cfg, "stage1")[1])
+    else:
+        _call(*_argv(cfg, step))
+
+
+def _timed(cfg: QuickstartConfig, step: str) -> tuple[float, str]:
+    """Run one step; (seconds, load average after it)."""
+    t0 = time.time()
+    print(f"\n=== quickstart: {step} ===", flush=True)
+    _step(cfg, step)
+    return round(time.time() - t0, 1), _loadavg()
+
+
+def _lane2_init(log: str) -> None:
+    """The second lane's process: its output (file descriptors 1 and 2, so tqdm and warnings too)
+    goes to ``log``, and torch keeps to one thread."""
+    import os
+    import sys
+
+    import torch
+
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+        os.dup2(fd, stream.fileno())
+    torch.set_num_threads(1)
+
+
+def _one_thread(cfg: QuickstartConfig) -> QuickstartConfig:
+    """``cfg`` with ``--threads 1`` for vae and stage1 (unless ``extra`` sets their threads)."""
+    import dataclasses
+
+    extra = {k: list(v) for k, v in cfg.extra.items()}
+    for step in ("vae", "stage1"):
+        if not any(a.startswith("--threads") for a in extra.get(step, [])):
+            extra[step] = extra.get(step, []) + ["--threads", "1"]
+    return dataclasses.replace(cfg, extra=extra)
+
+
 def run(cfg: QuickstartConfig) -> dict:
     import os
+    from concurrent.futures import ProcessPoolExecutor
 
     from coworld_rl.runlog import TENSORBOARD_ENV
 
@@ -168,30 +233,57 @@ def run(cfg: QuickstartConfig) -> dict:
         os.environ[TENSORBOARD_ENV] = "1"
     timings: dict[str, float] = {}
     loads: dict[str, str] = {}
-    for step in STEPS:
-        if step not in cfg.steps:
-            continue
-        t0 = time.time()
-        print(f"\n=== quickstart: {step} ===", flush=True)
-        if step == "baselines":
-            for _, folder, planner in ROWS[:3]:
-                _eval(cfg, folder, planner)
-        elif step == "eval":
-            for _, folder, planner in ROWS[3:]:
-                if (cfg.out / planner[1:] / "checkpoint" / "meta.json").is_file():  # a trained run (not a killed first step)
-                    _eval(cfg, folder, planner)
-        elif step == "plots":
-            _plots(cfg)
-        else:
-            _call(*_argv(cfg, step))
-        timings[step] = round(time.time() - t0, 1)
-        loads[step] = _loadavg()
+    side = [s for s in LANE2 if s in cfg.steps or (s == "text" and "stage1" in cfg.steps)] if cfg.lanes == 2 else []
+    if side in ([], ["text"]):  # nothing to run beside vae and stage1: one lane, torch's own threads
+        side = []
+    main_cfg = _one_thread(cfg) if side else cfg
+    pool, futures = None, {}
+    t_start = time.time()
+
+    def wait(*steps: str) -> None:
+        for s in steps:
+            if s in futures:
+                timings[s], loads[s] = futures.pop(s).result()
+
+    try:
+        for step in STEPS:
+            if side and pool is None and step != "collect":  # the data is there: start the second lane
+                import multiprocessing
+
+                cfg.out.mkdir(parents=True, exist_ok=True)
+                log = cfg.out / "quickstart-lane2.log"
+                pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                           initializer=_lane2_init, initargs=(str(log),))
+                futures = {s: pool.submit(_timed, main_cfg, s) for s in side}
+                print(f"\nquickstart: {', '.join(side)} run in a second process beside vae and stage1 (log: {log})",
+                      flush=True)
+            if step == "stage1":
+                wait("text")
+            if step == "stage2":  # it reads the teachers; the baselines leave the core to Stage 1's test rows
+                wait(*side)
+            if STEPS.index(step) > STEPS.index("stage2"):  # two-thread steps: the second core is theirs again
+                wait(*side, "stage1-metrics")
+            if step not in cfg.steps or step in side:
+                continue
+            if step == "stage1" and side:
+                timings[step], loads[step] = _timed(main_cfg, "stage1-train")
+                futures["stage1-metrics"] = pool.submit(_timed, main_cfg, "stage1-metrics")
+            else:
+                timings[step], loads[step] = _timed(main_cfg, step)
+        wait(*side, "stage1-metrics")
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    wall = round(time.time() - t_start, 1)
     text, found = results_table(cfg.out)
     text += ("\nStep times (s): " + ", ".join(f"{k} {v}" for k, v in timings.items())
-             + f" (total {sum(timings.values()):.0f}; load average after each step in results.json)\n")
+             + f" (wall {wall:.0f}" + (f"; {', '.join(side)} ran beside vae and stage1, stage1-metrics beside stage2"
+                                        if side else "")
+             + "; load average after each step in results.json)\n")
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(cfg.out / "results.md", text.encode())
-    atomic_write_json(cfg.out / "results.json", {"rows": found, "step_seconds": timings, "load_average": loads})
+    atomic_write_json(cfg.out / "results.json", {"rows": found, "step_seconds": timings, "wall_seconds": wall,
+                                                 "lanes": cfg.lanes, "load_average": loads})
     print("\n" + text)
     return found
 

@@ -158,21 +158,51 @@ def cached_latents(stage1: Path | str, vae: torch.nn.Module) -> dict[str, torch.
     return dict(zip(json.loads(hit[1]["scene_ids"]), hit[0]["latents"]))
 
 
-def main(argv: list[str] | None = None) -> int:
+def _splits(cfg: Stage1Config) -> tuple[list, list, list]:
+    """(train, val, test) scenes: test feeds the final world-model rows only; the in-training flow
+    loss is held out on val, never test (older data without val: no in-training eval)."""
+    train = load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)
+    test = load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes or 64)
+    val = load_scenes(cfg.data, "val", "all", limit=cfg.eval_scenes or 64)
+    return train, val, test
+
+
+def _prompt_states(text: TextEncoder, train: list, val: list) -> tuple[list, list | None]:
+    """The train and val prompt states (in this order and these calls: the encoder batches what it
+    has not cached, so :func:`warm_text` makes the very batches that a cold run would)."""
+    s_train = text.states([scene_prompt(s) for s in train])
+    return s_train, (text.states([scene_prompt(s) for s in val]) if val else None)
+
+
+def warm_text(argv: list[str] | None = None) -> int:
+    """Fill the text-encoder cache with Stage 1's train and val prompt states (the same arguments as
+    ``main``), so that Stage 1 reads them. ``quickstart`` runs it in a second process beside the VAE:
+    the frozen MiniLM is about a quarter of a cold Stage 1 on the tiny preset."""
+    cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1 (text cache)", description=__doc__.splitlines()[0])
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.time()
+    train, val, _ = _splits(cfg)
+    _prompt_states(TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device), train, val)
+    print(f"stage1 text cache: {len(train)} train + {len(val)} val prompts in {time.time() - t0:.0f} s")
+    return 0
+
+
+def main(argv: list[str] | None = None, metrics: bool = True) -> int:
+    """Train Stage 1, then (``metrics``) add the test-split rows to ``metrics.json``."""
     cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1", description=__doc__.splitlines()[0])
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.optim.seed)
     t0 = time.time()
-    train = load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)
-    test = load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes or 64)  # the final world-model rows only
-    # the in-training flow loss is held out on val, never test (older data without val: no in-training eval)
-    val = load_scenes(cfg.data, "val", "all", limit=cfg.eval_scenes or 64)
+    train, val, test = _splits(cfg)
     wm, parent = build_world_model(cfg)
     wm.to(cfg.device)
     cfg.model = wm.cfg  # the resolved config (VAE from its checkpoint) is what config.json stores
     run_dir = Path(cfg.out) / "stage1"
     if finished_run(run_dir, "stage1", cfg, cfg.optim.steps) and (run_dir / "metrics.json").is_file():
+        if metrics and _needs_test_metrics(cfg, run_dir):  # trained by train_main: only the test rows are left
+            return metrics_main(argv)
         print(f"stage1: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
         return 0
     # 1. latents, once (the VAE is frozen: cached for a resume and for Stage 2); the normaliser comes
@@ -185,8 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     text = TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device)
     if text.dim != wm.cond_dim:
         raise ValueError(f"text encoder {cfg.text_encoder!r} has width {text.dim}, model.cond_dim is {wm.cond_dim}")
-    s_train = text.states([scene_prompt(s) for s in train])
-    s_val = text.states([scene_prompt(s) for s in val]) if val else None
+    s_train, s_val = _prompt_states(text, train, val)
     print(f"stage1: {len(train)} train / {len(val)} val / {len(test)} test scenes, latents {tuple(z_train.shape[1:])}, "
           f"prep {time.time() - t0:.1f} s")
     nh = wm.cfg.n_hist
@@ -224,19 +253,52 @@ def main(argv: list[str] | None = None) -> int:
     report = {"train_seconds": round(train_s, 1), "prep_seconds": round(t1 - t0, 1), "steps": trainer.step,
               "final_train": {k: v for k, v in last.items() if not k.startswith("eval/")},
               "val_flow": last.get("eval/val_flow")}
-    if cfg.eval_scenes:
-        from coworld_rl.models.wm import evaluate_world_model
-
-        t2 = time.time()
-        report["test"] = evaluate_world_model(wm, test[: cfg.eval_scenes], text)
-        report["eval_seconds"] = round(time.time() - t2, 1)
-        m = report["test"]
-        print(f"stage1 test: FD-VAE {m['fd_vae']:.3f} (swapped prompts {m['fd_vae_swapped']:.3f}), "
-              f"PSNR {m['true']['psnr']:.2f} dB (swapped {m['swapped']['psnr']:.2f}), "
-              f"SSIM {m['true']['ssim']:.3f} (swapped {m['swapped']['ssim']:.3f})")
     atomic_write_json(run_dir / "metrics.json", report)
     print(f"stage1: {run_dir / 'checkpoint'}  train {train_s:.0f} s, total {time.time() - t0:.0f} s")
+    if metrics and cfg.eval_scenes:
+        _add_test_metrics(cfg, run_dir, wm, text, test)
     return 0
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    """Stage 1 without its test rows: ``quickstart`` runs :func:`metrics_main` beside Stage 2."""
+    return main(argv, metrics=False)
+
+
+def _needs_test_metrics(cfg: Stage1Config, run_dir: Path) -> bool:
+    return bool(cfg.eval_scenes) and "test" not in json.loads((run_dir / "metrics.json").read_text())
+
+
+def metrics_main(argv: list[str] | None = None) -> int:
+    """Add the test-split world-model rows to a finished Stage 1 run's ``metrics.json`` (the same
+    arguments as ``main``; nothing to do when they are there)."""
+    cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1 (test metrics)", description=__doc__.splitlines()[0])
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    run_dir = Path(cfg.out) / "stage1"
+    if not (run_dir / "metrics.json").is_file():
+        raise SystemExit(f"{run_dir / 'metrics.json'}: missing; train Stage 1 first (coworld-rl pretrain stage1)")
+    if not _needs_test_metrics(cfg, run_dir):
+        return 0
+    wm = WorldModel.from_checkpoint(run_dir, device=cfg.device)
+    text = TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device)
+    _add_test_metrics(cfg, run_dir, wm, text, load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes))
+    return 0
+
+
+def _add_test_metrics(cfg: Stage1Config, run_dir: Path, wm: WorldModel, text: TextEncoder, test: list) -> None:
+    """FD-VAE, PSNR / SSIM with the true and the swapped prompts on ``cfg.eval_scenes`` test scenes,
+    merged into ``run_dir/metrics.json``."""
+    from coworld_rl.models.wm import evaluate_world_model
+
+    report = json.loads((run_dir / "metrics.json").read_text())
+    t2 = time.time()
+    report["test"] = m = evaluate_world_model(wm, test[: cfg.eval_scenes], text)
+    report["eval_seconds"] = round(time.time() - t2, 1)
+    print(f"stage1 test: FD-VAE {m['fd_vae']:.3f} (swapped prompts {m['fd_vae_swapped']:.3f}), "
+          f"PSNR {m['true']['psnr']:.2f} dB (swapped {m['swapped']['psnr']:.2f}), "
+          f"SSIM {m['true']['ssim']:.3f} (swapped {m['swapped']['ssim']:.3f})")
+    atomic_write_json(run_dir / "metrics.json", report)
 
 
 if __name__ == "__main__":

@@ -60,3 +60,40 @@ def test_plots_step_draws_the_run_and_tensorboard_flag_sets_the_env(tmp_path, mo
     res = json.loads((out / "results.json").read_text())
     assert set(res["step_seconds"]) == {"plots"} and "plots" in res["load_average"]
     assert "PDM-Closed-style" in (out / "results.md").read_text()
+
+
+def test_second_lane_runs_the_baselines_in_its_own_process_with_the_same_rows(tmp_path):
+    from coworld_rl.data import write_manifest, write_shard
+    from coworld_rl.quickstart import run
+    from coworld_rl.rewards import metric_cache
+    from coworld_rl.testing import synthetic_scenes
+
+    data = tmp_path / "data"
+    data.mkdir()
+    scenes = metric_cache(synthetic_scenes(4, seed=3, split="test"))
+    sha = write_shard(data / "test-00000.npz", scenes)
+    write_manifest(data, {"shards": [{"file": "test-00000.npz", "split": "test", "count": 4, "sha256": sha}],
+                          "challenging": {"scene_ids": {"test": [s.scene_id for s in scenes]}}})
+    rows = {}
+    for lanes in (1, 2):
+        out = tmp_path / f"lanes{lanes}"
+        run(QuickstartConfig(data=data, out=out, steps=("baselines", "plots"), lanes=lanes))
+        res = json.loads((out / "results.json").read_text())
+        assert res["lanes"] == lanes and set(res["step_seconds"]) == {"baselines", "plots"}
+        rows[lanes] = res["rows"]
+        log = out / "quickstart-lane2.log"
+        assert log.is_file() == (lanes == 2)
+        if lanes == 2:  # the lane's output went to its log, not to this process
+            assert "=== quickstart: baselines ===" in log.read_text()
+    assert rows[1] == rows[2] and "Log replay (human) †" in rows[2]
+
+
+def test_second_lane_gives_vae_and_stage1_one_thread_unless_the_user_set_it():
+    from coworld_rl.quickstart import _one_thread
+
+    cfg = _one_thread(QuickstartConfig(extra={"stage1": ["--threads", "2"], "rl": ["--iterations", "3"]}))
+    assert _argv(cfg, "vae")[1][-2:] == ["--threads", "1"]
+    assert _argv(cfg, "stage1")[1].count("--threads") == 1 and _argv(cfg, "stage1")[1][-1] == "2"
+    assert _argv(cfg, "rl")[1][-2:] == ["--iterations", "3"]
+    with pytest.raises(ValueError, match="lanes must be 1 or 2"):
+        QuickstartConfig(lanes=3)

@@ -260,6 +260,22 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     with torch.no_grad():
         next(other.parameters()).add_(1e-3)
     assert stage1.cached_latents(run, other) == {}  # another VAE: the cache is not used
+    # quickstart's two lanes: the text cache filled first, training, then the test rows on their own
+    import shutil
+
+    out2 = tmp_path / "run2"
+    shutil.copytree(out / "vae", out2 / "vae")
+    args2 = [a.replace(str(out), str(out2)).replace(str(tmp_path / "tc"), str(tmp_path / "tc2")) for a in args]
+    assert stage1.warm_text(args2) == 0
+    train2, val2, _ = stage1._splits(stage1.cli(stage1.PRESETS, args2))
+    assert len(list((tmp_path / "tc2").glob("*.safetensors"))) == len({stage1.scene_prompt(s) for s in [*train2, *val2]})
+    assert stage1.train_main(args2) == 0
+    assert "test" not in json.loads((out2 / "stage1" / "metrics.json").read_text())
+    assert stage1.metrics_main(args2) == 0
+    m2 = json.loads((out2 / "stage1" / "metrics.json").read_text())["test"]
+    assert m2["fd_vae"] == pytest.approx(m["fd_vae"], rel=1e-4) and m2["true"]["psnr"] == pytest.approx(m["true"]["psnr"], rel=1e-4)
+    for k, v in load_checkpoint(run / "checkpoint").state_dict.items():
+        torch.testing.assert_close(load_checkpoint(out2 / "stage1" / "checkpoint").state_dict[k], v, atol=1e-6, rtol=0)
     # a longer run resumes from step 4
     assert stage1.main([*args[:5], "6", *args[6:]]) == 0
     assert load_checkpoint(run / "checkpoint").meta["step"] == 6
