@@ -182,9 +182,10 @@ class ClosedLoopConfig:
 DAGGER_COEF = 0.5
 """The presets' ``ppo.dagger_coef``, chosen on val seeds on the data collected before fc00e41 (README,
 "Closed loop"): without the DAgger term closed-loop PPO did not move the closed-loop score. On the
-current data, evaluated with a noise draw per replanning step (e9572bd), seven seeds score above
-Stage 3: +3.7 CL [+0.6, +6.8] on 384 test episodes (+3.3 [-0.6, +6.8] on the first 192), +1.6
-[-3.8, +7.0] on 96 val episodes; PPO alone (0) scores -2.0 [-7.8, +3.2] on val."""
+current data, evaluated with a noise draw per replanning step (e9572bd), seven seeds gave +3.7 CL
+[+0.6, +6.8] over Stage 3 on 384 test episodes and +1.6 [-3.8, +7.0] on 96 val episodes, but a
+planned confirmation on 192 fresh test episodes gave -0.2 [-4.3, +4.2]: no gain shown. PPO alone
+(0) scores -2.0 [-7.8, +3.2] on val."""
 
 
 def tiny() -> ClosedLoopConfig:
