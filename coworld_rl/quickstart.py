@@ -12,6 +12,14 @@ resumes or skips work that is already done, so a second quickstart is quick)::
     eval               VLM only (Stage 2), HMEF w/o RL (Stage 3), HMEF w/ RL
     plots              training curves, bird's-eye views, metric bars, world-model strips   OUT/plots
 
+With ``--lanes 2`` (the default) a second process runs Stage 1's text encoding, ``teachers`` and
+``baselines`` beside ``vae`` and Stage 1's training, then Stage 1's test rows beside ``stage2``:
+none of them reads what the other lane is making, and each lane keeps to one torch thread (the
+two-thread steps after ``stage2`` get both cores back). One thread changes the VAE's and Stage 1's
+weights in the last bits (torch's reductions depend on the thread count), so ``--lanes 1`` and
+``--lanes 2`` train slightly different models and give rows that differ within the training-seed
+spread (README, "The main job's table").
+
 The final table (paper Table 1 and Table 2 layouts) is printed and written to
 ``OUT/results.md`` with ``OUT/results.json`` (with the step times); ``coworld-rl plot OUT``
 redraws the figures. ``--tensorboard`` also logs every training step to ``OUT/<stage>/tensorboard``.
@@ -172,7 +180,7 @@ LANE2 = ("text", "teachers", "baselines")
 that read only the data; then, beside stage2, ``stage1-metrics`` (Stage 1's test rows)."""
 
 
-def _step(cfg: QuickstartConfig, step: str) -> None:
+def _step(cfg: QuickstartConfig, step: str, text_ready=None) -> None:
     if step == "baselines":
         for _, folder, planner in ROWS[:3]:
             _eval(cfg, folder, planner)
@@ -182,18 +190,22 @@ def _step(cfg: QuickstartConfig, step: str) -> None:
                 _eval(cfg, folder, planner)
     elif step == "plots":
         _plots(cfg)
-    elif step in ("text", "stage1-train", "stage1-metrics"):
-        func = {"text": "warm_text", "stage1-train": "train_main", "stage1-metrics": "metrics_main"}[step]
-        _call(f"coworld_rl.pretrain.stage1:{func}", _argv(cfg, "stage1")[1])
+    elif step == "stage1-train":
+        from coworld_rl.pretrain.stage1 import train_main
+
+        if train_main(_argv(cfg, "stage1")[1], text_ready=text_ready):
+            raise SystemExit("quickstart: Stage 1's training failed")
+    elif step in ("text", "stage1-metrics"):
+        _call(f"coworld_rl.pretrain.stage1:{'warm_text' if step == 'text' else 'metrics_main'}", _argv(cfg, "stage1")[1])
     else:
         _call(*_argv(cfg, step))
 
 
-def _timed(cfg: QuickstartConfig, step: str) -> tuple[float, str]:
+def _timed(cfg: QuickstartConfig, step: str, text_ready=None) -> tuple[float, str]:
     """Run one step; (seconds, load average after it)."""
     t0 = time.time()
     print(f"\n=== quickstart: {step} ===", flush=True)
-    _step(cfg, step)
+    _step(cfg, step, text_ready)
     return round(time.time() - t0, 1), _loadavg()
 
 
@@ -257,8 +269,6 @@ def run(cfg: QuickstartConfig) -> dict:
                 futures = {s: pool.submit(_timed, main_cfg, s) for s in side}
                 print(f"\nquickstart: {', '.join(side)} run in a second process beside vae and stage1 (log: {log})",
                       flush=True)
-            if step == "stage1":
-                wait("text")
             if step == "stage2":  # it reads the teachers; the baselines leave the core to Stage 1's test rows
                 wait(*side)
             if STEPS.index(step) > STEPS.index("stage2"):  # two-thread steps: the second core is theirs again
@@ -266,7 +276,7 @@ def run(cfg: QuickstartConfig) -> dict:
             if step not in cfg.steps or step in side:
                 continue
             if step == "stage1" and side:
-                timings[step], loads[step] = _timed(main_cfg, "stage1-train")
+                timings[step], loads[step] = _timed(main_cfg, "stage1-train", text_ready=lambda: wait("text"))
                 futures["stage1-metrics"] = pool.submit(_timed, main_cfg, "stage1-metrics")
             else:
                 timings[step], loads[step] = _timed(main_cfg, step)
