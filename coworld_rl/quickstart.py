@@ -12,13 +12,12 @@ resumes or skips work that is already done, so a second quickstart is quick)::
     eval               VLM only (Stage 2), HMEF w/o RL (Stage 3), HMEF w/ RL
     plots              training curves, bird's-eye views, metric bars, world-model strips   OUT/plots
 
-With ``--lanes 2`` (the default) a second process runs Stage 1's text encoding, ``teachers`` and
-``baselines`` beside ``vae`` and Stage 1's training, then Stage 1's test rows beside ``stage2``:
-none of them reads what the other lane is making, and each lane keeps to one torch thread (the
-two-thread steps after ``stage2`` get both cores back). One thread changes the VAE's and Stage 1's
-weights in the last bits (torch's reductions depend on the thread count), so ``--lanes 1`` and
-``--lanes 2`` train slightly different models and give rows that differ within the training-seed
-spread (README, "The main job's table").
+With ``--lanes 2`` (the default) a second process takes the one-thread work that nothing waits
+for at once: Stage 1's text encoding runs beside ``teachers`` (both one thread), then Stage 1's
+test rows and ``baselines`` run beside ``stage2`` (one thread). The two-thread steps (vae, Stage 1's
+training, stage3, rl, eval) run alone. Only those three tasks change thread count: the text
+states (stored in float16) and the scorer's rows come out the same, so the PDMS table is that of
+``--lanes 1``; the world model's test rows (``stage1/metrics.json``) may differ in the last digits.
 
 The final table (paper Table 1 and Table 2 layouts) is printed and written to
 ``OUT/results.md`` with ``OUT/results.json`` (with the step times); ``coworld-rl plot OUT``
@@ -73,10 +72,9 @@ class QuickstartConfig:
     tensorboard: bool = False
     """Also write TensorBoard logs (``OUT/<stage>/tensorboard``) from every training step."""
     lanes: int = 2
-    """1 runs the steps one after another; 2 runs ``teachers``, ``baselines`` and Stage 1's text
-    encoding in a second process beside ``vae`` and ``stage1`` (one torch thread per lane; its
-    output goes to ``OUT/quickstart-lane2.log``). Nothing on either lane reads the other's work
-    before ``stage2``."""
+    """1 runs the steps one after another; 2 also runs Stage 1's text encoding, Stage 1's test
+    rows and ``baselines`` in a second process (:data:`LANE2`; its output goes to
+    ``OUT/quickstart-lane2.log``)."""
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.steps if s not in STEPS]
@@ -174,13 +172,16 @@ def _plots(cfg: QuickstartConfig) -> None:
     run_plots(PlotConfig(run=cfg.out, data=cfg.data, device=cfg.device))
 
 
-LANE2 = ("text", "teachers", "baselines")
-"""What ``lanes=2`` runs in the second process while the first runs vae then Stage 1's training:
-``text`` (Stage 1's prompt states into the text cache; Stage 1 waits for it), then the two steps
-that read only the data; then, beside stage2, ``stage1-metrics`` (Stage 1's test rows)."""
+LANE2 = (("text", "collect"), ("stage1-metrics", "stage1"), ("baselines", "stage1"))
+"""``lanes=2``: what the second process runs, each started once the first lane is past the named
+step: Stage 1's text encoding beside ``teachers`` (the VAE waits for it), then Stage 1's test rows
+and the baselines beside ``stage2``. These three run on one thread; every other step on its usual
+threads."""
+ORDER2 = ("collect", "teachers", "vae", "stage1", "stage2", "stage3", "rl", "eval", "plots")
+"""The first lane's order with ``lanes=2``: the one-thread ``teachers`` first, beside the text."""
 
 
-def _step(cfg: QuickstartConfig, step: str, text_ready=None) -> None:
+def _step(cfg: QuickstartConfig, step: str) -> None:
     if step == "baselines":
         for _, folder, planner in ROWS[:3]:
             _eval(cfg, folder, planner)
@@ -190,22 +191,18 @@ def _step(cfg: QuickstartConfig, step: str, text_ready=None) -> None:
                 _eval(cfg, folder, planner)
     elif step == "plots":
         _plots(cfg)
-    elif step == "stage1-train":
-        from coworld_rl.pretrain.stage1 import train_main
-
-        if train_main(_argv(cfg, "stage1")[1], text_ready=text_ready):
-            raise SystemExit("quickstart: Stage 1's training failed")
-    elif step in ("text", "stage1-metrics"):
-        _call(f"coworld_rl.pretrain.stage1:{'warm_text' if step == 'text' else 'metrics_main'}", _argv(cfg, "stage1")[1])
+    elif step in ("text", "stage1-train", "stage1-metrics"):
+        func = {"text": "warm_text", "stage1-train": "train_main", "stage1-metrics": "metrics_main"}[step]
+        _call(f"coworld_rl.pretrain.stage1:{func}", _argv(cfg, "stage1")[1])
     else:
         _call(*_argv(cfg, step))
 
 
-def _timed(cfg: QuickstartConfig, step: str, text_ready=None) -> tuple[float, str]:
+def _timed(cfg: QuickstartConfig, step: str) -> tuple[float, str]:
     """Run one step; (seconds, load average after it)."""
     t0 = time.time()
     print(f"\n=== quickstart: {step} ===", flush=True)
-    _step(cfg, step, text_ready)
+    _step(cfg, step)
     return round(time.time() - t0, 1), _loadavg()
 
 
@@ -224,17 +221,6 @@ def _lane2_init(log: str) -> None:
     torch.set_num_threads(1)
 
 
-def _one_thread(cfg: QuickstartConfig) -> QuickstartConfig:
-    """``cfg`` with ``--threads 1`` for vae and stage1 (unless ``extra`` sets their threads)."""
-    import dataclasses
-
-    extra = {k: list(v) for k, v in cfg.extra.items()}
-    for step in ("vae", "stage1"):
-        if not any(a.startswith("--threads") for a in extra.get(step, [])):
-            extra[step] = extra.get(step, []) + ["--threads", "1"]
-    return dataclasses.replace(cfg, extra=extra)
-
-
 def run(cfg: QuickstartConfig) -> dict:
     import os
     from concurrent.futures import ProcessPoolExecutor
@@ -245,10 +231,9 @@ def run(cfg: QuickstartConfig) -> dict:
         os.environ[TENSORBOARD_ENV] = "1"
     timings: dict[str, float] = {}
     loads: dict[str, str] = {}
-    side = [s for s in LANE2 if s in cfg.steps or (s == "text" and "stage1" in cfg.steps)] if cfg.lanes == 2 else []
-    if side in ([], ["text"]):  # nothing to run beside vae and stage1: one lane, torch's own threads
-        side = []
-    main_cfg = _one_thread(cfg) if side else cfg
+    wanted = {"text": "stage1", "stage1-metrics": "stage1", "baselines": "baselines"}
+    side = [(task, after) for task, after in LANE2 if cfg.lanes == 2 and wanted[task] in cfg.steps]
+    tasks = {task for task, _ in side}
     pool, futures = None, {}
     t_start = time.time()
 
@@ -257,38 +242,38 @@ def run(cfg: QuickstartConfig) -> dict:
             if s in futures:
                 timings[s], loads[s] = futures.pop(s).result()
 
-    try:
-        for step in STEPS:
-            if side and pool is None and step != "collect":  # the data is there: start the second lane
-                import multiprocessing
+    def start(after: str) -> None:
+        nonlocal pool
+        for task, trigger in side:
+            if trigger == after:
+                if pool is None:
+                    import multiprocessing
 
-                cfg.out.mkdir(parents=True, exist_ok=True)
-                log = cfg.out / "quickstart-lane2.log"
-                pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                           initializer=_lane2_init, initargs=(str(log),))
-                futures = {s: pool.submit(_timed, main_cfg, s) for s in side}
-                print(f"\nquickstart: {', '.join(side)} run in a second process beside vae and stage1 (log: {log})",
-                      flush=True)
-            if step == "stage2":  # it reads the teachers; the baselines leave the core to Stage 1's test rows
-                wait(*side)
-            if STEPS.index(step) > STEPS.index("stage2"):  # two-thread steps: the second core is theirs again
-                wait(*side, "stage1-metrics")
-            if step not in cfg.steps or step in side:
-                continue
-            if step == "stage1" and side:
-                timings[step], loads[step] = _timed(main_cfg, "stage1-train", text_ready=lambda: wait("text"))
-                futures["stage1-metrics"] = pool.submit(_timed, main_cfg, "stage1-metrics")
-            else:
-                timings[step], loads[step] = _timed(main_cfg, step)
-        wait(*side, "stage1-metrics")
+                    cfg.out.mkdir(parents=True, exist_ok=True)
+                    log = cfg.out / "quickstart-lane2.log"
+                    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                               initializer=_lane2_init, initargs=(str(log),))
+                    print(f"\nquickstart: a second process runs {', '.join(sorted(tasks))} (log: {log})", flush=True)
+                futures[task] = pool.submit(_timed, cfg, task)
+
+    try:
+        for step in ORDER2 if side else STEPS:
+            if step in ("vae", "stage1"):
+                wait("text")  # one thread per lane: the two-thread steps start when the text is encoded
+            if step in ("stage3", "rl", "eval", "plots"):
+                wait(*tasks)
+            if step in cfg.steps and step not in tasks:
+                run_as = "stage1-train" if step == "stage1" and "stage1-metrics" in tasks else step
+                timings[step], loads[step] = _timed(cfg, run_as)
+            start(after=step)
+        wait(*tasks)
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
     wall = round(time.time() - t_start, 1)
     text, found = results_table(cfg.out)
     text += ("\nStep times (s): " + ", ".join(f"{k} {v}" for k, v in timings.items())
-             + f" (wall {wall:.0f}" + (f"; {', '.join(side)} ran beside vae and stage1, stage1-metrics beside stage2"
-                                        if side else "")
+             + f" (wall {wall:.0f}" + (f"; {', '.join(sorted(tasks))} in a second process" if tasks else "")
              + "; load average after each step in results.json)\n")
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(cfg.out / "results.md", text.encode())

@@ -29,7 +29,6 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import torch
 
@@ -189,10 +188,8 @@ def warm_text(argv: list[str] | None = None) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None, metrics: bool = True, text_ready: Callable[[], None] | None = None) -> int:
-    """Train Stage 1, then (``metrics``) add the test-split rows to ``metrics.json``. ``text_ready``
-    is called just before the prompt states are read (``quickstart`` waits there for the text cache
-    that its second lane fills, so the latents are encoded meanwhile)."""
+def main(argv: list[str] | None = None, metrics: bool = True) -> int:
+    """Train Stage 1, then (``metrics``) add the test-split rows to ``metrics.json``."""
     cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1", description=__doc__.splitlines()[0])
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -215,8 +212,6 @@ def main(argv: list[str] | None = None, metrics: bool = True, text_ready: Callab
     z_train = wm.normalise(raw.to(cfg.device)).cpu()
     z_val = encode_clips(wm, val) if val else None
     # 2. prompt states, once (frozen encoder, cached on disk)
-    if text_ready is not None:
-        text_ready()
     text = TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device)
     if text.dim != wm.cond_dim:
         raise ValueError(f"text encoder {cfg.text_encoder!r} has width {text.dim}, model.cond_dim is {wm.cond_dim}")
@@ -265,9 +260,9 @@ def main(argv: list[str] | None = None, metrics: bool = True, text_ready: Callab
     return 0
 
 
-def train_main(argv: list[str] | None = None, text_ready: Callable[[], None] | None = None) -> int:
+def train_main(argv: list[str] | None = None) -> int:
     """Stage 1 without its test rows: ``quickstart`` runs :func:`metrics_main` beside Stage 2."""
-    return main(argv, metrics=False, text_ready=text_ready)
+    return main(argv, metrics=False)
 
 
 def _needs_test_metrics(cfg: Stage1Config, run_dir: Path) -> bool:

@@ -88,12 +88,13 @@ def test_second_lane_runs_the_baselines_in_its_own_process_with_the_same_rows(tm
     assert rows[1] == rows[2] and "Log replay (human) †" in rows[2]
 
 
-def test_second_lane_gives_vae_and_stage1_one_thread_unless_the_user_set_it():
-    from coworld_rl.quickstart import _one_thread
+def test_second_lane_takes_only_one_thread_tasks_and_starts_each_after_what_it_reads():
+    from coworld_rl.quickstart import LANE2, ORDER2, STEPS
 
-    cfg = _one_thread(QuickstartConfig(extra={"stage1": ["--threads", "2"], "rl": ["--iterations", "3"]}))
-    assert _argv(cfg, "vae")[1][-2:] == ["--threads", "1"]
-    assert _argv(cfg, "stage1")[1].count("--threads") == 1 and _argv(cfg, "stage1")[1][-1] == "2"
-    assert _argv(cfg, "rl")[1][-2:] == ["--iterations", "3"]
+    assert sorted(ORDER2) == sorted(s for s in STEPS if s != "baselines")
+    for task, after in LANE2:  # what each task reads is done by the time it starts
+        reads = {"text": "collect", "stage1-metrics": "stage1", "baselines": "collect"}[task]
+        assert ORDER2.index(after) >= ORDER2.index(reads)
+        assert ORDER2.index(after) < ORDER2.index("stage3")  # and it ends before the two-thread steps
     with pytest.raises(ValueError, match="lanes must be 1 or 2"):
         QuickstartConfig(lanes=3)

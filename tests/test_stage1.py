@@ -269,9 +269,7 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     assert stage1.warm_text(args2) == 0
     train2, val2, _ = stage1._splits(stage1.cli(stage1.PRESETS, args2))
     assert len(list((tmp_path / "tc2").glob("*.safetensors"))) == len({stage1.scene_prompt(s) for s in [*train2, *val2]})
-    ready = []
-    assert stage1.train_main(args2, text_ready=lambda: ready.append(len(list((out2 / "stage1").glob(stage1.LATENTS))))) == 0
-    assert ready == [1]  # called once, with the latents already encoded
+    assert stage1.train_main(args2) == 0
     assert "test" not in json.loads((out2 / "stage1" / "metrics.json").read_text())
     assert stage1.metrics_main(args2) == 0
     m2 = json.loads((out2 / "stage1" / "metrics.json").read_text())["test"]
