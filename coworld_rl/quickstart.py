@@ -236,6 +236,9 @@ def run(cfg: QuickstartConfig) -> dict:
     tasks = {task for task, _ in side}
     pool, futures = None, {}
     t_start = time.time()
+    import torch
+
+    threads = torch.get_num_threads()
 
     def wait(*steps: str) -> None:
         for s in steps:
@@ -264,6 +267,7 @@ def run(cfg: QuickstartConfig) -> dict:
                 wait(*tasks)
             if step in cfg.steps and step not in tasks:
                 run_as = "stage1-train" if step == "stage1" and "stage1-metrics" in tasks else step
+                torch.set_num_threads(threads)  # as on its own command line: teachers' and stage2's one thread stays theirs
                 timings[step], loads[step] = _timed(cfg, run_as)
             start(after=step)
         wait(*tasks)

@@ -98,3 +98,26 @@ def test_second_lane_takes_only_one_thread_tasks_and_starts_each_after_what_it_r
         assert ORDER2.index(after) < ORDER2.index("stage3")  # and it ends before the two-thread steps
     with pytest.raises(ValueError, match="lanes must be 1 or 2"):
         QuickstartConfig(lanes=3)
+
+
+def test_a_steps_thread_count_does_not_leak_into_the_next(tmp_path, monkeypatch):
+    import torch
+
+    from coworld_rl import quickstart
+
+    seen = {}
+
+    def fake_step(cfg, step):
+        seen[step] = torch.get_num_threads()
+        if step == "teachers":
+            torch.set_num_threads(1)  # as pretrain teachers and stage2 do
+
+    before = torch.get_num_threads()
+    monkeypatch.setattr(quickstart, "_step", fake_step)
+    monkeypatch.setattr(quickstart, "results_table", lambda out: ("", {}))
+    try:
+        torch.set_num_threads(2)
+        quickstart.run(QuickstartConfig(out=tmp_path / "r", steps=("teachers", "stage3"), lanes=1))
+        assert seen == {"teachers": 2, "stage3": 2}
+    finally:
+        torch.set_num_threads(before)
