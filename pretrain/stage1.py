@@ -176,7 +176,7 @@ def _prompt_states(text: TextEncoder, train: list, val: list) -> tuple[list, lis
 
 def warm_text(argv: list[str] | None = None) -> int:
     """Fill the text-encoder cache with Stage 1's train and val prompt states (the same arguments as
-    ``main``), so that Stage 1 reads them. ``quickstart`` runs it in a second process beside the VAE:
+    ``main``), so that Stage 1 reads them. ``quickstart`` runs it in a second process beside the teachers:
     the frozen MiniLM is about a quarter of a cold Stage 1 on the tiny preset."""
     cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1 (text cache)", description=__doc__.splitlines()[0])
     if cfg.threads:
