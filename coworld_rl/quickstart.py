@@ -225,6 +225,8 @@ def run(cfg: QuickstartConfig) -> dict:
     import os
     from concurrent.futures import ProcessPoolExecutor
 
+    import torch
+
     from coworld_rl.runlog import TENSORBOARD_ENV
 
     if cfg.tensorboard:
@@ -236,8 +238,6 @@ def run(cfg: QuickstartConfig) -> dict:
     tasks = {task for task, _ in side}
     pool, futures = None, {}
     t_start = time.time()
-    import torch
-
     threads = torch.get_num_threads()
 
     def wait(*steps: str) -> None:
