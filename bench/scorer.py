@@ -9,9 +9,10 @@ plus seeded noise. Both batched paths reuse one prepared :class:`ScoringContext`
 is printed separately). The reference path is ``score(..., reference=True)``: NAVSIM's
 step-by-step tracker loop and the full per-state contact test, float64, default chunks; the fast
 path is ``score(..., fast=True)`` (fused tracker loop, windowed contact test, larger chunks).
-Rates are candidates per wall-clock second and per CPU second (process time over all threads:
-steadier than wall time on a shared machine; ``/proc/loadavg`` is printed with each table), one
-table per ``--threads`` value. The loop (``coworld_rl.rewards.loop_reference``) scores
+Rates are candidates per wall-clock second (best and median of ``--repeats`` calls) and per CPU
+second (process time over all threads and over the ``--workers`` processes: steadier than wall
+time on a shared machine; ``/proc/loadavg`` is printed with each table), one table per
+``--threads`` value. The loop (``coworld_rl.rewards.loop_reference``) scores
 ``--loop-cap`` candidates per scene (0: skip it). The ``same`` column and the ``flips`` line compare
 the fast path with the reference path on every sub-metric (pass/fail values exactly, EP / PDMS /
 EPDMS to 1e-9). ``--check-float32 G`` scores the whole test split with G candidates per scene with
@@ -22,6 +23,7 @@ the simulation in float32 and float64 and counts flipped sub-metrics (why ``FAST
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -74,19 +76,36 @@ def differences(a, b, keys=None) -> int:
     return n
 
 
-def timed(fn, repeats: int, device: str) -> tuple[float, float, object]:
-    """Best (wall, cpu) seconds over ``repeats`` calls, and the last result."""
-    best_w = best_c = float("inf")
+def cpu_time() -> float:
+    """CPU seconds of this process and of the scorer's worker processes (``FAST["workers"]``),
+    which ``time.process_time`` alone would leave out (Linux ``/proc``; this process only elsewhere)."""
+    from coworld_rl.rewards.pool import worker_pids
+
+    total = time.process_time()
+    for pid in worker_pids():
+        try:
+            fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+    return total
+
+
+def timed(fn, repeats: int, device: str) -> tuple[float, float, float, object]:
+    """Best wall, best CPU (all processes) and median wall seconds over ``repeats`` calls, and the
+    last result."""
+    walls, cpus = [], []
     res = None
     for _ in range(repeats):
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        c0, t0 = time.process_time(), time.perf_counter()
+        c0, t0 = cpu_time(), time.perf_counter()
         res = fn()
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        best_w, best_c = min(best_w, time.perf_counter() - t0), min(best_c, time.process_time() - c0)
-    return best_w, best_c, res
+        walls.append(time.perf_counter() - t0)
+        cpus.append(cpu_time() - c0)
+    return min(walls), min(cpus), float(np.median(walls)), res
 
 
 def check_reference(args) -> None:
@@ -138,8 +157,8 @@ def bench_table(args, scenes, ctx, threads: int) -> None:
     for g in args.groups:
         traj = torch.as_tensor(candidates(scenes, g, seed=g))
         n = len(scenes) * g
-        wr, cr, rr = timed(lambda: score(ctx, traj, reference=True), args.repeats, args.device)
-        wf, cf, rf = timed(lambda: score(ctx, traj, fast=True), args.repeats, args.device)
+        wr, cr, _, rr = timed(lambda: score(ctx, traj, reference=True), args.repeats, args.device)
+        wf, cf, mf, rf = timed(lambda: score(ctx, traj, fast=True), args.repeats, args.device)
         gl = min(g, args.loop_cap)
         loop_rate, loop_diff = float("nan"), float("nan")
         if gl:
@@ -151,14 +170,15 @@ def bench_table(args, scenes, ctx, threads: int) -> None:
         flips += diff
         values += n * (len(PASS_FAIL) + 4)
         per_batch[g] = wf
-        rows.append((g, n, loop_rate, n / wr, n / cr, n / wf, n / cf, "identical" if diff == 0 else f"{diff} differ",
+        rows.append((g, n, loop_rate, n / wr, n / cr, n / wf, n / mf, n / cf, "identical" if diff == 0 else f"{diff} differ",
                      loop_diff, float(rf["pdms"].mean())))
     print(f"\ntorch threads {threads}; loadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share them)\n")
-    print("| G | candidates | loop cand/s | reference cand/s | reference cand/CPU-s | fast cand/s | fast cand/CPU-s "
-          "| fast / reference (wall) | fast / reference (CPU) | fast vs reference sub-metrics | max abs(PDMS - loop) | mean PDMS |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
-    for g, n, loop, rw, rc, fw, fc, same, ld, mean in rows:
-        print(f"| {g} | {n} | {loop:,.2f} | {rw:,.0f} | {rc:,.0f} | {fw:,.0f} | {fc:,.0f} | {fw / rw:.2f}x | {fc / rc:.2f}x | "
+    print("| G | candidates | loop cand/s | reference cand/s | reference cand/CPU-s | fast cand/s | fast cand/s (median) "
+          "| fast cand/CPU-s | fast / reference (wall) | fast / reference (CPU) | fast vs reference sub-metrics "
+          "| max abs(PDMS - loop) | mean PDMS |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
+    for g, n, loop, rw, rc, fw, fm, fc, same, ld, mean in rows:
+        print(f"| {g} | {n} | {loop:,.2f} | {rw:,.0f} | {rc:,.0f} | {fw:,.0f} | {fm:,.0f} | {fc:,.0f} | {fw / rw:.2f}x | {fc / rc:.2f}x | "
               f"{same} | {ld:.1e} | {mean:.3f} |")
     print(f"\nflips: {flips} of {values} sub-metric values differ between the fast and the reference path "
           f"({len(PASS_FAIL)} pass/fail + EP, EP v2, PDMS, EPDMS per candidate)")
@@ -177,7 +197,7 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=None,
                    help="processes per fast call (FAST['workers']: the caller + workers - 1 spawned; default: FAST's)")
     p.add_argument("--loop-cap", type=int, default=1, help="candidates per scene the loop scores at each G (0: skip)")
-    p.add_argument("--repeats", type=int, default=2, help="timed repeats of each batched path (best kept)")
+    p.add_argument("--repeats", type=int, default=2, help="timed repeats of each batched path (best and median reported)")
     p.add_argument("--check-float32", type=int, default=0, metavar="G",
                    help="instead: count sub-metrics flipped by a float32 simulation on the whole test split")
     p.add_argument("--check-reference", type=int, default=0, metavar="G",

@@ -115,6 +115,11 @@ def shutdown() -> None:
 atexit.register(shutdown)
 
 
+def worker_pids() -> list[int]:
+    """Process ids of the running worker processes (none before the first parallel call)."""
+    return [p.pid for p, _, _ in _pool or [] if p.is_alive()]
+
+
 def _workers(n: int) -> list:
     global _pool
     if _pool is not None and (len(_pool) != n or not all(p.is_alive() for p, _, _ in _pool)):
