@@ -326,3 +326,53 @@ def test_closed_loop_dagger_labels_reach_the_loss_through_collector_workers(stag
     rows = [r for r in _rows(tmp_path / "w" / "rl-closed") if "rollout/step_reward" in r]
     assert [r["step"] for r in rows] == [1, 2]
     assert rows[-1]["train/loss_dagger"] > 0 and all(r["rollout/dagger_ade"] > 0 for r in rows)
+
+
+def test_dagger_replay_trains_on_every_labelled_state_and_resumes_with_them(stage3_ckpt, tmp_path):
+    """``--ppo.dagger-replay 2``: after the critic warm-up each iteration adds 2 minibatches of the
+    DAgger term on all states labelled so far (8, 16, 24 after iterations 1-3); a run killed after
+    iteration 2 resumes with its aggregated states and ends on the same weights; without
+    ``dagger_coef`` the option is refused."""
+    from coworld_rl.checkpoint import load_checkpoint
+    from coworld_rl.rl.closed_loop import PPOConfig
+    from coworld_rl.rl.train import main
+
+    extra = ("--ppo.dagger-coef", "0.5", "--ppo.dagger-replay", "2")
+    assert main(_cli_args(stage3_ckpt, tmp_path / "a", "--iterations", "3", *extra)) == 0
+    rows = [r for r in _rows(tmp_path / "a" / "rl-closed") if "rollout/step_reward" in r]
+    assert "replay/loss_dagger" not in rows[0]  # iteration 1 trains the critic only
+    assert [r["replay/states"] for r in rows[1:]] == [16.0, 24.0]
+    assert all(r["replay/dagger_bc"] > 0 for r in rows[1:])
+
+    assert main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "2", *extra)) == 0
+    assert main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "3", *extra)) == 0
+    a = load_checkpoint(tmp_path / "a" / "rl-closed" / "checkpoint", stage="rl-closed")
+    b = load_checkpoint(tmp_path / "b" / "rl-closed" / "checkpoint", stage="rl-closed")
+    assert len(b.trainer_state()["replay"]["expert_plan"]) == 24
+    for k, v in a.state_dict.items():
+        torch.testing.assert_close(b.state_dict[k], v, rtol=0, atol=0, msg=f"resumed weights differ at {k}")
+    with pytest.raises(ValueError, match="dagger_replay"):
+        PPOConfig(dagger_replay=4)
+
+
+def test_aggregate_pads_the_context_of_batches_with_different_lengths():
+    """DAgger's dataset grows across batches whose context lengths differ (lanes, agents): the
+    shorter context is padded with masked zeros and every label stays with its state."""
+    from tensordict import TensorDict
+
+    from coworld_rl.rl.closed_loop import LABEL_KEY, aggregate
+
+    def batch(n, l_ctx, fill):
+        f = {k: torch.full((n, 2, 4), fill) for k in ("sem", "geo", "dyn", "traj", "jepa", "geo_scene")}
+        f.update(ctx=torch.full((n, l_ctx, 4), fill), ctx_mask=torch.ones(n, l_ctx, dtype=torch.bool),
+                 history=torch.zeros(n, 4, 3), velocity=torch.zeros(n, 2), acceleration=torch.zeros(n, 2),
+                 command=torch.zeros(n, dtype=torch.long))
+        return TensorDict({"features": TensorDict(f, batch_size=[n]), LABEL_KEY: torch.full((n, 8, 3), fill),
+                           "advantage": torch.zeros(n)}, batch_size=[n])
+
+    d = aggregate(aggregate(None, batch(3, 5, 1.0)), batch(2, 7, 2.0))
+    assert d.batch_size == torch.Size([5]) and set(d.keys()) == {"features", LABEL_KEY}
+    assert d["features", "ctx"].shape == (5, 7, 4) and d["features", "ctx_mask"].sum(1).tolist() == [5, 5, 5, 7, 7]
+    assert (d["features", "ctx"][:3, 5:] == 0).all() and (d["features", "ctx"][:3, :5] == 1).all()
+    assert d[LABEL_KEY][:, 0, 0].tolist() == [1.0, 1.0, 1.0, 2.0, 2.0]
+    assert aggregate(d, batch(1, 4, 3.0))["features", "ctx_mask"][-1].sum() == 4

@@ -100,6 +100,13 @@ class PPOConfig:
     IDM/MOBIL simulation per env step) and adds ``loss_dagger`` = this × the Stage 3 loss (diffusion +
     fusion) of the actor on the rollout's frozen features and those plans, in the iterations that train
     the actor (after ``critic_warmup``). The presets use :data:`DAGGER_COEF`."""
+    dagger_replay: int = 0
+    """DAgger's aggregated dataset (Ross et al., 2011; 0 = off): after each actor iteration's PPO
+    epochs, this many extra minibatches (``minibatch`` states each, drawn with replacement) of
+    ``loss_dagger`` alone on every state labelled so far in the run, not only this batch's. They are
+    not cut by ``target_kl``: the on-policy term stops with the PPO epochs, often after 2-4
+    minibatches. The labelled states (frozen features and plans) are kept in the trainer state, so
+    a resumed run ends where an unkilled one would. Needs ``dagger_coef > 0``."""
 
     def __post_init__(self) -> None:
         for name in ("gamma", "lmbda", "gamma_denoise"):
@@ -111,9 +118,11 @@ class PPOConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup",
-                     "target_kl", "dagger_coef"):
+                     "target_kl", "dagger_coef", "dagger_replay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.dagger_replay and not self.dagger_coef:
+            raise ValueError(f"PPOConfig.dagger_replay = {self.dagger_replay} needs dagger_coef > 0 (the labels and the term's weight)")
 
 
 @dataclass
@@ -478,6 +487,37 @@ def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: Ten
     return logs
 
 
+def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
+    """DAgger's dataset ``[M]`` (``features``, :data:`LABEL_KEY`) with the labelled states of ``td``
+    appended; the variable-length context is padded (masked) to the longest, as in one batch."""
+    if replay is None:
+        return td.select("features", LABEL_KEY).clone()
+    feats = concat_features([HMEFFeatures.from_tensors(dict(x["features"].items())) for x in (replay, td)])
+    n = replay.batch_size[0] + td.batch_size[0]
+    return TensorDict({"features": TensorDict(feats.tensors(), batch_size=[n]),
+                       LABEL_KEY: torch.cat([replay[LABEL_KEY], td[LABEL_KEY]])}, batch_size=[n])
+
+
+def replay_update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, replay: TensorDict,
+                  cfg: ClosedLoopConfig, generator: torch.Generator) -> dict[str, float]:
+    """``ppo.dagger_replay`` minibatches of ``loss_dagger`` on states drawn from ``replay`` ``[M]``
+    (``features``, :data:`LABEL_KEY`: every state labelled so far); returns their mean ``replay/*``."""
+    actor_params = [p for p in loss_module.chain_loss.policy.actor.parameters() if p.requires_grad]
+    sums: dict[str, float] = {}
+    for _ in range(cfg.ppo.dagger_replay):
+        idx = torch.randint(replay.batch_size[0], (cfg.ppo.minibatch,), generator=generator)
+        out = loss_module.dagger_terms(replay[idx])
+        optim.zero_grad(set_to_none=True)  # the critic gets no gradient, so AdamW leaves it as it is
+        out["loss_dagger"].backward()
+        torch.nn.utils.clip_grad_norm_(actor_params, cfg.ppo.grad_clip)
+        optim.step()
+        for k, v in out.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.ppo.dagger_replay
+    logs = {f"replay/{k}": v for k, v in sums.items()}
+    logs["replay/states"] = float(replay.batch_size[0])
+    return logs
+
+
 # ----------------------------------------------------------------------------------- checkpoints
 def _rng_state() -> dict:
     np_state = np.random.get_state()
@@ -549,6 +589,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     atomic_write_json(run_dir / "config.json", to_jsonable(cfg))  # a kill mid-write must not break the resume check
 
     start = 0
+    replay: TensorDict | None = None  # DAgger's aggregated dataset (ppo.dagger_replay)
     if resuming:
         ck = load_checkpoint(ckpt_dir, stage=STAGE)
         policy.actor.load_state_dict({k[6:]: v for k, v in ck.state_dict.items() if k.startswith("actor.")})
@@ -558,6 +599,8 @@ def run(cfg: ClosedLoopConfig) -> dict:
         gen.set_state(state["generator"])
         _set_rng_state(state["rng"])
         start = int(state["iteration"])
+        if "replay" in state:
+            replay = TensorDict(state["replay"], batch_size=[len(state["replay"][LABEL_KEY])])
         print(f"{STAGE}: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
 
     def save(it: int) -> None:
@@ -566,7 +609,8 @@ def run(cfg: ClosedLoopConfig) -> dict:
         save_checkpoint(ckpt_dir, state_dict=state, config=cfg, stage=STAGE, step=it, parent=start_ckpt,
                         metrics={"iteration": it},
                         trainer_state={"optim": optim.state_dict(), "iteration": torch.tensor(it),
-                                       "generator": gen.get_state(), "rng": _rng_state()})
+                                       "generator": gen.get_state(), "rng": _rng_state(),
+                                       **({"replay": replay.to_dict()} if replay is not None else {})})
 
     logger = MetricsLogger(run_dir, resume_step=start if start else None)
     obs_keys = None
@@ -590,6 +634,10 @@ def run(cfg: ClosedLoopConfig) -> dict:
             td, adv_logs = rollout_tensordict(batch, policy, critic, obs_keys, cfg)
             logs.update(adv_logs)
             logs.update(update(loss_module, optim, td, cfg, gen, critic_only=it < cfg.ppo.critic_warmup))
+            if cfg.ppo.dagger_replay:
+                replay = aggregate(replay, td)
+                if it >= cfg.ppo.critic_warmup:
+                    logs.update(replay_update(loss_module, optim, replay, cfg, gen))
             collector.update_policy_weights_()
             logs["time/collect_s"], logs["time/update_s"] = t1 - t0, time.time() - t1
             logger.log(it + 1, **logs)
