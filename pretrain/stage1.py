@@ -158,13 +158,14 @@ def cached_latents(stage1: Path | str, vae: torch.nn.Module) -> dict[str, torch.
     return dict(zip(json.loads(hit[1]["scene_ids"]), hit[0]["latents"]))
 
 
-def _splits(cfg: Stage1Config) -> tuple[list, list, list]:
-    """(train, val, test) scenes: test feeds the final world-model rows only; the in-training flow
-    loss is held out on val, never test (older data without val: no in-training eval)."""
+def _splits(cfg: Stage1Config, test: bool = True) -> tuple[list, list, list]:
+    """(train, val, test) scenes: test (``[]`` unless ``test``) feeds the final world-model rows
+    only; the in-training flow loss is held out on val, never test (older data without val: no
+    in-training eval)."""
     train = load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)
-    test = load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes or 64)
+    held_out = load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes or 64) if test else []
     val = load_scenes(cfg.data, "val", "all", limit=cfg.eval_scenes or 64)
-    return train, val, test
+    return train, val, held_out
 
 
 def _prompt_states(text: TextEncoder, train: list, val: list) -> tuple[list, list | None]:
@@ -182,7 +183,7 @@ def warm_text(argv: list[str] | None = None) -> int:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
-    train, val, _ = _splits(cfg)
+    train, val, _ = _splits(cfg, test=False)
     _prompt_states(TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device), train, val)
     print(f"stage1 text cache: {len(train)} train + {len(val)} val prompts in {time.time() - t0:.0f} s")
     return 0
@@ -195,7 +196,6 @@ def main(argv: list[str] | None = None, metrics: bool = True) -> int:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.optim.seed)
     t0 = time.time()
-    train, val, test = _splits(cfg)
     wm, parent = build_world_model(cfg)
     wm.to(cfg.device)
     cfg.model = wm.cfg  # the resolved config (VAE from its checkpoint) is what config.json stores
@@ -205,6 +205,7 @@ def main(argv: list[str] | None = None, metrics: bool = True) -> int:
             return metrics_main(argv)
         print(f"stage1: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
         return 0
+    train, val, test = _splits(cfg, test=metrics and bool(cfg.eval_scenes))  # after the check: a finished run reads no scenes
     # 1. latents, once (the VAE is frozen: cached for a resume and for Stage 2); the normaliser comes
     # from the training latents
     raw = train_latents(wm, train, run_dir)
