@@ -331,9 +331,10 @@ def test_closed_loop_dagger_labels_reach_the_loss_through_collector_workers(stag
 def test_dagger_replay_trains_on_every_labelled_state_and_resumes_with_them(stage3_ckpt, tmp_path):
     """``--ppo.dagger-replay 2``: after the critic warm-up each iteration adds 2 minibatches of the
     DAgger term on all states labelled so far (8, 16, 24 after iterations 1-3); a run killed after
-    iteration 2 resumes with its aggregated states and ends on the same weights; without
-    ``dagger_coef`` the option is refused."""
-    from coworld_rl.checkpoint import load_checkpoint
+    iteration 2 resumes with its aggregated states (one file per iteration) and ends on the same
+    weights; a resume without one of the files is refused by name; without ``dagger_coef`` the
+    option is refused."""
+    from coworld_rl.checkpoint import CheckpointError, load_checkpoint
     from coworld_rl.rl.closed_loop import PPOConfig
     from coworld_rl.rl.train import main
 
@@ -348,11 +349,16 @@ def test_dagger_replay_trains_on_every_labelled_state_and_resumes_with_them(stag
     assert main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "3", *extra)) == 0
     a = load_checkpoint(tmp_path / "a" / "rl-closed" / "checkpoint", stage="rl-closed")
     b = load_checkpoint(tmp_path / "b" / "rl-closed" / "checkpoint", stage="rl-closed")
-    assert len(b.trainer_state()["replay"]["expert_plan"]) == 24
+    assert "replay" not in b.trainer_state()
+    parts = sorted(p.name for p in (tmp_path / "b" / "rl-closed" / "dagger_replay").iterdir())
+    assert parts == ["00001.safetensors", "00002.safetensors", "00003.safetensors"]
     for k, v in a.state_dict.items():
         torch.testing.assert_close(b.state_dict[k], v, rtol=0, atol=0, msg=f"resumed weights differ at {k}")
     with pytest.raises(ValueError, match="dagger_replay"):
         PPOConfig(dagger_replay=4)
+    (tmp_path / "b" / "rl-closed" / "dagger_replay" / "00002.safetensors").unlink()  # a resume needs every part
+    with pytest.raises(CheckpointError, match="00002.safetensors"):
+        main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "4", *extra))
 
 
 def test_aggregate_pads_the_context_of_batches_with_different_lengths():

@@ -44,9 +44,9 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
+from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
 from coworld_rl.config import seed_everything
-from coworld_rl.data import SceneBatch, atomic_write_json
+from coworld_rl.data import SceneBatch, atomic_write_json, read_tensor_cache, write_tensor_cache
 from coworld_rl.models.hmef import HMEFFeatures, concat_features
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
@@ -105,8 +105,9 @@ class PPOConfig:
     epochs, this many extra minibatches (``minibatch`` states each, drawn with replacement) of
     ``loss_dagger`` alone on every state labelled so far in the run, not only this batch's. They are
     not cut by ``target_kl``: the on-policy term stops with the PPO epochs, often after 2-4
-    minibatches. The labelled states (frozen features and plans) are kept in the trainer state, so
-    a resumed run ends where an unkilled one would. Needs ``dagger_coef > 0``."""
+    minibatches. Each iteration's labelled states (frozen features and plans) are also written to
+    ``OUT/rl-closed/dagger_replay/ITER.safetensors``, so a resumed run rebuilds the dataset and ends
+    where an unkilled one would. Needs ``dagger_coef > 0``."""
 
     def __post_init__(self) -> None:
         for name in ("gamma", "lmbda", "gamma_denoise"):
@@ -498,6 +499,35 @@ def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
                        LABEL_KEY: torch.cat([replay[LABEL_KEY], td[LABEL_KEY]])}, batch_size=[n])
 
 
+REPLAY_DIR = "dagger_replay"
+"""Folder of ``OUT/rl-closed`` that holds one safetensors file of labelled states per iteration."""
+
+
+def save_replay_part(run_dir: Path, it: int, td: TensorDict) -> None:
+    """Iteration ``it``'s labelled states (``features``, :data:`LABEL_KEY` of ``td``) -> ``REPLAY_DIR/it.safetensors``
+    (atomic; a few MB, where the whole dataset in every checkpoint grew to ~160 MB a write)."""
+    flat = {k if isinstance(k, str) else ".".join(k): v
+            for k, v in td.select("features", LABEL_KEY).items(include_nested=True, leaves_only=True)}
+    write_tensor_cache(run_dir / REPLAY_DIR / f"{it:05d}.safetensors", flat, {"iteration": str(it)})
+
+
+def load_replay(run_dir: Path, iterations: int) -> TensorDict | None:
+    """DAgger's dataset after ``iterations`` iterations, rebuilt from its per-iteration files in order
+    (the same :func:`aggregate` calls as the run made, so the same tensors)."""
+    replay = None
+    for it in range(1, iterations + 1):
+        path = run_dir / REPLAY_DIR / f"{it:05d}.safetensors"
+        hit = read_tensor_cache(path, {"iteration": str(it)})
+        if hit is None:
+            raise CheckpointError(f"{path}: missing or unreadable; the DAgger dataset of this run cannot be rebuilt "
+                                  f"for a resume at iteration {iterations} (start the run again in a new --out)")
+        part = TensorDict({}, batch_size=[len(hit[0][LABEL_KEY])])
+        for k, v in hit[0].items():
+            part.set(tuple(k.split(".")), v)
+        replay = aggregate(replay, part)
+    return replay
+
+
 def replay_update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, replay: TensorDict,
                   cfg: ClosedLoopConfig, generator: torch.Generator) -> dict[str, float]:
     """``ppo.dagger_replay`` minibatches of ``loss_dagger`` on states drawn from ``replay`` ``[M]``
@@ -599,8 +629,8 @@ def run(cfg: ClosedLoopConfig) -> dict:
         gen.set_state(state["generator"])
         _set_rng_state(state["rng"])
         start = int(state["iteration"])
-        if "replay" in state:
-            replay = TensorDict(state["replay"], batch_size=[len(state["replay"][LABEL_KEY])])
+        if cfg.ppo.dagger_replay:
+            replay = load_replay(run_dir, start)
         print(f"{STAGE}: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
 
     def save(it: int) -> None:
@@ -609,8 +639,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
         save_checkpoint(ckpt_dir, state_dict=state, config=cfg, stage=STAGE, step=it, parent=start_ckpt,
                         metrics={"iteration": it},
                         trainer_state={"optim": optim.state_dict(), "iteration": torch.tensor(it),
-                                       "generator": gen.get_state(), "rng": _rng_state(),
-                                       **({"replay": replay.to_dict()} if replay is not None else {})})
+                                       "generator": gen.get_state(), "rng": _rng_state()})
 
     logger = MetricsLogger(run_dir, resume_step=start if start else None)
     obs_keys = None
@@ -636,6 +665,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
             logs.update(update(loss_module, optim, td, cfg, gen, critic_only=it < cfg.ppo.critic_warmup))
             if cfg.ppo.dagger_replay:
                 replay = aggregate(replay, td)
+                save_replay_part(run_dir, it + 1, td)
                 if it >= cfg.ppo.critic_warmup:
                     logs.update(replay_update(loss_module, optim, replay, cfg, gen))
             collector.update_policy_weights_()
