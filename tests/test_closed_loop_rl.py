@@ -366,7 +366,7 @@ def test_aggregate_pads_the_context_of_batches_with_different_lengths():
     shorter context is padded with masked zeros and every label stays with its state."""
     from tensordict import TensorDict
 
-    from coworld_rl.rl.closed_loop import LABEL_KEY, aggregate
+    from coworld_rl.rl.dagger import LABEL_KEY, aggregate
 
     def batch(n, l_ctx, fill):
         f = {k: torch.full((n, 2, 4), fill) for k in ("sem", "geo", "dyn", "traj", "jepa", "geo_scene")}

@@ -44,10 +44,11 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
+from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
 from coworld_rl.config import seed_everything
-from coworld_rl.data import SceneBatch, atomic_write_json, read_tensor_cache, write_tensor_cache
+from coworld_rl.data import SceneBatch, atomic_write_json
 from coworld_rl.models.hmef import HMEFFeatures, concat_features
+from coworld_rl.rl.dagger import LABEL_KEY, aggregate, load_replay, replay_update, save_replay_part
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
 from coworld_rl.runlog import MetricsLogger
@@ -275,9 +276,6 @@ def chain_actor(policy: FlowSDEPolicy) -> ChainActor:
 PLANNING_ID = "coworld/Planning-v0"
 INFO_KEYS = ("r_nc", "r_dac", "r_ep", "r_ttc", "r_comfort", "crashed", "offroad", "goal_reached")
 """Per-step info entries the collector keeps (the reward parts of ``info["rewards"]`` as ``r_*``)."""
-LABEL_KEY = "expert_plan"
-"""The DAgger label (``info["expert_plan"]``, (8, 3) ego frame of the returned observation), kept only
-when labels are asked for (``PPOConfig.dagger_coef > 0``)."""
 POLICY_KEYS = ("frames", "history", "velocity", "acceleration", "command")
 """The PlanningEnv observation keys the HMEF policy reads (the learner keeps only these: the map
 and agent arrays are large and the frozen models see the scene through the frames)."""
@@ -488,66 +486,6 @@ def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: Ten
     return logs
 
 
-def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
-    """DAgger's dataset ``[M]`` (``features``, :data:`LABEL_KEY`) with the labelled states of ``td``
-    appended; the variable-length context is padded (masked) to the longest, as in one batch."""
-    if replay is None:
-        return td.select("features", LABEL_KEY).clone()
-    feats = concat_features([HMEFFeatures.from_tensors(dict(x["features"].items())) for x in (replay, td)])
-    n = replay.batch_size[0] + td.batch_size[0]
-    return TensorDict({"features": TensorDict(feats.tensors(), batch_size=[n]),
-                       LABEL_KEY: torch.cat([replay[LABEL_KEY], td[LABEL_KEY]])}, batch_size=[n])
-
-
-REPLAY_DIR = "dagger_replay"
-"""Folder of ``OUT/rl-closed`` that holds one safetensors file of labelled states per iteration."""
-
-
-def save_replay_part(run_dir: Path, it: int, td: TensorDict) -> None:
-    """Iteration ``it``'s labelled states (``features``, :data:`LABEL_KEY` of ``td``) -> ``REPLAY_DIR/it.safetensors``
-    (atomic; a few MB, where the whole dataset in every checkpoint grew to ~160 MB a write)."""
-    flat = {k if isinstance(k, str) else ".".join(k): v
-            for k, v in td.select("features", LABEL_KEY).items(include_nested=True, leaves_only=True)}
-    write_tensor_cache(run_dir / REPLAY_DIR / f"{it:05d}.safetensors", flat, {"iteration": str(it)})
-
-
-def load_replay(run_dir: Path, iterations: int) -> TensorDict | None:
-    """DAgger's dataset after ``iterations`` iterations, rebuilt from its per-iteration files in order
-    (the same :func:`aggregate` calls as the run made, so the same tensors)."""
-    replay = None
-    for it in range(1, iterations + 1):
-        path = run_dir / REPLAY_DIR / f"{it:05d}.safetensors"
-        hit = read_tensor_cache(path, {"iteration": str(it)})
-        if hit is None:
-            raise CheckpointError(f"{path}: missing or unreadable; the DAgger dataset of this run cannot be rebuilt "
-                                  f"for a resume at iteration {iterations} (start the run again in a new --out)")
-        part = TensorDict({}, batch_size=[len(hit[0][LABEL_KEY])])
-        for k, v in hit[0].items():
-            part.set(tuple(k.split(".")), v)
-        replay = aggregate(replay, part)
-    return replay
-
-
-def replay_update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, replay: TensorDict,
-                  cfg: ClosedLoopConfig, generator: torch.Generator) -> dict[str, float]:
-    """``ppo.dagger_replay`` minibatches of ``loss_dagger`` on states drawn from ``replay`` ``[M]``
-    (``features``, :data:`LABEL_KEY`: every state labelled so far); returns their mean ``replay/*``."""
-    actor_params = [p for p in loss_module.chain_loss.policy.actor.parameters() if p.requires_grad]
-    sums: dict[str, float] = {}
-    for _ in range(cfg.ppo.dagger_replay):
-        idx = torch.randint(replay.batch_size[0], (cfg.ppo.minibatch,), generator=generator)
-        out = loss_module.dagger_terms(replay[idx])
-        optim.zero_grad(set_to_none=True)  # the critic gets no gradient, so AdamW leaves it as it is
-        out["loss_dagger"].backward()
-        torch.nn.utils.clip_grad_norm_(actor_params, cfg.ppo.grad_clip)
-        optim.step()
-        for k, v in out.items():
-            sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.ppo.dagger_replay
-    logs = {f"replay/{k}": v for k, v in sums.items()}
-    logs["replay/states"] = float(replay.batch_size[0])
-    return logs
-
-
 # ----------------------------------------------------------------------------------- checkpoints
 def _rng_state() -> dict:
     np_state = np.random.get_state()
@@ -667,7 +605,8 @@ def run(cfg: ClosedLoopConfig) -> dict:
                 replay = aggregate(replay, td)
                 save_replay_part(run_dir, it + 1, td)
                 if it >= cfg.ppo.critic_warmup:
-                    logs.update(replay_update(loss_module, optim, replay, cfg, gen))
+                    logs.update(replay_update(loss_module, optim, replay, cfg.ppo.dagger_replay, cfg.ppo.minibatch,
+                                              cfg.ppo.grad_clip, gen))
             collector.update_policy_weights_()
             logs["time/collect_s"], logs["time/update_s"] = t1 - t0, time.time() - t1
             logger.log(it + 1, **logs)
