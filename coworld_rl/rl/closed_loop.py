@@ -196,23 +196,32 @@ DAGGER_COEF = 0.5
 current data, evaluated with a noise draw per replanning step (e9572bd), seven seeds gave +3.7 CL
 [+0.6, +6.8] over Stage 3 on 384 test episodes and +1.6 [-3.8, +7.0] on 96 val episodes, but a
 planned confirmation on 192 fresh test episodes gave -0.2 [-4.3, +4.2]: no gain shown. PPO alone
-(0) scores -2.0 [-7.8, +3.2] on val."""
+(0) scores -2.0 [-7.8, +3.2] on val. With :data:`DAGGER_REPLAY` the term also trains on every
+state visited so far, and the gain is shown."""
+
+
+DAGGER_REPLAY = 48
+"""The presets' ``ppo.dagger_replay`` (with lr 3e-4), chosen on val and confirmed by a planned test
+(README, "Closed loop"): on 192 fresh test episodes five seeds raised the closed-loop score from
+12.4 to 23.3 +- 13.3, +10.9 [+0.8, +22.9] paired, while the open-loop test PDMS fell from 62.3 to
+36.4 +- 6.7 (the dataset holds the visited states only, not Stage 3's training scenes)."""
 
 
 def tiny() -> ClosedLoopConfig:
-    """The measured 2-core recipe (README, "Closed loop"; about 11 min per seed on one core since the
-    kernels of 0e0d895, 30 before): 40 iterations of 48 env steps (10 s episodes) from Stage 3,
-    in-process collection (spawning workers costs minutes on 2 loaded cores), the DAgger term, a
-    small clipped and KL-stopped PPO step, and the closed-loop evaluation of the start and the
-    result on 8 val-seed episodes per family."""
+    """The measured 2-core recipe (README, "Closed loop"; about 8 min per seed with two runs side by
+    side on the 2 cores): 40 iterations of 48 env steps (10 s episodes) from Stage 3, in-process
+    collection (spawning workers costs minutes on 2 loaded cores), the DAgger term with its
+    aggregated dataset (48 extra minibatches per iteration), a small clipped and KL-stopped PPO
+    step, and the closed-loop evaluation of the start and the result on 8 val-seed episodes per family."""
     return ClosedLoopConfig(workers=0, iterations=40, frames_per_batch=48, env_kwargs='{"horizon_s": 10}', eval_episodes=8,
-                            ppo=PPOConfig(lr=1e-4, epochs=2, minibatch=12, clip_epsilon=0.1, target_kl=0.05,
-                                          critic_warmup=2, dagger_coef=DAGGER_COEF))
+                            ppo=PPOConfig(lr=3e-4, epochs=2, minibatch=12, clip_epsilon=0.1, target_kl=0.05,
+                                          critic_warmup=2, dagger_coef=DAGGER_COEF, dagger_replay=DAGGER_REPLAY))
 
 
 def full() -> ClosedLoopConfig:
     return ClosedLoopConfig(start=Path("runs/full/stage3"), out=Path("runs/full"), workers=8, iterations=200,
-                            frames_per_batch=256, ppo=PPOConfig(minibatch=64, epochs=4, dagger_coef=DAGGER_COEF),
+                            frames_per_batch=256, ppo=PPOConfig(minibatch=64, epochs=4, dagger_coef=DAGGER_COEF,
+                                                                dagger_replay=DAGGER_REPLAY),
                             device="cuda", threads=0)
 
 
