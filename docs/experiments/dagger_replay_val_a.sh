@@ -1,0 +1,12 @@
+#!/bin/bash
+# val probe: DAgger with the aggregated dataset (--ppo.dagger-replay 16), 2 seeds from Stage 3, then val closed-loop eval
+cd /work/main && source .venv/bin/activate
+for s in 0 1; do
+  nice -n 5 coworld-rl rl --mode closed-loop --start /tmp/mj2/runs/tiny/stage3 --out /tmp/dr/r16s$s --seed $s --eval-episodes 0 \
+     --ppo.dagger-replay 16 > /tmp/dr/r16s$s.log 2>&1 &
+done
+wait
+cp -r /tmp/dag/evalvaln /tmp/dr/evalval
+nice -n 5 coworld-rl eval --closed-loop --episodes 24 --seed-start 5000000 --workers 2 --against stage3 \
+  --planner "stage3=/tmp/mj2/runs/tiny/stage3,dagger=$(echo /tmp/dag/s{0..6}/rl-closed | tr ' ' '+'),replay=/tmp/dr/r16s0/rl-closed+/tmp/dr/r16s1/rl-closed" \
+  --out /tmp/dr/evalval > /tmp/dr/evalval.log 2>&1
