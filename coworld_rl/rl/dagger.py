@@ -42,9 +42,8 @@ def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
 def save_replay_part(run_dir: Path, it: int, td: TensorDict) -> None:
     """Iteration ``it``'s labelled states (``features``, :data:`LABEL_KEY` of ``td``) -> ``REPLAY_DIR/it.safetensors``
     (atomic; a few MB, where the whole dataset in every checkpoint grew to ~160 MB a write)."""
-    flat = {k if isinstance(k, str) else ".".join(k): v
-            for k, v in td.select("features", LABEL_KEY).items(include_nested=True, leaves_only=True)}
-    write_tensor_cache(run_dir / REPLAY_DIR / f"{it:05d}.safetensors", flat, {"iteration": str(it)})
+    flat = td.select("features", LABEL_KEY).flatten_keys(".")
+    write_tensor_cache(run_dir / REPLAY_DIR / f"{it:05d}.safetensors", dict(flat.items()), {"iteration": str(it)})
 
 
 def load_replay(run_dir: Path, iterations: int) -> TensorDict | None:
@@ -57,10 +56,7 @@ def load_replay(run_dir: Path, iterations: int) -> TensorDict | None:
         if hit is None:
             raise CheckpointError(f"{path}: missing or unreadable; the DAgger dataset of this run cannot be rebuilt "
                                   f"for a resume at iteration {iterations} (start the run again in a new --out)")
-        part = TensorDict({}, batch_size=[len(hit[0][LABEL_KEY])])
-        for k, v in hit[0].items():
-            part.set(tuple(k.split(".")), v)
-        replay = aggregate(replay, part)
+        replay = aggregate(replay, TensorDict(hit[0], batch_size=[len(hit[0][LABEL_KEY])]).unflatten_keys("."))
     return replay
 
 
