@@ -34,6 +34,39 @@ def test_raster_places_lane_and_agent_in_ego_view():
     assert r2[2, 7:9, col_agent].max() == 1
 
 
+
+def test_raster_skips_far_lanes_without_changing_a_pixel():
+    """The rasteriser keeps only the segments near a frame's view; lanes hundreds of metres away, a
+    curved lane crossing the view and two scenes of different lane counts in one batch give the
+    rasters of the views alone (each scene rasterised with its near lanes only)."""
+    cfg = GeoConfig(image_size=64, raster_size=16, view_metres=64.0)
+    xs = torch.arange(-60.0, 60.0, 2.0)
+    ang = torch.linspace(0, 3.14, xs.numel())
+    near = [torch.stack([xs, torch.full_like(xs, 0.0)], -1), torch.stack([30 * ang.cos(), 30 * ang.sin() - 10], -1),
+            torch.stack([xs - 30, xs + 30], -1)]  # y = x + 60: 42 m from the first centre, through its corner pixel
+    far = [torch.stack([xs + 400.0, torch.full_like(xs, y)], -1) for y in (0.0, 4.0, 8.0)]
+    agents = torch.tensor([[[12.0, 4.0, 0.0, 5.0, 2.0]]]).expand(1, 3, 1, 5)
+    poses = torch.tensor([[[0.0, 0.0, 0.0], [20.0, 2.0, 0.3], [40.0, -3.0, -0.2]]])
+    ok = torch.ones(1, 3, 1, dtype=torch.bool)
+
+    def raster(lanes):
+        lanes = torch.stack(lanes)[None]
+        widths = torch.full(lanes.shape[:3], 3.5)
+        return rasterize_geometry(lanes, torch.ones(lanes.shape[:3], dtype=torch.bool), widths, agents, ok, poses, cfg)
+
+    alone = raster(near)
+    assert alone[0, :, 0].sum() > 0 and alone[0, :, 1].sum() > 0  # drivable and boundary pixels in every frame
+    assert alone[0, 0, 0, 15, 15] == 1 and alone[0, 0, 3, 15, 15] < 0.1  # the corner pixel (x -30, y 30 m) is on a lane
+    assert torch.equal(raster(near + far), alone)
+    assert torch.equal(raster(far)[0, :, 3], torch.ones(3, 16, 16))  # nothing in view: the lane distance is clipped
+    assert raster(far)[0, :, :2].sum() == 0
+    # a batch whose scenes keep different counts: each scene as if alone
+    lanes = torch.stack([torch.stack(near + far), torch.stack(far + far)])
+    widths = torch.full(lanes.shape[:3], 3.5)
+    both = rasterize_geometry(lanes, torch.ones(lanes.shape[:3], dtype=torch.bool), widths, agents.expand(2, 3, 1, 5),
+                              ok.expand(2, 3, 1), poses.expand(2, 3, 3), cfg)
+    assert torch.equal(both[:1], alone) and torch.equal(both[1:], raster(far))
+
 def test_pool_tokens_time_ordered_and_zero_size():
     feats = torch.arange(2 * 4 * 3 * 1, dtype=torch.float32).reshape(2, 4, 3, 1)
     pooled = pool_tokens(feats, 4)

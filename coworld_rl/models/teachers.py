@@ -157,6 +157,32 @@ def frame_poses(history: Tensor, future: Tensor) -> Tensor:
     return torch.cat([history[:, -1:], future], 1)
 
 
+def _segments_in_view(a: Tensor, bb: Tensor, ok: Tensor, half_w: Tensor, centres: Tensor, radius: float):
+    """The lane segments ``a -> bb`` (``(B, S, 2)``, with ``ok``, ``half_w (B, S)``) that come within
+    ``radius`` of one of the frame centres ``(B, K, 2)``, packed to the front and cut to the longest
+    kept count (at least one; the packing's filler is marked not ok).
+
+    Exact for :func:`rasterize_geometry`: every pixel lies within the view's half-diagonal of its
+    frame's centre, so a segment farther than that plus the largest distance a channel can tell
+    apart (the lane half-width and boundary band, the lane-distance clip) changes no pixel. Cities
+    and roundabouts hold many times the segments that one 64 m view sees; this is most of the
+    teachers' preparation time.
+    """
+    ab = (bb - a)[:, None]  # (B, 1, S, 2)
+    ap = centres[:, :, None] - a[:, None]  # (B, K, S, 2)
+    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-6)).clamp(0, 1)
+    near = ((ap - t[..., None] * ab).norm(dim=-1) <= radius + 1.0).any(1) & ok  # 1 m of slack for rounding
+    n = max(int(near.sum(1).max()) if near.numel() else 0, 1)
+    order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :n]  # kept segments first, in order
+    if order.shape[1] < n:  # no segment at all: one filler column
+        return (a.new_zeros(a.shape[0], n, 2), a.new_zeros(a.shape[0], n, 2), ok.new_zeros(ok.shape[0], n),
+                half_w.new_zeros(half_w.shape[0], n))
+    def take(x: Tensor) -> Tensor:
+        return x.gather(1, order[..., None].expand(-1, -1, x.shape[-1]) if x.dim() == 3 else order)
+
+    return take(a), take(bb), take(near), take(half_w)
+
+
 def rasterize_geometry(
     lanes: Tensor, lanes_valid: Tensor, lane_widths: Tensor,
     agents: Tensor, agents_valid: Tensor, poses: Tensor, cfg: GeoConfig,
@@ -181,9 +207,11 @@ def rasterize_geometry(
     # lane_stride x 2 m: exact on straight lanes, < 0.5 m off on a 20 m radius, below a raster pixel)
     stride = cfg.lane_stride
     lanes, lanes_valid, lane_widths = lanes[:, :, ::stride], lanes_valid[:, :, ::stride], lane_widths[:, :, ::stride]
-    a, bb = lanes[:, :, :-1], lanes[:, :, 1:]  # (B, L, P'-1, 2)
-    seg_ok = lanes_valid[:, :, :-1] & lanes_valid[:, :, 1:]
-    half_w = 0.5 * (lane_widths[:, :, :-1] + lane_widths[:, :, 1:]) / 2
+    a, bb = lanes[:, :, :-1].reshape(b, -1, 2), lanes[:, :, 1:].reshape(b, -1, 2)  # (B, S, 2)
+    seg_ok = (lanes_valid[:, :, :-1] & lanes_valid[:, :, 1:]).reshape(b, -1)
+    half_w = (0.5 * (lane_widths[:, :, :-1] + lane_widths[:, :, 1:]) / 2).reshape(b, -1)
+    reach = max(float(half_w.max()) + cfg.boundary_width, cfg.dist_clip_lane) if half_w.numel() else cfg.dist_clip_lane
+    a, bb, seg_ok, half_w = _segments_in_view(a, bb, seg_ok, half_w, poses[..., :2], cfg.view_metres / 2 * 2 ** 0.5 + reach)
     a = a.reshape(b, 1, 1, -1, 2)
     ab = bb.reshape(b, 1, 1, -1, 2) - a
     ap = pts[:, :, :, None, :] - a  # (B, K, R², S, 2)
