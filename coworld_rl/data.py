@@ -337,8 +337,12 @@ def _check_complete(data_dir: Path, manifest: dict[str, Any], split: str, listed
     if keep is not None and len(scenes) != len(keep):
         raise SceneValidationError(f"{where}: {len(keep) - len(scenes)} of {len(keep)} challenging {split} scenes listed in "
                                    "'challenging' are in no shard; re-run `coworld-rl collect` on this directory")
-    if manifest.get("complete") is False:
-        warnings.warn(f"{where}: 'complete' is false (collect stopped before its targets): {split} has {len(scenes)} scenes",
+    pending = manifest.get("pending")  # manifests before it have only 'complete'
+    if split in (pending or []) and listed == 0:
+        raise SceneValidationError(f"{where}: split {split!r} is not collected yet (field 'pending'); run "
+                                   f"`coworld-rl collect --splits {split}` on this directory")
+    if (split in pending) if pending is not None else manifest.get("complete") is False:
+        warnings.warn(f"{where}: {split} is short of its target (collect stopped before it): {len(scenes)} scenes",
                       stacklevel=3)
 
 

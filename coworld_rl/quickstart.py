@@ -13,11 +13,13 @@ resumes or skips work that is already done, so a second quickstart is quick)::
     plots              training curves, bird's-eye views, metric bars, world-model strips   OUT/plots
 
 With ``--lanes 2`` (the default) a second process takes the one-thread work that nothing waits
-for at once: Stage 1's text encoding runs beside ``teachers`` (both one thread), then Stage 1's
-test rows and ``baselines`` run beside ``stage2`` (one thread). The two-thread steps (vae, Stage 1's
-training, stage3, rl, eval) run alone. Only those three tasks change thread count: the text
-states (stored in float16) and the scorer's rows come out the same, so the PDMS table is that of
-``--lanes 1``; the world model's test rows (``stage1/metrics.json``) may differ in the last digits.
+for at once: Stage 1's text encoding runs beside ``teachers`` (both one thread), then the test
+split's collection (``collect --splits test``: nothing before the final rows reads it; the first
+lane's ``collect`` makes train and val), Stage 1's test rows and ``baselines`` run beside ``stage2``
+(one thread). The two-thread steps (vae, Stage 1's training, stage3, rl, eval) run alone. The
+shards are the same whichever process makes them, the text states (stored in float16) and the
+scorer's rows come out the same at one thread, so the PDMS table is that of ``--lanes 1``; the
+world model's test rows (``stage1/metrics.json``) may differ in the last digits.
 
 The final table (paper Table 1 and Table 2 layouts) is printed and written to
 ``OUT/results.md`` with ``OUT/results.json`` (with the step times); ``coworld-rl plot OUT``
@@ -172,11 +174,11 @@ def _plots(cfg: QuickstartConfig) -> None:
     run_plots(PlotConfig(run=cfg.out, data=cfg.data, device=cfg.device))
 
 
-LANE2 = (("text", "collect"), ("stage1-metrics", "stage1"), ("baselines", "stage1"))
-"""``lanes=2``: what the second process runs, each started once the first lane is past the named
-step: Stage 1's text encoding beside ``teachers`` (the VAE waits for it), then Stage 1's test rows
-and the baselines beside ``stage2``. These three run on one thread; every other step on its usual
-threads."""
+LANE2 = (("text", "collect"), ("collect-test", "stage1"), ("stage1-metrics", "stage1"), ("baselines", "stage1"))
+"""``lanes=2``: what the second process runs, in this order, each started once the first lane is
+past the named step: Stage 1's text encoding beside ``teachers`` (the VAE waits for it), then the
+test split's collection, Stage 1's test rows and the baselines beside ``stage2``. These run on one
+thread; every other step on its usual threads."""
 ORDER2 = ("collect", "teachers", "vae", "stage1", "stage2", "stage3", "rl", "eval", "plots")
 """The first lane's order with ``lanes=2``: the one-thread ``teachers`` first, beside the text."""
 
@@ -191,6 +193,9 @@ def _step(cfg: QuickstartConfig, step: str) -> None:
                 _eval(cfg, folder, planner)
     elif step == "plots":
         _plots(cfg)
+    elif step in ("collect-first", "collect-test"):  # the test split in one process: the second lane has one core
+        target, argv = _argv(cfg, "collect")
+        _call(target, argv + (["--splits", "train", "val"] if step == "collect-first" else ["--splits", "test", "--workers", "0"]))
     elif step in ("text", "stage1-train", "stage1-metrics"):
         func = {"text": "warm_text", "stage1-train": "train_main", "stage1-metrics": "metrics_main"}[step]
         _call(f"coworld_rl.pretrain.stage1:{func}", _argv(cfg, "stage1")[1])
@@ -233,7 +238,7 @@ def run(cfg: QuickstartConfig) -> dict:
         os.environ[TENSORBOARD_ENV] = "1"
     timings: dict[str, float] = {}
     loads: dict[str, str] = {}
-    wanted = {"text": "stage1", "stage1-metrics": "stage1", "baselines": "baselines"}
+    wanted = {"text": "stage1", "collect-test": "collect", "stage1-metrics": "stage1", "baselines": "baselines"}
     side = [(task, after) for task, after in LANE2 if cfg.lanes == 2 and wanted[task] in cfg.steps]
     tasks = {task for task, _ in side}
     pool, futures = None, {}
@@ -266,7 +271,8 @@ def run(cfg: QuickstartConfig) -> dict:
             if step in ("stage3", "rl", "eval", "plots"):
                 wait(*tasks)
             if step in cfg.steps and step not in tasks:
-                run_as = "stage1-train" if step == "stage1" and "stage1-metrics" in tasks else step
+                run_as = {"stage1": "stage1-train" if "stage1-metrics" in tasks else "stage1",
+                          "collect": "collect-first" if "collect-test" in tasks else "collect"}.get(step, step)
                 torch.set_num_threads(threads)  # as on its own command line: teachers' and stage2's one thread stays theirs
                 timings[step], loads[step] = _timed(cfg, run_as)
             start(after=step)

@@ -90,6 +90,10 @@ class CollectConfig:
     the same number of scenes, so scene correlation inside an episode matters less."""
     max_shards: int = 400
     """Safety cap on shards per split."""
+    splits: tuple[str, ...] = SPLITS
+    """Splits to collect in this run; the others keep the shards the directory holds (a later run
+    collects them), and the manifest lists them in ``pending`` until then. ``quickstart`` collects
+    ``test`` while Stage 2 trains: nothing before the final rows reads it."""
     mix: dict[str, float] = field(default_factory=lambda: dict(TINY_MIX))
     """Episode weights per ``family/variant``."""
     filter: bool = True
@@ -116,6 +120,8 @@ class CollectConfig:
         if min(self.scenes, self.val_scenes, self.test_scenes) < 0:
             raise ValueError(f"CollectConfig.scenes/val_scenes/test_scenes must be >= 0, got "
                              f"{self.scenes}, {self.val_scenes}, {self.test_scenes}")
+        if not self.splits or set(self.splits) - set(SPLITS):
+            raise ValueError(f"CollectConfig.splits must be a non-empty subset of {SPLITS}, got {self.splits}")
         if self.heldout_scene_stride < 1:
             raise ValueError(f"CollectConfig.heldout_scene_stride must be >= 1, got {self.heldout_scene_stride}")
         if self.episodes_per_shard < 1:
@@ -149,7 +155,7 @@ class CollectConfig:
     def fingerprint(self) -> dict[str, Any]:
         """The settings that determine shard contents (must match to resume into a directory)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "workers", "backend", "scenes", "val_scenes", "test_scenes", "max_shards", "progress"):
+        for k in ("out", "workers", "backend", "scenes", "val_scenes", "test_scenes", "max_shards", "progress", "splits"):
             d.pop(k)
         return json.loads(json.dumps(d, default=str))
 
@@ -343,6 +349,7 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
     m: dict[str, Any] = {
         "config": cfg.fingerprint(),
         "complete": complete,
+        "pending": [sp for sp in SPLITS if _prefix(cfg, done[sp], sp) is None],
         "shards": listed,
         "empty_shards": [{"split": s["split"], "index": s["index"], "seeds": s["seeds"]} for s in shards if s["file"] is None],
         "seed_ranges": {},
@@ -434,8 +441,9 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
     made = 0
 
     def needed(split: str, in_flight: int) -> int | None:
-        """Next shard index to make for ``split`` (None when its prefix reaches the target)."""
-        if _prefix(cfg, done[split], split) is not None:
+        """Next shard index to make for ``split`` (None when its prefix reaches the target, or when
+        this run does not collect it)."""
+        if split not in cfg.splits or _prefix(cfg, done[split], split) is not None:
             return None
         n_done = len(done[split])
         if n_done >= cfg.max_shards:
@@ -507,7 +515,7 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
         bar.close()
 
     # Keep exactly the deterministic prefix of each split; drop shards made beyond it.
-    for split in SPLITS:
+    for split in cfg.splits:
         k = _prefix(cfg, done[split], split)
         if k is None:
             continue
@@ -529,7 +537,8 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
 
 def summary(manifest: dict[str, Any]) -> str:
     run = manifest.get("_run", {})
-    lines = [f"data: {'complete' if manifest['complete'] else 'INCOMPLETE'}; shards made this run: {run.get('shards_made', 0)}; "
+    state = "complete" if manifest["complete"] else f"INCOMPLETE (pending: {', '.join(manifest.get('pending', [])) or '?'})"
+    lines = [f"data: {state}; shards made this run: {run.get('shards_made', 0)}; "
              f"{run.get('seconds', 0):.1f} s"]
     raw = sum(manifest["counts"].values())
     if run.get("shards_made"):
@@ -565,7 +574,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"collect: {e}", file=sys.stderr)
         return 2
     print(summary(manifest))
-    return 0 if manifest["complete"] else 1
+    return 0 if not set(cfg.splits) & set(manifest["pending"]) else 1
 
 
 if __name__ == "__main__":

@@ -372,6 +372,40 @@ def test_collect_resume_and_corruption(tmp_path):
         load_scenes(cfg.out, m1["shards"][0]["split"], verify=False)
 
 
+def test_collect_by_splits_makes_the_same_data_as_one_run(tmp_path):
+    """``--splits train val`` then ``--splits test`` (what quickstart does) gives the shards and
+    challenging lists of one run; the pending split is refused by name until it is collected, and
+    a later partial run on the complete directory changes nothing."""
+    import warnings
+
+    from coworld_rl.data import load_scenes
+    from coworld_rl.envs.collect import main
+
+    whole = collect(_tiny_cfg(tmp_path / "whole", filter=True), filter_fns=_fake_filter())
+    cfg = _tiny_cfg(tmp_path / "parts", filter=True, splits=("train", "val"))
+    first = collect(cfg, filter_fns=_fake_filter())
+    assert not first["complete"] and first["pending"] == ["test"] and first["counts"]["test"] == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the collected splits load without a short-data warning
+        assert len(load_scenes(cfg.out, "train")) == whole["counts"]["train"]
+    with pytest.raises(SceneValidationError, match="'test' is not collected yet.*--splits test"):
+        load_scenes(cfg.out, "test")
+    done = collect(dataclasses.replace(cfg, splits=("test",)), filter_fns=_fake_filter())
+    assert done["complete"] and done["pending"] == []
+    assert [s["sha256"] for s in done["shards"]] == [s["sha256"] for s in whole["shards"]]
+    assert done["challenging"]["scene_ids"] == whole["challenging"]["scene_ids"]
+    stamps = {p.name: p.stat().st_mtime_ns for p in cfg.out.iterdir()}
+    again = collect(cfg, filter_fns=_fake_filter())  # splits train, val on the complete data: nothing deleted
+    assert again["_run"]["shards_made"] == 0 and not again["_run"]["rewrote_manifest"]
+    assert {p.name: p.stat().st_mtime_ns for p in cfg.out.iterdir()} == stamps
+    # the CLI: a partial run that reaches its own splits' targets exits 0
+    argv = ["--out", str(tmp_path / "cli"), "--workers", "0", "--scenes", "2", "--val-scenes", "1", "--test-scenes", "1",
+            "--episodes-per-shard", "1", "--no-filter", "--no-progress", "--cut.render.image-size", "16"]
+    assert main(argv + ["--splits", "train", "val"]) == 0
+    with pytest.raises(ValueError, match="splits must be a non-empty subset"):
+        _tiny_cfg(tmp_path / "bad", splits=("train", "dev"))
+
+
 def test_collect_with_filter_writes_challenging_subset(tmp_path):
     from coworld_rl.data import load_scenes
 

@@ -93,9 +93,11 @@ def test_second_lane_takes_only_one_thread_tasks_and_starts_each_after_what_it_r
 
     assert sorted(ORDER2) == sorted(s for s in STEPS if s != "baselines")
     for task, after in LANE2:  # what each task reads is done by the time it starts
-        reads = {"text": "collect", "stage1-metrics": "stage1", "baselines": "collect"}[task]
+        reads = {"text": "collect", "collect-test": "collect", "stage1-metrics": "stage1", "baselines": "collect"}[task]
         assert ORDER2.index(after) >= ORDER2.index(reads)
         assert ORDER2.index(after) < ORDER2.index("stage3")  # and it ends before the two-thread steps
+    lane2 = [task for task, _ in LANE2]  # one process runs them in order: the test split before its readers
+    assert lane2.index("collect-test") < min(lane2.index("stage1-metrics"), lane2.index("baselines"))
     with pytest.raises(ValueError, match="lanes must be 1 or 2"):
         QuickstartConfig(lanes=3)
 
@@ -121,3 +123,22 @@ def test_a_steps_thread_count_does_not_leak_into_the_next(tmp_path, monkeypatch)
         assert seen == {"teachers": 2, "stage3": 2}
     finally:
         torch.set_num_threads(before)
+
+
+def test_second_lane_collects_the_test_split_into_the_same_data(tmp_path):
+    from coworld_rl.data import read_manifest
+    from coworld_rl.quickstart import run
+
+    small = ["--scenes", "2", "--val-scenes", "1", "--test-scenes", "2", "--episodes-per-shard", "1", "--no-filter",
+             "--no-progress", "--cut.render.image-size", "16"]
+    shards = {}
+    for lanes in (1, 2):
+        data, out = tmp_path / f"d{lanes}", tmp_path / f"r{lanes}"
+        run(QuickstartConfig(data=data, out=out, steps=("collect",), lanes=lanes, extra={"collect": small}))
+        m = read_manifest(data)
+        assert m["complete"] and m["pending"] == [] and m["counts"]["test"] >= 2
+        shards[lanes] = [(s["file"], s["sha256"]) for s in m["shards"]]
+        res = json.loads((out / "results.json").read_text())
+        assert set(res["step_seconds"]) == ({"collect"} if lanes == 1 else {"collect", "collect-test"})
+    assert shards[1] == shards[2]
+    assert "=== quickstart: collect-test ===" in (tmp_path / "r2" / "quickstart-lane2.log").read_text()
