@@ -361,6 +361,44 @@ def test_dagger_replay_trains_on_every_labelled_state_and_resumes_with_them(stag
         main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "4", *extra))
 
 
+def test_dagger_demos_start_the_dataset_with_stage3_training_scenes_and_resume(stage3_ckpt, tmp_path):
+    """``--ppo.dagger-demos 5``: D₀ holds 5 of Stage 3's 16 training scenes with their logged futures
+    and Stage 3's cached features, ahead of the visited states (5 + 16, 5 + 24 after iterations 2, 3);
+    a killed run rebuilds D₀ and ends on the same weights; more demos than scenes, or demos without
+    the replay, are refused by name."""
+    from coworld_rl.checkpoint import load_checkpoint
+    from coworld_rl.data import load_scenes
+    from coworld_rl.models.registry import planner_from_checkpoint
+    from coworld_rl.pretrain.stage3 import stored_features
+    from coworld_rl.rl.closed_loop import PPOConfig
+    from coworld_rl.rl.dagger import LABEL_KEY, demonstrations
+    from coworld_rl.rl.train import main
+
+    planner = planner_from_checkpoint(stage3_ckpt, "cpu")
+    d0 = demonstrations(stage3_ckpt, 5, planner, None, 4, "cpu", seed=3)
+    scenes = load_scenes(json.loads((stage3_ckpt / "config.json").read_text())["stage3"]["data"], "train", "auto")
+    cached = stored_features(stage3_ckpt, scenes, **planner.parents)
+    assert d0.batch_size == torch.Size([5]) and cached is not None
+    ids = [i for i in range(len(scenes)) if any(torch.equal(d0[LABEL_KEY][j], torch.from_numpy(scenes[i].future).float())
+                                                for j in range(5))]
+    assert len(ids) == 5 and torch.equal(d0["features", "history"], cached.history[ids])
+
+    extra = ("--ppo.dagger-coef", "0.5", "--ppo.dagger-replay", "2", "--ppo.dagger-demos", "5")
+    assert main(_cli_args(stage3_ckpt, tmp_path / "a", "--iterations", "3", *extra)) == 0
+    rows = [r for r in _rows(tmp_path / "a" / "rl-closed") if "rollout/step_reward" in r]
+    assert [r["replay/states"] for r in rows[1:]] == [21.0, 29.0]
+    assert main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "2", *extra)) == 0
+    assert main(_cli_args(stage3_ckpt, tmp_path / "b", "--iterations", "3", *extra)) == 0
+    a = load_checkpoint(tmp_path / "a" / "rl-closed" / "checkpoint", stage="rl-closed")
+    b = load_checkpoint(tmp_path / "b" / "rl-closed" / "checkpoint", stage="rl-closed")
+    for k, v in a.state_dict.items():
+        torch.testing.assert_close(b.state_dict[k], v, rtol=0, atol=0, msg=f"resumed weights differ at {k}")
+    with pytest.raises(ValueError, match="only 16 scenes"):
+        demonstrations(stage3_ckpt, 17, planner, None, 4, "cpu", seed=3)
+    with pytest.raises(ValueError, match="dagger_demos = 4 needs dagger_replay"):
+        PPOConfig(dagger_coef=0.5, dagger_demos=4)
+
+
 def test_aggregate_pads_the_context_of_batches_with_different_lengths():
     """DAgger's dataset grows across batches whose context lengths differ (lanes, agents): the
     shorter context is padded with masked zeros and every label stays with its state."""

@@ -48,7 +48,7 @@ from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpo
 from coworld_rl.config import seed_everything
 from coworld_rl.data import SceneBatch, atomic_write_json
 from coworld_rl.models.hmef import HMEFFeatures, concat_features
-from coworld_rl.rl.dagger import LABEL_KEY, aggregate, load_replay, replay_update, save_replay_part
+from coworld_rl.rl.dagger import LABEL_KEY, aggregate, demonstrations, load_replay, replay_update, save_replay_part
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
 from coworld_rl.runlog import MetricsLogger
@@ -109,6 +109,11 @@ class PPOConfig:
     minibatches. Each iteration's labelled states (frozen features and plans) are also written to
     ``OUT/rl-closed/dagger_replay/ITER.safetensors``, so a resumed run rebuilds the dataset and ends
     where an unkilled one would. Needs ``dagger_coef > 0``."""
+    dagger_demos: int = 0
+    """DAgger's D₀ (0 = off): the aggregated dataset starts with this many of the start's training
+    scenes, their frozen features and logged futures (the expert's demonstrations; ``dagger.demonstrations``),
+    so the replay keeps imitating the scenes Stage 3 learned from beside the visited states. Needs
+    ``dagger_replay``."""
 
     def __post_init__(self) -> None:
         for name in ("gamma", "lmbda", "gamma_denoise"):
@@ -120,11 +125,13 @@ class PPOConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup",
-                     "target_kl", "dagger_coef", "dagger_replay"):
+                     "target_kl", "dagger_coef", "dagger_replay", "dagger_demos"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.dagger_replay and not self.dagger_coef:
             raise ValueError(f"PPOConfig.dagger_replay = {self.dagger_replay} needs dagger_coef > 0 (the labels and the term's weight)")
+        if self.dagger_demos and not self.dagger_replay:
+            raise ValueError(f"PPOConfig.dagger_demos = {self.dagger_demos} needs dagger_replay > 0 (they join its dataset)")
 
 
 @dataclass
@@ -157,6 +164,8 @@ class ClosedLoopConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     feature_batch: int = 32
     """Observations per batch when computing frozen features for the update."""
+    data: Path | None = None
+    """Scene data of ``ppo.dagger_demos`` (None: the Stage 3 run's own ``data``)."""
     eval_episodes: int = 0
     """After training, drive the start and the result on this many held-out episodes per family
     (coworld_rl.eval.closed_loop, the same seeds for both; 0 = skip)."""
@@ -579,6 +588,9 @@ def run(cfg: ClosedLoopConfig) -> dict:
         if cfg.ppo.dagger_replay:
             replay = load_replay(run_dir, start)
         print(f"{STAGE}: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
+    if cfg.ppo.dagger_demos:  # D₀ first, then the visited states in iteration order (as an unkilled run)
+        demos = demonstrations(start_ckpt, cfg.ppo.dagger_demos, planner, cfg.data, cfg.feature_batch, cfg.device, cfg.seed)
+        replay = demos if replay is None else aggregate(demos, replay)
 
     def save(it: int) -> None:
         state = {f"actor.{k}": v for k, v in policy.actor.state_dict().items()}

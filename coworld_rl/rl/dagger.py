@@ -3,7 +3,9 @@
 Every state the policy visits gets the expert's plan (``PlanningEnv(expert_labels=True)``); the run
 keeps all of them with their frozen HMEF features and, after each iteration's PPO epochs, takes
 extra optimiser steps of the DAgger term on minibatches drawn from the whole set. Each iteration's
-states are one safetensors file, so a resume rebuilds the set exactly.
+states are one safetensors file, so a resume rebuilds the set exactly. With
+``PPOConfig.dagger_demos`` the set starts from DAgger's D₀, the expert's own demonstrations: Stage 3's
+training scenes with their logged futures (:func:`demonstrations`), rebuilt from the data on a resume.
 
 Shapes: a dataset is a TensorDict ``[M]`` of ``features`` (the HMEFFeatures tensors; the context
 padded and masked to the longest) and :data:`LABEL_KEY` ``(M, 8, 3)`` (metres, ego frame of the state).
@@ -11,12 +13,13 @@ padded and masked to the longest) and :data:`LABEL_KEY` ``(M, 8, 3)`` (metres, e
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
-from coworld_rl.checkpoint import CheckpointError
+from coworld_rl.checkpoint import CheckpointError, find_checkpoint
 from coworld_rl.data import read_tensor_cache, write_tensor_cache
 from coworld_rl.models.hmef import HMEFFeatures, concat_features
 from coworld_rl.rl.value import ClosedLoopPPOLoss
@@ -37,6 +40,32 @@ def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
     n = replay.batch_size[0] + td.batch_size[0]
     return TensorDict({"features": TensorDict(feats.tensors(), batch_size=[n]),
                        LABEL_KEY: torch.cat([replay[LABEL_KEY], td[LABEL_KEY]])}, batch_size=[n])
+
+
+def demonstrations(stage3: Path, n: int, planner, data: Path | None, feature_batch: int, device: str,
+                   seed: int) -> TensorDict:
+    """DAgger's D₀ ``[n]``: ``n`` of the Stage 3 run's training scenes (its data and subset, or the
+    scenes of ``data``; drawn by ``seed`` without replacement), their frozen features (Stage 3's feature
+    cache when it holds exactly those scenes, else computed) and their logged futures as labels."""
+    from coworld_rl.data import load_scenes
+    from coworld_rl.models.hmef import compute_features_for
+    from coworld_rl.pretrain.stage3 import stored_features
+
+    run_cfg = find_checkpoint(stage3).parent / "config.json"
+    cfg = json.loads(run_cfg.read_text()).get("stage3", {}) if run_cfg.is_file() else {}  # {"inputs", "stage3"}
+    if data is None and "data" not in cfg:
+        raise ValueError(f"ppo.dagger_demos: {run_cfg} names no data folder (start from a Stage 3 run, or pass --data)")
+    scenes = load_scenes(Path(data or cfg["data"]), "train", cfg.get("subset", "auto"),
+                         limit=cfg.get("limit_train") or None)
+    if len(scenes) < n:
+        raise ValueError(f"ppo.dagger_demos = {n}: the training split holds only {len(scenes)} scenes")
+    feats = stored_features(stage3, scenes, **planner.parents) if planner.parents else None
+    if feats is None:
+        feats = compute_features_for(scenes, planner.vlm, planner.teachers, feature_batch, device, "dagger demos")
+    idx = torch.randperm(len(scenes), generator=torch.Generator().manual_seed(seed))[:n].sort().values
+    future = torch.stack([torch.from_numpy(scenes[i].future) for i in idx.tolist()]).float()
+    return TensorDict({"features": TensorDict(feats.index(idx).tensors(), batch_size=[n]), LABEL_KEY: future},
+                      batch_size=[n])
 
 
 def save_replay_part(run_dir: Path, it: int, td: TensorDict) -> None:
