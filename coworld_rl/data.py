@@ -341,7 +341,8 @@ def _check_complete(data_dir: Path, manifest: dict[str, Any], split: str, listed
     if split in (pending or []) and listed == 0:
         raise SceneValidationError(f"{where}: split {split!r} is not collected yet (field 'pending'); run "
                                    f"`coworld-rl collect --splits {split}` on this directory")
-    if (split in pending) if pending is not None else manifest.get("complete") is False:
+    short = split in pending if pending is not None else manifest.get("complete") is False
+    if short:
         warnings.warn(f"{where}: {split} is short of its target (collect stopped before it): {len(scenes)} scenes",
                       stacklevel=3)
 
