@@ -393,8 +393,11 @@ def test_dagger_demos_start_the_dataset_with_stage3_training_scenes_and_resume(s
     b = load_checkpoint(tmp_path / "b" / "rl-closed" / "checkpoint", stage="rl-closed")
     for k, v in a.state_dict.items():
         torch.testing.assert_close(b.state_dict[k], v, rtol=0, atol=0, msg=f"resumed weights differ at {k}")
+    assert demonstrations(stage3_ckpt, -1, planner, None, 4, "cpu", seed=3).batch_size == torch.Size([16])  # -1: all
     with pytest.raises(ValueError, match="only 16 scenes"):
         demonstrations(stage3_ckpt, 17, planner, None, 4, "cpu", seed=3)
+    with pytest.raises(ValueError, match="dagger_demos must be >= 0 or -1"):
+        PPOConfig(dagger_coef=0.5, dagger_replay=2, dagger_demos=-2)
     with pytest.raises(ValueError, match="dagger_demos = 4 needs dagger_replay"):
         PPOConfig(dagger_coef=0.5, dagger_demos=4)
 

@@ -110,10 +110,10 @@ class PPOConfig:
     ``OUT/rl-closed/dagger_replay/ITER.safetensors``, so a resumed run rebuilds the dataset and ends
     where an unkilled one would. Needs ``dagger_coef > 0``."""
     dagger_demos: int = 0
-    """DAgger's D₀ (0 = off): the aggregated dataset starts with this many of the start's training
-    scenes, their frozen features and logged futures (the expert's demonstrations; ``dagger.demonstrations``),
-    so the replay keeps imitating the scenes Stage 3 learned from beside the visited states. Needs
-    ``dagger_replay``."""
+    """DAgger's D₀ (0 = off, -1 = all): the aggregated dataset starts with this many of the start's
+    training scenes, their frozen features and logged futures (the expert's demonstrations;
+    ``dagger.demonstrations``), so the replay keeps imitating the scenes Stage 3 learned from beside
+    the visited states. Needs ``dagger_replay``."""
 
     def __post_init__(self) -> None:
         for name in ("gamma", "lmbda", "gamma_denoise"):
@@ -125,11 +125,13 @@ class PPOConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup",
-                     "target_kl", "dagger_coef", "dagger_replay", "dagger_demos"):
+                     "target_kl", "dagger_coef", "dagger_replay"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.dagger_replay and not self.dagger_coef:
             raise ValueError(f"PPOConfig.dagger_replay = {self.dagger_replay} needs dagger_coef > 0 (the labels and the term's weight)")
+        if self.dagger_demos < -1:
+            raise ValueError(f"PPOConfig.dagger_demos must be >= 0 or -1 (all), got {self.dagger_demos}")
         if self.dagger_demos and not self.dagger_replay:
             raise ValueError(f"PPOConfig.dagger_demos = {self.dagger_demos} needs dagger_replay > 0 (they join its dataset)")
 

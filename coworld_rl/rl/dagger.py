@@ -44,8 +44,8 @@ def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
 
 def demonstrations(stage3: Path, n: int, planner, data: Path | None, feature_batch: int, device: str,
                    seed: int) -> TensorDict:
-    """DAgger's D₀ ``[n]``: ``n`` of the Stage 3 run's training scenes (its data and subset, or the
-    scenes of ``data``; drawn by ``seed`` without replacement), their frozen features (Stage 3's feature
+    """DAgger's D₀ ``[n]``: ``n`` (-1: all) of the Stage 3 run's training scenes (its data and subset,
+    or the scenes of ``data``; drawn by ``seed`` without replacement), their frozen features (Stage 3's feature
     cache when it holds exactly those scenes, else computed) and their logged futures as labels."""
     from coworld_rl.data import load_scenes
     from coworld_rl.models.hmef import compute_features_for
@@ -57,6 +57,7 @@ def demonstrations(stage3: Path, n: int, planner, data: Path | None, feature_bat
         raise ValueError(f"ppo.dagger_demos: {run_cfg} names no data folder (start from a Stage 3 run, or pass --data)")
     scenes = load_scenes(Path(data or cfg["data"]), "train", cfg.get("subset", "auto"),
                          limit=cfg.get("limit_train") or None)
+    n = len(scenes) if n == -1 else n
     if len(scenes) < n:
         raise ValueError(f"ppo.dagger_demos = {n}: the training split holds only {len(scenes)} scenes")
     feats = stored_features(stage3, scenes, **planner.parents) if planner.parents else None
