@@ -338,7 +338,7 @@ def test_dagger_replay_trains_on_every_labelled_state_and_resumes_with_them(stag
     from coworld_rl.rl.closed_loop import PPOConfig
     from coworld_rl.rl.train import main
 
-    extra = ("--ppo.dagger-coef", "0.5", "--ppo.dagger-replay", "2")
+    extra = ("--ppo.dagger-coef", "0.5", "--ppo.dagger-replay", "2", "--ppo.dagger-demos", "0")  # visited states only
     assert main(_cli_args(stage3_ckpt, tmp_path / "a", "--iterations", "3", *extra)) == 0
     rows = [r for r in _rows(tmp_path / "a" / "rl-closed") if "rollout/step_reward" in r]
     assert "replay/loss_dagger" not in rows[0]  # iteration 1 trains the critic only

@@ -215,18 +215,28 @@ DAGGER_REPLAY = 48
 """The presets' ``ppo.dagger_replay`` (with lr 3e-4), chosen on val and confirmed by a planned test
 (README, "Closed loop"): on 192 fresh test episodes five seeds raised the closed-loop score from
 12.4 to 23.3 +- 13.3, +10.9 [+0.8, +22.9] paired, while the open-loop test PDMS fell from 62.3 to
-36.4 +- 6.7 (the dataset holds the visited states only, not Stage 3's training scenes)."""
+36.4 +- 6.7 (the dataset held the visited states only; :data:`DAGGER_DEMOS` adds Stage 3's training scenes)."""
+
+
+DAGGER_DEMOS = -1
+"""The tiny preset's ``ppo.dagger_demos``: all of Stage 3's training scenes start the aggregated dataset
+(DAgger's D₀), confirmed by a planned test (README, "Closed loop"; docs/experiments/dagger_demos_prereg.md):
+on 192 fresh test episodes five seeds raised the closed-loop score from 11.3 to 28.0 +- 6.6, +16.6
+[+9.6, +23.4] paired, and the open-loop test PDMS stays at 57.9 +- 6.1 against Stage 3's 62.3 (without
+D₀: 36.4). The ``full`` preset keeps 0: its 100k training scenes' features would not fit the replay in memory."""
 
 
 def tiny() -> ClosedLoopConfig:
     """The measured 2-core recipe (README, "Closed loop"; about 8 min per seed with two runs side by
     side on the 2 cores): 40 iterations of 48 env steps (10 s episodes) from Stage 3, in-process
     collection (spawning workers costs minutes on 2 loaded cores), the DAgger term with its
-    aggregated dataset (48 extra minibatches per iteration), a small clipped and KL-stopped PPO
-    step, and the closed-loop evaluation of the start and the result on 8 val-seed episodes per family."""
+    aggregated dataset (48 extra minibatches per iteration; it starts with Stage 3's training
+    scenes), a small clipped and KL-stopped PPO step, and the closed-loop evaluation of the start
+    and the result on 8 val-seed episodes per family."""
     return ClosedLoopConfig(workers=0, iterations=40, frames_per_batch=48, env_kwargs='{"horizon_s": 10}', eval_episodes=8,
                             ppo=PPOConfig(lr=3e-4, epochs=2, minibatch=12, clip_epsilon=0.1, target_kl=0.05,
-                                          critic_warmup=2, dagger_coef=DAGGER_COEF, dagger_replay=DAGGER_REPLAY))
+                                          critic_warmup=2, dagger_coef=DAGGER_COEF, dagger_replay=DAGGER_REPLAY,
+                                          dagger_demos=DAGGER_DEMOS))
 
 
 def full() -> ClosedLoopConfig:
