@@ -63,7 +63,8 @@ class Stage1Config:
     """Training scenes: ``all``, ``challenging`` or ``auto`` (challenging when listed, else all). The
     paper pretrains the DiT on all its driving video (the ``full`` preset: ``all``); the tiny preset
     trains on the challenging scenes that Stage 2 trains on, which encodes 37 % fewer clips and
-    prompts, at no cost to the VLM-only row on val (docs/experiments/stage1_budget_prereg.md)."""
+    prompts, with the VLM-only row on val unchanged within its seed spread
+    (docs/experiments/stage1_budget_prereg.md)."""
     eval_subset: str = "auto"
     """Test scenes of the metrics, same choices."""
     max_scenes: int = 0
