@@ -157,6 +157,13 @@ def frame_poses(history: Tensor, future: Tensor) -> Tensor:
     return torch.cat([history[:, -1:], future], 1)
 
 
+def _segment_distance(ap: Tensor, ab: Tensor) -> Tensor:
+    """Distance from points to segments, given ``ap`` (point - segment start) and ``ab`` (segment
+    end - start), broadcast over leading dims, ``(..., 2)`` -> ``(...)``."""
+    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-6)).clamp(0, 1)
+    return (ap - t[..., None] * ab).norm(dim=-1)
+
+
 def _segments_in_view(a: Tensor, bb: Tensor, ok: Tensor, half_w: Tensor, centres: Tensor, radius: float):
     """The lane segments ``a -> bb`` (``(B, S, 2)``, with ``ok``, ``half_w (B, S)``) that come within
     ``radius`` of one of the frame centres ``(B, K, 2)``, packed to the front and cut to the longest
@@ -168,10 +175,8 @@ def _segments_in_view(a: Tensor, bb: Tensor, ok: Tensor, half_w: Tensor, centres
     and roundabouts hold many times the segments that one 64 m view sees; this is most of the
     teachers' preparation time.
     """
-    ab = (bb - a)[:, None]  # (B, 1, S, 2)
-    ap = centres[:, :, None] - a[:, None]  # (B, K, S, 2)
-    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-6)).clamp(0, 1)
-    near = ((ap - t[..., None] * ab).norm(dim=-1) <= radius + 1.0).any(1) & ok  # 1 m of slack for rounding
+    d = _segment_distance(centres[:, :, None] - a[:, None], (bb - a)[:, None])  # (B, K, S)
+    near = (d <= radius + 1.0).any(1) & ok  # 1 m of slack for rounding
     n = max(int(near.sum(1).max()) if near.numel() else 0, 1)
     order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :n]  # kept segments first, in order
     if order.shape[1] < n:  # no segment at all: one filler column
@@ -214,9 +219,7 @@ def rasterize_geometry(
     a, bb, seg_ok, half_w = _segments_in_view(a, bb, seg_ok, half_w, poses[..., :2], cfg.view_metres / 2 * 2 ** 0.5 + reach)
     a = a.reshape(b, 1, 1, -1, 2)
     ab = bb.reshape(b, 1, 1, -1, 2) - a
-    ap = pts[:, :, :, None, :] - a  # (B, K, R², S, 2)
-    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-6)).clamp(0, 1)
-    d = (ap - t[..., None] * ab).norm(dim=-1)  # (B, K, R², S)
+    d = _segment_distance(pts[:, :, :, None, :] - a, ab)  # (B, K, R², S)
     d = d.masked_fill(~seg_ok.reshape(b, 1, 1, -1), 1e6)
     hw = half_w.reshape(b, 1, 1, -1).expand_as(d)
     drivable = (d <= hw).any(-1)
