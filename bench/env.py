@@ -95,8 +95,9 @@ def shortcuts(on: bool) -> None:
 
 
 def _same(a: list, b: list) -> bool:
-    return len(a) == len(b) and all(ra == rb and all(np.array_equal(oa[k], ob[k]) for k in oa)
-                                    for (ra, oa), (rb, ob) in zip(a, b))
+    return len(a) == len(b) and all(
+        ra == rb and all(np.array_equal(oa[k], ob[k]) for k in oa) for (ra, oa), (rb, ob) in zip(a, b)
+    )
 
 
 def main() -> None:
@@ -107,7 +108,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=16, help="env steps per seed (0.5 s each)")
     ap.add_argument("--seed0", type=int, default=10_000_000)
     ap.add_argument("--compare", action="store_true", help="also time the env without its per-episode shortcuts")
-    ap.add_argument("--repeat", type=int, default=1, help="run each seed's loops this many times, keep the fastest (a shared machine)")
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="run each seed's loops this many times, keep the fastest (a shared machine)",
+    )
     a = ap.parse_args()
     import torch
 
@@ -138,24 +144,45 @@ def main() -> None:
     shortcuts(True)
     (rw, rc, rn), (ew, ec, en), (hw, hc, hn) = tot["raw"], tot["env"], tot["highway_env"]
     load_end = open("/proc/loadavg").read().split()[:3]
-    res = {"scenario": f"{a.family}/{a.variant}", "seeds": len(seeds), "repeat": a.repeat, "loadavg": load, "loadavg_end": load_end,
-           "raw_steps": rn, "raw_steps_per_s_wall": rn / rw, "raw_steps_per_s_cpu": rn / rc,
-           "env_steps": en, "env_steps_per_s_wall": en / ew, "env_steps_per_s_cpu": en / ec,
-           "ratio_wall": (ew / en) / (rw / rn), "ratio_cpu": (ec / en) / (rc / rn),
-           "highway_env_steps_per_s_cpu": hn / hc, "ratio_cpu_to_highway_env": (ec / en) / (hc / hn)}
+    res = {
+        "scenario": f"{a.family}/{a.variant}",
+        "seeds": len(seeds),
+        "repeat": a.repeat,
+        "loadavg": load,
+        "loadavg_end": load_end,
+        "raw_steps": rn,
+        "raw_steps_per_s_wall": rn / rw,
+        "raw_steps_per_s_cpu": rn / rc,
+        "env_steps": en,
+        "env_steps_per_s_wall": en / ew,
+        "env_steps_per_s_cpu": en / ec,
+        "ratio_wall": (ew / en) / (rw / rn),
+        "ratio_cpu": (ec / en) / (rc / rn),
+        "highway_env_steps_per_s_cpu": hn / hc,
+        "ratio_cpu_to_highway_env": (ec / en) / (hc / hn),
+    }
     rows = [("env", ec / en, ew / en)]
     if a.compare:
         ow, oc, on = tot["env_no_shortcuts"]
-        res.update({"env_no_shortcuts_steps_per_s_cpu": on / oc, "ratio_cpu_no_shortcuts": (oc / on) / (rc / rn),
-                    "ratio_wall_no_shortcuts": (ow / on) / (rw / rn),
-                    "identical_observations_and_rewards": _same(traces["env"], traces["env_no_shortcuts"])})
+        res.update(
+            {
+                "env_no_shortcuts_steps_per_s_cpu": on / oc,
+                "ratio_cpu_no_shortcuts": (oc / on) / (rc / rn),
+                "ratio_wall_no_shortcuts": (ow / on) / (rw / rn),
+                "identical_observations_and_rewards": _same(traces["env"], traces["env_no_shortcuts"]),
+            }
+        )
         rows.append(("env, no shortcuts", oc / on, ow / on))
-    print(f"| scenario | loop | steps/s (cpu) | ratio to raw (cpu) | ratio (wall) | load start / end |\n|---|---|---:|---:|---:|---|\n"
-          f"| {res['scenario']} | raw | {rn / rc:.1f} | 1 | 1 | {' '.join(load)} / {' '.join(load_end)} |")
+    print(
+        f"| scenario | loop | steps/s (cpu) | ratio to raw (cpu) | ratio (wall) | load start / end |\n|---|---|---:|---:|---:|---|\n"
+        f"| {res['scenario']} | raw | {rn / rc:.1f} | 1 | 1 | {' '.join(load)} / {' '.join(load_end)} |"
+    )
     for name, c, w in rows:
         print(f"| {res['scenario']} | {name} | {1 / c:.1f} | {c / (rc / rn):.2f}x | {w / (rw / rn):.2f}x | |")
-    print(f"| {res['scenario']} | raw, highway-env's own code | {hn / hc:.1f} | {(hc / hn) / (rc / rn):.2f}x | "
-          f"{(hw / hn) / (rw / rn):.2f}x | env / it: {res['ratio_cpu_to_highway_env']:.2f}x (cpu) |")
+    print(
+        f"| {res['scenario']} | raw, highway-env's own code | {hn / hc:.1f} | {(hc / hn) / (rc / rn):.2f}x | "
+        f"{(hw / hn) / (rw / rn):.2f}x | env / it: {res['ratio_cpu_to_highway_env']:.2f}x (cpu) |"
+    )
     print(json.dumps(res))
 
 

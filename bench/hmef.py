@@ -97,7 +97,11 @@ def pdms_tables(args) -> dict:
 
     subset = args.subset
     if subset == "auto":  # as `coworld-rl eval`: the challenging test scenes when the filter has run
-        subset = "challenging" if (read_manifest(args.data).get("challenging") or {}).get("scene_ids", {}).get("test") else "all"
+        subset = (
+            "challenging"
+            if (read_manifest(args.data).get("challenging") or {}).get("scene_ids", {}).get("test")
+            else "all"
+        )
     scenes = load_scenes(args.data, "test", subset, limit=args.limit or None)
     if any(s.reference_progress != s.reference_progress for s in scenes):  # NaN: metric cache not run
         from coworld_rl.rewards.cache import metric_cache
@@ -106,7 +110,7 @@ def pdms_tables(args) -> dict:
     model = planner.hmef
     feats, vlm_traj = [], []
     for i in range(0, len(scenes), args.eval_batch):
-        batch = collate(scenes[i:i + args.eval_batch])
+        batch = collate(scenes[i : i + args.eval_batch])
         feats.append(planner.features(batch))
         vlm_traj.append(planner.vlm.plan(batch))
     conds = [model.encode_condition(f) for f in feats]
@@ -114,7 +118,7 @@ def pdms_tables(args) -> dict:
     def hmef_plans(steps: int, seed: int) -> torch.Tensor:
         out = []
         for i, c in zip(range(0, len(scenes), args.eval_batch), conds):
-            ids = [s.scene_id for s in scenes[i:i + args.eval_batch]]
+            ids = [s.scene_id for s in scenes[i : i + args.eval_batch]]
             out.append(model.sample_from_condition(c, H.scene_noise(ids, seed, model.noise_shape()), steps)[0])
         return torch.cat(out)
 
@@ -124,20 +128,30 @@ def pdms_tables(args) -> dict:
         result["steps"] = {}
         for k in args.steps:
             result["steps"][str(k)] = _mean(_score_rows(scenes, hmef_plans(k, 0)))
-        result["hmef"] = result["steps"].get(str(model.cfg.steps)) or _mean(_score_rows(scenes, hmef_plans(model.cfg.steps, 0)))
+        result["hmef"] = result["steps"].get(str(model.cfg.steps)) or _mean(
+            _score_rows(scenes, hmef_plans(model.cfg.steps, 0))
+        )
         seeds = [_mean(_score_rows(scenes, hmef_plans(model.cfg.steps, s))) for s in range(args.seeds)]
-        result["seeds"] = {"per_seed": seeds, **{f"{k}_mean": float(torch.tensor([r[k] for r in seeds]).mean()) for k in ("pdms", "epdms")},
-                           **{f"{k}_std": float(torch.tensor([r[k] for r in seeds]).std()) for k in ("pdms", "epdms")}}
+        result["seeds"] = {
+            "per_seed": seeds,
+            **{f"{k}_mean": float(torch.tensor([r[k] for r in seeds]).mean()) for k in ("pdms", "epdms")},
+            **{f"{k}_std": float(torch.tensor([r[k] for r in seeds]).std()) for k in ("pdms", "epdms")},
+        }
         gt = torch.stack([torch.from_numpy(s.future) for s in scenes])
-        result["ade"] = {"vlm_only": float((torch.cat(vlm_traj)[..., :2] - gt[..., :2]).norm(dim=-1).mean()),
-                         "hmef": float((hmef_plans(model.cfg.steps, 0)[..., :2] - gt[..., :2]).norm(dim=-1).mean())}
+        result["ade"] = {
+            "vlm_only": float((torch.cat(vlm_traj)[..., :2] - gt[..., :2]).norm(dim=-1).mean()),
+            "hmef": float((hmef_plans(model.cfg.steps, 0)[..., :2] - gt[..., :2]).norm(dim=-1).mean()),
+        }
     _print_tables(result)
     return result
 
 
 def _print_tables(r: dict) -> None:
     head = "".join(f"{k:>8}" for k in SUBMETRICS)
-    print(f"test scenes: {r['n_scenes']} ({r['subset']})    α: " + ", ".join(f"{k} {v:.3f}" for k, v in r["alpha"].items()))
+    print(
+        f"test scenes: {r['n_scenes']} ({r['subset']})    α: "
+        + ", ".join(f"{k} {v:.3f}" for k, v in r["alpha"].items())
+    )
     print(f"{'planner':<16}{head}")
     for name, row in (("VLM only", r["vlm_only"]), ("VLM+HMEF", r["hmef"])):
         print(f"{name:<16}" + "".join(f"{row[k]:8.1f}" for k in SUBMETRICS))
@@ -146,22 +160,30 @@ def _print_tables(r: dict) -> None:
     for k, row in r["steps"].items():
         print(f"{'K=' + k:<16}" + "".join(f"{row[m]:8.1f}" for m in SUBMETRICS))
     s = r["seeds"]
-    print(f"seeds 0..{len(s['per_seed']) - 1}: PDMS {s['pdms_mean']:.3f} ± {s['pdms_std']:.3f}, "
-          f"EPDMS {s['epdms_mean']:.3f} ± {s['epdms_std']:.3f}")
+    print(
+        f"seeds 0..{len(s['per_seed']) - 1}: PDMS {s['pdms_mean']:.3f} ± {s['pdms_std']:.3f}, "
+        f"EPDMS {s['epdms_mean']:.3f} ± {s['epdms_std']:.3f}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("mode", nargs="?", choices=("latency", "pdms"), default="latency")
-    ap.add_argument("--planner", default="", help="stage3 run or checkpoint folder (latency default: untrained tiny models)")
+    ap.add_argument(
+        "--planner", default="", help="stage3 run or checkpoint folder (latency default: untrained tiny models)"
+    )
     ap.add_argument("--data", default="", help="data dir; test scenes are used (latency default: synthetic scenes)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 64], help="latency: batch sizes")
     ap.add_argument("--steps", type=int, nargs="+", default=None, help="denoising steps (latency: 10; pdms: 5 10 20)")
     ap.add_argument("--repeats", type=int, default=3, help="latency: timed repeats")
     ap.add_argument("--seeds", type=int, default=6, help="pdms: inference seeds 0..N-1")
-    ap.add_argument("--subset", default="auto", choices=("auto", "all", "challenging"),
-                    help="pdms: test scenes (auto: challenging when the manifest lists them, as coworld-rl eval)")
+    ap.add_argument(
+        "--subset",
+        default="auto",
+        choices=("auto", "all", "challenging"),
+        help="pdms: test scenes (auto: challenging when the manifest lists them, as coworld-rl eval)",
+    )
     ap.add_argument("--limit", type=int, default=0, help="pdms: at most this many test scenes (0 = all)")
     ap.add_argument("--eval-batch", type=int, default=64, help="pdms: scenes per forward pass")
     ap.add_argument("--out", default="", help="write the results as JSON here")
@@ -188,20 +210,35 @@ def main(argv: list[str] | None = None) -> int:
         for k in args.steps:
             noise = torch.randn(b, *model.noise_shape())
             with torch.no_grad():
-                t_head = _timeit(lambda: model.sample_from_condition(model.encode_condition(feats), noise, k), args.repeats)
+                t_head = _timeit(
+                    lambda: model.sample_from_condition(model.encode_condition(feats), noise, k), args.repeats
+                )
             planner.steps = k
             t_plan = _timeit(lambda: planner.plan(batch), args.repeats)
-            row = {"batch": b, "steps": k, "threads": args.threads, "plan_ms_per_scene": 1e3 * t_plan / b,
-                   "hmef_ms_per_scene": 1e3 * t_head / b, "features_ms_per_scene": 1e3 * t_feat / b,
-                   "plan_ms_per_batch": 1e3 * t_plan}
+            row = {
+                "batch": b,
+                "steps": k,
+                "threads": args.threads,
+                "plan_ms_per_scene": 1e3 * t_plan / b,
+                "hmef_ms_per_scene": 1e3 * t_head / b,
+                "features_ms_per_scene": 1e3 * t_feat / b,
+                "plan_ms_per_batch": 1e3 * t_plan,
+            }
             rows.append(row)
-            print(f"B={b:3d} K={k:2d} threads={args.threads}: plan {row['plan_ms_per_scene']:8.2f} ms/scene "
-                  f"(frozen features {row['features_ms_per_scene']:7.2f}, HMEF {row['hmef_ms_per_scene']:7.2f}); "
-                  f"batch {row['plan_ms_per_batch']:8.1f} ms", flush=True)
+            print(
+                f"B={b:3d} K={k:2d} threads={args.threads}: plan {row['plan_ms_per_scene']:8.2f} ms/scene "
+                f"(frozen features {row['features_ms_per_scene']:7.2f}, HMEF {row['hmef_ms_per_scene']:7.2f}); "
+                f"batch {row['plan_ms_per_batch']:8.1f} ms",
+                flush=True,
+            )
     import os
 
-    result = {"load_average_1min": os.getloadavg()[0], "planner": args.planner or "untrained tiny", "n_params_hmef": sum(p.numel() for p in model.parameters()),
-              "rows": rows}
+    result = {
+        "load_average_1min": os.getloadavg()[0],
+        "planner": args.planner or "untrained tiny",
+        "n_params_hmef": sum(p.numel() for p in model.parameters()),
+        "rows": rows,
+    }
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

@@ -45,7 +45,7 @@ def build(args):
         from coworld_rl.data import load_scenes, resolve_subset
 
         planner = H.load_planner(args.stage3, "cpu")
-        scenes = load_scenes(args.data, "train", resolve_subset(args.data, "auto"))[:args.scenes_max]
+        scenes = load_scenes(args.data, "train", resolve_subset(args.data, "auto"))[: args.scenes_max]
     else:
         from coworld_rl.data import collate
         from coworld_rl.models.teachers import Teachers, TeachersConfig
@@ -91,8 +91,16 @@ class NewLoop:
         k = self.policy.steps
         kp = cfg.grpo.train_steps if 0 < cfg.grpo.train_steps < k else k
         self.name = f"new K'={kp} threads={threads}"
-        self.info = {"B": self.ro.scenes, "G": self.ro.group, "K": k, "train_steps": kp, "kl": cfg.grpo.kl_coef,
-                     "bc": cfg.grpo.bc_coef, "minibatch_scenes": cfg.minibatch_scenes, "threads": threads}
+        self.info = {
+            "B": self.ro.scenes,
+            "G": self.ro.group,
+            "K": k,
+            "train_steps": kp,
+            "kl": cfg.grpo.kl_coef,
+            "bc": cfg.grpo.bc_coef,
+            "minibatch_scenes": cfg.minibatch_scenes,
+            "threads": threads,
+        }
 
     def __call__(self) -> dict:
         from coworld_rl.rl.train import train_on_batch
@@ -103,8 +111,14 @@ class NewLoop:
         logs = train_on_batch(batch, self.loss, self.optim, self.ro, self.cfg)
         t2 = time.perf_counter()
         s, c = self.ro.t_sample.take(), self.ro.t_score.take()
-        return {"sample_s": s, "score_s": c, "update_s": t2 - t1, "other_s": (t1 - t0) - s - c, "total_s": t2 - t0,
-                "first_ratio_dev_max": logs.get("first/ratio_dev_max", float("nan"))}
+        return {
+            "sample_s": s,
+            "score_s": c,
+            "update_s": t2 - t1,
+            "other_s": (t1 - t0) - s - c,
+            "total_s": t2 - t0,
+            "first_ratio_dev_max": logs.get("first/ratio_dev_max", float("nan")),
+        }
 
     def close(self) -> None:
         self.ro.collector.shutdown()
@@ -125,8 +139,16 @@ class OldLoop:
         self.b, self.g, self.mb = min(32, len(scenes)), 8, 16
         self.rows = self.b * self.g
         self.name = f"old threads={threads}"
-        self.info = {"B": self.b, "G": self.g, "K": self.policy.steps, "train_steps": self.policy.steps, "kl": 0.01,
-                     "bc": 0.1, "minibatch_scenes": self.mb, "threads": threads}
+        self.info = {
+            "B": self.b,
+            "G": self.g,
+            "K": self.policy.steps,
+            "train_steps": self.policy.steps,
+            "kl": 0.01,
+            "bc": 0.1,
+            "minibatch_scenes": self.mb,
+            "threads": threads,
+        }
 
     def __call__(self) -> dict:
         from coworld_rl.rewards import ScoringContext, score
@@ -145,11 +167,19 @@ class OldLoop:
         adv, keep = group_advantages(reward_parts(res, RewardConfig())["reward"])
         t2 = time.perf_counter()
         policy.actor.train()
-        td = TensorDict({"chain": chain, "sample_log_prob": lp, "advantage": adv, "future": self.futures[idx],
-                         "features": TensorDict(feats.tensors(), batch_size=[b])}, batch_size=[b])
+        td = TensorDict(
+            {
+                "chain": chain,
+                "sample_log_prob": lp,
+                "advantage": adv,
+                "future": self.futures[idx],
+                "features": TensorDict(feats.tensors(), batch_size=[b]),
+            },
+            batch_size=[b],
+        )
         order = torch.randperm(b, generator=self.gen)
         for s in range(0, b, self.mb):
-            out = self.loss(td[order[s:s + self.mb]])
+            out = self.loss(td[order[s : s + self.mb]])
             self.optim.zero_grad()
             sum_losses(dict(out.items())).backward()
             self.optim.step()
@@ -172,8 +202,13 @@ def timed(loop) -> dict:
 
 def summarize(loop, rows: list[dict]) -> dict:
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-    return {**loop.info, **med, "traj_per_s": loop.rows / med["total_s"], "traj_per_cpu_s": loop.rows / med["cpu_s"],
-            "total_s_all": [r["total_s"] for r in rows]}
+    return {
+        **loop.info,
+        **med,
+        "traj_per_s": loop.rows / med["total_s"],
+        "traj_per_cpu_s": loop.rows / med["cpu_s"],
+        "total_s_all": [r["total_s"] for r in rows],
+    }
 
 
 def main(argv=None) -> int:
@@ -187,8 +222,13 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", type=int, default=d.scenes_per_iter, help="B (new loop)")
     ap.add_argument("--group", type=int, default=d.group_size, help="G (new loop)")
     ap.add_argument("--minibatch-scenes", type=int, default=d.minibatch_scenes)
-    ap.add_argument("--train-steps", type=int, nargs="+", default=[d.grpo.train_steps],
-                    help="K' of each new-loop variant (0 = all K)")
+    ap.add_argument(
+        "--train-steps",
+        type=int,
+        nargs="+",
+        default=[d.grpo.train_steps],
+        help="K' of each new-loop variant (0 = all K)",
+    )
     ap.add_argument("--kl", type=float, default=d.grpo.kl_coef)
     ap.add_argument("--bc", type=float, default=d.grpo.bc_coef)
     ap.add_argument("--noise", type=float, default=d.sde.noise_level)
@@ -233,10 +273,15 @@ def main(argv=None) -> int:
         if old is not None and loop.name != f"old threads={loop.threads}":
             s["ratio_over_old"] = s["traj_per_s"] / old["traj_per_s"]
             s["ratio_over_old_cpu"] = s["traj_per_cpu_s"] / old["traj_per_cpu_s"]
-        ratio = f"; vs old {s['ratio_over_old']:.2f}x (CPU {s['ratio_over_old_cpu']:.2f}x)" if "ratio_over_old" in s else ""
-        print(f"{loop.name}: B={s['B']} G={s['G']} {s['traj_per_s']:.0f} traj/s wall, {s['traj_per_cpu_s']:.0f} per CPU-s "
-              f"(sample {s['sample_s']:.2f} s, score {s['score_s']:.2f} s, update {s['update_s']:.2f} s, "
-              f"other {s['other_s']:.2f} s){ratio}", file=sys.stderr)
+        ratio = (
+            f"; vs old {s['ratio_over_old']:.2f}x (CPU {s['ratio_over_old_cpu']:.2f}x)" if "ratio_over_old" in s else ""
+        )
+        print(
+            f"{loop.name}: B={s['B']} G={s['G']} {s['traj_per_s']:.0f} traj/s wall, {s['traj_per_cpu_s']:.0f} per CPU-s "
+            f"(sample {s['sample_s']:.2f} s, score {s['score_s']:.2f} s, update {s['update_s']:.2f} s, "
+            f"other {s['other_s']:.2f} s){ratio}",
+            file=sys.stderr,
+        )
     print(f"load average before {result['load_avg_before']}, after {result['load_avg_after']}", file=sys.stderr)
     print(json.dumps(result, indent=2))
     if args.out:

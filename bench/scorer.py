@@ -115,15 +115,17 @@ def check_reference(args) -> None:
     scenes = load(args, None)
     flips, n, worst = 0, 0, 0.0
     for start in range(0, len(scenes), 64):
-        chunk = scenes[start:start + 64]
+        chunk = scenes[start : start + 64]
         ctx = ScoringContext.from_scenes(chunk, device=args.device)
         traj = torch.as_tensor(candidates(chunk, args.check_reference, seed=start))
         a, b = score(ctx, traj, reference=True), score(ctx, traj, fast=True)
         flips += differences(a, b)
         worst = max(worst, max(float((a[k] - b[k]).abs().max()) for k in a))
         n += a["pdms"].numel()
-    print(f"flips: fast vs reference path on {len(scenes)} scenes x {args.check_reference} candidates ({n}): "
-          f"{flips} of {n * (len(PASS_FAIL) + 4)} sub-metric values differ; max |difference| over all keys {worst:.1e}")
+    print(
+        f"flips: fast vs reference path on {len(scenes)} scenes x {args.check_reference} candidates ({n}): "
+        f"{flips} of {n * (len(PASS_FAIL) + 4)} sub-metric values differ; max |difference| over all keys {worst:.1e}"
+    )
 
 
 def check_float32(args) -> None:
@@ -134,7 +136,7 @@ def check_float32(args) -> None:
     ep = 0.0
     n = 0
     for start in range(0, len(scenes), 64):
-        chunk = scenes[start:start + 64]
+        chunk = scenes[start : start + 64]
         ctx = ScoringContext.from_scenes(chunk, device=args.device)
         traj = torch.as_tensor(candidates(chunk, args.check_float32, seed=start))
         a = score(ctx, traj)
@@ -143,8 +145,10 @@ def check_float32(args) -> None:
             flips[k] += int((a[k] != b[k]).sum())
         ep = max(ep, float((a["ep"] - b["ep"]).abs().max()))
         n += a["pdms"].numel()
-    print(f"float32 simulation vs float64 on {len(scenes)} scenes x {args.check_float32} candidates ({n}): "
-          f"flipped {flips} (total {sum(flips.values())}); max |EP diff| {ep:.2e}")
+    print(
+        f"float32 simulation vs float64 on {len(scenes)} scenes x {args.check_float32} candidates ({n}): "
+        f"flipped {flips} (total {sum(flips.values())}); max |EP diff| {ep:.2e}"
+    )
 
 
 def bench_table(args, scenes, ctx, threads: int) -> None:
@@ -170,21 +174,44 @@ def bench_table(args, scenes, ctx, threads: int) -> None:
         flips += diff
         values += n * (len(PASS_FAIL) + 4)
         per_batch[g] = wf
-        rows.append((g, n, loop_rate, n / wr, n / cr, n / wf, n / mf, n / cf, "identical" if diff == 0 else f"{diff} differ",
-                     loop_diff, float(rf["pdms"].mean())))
-    print(f"\ntorch threads {threads}; loadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share them)\n")
-    print("| G | candidates | loop cand/s | reference cand/s | reference cand/CPU-s | fast cand/s | fast cand/s (median) "
-          "| fast cand/CPU-s | fast / reference (wall) | fast / reference (CPU) | fast vs reference sub-metrics "
-          "| max abs(PDMS - loop) | mean PDMS |")
+        rows.append(
+            (
+                g,
+                n,
+                loop_rate,
+                n / wr,
+                n / cr,
+                n / wf,
+                n / mf,
+                n / cf,
+                "identical" if diff == 0 else f"{diff} differ",
+                loop_diff,
+                float(rf["pdms"].mean()),
+            )
+        )
+    print(
+        f"\ntorch threads {threads}; loadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share them)\n"
+    )
+    print(
+        "| G | candidates | loop cand/s | reference cand/s | reference cand/CPU-s | fast cand/s | fast cand/s (median) "
+        "| fast cand/CPU-s | fast / reference (wall) | fast / reference (CPU) | fast vs reference sub-metrics "
+        "| max abs(PDMS - loop) | mean PDMS |"
+    )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
     for g, n, loop, rw, rc, fw, fm, fc, same, ld, mean in rows:
-        print(f"| {g} | {n} | {loop:,.2f} | {rw:,.0f} | {rc:,.0f} | {fw:,.0f} | {fm:,.0f} | {fc:,.0f} | {fw / rw:.2f}x | {fc / rc:.2f}x | "
-              f"{same} | {ld:.1e} | {mean:.3f} |")
-    print(f"\nflips: {flips} of {values} sub-metric values differ between the fast and the reference path "
-          f"({len(PASS_FAIL)} pass/fail + EP, EP v2, PDMS, EPDMS per candidate)")
+        print(
+            f"| {g} | {n} | {loop:,.2f} | {rw:,.0f} | {rc:,.0f} | {fw:,.0f} | {fm:,.0f} | {fc:,.0f} | {fw / rw:.2f}x | {fc / rc:.2f}x | "
+            f"{same} | {ld:.1e} | {mean:.3f} |"
+        )
+    print(
+        f"\nflips: {flips} of {values} sub-metric values differ between the fast and the reference path "
+        f"({len(PASS_FAIL)} pass/fail + EP, EP v2, PDMS, EPDMS per candidate)"
+    )
     if 4 in per_batch and 64 in per_batch:
-        print(f"cost of G=64 relative to G=4 (fast path, wall time per call): {per_batch[64] / per_batch[4]:.1f}x "
-              "for 16x the candidates")
+        print(
+            f"cost of G=64 relative to G=4 (fast path, wall time per call): {per_batch[64] / per_batch[4]:.1f}x "
+            "for 16x the candidates"
+        )
 
 
 def main(argv=None) -> int:
@@ -194,14 +221,30 @@ def main(argv=None) -> int:
     p.add_argument("--groups", type=int, nargs="+", default=[4, 64, 256, 4096], help="candidates per scene (G)")
     p.add_argument("--threads", type=int, nargs="+", default=[2], help="torch threads (one table each)")
     p.add_argument("--device", default="cpu", help="scorer device (cpu, cuda)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="processes per fast call (FAST['workers']: the caller + workers - 1 spawned; default: FAST's)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes per fast call (FAST['workers']: the caller + workers - 1 spawned; default: FAST's)",
+    )
     p.add_argument("--loop-cap", type=int, default=1, help="candidates per scene the loop scores at each G (0: skip)")
-    p.add_argument("--repeats", type=int, default=2, help="timed repeats of each batched path (best and median reported)")
-    p.add_argument("--check-float32", type=int, default=0, metavar="G",
-                   help="instead: count sub-metrics flipped by a float32 simulation on the whole test split")
-    p.add_argument("--check-reference", type=int, default=0, metavar="G",
-                   help="instead: count sub-metrics that differ between the fast and the reference path on the whole test split")
+    p.add_argument(
+        "--repeats", type=int, default=2, help="timed repeats of each batched path (best and median reported)"
+    )
+    p.add_argument(
+        "--check-float32",
+        type=int,
+        default=0,
+        metavar="G",
+        help="instead: count sub-metrics flipped by a float32 simulation on the whole test split",
+    )
+    p.add_argument(
+        "--check-reference",
+        type=int,
+        default=0,
+        metavar="G",
+        help="instead: count sub-metrics that differ between the fast and the reference path on the whole test split",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads[0])
     if args.workers is not None:
@@ -221,8 +264,10 @@ def main(argv=None) -> int:
     scenes = load(args, args.scenes)
     t0 = time.perf_counter()
     ctx = ScoringContext.from_scenes(scenes, device=args.device)
-    print(f"ScoringContext.from_scenes: {(time.perf_counter() - t0) * 1000:.0f} ms for {len(scenes)} scenes; "
-          f"device {args.device}; loadavg {open('/proc/loadavg').read().split()[:3]}")
+    print(
+        f"ScoringContext.from_scenes: {(time.perf_counter() - t0) * 1000:.0f} ms for {len(scenes)} scenes; "
+        f"device {args.device}; loadavg {open('/proc/loadavg').read().split()[:3]}"
+    )
     warm = torch.as_tensor(candidates(scenes, 2))
     score(ctx, warm, reference=True)  # filter matrices, human metrics, agent tables
     t0 = time.perf_counter()
@@ -232,9 +277,15 @@ def main(argv=None) -> int:
 
     if FAST["workers"] > 1:  # start the worker processes and send them the context (and let them build its tables)
         t0 = time.perf_counter()
-        score(ctx, torch.as_tensor(candidates(scenes, max(FAST["workers"], -(-FAST["min_parallel"] // len(scenes))))), fast=True)
-        print(f"fast path with {FAST['workers']} processes, first call (worker start, context transfer, their tables): "
-              f"{(time.perf_counter() - t0) * 1000:.0f} ms")
+        score(
+            ctx,
+            torch.as_tensor(candidates(scenes, max(FAST["workers"], -(-FAST["min_parallel"] // len(scenes))))),
+            fast=True,
+        )
+        print(
+            f"fast path with {FAST['workers']} processes, first call (worker start, context transfer, their tables): "
+            f"{(time.perf_counter() - t0) * 1000:.0f} ms"
+        )
     for threads in args.threads:
         bench_table(args, scenes, ctx, threads)
     return 0

@@ -91,8 +91,12 @@ def main() -> None:
                     ms, logs[m] = episode(fam, var, seed, a.ticks, m)
                     per[fam][m].append(ms)
                 same &= _same(logs[modes[0]], logs[modes[1]]) and _same(logs[modes[0]], logs[modes[2]])
-    print(f"load {' '.join(load)} -> {' '.join(open('/proc/loadavg').read().split()[:3])}; CPU ms per tick (mean over episodes)")
-    print("| family | highway-env | fast roads | + kernels | kernels vs fast roads | vs highway-env |\n|---|---:|---:|---:|---:|---:|")
+    print(
+        f"load {' '.join(load)} -> {' '.join(open('/proc/loadavg').read().split()[:3])}; CPU ms per tick (mean over episodes)"
+    )
+    print(
+        "| family | highway-env | fast roads | + kernels | kernels vs fast roads | vs highway-env |\n|---|---:|---:|---:|---:|---:|"
+    )
     rows = list(per.items()) + [("all", {m: [x for f in per.values() for x in f[m]] for m in modes})]
     for fam, d in rows:
         h, f, k = (1e3 * float(np.mean(d[m])) for m in modes)

@@ -76,11 +76,20 @@ def bench_config(name: str, args) -> dict:
         t = time.perf_counter()
         step()
         times.append(time.perf_counter() - t)
-    peak = (torch.cuda.max_memory_allocated() / 2**20 if args.device.startswith("cuda")
-            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    return {"config": name, "batch_size": args.batch_size, "trainable_params": n_params,
-            "step_ms_median": 1000 * statistics.median(times), "step_ms_min": 1000 * min(times),
-            "peak_mem_mib": peak, "mem_kind": "cuda_max_allocated" if args.device.startswith("cuda") else "process_peak_rss"}
+    peak = (
+        torch.cuda.max_memory_allocated() / 2**20
+        if args.device.startswith("cuda")
+        else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    )
+    return {
+        "config": name,
+        "batch_size": args.batch_size,
+        "trainable_params": n_params,
+        "step_ms_median": 1000 * statistics.median(times),
+        "step_ms_min": 1000 * min(times),
+        "peak_mem_mib": peak,
+        "mem_kind": "cuda_max_allocated" if args.device.startswith("cuda") else "process_peak_rss",
+    }
 
 
 def main(argv=None) -> int:
@@ -100,10 +109,14 @@ def main(argv=None) -> int:
     print(f"| config | B | trainable params | step ms (median / min) | peak mem MiB ({rows[0]['mem_kind']}) |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['config']} | {r['batch_size']} | {r['trainable_params'] / 1e6:.2f}M | "
-              f"{r['step_ms_median']:.0f} / {r['step_ms_min']:.0f} | {r['peak_mem_mib']:.0f} |")
+        print(
+            f"| {r['config']} | {r['batch_size']} | {r['trainable_params'] / 1e6:.2f}M | "
+            f"{r['step_ms_median']:.0f} / {r['step_ms_min']:.0f} | {r['peak_mem_mib']:.0f} |"
+        )
     if args.out:
-        Path(args.out).write_text(json.dumps({"device": args.device, "threads": args.threads, "rows": rows}, indent=2) + "\n")
+        Path(args.out).write_text(
+            json.dumps({"device": args.device, "threads": args.threads, "rows": rows}, indent=2) + "\n"
+        )
     return 0
 
 

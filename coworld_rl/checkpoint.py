@@ -32,8 +32,9 @@ import json
 import os
 import shutil
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
@@ -71,8 +72,11 @@ _FAULT_COUNTS: dict[str, int] = {}
 
 # ----------------------------------------------------------------------------------- file system
 def _old_copies(path: Path) -> list[Path]:
-    return sorted((p for p in path.parent.glob(f".{path.name}.old-*") if (p / "meta.json").is_file()),
-                  key=lambda p: p.stat().st_mtime_ns, reverse=True)
+    return sorted(
+        (p for p in path.parent.glob(f".{path.name}.old-*") if (p / "meta.json").is_file()),
+        key=lambda p: p.stat().st_mtime_ns,
+        reverse=True,
+    )
 
 
 def checkpoint_dir(path: Path | str) -> Path:
@@ -91,8 +95,9 @@ def recover_checkpoint(path: Path | str) -> Path:
     path = Path(path)
     old = _old_copies(path)
     if not path.exists() and old:
-        warnings.warn(f"{path}: recovered the previous checkpoint from {old[0].name} (a save was interrupted)",
-                      stacklevel=2)
+        warnings.warn(
+            f"{path}: recovered the previous checkpoint from {old[0].name} (a save was interrupted)", stacklevel=2
+        )
         os.replace(old[0], path)
         fsync_path(path.parent)
     clean_stale_tmp(path.parent)
@@ -150,8 +155,10 @@ def _parent_entry(parent: Path, stage_dir: Path) -> dict[str, Any]:
     """``{"path": relative to stage_dir, "sha256": of its weights}`` (sha None when it has none)."""
     parent = Path(parent).resolve()
     weights = _weights_of(parent)
-    return {"path": os.path.relpath(parent, stage_dir.resolve()),
-            "sha256": sha256_of(weights) if weights.is_file() else None}
+    return {
+        "path": os.path.relpath(parent, stage_dir.resolve()),
+        "sha256": sha256_of(weights) if weights.is_file() else None,
+    }
 
 
 def _write_file(path: Path, data: bytes) -> None:
@@ -203,8 +210,11 @@ def save_checkpoint(
             "library_version": __version__,
             **to_jsonable(meta_extra or {}),
         }
-        files = {"config.json": (json.dumps(to_jsonable(config), indent=2, sort_keys=True) + "\n").encode(),
-                 "meta.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(), **(extra_files or {})}
+        files = {
+            "config.json": (json.dumps(to_jsonable(config), indent=2, sort_keys=True) + "\n").encode(),
+            "meta.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
+            **(extra_files or {}),
+        }
         if trainer_state is not None:
             current = tmp / "trainer.pt"
             with open(current, "wb") as f:
@@ -268,13 +278,17 @@ def resolve_parents(path: Path, meta: dict[str, Any], verify: bool = True) -> li
         p = (path.parent / e["path"]).resolve()
         weights = _weights_of(p)
         if verify and e.get("sha256") and weights.is_file() and sha256_of(weights) != e["sha256"]:
-            raise CheckpointError(f"{path / 'meta.json'}: parent {p} has different weights than when this checkpoint was "
-                                  "written (sha256 mismatch); it was retrained or replaced")
+            raise CheckpointError(
+                f"{path / 'meta.json'}: parent {p} has different weights than when this checkpoint was "
+                "written (sha256 mismatch); it was retrained or replaced"
+            )
         out.append(p)
     return out
 
 
-def load_checkpoint(path: Path | str, stage: str | tuple[str, ...] | None = None, verify_parents: bool = True) -> Checkpoint:
+def load_checkpoint(
+    path: Path | str, stage: str | tuple[str, ...] | None = None, verify_parents: bool = True
+) -> Checkpoint:
     """Load a checkpoint folder; ``stage`` checks that it was written by the expected stage.
 
     Raises :class:`CheckpointError` with the folder and the missing or bad file named. The
@@ -316,12 +330,14 @@ def find_checkpoint(path: Path | str) -> Path:
     for cand in (path, path / "checkpoint"):
         if (cand / "model.safetensors").is_file():
             raise CheckpointError(f"{cand / 'meta.json'}: missing (incomplete checkpoint)")
-    raise CheckpointError(f"{path}: neither a checkpoint folder (meta.json, model.safetensors) nor a run folder "
-                          "with checkpoint/ inside")
+    raise CheckpointError(
+        f"{path}: neither a checkpoint folder (meta.json, model.safetensors) nor a run folder with checkpoint/ inside"
+    )
 
 
-def locate_recorded(recorded: str | Path | None, field: str, where: Path, run_root: Path,
-                    prefer: Sequence[Path] = ()) -> Path:
+def locate_recorded(
+    recorded: str | Path | None, field: str, where: Path, run_root: Path, prefer: Sequence[Path] = ()
+) -> Path:
     """A path a checkpoint recorded (a config or meta ``field`` of the file ``where``), found again
     after its run folder was moved or copied: the first that exists of ``prefer`` (e.g. the
     sha-checked relative parents of ``meta.json``), the recorded path itself, then its last one,
@@ -338,4 +354,6 @@ def locate_recorded(recorded: str | Path | None, field: str, where: Path, run_ro
         if p.exists():
             return p.resolve()
     listed = ", ".join(dict.fromkeys(str(p) for p in tried)) or "nothing"
-    raise CheckpointError(f"{where}: field {field!r} is {str(recorded) if recorded else recorded!r}; none of these exists: {listed}")
+    raise CheckpointError(
+        f"{where}: field {field!r} is {str(recorded) if recorded else recorded!r}; none of these exists: {listed}"
+    )

@@ -29,8 +29,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rl-report": ("coworld_rl.rl.report:main", "w/o vs w/ RL over RL seeds, with a paired episode-clustered bootstrap"),
     "baseline sb3": ("coworld_rl.baselines.sb3:main", "stable-baselines3 PPO/SAC baseline trained in PlanningEnv"),
     "quickstart": ("coworld_rl.quickstart:main", "the whole pipeline on a preset, ending in a PDMS table"),
-    "sweep": ("coworld_rl.workflows.sweep:main", "reward-ablation sweep: RL for every reward variant x seed, table + plot"),
-    "ablate": ("coworld_rl.workflows.ablate:main", "the paper's ablations (experts|planner|steps|seeds) with seeds and intervals"),
+    "sweep": (
+        "coworld_rl.workflows.sweep:main",
+        "reward-ablation sweep: RL for every reward variant x seed, table + plot",
+    ),
+    "ablate": (
+        "coworld_rl.workflows.ablate:main",
+        "the paper's ablations (experts|planner|steps|seeds) with seeds and intervals",
+    ),
     "plot": ("coworld_rl.plots.run:main", "regenerate a run folder's PNGs (curves, bird's-eye views, bars, strips)"),
 }
 
@@ -38,8 +44,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _usage() -> str:
     width = max(len(k) for k in COMMANDS)
     rows = "\n".join(f"  {name:<{width}}  {doc}" for name, (_, doc) in COMMANDS.items())
-    return f"usage: coworld-rl COMMAND [--preset tiny|full] [--tensorboard] [options]\n\ncommands:\n{rows}\n\n" \
-           "`coworld-rl COMMAND --help` lists a command's options; --tensorboard also logs to RUN/<stage>/tensorboard."
+    return (
+        f"usage: coworld-rl COMMAND [--preset tiny|full] [--tensorboard] [options]\n\ncommands:\n{rows}\n\n"
+        "`coworld-rl COMMAND --help` lists a command's options; --tensorboard also logs to RUN/<stage>/tensorboard."
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,7 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
         if e.name and module_name.startswith(e.name):
-            print(f"coworld-rl: command {name!r} is not available in this version ({module_name} missing)", file=sys.stderr)
+            print(
+                f"coworld-rl: command {name!r} is not available in this version ({module_name} missing)",
+                file=sys.stderr,
+            )
             return 2
         raise
     if debug:

@@ -10,15 +10,21 @@ from __future__ import annotations
 
 import random
 import sys
-from typing import Callable, Sequence, TypeVar
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import numpy as np
 
 C = TypeVar("C")
 
 
-def cli(presets: dict[str, Callable[[], C]], argv: Sequence[str] | None = None, prog: str | None = None,
-        description: str | None = None, default_preset: str = "tiny") -> C:
+def cli(
+    presets: dict[str, Callable[[], C]],
+    argv: Sequence[str] | None = None,
+    prog: str | None = None,
+    description: str | None = None,
+    default_preset: str = "tiny",
+) -> C:
     """Parse ``--preset NAME`` plus field overrides into a config dataclass.
 
     The preset builds the defaults; ``tyro`` parses the remaining flags against them, so
@@ -31,7 +37,7 @@ def cli(presets: dict[str, Callable[[], C]], argv: Sequence[str] | None = None, 
     for i, a in enumerate(args):
         if a == "--preset" and i + 1 < len(args):
             name = args[i + 1]
-            del args[i:i + 2]
+            del args[i : i + 2]
             break
         if a.startswith("--preset="):
             name = a.split("=", 1)[1]

@@ -29,9 +29,10 @@ import re
 import shutil
 import warnings
 import zipfile
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -206,7 +207,9 @@ def read_shard(path: Path, expected_sha256: str | None = None) -> list[Scene]:
         raise SceneValidationError(f"{path}: sha256 does not match the manifest (truncated or corrupted shard)")
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in (*Scene.ARRAY_FIELDS, "n_agents", "n_lanes", "n_points", "scalars") if k not in z.files]
+            missing = [
+                k for k in (*Scene.ARRAY_FIELDS, "n_agents", "n_lanes", "n_points", "scalars") if k not in z.files
+            ]
             if missing:
                 raise SceneValidationError(f"{path}: shard lacks field(s) {missing}")
             arrays = {k: z[k] for k in z.files}
@@ -325,26 +328,34 @@ def load_scenes(
     return scenes
 
 
-def _check_complete(data_dir: Path, manifest: dict[str, Any], split: str, listed: int, keep: set[str] | None,
-                    scenes: list[Scene]) -> None:
+def _check_complete(
+    data_dir: Path, manifest: dict[str, Any], split: str, listed: int, keep: set[str] | None, scenes: list[Scene]
+) -> None:
     """A data set smaller than its manifest says is an error (a dropped or shrunk shard), never a
     silently smaller evaluation."""
     where = data_dir / MANIFEST
     counted = manifest.get("counts", {}).get(split)
     if counted is not None and listed != counted:
-        raise SceneValidationError(f"{where}: field 'counts' says {counted} {split} scenes, its shards hold {listed} "
-                                   "(a shard was dropped or shrunk); re-run `coworld-rl collect` on this directory")
+        raise SceneValidationError(
+            f"{where}: field 'counts' says {counted} {split} scenes, its shards hold {listed} "
+            "(a shard was dropped or shrunk); re-run `coworld-rl collect` on this directory"
+        )
     if keep is not None and len(scenes) != len(keep):
-        raise SceneValidationError(f"{where}: {len(keep) - len(scenes)} of {len(keep)} challenging {split} scenes listed in "
-                                   "'challenging' are in no shard; re-run `coworld-rl collect` on this directory")
+        raise SceneValidationError(
+            f"{where}: {len(keep) - len(scenes)} of {len(keep)} challenging {split} scenes listed in "
+            "'challenging' are in no shard; re-run `coworld-rl collect` on this directory"
+        )
     pending = manifest.get("pending")  # manifests before it have only 'complete'
     if split in (pending or []) and listed == 0:
-        raise SceneValidationError(f"{where}: split {split!r} is not collected yet (field 'pending'); run "
-                                   f"`coworld-rl collect --splits {split}` on this directory")
+        raise SceneValidationError(
+            f"{where}: split {split!r} is not collected yet (field 'pending'); run "
+            f"`coworld-rl collect --splits {split}` on this directory"
+        )
     short = split in pending if pending is not None else manifest.get("complete") is False
     if short:
-        warnings.warn(f"{where}: {split} is short of its target (collect stopped before it): {len(scenes)} scenes",
-                      stacklevel=3)
+        warnings.warn(
+            f"{where}: {split} is short of its target (collect stopped before it): {len(scenes)} scenes", stacklevel=3
+        )
 
 
 # ----------------------------------------------------------------------------------- batching
@@ -380,7 +391,7 @@ class SceneBatch:
         """(B, 3, h, w) uint8: current frames."""
         return self.tensors["history_frames"][:, -1]
 
-    def to(self, device) -> "SceneBatch":
+    def to(self, device) -> SceneBatch:
         return SceneBatch(self.scenes, {k: v.to(device) for k, v in self.tensors.items()})
 
 
@@ -406,14 +417,20 @@ def collate(scenes: Sequence[Scene] | Sequence[Observation], frames: bool = True
     return SceneBatch(list(scenes), tensors)
 
 
-def iterate_batches(scenes: Sequence[Scene], batch_size: int, shuffle: bool = False, seed: int = 0,
-                    drop_last: bool = False, frames: bool = True) -> Iterable[SceneBatch]:
+def iterate_batches(
+    scenes: Sequence[Scene],
+    batch_size: int,
+    shuffle: bool = False,
+    seed: int = 0,
+    drop_last: bool = False,
+    frames: bool = True,
+) -> Iterable[SceneBatch]:
     """Yield :class:`SceneBatch` es over ``scenes`` (optionally shuffled with a seeded generator)."""
     order = np.arange(len(scenes))
     if shuffle:
         np.random.default_rng(seed).shuffle(order)
     for start in range(0, len(order), batch_size):
-        idx = order[start:start + batch_size]
+        idx = order[start : start + batch_size]
         if drop_last and len(idx) < batch_size:
             break
         yield collate([scenes[i] for i in idx], frames=frames)

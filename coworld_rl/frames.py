@@ -11,7 +11,9 @@ All functions accept numpy arrays or torch tensors with any leading batch dims.
 from __future__ import annotations
 
 import math
+
 import numpy as np
+
 
 def wrap_angle(a):
     """Wrap angles to [-pi, pi)."""

@@ -106,8 +106,14 @@ def _argv(cfg: QuickstartConfig, step: str) -> tuple[str, list[str]]:
         "vae": ("coworld_rl.pretrain.vae:main", common),
         "stage1": ("coworld_rl.pretrain.stage1:main", common + ["--vae", f"{o}/vae"]),
         "teachers": ("coworld_rl.pretrain.teachers:main", common),
-        "stage2": ("coworld_rl.pretrain.stage2:main", common + ["--teachers", f"{o}/teachers", "--stage1", f"{o}/stage1"]),
-        "stage3": ("coworld_rl.pretrain.stage3:main", common + ["--stage2", f"{o}/stage2", "--teachers", f"{o}/teachers"]),
+        "stage2": (
+            "coworld_rl.pretrain.stage2:main",
+            common + ["--teachers", f"{o}/teachers", "--stage1", f"{o}/stage1"],
+        ),
+        "stage3": (
+            "coworld_rl.pretrain.stage3:main",
+            common + ["--stage2", f"{o}/stage2", "--teachers", f"{o}/teachers"],
+        ),
         "rl": ("coworld_rl.rl.train:main", common + ["--stage3", f"{o}/stage3"]),
     }
     target, argv = table[step]
@@ -125,9 +131,24 @@ def _call(target: str, argv: list[str]) -> None:
 
 def _eval(cfg: QuickstartConfig, folder: str, planner: str) -> None:
     spec = str(cfg.out / planner[1:]) if planner.startswith("@") else planner
-    _call("coworld_rl.eval.evaluate:main", ["--preset", cfg.preset, "--planner", spec, "--data", str(cfg.data),
-                                            "--split", "test", "--out", str(cfg.out / "eval" / folder),
-                                            "--device", cfg.device] + cfg.extra.get("eval", []))
+    _call(
+        "coworld_rl.eval.evaluate:main",
+        [
+            "--preset",
+            cfg.preset,
+            "--planner",
+            spec,
+            "--data",
+            str(cfg.data),
+            "--split",
+            "test",
+            "--out",
+            str(cfg.out / "eval" / folder),
+            "--device",
+            cfg.device,
+        ]
+        + cfg.extra.get("eval", []),
+    )
 
 
 def results_table(out: Path) -> tuple[str, dict]:
@@ -146,17 +167,29 @@ def results_table(out: Path) -> tuple[str, dict]:
             metrics.update(json.loads(extras.read_text())["overall"])
         name = row_name(name, bool(summary.get("privileged")))
         rows.append((name, metrics))
-        found[name] = {"count": summary["count"], "episodes": summary.get("episodes"),
-                       "pdms_ci95": summary.get("pdms_ci95"), **metrics}
+        found[name] = {
+            "count": summary["count"],
+            "episodes": summary.get("episodes"),
+            "pdms_ci95": summary.get("pdms_ci95"),
+            **metrics,
+        }
     n = next(iter(found.values()))["count"] if found else 0
     episodes = next(iter(found.values())).get("episodes") if found else None
-    ci = "\n".join(f"- {name}: PDMS 95% interval [{100 * r['pdms_ci95'][0]:.1f}, {100 * r['pdms_ci95'][1]:.1f}]"
-                   for name, r in found.items() if r.get("pdms_ci95"))
+    ci = "\n".join(
+        f"- {name}: PDMS 95% interval [{100 * r['pdms_ci95'][0]:.1f}, {100 * r['pdms_ci95'][1]:.1f}]"
+        for name, r in found.items()
+        if r.get("pdms_ci95")
+    )
     where = f"{n} scenes" + (f" from {episodes} episodes" if episodes else "")
-    text = (f"Tiny-preset results on the challenging test split ({where}), values x100.\n\n"
-            "## Table 1 layout (NAVSIM v1, PDMS)\n\n" + table1(rows)
-            + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n" + table2(rows)
-            + f"\n\n{PRIVILEGED_NOTE}\n" + (f"\nEpisode-clustered bootstrap intervals:\n\n{ci}\n" if ci else ""))
+    text = (
+        f"Tiny-preset results on the challenging test split ({where}), values x100.\n\n"
+        "## Table 1 layout (NAVSIM v1, PDMS)\n\n"
+        + table1(rows)
+        + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n"
+        + table2(rows)
+        + f"\n\n{PRIVILEGED_NOTE}\n"
+        + (f"\nEpisode-clustered bootstrap intervals:\n\n{ci}\n" if ci else "")
+    )
     return text, found
 
 
@@ -189,13 +222,19 @@ def _step(cfg: QuickstartConfig, step: str) -> None:
             _eval(cfg, folder, planner)
     elif step == "eval":
         for _, folder, planner in ROWS[3:]:
-            if (cfg.out / planner[1:] / "checkpoint" / "meta.json").is_file():  # a trained run (not a killed first step)
+            if (
+                cfg.out / planner[1:] / "checkpoint" / "meta.json"
+            ).is_file():  # a trained run (not a killed first step)
                 _eval(cfg, folder, planner)
     elif step == "plots":
         _plots(cfg)
     elif step in ("collect-first", "collect-test"):  # the test split in one process: the second lane has one core
         target, argv = _argv(cfg, "collect")
-        _call(target, argv + (["--splits", "train", "val"] if step == "collect-first" else ["--splits", "test", "--workers", "0"]))
+        _call(
+            target,
+            argv
+            + (["--splits", "train", "val"] if step == "collect-first" else ["--splits", "test", "--workers", "0"]),
+        )
     elif step in ("text", "stage1-train", "stage1-metrics"):
         func = {"text": "warm_text", "stage1-train": "train_main", "stage1-metrics": "metrics_main"}[step]
         _call(f"coworld_rl.pretrain.stage1:{func}", _argv(cfg, "stage1")[1])
@@ -259,8 +298,12 @@ def run(cfg: QuickstartConfig) -> dict:
 
                     cfg.out.mkdir(parents=True, exist_ok=True)
                     log = cfg.out / "quickstart-lane2.log"
-                    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                               initializer=_lane2_init, initargs=(str(log),))
+                    pool = ProcessPoolExecutor(
+                        1,
+                        mp_context=multiprocessing.get_context("spawn"),
+                        initializer=_lane2_init,
+                        initargs=(str(log),),
+                    )
                     print(f"\nquickstart: a second process runs {', '.join(sorted(tasks))} (log: {log})", flush=True)
                 futures[task] = pool.submit(_timed, cfg, task)
 
@@ -271,9 +314,13 @@ def run(cfg: QuickstartConfig) -> dict:
             if step in ("stage3", "rl", "eval", "plots"):
                 wait(*tasks)
             if step in cfg.steps and step not in tasks:
-                run_as = {"stage1": "stage1-train" if "stage1-metrics" in tasks else "stage1",
-                          "collect": "collect-first" if "collect-test" in tasks else "collect"}.get(step, step)
-                torch.set_num_threads(threads)  # as on its own command line: teachers' and stage2's one thread stays theirs
+                run_as = {
+                    "stage1": "stage1-train" if "stage1-metrics" in tasks else "stage1",
+                    "collect": "collect-first" if "collect-test" in tasks else "collect",
+                }.get(step, step)
+                torch.set_num_threads(
+                    threads
+                )  # as on its own command line: teachers' and stage2's one thread stays theirs
                 timings[step], loads[step] = _timed(cfg, run_as)
             start(after=step)
         wait(*tasks)
@@ -282,13 +329,19 @@ def run(cfg: QuickstartConfig) -> dict:
             pool.shutdown(wait=True, cancel_futures=True)
     wall = round(time.time() - t_start, 1)
     text, found = results_table(cfg.out)
-    text += ("\nStep times (s): " + ", ".join(f"{k} {v}" for k, v in timings.items())
-             + f" (wall {wall:.0f}" + (f"; {', '.join(sorted(tasks))} in a second process" if tasks else "")
-             + "; load average after each step in results.json)\n")
+    text += (
+        "\nStep times (s): "
+        + ", ".join(f"{k} {v}" for k, v in timings.items())
+        + f" (wall {wall:.0f}"
+        + (f"; {', '.join(sorted(tasks))} in a second process" if tasks else "")
+        + "; load average after each step in results.json)\n"
+    )
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(cfg.out / "results.md", text.encode())
-    atomic_write_json(cfg.out / "results.json", {"rows": found, "step_seconds": timings, "wall_seconds": wall,
-                                                 "lanes": cfg.lanes, "load_average": loads})
+    atomic_write_json(
+        cfg.out / "results.json",
+        {"rows": found, "step_seconds": timings, "wall_seconds": wall, "lanes": cfg.lanes, "load_average": loads},
+    )
     print("\n" + text)
     return found
 

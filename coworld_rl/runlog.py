@@ -51,7 +51,11 @@ class MetricsLogger:
         self._t0 = time.time()
 
     def log(self, step: int, **metrics: Any) -> dict[str, Any]:
-        row = {"step": int(step), "time": round(time.time() - self._t0, 3), **{k: _clean(v) for k, v in metrics.items()}}
+        row = {
+            "step": int(step),
+            "time": round(time.time() - self._t0, 3),
+            **{k: _clean(v) for k, v in metrics.items()},
+        }
         self._file.write(json.dumps(row) + "\n")
         self._file.flush()
         if self._tb is not None:
@@ -65,7 +69,7 @@ class MetricsLogger:
         if self._tb is not None:
             self._tb.close()
 
-    def __enter__(self) -> "MetricsLogger":
+    def __enter__(self) -> MetricsLogger:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -100,8 +104,10 @@ def read_metrics(path: Path | str) -> list[dict[str, Any]]:
             rows.append(json.loads(ln))
         except json.JSONDecodeError as e:
             if i == len(lines) - 1:
-                warnings.warn(f"{path}: dropped a torn last line ({len(ln)} characters; the run was interrupted mid-write)",
-                              stacklevel=2)
+                warnings.warn(
+                    f"{path}: dropped a torn last line ({len(ln)} characters; the run was interrupted mid-write)",
+                    stacklevel=2,
+                )
                 break
             raise ValueError(f"{path}: line {i + 1} is not valid JSON: {e}") from None
     return rows

@@ -15,8 +15,9 @@ from coworld_rl.types import DT_PLAN, DT_SIM, H_HIST, S_STATES, T_PLAN, Command,
 LANE_WIDTH = 4.0
 
 
-def _render(ego_x: float, ego_y: float, agents_xy: np.ndarray, lanes_y: np.ndarray, size: int,
-            metres: float = 64.0) -> np.ndarray:
+def _render(
+    ego_x: float, ego_y: float, agents_xy: np.ndarray, lanes_y: np.ndarray, size: int, metres: float = 64.0
+) -> np.ndarray:
     """(3, size, size) uint8 top-down view centred on the ego (x up the image)."""
     img = np.full((3, size, size), 40, np.uint8)
     scale = size / metres
@@ -27,7 +28,7 @@ def _render(ego_x: float, ego_y: float, agents_xy: np.ndarray, lanes_y: np.ndarr
     for y in lanes_y:
         _, c0 = to_px(ego_x, y - LANE_WIDTH / 2)
         _, c1 = to_px(ego_x, y + LANE_WIDTH / 2)
-        img[:, :, max(c0, 0):max(min(c1, size), 0)] = 100
+        img[:, :, max(c0, 0) : max(min(c1, size), 0)] = 100
     for (x, y), colour in [((ego_x, ego_y), (60, 200, 60))] + [((ax, ay), (200, 200, 60)) for ax, ay in agents_xy]:
         r, c = to_px(x, y)
         r0, r1 = max(r - int(2.5 * scale), 0), min(r + int(2.5 * scale) + 1, size)
@@ -124,12 +125,14 @@ def synthetic_scenes(n: int, seed: int = 0, **kwargs) -> list[Scene]:
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
-        out.append(synthetic_scene(
-            seed=seed * 100_003 + i,
-            speed=float(rng.uniform(8, 30)),
-            ego_lane=int(rng.integers(0, 3)),
-            n_agents=int(rng.integers(1, 6)),
-            lane_change=int(rng.integers(-1, 2)),
-            **kwargs,
-        ))
+        out.append(
+            synthetic_scene(
+                seed=seed * 100_003 + i,
+                speed=float(rng.uniform(8, 30)),
+                ego_lane=int(rng.integers(0, 3)),
+                n_agents=int(rng.integers(1, 6)),
+                lane_change=int(rng.integers(-1, 2)),
+                **kwargs,
+            )
+        )
     return out

@@ -32,7 +32,6 @@ Each rank offsets the torch seed (and every tracked generator) by its rank, and 
 state is gathered into ``trainer.pt``, so a resumed DDP run draws the same noise.
 """
 
-
 from __future__ import annotations
 
 import json
@@ -41,21 +40,42 @@ import os
 import random
 import time
 import warnings
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from coworld_rl.checkpoint import (CheckpointError, checkpoint_dir, clean_stale_tmp, fault_point, load_checkpoint, recover_checkpoint,
-                                   save_checkpoint, to_jsonable)
+from coworld_rl.checkpoint import (
+    CheckpointError,
+    checkpoint_dir,
+    clean_stale_tmp,
+    fault_point,
+    load_checkpoint,
+    recover_checkpoint,
+    save_checkpoint,
+    to_jsonable,
+)
 from coworld_rl.data import atomic_write_json
 from coworld_rl.runlog import MetricsLogger
 
-RESUME_SAFE = frozenset({"steps", "log_every", "ckpt_every", "eval_every", "threads", "device", "out", "progress",
-                         "resume_override", "max_nonfinite"})
+RESUME_SAFE = frozenset(
+    {
+        "steps",
+        "log_every",
+        "ckpt_every",
+        "eval_every",
+        "threads",
+        "device",
+        "out",
+        "progress",
+        "resume_override",
+        "max_nonfinite",
+    }
+)
 """Config fields (last dotted part) that may change when a run is resumed."""
 
 
@@ -117,7 +137,6 @@ class OptimConfig:
         return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
-
 # ------------------------------------------------------------------------------ config changes
 def _flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
     if isinstance(obj, dict):
@@ -145,8 +164,9 @@ def check_resume_config(ckpt_dir: Path, config: Any, may_differ: Iterable[str], 
     changes = {k: v for k, v in config_changes(saved, config).items() if k not in may_differ}
     if changes:
         shown = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in list(changes.items())[:6])
-        raise SystemExit(f"{job}: {ckpt_dir} was written with a different config ({shown}); "
-                         "use another --out or the same settings")
+        raise SystemExit(
+            f"{job}: {ckpt_dir} was written with a different config ({shown}); use another --out or the same settings"
+        )
 
 
 def refused_changes(changes: dict[str, Any], override: Iterable[str] = ()) -> list[str]:
@@ -189,10 +209,17 @@ def rng_state(generators: dict[str, torch.Generator]) -> dict[str, Any]:
     return {
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "python": {"version": py[0], "state": torch.tensor(py[1], dtype=torch.int64),
-                   "gauss": py[2] if py[2] is not None else float("nan")},
-        "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos), "has_gauss": int(has_gauss),
-                  "gauss": float(gauss)},
+        "python": {
+            "version": py[0],
+            "state": torch.tensor(py[1], dtype=torch.int64),
+            "gauss": py[2] if py[2] is not None else float("nan"),
+        },
+        "numpy": {
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "gauss": float(gauss),
+        },
         "generators": {k: g.get_state() for k, g in generators.items()},
     }
 
@@ -203,9 +230,13 @@ def set_rng_state(state: dict[str, Any], generators: dict[str, torch.Generator],
         torch.cuda.set_rng_state_all(state["cuda"])
     py = state["python"]
     gauss = float(py["gauss"])
-    random.setstate((int(py["version"]), tuple(int(x) for x in py["state"].tolist()), None if gauss != gauss else gauss))
+    random.setstate(
+        (int(py["version"]), tuple(int(x) for x in py["state"].tolist()), None if gauss != gauss else gauss)
+    )
     n = state["numpy"]
-    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]), float(n["gauss"])))
+    np.random.set_state(
+        ("MT19937", n["keys"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]), float(n["gauss"]))
+    )
     saved = state.get("generators", {})
     if set(saved) != set(generators):
         raise ConfigMismatch(f"{where}: trainer.pt holds generators {sorted(saved)}, this job has {sorted(generators)}")
@@ -371,11 +402,15 @@ class Trainer:
         refused = refused_changes(changes, self.cfg.resume_override)
         if refused:
             shown = ", ".join(f"{k} {changes[k][0]!r} -> {changes[k][1]!r}" for k in refused[:6])
-            raise ConfigMismatch(f"{self.ckpt_dir}: cannot resume with a different config ({shown}); use the same "
-                                 f"arguments, a new --out, or --optim.resume-override {' '.join(refused)}")
+            raise ConfigMismatch(
+                f"{self.ckpt_dir}: cannot resume with a different config ({shown}); use the same "
+                f"arguments, a new --out, or --optim.resume-override {' '.join(refused)}"
+            )
         missing, unexpected = self.module.load_state_dict(ckpt.state_dict, strict=False)
         if unexpected or [k for k in missing if k in dict(self.module.named_parameters())]:
-            raise CheckpointError(f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
+            raise CheckpointError(
+                f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})"
+            )
         state = ckpt.trainer_state() or {}
         if "optim" in state:
             self.optim.load_state_dict(state["optim"])
@@ -406,15 +441,31 @@ class Trainer:
             rng_ranks = [None] * self.world_size
             dist.all_gather_object(rng_ranks, rng_state(self.generators))
         if self.rank == 0:
-            state = {"rng_ranks": rng_ranks, "optim": self.optim.state_dict(), "step": torch.tensor(self.step), "epoch": torch.tensor(self.epoch),
-                     "batch_in_epoch": torch.tensor(self.batch_in_epoch), "rng": rng_state(self.generators),
-                     "window": {k: torch.tensor(v, dtype=torch.float64) for k, v in self.window.items()},
-                     "final_eval_done": torch.tensor(int(self.final_eval_done))}
+            state = {
+                "rng_ranks": rng_ranks,
+                "optim": self.optim.state_dict(),
+                "step": torch.tensor(self.step),
+                "epoch": torch.tensor(self.epoch),
+                "batch_in_epoch": torch.tensor(self.batch_in_epoch),
+                "rng": rng_state(self.generators),
+                "window": {k: torch.tensor(v, dtype=torch.float64) for k, v in self.window.items()},
+                "final_eval_done": torch.tensor(int(self.final_eval_done)),
+            }
             path = save_checkpoint(
-                self.ckpt_dir, state_dict=self.state_dict_fn(), config=self.config, stage=self.stage, step=self.step,
-                metrics=self.last_metrics, parent=self.parent, trainer_state=state, extra_files=self.extra_files(),
-                meta_extra={"resume_changes": self.resume_changes, "world_size": self.world_size,
-                            "final_eval_pending": bool(getattr(self, "_eval_pending", False) and not self.final_eval_done)},
+                self.ckpt_dir,
+                state_dict=self.state_dict_fn(),
+                config=self.config,
+                stage=self.stage,
+                step=self.step,
+                metrics=self.last_metrics,
+                parent=self.parent,
+                trainer_state=state,
+                extra_files=self.extra_files(),
+                meta_extra={
+                    "resume_changes": self.resume_changes,
+                    "world_size": self.world_size,
+                    "final_eval_pending": bool(getattr(self, "_eval_pending", False) and not self.final_eval_done),
+                },
             )
         self._barrier()
         fault_point("after-checkpoint", self.stage)
@@ -453,8 +504,14 @@ class Trainer:
         if self._ddp is not None:
             self._ddp.module.fn = loss_fn
         forward = self._ddp if self._ddp is not None else loss_fn
-        bar = tqdm(total=cfg.steps, initial=self.step, desc=desc or self.stage, dynamic_ncols=True, leave=False,
-                   disable=self.rank != 0)
+        bar = tqdm(
+            total=cfg.steps,
+            initial=self.step,
+            desc=desc or self.stage,
+            dynamic_ncols=True,
+            leave=False,
+            disable=self.rank != 0,
+        )
         bad_in_a_row = 0
         t0 = time.time()
         while self.step < cfg.steps:
@@ -470,7 +527,9 @@ class Trainer:
                 loss = sum_losses(out)
                 self.optim.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.module.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
+                grad_norm = torch.nn.utils.clip_grad_norm_(
+                    self.module.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf
+                )
                 scalars = self._mean_over_ranks({**_scalars(out), "loss": loss.detach().float()})
                 if not (math.isfinite(scalars["loss"]) and math.isfinite(float(grad_norm))):
                     bad_in_a_row += 1
@@ -499,7 +558,9 @@ class Trainer:
                     break
             else:
                 if n_batches == 0:
-                    raise ValueError(f"{self.stage}: epoch {self.epoch} yielded no batches (too few scenes for the batch size?)")
+                    raise ValueError(
+                        f"{self.stage}: epoch {self.epoch} yielded no batches (too few scenes for the batch size?)"
+                    )
                 self.epoch += 1
                 self.batch_in_epoch = 0
                 continue
@@ -523,15 +584,27 @@ class Trainer:
         self.optim.zero_grad(set_to_none=True)
         where = f"step {self.step + 1} (epoch {self.epoch}, batch {batch_index})"
         what = {k: v for k, v in scalars.items() if not math.isfinite(v)} or {"grad_norm": grad_norm}
-        warnings.warn(f"{self.stage}: non-finite {what} at {where}; step skipped ({bad_in_a_row} in a row)", stacklevel=3)
-        self.logger.log(self.step + 1, skipped_nonfinite=1, nonfinite_in_a_row=bad_in_a_row, grad_norm=grad_norm,
-                        **{k: v for k, v in scalars.items()})
+        warnings.warn(
+            f"{self.stage}: non-finite {what} at {where}; step skipped ({bad_in_a_row} in a row)", stacklevel=3
+        )
+        self.logger.log(
+            self.step + 1,
+            skipped_nonfinite=1,
+            nonfinite_in_a_row=bad_in_a_row,
+            grad_norm=grad_norm,
+            **{k: v for k, v in scalars.items()},
+        )
         if bad_in_a_row >= self.cfg.max_nonfinite:
             self.logger.close()
-            kept = (f"the last good checkpoint is {self.ckpt_dir} (step {json.loads((self.ckpt_dir / 'meta.json').read_text())['step']})"
-                    if (self.ckpt_dir / "meta.json").is_file() else "no checkpoint was written yet")
-            raise TrainingDiverged(f"{self.stage}: {bad_in_a_row} non-finite losses or gradients in a row, last at {where} "
-                                   f"({what}); stopped, {kept}. Lower --optim.lr or check the data")
+            kept = (
+                f"the last good checkpoint is {self.ckpt_dir} (step {json.loads((self.ckpt_dir / 'meta.json').read_text())['step']})"
+                if (self.ckpt_dir / "meta.json").is_file()
+                else "no checkpoint was written yet"
+            )
+            raise TrainingDiverged(
+                f"{self.stage}: {bad_in_a_row} non-finite losses or gradients in a row, last at {where} "
+                f"({what}); stopped, {kept}. Lower --optim.lr or check the data"
+            )
 
     def _evaluate(self, eval_fn: Callable[[], dict[str, float]]) -> None:
         self.module.eval()

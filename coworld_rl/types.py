@@ -227,15 +227,28 @@ class Scene:
         if unknown:
             raise SceneValidationError(f"{where}: field 'events' has unknown tags {sorted(unknown)}")
 
-    def observation(self) -> "Observation":
+    def observation(self) -> Observation:
         """What a planner may see of this scene (:class:`Observation`: nothing after t0)."""
         return Observation.from_scene(self)
 
     # --- (de)serialisation helpers, used by coworld_rl.data ---------------------------------------
     ARRAY_FIELDS: ClassVar[tuple[str, ...]] = tuple(SPECS)
     SCALAR_FIELDS: ClassVar[tuple[str, ...]] = (
-        "scene_id", "split", "scenario", "variant", "seed", "episode", "time", "yaw_rate", "steering",
-        "command", "events", "expert_crashed", "reference_progress", "cv_pdms", "expert_pdms",
+        "scene_id",
+        "split",
+        "scenario",
+        "variant",
+        "seed",
+        "episode",
+        "time",
+        "yaw_rate",
+        "steering",
+        "command",
+        "events",
+        "expert_crashed",
+        "reference_progress",
+        "cv_pdms",
+        "expert_pdms",
     )
 
     def scalars(self) -> dict[str, Any]:
@@ -244,7 +257,7 @@ class Scene:
         out["events"] = list(self.events)
         return out
 
-    def replace(self, **changes: Any) -> "Scene":
+    def replace(self, **changes: Any) -> Scene:
         return dataclasses.replace(self, **changes)
 
 
@@ -279,13 +292,17 @@ def _check_fields(obj: Any, where: str) -> None:
         if spec.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
             raise SceneValidationError(f"{where}: field {name!r} holds NaN or inf")
         if name in _RANGE_CHECKED and value.size and np.abs(value).max() > MAX_ABS_EGO:
-            raise SceneValidationError(f"{where}: field {name!r} holds {np.abs(value).max():.3g}, beyond the ego-frame "
-                                       f"range ±{MAX_ABS_EGO:g} (m, m/s, m/s^2): corrupted data")
+            raise SceneValidationError(
+                f"{where}: field {name!r} holds {np.abs(value).max():.3g}, beyond the ego-frame "
+                f"range ±{MAX_ABS_EGO:g} (m, m/s, m/s^2): corrupted data"
+            )
     for name in ("yaw_rate", "steering", "time"):
         if not np.isfinite(getattr(obj, name)):
             raise SceneValidationError(f"{where}: field {name!r} is not finite: {getattr(obj, name)!r}")
     if obj.scenario not in SCENARIO_FAMILIES:
-        raise SceneValidationError(f"{where}: field 'scenario' is {obj.scenario!r}, expected one of {SCENARIO_FAMILIES}")
+        raise SceneValidationError(
+            f"{where}: field 'scenario' is {obj.scenario!r}, expected one of {SCENARIO_FAMILIES}"
+        )
     if int(obj.command) not in {c.value for c in Command}:
         raise SceneValidationError(f"{where}: field 'command' is {obj.command!r}, expected 0..3")
     if np.abs(obj.history[-1]).max() > 1e-3:
@@ -357,8 +374,11 @@ class Observation:
     """(H, 3, h, w) uint8: top-down frames at -1.5 ... 0 s; the last is :attr:`image`."""
 
     SPECS: ClassVar[dict[str, FieldSpec]] = {
-        **{k: v for k, v in Scene.SPECS.items() if k not in ("future", "future_frames", "agents", "agents_valid",
-                                                              "agents_velocity")},
+        **{
+            k: v
+            for k, v in Scene.SPECS.items()
+            if k not in ("future", "future_frames", "agents", "agents_valid", "agents_velocity")
+        },
         "agents": FieldSpec((1, "N", 5), "f"),
         "agents_valid": FieldSpec((1, "N"), "b"),
         "agents_velocity": FieldSpec((1, "N", 2), "f"),
@@ -370,23 +390,33 @@ class Observation:
         _check_fields(self, f"observation {self.scene_id!r}")
 
     @classmethod
-    def from_scene(cls, scene: Scene) -> "Observation":
+    def from_scene(cls, scene: Scene) -> Observation:
         """The t0 part of ``scene`` (read-only views, no copies of the frames).
 
         The Scene's agents are the objects that come within range at any state, ordered by their
         closest approach: both set and order would tell a planner the future. The Observation keeps
         those present within :data:`AGENT_RANGE` at t0, ordered by their distance at t0, as
         :class:`~coworld_rl.envs.planning.PlanningEnv` observes them live."""
-        arrays = {name: _frozen_view(getattr(scene, name)) for name in cls.ARRAY_FIELDS
-                  if name not in ("agents", "agents_valid", "agents_velocity")}
+        arrays = {
+            name: _frozen_view(getattr(scene, name))
+            for name in cls.ARRAY_FIELDS
+            if name not in ("agents", "agents_valid", "agents_velocity")
+        }
         a0 = scene.agents[0]
         dist = np.hypot(a0[:, 0].astype(np.float64), a0[:, 1].astype(np.float64))
         seen = np.nonzero(scene.agents_valid[0] & (dist < AGENT_RANGE))[0]
         order = seen[np.argsort(dist[seen], kind="stable")]
         for name in ("agents", "agents_valid", "agents_velocity"):
             arrays[name] = _frozen_view(getattr(scene, name)[:1, order])
-        return cls(scene_id=scene.scene_id, scenario=scene.scenario, time=float(scene.time),
-                   yaw_rate=float(scene.yaw_rate), steering=float(scene.steering), command=int(scene.command), **arrays)
+        return cls(
+            scene_id=scene.scene_id,
+            scenario=scene.scenario,
+            time=float(scene.time),
+            yaw_rate=float(scene.yaw_rate),
+            steering=float(scene.steering),
+            command=int(scene.command),
+            **arrays,
+        )
 
     @property
     def image(self) -> np.ndarray:

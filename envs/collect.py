@@ -118,8 +118,10 @@ class CollectConfig:
         if self.backend not in ("pool", "ray"):
             raise ValueError(f"CollectConfig.backend must be 'pool' or 'ray', got {self.backend!r}")
         if min(self.scenes, self.val_scenes, self.test_scenes) < 0:
-            raise ValueError(f"CollectConfig.scenes/val_scenes/test_scenes must be >= 0, got "
-                             f"{self.scenes}, {self.val_scenes}, {self.test_scenes}")
+            raise ValueError(
+                f"CollectConfig.scenes/val_scenes/test_scenes must be >= 0, got "
+                f"{self.scenes}, {self.val_scenes}, {self.test_scenes}"
+            )
         if not self.splits or set(self.splits) - set(SPLITS):
             raise ValueError(f"CollectConfig.splits must be a non-empty subset of {SPLITS}, got {self.splits}")
         if self.heldout_scene_stride < 1:
@@ -133,15 +135,19 @@ class CollectConfig:
         order = sorted(starts.items(), key=lambda kv: kv[1])
         for (a, sa), (b, sb) in zip(order, order[1:]):
             if sb - sa < span:
-                raise ValueError(f"CollectConfig: {a} seeds from {sa} and {b} seeds from {sb} could overlap within "
-                                 f"max_shards * episodes_per_shard = {span}")
+                raise ValueError(
+                    f"CollectConfig: {a} seeds from {sa} and {b} seeds from {sb} could overlap within "
+                    f"max_shards * episodes_per_shard = {span}"
+                )
         bad = sorted(set(self.mix) - set(ALL_VARIANTS))
         if bad:
             raise ValueError(f"CollectConfig.mix: unknown variants {bad}; known: {list(ALL_VARIANTS)}")
         if not self.mix or any(w < 0 for w in self.mix.values()) or sum(self.mix.values()) <= 0:
             raise ValueError(f"CollectConfig.mix needs non-negative weights with a positive sum, got {self.mix}")
         if not (0 < self.cv_max <= 1 and 0 <= self.expert_min <= 1):
-            raise ValueError(f"CollectConfig: cv_max in (0, 1] and expert_min in [0, 1], got {self.cv_max}, {self.expert_min}")
+            raise ValueError(
+                f"CollectConfig: cv_max in (0, 1] and expert_min in [0, 1], got {self.cv_max}, {self.expert_min}"
+            )
 
     def seed_start(self, split: str) -> int:
         return {"train": self.train_seed_start, "val": self.val_seed_start, "test": self.test_seed_start}[split]
@@ -155,7 +161,17 @@ class CollectConfig:
     def fingerprint(self) -> dict[str, Any]:
         """The settings that determine shard contents (must match to resume into a directory)."""
         d = dataclasses.asdict(self)
-        for k in ("out", "workers", "backend", "scenes", "val_scenes", "test_scenes", "max_shards", "progress", "splits"):
+        for k in (
+            "out",
+            "workers",
+            "backend",
+            "scenes",
+            "val_scenes",
+            "test_scenes",
+            "max_shards",
+            "progress",
+            "splits",
+        ):
             d.pop(k)
         return json.loads(json.dumps(d, default=str))
 
@@ -168,10 +184,18 @@ def tiny() -> CollectConfig:
 
 def full() -> CollectConfig:
     """Paper-scale preset: larger frames, ~100k train / 12k test challenging scenes."""
-    return CollectConfig(out=Path("data/full"), workers=max(1, (os.cpu_count() or 2)), scenes=100_000, val_scenes=6_000,
-                         test_scenes=12_000, episodes_per_shard=100, max_shards=20_000, val_seed_start=50_000_000,
-                         test_seed_start=100_000_000,
-                         cut=CutConfig(render=RenderConfig(image_size=128, meters_per_pixel=0.5)))
+    return CollectConfig(
+        out=Path("data/full"),
+        workers=max(1, (os.cpu_count() or 2)),
+        scenes=100_000,
+        val_scenes=6_000,
+        test_scenes=12_000,
+        episodes_per_shard=100,
+        max_shards=20_000,
+        val_seed_start=50_000_000,
+        test_seed_start=100_000_000,
+        cut=CutConfig(render=RenderConfig(image_size=128, meters_per_pixel=0.5)),
+    )
 
 
 PRESETS = {"tiny": tiny, "full": full}
@@ -198,7 +222,6 @@ def shard_name(split: str, index: int) -> str:
 
 def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> dict[str, Any]:
     """Simulate, cut, filter and write one shard; returns its manifest entry (plus ``timing``)."""
-    import numpy as np
     import torch
 
     torch.set_num_threads(1)
@@ -214,7 +237,9 @@ def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> d
         t0 = time.perf_counter()
         log = run_episode(family, variant, seed, cfg.scenario)
         t1 = time.perf_counter()
-        got, rsec = cut_episode(log, cfg.cut, split, episode=seed - cfg.seed_start(split), stride=cfg.scene_stride(split))
+        got, rsec = cut_episode(
+            log, cfg.cut, split, episode=seed - cfg.seed_start(split), stride=cfg.scene_stride(split)
+        )
         t2 = time.perf_counter()
         t_sim += t1 - t0
         t_render += rsec
@@ -250,8 +275,14 @@ def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> d
         "challenging_ids": kept,
         "challenging_episodes": len({s.episode for s in scenes if s.scene_id in kept_set}),
         "challenging_by_variant": dict(Counter(f"{s.scenario}/{s.variant}" for s in scenes if s.scene_id in kept_set)),
-        "timing": {"simulate": t_sim, "render": t_render, "cut": t_cut, "filter": t_filter, "write": t_write,
-                   "total": time.perf_counter() - t_all},
+        "timing": {
+            "simulate": t_sim,
+            "render": t_render,
+            "cut": t_cut,
+            "filter": t_filter,
+            "write": t_write,
+            "total": time.perf_counter() - t_all,
+        },
     }
 
 
@@ -286,8 +317,10 @@ def _die_with_parent(parent_pid: int) -> None:
 def _pool_backend(cfg: CollectConfig):
     """``(submit(job) -> handle, wait(handles) -> [(handle, entry)])`` over a local spawn pool."""
     ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, initializer=_die_with_parent,
-                                initargs=(os.getpid(),)) as pool:
+    with cf.ProcessPoolExecutor(
+        max_workers=cfg.workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
+    ) as pool:
+
         def wait(futures):
             finished, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
             return [(f, f.result()) for f in finished]
@@ -311,6 +344,7 @@ def _ray_backend(cfg: CollectConfig):
             ray.init(num_cpus=cfg.workers, include_dashboard=False, log_to_driver=False)
     task = ray.remote(num_cpus=1, max_retries=2)(_make_shard_job)
     try:
+
         def wait(refs):
             ready, _ = ray.wait(refs, num_returns=1)
             return [(r, ray.get(r)) for r in ready]
@@ -351,7 +385,9 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
         "complete": complete,
         "pending": [sp for sp in SPLITS if _prefix(cfg, done[sp], sp) is None],
         "shards": listed,
-        "empty_shards": [{"split": s["split"], "index": s["index"], "seeds": s["seeds"]} for s in shards if s["file"] is None],
+        "empty_shards": [
+            {"split": s["split"], "index": s["index"], "seeds": s["seeds"]} for s in shards if s["file"] is None
+        ],
         "seed_ranges": {},
         "counts": {},
         "scenario_mix": {},
@@ -371,8 +407,10 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
         m["events"][split] = dict(sum((Counter(s["events"]) for s in ss), Counter()))
         m["event_scenes"][split] = sum(s["event_scenes"] for s in ss)
         m["expert_crashed"][split] = sum(s["expert_crashed"] for s in ss)
-        m["episodes"][split] = {"simulated": sum(s["seeds"][1] - s["seeds"][0] for s in ss),
-                                "with_challenging": sum(s.get("challenging_episodes", 0) for s in ss)}
+        m["episodes"][split] = {
+            "simulated": sum(s["seeds"][1] - s["seeds"][0] for s in ss),
+            "with_challenging": sum(s.get("challenging_episodes", 0) for s in ss),
+        }
     if cfg.filter:
         total = sum((Counter(s["scenarios"]) for s in shards), Counter())
         kept: Counter = Counter()
@@ -409,14 +447,29 @@ def _load_done(cfg: CollectConfig, damaged: dict[str, dict[int, dict]] | None = 
         if path.is_file() and sha256_file(path) == s["sha256"]:
             done[s["split"]][int(s["index"])] = s
         elif damaged is not None:
-            print(f"collect: {path} is {'damaged' if path.exists() else 'missing'}; rebuilding it from seeds "
-                  f"{s['seeds']}", file=sys.stderr)
+            print(
+                f"collect: {path} is {'damaged' if path.exists() else 'missing'}; rebuilding it from seeds "
+                f"{s['seeds']}",
+                file=sys.stderr,
+            )
             damaged[s["split"]][int(s["index"])] = s
     for s in m.get("empty_shards", []):
-        done[s["split"]][int(s["index"])] = {**s, "file": None, "num_scenes": 0, "sha256": None, "scenarios": {},
-                                             "variants": {}, "episodes": {}, "events": {}, "event_scenes": 0,
-                                             "expert_crashed": 0, "challenging_ids": [], "challenging_episodes": 0, "challenging_by_variant": {},
-                                             "timing": {}}
+        done[s["split"]][int(s["index"])] = {
+            **s,
+            "file": None,
+            "num_scenes": 0,
+            "sha256": None,
+            "scenarios": {},
+            "variants": {},
+            "episodes": {},
+            "events": {},
+            "event_scenes": 0,
+            "expert_crashed": 0,
+            "challenging_ids": [],
+            "challenging_episodes": 0,
+            "challenging_by_variant": {},
+            "timing": {},
+        }
     return done
 
 
@@ -435,6 +488,7 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
     def listed() -> dict[str, dict[int, dict]]:
         """What the manifest lists: the finished shards, and damaged ones not rebuilt yet (never dropped)."""
         return {sp: {**damaged[sp], **done[sp]} for sp in SPLITS}
+
     old_text = (cfg.out / MANIFEST).read_text() if (cfg.out / MANIFEST).is_file() else None
     t_start = time.perf_counter()
     timing: Counter = Counter()
@@ -466,8 +520,13 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
         from tqdm import tqdm
 
         total = sum(cfg.target(sp) for sp in SPLITS)
-        bar = tqdm(total=total, unit="scene", desc="collect", dynamic_ncols=True,
-                   initial=min(total, sum(_entry_count(cfg, e) for d in done.values() for e in d.values())))
+        bar = tqdm(
+            total=total,
+            unit="scene",
+            desc="collect",
+            dynamic_ncols=True,
+            initial=min(total, sum(_entry_count(cfg, e) for d in done.values() for e in d.values())),
+        )
 
     def finish(entry: dict) -> None:
         nonlocal made
@@ -530,34 +589,54 @@ def collect(cfg: CollectConfig, filter_fns=None) -> dict[str, Any]:
     text = json.dumps(dict(manifest, format_version=1), indent=2, sort_keys=True) + "\n"
     if text != old_text:
         write_manifest(cfg.out, manifest)
-    manifest["_run"] = {"seconds": time.perf_counter() - t_start, "shards_made": made, "timing": dict(timing),
-                        "rewrote_manifest": text != old_text}
+    manifest["_run"] = {
+        "seconds": time.perf_counter() - t_start,
+        "shards_made": made,
+        "timing": dict(timing),
+        "rewrote_manifest": text != old_text,
+    }
     return manifest
 
 
 def summary(manifest: dict[str, Any]) -> str:
     run = manifest.get("_run", {})
-    state = "complete" if manifest["complete"] else f"INCOMPLETE (pending: {', '.join(manifest.get('pending', [])) or '?'})"
-    lines = [f"data: {state}; shards made this run: {run.get('shards_made', 0)}; "
-             f"{run.get('seconds', 0):.1f} s"]
+    state = (
+        "complete" if manifest["complete"] else f"INCOMPLETE (pending: {', '.join(manifest.get('pending', [])) or '?'})"
+    )
+    lines = [f"data: {state}; shards made this run: {run.get('shards_made', 0)}; {run.get('seconds', 0):.1f} s"]
     raw = sum(manifest["counts"].values())
     if run.get("shards_made"):
         t = run["timing"]
-        lines.append("worker time: " + ", ".join(f"{k} {t.get(k, 0):.1f}s" for k in ("simulate", "render", "cut", "filter", "write", "total")))
+        lines.append(
+            "worker time: "
+            + ", ".join(f"{k} {t.get(k, 0):.1f}s" for k in ("simulate", "render", "cut", "filter", "write", "total"))
+        )
     for sp in SPLITS:
         eps = manifest.get("episodes", {}).get(sp, {})
-        lines.append(f"{sp}: {manifest['counts'].get(sp, 0)} raw scenes from {eps.get('simulated', '?')} episodes "
-                     f"({eps.get('with_challenging', '?')} with challenging scenes), {manifest['event_scenes'].get(sp, 0)} with events, "
-                     f"{manifest['expert_crashed'][sp]} expert crashed; scenarios {manifest['scenario_mix'][sp]}")
+        lines.append(
+            f"{sp}: {manifest['counts'].get(sp, 0)} raw scenes from {eps.get('simulated', '?')} episodes "
+            f"({eps.get('with_challenging', '?')} with challenging scenes), {manifest['event_scenes'].get(sp, 0)} with events, "
+            f"{manifest['expert_crashed'][sp]} expert crashed; scenarios {manifest['scenario_mix'][sp]}"
+        )
         lines.append(f"  events {manifest['events'][sp]}")
     ch = manifest.get("challenging")
     if ch:
-        lines.append(f"challenging (cv < {ch['cv_max']}, expert >= {ch['expert_min']}): "
-                     + ", ".join(f"{sp} {ch['counts'].get(sp, 0)}" for sp in SPLITS))
-        lines.append("  kept fraction by scenario: " + ", ".join(f"{k} {v:.2f}" for k, v in ch["kept_fraction_by_scenario"].items()))
-        lines.append("  kept fraction by variant: " + ", ".join(f"{k} {v:.2f}" for k, v in ch["kept_fraction_by_variant"].items()))
+        lines.append(
+            f"challenging (cv < {ch['cv_max']}, expert >= {ch['expert_min']}): "
+            + ", ".join(f"{sp} {ch['counts'].get(sp, 0)}" for sp in SPLITS)
+        )
+        lines.append(
+            "  kept fraction by scenario: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in ch["kept_fraction_by_scenario"].items())
+        )
+        lines.append(
+            "  kept fraction by variant: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in ch["kept_fraction_by_variant"].items())
+        )
     if run.get("shards_made") and run.get("seconds"):
-        lines.append(f"throughput: {raw / run['seconds']:.1f} raw scenes/s over the whole run" if run.get("shards_made") else "")
+        lines.append(
+            f"throughput: {raw / run['seconds']:.1f} raw scenes/s over the whole run" if run.get("shards_made") else ""
+        )
     return "\n".join(lines)
 
 

@@ -21,10 +21,10 @@ from highway_env.road.lane import StraightLane
 from coworld_rl.envs.render import EGO, RenderConfig, TopDownRenderer
 from coworld_rl.envs.scenarios import EpisodeLog
 from coworld_rl.frames import world_to_ego_points, world_to_ego_poses, world_to_ego_vectors, wrap_angle
-from coworld_rl.types import AGENT_RANGE, DT_PLAN, H_HIST, S_STATES, T_PLAN, Command, Scene
+from coworld_rl.types import AGENT_RANGE, DT_PLAN, H_HIST, S_STATES, Command, Scene
 
 STEP = int(round(DT_PLAN / 0.1))  # ticks per 0.5 s
-FUT = (S_STATES - 1)  # ticks in 4 s
+FUT = S_STATES - 1  # ticks in 4 s
 HIST = (H_HIST - 1) * STEP
 
 
@@ -53,8 +53,10 @@ class CutConfig:
 
     def __post_init__(self) -> None:
         if self.agent_range < AGENT_RANGE:
-            raise ValueError(f"CutConfig.agent_range must be >= AGENT_RANGE ({AGENT_RANGE} m, the Observation's range), "
-                             f"got {self.agent_range}")
+            raise ValueError(
+                f"CutConfig.agent_range must be >= AGENT_RANGE ({AGENT_RANGE} m, the Observation's range), "
+                f"got {self.agent_range}"
+            )
         if self.max_agents < 1:
             raise ValueError(f"CutConfig.max_agents must be >= 1, got {self.max_agents}")
         b, f, side = self.lane_window
@@ -95,7 +97,10 @@ def map_lanes(log: EpisodeLog, fine: float = 0.5) -> list[_Lane]:
     for index, lane in log.road.network.lanes_dict().items():
         s0, s1 = 0.0, float(lane.length)
         if type(lane) is StraightLane and lane.length > 1000:
-            ss = [lane.local_coordinates(np.array(p))[0] for p in ((lo[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]), (hi[0], lo[1]))]
+            ss = [
+                lane.local_coordinates(np.array(p))[0]
+                for p in ((lo[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]), (hi[0], lo[1]))
+            ]
             s0, s1 = max(0.0, min(ss)), min(float(lane.length), max(ss))
             if s1 <= s0:
                 continue
@@ -132,8 +137,15 @@ def connectors(net, fine: float = 0.5, min_gap: float = 0.5, max_gap: float = 10
                     pts = end[None] + np.linspace(0, 1, n)[:, None] * (start - end)[None]
                     limit = la.speed_limit if la.speed_limit is not None else 30.0
                     # 2 m wider than the lanes: cars cross the gap on a curve, not on the chord
-                    out.append(_Lane((f"{a}>{b}", f"{b}>{c}", f"{i}>{j}"), pts, float(la.width_at(la.length)) + 2.0,
-                                     float(limit), connects=((a, b, i), (b, c, j))))
+                    out.append(
+                        _Lane(
+                            (f"{a}>{b}", f"{b}>{c}", f"{i}>{j}"),
+                            pts,
+                            float(la.width_at(la.length)) + 2.0,
+                            float(limit),
+                            connects=((a, b, i), (b, c, j)),
+                        )
+                    )
     return out
 
 
@@ -152,7 +164,7 @@ def centerline_lanes(log: EpisodeLog, lane_index: tuple, lanes_by_rb: dict) -> l
     rbs = [tuple(r[:2]) for r in log.route]
     chain = [tuple(lane_index)]
     if tuple(lane_index[:2]) in rbs:
-        for rb in rbs[rbs.index(tuple(lane_index[:2])) + 1:]:
+        for rb in rbs[rbs.index(tuple(lane_index[:2])) + 1 :]:
             nxt = _successor(log.road, lanes_by_rb, chain[-1], rb)
             if nxt is None:
                 break
@@ -210,8 +222,10 @@ class SceneCutter:
             self.lanes_by_rb.setdefault(tuple(ln.index[:2]), []).append(tuple(ln.index))
         self.route_rbs = {tuple(r[:2]) for r in log.route}
         sub = max(1, int(round(cfg.lane_step / 0.5)))
-        self.poly = [ln.points[::sub] if (len(ln.points) - 1) % sub == 0 else np.vstack([ln.points[::sub], ln.points[-1:]])
-                     for ln in self.lanes]
+        self.poly = [
+            ln.points[::sub] if (len(ln.points) - 1) % sub == 0 else np.vstack([ln.points[::sub], ln.points[-1:]])
+            for ln in self.lanes
+        ]
         self._index_polylines()
         self._centre: dict[tuple, set] = {}
         pts = np.concatenate([ln.points for ln in self.lanes])
@@ -280,11 +294,11 @@ class SceneCutter:
 
     # -------------------------------------------------------------- one scene
     def scene(self, k: int) -> Scene:
-        log, cfg = self.log, self.cfg
+        log = self.log
         dt = log.dt
         origin = log.pose[k, 0]
-        hist = world_to_ego_poses(log.pose[k - HIST:k + 1:STEP, 0], origin)
-        fut = world_to_ego_poses(log.pose[k + STEP:k + FUT + 1:STEP, 0], origin)
+        hist = world_to_ego_poses(log.pose[k - HIST : k + 1 : STEP, 0], origin)
+        fut = world_to_ego_poses(log.pose[k + STEP : k + FUT + 1 : STEP, 0], origin)
         speed = float(log.speed[k, 0])
         steer = float(log.steering[k, 0])
         beta = np.arctan(0.5 * np.tan(steer))
@@ -299,12 +313,28 @@ class SceneCutter:
         t = round(k * dt, 3)
         scene = Scene(
             scene_id=f"{log.family}-{log.variant}-s{log.seed}-e{self.episode}-t{int(round(t * 1000))}",
-            split=self.split, scenario=log.family, variant=log.variant, seed=int(log.seed), episode=int(self.episode),
-            time=float(t), history=hist.astype(np.float32), velocity=velocity, acceleration=acceleration,
-            yaw_rate=yaw_rate, steering=steer, ego_size=log.size[0].astype(np.float32), command=self._command(k),
-            future=fut.astype(np.float32), agents=agents, agents_valid=valid, agents_velocity=avel,
-            history_frames=frames_h, future_frames=frames_f, events=self._events(k, fut),
-            expert_crashed=bool(log.ego_crashed[k:k + FUT + 1].any()), **lanes,
+            split=self.split,
+            scenario=log.family,
+            variant=log.variant,
+            seed=int(log.seed),
+            episode=int(self.episode),
+            time=float(t),
+            history=hist.astype(np.float32),
+            velocity=velocity,
+            acceleration=acceleration,
+            yaw_rate=yaw_rate,
+            steering=steer,
+            ego_size=log.size[0].astype(np.float32),
+            command=self._command(k),
+            future=fut.astype(np.float32),
+            agents=agents,
+            agents_valid=valid,
+            agents_velocity=avel,
+            history_frames=frames_h,
+            future_frames=frames_f,
+            events=self._events(k, fut),
+            expert_crashed=bool(log.ego_crashed[k : k + FUT + 1].any()),
+            **lanes,
         )
         return scene
 
@@ -367,26 +397,37 @@ class SceneCutter:
             if run_end[r] - run_start[r] < 2:
                 continue
             ln = self.lanes[int(lane_of[r])]
-            seg = e[run_start[r]:run_end[r]]
+            seg = e[run_start[r] : run_end[r]]
             rb = tuple(ln.index[:2])
             if ln.connects is not None:  # connectors: inside the junction, on the centreline between two of its lanes
-                on_centre = all(tuple(c) in centre or (c[0], c[1], None) in centre for c in ln.connects) or \
-                    (tuple(ln.connects[0]) in centre and ln.connects[1][:2] in {tuple(c[:2]) for c in centre})
+                on_centre = all(tuple(c) in centre or (c[0], c[1], None) in centre for c in ln.connects) or (
+                    tuple(ln.connects[0]) in centre and ln.connects[1][:2] in {tuple(c[:2]) for c in centre}
+                )
                 rows.append((seg, ln.width, self._on_route(ln), on_centre, True, ln.speed_limit))
                 continue
-            rows.append((seg, ln.width, rb in self.route_rbs, tuple(ln.index) in centre,
-                         rb in self.log.junction_roadblocks, ln.speed_limit))
+            rows.append(
+                (
+                    seg,
+                    ln.width,
+                    rb in self.route_rbs,
+                    tuple(ln.index) in centre,
+                    rb in self.log.junction_roadblocks,
+                    ln.speed_limit,
+                )
+            )
         nl = len(rows)
         p = max([len(r[0]) for r in rows], default=1)
         lanes = np.zeros((nl, p, 2), np.float32)
         lvalid = np.zeros((nl, p), bool)
         widths = np.zeros((nl, p), np.float32)
         for i, r in enumerate(rows):
-            lanes[i, :len(r[0])] = r[0]
-            lvalid[i, :len(r[0])] = True
-            widths[i, :len(r[0])] = r[1]
+            lanes[i, : len(r[0])] = r[0]
+            lvalid[i, : len(r[0])] = True
+            widths[i, : len(r[0])] = r[1]
         return dict(
-            lanes=lanes, lanes_valid=lvalid, lane_widths=widths,
+            lanes=lanes,
+            lanes_valid=lvalid,
+            lane_widths=widths,
             lane_on_route=np.array([r[2] for r in rows], bool).reshape(nl),
             lane_on_centerline=np.array([r[3] for r in rows], bool).reshape(nl),
             lane_in_junction=np.array([r[4] for r in rows], bool).reshape(nl),
@@ -410,7 +451,7 @@ class SceneCutter:
         ev = []
         if log.ego_changing_lane[sl].any():
             ev.append("lane_change")
-        if self.ego_acc[k + 1:k + FUT + 1].min() < -2.0:
+        if self.ego_acc[k + 1 : k + FUT + 1].min() < -2.0:
             ev.append("braking")
         if abs(float(wrap_angle(log.pose[k + FUT, 0, 2] - log.pose[k, 0, 2]))) > 0.35:
             ev.append("turn")
@@ -422,7 +463,9 @@ class SceneCutter:
         return tuple(ev)
 
 
-def cut_episode(log: EpisodeLog, cfg: CutConfig, split: str, episode: int, stride: int = 1) -> tuple[list[Scene], float]:
+def cut_episode(
+    log: EpisodeLog, cfg: CutConfig, split: str, episode: int, stride: int = 1
+) -> tuple[list[Scene], float]:
     """The scenes of one episode (every ``stride``-th scene tick: val/test use 2, scenes 1 s apart)
     and the seconds spent rendering."""
     if stride < 1:

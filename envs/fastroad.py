@@ -115,7 +115,7 @@ class StraightHighwayNetwork(RoadNetwork):
     ``straight_road_network`` with angle 0), with an O(1) closest-lane query."""
 
     @classmethod
-    def make(cls, lanes: int, speed_limit: float = 30.0, length: float = 10000.0) -> "StraightHighwayNetwork":
+    def make(cls, lanes: int, speed_limit: float = 30.0, length: float = 10000.0) -> StraightHighwayNetwork:
         net = cls()
         RoadNetwork.straight_road_network(lanes, length=length, speed_limit=speed_limit, net=net)
         net._n = lanes

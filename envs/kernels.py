@@ -95,8 +95,10 @@ def distance_with_heading(self, position, heading, heading_weight: float = 1.0):
 def on_lane(self, position, longitudinal=None, lateral=None, margin: float = 0) -> bool:
     if longitudinal is None or lateral is None:
         longitudinal, lateral = self.local_coordinates(position)
-    return abs(lateral) <= self.width_at(longitudinal) / 2 + margin and \
-        -self.VEHICLE_LENGTH <= longitudinal < self.length + self.VEHICLE_LENGTH
+    return (
+        abs(lateral) <= self.width_at(longitudinal) / 2 + margin
+        and -self.VEHICLE_LENGTH <= longitudinal < self.length + self.VEHICLE_LENGTH
+    )
 
 
 # ----------------------------------------------------------------------------------- vehicles

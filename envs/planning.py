@@ -92,7 +92,17 @@ from coworld_rl.envs.scenarios import VARIANTS, Episode, EpisodeLog, ScenarioCon
 from coworld_rl.envs.tracking import comfort, rear_to_centre, track
 from coworld_rl.envs.vehicles import ExpertVehicle, is_vehicle
 from coworld_rl.frames import ego_to_world_poses, world_to_ego_poses, wrap_angle
-from coworld_rl.types import AGENT_RANGE, DT_PLAN, DT_SIM, H_HIST, S_STATES, SCENARIO_FAMILIES, T_PLAN, Observation, Scene
+from coworld_rl.types import (
+    AGENT_RANGE,
+    DT_PLAN,
+    DT_SIM,
+    H_HIST,
+    S_STATES,
+    SCENARIO_FAMILIES,
+    T_PLAN,
+    Observation,
+    Scene,
+)
 
 ACTION_LOW = np.tile(np.array([-20.0, -40.0, -math.pi], np.float32), (T_PLAN, 1))
 ACTION_HIGH = np.tile(np.array([160.0, 40.0, math.pi], np.float32), (T_PLAN, 1))
@@ -139,7 +149,9 @@ class PlanningConfig:
         if self.family not in SCENARIO_FAMILIES:
             raise ValueError(f"PlanningConfig.family must be one of {SCENARIO_FAMILIES}, got {self.family!r}")
         if self.variant and self.variant not in VARIANTS[self.family]:
-            raise ValueError(f"PlanningConfig.variant of {self.family!r} must be one of {VARIANTS[self.family]}, got {self.variant!r}")
+            raise ValueError(
+                f"PlanningConfig.variant of {self.family!r} must be one of {VARIANTS[self.family]}, got {self.variant!r}"
+            )
         if self.horizon_s < 0:
             raise ValueError(f"PlanningConfig.horizon_s must be >= 0, got {self.horizon_s}")
         for name in ("max_agents", "max_lanes", "max_points"):
@@ -161,13 +173,31 @@ class _LiveLog:
         self.ep = ep
         ticks = ep.max_ticks + S_STATES + 1
         self.log = EpisodeLog(
-            family=ep.family, variant=ep.variant, seed=ep.seed, dt=DT_SIM, pose=np.full((ticks, 8, 3), np.nan),
-            speed=np.zeros((ticks, 8)), steering=np.zeros((ticks, 8)), present=np.zeros((ticks, 8), bool),
-            size=np.zeros((0, 2)), is_obstacle=np.zeros(0, bool), ego_crashed=np.zeros(ticks, bool),
-            ego_lane=ep.rec.ego_lane, ego_changing_lane=np.zeros(ticks, bool), ego_yielding=np.zeros(ticks, bool),
-            events=ep.ctx.events, road=ep.road, route=ep.built.route, warmup_s=ep.built.warmup_s, windows=[],
-            background_prob=0.0, max_time=0.0, turn_command=ep.built.turn_command,
-            post_junction=tuple(ep.built.post_junction), junction_roadblocks=ep.built.junction_roadblocks)
+            family=ep.family,
+            variant=ep.variant,
+            seed=ep.seed,
+            dt=DT_SIM,
+            pose=np.full((ticks, 8, 3), np.nan),
+            speed=np.zeros((ticks, 8)),
+            steering=np.zeros((ticks, 8)),
+            present=np.zeros((ticks, 8), bool),
+            size=np.zeros((0, 2)),
+            is_obstacle=np.zeros(0, bool),
+            ego_crashed=np.zeros(ticks, bool),
+            ego_lane=ep.rec.ego_lane,
+            ego_changing_lane=np.zeros(ticks, bool),
+            ego_yielding=np.zeros(ticks, bool),
+            events=ep.ctx.events,
+            road=ep.road,
+            route=ep.built.route,
+            warmup_s=ep.built.warmup_s,
+            windows=[],
+            background_prob=0.0,
+            max_time=0.0,
+            turn_command=ep.built.turn_command,
+            post_junction=tuple(ep.built.post_junction),
+            junction_roadblocks=ep.built.junction_roadblocks,
+        )
 
     def sync(self) -> int:
         """Copy the newest recorded tick into the arrays; returns its index."""
@@ -239,16 +269,30 @@ class PlanningEnv(gym.Env):
         na, nl, npt = cfg.max_agents, cfg.max_lanes, cfg.max_points
         box = lambda *shape: spaces.Box(-OBS_BOUND, OBS_BOUND, shape, np.float32)  # noqa: E731
         mask = lambda *shape: spaces.Box(0, 1, shape, np.int8)  # noqa: E731
-        self.observation_space = spaces.Dict({
-            "frames": spaces.Box(0, 255, (H_HIST, 3, n, n), np.uint8),
-            "history": box(H_HIST, 3), "velocity": box(2), "acceleration": box(2), "yaw_rate": box(1),
-            "steering": box(1), "ego_size": box(2), "command": spaces.Discrete(4),
-            "scenario": spaces.Discrete(len(SCENARIO_FAMILIES)), "time": box(1),
-            "agents": box(na, 5), "agents_valid": mask(na), "agents_velocity": box(na, 2),
-            "lanes": box(nl, npt, 2), "lanes_valid": mask(nl, npt), "lane_widths": box(nl, npt),
-            "lane_on_route": mask(nl), "lane_on_centerline": mask(nl),
-            "lane_in_junction": mask(nl), "lane_speed_limit": box(nl),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "frames": spaces.Box(0, 255, (H_HIST, 3, n, n), np.uint8),
+                "history": box(H_HIST, 3),
+                "velocity": box(2),
+                "acceleration": box(2),
+                "yaw_rate": box(1),
+                "steering": box(1),
+                "ego_size": box(2),
+                "command": spaces.Discrete(4),
+                "scenario": spaces.Discrete(len(SCENARIO_FAMILIES)),
+                "time": box(1),
+                "agents": box(na, 5),
+                "agents_valid": mask(na),
+                "agents_velocity": box(na, 2),
+                "lanes": box(nl, npt, 2),
+                "lanes_valid": mask(nl, npt),
+                "lane_widths": box(nl, npt),
+                "lane_on_route": mask(nl),
+                "lane_on_centerline": mask(nl),
+                "lane_in_junction": mask(nl),
+                "lane_speed_limit": box(nl),
+            }
+        )
         self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, (T_PLAN, 3), np.float32)
         self.ep: Episode | None = None
 
@@ -274,9 +318,12 @@ class PlanningEnv(gym.Env):
         ego = ep.ego
         beta = math.atan(0.5 * math.tan(float(ego.action.get("steering", 0.0))))
         log = self.live.log
-        self.state = {"vx": float(ego.speed) * math.cos(beta), "ax": float(getattr(ego, "last_accel", 0.0)),
-                      "steering": float(ego.action.get("steering", 0.0)),
-                      "yaw_rate": float(wrap_angle(log.pose[self.k, 0, 2] - log.pose[self.k - 1, 0, 2]) / DT_SIM)}
+        self.state = {
+            "vx": float(ego.speed) * math.cos(beta),
+            "ax": float(getattr(ego, "last_accel", 0.0)),
+            "steering": float(ego.action.get("steering", 0.0)),
+            "yaw_rate": float(wrap_angle(log.pose[self.k, 0, 2] - log.pose[self.k - 1, 0, 2]) / DT_SIM),
+        }
         if cfg.ego_driver == "plan":
             ego.__class__ = _TrackedEgo
         self._route_line()
@@ -294,14 +341,14 @@ class PlanningEnv(gym.Env):
         ego can reach within the episode (the log's ego rows are filled with that reach for the
         crop only)."""
         log, k = self.live.log, self.k
-        saved = log.pose[k + 1:, 0].copy()
+        saved = log.pose[k + 1 :, 0].copy()
         reach = 40.0 * (self.ep.max_ticks - k) * DT_SIM
         x, y, h = log.pose[k, 0]
-        log.pose[k + 1:, 0] = (x + reach * math.cos(h), y + reach * math.sin(h), h)
+        log.pose[k + 1 :, 0] = (x + reach * math.cos(h), y + reach * math.sin(h), h)
         try:
             return SceneCutter(log, self.cfg.cut, "test", 0)
         finally:
-            log.pose[k + 1:, 0] = saved
+            log.pose[k + 1 :, 0] = saved
 
     def _route_line(self) -> None:
         cut = self.cutter
@@ -316,7 +363,7 @@ class PlanningEnv(gym.Env):
     def _observation(self) -> dict:
         cfg, log, k, cut = self.cfg, self.live.log, self.k, self.cutter
         origin = log.pose[k, 0].copy()
-        hist = world_to_ego_poses(log.pose[k - HIST_TICKS:k + 1:STEP, 0], origin)
+        hist = world_to_ego_poses(log.pose[k - HIST_TICKS : k + 1 : STEP, 0], origin)
         speed, steer = float(log.speed[k, 0]), float(log.steering[k, 0])
         beta = math.atan(0.5 * math.tan(steer))
         yaw_rate = float(wrap_angle(log.pose[k, 0, 2] - log.pose[k - 1, 0, 2]) / DT_SIM)
@@ -332,14 +379,20 @@ class PlanningEnv(gym.Env):
         f32 = np.float32
         obs = {
             "frames": np.stack([cut.frame(j) for j in range(k - HIST_TICKS, k + 1, STEP)]),
-            "history": hist.astype(f32), "velocity": np.array([speed * math.cos(beta), speed * math.sin(beta)], f32),
-            "acceleration": np.array([acc, speed * yaw_rate], f32), "yaw_rate": np.array([yaw_rate], f32),
-            "steering": np.array([steer], f32), "ego_size": log.size[0].astype(f32),
-            "command": int(cut._command(k)), "scenario": SCENARIO_FAMILIES.index(cfg.family),
+            "history": hist.astype(f32),
+            "velocity": np.array([speed * math.cos(beta), speed * math.sin(beta)], f32),
+            "acceleration": np.array([acc, speed * yaw_rate], f32),
+            "yaw_rate": np.array([yaw_rate], f32),
+            "steering": np.array([steer], f32),
+            "ego_size": log.size[0].astype(f32),
+            "command": int(cut._command(k)),
+            "scenario": SCENARIO_FAMILIES.index(cfg.family),
             "time": np.array([k * DT_SIM], f32),
-            "agents": _pad(agents[0], (na, 5), f32), "agents_valid": _pad(valid[0], (na,), np.int8),
+            "agents": _pad(agents[0], (na, 5), f32),
+            "agents_valid": _pad(valid[0], (na,), np.int8),
             "agents_velocity": _pad(avel[0], (na, 2), f32),
-            "lanes": _pad(lanes["lanes"], (nl, npt, 2), f32), "lanes_valid": _pad(lanes["lanes_valid"], (nl, npt), np.int8),
+            "lanes": _pad(lanes["lanes"], (nl, npt, 2), f32),
+            "lanes_valid": _pad(lanes["lanes_valid"], (nl, npt), np.int8),
             "lane_widths": _pad(lanes["lane_widths"], (nl, npt), f32),
             "lane_on_route": _pad(lanes["lane_on_route"], (nl,), np.int8),
             "lane_on_centerline": _pad(lanes["lane_on_centerline"], (nl,), np.int8),
@@ -356,12 +409,12 @@ class PlanningEnv(gym.Env):
         plan = np.clip(np.nan_to_num(np.asarray(action, np.float64).reshape(T_PLAN, 3)), ACTION_LOW, ACTION_HIGH)
         origin = log.pose[self.k, 0].copy()
         st = track(plan, self.state, self.length)
-        centre = rear_to_centre(st["x"], st["y"], st["heading"], self.length)       # (S, 3) plan frame
+        centre = rear_to_centre(st["x"], st["y"], st["heading"], self.length)  # (S, 3) plan frame
         world = ego_to_world_poses(centre, origin)
         beta = np.arctan(0.5 * np.tan(st["steering"]))
         crashed = at_fault = offroad = False
         # the executed poses are the tracked ones: one drivable-area query for the five ticks
-        on_road = self._on_road(world[1:TICKS + 1]) if cfg.ego_driver == "plan" else None
+        on_road = self._on_road(world[1 : TICKS + 1]) if cfg.ego_driver == "plan" else None
         j = 0
         for j in range(1, TICKS + 1):
             if cfg.ego_driver == "plan":
@@ -380,9 +433,12 @@ class PlanningEnv(gym.Env):
         else:
             e = ep.ego
             b = math.atan(0.5 * math.tan(float(e.action.get("steering", 0.0))))
-            self.state = {"vx": float(e.speed) * math.cos(b), "ax": float(e.action.get("acceleration", 0.0)),
-                          "steering": float(e.action.get("steering", 0.0)),
-                          "yaw_rate": float(wrap_angle(log.pose[self.k, 0, 2] - log.pose[self.k - 1, 0, 2]) / DT_SIM)}
+            self.state = {
+                "vx": float(e.speed) * math.cos(b),
+                "ax": float(e.action.get("acceleration", 0.0)),
+                "steering": float(e.action.get("steering", 0.0)),
+                "yaw_rate": float(wrap_angle(log.pose[self.k, 0, 2] - log.pose[self.k - 1, 0, 2]) / DT_SIM),
+            }
         s_new = self._progress(log.pose[self.k, 0, :2])
         limit = self._speed_limit()
         parts = {
@@ -403,10 +459,19 @@ class PlanningEnv(gym.Env):
 
     def _info(self, crashed, at_fault, offroad, goal, rewards) -> dict:
         ep = self.ep
-        info = {"rewards": dict(rewards) if rewards else {k: 1.0 for k in REWARD_PARTS}, "crashed": bool(crashed),
-                "at_fault": bool(at_fault), "offroad": bool(offroad), "goal_reached": bool(goal),
-                "progress": float(self.s - self.s0), "events": [e.name for e in ep.ctx.events],
-                "family": ep.family, "variant": ep.variant, "seed": ep.seed, "time": self.k * DT_SIM}
+        info = {
+            "rewards": dict(rewards) if rewards else {k: 1.0 for k in REWARD_PARTS},
+            "crashed": bool(crashed),
+            "at_fault": bool(at_fault),
+            "offroad": bool(offroad),
+            "goal_reached": bool(goal),
+            "progress": float(self.s - self.s0),
+            "events": [e.name for e in ep.ctx.events],
+            "family": ep.family,
+            "variant": ep.variant,
+            "seed": ep.seed,
+            "time": self.k * DT_SIM,
+        }
         if self.cfg.expert_labels:  # the ego frame of self.k: the observation returned with this info
             info["expert_plan"] = self.expert_plan()
         return info
@@ -431,7 +496,9 @@ class PlanningEnv(gym.Env):
         # roundabouts' 2 m wider connectors overlap the ring and sine lanes): recheck against every lane
         for i in np.nonzero(~ok)[0]:
             near = np.asarray(r.tree.query_ball_point(pts[i], float(r.half_width.max()) + tol), int)
-            ok[i] = bool(len(near)) and bool((np.hypot(*(r.tree.data[near] - pts[i]).T) <= r.half_width[near] + tol).any())
+            ok[i] = bool(len(near)) and bool(
+                (np.hypot(*(r.tree.data[near] - pts[i]).T) <= r.half_width[near] + tol).any()
+            )
         return ok.reshape(-1, 4).all(1)
 
     def _at_fault(self) -> bool:
@@ -458,8 +525,14 @@ class PlanningEnv(gym.Env):
             return 1.0
         n = int(round(self.cfg.ttc_horizon_s / DT_SIM))
         length, width = self.live.log.size[0]
-        hit = plan_meets_forecast(centre[1:n + 1], float(length), float(width), obs["agents"][valid].astype(np.float64),
-                                  obs["agents_velocity"][valid].astype(np.float64), prefilter=TTC_PREFILTER)
+        hit = plan_meets_forecast(
+            centre[1 : n + 1],
+            float(length),
+            float(width),
+            obs["agents"][valid].astype(np.float64),
+            obs["agents_velocity"][valid].astype(np.float64),
+            prefilter=TTC_PREFILTER,
+        )
         return 0.0 if hit else 1.0
 
     def _comfort(self, st: dict) -> float:
@@ -500,12 +573,14 @@ class PlanningEnv(gym.Env):
                 # a tracked ego can lie nearer an off-route lane where lanes meet (the ring beside a
                 # roundabout exit): keep to the route's nearest lane rather than re-route from there
                 net = sim_road.network
-                best = min(((a, b, i) for a, b in rbs for i in range(len(net.graph[a][b]))),
-                           key=lambda li: net.get_lane(li).distance_with_heading(ego.position, ego.heading))
+                best = min(
+                    ((a, b, i) for a, b in rbs for i in range(len(net.graph[a][b]))),
+                    key=lambda li: net.get_lane(li).distance_with_heading(ego.position, ego.heading),
+                )
                 if net.get_lane(best).distance(ego.position) < 4.0:
                     ego.lane_index = best
             if tuple(ego.lane_index[:2]) in rbs:
-                ego.route = list(ego.route[rbs.index(tuple(ego.lane_index[:2])):])
+                ego.route = list(ego.route[rbs.index(tuple(ego.lane_index[:2])) :])
             elif ego.route:
                 ego.plan_route_to(ego.route[-1][1])
             ego.target_lane_index = ego.lane_index
@@ -539,15 +614,26 @@ def to_observation(obs: dict, scene_id: str = "planning-env") -> Observation:
     n, nl, npt = _trim(obs)
     a = lambda key, dtype=np.float32: np.asarray(obs[key]).astype(dtype)  # noqa: E731
     return Observation(
-        scene_id=scene_id, scenario=SCENARIO_FAMILIES[int(obs["scenario"])], time=float(np.asarray(obs["time"]).reshape(-1)[0]),
-        history=a("history"), velocity=a("velocity"), acceleration=a("acceleration"),
-        yaw_rate=float(np.asarray(obs["yaw_rate"]).reshape(-1)[0]), steering=float(np.asarray(obs["steering"]).reshape(-1)[0]),
-        ego_size=a("ego_size"), command=int(obs["command"]),
-        agents=a("agents")[None, :n], agents_valid=a("agents_valid", bool)[None, :n],
+        scene_id=scene_id,
+        scenario=SCENARIO_FAMILIES[int(obs["scenario"])],
+        time=float(np.asarray(obs["time"]).reshape(-1)[0]),
+        history=a("history"),
+        velocity=a("velocity"),
+        acceleration=a("acceleration"),
+        yaw_rate=float(np.asarray(obs["yaw_rate"]).reshape(-1)[0]),
+        steering=float(np.asarray(obs["steering"]).reshape(-1)[0]),
+        ego_size=a("ego_size"),
+        command=int(obs["command"]),
+        agents=a("agents")[None, :n],
+        agents_valid=a("agents_valid", bool)[None, :n],
         agents_velocity=a("agents_velocity")[None, :n],
-        lanes=a("lanes")[:nl, :npt], lanes_valid=a("lanes_valid", bool)[:nl, :npt], lane_widths=a("lane_widths")[:nl, :npt],
-        lane_on_route=a("lane_on_route", bool)[:nl], lane_on_centerline=a("lane_on_centerline", bool)[:nl],
-        lane_in_junction=a("lane_in_junction", bool)[:nl], lane_speed_limit=a("lane_speed_limit")[:nl],
+        lanes=a("lanes")[:nl, :npt],
+        lanes_valid=a("lanes_valid", bool)[:nl, :npt],
+        lane_widths=a("lane_widths")[:nl, :npt],
+        lane_on_route=a("lane_on_route", bool)[:nl],
+        lane_on_centerline=a("lane_on_centerline", bool)[:nl],
+        lane_in_junction=a("lane_in_junction", bool)[:nl],
+        lane_speed_limit=a("lane_speed_limit")[:nl],
         history_frames=np.asarray(obs["frames"], np.uint8),
     )
 
@@ -566,14 +652,32 @@ def to_scene(obs: dict, scene_id: str = "planning-env", seed: int = 0, variant: 
     future = np.zeros((T_PLAN, 3), np.float32)
     future[:, 0] = speed * np.arange(1, T_PLAN + 1) * DT_PLAN
     return Scene(
-        scene_id=scene_id, split="test", scenario=o.scenario, variant=variant or "planning", seed=int(seed), episode=0,
-        time=o.time, history=o.history.copy(), velocity=o.velocity.copy(), acceleration=o.acceleration.copy(),
-        yaw_rate=o.yaw_rate, steering=o.steering, ego_size=o.ego_size.copy(), command=o.command, future=future,
-        agents=agents, agents_valid=np.repeat(o.agents_valid, S_STATES, 0).copy(),
-        agents_velocity=np.repeat(o.agents_velocity, S_STATES, 0).copy(), lanes=o.lanes.copy(),
-        lanes_valid=o.lanes_valid.copy(), lane_widths=o.lane_widths.copy(), lane_on_route=o.lane_on_route.copy(),
-        lane_on_centerline=o.lane_on_centerline.copy(), lane_in_junction=o.lane_in_junction.copy(),
-        lane_speed_limit=o.lane_speed_limit.copy(), history_frames=o.history_frames.copy(),
+        scene_id=scene_id,
+        split="test",
+        scenario=o.scenario,
+        variant=variant or "planning",
+        seed=int(seed),
+        episode=0,
+        time=o.time,
+        history=o.history.copy(),
+        velocity=o.velocity.copy(),
+        acceleration=o.acceleration.copy(),
+        yaw_rate=o.yaw_rate,
+        steering=o.steering,
+        ego_size=o.ego_size.copy(),
+        command=o.command,
+        future=future,
+        agents=agents,
+        agents_valid=np.repeat(o.agents_valid, S_STATES, 0).copy(),
+        agents_velocity=np.repeat(o.agents_velocity, S_STATES, 0).copy(),
+        lanes=o.lanes.copy(),
+        lanes_valid=o.lanes_valid.copy(),
+        lane_widths=o.lane_widths.copy(),
+        lane_on_route=o.lane_on_route.copy(),
+        lane_on_centerline=o.lane_on_centerline.copy(),
+        lane_in_junction=o.lane_in_junction.copy(),
+        lane_speed_limit=o.lane_speed_limit.copy(),
+        history_frames=o.history_frames.copy(),
         future_frames=np.repeat(o.history_frames[-1:], T_PLAN, 0),
     )
 

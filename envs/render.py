@@ -28,9 +28,8 @@ every ``summary.json`` (``observation.route_tint``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
@@ -123,8 +122,11 @@ class TopDownRenderer:
         # every pixel farther than this from all samples is off-road (road: <= hw, marking: <= hw + tol)
         self.reach = float(np.max(half_width)) + self.mark_tol if len(half_width) else 0.0
         self.cached = bool(self.cache_road)
-        self.near = NearRoadGrid(np.asarray(centre_points, float), self.reach, self.near_cell) \
-            if self.cached and len(half_width) else None
+        self.near = (
+            NearRoadGrid(np.asarray(centre_points, float), self.reach, self.near_cell)
+            if self.cached and len(half_width)
+            else None
+        )
 
     def frame(self, ego_pose: np.ndarray, boxes: np.ndarray, kinds: np.ndarray) -> np.ndarray:
         """One frame (3, n, n) uint8.
@@ -145,7 +147,9 @@ class TopDownRenderer:
             code[sub] = self._road(pts[sub])
         else:
             code[:] = self._road(pts)
-        img = PALETTE.take(code, axis=0)  # one gather instead of painting each class in turn (the same pixels; take: 3x faster than [code])
+        img = PALETTE.take(
+            code, axis=0
+        )  # one gather instead of painting each class in turn (the same pixels; take: 3x faster than [code])
         if len(boxes):
             self._boxes(img, pts, boxes, kinds, ego_pose)
         return img.reshape(n, n, 3).transpose(2, 0, 1)

@@ -24,8 +24,8 @@ Nothing here imports model code (DESIGN §2): features arrive as plain tensors.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -44,14 +44,17 @@ REWARD_KEYS: tuple[str, ...] = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdm
 
 def _ego_tensors(scenes: Sequence[Scene]) -> dict[str, torch.Tensor]:
     """The t0 ego fields of ``scenes`` as ``(M, …)`` tensors (what a planner may see of the ego)."""
-    return {"history": torch.from_numpy(np.stack([s.history for s in scenes])).float(),
-            "velocity": torch.from_numpy(np.stack([s.velocity for s in scenes])).float(),
-            "acceleration": torch.from_numpy(np.stack([s.acceleration for s in scenes])).float(),
-            "command": torch.tensor([int(s.command) for s in scenes], dtype=torch.long)}
+    return {
+        "history": torch.from_numpy(np.stack([s.history for s in scenes])).float(),
+        "velocity": torch.from_numpy(np.stack([s.velocity for s in scenes])).float(),
+        "acceleration": torch.from_numpy(np.stack([s.acceleration for s in scenes])).float(),
+        "command": torch.tensor([int(s.command) for s in scenes], dtype=torch.long),
+    }
 
 
-def score_plans(scenes: Sequence[Scene], plans: torch.Tensor, reward: RewardConfig,
-                context: ScoringContext | None = None) -> dict[str, torch.Tensor]:
+def score_plans(
+    scenes: Sequence[Scene], plans: torch.Tensor, reward: RewardConfig, context: ScoringContext | None = None
+) -> dict[str, torch.Tensor]:
     """``plans (B, G, T, 3)`` on ``B`` scenes -> ``{"reward": (B, G), <sub-metric>: (B, G)}`` float32."""
     ctx = context if context is not None else ScoringContext.from_scenes(scenes)
     res = score(ctx, plans.detach().double())
@@ -66,13 +69,22 @@ class SceneReplayEnv(EnvBase):
     ``reward``: the shaping (default PDMS). ``seed`` seeds the scene draws.
     """
 
-    def __init__(self, scenes: Sequence[Scene], group_size: int = 8, scenes_per_reset: int = 32,
-                 features: Mapping[str, torch.Tensor] | None = None, reward: RewardConfig | None = None,
-                 seed: int = 0, device: str = "cpu"):
+    def __init__(
+        self,
+        scenes: Sequence[Scene],
+        group_size: int = 8,
+        scenes_per_reset: int = 32,
+        features: Mapping[str, torch.Tensor] | None = None,
+        reward: RewardConfig | None = None,
+        seed: int = 0,
+        device: str = "cpu",
+    ):
         if not scenes:
             raise ValueError("SceneReplayEnv: no scenes")
         if group_size < 1 or scenes_per_reset < 1:
-            raise ValueError(f"SceneReplayEnv: group_size and scenes_per_reset must be >= 1, got {group_size}, {scenes_per_reset}")
+            raise ValueError(
+                f"SceneReplayEnv: group_size and scenes_per_reset must be >= 1, got {group_size}, {scenes_per_reset}"
+            )
         super().__init__(device=device, batch_size=torch.Size([scenes_per_reset * group_size]))
         self.scenes, self.group_size, self.scenes_per_reset = list(scenes), group_size, scenes_per_reset
         self.reward_cfg = reward or RewardConfig()
@@ -88,13 +100,18 @@ class SceneReplayEnv(EnvBase):
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
         n = self.batch_size
-        obs = {"scene_index": Unbounded(shape=n, dtype=torch.long),
-               "history": Unbounded(shape=(*n, H_HIST, POSE_DIM)), "velocity": Unbounded(shape=(*n, 2)),
-               "acceleration": Unbounded(shape=(*n, 2)), "command": Categorical(len(Command), shape=n, dtype=torch.long),
-               "metrics": Composite({k: Unbounded(shape=(*n, 1)) for k in REWARD_KEYS}, shape=n)}
+        obs = {
+            "scene_index": Unbounded(shape=n, dtype=torch.long),
+            "history": Unbounded(shape=(*n, H_HIST, POSE_DIM)),
+            "velocity": Unbounded(shape=(*n, 2)),
+            "acceleration": Unbounded(shape=(*n, 2)),
+            "command": Categorical(len(Command), shape=n, dtype=torch.long),
+            "metrics": Composite({k: Unbounded(shape=(*n, 1)) for k in REWARD_KEYS}, shape=n),
+        }
         if self.features:
-            obs["features"] = Composite({k: Unbounded(shape=(*n, *v.shape[1:]), dtype=v.dtype)
-                                         for k, v in self.features.items()}, shape=n)
+            obs["features"] = Composite(
+                {k: Unbounded(shape=(*n, *v.shape[1:]), dtype=v.dtype) for k, v in self.features.items()}, shape=n
+            )
         self.observation_spec = Composite(obs, shape=n)
         self.action_spec = Unbounded(shape=(*n, T_PLAN, POSE_DIM))
         self.reward_spec = Unbounded(shape=(*n, 1))
@@ -119,8 +136,11 @@ class SceneReplayEnv(EnvBase):
 
     def _observation(self, idx: torch.Tensor) -> dict:
         rows = idx.repeat_interleave(self.group_size)
-        out = {"scene_index": rows, **{k: v[rows] for k, v in self.ego.items()},
-               "metrics": TensorDict({k: torch.zeros(len(rows), 1) for k in REWARD_KEYS}, batch_size=[len(rows)])}
+        out = {
+            "scene_index": rows,
+            **{k: v[rows] for k, v in self.ego.items()},
+            "metrics": TensorDict({k: torch.zeros(len(rows), 1) for k in REWARD_KEYS}, batch_size=[len(rows)]),
+        }
         if self.features:
             out["features"] = TensorDict({k: v[rows] for k, v in self.features.items()}, batch_size=[len(rows)])
         return out
@@ -130,8 +150,11 @@ class SceneReplayEnv(EnvBase):
         idx = torch.randperm(m, generator=self.rng)[:b] if b <= m else torch.randint(m, (b,), generator=self.rng)
         self._current = idx
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
-        return TensorDict({**self._observation(idx), "done": done, "terminated": done.clone(),
-                           "truncated": done.clone()}, batch_size=self.batch_size, device=self.device)
+        return TensorDict(
+            {**self._observation(idx), "done": done, "terminated": done.clone(), "truncated": done.clone()},
+            batch_size=self.batch_size,
+            device=self.device,
+        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._current is None:
@@ -142,8 +165,17 @@ class SceneReplayEnv(EnvBase):
         obs = self._observation(self._current)
         obs["metrics"] = TensorDict({k: parts[k].reshape(-1, 1) for k in REWARD_KEYS}, batch_size=[b * g])
         done = torch.ones(b * g, 1, dtype=torch.bool)
-        return TensorDict({**obs, "reward": parts["reward"].reshape(-1, 1), "done": done, "terminated": done.clone(),
-                           "truncated": torch.zeros_like(done)}, batch_size=self.batch_size, device=self.device)
+        return TensorDict(
+            {
+                **obs,
+                "reward": parts["reward"].reshape(-1, 1),
+                "done": done,
+                "terminated": done.clone(),
+                "truncated": torch.zeros_like(done),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
 
 
 class SceneReplayGymEnv(gym.Env):
@@ -156,8 +188,15 @@ class SceneReplayGymEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, data: str | Path | None = None, scenes: Sequence[Scene] | None = None, split: str = "train",
-                 subset: str = "auto", reward: RewardConfig | None = None, limit: int | None = None):
+    def __init__(
+        self,
+        data: str | Path | None = None,
+        scenes: Sequence[Scene] | None = None,
+        split: str = "train",
+        subset: str = "auto",
+        reward: RewardConfig | None = None,
+        limit: int | None = None,
+    ):
         from coworld_rl.data import load_scenes, resolve_subset
 
         if scenes is None:
@@ -169,18 +208,27 @@ class SceneReplayGymEnv(gym.Env):
         self.scenes, self.reward_cfg = list(scenes), reward or RewardConfig()
         img = self.scenes[0].image
         box = lambda *shape: gym.spaces.Box(-np.inf, np.inf, shape, np.float32)  # noqa: E731
-        self.observation_space = gym.spaces.Dict({
-            "history": box(H_HIST, POSE_DIM), "velocity": box(2), "acceleration": box(2),
-            "command": gym.spaces.Discrete(len(Command)),
-            "image": gym.spaces.Box(0, 255, img.shape, np.uint8)})
+        self.observation_space = gym.spaces.Dict(
+            {
+                "history": box(H_HIST, POSE_DIM),
+                "velocity": box(2),
+                "acceleration": box(2),
+                "command": gym.spaces.Discrete(len(Command)),
+                "image": gym.spaces.Box(0, 255, img.shape, np.uint8),
+            }
+        )
         self.action_space = gym.spaces.Box(-200.0, 200.0, (T_PLAN, POSE_DIM), np.float32)
         self._scene: Scene | None = None
 
     def _obs(self, scene: Scene) -> dict:
         o = scene.observation()
-        return {"history": np.asarray(o.history, np.float32), "velocity": np.asarray(o.velocity, np.float32),
-                "acceleration": np.asarray(o.acceleration, np.float32), "command": int(o.command),
-                "image": np.asarray(o.image, np.uint8)}
+        return {
+            "history": np.asarray(o.history, np.float32),
+            "velocity": np.asarray(o.velocity, np.float32),
+            "acceleration": np.asarray(o.acceleration, np.float32),
+            "command": int(o.command),
+            "image": np.asarray(o.image, np.uint8),
+        }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

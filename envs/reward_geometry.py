@@ -48,7 +48,7 @@ class RouteLine:
         self.starts = np.arange(0, max(n, 0), self.CHUNK)
         centres, radii = [], []
         for s0 in self.starts:
-            ends = points[s0:min(s0 + self.CHUNK, n) + 1]  # the chunk's vertices
+            ends = points[s0 : min(s0 + self.CHUNK, n) + 1]  # the chunk's vertices
             c = 0.5 * (ends.min(0) + ends.max(0))
             centres.append(c)
             radii.append(float(np.hypot(*(ends - c).T).max()) + 1e-9)
@@ -75,12 +75,15 @@ def _sat_gap(ex, ey, eh, el, ew, ax, ay, ah, al, aw) -> np.ndarray:
     ego, box B = agent) in numpy float64, as a signed gap: the largest, over the four axes, of
     ``|projection| - bound``. The scorer calls a pair intersecting when every axis has
     ``|projection| <= bound``, i.e. when this gap is ``<= 0``."""
-    gaps = [p - q for p, q in sat_axes(ax - ex, ay - ey, np.cos(eh), np.sin(eh), np.cos(ah), np.sin(ah), el, ew, al, aw)]
+    gaps = [
+        p - q for p, q in sat_axes(ax - ex, ay - ey, np.cos(eh), np.sin(eh), np.cos(ah), np.sin(ah), el, ew, al, aw)
+    ]
     return np.maximum(np.maximum(gaps[0], gaps[1]), np.maximum(gaps[2], gaps[3]))
 
 
-def plan_meets_forecast(ego: np.ndarray, length: float, width: float, agents: np.ndarray, velocity: np.ndarray,
-                        prefilter: bool = True) -> bool:
+def plan_meets_forecast(
+    ego: np.ndarray, length: float, width: float, agents: np.ndarray, velocity: np.ndarray, prefilter: bool = True
+) -> bool:
     """Does the ego box at ``ego (n, 3)`` (centre poses at 0.1 ... n * 0.1 s, ego frame) overlap an
     agent ``agents (A, 5)`` moved at constant ``velocity (A, 2)`` from t0 at the same times?
 
@@ -96,8 +99,18 @@ def plan_meets_forecast(ego: np.ndarray, length: float, width: float, agents: np
         reach = 0.5 * (math.hypot(length, width) + np.hypot(agents[:, 3], agents[:, 4])) + 1e-6
         if not (np.hypot(ax - ego[:, None, 0], ay - ego[:, None, 1]) <= reach[None]).any():
             return False
-        gap = _sat_gap(ego[:, None, 0], ego[:, None, 1], ego[:, None, 2], length, width,
-                       ax, ay, agents[None, :, 2], agents[None, :, 3], agents[None, :, 4])
+        gap = _sat_gap(
+            ego[:, None, 0],
+            ego[:, None, 1],
+            ego[:, None, 2],
+            length,
+            width,
+            ax,
+            ay,
+            agents[None, :, 2],
+            agents[None, :, 3],
+            agents[None, :, 4],
+        )
         if (gap < -SAT_MARGIN).any():
             return True
         if (gap > SAT_MARGIN).all():
@@ -107,6 +120,16 @@ def plan_meets_forecast(ego: np.ndarray, length: float, width: float, agents: np
     from coworld_rl.rewards.geometry import boxes_intersect
 
     f = lambda x: torch.as_tensor(np.broadcast_to(x, ax.shape).copy())  # noqa: E731
-    hit = boxes_intersect(f(ego[:, None, 0]), f(ego[:, None, 1]), f(ego[:, None, 2]), f(length), f(width),
-                          f(ax), f(ay), f(agents[None, :, 2]), f(agents[None, :, 3]), f(agents[None, :, 4]))
+    hit = boxes_intersect(
+        f(ego[:, None, 0]),
+        f(ego[:, None, 1]),
+        f(ego[:, None, 2]),
+        f(length),
+        f(width),
+        f(ax),
+        f(ay),
+        f(agents[None, :, 2]),
+        f(agents[None, :, 3]),
+        f(agents[None, :, 4]),
+    )
     return bool(hit.any())

@@ -150,7 +150,11 @@ def comfort(ax: np.ndarray, heading: np.ndarray) -> float:
     jerk = sg(sg(np.abs(ax), 8, 2), n, 2, 1)
     lon_jerk = sg(sg(ax, 8, 2), n, 2, 1)
     yaw_acc, yaw_rate = sg(yaw, 5, 3, 2), sg(yaw, 5, 2, 1)
-    ok = ((lon > sc.LON_ACC[0]) & (lon < sc.LON_ACC[1])).all() and (np.abs(jerk) < sc.JERK).all() \
-        and (np.abs(lon_jerk) < sc.LON_JERK).all() and (np.abs(yaw_acc) < sc.YAW_ACC).all() \
+    ok = (
+        ((lon > sc.LON_ACC[0]) & (lon < sc.LON_ACC[1])).all()
+        and (np.abs(jerk) < sc.JERK).all()
+        and (np.abs(lon_jerk) < sc.LON_JERK).all()
+        and (np.abs(yaw_acc) < sc.YAW_ACC).all()
         and (np.abs(yaw_rate) < sc.YAW_RATE).all()
+    )
     return float(ok)

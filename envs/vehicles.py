@@ -15,7 +15,7 @@
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
@@ -64,8 +64,9 @@ class UrgentMobilMixin:
 
     def mobil(self, lane_index) -> bool:
         front, _ = self.road.neighbour_vehicles(self)
-        urgent = front is not None and not isinstance(front, Vehicle) and \
-            self.lane_distance_to(front) < self.URGENT_RANGE
+        urgent = (
+            front is not None and not isinstance(front, Vehicle) and self.lane_distance_to(front) < self.URGENT_RANGE
+        )
         if not urgent:
             return super().mobil(lane_index)
         new_preceding, new_following = self.road.neighbour_vehicles(self, lane_index)
@@ -121,11 +122,19 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
         self.was_yielding = False
 
     @classmethod
-    def make(cls, road, lane_index, longitudinal: float, speed: float, cruise_speed: float,
-             route=None) -> "ExpertVehicle":
+    def make(
+        cls, road, lane_index, longitudinal: float, speed: float, cruise_speed: float, route=None
+    ) -> ExpertVehicle:
         lane = road.network.get_lane(lane_index)
-        v = cls(road, lane.position(longitudinal, 0.0), heading=lane.heading_at(longitudinal), speed=speed,
-                target_lane_index=lane_index, target_speed=cruise_speed, route=route)
+        v = cls(
+            road,
+            lane.position(longitudinal, 0.0),
+            heading=lane.heading_at(longitudinal),
+            speed=speed,
+            target_lane_index=lane_index,
+            target_speed=cruise_speed,
+            route=route,
+        )
         v.cruise_speed = float(cruise_speed)
         return v
 
@@ -147,7 +156,7 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
         best = np.inf
         dist = 0.0
         lanes = [(lane, max(0.0, s))]
-        for rb in (self.route or []):
+        for rb in self.route or []:
             if tuple(rb[:2]) == tuple(self.lane_index[:2]) or len(lanes) > 4:
                 continue
             try:
@@ -158,7 +167,7 @@ class ExpertVehicle(UrgentMobilMixin, IDMVehicle):
             r = _min_radius(ln)
             if r is not None:
                 v_curve = np.sqrt(self.lat_accel_max * r)
-                best = min(best, np.sqrt(v_curve ** 2 + 2 * self.curve_decel * dist))
+                best = min(best, np.sqrt(v_curve**2 + 2 * self.curve_decel * dist))
             dist += max(0.0, ln.length - s0)
             if dist > 60.0:
                 break
@@ -208,17 +217,30 @@ class ScriptedVehicle(IDMVehicle):
         self.hold_speed: float | None = None
 
     @classmethod
-    def make(cls, road, lane_index, longitudinal: float, speed: float, target_speed: float) -> "ScriptedVehicle":
+    def make(cls, road, lane_index, longitudinal: float, speed: float, target_speed: float) -> ScriptedVehicle:
         lane = road.network.get_lane(lane_index)
-        v = cls(road, lane.position(longitudinal, 0.0), heading=lane.heading_at(longitudinal), speed=speed,
-                target_lane_index=lane_index, target_speed=target_speed)
+        v = cls(
+            road,
+            lane.position(longitudinal, 0.0),
+            heading=lane.heading_at(longitudinal),
+            speed=speed,
+            target_lane_index=lane_index,
+            target_speed=target_speed,
+        )
         return v
 
     @classmethod
-    def take_over(cls, vehicle: IDMVehicle) -> "ScriptedVehicle":
+    def take_over(cls, vehicle: IDMVehicle) -> ScriptedVehicle:
         """Replace ``vehicle`` on its road by a scripted copy in the same state (same list slot)."""
-        v = cls(vehicle.road, vehicle.position.copy(), heading=vehicle.heading, speed=vehicle.speed,
-                target_lane_index=vehicle.lane_index, target_speed=vehicle.target_speed, route=vehicle.route)
+        v = cls(
+            vehicle.road,
+            vehicle.position.copy(),
+            heading=vehicle.heading,
+            speed=vehicle.speed,
+            target_lane_index=vehicle.lane_index,
+            target_speed=vehicle.target_speed,
+            route=vehicle.route,
+        )
         v.action = dict(vehicle.action)
         v.DELTA = vehicle.DELTA
         v.timer = vehicle.timer
@@ -262,7 +284,7 @@ def _min_radius(lane) -> float | None:
     if isinstance(lane, CircularLane):
         return float(lane.radius)
     if isinstance(lane, SineLane):
-        k = abs(lane.amplitude) * lane.pulsation ** 2
+        k = abs(lane.amplitude) * lane.pulsation**2
         return float(1.0 / k) if k > 1e-6 else None
     return None
 

@@ -18,14 +18,21 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from coworld_rl.checkpoint import find_checkpoint
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_json
-from coworld_rl.models.wm import (TextEncoder, WorldModel, clip_frames, load_split, scene_prompt, strip_image,
-                                  swap_partners, write_gif)
+from coworld_rl.models.wm import (
+    TextEncoder,
+    WorldModel,
+    clip_frames,
+    load_split,
+    scene_prompt,
+    strip_image,
+    swap_partners,
+    write_gif,
+)
 from coworld_rl.types import Command
 
 
@@ -61,7 +68,10 @@ class GenerateConfig:
             raise ValueError(f"GenerateConfig: n_scenes, steps, scale must be >= 1, got {self}")
 
 
-PRESETS = {"tiny": GenerateConfig, "full": lambda: GenerateConfig(ckpt="runs/full/stage1", data="data/full", device="cuda")}
+PRESETS = {
+    "tiny": GenerateConfig,
+    "full": lambda: GenerateConfig(ckpt="runs/full/stage1", data="data/full", device="cuda"),
+}
 
 
 def pick_scenes(scenes, n: int) -> list[int]:
@@ -111,14 +121,33 @@ def main(argv: list[str] | None = None) -> int:
         stem = f"{k:03d}_{s.scene_id}"
         cmd, cmd_sw = Command(s.command).phrase, Command(others[k].command).phrase
         title = f"{s.scene_id}  command: {cmd}  | swapped: {cmd_sw}"
-        img = strip_image([("GT", frames[k, :nh], frames[k, nh:]), ("VAE recon", None, recon[k]),
-                           (f"pred ({cmd})", None, preds[0][k]),
-                           (f"swapped ({cmd_sw})", None, preds[1][k])], title=title, scale=cfg.scale)
+        img = strip_image(
+            [
+                ("GT", frames[k, :nh], frames[k, nh:]),
+                ("VAE recon", None, recon[k]),
+                (f"pred ({cmd})", None, preds[0][k]),
+                (f"swapped ({cmd_sw})", None, preds[1][k]),
+            ],
+            title=title,
+            scale=cfg.scale,
+        )
         _save(lambda p: img.save(p, format="PNG"), out / f"{stem}.png")
         hist = list(frames[k, :nh])
-        _save(lambda p: write_gif(p, [("GT", hist + list(frames[k, nh:])), ("pred", hist + list(preds[0][k])),
-                                      ("swap", hist + list(preds[1][k]))], scale=cfg.scale), out / f"{stem}.gif")
-        listing.append({"file": f"{stem}.png", "scene_id": s.scene_id, "prompt": p_true[k], "swapped_prompt": p_swap[k]})
+        _save(
+            lambda p: write_gif(
+                p,
+                [
+                    ("GT", hist + list(frames[k, nh:])),
+                    ("pred", hist + list(preds[0][k])),
+                    ("swap", hist + list(preds[1][k])),
+                ],
+                scale=cfg.scale,
+            ),
+            out / f"{stem}.gif",
+        )
+        listing.append(
+            {"file": f"{stem}.png", "scene_id": s.scene_id, "prompt": p_true[k], "swapped_prompt": p_swap[k]}
+        )
     atomic_write_json(out / "prompts.json", listing)
     print(f"generate: {len(scenes)} strips + GIFs in {out}")
     return 0

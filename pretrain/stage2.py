@@ -26,8 +26,16 @@ from coworld_rl.checkpoint import find_checkpoint
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.data import SUBSETS, collate, iterate_batches, load_scenes
 from coworld_rl.models.teachers import Teachers
-from coworld_rl.models.vlm import (ExpertVLM, Stage2LossConfig, Stage2Model, TargetCache, TextTokenizer, VLMConfig,
-                                   build_vlm, driving_prompt)
+from coworld_rl.models.vlm import (
+    ExpertVLM,
+    Stage2LossConfig,
+    Stage2Model,
+    TargetCache,
+    TextTokenizer,
+    VLMConfig,
+    build_vlm,
+    driving_prompt,
+)
 from coworld_rl.pretrain.teachers import load_train_scenes
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 from coworld_rl.types import observe
@@ -76,8 +84,11 @@ class Stage2Config:
     """The VLM and its expert tokens."""
     loss: Stage2LossConfig = field(default_factory=Stage2LossConfig)
     """Loss weights."""
-    optim: OptimConfig = field(default_factory=lambda: OptimConfig(steps=400, batch_size=16, lr=1e-3, warmup_steps=30,
-                                                                   log_every=10, ckpt_every=100))
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(
+            steps=400, batch_size=16, lr=1e-3, warmup_steps=30, log_every=10, ckpt_every=100
+        )
+    )
     """Optimisation."""
 
     def __post_init__(self) -> None:
@@ -91,11 +102,15 @@ class Stage2Config:
     def check_inputs(self) -> None:
         """The enabled groups have their inputs (checked at run time, so presets stay buildable)."""
         if (self.vlm.use_sem or self.vlm.use_geo) and self.teachers is None:
-            raise SystemExit(f"pretrain stage2: configuration {self.vlm.label} needs --teachers (a `pretrain teachers` "
-                             f"run); or pick one without Sem/Geo, e.g. --experts EgoT")
+            raise SystemExit(
+                f"pretrain stage2: configuration {self.vlm.label} needs --teachers (a `pretrain teachers` "
+                f"run); or pick one without Sem/Geo, e.g. --experts EgoT"
+            )
         if self.vlm.use_dyn and self.stage1 is None:
-            raise SystemExit(f"pretrain stage2: configuration {self.vlm.label} needs --stage1 (a Stage 1 run); "
-                             f"or pick one without Dyn, e.g. --experts EgoT+Geo+Sem")
+            raise SystemExit(
+                f"pretrain stage2: configuration {self.vlm.label} needs --stage1 (a Stage 1 run); "
+                f"or pick one without Dyn, e.g. --experts EgoT+Geo+Sem"
+            )
 
 
 def tiny() -> Stage2Config:
@@ -104,9 +119,24 @@ def tiny() -> Stage2Config:
 
 def full() -> Stage2Config:
     return Stage2Config(
-        data=Path("data/full"), out=Path("runs/full"), device="cuda", threads=8, eval_scenes=512, eval_every=2000,
-        vlm=VLMConfig(model_id="Qwen/Qwen3-VL-2B-Instruct", patch_size=16, image_size=448, n_sem=16, n_geo=16,
-                      n_dyn=16, n_traj=8, head_hidden=1024, expert_token="<|box_start|>", pad_token="<|endoftext|>"),
+        data=Path("data/full"),
+        out=Path("runs/full"),
+        device="cuda",
+        threads=8,
+        eval_scenes=512,
+        eval_every=2000,
+        vlm=VLMConfig(
+            model_id="Qwen/Qwen3-VL-2B-Instruct",
+            patch_size=16,
+            image_size=448,
+            n_sem=16,
+            n_geo=16,
+            n_dyn=16,
+            n_traj=8,
+            head_hidden=1024,
+            expert_token="<|box_start|>",
+            pad_token="<|endoftext|>",
+        ),
         optim=OptimConfig(steps=40000, batch_size=32, lr=2e-5, warmup_steps=1000, ckpt_every=2000),
     )
 
@@ -116,8 +146,9 @@ def load_world_model(stage1: Path, device: str):
     try:
         from coworld_rl.models.wm import WorldModel
     except ImportError as e:
-        raise SystemExit(f"--stage1 {stage1}: the Stage 1 world model (coworld_rl.models.wm) is not "
-                         f"available: {e}") from e
+        raise SystemExit(
+            f"--stage1 {stage1}: the Stage 1 world model (coworld_rl.models.wm) is not available: {e}"
+        ) from e
     wm = WorldModel.from_checkpoint(stage1, device=device).train()
     wm.requires_grad_(False)
     wm.dit.requires_grad_(True)  # the DiT trains with L_dyn (paper Stage 2); the VAE stays frozen
@@ -129,8 +160,12 @@ def _vlm_for_run(cfg: Stage2Config, scenes, run_dir: Path) -> ExpertVLM:
     tok_file = run_dir / "checkpoint" / "tokenizer.json"
     if tok_file.is_file() and not cfg.vlm.model_id:
         return ExpertVLM(cfg.vlm, TextTokenizer.from_json(tok_file.read_text()))
-    prompts = [driving_prompt(s.command, torch.from_numpy(s.history), torch.from_numpy(s.velocity),
-                              torch.from_numpy(s.acceleration)) for s in scenes]
+    prompts = [
+        driving_prompt(
+            s.command, torch.from_numpy(s.history), torch.from_numpy(s.velocity), torch.from_numpy(s.acceleration)
+        )
+        for s in scenes
+    ]
     return build_vlm(cfg.vlm, prompts)
 
 
@@ -164,8 +199,11 @@ def train_stage2(cfg: Stage2Config) -> Path:
     if cfg.vlm.use_dyn:
         world_model = load_world_model(cfg.stage1, cfg.device)
         parents.append(str(find_checkpoint(cfg.stage1)))
-    vlm.add_projections(teachers.d_jepa if teachers else None, teachers.d_geo if teachers else None,
-                        int(world_model.cond_dim) if world_model is not None else None)
+    vlm.add_projections(
+        teachers.d_jepa if teachers else None,
+        teachers.d_geo if teachers else None,
+        int(world_model.cond_dim) if world_model is not None else None,
+    )
     model = Stage2Model(vlm, cfg.loss, targets, world_model).to(cfg.device)
     if world_model is not None:  # the VAE is frozen: encode every clip once, before the timed loop
         from coworld_rl.pretrain.stage1 import cached_latents
@@ -176,8 +214,15 @@ def train_stage2(cfg: Stage2Config) -> Path:
         for b in iterate_batches([s for s in scenes if s.scene_id not in cached], 32):
             model.latents(b.to(cfg.device))
 
-    trainer = Trainer(model, cfg.optim, run_dir, stage=ExpertVLM.STAGE, config=cfg,
-                      parent=";".join(parents) or None, extra_files=vlm.extra_files)
+    trainer = Trainer(
+        model,
+        cfg.optim,
+        run_dir,
+        stage=ExpertVLM.STAGE,
+        config=cfg,
+        parent=";".join(parents) or None,
+        extra_files=vlm.extra_files,
+    )
 
     def batches(epoch):
         return iterate_batches(scenes, cfg.optim.batch_size, shuffle=True, seed=cfg.optim.seed + epoch, drop_last=True)
@@ -185,14 +230,19 @@ def train_stage2(cfg: Stage2Config) -> Path:
     def eval_fn():
         ade, fde, n = 0.0, 0.0, 0
         for b in iterate_batches(val, 32):  # the planner sees Observations; the future is the target only
-            err = (vlm.plan(collate(observe(b.scenes)).to(cfg.device))[..., :2] - b.future.to(cfg.device)[..., :2]).norm(dim=-1)
+            err = (
+                vlm.plan(collate(observe(b.scenes)).to(cfg.device))[..., :2] - b.future.to(cfg.device)[..., :2]
+            ).norm(dim=-1)
             ade, fde, n = ade + float(err.mean(1).sum()), fde + float(err[:, -1].sum()), n + len(b)
         return {"val_ade_m": ade / n, "val_fde_m": fde / n}
 
-    metrics = trainer.fit(model.loss, batches, eval_fn=eval_fn if val else None, eval_every=cfg.eval_every,
-                          desc=f"stage2 {vlm.cfg.label}")
-    print(f"stage2 {vlm.cfg.label}: {trainer.step} steps, "
-          + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if "loss" in k or "ade" in k or "cos" in k))
+    metrics = trainer.fit(
+        model.loss, batches, eval_fn=eval_fn if val else None, eval_every=cfg.eval_every, desc=f"stage2 {vlm.cfg.label}"
+    )
+    print(
+        f"stage2 {vlm.cfg.label}: {trainer.step} steps, "
+        + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if "loss" in k or "ade" in k or "cos" in k)
+    )
     print(f"checkpoint: {trainer.ckpt_dir}")
     return trainer.ckpt_dir
 

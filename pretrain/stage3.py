@@ -68,7 +68,9 @@ class Stage3Config:
     """torch.set_num_threads for this job."""
 
     def __post_init__(self) -> None:
-        self.data, self.stage2, self.teachers, self.out = (Path(p) for p in (self.data, self.stage2, self.teachers, self.out))
+        self.data, self.stage2, self.teachers, self.out = (
+            Path(p) for p in (self.data, self.stage2, self.teachers, self.out)
+        )
         if self.subset not in ("auto", "all", "challenging"):
             raise ValueError(f"Stage3Config.subset must be auto/all/challenging, got {self.subset!r}")
         for name in ("limit_train", "limit_val", "eval_every"):
@@ -84,16 +86,25 @@ class Stage3Config:
 
 def tiny() -> Stage3Config:
     """A few minutes on 2 CPU cores."""
-    return Stage3Config(model=H.tiny(), optim=OptimConfig(steps=800, batch_size=32, lr=1e-3, warmup_steps=40,
-                                                          log_every=20, ckpt_every=200))
+    return Stage3Config(
+        model=H.tiny(),
+        optim=OptimConfig(steps=800, batch_size=32, lr=1e-3, warmup_steps=40, log_every=20, ckpt_every=200),
+    )
 
 
 def full() -> Stage3Config:
     """Paper-like settings (the paper: 60k steps, batch 256, lr 2e-5 on 16 GPUs)."""
-    return Stage3Config(model=H.full(), optim=OptimConfig(steps=60000, batch_size=256, lr=2e-5, warmup_steps=1000,
-                                                          log_every=50, ckpt_every=2000),
-                        out=Path("runs/full"), data=Path("data/full"), stage2=Path("runs/full/stage2"),
-                        teachers=Path("runs/full/teachers"), feature_batch=64, device="cuda", threads=8)
+    return Stage3Config(
+        model=H.full(),
+        optim=OptimConfig(steps=60000, batch_size=256, lr=2e-5, warmup_steps=1000, log_every=50, ckpt_every=2000),
+        out=Path("runs/full"),
+        data=Path("data/full"),
+        stage2=Path("runs/full/stage2"),
+        teachers=Path("runs/full/teachers"),
+        feature_batch=64,
+        device="cuda",
+        threads=8,
+    )
 
 
 # ============================================================================================ data
@@ -122,8 +133,9 @@ def cached_features(path: Path, scenes, vlm, teachers, cfg: Stage3Config, desc: 
 def stored_features(stage3: Path | str, scenes, stage2: Path, teachers: Path) -> H.HMEFFeatures | None:
     """The train features a Stage 3 run cached, when they are of exactly these scenes under these
     Stage 2 / teachers checkpoints (the RL job starts from them); else None."""
-    hit = read_tensor_cache(find_checkpoint(stage3).parent / "features" / "train.safetensors",
-                            feature_cache_key(scenes, stage2, teachers))
+    hit = read_tensor_cache(
+        find_checkpoint(stage3).parent / "features" / "train.safetensors", feature_cache_key(scenes, stage2, teachers)
+    )
     return H.HMEFFeatures.from_tensors(hit[0]) if hit is not None else None
 
 
@@ -132,13 +144,19 @@ def feature_batches(feats: H.HMEFFeatures, future: torch.Tensor, batch_size: int
     g = torch.Generator().manual_seed(seed * 100003 + epoch)
     order = torch.randperm(future.shape[0], generator=g)
     for i in range(0, len(order) - batch_size + 1, batch_size):  # drop the ragged tail
-        idx = order[i:i + batch_size]
+        idx = order[i : i + batch_size]
         yield feats.index(idx).to(device), future[idx].to(device)
 
 
 @torch.no_grad()
-def ade_fde(model: H.HMEF, feats: H.HMEFFeatures, future: torch.Tensor, steps: int | None = None,
-            seed: int = 0, batch_size: int = 256) -> dict[str, float]:
+def ade_fde(
+    model: H.HMEF,
+    feats: H.HMEFFeatures,
+    future: torch.Tensor,
+    steps: int | None = None,
+    seed: int = 0,
+    batch_size: int = 256,
+) -> dict[str, float]:
     """Mean L2 displacement over the plan (ADE) and at its end (FDE), ODE sampling with seeded noise,
     plus the held-out denoising loss and fused MSE."""
     g = torch.Generator().manual_seed(seed)
@@ -147,12 +165,14 @@ def ade_fde(model: H.HMEF, feats: H.HMEFFeatures, future: torch.Tensor, steps: i
         f = feats.index(slice(i, i + batch_size))
         noise = torch.randn((f.batch_size, *model.noise_shape()), generator=g)
         traj, _ = model.sample_from_condition(model.encode_condition(f), noise.to(future.device), steps)
-        err.append((traj[..., :2] - future[i:i + batch_size, :, :2]).norm(dim=-1))
+        err.append((traj[..., :2] - future[i : i + batch_size, :, :2]).norm(dim=-1))
     e = torch.cat(err)
     out = {"ade": float(e.mean()), "fde": float(e[:, -1].mean())}
     # held-out denoising loss at seeded τ / ε (watch for over-fitting: the tiny splits are small)
-    losses = [model.loss(feats.index(slice(i, i + batch_size)), future[i:i + batch_size], generator=g)
-              for i in range(0, future.shape[0], batch_size)]
+    losses = [
+        model.loss(feats.index(slice(i, i + batch_size)), future[i : i + batch_size], generator=g)
+        for i in range(0, future.shape[0], batch_size)
+    ]
     w = [min(batch_size, future.shape[0] - i) for i in range(0, future.shape[0], batch_size)]
     for k in ("loss_diff", "fused_mse"):
         out[k] = sum(float(l[k]) * n for l, n in zip(losses, w)) / sum(w)
@@ -186,7 +206,9 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
         raise ValueError(f"{cfg.data}: no training scenes")
     feat_dir = cfg.run_dir / "features"
     clean_stale_tmp(feat_dir)
-    f_train = cached_features(feat_dir / "train.safetensors", train_scenes, vlm, teachers, cfg, "stage3 features (train)")
+    f_train = cached_features(
+        feat_dir / "train.safetensors", train_scenes, vlm, teachers, cfg, "stage3 features (train)"
+    )
     y_train = torch.stack([torch.from_numpy(s.future) for s in train_scenes]).float()
     f_val = y_val = None
     if val_scenes:
@@ -196,19 +218,42 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     dims = H.input_dims(f_train)
     model = H.HMEF(cfg.model, dims).to(cfg.device)
     model.normalizer.fit(y_train, per_step=cfg.model.norm_per_step, margin=cfg.model.norm_margin)
-    trainer = Trainer(model, cfg.optim, cfg.run_dir, stage=STAGE, config={"stage3": cfg, "inputs": dims},
-                      parent=[find_checkpoint(cfg.stage2), find_checkpoint(cfg.teachers)])  # both, sha-checked
+    trainer = Trainer(
+        model,
+        cfg.optim,
+        cfg.run_dir,
+        stage=STAGE,
+        config={"stage3": cfg, "inputs": dims},
+        parent=[find_checkpoint(cfg.stage2), find_checkpoint(cfg.teachers)],
+    )  # both, sha-checked
     bs = min(cfg.optim.batch_size, len(train_scenes))
     eval_fn = (lambda: ade_fde(model, f_val.to(cfg.device), y_val.to(cfg.device))) if f_val is not None else None
-    metrics = trainer.fit(lambda b: model.loss(*b),
-                          lambda epoch: feature_batches(f_train, y_train, bs, cfg.optim.seed, epoch, cfg.device),
-                          eval_fn=eval_fn, eval_every=cfg.eval_every, desc="stage3 HMEF")
+    metrics = trainer.fit(
+        lambda b: model.loss(*b),
+        lambda epoch: feature_batches(f_train, y_train, bs, cfg.optim.seed, epoch, cfg.device),
+        eval_fn=eval_fn,
+        eval_every=cfg.eval_every,
+        desc="stage3 HMEF",
+    )
     alpha = model.alpha_dict()
-    atomic_write_json(cfg.run_dir / "alpha.json", {"alpha": alpha, "experts": list(model.experts),
-                                                   "paper": {"dyn": 0.35, "sem": 0.19, "geo": 0.15, "traj": 0.31}})
-    summary = {"step": trainer.step, "metrics": metrics, "alpha": alpha, "inputs": to_jsonable(dims),
-               "n_train": len(train_scenes), "n_val": len(val_scenes),
-               "n_params": sum(p.numel() for p in model.parameters()), "checkpoint": str(trainer.ckpt_dir)}
+    atomic_write_json(
+        cfg.run_dir / "alpha.json",
+        {
+            "alpha": alpha,
+            "experts": list(model.experts),
+            "paper": {"dyn": 0.35, "sem": 0.19, "geo": 0.15, "traj": 0.31},
+        },
+    )
+    summary = {
+        "step": trainer.step,
+        "metrics": metrics,
+        "alpha": alpha,
+        "inputs": to_jsonable(dims),
+        "n_train": len(train_scenes),
+        "n_val": len(val_scenes),
+        "n_params": sum(p.numel() for p in model.parameters()),
+        "checkpoint": str(trainer.ckpt_dir),
+    }
     atomic_write_json(cfg.run_dir / "summary.json", summary)
     return summary
 
@@ -216,13 +261,19 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
 def main(argv: list[str] | None = None) -> int:
     from coworld_rl.config import cli
 
-    cfg = cli({"tiny": tiny, "full": full}, argv, prog="coworld-rl pretrain stage3",
-              description="Train the HMEF diffusion planner (Stage 3) on the frozen Stage 2 model.")
+    cfg = cli(
+        {"tiny": tiny, "full": full},
+        argv,
+        prog="coworld-rl pretrain stage3",
+        description="Train the HMEF diffusion planner (Stage 3) on the frozen Stage 2 model.",
+    )
     summary = train(cfg)
     a = ", ".join(f"{k} {v:.3f}" for k, v in summary["alpha"].items())
     m = summary["metrics"]
-    print(f"stage3 done at step {summary['step']}: loss {m.get('loss', float('nan')):.4f}, "
-          f"val ADE {m.get('eval/ade', float('nan')):.3f} m, FDE {m.get('eval/fde', float('nan')):.3f} m")
+    print(
+        f"stage3 done at step {summary['step']}: loss {m.get('loss', float('nan')):.4f}, "
+        f"val ADE {m.get('eval/ade', float('nan')):.3f} m, FDE {m.get('eval/fde', float('nan')):.3f} m"
+    )
     print(f"learned fusion weights α: {a}  (paper: dyn 0.35, sem 0.19, geo 0.15, traj 0.31)")
     print(f"checkpoint: {summary['checkpoint']}")
     return 0

@@ -42,8 +42,11 @@ class TeachersRunConfig:
     """Torch device."""
     teachers: TeachersConfig = field(default_factory=TeachersConfig)
     """The two teachers."""
-    optim: OptimConfig = field(default_factory=lambda: OptimConfig(steps=240, batch_size=8, lr=1e-3, warmup_steps=20,
-                                                                   log_every=10, ckpt_every=100))
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(
+            steps=240, batch_size=8, lr=1e-3, warmup_steps=20, log_every=10, ckpt_every=100
+        )
+    )
     """Optimisation."""
 
     def __post_init__(self) -> None:
@@ -59,9 +62,14 @@ def tiny() -> TeachersRunConfig:
 
 def full() -> TeachersRunConfig:
     return TeachersRunConfig(
-        data=Path("data/full"), out=Path("runs/full"), device="cuda", threads=8,
-        teachers=TeachersConfig(jepa=JEPAConfig(image_size=256, patch_size=16, jepa_model="facebook/vjepa2-vitl-fpc64-256"),
-                                geo=GeoConfig(image_size=256, width=64, feature_dim=256, raster_size=64)),
+        data=Path("data/full"),
+        out=Path("runs/full"),
+        device="cuda",
+        threads=8,
+        teachers=TeachersConfig(
+            jepa=JEPAConfig(image_size=256, patch_size=16, jepa_model="facebook/vjepa2-vitl-fpc64-256"),
+            geo=GeoConfig(image_size=256, width=64, feature_dim=256, raster_size=64),
+        ),
         optim=OptimConfig(steps=20000, batch_size=32, lr=3e-4, warmup_steps=500, ckpt_every=1000),
     )
 
@@ -114,7 +122,10 @@ def train_teachers(cfg: TeachersRunConfig) -> Path:
     if len(scenes) < cfg.optim.batch_size:
         raise SystemExit(f"{cfg.data}: {len(scenes)} training scenes < batch_size {cfg.optim.batch_size}")
     metrics = trainer.fit(loss_fn, batches, desc="teachers")
-    print(f"teachers: {trainer.step} steps, " + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k.startswith(("loss", "jepa", "geo"))))
+    print(
+        f"teachers: {trainer.step} steps, "
+        + ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k.startswith(("loss", "jepa", "geo")))
+    )
     print(f"checkpoint: {trainer.ckpt_dir}")
     return trainer.ckpt_dir
 

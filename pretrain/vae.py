@@ -35,8 +35,11 @@ class VAEStageConfig:
     """Run folder; this job writes ``OUT/vae``."""
     vae: VAEConfig = field(default_factory=VAEConfig)
     """The VAE architecture (or pretrained source)."""
-    optim: OptimConfig = field(default_factory=lambda: OptimConfig(
-        steps=250, batch_size=16, lr=2e-3, warmup_steps=20, log_every=10, ckpt_every=100))
+    optim: OptimConfig = field(
+        default_factory=lambda: OptimConfig(
+            steps=250, batch_size=16, lr=2e-3, warmup_steps=20, log_every=10, ckpt_every=100
+        )
+    )
     """Optimisation (batch = frames)."""
     kl_weight: float = 1e-4
     """Weight of the KL term."""
@@ -66,10 +69,12 @@ def tiny() -> VAEStageConfig:
 
 def full() -> VAEStageConfig:
     return VAEStageConfig(
-        data="data/full", out="runs/full",
+        data="data/full",
+        out="runs/full",
         vae=VAEConfig(pretrained="Wan-AI/Wan2.2-TI2V-5B-Diffusers", subfolder="vae", image_size=256),
         optim=OptimConfig(steps=2000, batch_size=16, lr=2e-5, warmup_steps=100, log_every=20, ckpt_every=500),
-        kl_weight=1e-6, device="cuda",
+        kl_weight=1e-6,
+        device="cuda",
     )
 
 
@@ -91,8 +96,13 @@ class VAEModule(nn.Module):
         err = rec - x
         kl = 0.5 * (post.mean**2 + post.var - 1.0 - post.logvar).mean()
         mse = (err**2).mean()
-        return {"loss_l1": err.abs().mean(), "loss_mse": mse, "loss_kl": kl_weight * kl, "kl": kl,
-                "psnr": 10 * torch.log10(4.0 / mse.detach().clamp_min(1e-10))}
+        return {
+            "loss_l1": err.abs().mean(),
+            "loss_mse": mse,
+            "loss_kl": kl_weight * kl,
+            "kl": kl,
+            "psnr": 10 * torch.log10(4.0 / mse.detach().clamp_min(1e-10)),
+        }
 
 
 def decode_unclamped(vae, z: torch.Tensor) -> torch.Tensor:
@@ -141,19 +151,33 @@ def main(argv: list[str] | None = None) -> int:
     def batches(epoch: int):
         order = torch.randperm(len(train), generator=torch.Generator().manual_seed(cfg.optim.seed * 7 + epoch))
         for k in range(0, len(order) - cfg.optim.batch_size + 1, cfg.optim.batch_size):
-            yield train[order[k:k + cfg.optim.batch_size]].to(cfg.device)
+            yield train[order[k : k + cfg.optim.batch_size]].to(cfg.device)
 
     def eval_fn() -> dict[str, float]:
         out = [module.loss(c.to(cfg.device), cfg.kl_weight) for c in val[: cfg.eval_frames].split(32)]
-        return {"val_psnr": float(torch.stack([o["psnr"] for o in out]).mean()),
-                "val_l1": float(torch.stack([o["loss_l1"] for o in out]).mean())}
+        return {
+            "val_psnr": float(torch.stack([o["psnr"] for o in out]).mean()),
+            "val_l1": float(torch.stack([o["loss_l1"] for o in out]).mean()),
+        }
 
-    trainer = Trainer(module, cfg.optim, run_dir, stage="vae", config=cfg,
-                      extra_files=lambda: {VAE_CONFIG_FILE: _vae_config_json(module.vae)})
-    metrics = trainer.fit(lambda b: module.loss(b, cfg.kl_weight), batches, eval_fn=eval_fn if val is not None else None,
-                          desc="pretrain vae")
-    print(f"vae: {run_dir / 'checkpoint'}  train psnr {metrics.get('psnr', float('nan')):.2f} dB, "
-          f"val psnr {metrics.get('eval/val_psnr', float('nan')):.2f} dB")
+    trainer = Trainer(
+        module,
+        cfg.optim,
+        run_dir,
+        stage="vae",
+        config=cfg,
+        extra_files=lambda: {VAE_CONFIG_FILE: _vae_config_json(module.vae)},
+    )
+    metrics = trainer.fit(
+        lambda b: module.loss(b, cfg.kl_weight),
+        batches,
+        eval_fn=eval_fn if val is not None else None,
+        desc="pretrain vae",
+    )
+    print(
+        f"vae: {run_dir / 'checkpoint'}  train psnr {metrics.get('psnr', float('nan')):.2f} dB, "
+        f"val psnr {metrics.get('eval/val_psnr', float('nan')):.2f} dB"
+    )
     return 0
 
 

@@ -44,11 +44,27 @@ Choices where highway-env and NAVSIM differ (details in the modules):
 
 from coworld_rl.rewards.cache import CV_MAX, EXPERT_MIN, is_challenging, metric_cache
 from coworld_rl.rewards.context import ScoringContext
-from coworld_rl.rewards.planners import (REFERENCE_PLANNERS, ConstantVelocityPlanner, LogReplayPlanner,
-                                         PDMClosedPlanner, pdm_closed)
+from coworld_rl.rewards.planners import (
+    REFERENCE_PLANNERS,
+    ConstantVelocityPlanner,
+    LogReplayPlanner,
+    PDMClosedPlanner,
+    pdm_closed,
+)
 from coworld_rl.rewards.scorer import METRIC_KEYS, PDMSResult, score
 
 __all__ = [
-    "CV_MAX", "EXPERT_MIN", "METRIC_KEYS", "REFERENCE_PLANNERS", "ConstantVelocityPlanner", "LogReplayPlanner",
-    "PDMClosedPlanner", "PDMSResult", "ScoringContext", "is_challenging", "metric_cache", "pdm_closed", "score",
+    "CV_MAX",
+    "EXPERT_MIN",
+    "METRIC_KEYS",
+    "REFERENCE_PLANNERS",
+    "ConstantVelocityPlanner",
+    "LogReplayPlanner",
+    "PDMClosedPlanner",
+    "PDMSResult",
+    "ScoringContext",
+    "is_challenging",
+    "metric_cache",
+    "pdm_closed",
+    "score",
 ]

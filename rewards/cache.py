@@ -10,14 +10,14 @@ that constant velocity does not already solve and that the expert does not fail.
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 
-from coworld_rl.types import Scene
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.planners import ConstantVelocityPlanner, pdm_closed
 from coworld_rl.rewards.scorer import score
+from coworld_rl.types import Scene
 
 CV_MAX = 0.8
 """A scene is challenging only if constant velocity scores *below* this PDMS."""
@@ -25,8 +25,9 @@ EXPERT_MIN = 0.8
 """... and the logged expert scores *at least* this PDMS."""
 
 
-def metric_cache(scenes: Sequence[Scene], batch_size: int = 64, device: str = "cpu",
-                 progress: Callable[[int], None] | None = None) -> list[Scene]:
+def metric_cache(
+    scenes: Sequence[Scene], batch_size: int = 64, device: str = "cpu", progress: Callable[[int], None] | None = None
+) -> list[Scene]:
     """Copies of ``scenes`` with ``reference_progress``, ``cv_pdms`` and ``expert_pdms`` filled.
 
     Works in chunks of ``batch_size`` scenes; ``progress(n_done)`` is called after each chunk.
@@ -36,7 +37,7 @@ def metric_cache(scenes: Sequence[Scene], batch_size: int = 64, device: str = "c
     out: list[Scene] = []
     cv = ConstantVelocityPlanner()
     for start in range(0, len(scenes), batch_size):
-        chunk = list(scenes[start:start + batch_size])
+        chunk = list(scenes[start : start + batch_size])
         ctx = ScoringContext.from_scenes(chunk, device=device)
         ref = pdm_closed(ctx)["reference_progress"]
         ctx = ctx.with_reference_progress(ref)
@@ -53,6 +54,7 @@ def is_challenging(scene: Scene, cv_max: float = CV_MAX, expert_min: float = EXP
     """NAVSIM's filter: constant velocity scores below ``cv_max`` and the expert at least
     ``expert_min``. Raises if :func:`metric_cache` has not filled the scene."""
     if math.isnan(scene.cv_pdms) or math.isnan(scene.expert_pdms):
-        raise ValueError(f"scene {scene.scene_id!r}: cv_pdms / expert_pdms are NaN; run "
-                         "coworld_rl.rewards.metric_cache first")
+        raise ValueError(
+            f"scene {scene.scene_id!r}: cv_pdms / expert_pdms are NaN; run coworld_rl.rewards.metric_cache first"
+        )
     return scene.cv_pdms < cv_max and scene.expert_pdms >= expert_min

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -67,8 +67,14 @@ def _distance_and_heading(p: np.ndarray, q: np.ndarray) -> tuple[float, float]:
     return float(dist[j]), float(math.atan2(u[j, 1], u[j, 0]))
 
 
-def start_lane(lanes: np.ndarray, valid: np.ndarray, widths: np.ndarray, candidates: Sequence[int],
-               rear_axle: np.ndarray, heading: float = 0.0) -> int:
+def start_lane(
+    lanes: np.ndarray,
+    valid: np.ndarray,
+    widths: np.ndarray,
+    candidates: Sequence[int],
+    rear_axle: np.ndarray,
+    heading: float = 0.0,
+) -> int:
     """NAVSIM's starting lane among ``candidates``: a lane whose area holds the rear axle with the
     smallest heading error, else the closest lane. ``lanes (L, P, 2)``, ``valid, widths (L, P)``."""
     inside, best = [], None
@@ -102,8 +108,15 @@ def _join(p_from: np.ndarray, p_to: np.ndarray) -> float | None:
     return gap
 
 
-def chain_lanes(lanes: np.ndarray, valid: np.ndarray, widths: np.ndarray, on_centerline: np.ndarray | None,
-                on_route: np.ndarray | None = None, rear_axle=(0.0, 0.0), heading: float = 0.0) -> list[int]:
+def chain_lanes(
+    lanes: np.ndarray,
+    valid: np.ndarray,
+    widths: np.ndarray,
+    on_centerline: np.ndarray | None,
+    on_route: np.ndarray | None = None,
+    rear_axle=(0.0, 0.0),
+    heading: float = 0.0,
+) -> list[int]:
     """Lane indices of the centreline in driving order.
 
     Pool: the ``on_centerline`` lanes; if none are flagged, the ``on_route`` lanes; else every lane.
@@ -156,8 +169,15 @@ def centerline_points(lanes: np.ndarray, valid: np.ndarray, chain: Sequence[int]
 
 def scene_chain(scene) -> list[int]:
     """:func:`chain_lanes` for a :class:`~coworld_rl.types.Scene` (rear axle at ``(-length/2, 0)``)."""
-    return chain_lanes(scene.lanes, scene.lanes_valid, scene.lane_widths, scene.lane_on_centerline,
-                       scene.lane_on_route, rear_axle=(-float(scene.ego_size[0]) / 2, 0.0), heading=0.0)
+    return chain_lanes(
+        scene.lanes,
+        scene.lanes_valid,
+        scene.lane_widths,
+        scene.lane_on_centerline,
+        scene.lane_on_route,
+        rear_axle=(-float(scene.ego_size[0]) / 2, 0.0),
+        heading=0.0,
+    )
 
 
 def check_polyline(pts: np.ndarray) -> list[str]:
@@ -171,7 +191,9 @@ def check_polyline(pts: np.ndarray) -> list[str]:
     cos = (u[1:] * u[:-1]).sum(-1)
     folds = np.nonzero(cos < FOLD_COS)[0]
     if len(folds):
-        problems.append(f"folds back at {len(folds)} joint(s), first at point {folds[0] + 1} {pts[folds[0] + 1].round(2).tolist()}")
+        problems.append(
+            f"folds back at {len(folds)} joint(s), first at point {folds[0] + 1} {pts[folds[0] + 1].round(2).tolist()}"
+        )
     cum = np.concatenate([[0.0], np.cumsum(ln)])
     # densify to <= 0.5 m spacing so the revisit test cannot step over a crossing
     dense, arc = [pts[:1]], [cum[:1]]
@@ -186,7 +208,9 @@ def check_polyline(pts: np.ndarray) -> list[str]:
     hit = np.argwhere(far & close)
     if len(hit):
         i, j = hit[0]
-        problems.append(f"revisits itself: arclength {s[i]:.1f} m and {s[j]:.1f} m are {np.hypot(*(q[i] - q[j])):.2f} m apart")
+        problems.append(
+            f"revisits itself: arclength {s[i]:.1f} m and {s[j]:.1f} m are {np.hypot(*(q[i] - q[j])):.2f} m apart"
+        )
     return problems
 
 
@@ -231,16 +255,19 @@ def check_collection(data_dir, splits: Sequence[str] = ("train", "val", "test"),
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="coworld-rl check-centreline",
-                                description="Check the centreline of every scene of a collection.")
+    p = argparse.ArgumentParser(
+        prog="coworld-rl check-centreline", description="Check the centreline of every scene of a collection."
+    )
     p.add_argument("--data", required=True, help="data directory (manifest.json + shards)")
     p.add_argument("--splits", nargs="+", default=["train", "val", "test"])
     args = p.parse_args(argv)
     res = check_collection(args.data, args.splits)
     for sid, probs in res["failures"].items():
         print(f"FAIL {sid}: " + "; ".join(probs))
-    print(f"{res['scenes']} scenes, {len(res['failures'])} failures, {res['reordered']} chained in a different "
-          "order than stored")
+    print(
+        f"{res['scenes']} scenes, {len(res['failures'])} failures, {res['reordered']} chained in a different "
+        "order than stored"
+    )
     return 1 if res["failures"] else 0
 
 

@@ -71,9 +71,14 @@ def comfort_v1(ax: torch.Tensor, ay: torch.Tensor, heading: torch.Tensor) -> tor
     lon_jerk = savgol(savgol(ax, 8, 2), n, 2, deriv=1, delta=DT)
     # window 5: NAVSIM drops the caller's window
     yaw_acc, yaw_rate = savgol_many(phase_unwrap(heading), (5, 3, 2, DT), (5, 2, 1, DT))
-    ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
-          & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(yaw_acc, -YAW_ACC, YAW_ACC)
-          & _within(yaw_rate, -YAW_RATE, YAW_RATE))
+    ok = (
+        _within(lon, *LON_ACC)
+        & _within(lat, -LAT_ACC, LAT_ACC)
+        & _within(jerk, -JERK, JERK)
+        & _within(lon_jerk, -LON_JERK, LON_JERK)
+        & _within(yaw_acc, -YAW_ACC, YAW_ACC)
+        & _within(yaw_rate, -YAW_RATE, YAW_RATE)
+    )
     return ok.to(torch.float64)
 
 
@@ -87,11 +92,16 @@ def comfort_v2(ax, ay, heading, yaw_rate, yaw_acc, rear_to_centre, ay_head: int 
     lon = savgol(ax_c, 8, 2)
     lat = savgol(shared_rows(ay), 8, 2)
     jerk = savgol(savgol(hypot_head(ax, ay, ay_head), 8, 2), 15, 2, deriv=1, delta=DT)
-    lon_jerk = savgol(lon, 15, 2, deriv=1, delta=DT)             # lon is savgol(ax_c, 8, 2)
+    lon_jerk = savgol(lon, 15, 2, deriv=1, delta=DT)  # lon is savgol(ax_c, 8, 2)
     y_acc, y_rate = savgol_many(phase_unwrap(heading), (5, 3, 2, DT), (5, 2, 1, DT))
-    ok = (_within(lon, *LON_ACC) & _within(lat, -LAT_ACC, LAT_ACC) & _within(jerk, -JERK, JERK)
-          & _within(lon_jerk, -LON_JERK, LON_JERK) & _within(y_acc, -YAW_ACC, YAW_ACC)
-          & _within(y_rate, -YAW_RATE, YAW_RATE))
+    ok = (
+        _within(lon, *LON_ACC)
+        & _within(lat, -LAT_ACC, LAT_ACC)
+        & _within(jerk, -JERK, JERK)
+        & _within(lon_jerk, -LON_JERK, LON_JERK)
+        & _within(y_acc, -YAW_ACC, YAW_ACC)
+        & _within(y_rate, -YAW_RATE, YAW_RATE)
+    )
     return ok.to(torch.float64)
 
 
@@ -102,18 +112,31 @@ def history_comfort(ctx: ScoringContext, st: dict[str, torch.Tensor]) -> torch.T
     sim = {k: shared_rows(st[k]) if k == "ay" else st[k] for k in ("heading", "ax", "ay", "yaw_rate", "yaw_acc")}
     cat = {k: torch.cat([ctx.past[k][:, None].expand(b, v.shape[1], -1), v], -1) for k, v in sim.items()}
     # the past headings live in the same (current ego) frame as the simulated ones
-    return comfort_v2(cat["ax"], cat["ay"], cat["heading"], cat["yaw_rate"], cat["yaw_acc"],
-                      (ctx.length / 2)[:, None].expand(b, g), ay_head=ctx.past["ay"].shape[-1] + 1)
+    return comfort_v2(
+        cat["ax"],
+        cat["ay"],
+        cat["heading"],
+        cat["yaw_rate"],
+        cat["yaw_acc"],
+        (ctx.length / 2)[:, None].expand(b, g),
+        ay_head=ctx.past["ay"].shape[-1] + 1,
+    )
 
 
 def _ec_features(ax, ay, heading) -> dict[str, torch.Tensor]:
     acc = savgol(torch.hypot(ax, ay), 8, 2)
     yaw = phase_unwrap(heading)
-    return {"acc": acc, "jerk": savgol(acc, 15, 2, deriv=1, delta=DT),
-            "yaw_rate": savgol(yaw, 5, 2, deriv=1, delta=DT), "yaw_acc": savgol(yaw, 5, 2, deriv=2, delta=DT)}
+    return {
+        "acc": acc,
+        "jerk": savgol(acc, 15, 2, deriv=1, delta=DT),
+        "yaw_rate": savgol(yaw, 5, 2, deriv=1, delta=DT),
+        "yaw_acc": savgol(yaw, 5, 2, deriv=2, delta=DT),
+    }
 
 
-def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] | None, overlap_shift: int = 5) -> torch.Tensor:
+def extended_comfort(
+    st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] | None, overlap_shift: int = 5
+) -> torch.Tensor:
     """EC (§4.9): RMS differences of acceleration, jerk, yaw rate and yaw acceleration between
     this frame's states ``[:-5]`` and the previous frame's ``[5:]`` (0.5 s earlier). ``prev``: dict
     with ``ax, ay, heading`` of shape ``(B, G or 1, S)`` (e.g. the previous frame's
@@ -126,10 +149,16 @@ def extended_comfort(st: dict[str, torch.Tensor], prev: dict[str, torch.Tensor] 
         if k not in prev:
             raise ValueError(f"score: previous_states lacks key {k!r}")
         if prev[k].dim() != 3 or prev[k].shape[0] != b or prev[k].shape[1] not in (1, g) or prev[k].shape[2] != s:
-            raise ValueError(f"score: previous_states[{k!r}] has shape {tuple(prev[k].shape)}, expected ({b}, {g} or 1, {s})")
-    cur = _ec_features(st["ax"][..., :-overlap_shift], st["ay"][..., :-overlap_shift], st["heading"][..., :-overlap_shift])
-    p = {k: torch.as_tensor(prev[k], dtype=torch.float64, device=st["ax"].device)[..., overlap_shift:].expand(b, g, -1)
-         for k in ("ax", "ay", "heading")}
+            raise ValueError(
+                f"score: previous_states[{k!r}] has shape {tuple(prev[k].shape)}, expected ({b}, {g} or 1, {s})"
+            )
+    cur = _ec_features(
+        st["ax"][..., :-overlap_shift], st["ay"][..., :-overlap_shift], st["heading"][..., :-overlap_shift]
+    )
+    p = {
+        k: torch.as_tensor(prev[k], dtype=torch.float64, device=st["ax"].device)[..., overlap_shift:].expand(b, g, -1)
+        for k in ("ax", "ay", "heading")
+    }
     old = _ec_features(p["ax"], p["ay"], p["heading"])
     ok = torch.ones(b, g, dtype=torch.bool, device=st["ax"].device)
     for k, limit in EC_LIMITS.items():

@@ -14,7 +14,6 @@ MKL's sums before the 8-decimal rounding (tests and ``bench/scorer.py --check-re
 
 from __future__ import annotations
 
-
 import torch
 
 from coworld_rl.rewards.comfort import JERK, LAT_ACC, LON_ACC, LON_JERK, YAW_ACC, YAW_RATE, _within, phase_unwrap
@@ -30,7 +29,7 @@ def savgol_rows(y: torch.Tensor, window: int, poly: int, deriv: int = 0, delta: 
 
 def _savgol_many_rows(y: torch.Tensor, *specs: tuple) -> tuple[torch.Tensor, ...]:
     n = y.shape[0]
-    m = torch.cat([savgol_matrix(n, *spec, dtype=y.dtype, device=y.device) for spec in specs], 0)   # (k n, n)
+    m = torch.cat([savgol_matrix(n, *spec, dtype=y.dtype, device=y.device) for spec in specs], 0)  # (k n, n)
     return tuple(torch.round(m @ y, decimals=8).split(n, 0))
 
 
@@ -45,7 +44,7 @@ def _lateral_ok(ay_head: torch.Tensor, n: int, window: int, b: int) -> torch.Ten
     k, m = ay_head.shape
     per = ay_head.view(k, b, m // b)
     if bool((per == per[..., :1]).all()):
-        ay_head = per[..., 0]                                                     # (k, B): once per scene
+        ay_head = per[..., 0]  # (k, B): once per scene
     y = torch.zeros(n, ay_head.shape[1], dtype=ay_head.dtype, device=ay_head.device)
     y[:k] = ay_head
     return _within(savgol_rows(y, window, 2), -LAT_ACC, LAT_ACC, dim=0).view(b, -1)
@@ -55,7 +54,7 @@ def _hypot_head_rows(x: torch.Tensor, y_head: torch.Tensor) -> torch.Tensor:
     """``hypot(x, y)`` for ``y`` whose rows past ``y_head (k, M)`` are zero: ``|x|`` there (exact)."""
     out = x.abs()
     k = y_head.shape[0]
-    out[:k] = torch.hypot(x[:k], y_head.contiguous())   # contiguous rows: torch's vectorised hypot
+    out[:k] = torch.hypot(x[:k], y_head.contiguous())  # contiguous rows: torch's vectorised hypot
     return out
 
 
@@ -67,7 +66,9 @@ def comfort_v1_rows(rows: dict[str, torch.Tensor], b: int) -> torch.Tensor:
     ay0 = rows["ay0"].to(torch.float64)[None]
     n = ax.shape[0]
     ok = _within(savgol_rows(ax, n, 2), *LON_ACC, dim=0)
-    ok &= _within(savgol_rows(savgol_rows(_hypot_head_rows(ax, ay0), 8, 2), n, 2, deriv=1, delta=DT), -JERK, JERK, dim=0)
+    ok &= _within(
+        savgol_rows(savgol_rows(_hypot_head_rows(ax, ay0), 8, 2), n, 2, deriv=1, delta=DT), -JERK, JERK, dim=0
+    )
     ok &= _within(savgol_rows(savgol_rows(ax, 8, 2), n, 2, deriv=1, delta=DT), -LON_JERK, LON_JERK, dim=0)
     ok &= _yaw_ok(heading)
     return (ok.view(b, -1) & _lateral_ok(ay0, n, n, b)).to(torch.float64)
@@ -87,14 +88,20 @@ def history_comfort_rows(ctx: ScoringContext, rows: dict[str, torch.Tensor], b: 
     the 41 simulated ones) on the simulation's time-major rows -> ``(B, G)`` float64."""
     sim = {k: rows[k].to(torch.float64) for k in ("ax", "heading", "yaw_rate", "yaw_acc")}
     m = sim["ax"].shape[1]
-    ax, heading, yaw_rate, yaw_acc = (_with_past(ctx.past[k], sim[k], b) for k in ("ax", "heading", "yaw_rate", "yaw_acc"))
+    ax, heading, yaw_rate, yaw_acc = (
+        _with_past(ctx.past[k], sim[k], b) for k in ("ax", "heading", "yaw_rate", "yaw_acc")
+    )
     n, p = ax.shape[0], ctx.past["ay"].shape[1]
-    ay_head = torch.cat([ctx.past["ay"].T[..., None].expand(p, b, m // b).reshape(p, m), rows["ay0"].to(torch.float64)[None]])
-    d = (ctx.length / 2)[:, None].expand(b, m // b).reshape(1, m)                 # rear axle -> centre
-    ax_c = ax + d * yaw_rate**2 + d * yaw_acc                                       # comfort_v2's centre value
+    ay_head = torch.cat(
+        [ctx.past["ay"].T[..., None].expand(p, b, m // b).reshape(p, m), rows["ay0"].to(torch.float64)[None]]
+    )
+    d = (ctx.length / 2)[:, None].expand(b, m // b).reshape(1, m)  # rear axle -> centre
+    ax_c = ax + d * yaw_rate**2 + d * yaw_acc  # comfort_v2's centre value
     lon = savgol_rows(ax_c, 8, 2)
     ok = _within(lon, *LON_ACC, dim=0)
-    ok &= _within(savgol_rows(savgol_rows(_hypot_head_rows(ax, ay_head), 8, 2), 15, 2, deriv=1, delta=DT), -JERK, JERK, dim=0)
+    ok &= _within(
+        savgol_rows(savgol_rows(_hypot_head_rows(ax, ay_head), 8, 2), 15, 2, deriv=1, delta=DT), -JERK, JERK, dim=0
+    )
     ok &= _within(savgol_rows(lon, 15, 2, deriv=1, delta=DT), -LON_JERK, LON_JERK, dim=0)
     ok &= _yaw_ok(heading)
     return (ok.view(b, -1) & _lateral_ok(ay_head, n, 8, b)).to(torch.float64)

@@ -10,15 +10,15 @@ candidate groups on the same scenes: build the context once, call
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import torch
 
-from coworld_rl.types import DT_SIM, H_HIST, S_STATES, Scene
 from coworld_rl.rewards.centerline import centerline_points, scene_chain
 from coworld_rl.rewards.geometry import LANE_TOLERANCE, build_lane_grid, polyline_segments, stack_lane_grids
+from coworld_rl.types import DT_SIM, H_HIST, Scene
 
 TTC_FRAMES = 50
 """Agent frames kept (0 ... 4.9 s): NAVSIM v1's TTC looks up to 0.9 s past the last state."""
@@ -75,7 +75,9 @@ def _extend_agents(scene: Scene, frames: int) -> tuple[np.ndarray, np.ndarray, n
         t = (np.arange(1, extra + 1) * DT_SIM)[:, None, None]
         last = boxes[-1][None]
         vel = scene.agents_velocity[-1].astype(np.float64)[None]
-        ext = np.concatenate([last[..., :2] + vel * t, np.broadcast_to(last[..., 2:], (extra,) + last.shape[1:-1] + (3,))], -1)
+        ext = np.concatenate(
+            [last[..., :2] + vel * t, np.broadcast_to(last[..., 2:], (extra,) + last.shape[1:-1] + (3,))], -1
+        )
         boxes = np.concatenate([boxes, ext], 0)
         valid = np.concatenate([valid, np.broadcast_to(valid[-1][None], (extra, valid.shape[1]))], 0)
         velocity = np.concatenate([velocity, np.broadcast_to(velocity[-1][None], (extra,) + velocity.shape[1:])], 0)
@@ -153,7 +155,7 @@ class ScoringContext:
         return len(self.scenes)
 
     @classmethod
-    def from_scenes(cls, scenes: Sequence[Scene], device: str = "cpu") -> "ScoringContext":
+    def from_scenes(cls, scenes: Sequence[Scene], device: str = "cpu") -> ScoringContext:
         """Prepare ``B`` scenes (a list of :class:`Scene`, or a ``SceneBatch``'s ``.scenes``)."""
         scenes = list(getattr(scenes, "scenes", scenes))
         if not scenes:
@@ -165,13 +167,19 @@ class ScoringContext:
 
         lane_grids, cl_grids, cl_lines, agents, valid, vels, stopped, speed_limit = [], [], [], [], [], [], [], []
         for s in scenes:
-            lane_grids.append(build_lane_grid(s.lanes, s.lanes_valid, s.lane_widths.astype(np.float64) / 2 + LANE_TOLERANCE,
-                                              LANE_TOLERANCE))
+            lane_grids.append(
+                build_lane_grid(
+                    s.lanes, s.lanes_valid, s.lane_widths.astype(np.float64) / 2 + LANE_TOLERANCE, LANE_TOLERANCE
+                )
+            )
             cl = _centerline(s)
             cl_lines.append(cl)
             # LK: within 0.5 m of the centreline LineString (shapely distance: round end caps)
-            cl_grids.append(build_lane_grid(cl[None], np.ones((1, len(cl)), bool), np.full((1, len(cl)), LK_DEVIATION),
-                                            float("inf")))
+            cl_grids.append(
+                build_lane_grid(
+                    cl[None], np.ones((1, len(cl)), bool), np.full((1, len(cl)), LK_DEVIATION), float("inf")
+                )
+            )
             a, v, vel_ext = _extend_agents(s, TTC_FRAMES)
             agents.append(a.transpose(1, 0, 2))  # (N, F, 5) so padding runs over N
             valid.append(v.T)
@@ -186,16 +194,16 @@ class ScoringContext:
         stopped_arr = np.zeros((len(scenes), n_max), bool)
         vel_arr = np.zeros((len(scenes), n_max, TTC_FRAMES, 2))
         for i, (a, v, st, ve) in enumerate(zip(agents, valid, stopped, vels)):
-            agents_arr[i, :len(a)] = a
-            vel_arr[i, :len(ve)] = ve
-            valid_arr[i, :len(v)] = v
-            stopped_arr[i, :len(st)] = st
+            agents_arr[i, : len(a)] = a
+            vel_arr[i, : len(ve)] = ve
+            valid_arr[i, : len(v)] = v
+            stopped_arr[i, : len(st)] = st
         l_max = max(len(s.lanes) for s in scenes)
         on_route = np.zeros((len(scenes), l_max), bool)
         in_junction = np.zeros((len(scenes), l_max), bool)
         for i, s in enumerate(scenes):
-            on_route[i, :len(s.lanes)] = s.lane_on_route
-            in_junction[i, :len(s.lanes)] = s.lane_in_junction
+            on_route[i, : len(s.lanes)] = s.lane_on_route
+            in_junction[i, : len(s.lanes)] = s.lane_in_junction
         pasts = [_past_states(s) for s in scenes]
         return cls(
             scenes=scenes,
@@ -223,22 +231,24 @@ class ScoringContext:
         )
 
     @classmethod
-    def from_arrays(cls, device: str = "cpu", **arrays) -> "ScoringContext":
+    def from_arrays(cls, device: str = "cpu", **arrays) -> ScoringContext:
         """A context from plain batched arrays, no :class:`Scene` needed; arguments and defaults in
         :func:`coworld_rl.rewards.standalone.context_from_arrays`."""
         from coworld_rl.rewards.standalone import context_from_arrays
 
         return context_from_arrays(device=device, **arrays)
 
-    def with_pdm_reference(self) -> "ScoringContext":
+    def with_pdm_reference(self) -> ScoringContext:
         """A copy whose ``reference_progress`` is the PDM-Closed-style planner's (what
         :func:`~coworld_rl.rewards.metric_cache` stores for scenes)."""
         from coworld_rl.rewards.planners import pdm_closed
 
         return self.with_reference_progress(pdm_closed(self)["reference_progress"])
 
-    def with_reference_progress(self, progress: torch.Tensor) -> "ScoringContext":
+    def with_reference_progress(self, progress: torch.Tensor) -> ScoringContext:
         """A shallow copy with ``reference_progress (B,)`` replaced."""
         import dataclasses
 
-        return dataclasses.replace(self, reference_progress=torch.as_tensor(progress, dtype=torch.float64, device=self.device))
+        return dataclasses.replace(
+            self, reference_progress=torch.as_tensor(progress, dtype=torch.float64, device=self.device)
+        )

@@ -49,7 +49,7 @@ def _word_bytes(words: torch.Tensor) -> torch.Tensor:
     return words.mul_(8)[:, None].add(torch.arange(8, device=words.device)).reshape(-1)
 
 
-_BYTE_LO, _BYTE_HI = 0x0101010101010101, 0x8080808080808080 - (1 << 64)   # as int64
+_BYTE_LO, _BYTE_HI = 0x0101010101010101, 0x8080808080808080 - (1 << 64)  # as int64
 
 
 def zero_bytes(x: torch.Tensor) -> torch.Tensor:
@@ -61,7 +61,7 @@ def zero_bytes(x: torch.Tensor) -> torch.Tensor:
     if flat.dtype != torch.uint8 or n < 4096 or n % 8 or not flat.is_contiguous() or flat.device.type != "cpu":
         return nonzero_sparse(flat == 0)
     w = flat.view(torch.int64)
-    has = torch.sub(w, _BYTE_LO).bitwise_and_(torch.bitwise_not(w)).bitwise_and_(_BYTE_HI)   # int64 wraps
+    has = torch.sub(w, _BYTE_LO).bitwise_and_(torch.bitwise_not(w)).bitwise_and_(_BYTE_HI)  # int64 wraps
     cand = _word_bytes(torch.nonzero(has, as_tuple=True)[0])
     return cand[flat.index_select(0, cand) == 0]
 
@@ -95,10 +95,12 @@ def sat_axes(dx, dy, ca, sa, cb, sb, al, aw, bl, bw) -> tuple:
     s = abs(sa * cb - ca * sb)  # |sin(bh - ah)|
     a1, a2, b1, b2 = al / 2, aw / 2, bl / 2, bw / 2
     eps = 1e-9
-    return ((abs(dx * ca + dy * sa), a1 + b1 * c + b2 * s + eps),    # axes of box A
-            (abs(-dx * sa + dy * ca), a2 + b1 * s + b2 * c + eps),
-            (abs(dx * cb + dy * sb), b1 + a1 * c + a2 * s + eps),    # axes of box B
-            (abs(-dx * sb + dy * cb), b2 + a1 * s + a2 * c + eps))
+    return (
+        (abs(dx * ca + dy * sa), a1 + b1 * c + b2 * s + eps),  # axes of box A
+        (abs(-dx * sa + dy * ca), a2 + b1 * s + b2 * c + eps),
+        (abs(dx * cb + dy * sb), b1 + a1 * c + a2 * s + eps),  # axes of box B
+        (abs(-dx * sb + dy * cb), b2 + a1 * s + a2 * c + eps),
+    )
 
 
 def boxes_intersect(ax, ay, ah, al, aw, bx, by, bh, bl, bw, a_trig=None, b_trig=None):
@@ -225,16 +227,25 @@ class LaneGrid:
     n_lanes: int
 
 
-def build_lane_grid(points: np.ndarray, valid: np.ndarray, radius: np.ndarray, end_tol: float,
-                    cell: float = GRID_CELL) -> LaneGrid:
+def build_lane_grid(
+    points: np.ndarray, valid: np.ndarray, radius: np.ndarray, end_tol: float, cell: float = GRID_CELL
+) -> LaneGrid:
     """The :class:`LaneGrid` of padded polylines ``points (L, P, 2)`` with capsule ``radius (L, P)``."""
     n_lanes = points.shape[0]
     seg = polyline_segments(points, valid, radius)
     feats = segment_features(seg, end_tol)
     start, direc, length = seg[0], seg[1], seg[2]
     if len(start) == 0:
-        return LaneGrid(feats, np.zeros(2), (1, 1), np.zeros((1, n_lanes), bool), np.zeros(1, np.int64),
-                        np.zeros(1, np.int64), np.zeros(0, np.int64), n_lanes)
+        return LaneGrid(
+            feats,
+            np.zeros(2),
+            (1, 1),
+            np.zeros((1, n_lanes), bool),
+            np.zeros(1, np.int64),
+            np.zeros(1, np.int64),
+            np.zeros(0, np.int64),
+            n_lanes,
+        )
     end = start + direc * length[:, None]
     rmax = np.maximum(seg[3], seg[4])
     lo = np.minimum(start, end) - rmax[:, None]
@@ -286,7 +297,7 @@ def stack_lane_grids(grids: list[LaneGrid], n_lanes: int, device="cpu") -> dict[
     for g in grids:
         feats.append(g.features)
         ins = np.zeros((g.inside.shape[0], n_lanes), bool)
-        ins[:, :g.inside.shape[1]] = g.inside
+        ins[:, : g.inside.shape[1]] = g.inside
         inside.append(ins)
         starts.append(g.starts + k_off)
         counts.append(g.counts)
@@ -302,7 +313,11 @@ def stack_lane_grids(grids: list[LaneGrid], n_lanes: int, device="cpu") -> dict[
     bits = None
     if n_lanes <= MAX_BIT_LANES:  # lane sets as int64 bitmasks (cheap set algebra in area_flags)
         table = np.concatenate(inside)
-        bits = (table.astype(np.int64) << np.arange(n_lanes, dtype=np.int64)).sum(-1) if n_lanes else np.zeros(len(table), np.int64)
+        bits = (
+            (table.astype(np.int64) << np.arange(n_lanes, dtype=np.int64)).sum(-1)
+            if n_lanes
+            else np.zeros(len(table), np.int64)
+        )
     # float32 features: lane tests resolve ~1e-5 m at 150 m, far below LANE_TOLERANCE, at half the memory traffic
     features = np.concatenate(feats) if seg_off else np.zeros((1, len(SEG_FEATURES)))
     entries = np.concatenate(segs) if k_off else np.zeros(0, np.int64)
@@ -329,7 +344,7 @@ def _cells_of(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor)
     nx, ny = grid["nx"][:, None], grid["ny"][:, None]
     outside = (ix < 0) | (iy < 0) | (ix >= nx) | (iy >= ny)
     flat = ix.mul_(ny).add_(iy).add_(grid["cell_offset"][:, None])
-    return flat.masked_fill_(outside, grid["inside"].shape[0] - 1).reshape(-1)   # outside: the empty row
+    return flat.masked_fill_(outside, grid["inside"].shape[0] - 1).reshape(-1)  # outside: the empty row
 
 
 def _boundary_hits(grid: dict[str, torch.Tensor], cell: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
@@ -347,10 +362,17 @@ def _boundary_hits(grid: dict[str, torch.Tensor], cell: torch.Tensor, px: torch.
     # position in the flat segment list: the cell's start + rank within the cell
     shift = grid["starts"].index_select(0, cell.index_select(0, sel)) - (torch.cumsum(c_sel, 0) - c_sel)
     pos = torch.repeat_interleave(shift, c_sel) + torch.arange(pair_pt.numel(), device=cell.device)
-    f = grid["entry_features"].index_select(0, pos) if "entry_features" in grid else \
-        grid["features"].index_select(0, grid["segments"].index_select(0, pos))
-    hit = torch.nonzero(_contains(f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype),
-                                  py.reshape(-1).index_select(0, pair_pt).to(f.dtype)), as_tuple=True)[0]
+    f = (
+        grid["entry_features"].index_select(0, pos)
+        if "entry_features" in grid
+        else grid["features"].index_select(0, grid["segments"].index_select(0, pos))
+    )
+    hit = torch.nonzero(
+        _contains(
+            f, px.reshape(-1).index_select(0, pair_pt).to(f.dtype), py.reshape(-1).index_select(0, pair_pt).to(f.dtype)
+        ),
+        as_tuple=True,
+    )[0]
     return pair_pt.index_select(0, hit), f[:, 9].index_select(0, hit).long()
 
 
@@ -364,7 +386,7 @@ def lane_bits(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor)
     if pt.numel():
         key = pt * 64 + lane
         first = torch.ones_like(key, dtype=torch.bool)
-        first[1:] = key[1:] != key[:-1]       # a lane's segments are adjacent: keep one hit per lane
+        first[1:] = key[1:] != key[:-1]  # a lane's segments are adjacent: keep one hit per lane
         out.index_add_(0, pt[first], torch.ones_like(lane[first]) << lane[first])
     return out.reshape(b, q)
 
@@ -377,7 +399,7 @@ def lane_membership(grid: dict[str, torch.Tensor], px: torch.Tensor, py: torch.T
     """
     b, q = px.shape
     cell = _cells_of(grid, px, py)
-    out = grid["inside"].index_select(0, cell)                          # (B*Q, L)
+    out = grid["inside"].index_select(0, cell)  # (B*Q, L)
     pt, lane = _boundary_hits(grid, cell, px, py)
     if pt.numel():
         out[pt, lane] = True

@@ -30,7 +30,9 @@ def keep_freed_heap(trim_bytes: int) -> bool:
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        ok = bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(libc.mallopt(M_TRIM_THRESHOLD, int(trim_bytes)))
+        ok = bool(libc.mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
+            libc.mallopt(M_TRIM_THRESHOLD, int(trim_bytes))
+        )
     except (OSError, AttributeError):  # not glibc (musl has no mallopt)
         return False
     if ok:

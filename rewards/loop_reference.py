@@ -10,16 +10,21 @@ preparation helpers (agents extension, past states, centreline) are shared with 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from scipy.signal import savgol_filter
 
-from coworld_rl.types import S_STATES, T_PLAN, Scene
-from coworld_rl.rewards import simulate as sim
-from coworld_rl.rewards.context import LK_DEVIATION, STOPPED_TRACK_SPEED, TTC_FRAMES, _centerline, _extend_agents, _past_states
-from coworld_rl.rewards.geometry import LANE_TOLERANCE, polyline_segments
 from coworld_rl.rewards import scorer as S
+from coworld_rl.rewards import simulate as sim
+from coworld_rl.rewards.context import (
+    LK_DEVIATION,
+    STOPPED_TRACK_SPEED,
+    TTC_FRAMES,
+    _centerline,
+    _extend_agents,
+    _past_states,
+)
+from coworld_rl.rewards.geometry import LANE_TOLERANCE, polyline_segments
+from coworld_rl.types import S_STATES, T_PLAN, Scene
 
 DT = 0.1
 
@@ -46,9 +51,9 @@ def _fit_velocity(ref):
     y = disp.flatten()
     a = np.zeros((2 * n, n))
     for j, h in enumerate(ref[:n, 2]):
-        a[2 * j:2 * j + 2, 0] = [np.cos(h) * DT, np.sin(h) * DT]
+        a[2 * j : 2 * j + 2, 0] = [np.cos(h) * DT, np.sin(h) * DT]
         if j > 0:
-            a[2 * j:2 * j + 2, 1:1 + j] = np.array([[np.cos(h) * DT**2], [np.sin(h) * DT**2]])
+            a[2 * j : 2 * j + 2, 1 : 1 + j] = np.array([[np.cos(h) * DT**2], [np.sin(h) * DT**2]])
     band = -np.eye(n - 1)[:-1]
     for i in range(len(band)):
         band[i, i + 1] = 1.0
@@ -108,8 +113,19 @@ def simulate_one(ref: np.ndarray, init: dict[str, float], wheelbase: float) -> d
         v_new = v + acc_new * DT
         steer_new = float(np.clip(steer + sr * DT, -sim.MAX_STEERING, sim.MAX_STEERING))
         yaw_new = v_new * np.tan(steer_new) / wheelbase
-        vals = dict(x=x, y=y, heading=h_new, vx=v_new, vy=0.0, ax=acc_new, ay=0.0, steering=steer_new,
-                    steering_rate=sr, yaw_rate=yaw_new, yaw_acc=(yaw_new - yaw) / DT)
+        vals = dict(
+            x=x,
+            y=y,
+            heading=h_new,
+            vx=v_new,
+            vy=0.0,
+            ax=acc_new,
+            ay=0.0,
+            steering=steer_new,
+            steering_rate=sr,
+            yaw_rate=yaw_new,
+            yaw_acc=(yaw_new - yaw) / DT,
+        )
         for k in sim.STATE_KEYS:
             st[k].append(float(vals[k]))
         h, v, acc, steer, yaw = h_new, v_new, acc_new, steer_new, yaw_new
@@ -129,13 +145,22 @@ def _seg_cross(p1, p2, q1, q2, eps=1e-9) -> bool:
         return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
 
     def on(a, b, c):
-        return min(a[0], b[0]) - eps <= c[0] <= max(a[0], b[0]) + eps and min(a[1], b[1]) - eps <= c[1] <= max(a[1], b[1]) + eps
+        return (
+            min(a[0], b[0]) - eps <= c[0] <= max(a[0], b[0]) + eps
+            and min(a[1], b[1]) - eps <= c[1] <= max(a[1], b[1]) + eps
+        )
 
     o1, o2, o3, o4 = orient(p1, p2, q1), orient(p1, p2, q2), orient(q1, q2, p1), orient(q1, q2, p2)
-    if ((o1 > eps and o2 < -eps) or (o1 < -eps and o2 > eps)) and ((o3 > eps and o4 < -eps) or (o3 < -eps and o4 > eps)):
+    if ((o1 > eps and o2 < -eps) or (o1 < -eps and o2 > eps)) and (
+        (o3 > eps and o4 < -eps) or (o3 < -eps and o4 > eps)
+    ):
         return True
-    return ((abs(o1) <= eps and on(p1, p2, q1)) or (abs(o2) <= eps and on(p1, p2, q2))
-            or (abs(o3) <= eps and on(q1, q2, p1)) or (abs(o4) <= eps and on(q1, q2, p2)))
+    return (
+        (abs(o1) <= eps and on(p1, p2, q1))
+        or (abs(o2) <= eps and on(p1, p2, q2))
+        or (abs(o3) <= eps and on(q1, q2, p1))
+        or (abs(o4) <= eps and on(q1, q2, p2))
+    )
 
 
 def _inside_convex(poly, p, eps=1e-9) -> bool:
@@ -160,7 +185,9 @@ class LaneMap:
     """Brute-force lane areas (every segment tested), same area definition as geometry.py."""
 
     def __init__(self, scene: Scene):
-        seg = polyline_segments(scene.lanes, scene.lanes_valid, scene.lane_widths.astype(np.float64) / 2 + LANE_TOLERANCE)
+        seg = polyline_segments(
+            scene.lanes, scene.lanes_valid, scene.lane_widths.astype(np.float64) / 2 + LANE_TOLERANCE
+        )
         self.start, self.dir, self.len, self.r0, self.r1, self.owner, self.cs, self.ce, _ = seg
         self.route = scene.lane_on_route
         self.junction = scene.lane_in_junction
@@ -231,8 +258,14 @@ def raw_one(scene: Scene, plan: np.ndarray, lane_map: LaneMap | None = None, pre
     d = length / 2
     ref = reference(plan, d)
     init = {k: 0.0 for k in sim.STATE_KEYS}
-    init.update(x=-d, vx=float(scene.velocity[0]), ax=float(scene.acceleration[0]), ay=float(scene.acceleration[1]),
-                steering=float(scene.steering), yaw_rate=float(scene.yaw_rate))
+    init.update(
+        x=-d,
+        vx=float(scene.velocity[0]),
+        ax=float(scene.acceleration[0]),
+        ay=float(scene.acceleration[1]),
+        steering=float(scene.steering),
+        yaw_rate=float(scene.yaw_rate),
+    )
     st = simulate_one(ref, init, length)
     n = S_STATES
     cx, cy = st["x"] + d * np.cos(st["heading"]), st["y"] + d * np.sin(st["heading"])
@@ -303,8 +336,11 @@ def raw_one(scene: Scene, plan: np.ndarray, lane_map: LaneMap | None = None, pre
         return 1.0
 
     out = {"nc": nc, "ttc": ttc(n - 1), "ttc_v2": ttc(S.TTC_V2_LAST_STEP), "dac": float(not any(nondrivable))}
-    dist = [0.0] + [float(np.hypot(cx[t] - cx[t - 1], cy[t] - cy[t - 1])) if oncoming[t] and not cjunc[t] else 0.0 for t in range(1, n)]
-    worst = max(sum(dist[max(0, t - S.DDC_HORIZON):t + 1]) for t in range(n))
+    dist = [0.0] + [
+        float(np.hypot(cx[t] - cx[t - 1], cy[t] - cy[t - 1])) if oncoming[t] and not cjunc[t] else 0.0
+        for t in range(1, n)
+    ]
+    worst = max(sum(dist[max(0, t - S.DDC_HORIZON) : t + 1]) for t in range(n))
     out["ddc"] = 1.0 if worst < S.DDC_COMPLIANCE else (0.5 if worst < S.DDC_VIOLATION else 0.0)
     out["progress"] = max(0.0, lm.project(np.array([cx[-1], cy[-1]])) - lm.project(np.array([cx[0], cy[0]])))
     lk, cnt = 1.0, 0
@@ -322,10 +358,12 @@ def raw_one(scene: Scene, plan: np.ndarray, lane_map: LaneMap | None = None, pre
     out["hc"] = _comfort(cat["ax"], cat["ay"], cat["heading"], False, cat["yaw_rate"], cat["yaw_acc"], d)
     out["ec"] = 1.0
     if prev_states is not None:
+
         def feats(ax, ay, hd):
             acc = _sg(np.hypot(ax, ay), 8, 2)
             un = hd - 2 * np.pi * np.concatenate([[0.0], np.cumsum(np.round(np.diff(hd) / (2 * np.pi)))])
             return [acc, _sg(acc, 15, 2, 1), _sg(un, 5, 2, 1), _sg(un, 5, 2, 2)]
+
         cur = feats(st["ax"][:-5], st["ay"][:-5], st["heading"][:-5])
         old = feats(prev_states["ax"][5:], prev_states["ay"][5:], prev_states["heading"][5:])
         lim = list(S.EC_LIMITS.values())
@@ -334,10 +372,28 @@ def raw_one(scene: Scene, plan: np.ndarray, lane_map: LaneMap | None = None, pre
     return out
 
 
-def score_loop(scenes: list[Scene], trajectories: np.ndarray, reference_progress=None, human_filter: bool = True) -> dict[str, np.ndarray]:
+def score_loop(
+    scenes: list[Scene], trajectories: np.ndarray, reference_progress=None, human_filter: bool = True
+) -> dict[str, np.ndarray]:
     """``trajectories (B, G, T, 3)`` -> dict of ``(B, G)`` arrays, one candidate at a time."""
     b, g = trajectories.shape[:2]
-    keys = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms", "progress", "ttc_v2", "ep_v2", "epdms_star")
+    keys = (
+        "nc",
+        "dac",
+        "ddc",
+        "ttc",
+        "ep",
+        "comfort",
+        "pdms",
+        "lk",
+        "hc",
+        "ec",
+        "epdms",
+        "progress",
+        "ttc_v2",
+        "ep_v2",
+        "epdms_star",
+    )
     out = {k: np.zeros((b, g)) for k in keys}
     for i, scene in enumerate(scenes):
         lm = LaneMap(scene)
@@ -354,9 +410,17 @@ def score_loop(scenes: list[Scene], trajectories: np.ndarray, reference_progress
             pdms = m1 * (5 * ep + 5 * r["ttc"] + 2 * r["comfort"]) / 12
 
             def ep_of(m):
-                return m["nc"] * m["dac"] * m["ddc"] * (5 * ep2 + 5 * m["ttc_v2"] + 2 * m["lk"] + 2 * r["hc"] + 2 * r["ec"]) / 16
+                return (
+                    m["nc"]
+                    * m["dac"]
+                    * m["ddc"]
+                    * (5 * ep2 + 5 * m["ttc_v2"] + 2 * m["lk"] + 2 * r["hc"] + 2 * r["ec"])
+                    / 16
+                )
 
-            filt = {k: (1.0 if human is not None and human[k] == 0 else r[k]) for k in ("nc", "dac", "ddc", "ttc_v2", "lk")}
+            filt = {
+                k: (1.0 if human is not None and human[k] == 0 else r[k]) for k in ("nc", "dac", "ddc", "ttc_v2", "lk")
+            }
             vals = dict(r, ep=ep, ep_v2=ep2, pdms=pdms, epdms=ep_of(filt), epdms_star=ep_of(r))
             for k in keys:
                 out[k][i, j] = vals[k]

@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from coworld_rl.types import DT_PLAN, DT_SIM, S_STATES, T_PLAN
 from coworld_rl.rewards.context import ScoringContext
+from coworld_rl.types import DT_PLAN, DT_SIM, S_STATES, T_PLAN
 
 SPEED_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2)
 """Target-speed fractions (NAVSIM's 0.2 ... 1.0; listed fastest first for the tie-break)."""
@@ -93,7 +93,7 @@ def project(ctx: ScoringContext, px: torch.Tensor, py: torch.Tensor) -> tuple[to
     valid = cl["radius0"][:, None] > 0
     d2 = torch.where(valid, d2, torch.full_like(d2, float("inf")))
     j = d2.argmin(-1, keepdim=True)
-    n_valid = valid[:, 0].sum(-1)                                        # (B,)
+    n_valid = valid[:, 0].sum(-1)  # (B,)
     first = j[..., 0] == 0
     last = j[..., 0] == (n_valid - 1)[:, None]
     s_j = s.gather(-1, j)[..., 0]
@@ -131,29 +131,31 @@ def idm_proposals(ctx: ScoringContext) -> torch.Tensor:
     frac = torch.tensor(SPEED_FRACTIONS, dtype=f64, device=dev)
     offs = torch.tensor(LATERAL_OFFSETS, dtype=f64, device=dev)
     p = len(offs) * len(frac)
-    off_p = offs.repeat_interleave(len(frac))[None].expand(b, p)        # (B, P)
-    limit = torch.where(ctx.speed_limit > 0, ctx.speed_limit, torch.full_like(ctx.speed_limit, FALLBACK_TARGET_VELOCITY))
+    off_p = offs.repeat_interleave(len(frac))[None].expand(b, p)  # (B, P)
+    limit = torch.where(
+        ctx.speed_limit > 0, ctx.speed_limit, torch.full_like(ctx.speed_limit, FALLBACK_TARGET_VELOCITY)
+    )
     v_target = (torch.maximum(limit, ctx.v0)[:, None] * frac.repeat(len(offs))[None]).clamp_min(0.1)
     zero = torch.zeros(b, 1, dtype=f64, device=dev)
     s0, _ = project(ctx, zero, zero)
     s = s0.expand(b, p).clone()
     v = ctx.v0.clamp_min(0.0)[:, None].expand(b, p).clone()
     # agents: constant velocity from frame 0, projected on the centreline at every step
-    a0 = ctx.agents[:, 0]                                                # (B, N, 5)
-    vel0 = ctx.agents_velocity[:, 0]                                     # (B, N, 2)
-    alive = ctx.agents_valid[:, 0]                                       # (B, N)
+    a0 = ctx.agents[:, 0]  # (B, N, 5)
+    vel0 = ctx.agents_velocity[:, 0]  # (B, N, 2)
+    alive = ctx.agents_valid[:, 0]  # (B, N)
     n = a0.shape[1]
-    half_len = (ctx.length[:, None] + a0[..., 3]) / 2                    # (B, N)
+    half_len = (ctx.length[:, None] + a0[..., 3]) / 2  # (B, N)
     half_wid = (ctx.width[:, None] + a0[..., 4]) / 2
     samples = []
     for step in range(1, S_STATES):
         t = (step - 1) * DT_SIM
         ax, ay = a0[..., 0] + vel0[..., 0] * t, a0[..., 1] + vel0[..., 1] * t
-        sa, la = project(ctx, ax, ay)                                    # (B, N)
+        sa, la = project(ctx, ax, ay)  # (B, N)
         # agent speed along the path: velocity on the local centreline direction
         pose = centreline_pose(ctx, sa, torch.zeros_like(sa))
         v_lead = vel0[..., 0] * torch.cos(pose[..., 2]) + vel0[..., 1] * torch.sin(pose[..., 2])
-        gap = sa[:, None] - s[..., None] - half_len[:, None]            # (B, P, N)
+        gap = sa[:, None] - s[..., None] - half_len[:, None]  # (B, P, N)
         in_lane = ((la[:, None] - off_p[..., None]).abs() < half_wid[:, None]) & alive[:, None]
         ahead = in_lane & (sa[:, None] > s[..., None])
         gap = torch.where(ahead, gap, torch.full_like(gap, float("inf")))
@@ -168,7 +170,7 @@ def idm_proposals(ctx: ScoringContext) -> torch.Tensor:
         v = v_new
         if step % round(DT_PLAN / DT_SIM) == 0:
             samples.append(s.clone())
-    arc = torch.stack(samples, -1)                                       # (B, P, T)
+    arc = torch.stack(samples, -1)  # (B, P, T)
     poses = centreline_pose(ctx, arc.reshape(b, -1), off_p[..., None].expand(b, p, T_PLAN).reshape(b, -1))
     return poses.reshape(b, p, T_PLAN, 3)
 
@@ -183,8 +185,8 @@ def pdm_closed(ctx: ScoringContext) -> dict[str, torch.Tensor]:
     pdms = res["pdms"]
     b, p = pdms.shape
     n_frac = len(SPEED_FRACTIONS)
-    rank = torch.arange(p, device=pdms.device) // n_frac                 # offset rank, 0 = centreline
-    order = torch.arange(p, device=pdms.device) % n_frac                 # fastest first
+    rank = torch.arange(p, device=pdms.device) // n_frac  # offset rank, 0 = centreline
+    order = torch.arange(p, device=pdms.device) % n_frac  # fastest first
     tied = pdms >= pdms.amax(1, keepdim=True) - TIE_TOLERANCE
     key = tied * 1e6 - rank[None] * 1e3 + pdms - order[None] * 1e-9
     idx = key.argmax(1)

@@ -22,7 +22,8 @@ import sys
 import traceback
 import types
 from collections import OrderedDict
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -64,7 +65,12 @@ def _pack(raw: dict[str, Any]) -> tuple[list[str], torch.Tensor, list[str], torc
     keys = [k for k in raw if k != "states"]
     states = raw.get("states")
     skeys = list(states) if states else []
-    return keys, torch.stack([raw[k].to(torch.float64) for k in keys]), skeys, (torch.stack([states[k] for k in skeys]) if states else None)
+    return (
+        keys,
+        torch.stack([raw[k].to(torch.float64) for k in keys]),
+        skeys,
+        (torch.stack([states[k] for k in skeys]) if states else None),
+    )
 
 
 def _unpack(packed) -> dict[str, Any]:
@@ -129,8 +135,9 @@ def _workers(n: int) -> list:
     return _pool
 
 
-def parallel_raw(ctx, traj: torch.Tensor, previous_states: dict | None, keep_states: bool, sim_dtype,
-                 n_procs: int, local: Callable) -> dict[str, Any]:
+def parallel_raw(
+    ctx, traj: torch.Tensor, previous_states: dict | None, keep_states: bool, sim_dtype, n_procs: int, local: Callable
+) -> dict[str, Any]:
     """``_chunked_raw(ctx, traj, ...)`` with the G candidates of ``traj (B, G, T, 3)`` split over
     the caller (``local``, which scores the first share) and ``n_procs - 1`` worker processes.
     Returns the same dict of ``(B, G)`` tensors (``states``: dict of ``(B, G, S)``)."""
@@ -140,21 +147,23 @@ def parallel_raw(ctx, traj: torch.Tensor, previous_states: dict | None, keep_sta
     pool = _workers(n_procs - 1)
 
     def part(x, i):
-        return x if x.shape[1] == 1 else x[:, bounds[i]:bounds[i + 1]]
+        return x if x.shape[1] == 1 else x[:, bounds[i] : bounds[i + 1]]
 
-    prev_parts = [None if previous_states is None else {k: part(v, i) for k, v in previous_states.items() if torch.is_tensor(v)}
-                  for i in range(n_procs)]
-    for i, (p, conn, sent) in enumerate(pool, start=1):
+    prev_parts = [
+        None if previous_states is None else {k: part(v, i) for k, v in previous_states.items() if torch.is_tensor(v)}
+        for i in range(n_procs)
+    ]
+    for i, (_proc, conn, sent) in enumerate(pool, start=1):
         # a contiguous copy: only this share's plans go to shared memory, not the caller's whole tensor
-        args = (traj[:, bounds[i]:bounds[i + 1]].contiguous(), prev_parts[i], keep_states, sim_dtype)
+        args = (traj[:, bounds[i] : bounds[i + 1]].contiguous(), prev_parts[i], keep_states, sim_dtype)
         conn.send((token, None if token in sent else ctx, args))
         sent[token] = True
         sent.move_to_end(token)
         while len(sent) > CONTEXTS_KEPT:
             sent.popitem(last=False)
-    parts = [local(ctx, traj[:, :bounds[1]], prev_parts[0], keep_states, True, sim_dtype)]
+    parts = [local(ctx, traj[:, : bounds[1]], prev_parts[0], keep_states, True, sim_dtype)]
     errors = []
-    for p, conn, sent in pool:
+    for _proc, conn, _sent in pool:
         status, payload = conn.recv()
         if status == "ok":
             parts.append(_unpack(payload))

@@ -9,13 +9,13 @@ get SciPy's own handling (>= 1.8 accepts them).
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
 
 
-@lru_cache(maxsize=None)
+@cache
 def savgol_matrix_np(n: int, window: int, poly: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
     """``(n, n)`` float64 matrix ``M`` with ``savgol_filter(y, window, poly, deriv, delta) == M @ y``."""
     from scipy.signal import savgol_filter
@@ -28,17 +28,21 @@ def savgol_matrix_np(n: int, window: int, poly: int, deriv: int = 0, delta: floa
 _TORCH_CACHE: dict[tuple, torch.Tensor] = {}
 
 
-def savgol_matrix(n: int, window: int, poly: int, deriv: int = 0, delta: float = 1.0,
-                  dtype=torch.float64, device="cpu") -> torch.Tensor:
+def savgol_matrix(
+    n: int, window: int, poly: int, deriv: int = 0, delta: float = 1.0, dtype=torch.float64, device="cpu"
+) -> torch.Tensor:
     """Torch copy of :func:`savgol_matrix_np`, cached per dtype/device."""
     key = (n, window, poly, deriv, float(delta), dtype, str(device))
     if key not in _TORCH_CACHE:
-        _TORCH_CACHE[key] = torch.as_tensor(savgol_matrix_np(n, window, poly, deriv, float(delta)), dtype=dtype, device=device)
+        _TORCH_CACHE[key] = torch.as_tensor(
+            savgol_matrix_np(n, window, poly, deriv, float(delta)), dtype=dtype, device=device
+        )
     return _TORCH_CACHE[key]
 
 
-def savgol(y: torch.Tensor, window: int, poly: int, deriv: int = 0, delta: float = 1.0,
-           decimals: int | None = 8) -> torch.Tensor:
+def savgol(
+    y: torch.Tensor, window: int, poly: int, deriv: int = 0, delta: float = 1.0, decimals: int | None = 8
+) -> torch.Tensor:
     """Filter ``y (..., n)`` along its last axis, then round to ``decimals`` as NAVSIM does."""
     m = savgol_matrix(y.shape[-1], window, poly, deriv, delta, y.dtype, y.device)
     out = y @ m.T
@@ -50,7 +54,7 @@ def savgol_many(y: torch.Tensor, *specs: tuple, decimals: int | None = 8) -> tup
     matrix product (the columns side by side) and one rounding; the same values as one
     :func:`savgol` call each."""
     n = y.shape[-1]
-    m = torch.cat([savgol_matrix(n, *spec, dtype=y.dtype, device=y.device).T for spec in specs], 1)   # (n, k n)
+    m = torch.cat([savgol_matrix(n, *spec, dtype=y.dtype, device=y.device).T for spec in specs], 1)  # (n, k n)
     out = y @ m
     if decimals is not None:
         out = torch.round(out, decimals=decimals)

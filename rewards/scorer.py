@@ -41,25 +41,49 @@ normalises over the candidates of each scene instead (PDM-Closed's own internal 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
-from coworld_rl.types import T_PLAN, Scene
+from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.X stays valid)
+    CONTACT_WINDOW,
+    COS_AHEAD,
+    COS_BEHIND,
+    STOPPED_EGO_SPEED,
+    TTC_OFFSETS,
+    TTC_STOPPED_SPEED,
+    TTC_V2_LAST_STEP,
+    WINDOW_MARGIN,
+    _contacts,
+    _windowed_contacts,
+    candidate_agent_pairs,
+    collision_metrics,
+)
+from coworld_rl.rewards.comfort import (  # noqa: F401
+    DT,
+    EC_LIMITS,
+    JERK,
+    LAT_ACC,
+    LON_ACC,
+    LON_JERK,
+    YAW_ACC,
+    YAW_RATE,
+    comfort_v1,
+    comfort_v2,
+    extended_comfort,
+    history_comfort,
+    hypot_head,
+    phase_unwrap,
+)
+from coworld_rl.rewards.comfort_rows import comfort_v1_rows, history_comfort_rows
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
-from coworld_rl.rewards.comfort_rows import comfort_v1_rows, history_comfort_rows
 from coworld_rl.rewards.heap import keep_freed_heap
-from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate_reference, simulate_rows
-from coworld_rl.rewards.collisions import (  # noqa: F401  (re-exported: scorer.X stays valid)
-    COS_AHEAD, COS_BEHIND, CONTACT_WINDOW, STOPPED_EGO_SPEED, TTC_OFFSETS, TTC_STOPPED_SPEED, TTC_V2_LAST_STEP,
-    WINDOW_MARGIN, _contacts, _windowed_contacts, candidate_agent_pairs, collision_metrics)
-from coworld_rl.rewards.comfort import (  # noqa: F401
-    DT, EC_LIMITS, JERK, LAT_ACC, LON_ACC, LON_JERK, YAW_ACC, YAW_RATE, comfort_v1, comfort_v2, extended_comfort,
-    history_comfort, hypot_head, phase_unwrap)
+from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
+from coworld_rl.types import T_PLAN, Scene
 
 # --- NAVSIM scorer constants (PDMScorerConfig, v1 L35-58 / v2 L40-73) -------------------------
 PROGRESS_WEIGHT, TTC_WEIGHT, COMFORT_WEIGHT = 5.0, 5.0, 2.0
@@ -70,7 +94,14 @@ DDC_COMPLIANCE, DDC_VIOLATION = 2.0, 6.0
 LK_STEPS = 20
 CANDIDATE_CHUNK = 1024
 """Candidates simulated and checked at once (bounds memory; results do not depend on it)."""
-FAST = {"chunk": 4096, "sim_dtype": torch.float64, "threads": 1, "workers": 1, "min_parallel": 1024, "keep_heap": 256 << 20}
+FAST = {
+    "chunk": 4096,
+    "sim_dtype": torch.float64,
+    "threads": 1,
+    "workers": 1,
+    "min_parallel": 1024,
+    "keep_heap": 256 << 20,
+}
 """``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops; on the 2-core CPU
 1k-16k chunks timed the same) and the tracker / bicycle precision. A float32 simulation flipped no
 pass/fail sub-metric on the tiny test split (``bench/scorer.py --check-float32 4``) but was not
@@ -180,9 +211,14 @@ GEOMETRY_KEYS = ("x", "y", "heading", "vx", "vy")
 """The keys the fast path needs candidate-major (its comfort checks read the time-major rows)."""
 
 
-def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dtype = torch.float64,
-                        reference: bool = False, keys: tuple[str, ...] | None = None,
-                        rows_out: dict | None = None) -> dict[str, torch.Tensor]:
+def simulate_candidates(
+    ctx: ScoringContext,
+    traj: torch.Tensor,
+    dtype: torch.dtype = torch.float64,
+    reference: bool = False,
+    keys: tuple[str, ...] | None = None,
+    rows_out: dict | None = None,
+) -> dict[str, torch.Tensor]:
     """``traj (B, G, T, 3)`` centre poses -> simulated rear-axle states, dict of ``(B, G, S)``
     float64. ``dtype`` is the precision the tracker and bicycle run in (see :data:`FAST`);
     ``reference``: NAVSIM's step-by-step form (:func:`~coworld_rl.rewards.simulate.simulate_reference`);
@@ -194,8 +230,14 @@ def simulate_candidates(ctx: ScoringContext, traj: torch.Tensor, dtype: torch.dt
     offset = rep(ctx.length / 2)
     zero = torch.zeros_like(offset)
     init = {key: zero for key in STATE_KEYS}
-    init.update(x=-offset, vx=rep(ctx.v0), ax=rep(ctx.ax0), ay=rep(ctx.ay0), steering=rep(ctx.steering0),
-                yaw_rate=rep(ctx.yaw_rate0))
+    init.update(
+        x=-offset,
+        vx=rep(ctx.v0),
+        ax=rep(ctx.ax0),
+        ay=rep(ctx.ay0),
+        steering=rep(ctx.steering0),
+        yaw_rate=rep(ctx.yaw_rate0),
+    )
     plan = traj.reshape(b * g, T_PLAN, 3)
     if reference:
         states = simulate_reference(reference_poses(plan, offset), init, rep(ctx.length))
@@ -216,14 +258,24 @@ def ego_geometry(ctx: ScoringContext, st: dict[str, torch.Tensor], corners: bool
     d = (ctx.length / 2)[:, None, None]
     c, s = torch.cos(st["heading"]), torch.sin(st["heading"])
     cx, cy = st["x"] + d * c, st["y"] + d * s
-    geo = {"cx": cx, "cy": cy, "rx": st["x"], "ry": st["y"], "h": st["heading"], "cos": c, "sin": s,
-           "speed": hypot_head(st["vx"], st["vy"], 1)}
+    geo = {
+        "cx": cx,
+        "cy": cy,
+        "rx": st["x"],
+        "ry": st["y"],
+        "h": st["heading"],
+        "cos": c,
+        "sin": s,
+        "speed": hypot_head(st["vx"], st["vy"], 1),
+    }
     if corners:
         geo["corners"] = box_corners(cx, cy, st["heading"], ctx.length[:, None, None], ctx.width[:, None, None])
     return geo
 
 
-def _area_points(ctx: ScoringContext, geo: dict[str, torch.Tensor], scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+def _area_points(
+    ctx: ScoringContext, geo: dict[str, torch.Tensor], scale: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The six points :func:`area_flags` looks up per state (corners FL, RL, RR, FR, centre, rear
     axle) times ``scale`` (a power of two: exact), ``px, py (B, 6 G S)`` in point-major layout
     (point k of every state is the contiguous block ``[:, k G S:(k + 1) G S]``): the corners in
@@ -231,22 +283,23 @@ def _area_points(ctx: ScoringContext, geo: dict[str, torch.Tensor], scale: float
     the corner stack and copies."""
     b, g, s = geo["cx"].shape
     half_l, half_w = (ctx.length * (scale / 2))[:, None], (ctx.width * (scale / 2))[:, None]
-    dl = torch.cat([half_l, -half_l, -half_l, half_l], 1)[:, :, None, None]          # (B, 4, 1, 1)
+    dl = torch.cat([half_l, -half_l, -half_l, half_l], 1)[:, :, None, None]  # (B, 4, 1, 1)
     dw = torch.cat([half_w, half_w, -half_w, -half_w], 1)[:, :, None, None]
-    c, sn = geo["cos"][:, None], geo["sin"][:, None]                                   # (B, 1, G, S)
+    c, sn = geo["cos"][:, None], geo["sin"][:, None]  # (B, 1, G, S)
     out = []
     for centre, rear, u, v, sign in (("cx", "rx", c, sn, -1.0), ("cy", "ry", sn, c, 1.0)):
         pts = torch.empty(b, 6, g, s, dtype=c.dtype, device=c.device)
-        torch.mul(dl, u, out=pts[:, :4]).add_(geo[centre][:, None] * scale)           # x + dl c (a + b == b + a exactly)
-        pts[:, :4].add_(dw * v, alpha=sign)                                            # - dw s (x) / + dw c (y), as box_corners
+        torch.mul(dl, u, out=pts[:, :4]).add_(geo[centre][:, None] * scale)  # x + dl c (a + b == b + a exactly)
+        pts[:, :4].add_(dw * v, alpha=sign)  # - dw s (x) / + dw c (y), as box_corners
         torch.mul(geo[centre], scale, out=pts[:, 4])
         torch.mul(geo[rear], scale, out=pts[:, 5])
         out.append(pts.reshape(b, -1))
     return out[0], out[1]
 
 
-def _grid_bits(ctx: ScoringContext, name: str, px: torch.Tensor, py: torch.Tensor, fast: bool,
-               scaled: bool = False) -> torch.Tensor:
+def _grid_bits(
+    ctx: ScoringContext, name: str, px: torch.Tensor, py: torch.Tensor, fast: bool, scaled: bool = False
+) -> torch.Tensor:
     """Lane bitmasks ``(B, Q)`` of points ``(B, Q)`` on the context's grid ``name`` (``"lanes"`` or
     ``"centerline_grid"``); ``fast``: through the flat fine table (or, where it does not apply,
     the two-level sub-cell table; same values, built once per context: worth it only when many
@@ -275,8 +328,14 @@ def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = F
     use_bits = "inside_bits" in ctx.lanes
     state_major = "corners" in geo
     if state_major:
-        pts = torch.cat([geo["corners"], torch.stack([geo["cx"], geo["cy"]], -1)[..., None, :],
-                         torch.stack([geo["rx"], geo["ry"]], -1)[..., None, :]], -2)  # (B, G, S, 6, 2)
+        pts = torch.cat(
+            [
+                geo["corners"],
+                torch.stack([geo["cx"], geo["cy"]], -1)[..., None, :],
+                torch.stack([geo["rx"], geo["ry"]], -1)[..., None, :],
+            ],
+            -2,
+        )  # (B, G, S, 6, 2)
         px, py = pts[..., 0].reshape(b, -1), pts[..., 1].reshape(b, -1)
     else:  # point-major, pre-scaled for the fine lookup
         px, py = _area_points(ctx, geo, SUB if use_bits else 1.0)
@@ -301,10 +360,10 @@ def area_flags(ctx: ScoringContext, geo: dict[str, torch.Tensor], fast: bool = F
             "centre_junction": (centre & junction) != 0,
             "rear_junction": (rear & junction) != 0,
         }
-    hits = per_point(_lane_hits(ctx.lanes, px, py, n_lanes))                     # (B, G, S, 6, L)
+    hits = per_point(_lane_hits(ctx.lanes, px, py, n_lanes))  # (B, G, S, 6, L)
     corners = hits[..., :4, :]
-    in_any = corners.any(-1)                                     # (B, G, S, 4)
-    any_corner = corners.any(-2)                                 # (B, G, S, L)
+    in_any = corners.any(-1)  # (B, G, S, 4)
+    any_corner = corners.any(-2)  # (B, G, S, L)
     all_corner = corners.all(-2)
     route = ctx.lane_on_route[:, None, None, :]
     junction = ctx.lane_in_junction[:, None, None, :]
@@ -362,14 +421,15 @@ def driving_direction(geo: dict[str, torch.Tensor], flags: dict[str, torch.Tenso
         step = torch.cat([torch.zeros_like(step[..., :1]), step], -1)
         step = step * counted.reshape(b * g, s).index_select(0, rows)
         csum = torch.cumsum(step, -1)
-        lagged = torch.cat([torch.zeros_like(csum[..., :DDC_HORIZON + 1]), csum[..., :-(DDC_HORIZON + 1)]], -1)
+        lagged = torch.cat([torch.zeros_like(csum[..., : DDC_HORIZON + 1]), csum[..., : -(DDC_HORIZON + 1)]], -1)
         worst.index_copy_(0, rows, (csum - lagged).amax(-1))
     worst = worst.reshape(b, g)
     return torch.where(worst < DDC_COMPLIANCE, 1.0, torch.where(worst < DDC_VIOLATION, 0.5, 0.0)).to(torch.float64)
 
 
-def lane_keeping(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor],
-                 fast: bool = False) -> torch.Tensor:
+def lane_keeping(
+    ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[str, torch.Tensor], fast: bool = False
+) -> torch.Tensor:
     """LK (v2, §4.10): 0 if the centre is > 0.5 m off the centreline for 20 consecutive
     non-junction states (junction states neither count nor reset). ``fast``: see :func:`area_flags`."""
     b, g, s = geo["cx"].shape
@@ -388,15 +448,23 @@ def lane_keeping(ctx: ScoringContext, geo: dict[str, torch.Tensor], flags: dict[
 
 
 # ============================================================================== per-candidate metrics
-def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict | None = None,
-                keep_states: bool = False, sim_dtype: torch.dtype = torch.float64,
-                reference: bool = False, fast: bool = False) -> dict[str, torch.Tensor]:
+def raw_metrics(
+    ctx: ScoringContext,
+    traj: torch.Tensor,
+    previous_states: dict | None = None,
+    keep_states: bool = False,
+    sim_dtype: torch.dtype = torch.float64,
+    reference: bool = False,
+    fast: bool = False,
+) -> dict[str, torch.Tensor]:
     """Every sub-metric before aggregation, ``(B, G)`` each, for validated plans ``(B, G, T, 3)``.
     ``reference``: the step-by-step simulation and the full contact test (see :func:`score`);
     ``fast``: the :data:`FAST` lookups (same values)."""
     fast = fast and not reference
     rows: dict | None = {} if fast else None  # fast: comfort and HC on the time-major rows (comfort_rows)
-    keys = None if keep_states else (GEOMETRY_KEYS + ("ax", "ay") * (previous_states is not None) if fast else SCORED_KEYS)
+    keys = (
+        None if keep_states else (GEOMETRY_KEYS + ("ax", "ay") * (previous_states is not None) if fast else SCORED_KEYS)
+    )
     st = simulate_candidates(ctx, traj, sim_dtype, reference, keys, rows)
     geo = ego_geometry(ctx, st, corners=not fast)
     flags = area_flags(ctx, geo, fast)
@@ -406,8 +474,8 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     b, g, s = geo["cx"].shape
     # state 0 is the same for every candidate of a scene: project it once per scene
     project = progress_along_fast if fast else progress_along
-    start = project(ctx, geo["cx"][:, :1, 0], geo["cy"][:, :1, 0])                          # (B, 1)
-    end = project(ctx, geo["cx"][..., -1], geo["cy"][..., -1])                              # (B, G)
+    start = project(ctx, geo["cx"][:, :1, 0], geo["cy"][:, :1, 0])  # (B, 1)
+    end = project(ctx, geo["cx"][..., -1], geo["cy"][..., -1])  # (B, G)
     out["progress"] = (end - start).clamp_min(0.0)
     out["comfort"] = comfort_v1_rows(rows, b) if fast else comfort_v1(st["ax"], st["ay"], st["heading"])
     out["lk"] = lane_keeping(ctx, geo, flags, fast)
@@ -418,8 +486,15 @@ def raw_metrics(ctx: ScoringContext, traj: torch.Tensor, previous_states: dict |
     return out
 
 
-def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_states: bool,
-                 fast: bool = False, sim_dtype: torch.dtype | None = None, reference: bool = False) -> dict[str, Any]:
+def _chunked_raw(
+    ctx: ScoringContext,
+    traj: torch.Tensor,
+    previous_states,
+    keep_states: bool,
+    fast: bool = False,
+    sim_dtype: torch.dtype | None = None,
+    reference: bool = False,
+) -> dict[str, Any]:
     b, g = traj.shape[:2]
     step = max(1, (FAST["chunk"] if fast else CANDIDATE_CHUNK) // b)
     sim_dtype = sim_dtype or (FAST["sim_dtype"] if fast else torch.float64)
@@ -427,8 +502,12 @@ def _chunked_raw(ctx: ScoringContext, traj: torch.Tensor, previous_states, keep_
     for j in range(0, g, step):
         prev = None
         if previous_states is not None:
-            prev = {k: (v if v.shape[1] == 1 else v[:, j:j + step]) for k, v in previous_states.items() if torch.is_tensor(v)}
-        parts.append(raw_metrics(ctx, traj[:, j:j + step], prev, keep_states, sim_dtype, reference, fast))
+            prev = {
+                k: (v if v.shape[1] == 1 else v[:, j : j + step])
+                for k, v in previous_states.items()
+                if torch.is_tensor(v)
+            }
+        parts.append(raw_metrics(ctx, traj[:, j : j + step], prev, keep_states, sim_dtype, reference, fast))
     out: dict[str, Any] = {}
     for k in parts[0]:
         if k == "states":
@@ -446,8 +525,12 @@ def _human_metrics(ctx: ScoringContext) -> dict[str, torch.Tensor]:
     return ctx.extras["human"]
 
 
-def aggregate(raw: dict[str, torch.Tensor], reference: torch.Tensor | None, human: dict[str, torch.Tensor] | None,
-              ep_mode: str = "reference") -> dict[str, torch.Tensor]:
+def aggregate(
+    raw: dict[str, torch.Tensor],
+    reference: torch.Tensor | None,
+    human: dict[str, torch.Tensor] | None,
+    ep_mode: str = "reference",
+) -> dict[str, torch.Tensor]:
     """PDMS (v1) and EPDMS (v2) from raw sub-metrics ``(B, G)``; ``reference (B,)`` progress."""
     p = raw["progress"]
     mult1 = raw["nc"] * raw["dac"]
@@ -463,37 +546,67 @@ def aggregate(raw: dict[str, torch.Tensor], reference: torch.Tensor | None, huma
         raise ValueError(f"ep_mode must be 'reference' or 'group', got {ep_mode!r}")
     ep = torch.where(m1 > PROGRESS_DISTANCE_THRESHOLD, p * mult1 / m1.clamp_min(1e-12), (mult1 > 0).to(p.dtype))
     ep2 = torch.where(m2 > PROGRESS_DISTANCE_THRESHOLD, (p / m2.clamp_min(1e-12)).clamp(0.0, 1.0), torch.ones_like(p))
-    pdms = mult1 * (PROGRESS_WEIGHT * ep + TTC_WEIGHT * raw["ttc"] + COMFORT_WEIGHT * raw["comfort"]) / (
-        PROGRESS_WEIGHT + TTC_WEIGHT + COMFORT_WEIGHT)
+    pdms = (
+        mult1
+        * (PROGRESS_WEIGHT * ep + TTC_WEIGHT * raw["ttc"] + COMFORT_WEIGHT * raw["comfort"])
+        / (PROGRESS_WEIGHT + TTC_WEIGHT + COMFORT_WEIGHT)
+    )
     tlc = torch.ones_like(p)
     wsum = PROGRESS_WEIGHT + TTC_WEIGHT + LANE_KEEPING_WEIGHT + HISTORY_COMFORT_WEIGHT + EXTENDED_COMFORT_WEIGHT
 
     def epdms_of(m: dict[str, torch.Tensor]) -> torch.Tensor:
-        return m["nc"] * m["dac"] * m["ddc"] * tlc * (
-            PROGRESS_WEIGHT * ep2 + TTC_WEIGHT * m["ttc_v2"] + LANE_KEEPING_WEIGHT * m["lk"]
-            + HISTORY_COMFORT_WEIGHT * raw["hc"] + EXTENDED_COMFORT_WEIGHT * raw["ec"]) / wsum
+        return (
+            m["nc"]
+            * m["dac"]
+            * m["ddc"]
+            * tlc
+            * (
+                PROGRESS_WEIGHT * ep2
+                + TTC_WEIGHT * m["ttc_v2"]
+                + LANE_KEEPING_WEIGHT * m["lk"]
+                + HISTORY_COMFORT_WEIGHT * raw["hc"]
+                + EXTENDED_COMFORT_WEIGHT * raw["ec"]
+            )
+            / wsum
+        )
 
     star = epdms_of(raw)
     if human is not None:
-        filt = {k: torch.where(human[k] == 0, torch.ones_like(raw[k]), raw[k]) for k in ("nc", "dac", "ddc", "ttc_v2", "lk")}
+        filt = {
+            k: torch.where(human[k] == 0, torch.ones_like(raw[k]), raw[k]) for k in ("nc", "dac", "ddc", "ttc_v2", "lk")
+        }
         epdms = epdms_of(filt)
     else:
         epdms = star
     return {"ep": ep, "ep_v2": ep2, "pdms": pdms, "tlc": tlc, "epdms": epdms, "epdms_star": star}
 
 
-def previous_frame_states(previous_scenes: ScoringContext | Sequence[Scene] | Any, previous_trajectories) -> dict[str, torch.Tensor]:
+def previous_frame_states(
+    previous_scenes: ScoringContext | Sequence[Scene] | Any, previous_trajectories
+) -> dict[str, torch.Tensor]:
     """Simulated states of the previous frame's plans (for EC): ``previous_scenes`` are the
     scenes 0.5 s earlier (same order), ``previous_trajectories (B, G or 1, T, 3)`` the plans made
     there, in their own ego frame. Returns a dict of ``(B, G or 1, S)`` tensors."""
-    ctx = previous_scenes if isinstance(previous_scenes, ScoringContext) else ScoringContext.from_scenes(previous_scenes)
+    ctx = (
+        previous_scenes if isinstance(previous_scenes, ScoringContext) else ScoringContext.from_scenes(previous_scenes)
+    )
     return simulate_candidates(ctx, _as_trajectories(previous_trajectories, len(ctx)))
 
 
-def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previous_states: dict | None = None,
-          previous_plan: tuple | None = None, reference_progress=None, ep_mode: str = "reference",
-          human_filter: bool = True, return_states: bool = False, fast: bool = False,
-          sim_dtype: torch.dtype | None = None, reference: bool = False) -> PDMSResult:
+def score(
+    scenes: ScoringContext | Sequence[Scene] | Any,
+    trajectories,
+    *,
+    previous_states: dict | None = None,
+    previous_plan: tuple | None = None,
+    reference_progress=None,
+    ep_mode: str = "reference",
+    human_filter: bool = True,
+    return_states: bool = False,
+    fast: bool = False,
+    sim_dtype: torch.dtype | None = None,
+    reference: bool = False,
+) -> PDMSResult:
     """Score ``trajectories (B, G, T, 3)`` (centre poses, ego frame) on ``B`` scenes.
 
     ``scenes``: a :class:`ScoringContext` (fastest when reused), a list of scenes, or a
@@ -513,14 +626,19 @@ def score(scenes: ScoringContext | Sequence[Scene] | Any, trajectories, *, previ
     traj = _as_trajectories(trajectories, len(ctx)).to(ctx.length.device)
     ref = None
     if ep_mode == "reference":
-        ref = ctx.reference_progress if reference_progress is None else torch.as_tensor(
-            reference_progress, dtype=torch.float64, device=ctx.length.device)
+        ref = (
+            ctx.reference_progress
+            if reference_progress is None
+            else torch.as_tensor(reference_progress, dtype=torch.float64, device=ctx.length.device)
+        )
         if ref.shape != (len(ctx),):
             raise ValueError(f"score: reference_progress has shape {tuple(ref.shape)}, expected ({len(ctx)},)")
         if not torch.isfinite(ref).all():
             bad = [ctx.scenes[i].scene_id for i in torch.nonzero(~torch.isfinite(ref))[:, 0].tolist()[:3]]
-            raise ValueError(f"score: reference_progress is NaN for scene(s) {bad}; run "
-                             "coworld_rl.rewards.metric_cache(scenes) first or pass reference_progress=")
+            raise ValueError(
+                f"score: reference_progress is NaN for scene(s) {bad}; run "
+                "coworld_rl.rewards.metric_cache(scenes) first or pass reference_progress="
+            )
     if previous_plan is not None:
         if previous_states is not None:
             raise ValueError("score: pass previous_states or previous_plan, not both")

@@ -22,8 +22,8 @@ progress of the scorer (never normalised over the group).
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import torch
 
@@ -88,10 +88,12 @@ def parse_formula(text: str) -> Formula:
         if g not in SUB_METRICS:
             raise ValueError(f"reward formula {text!r}: unknown gate {g!r}; choose from {SUB_METRICS}")
     weights: list[tuple[str, float]] = []
-    for term in (groups[0].split("+") if groups else []):
+    for term in groups[0].split("+") if groups else []:
         m = _TERM.match(term)
         if not m:
-            raise ValueError(f"reward formula {text!r}: bad term {term!r}; write WEIGHT*NAME with NAME in {SUB_METRICS}")
+            raise ValueError(
+                f"reward formula {text!r}: bad term {term!r}; write WEIGHT*NAME with NAME in {SUB_METRICS}"
+            )
         w = float(m.group(1)) if m.group(1) else 1.0
         if w <= 0:
             raise ValueError(f"reward formula {text!r}: weight of {m.group(2)!r} must be > 0, got {w}")
@@ -125,8 +127,10 @@ class RewardConfig:
         if self.metric not in REWARD_METRICS:
             raise ValueError(f"RewardConfig.metric must be one of {REWARD_METRICS}, got {self.metric!r}")
         if min(self.w_ep, self.w_ttc, self.w_comfort) < 0 or self.w_ep + self.w_ttc + self.w_comfort <= 0:
-            raise ValueError("RewardConfig weights must be >= 0 with a positive sum, got "
-                             f"w_ep={self.w_ep}, w_ttc={self.w_ttc}, w_comfort={self.w_comfort}")
+            raise ValueError(
+                "RewardConfig weights must be >= 0 with a positive sum, got "
+                f"w_ep={self.w_ep}, w_ttc={self.w_ttc}, w_comfort={self.w_comfort}"
+            )
         if self.metric == "formula":
             parse_formula(self.formula)
         elif self.formula:
@@ -138,7 +142,9 @@ class RewardConfig:
             return parse_formula(self.formula)
         if self.metric == "shaped":
             gates = tuple(g for g, on in (("nc", self.use_nc), ("dac", self.use_dac)) if on)
-            weights = tuple((n, w) for n, w in (("ep", self.w_ep), ("ttc", self.w_ttc), ("comfort", self.w_comfort)) if w > 0)
+            weights = tuple(
+                (n, w) for n, w in (("ep", self.w_ep), ("ttc", self.w_ttc), ("comfort", self.w_comfort)) if w > 0
+            )
             return Formula(gates, weights)
         text = VARIANTS[self.metric]
         return self.metric if text is None else parse_formula(text)

@@ -35,7 +35,7 @@ they are one loop over time; everything inside is batched over all candidates.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
@@ -77,7 +77,7 @@ def unwrap(a: torch.Tensor) -> torch.Tensor:
     return torch.cat([a[..., :1], a[..., :1] + torch.cumsum(d + corr, -1)], -1)
 
 
-@lru_cache(maxsize=None)
+@cache
 def interpolation_matrix_np() -> np.ndarray:
     """``(S, T+1)`` linear interpolation from poses at 0, 0.5, ..., 4.0 s to 0, 0.1, ..., 4.0 s."""
     t_src = np.arange(T_PLAN + 1) * DT_PLAN
@@ -117,31 +117,33 @@ def reference_rows(plan: torch.Tensor, rear_offset: torch.Tensor) -> torch.Tenso
     """:func:`reference_poses` time-major for the fused simulation: ``(3, S, M)`` rows of rear-axle
     x, y and heading (same values up to rounding: the wraps use :func:`_wrap_`)."""
     m = plan.shape[0]
-    poses = torch.cat([torch.zeros(m, 1, 3, dtype=plan.dtype, device=plan.device), plan], 1).permute(2, 1, 0)  # (3, T+1, M)
+    poses = torch.cat([torch.zeros(m, 1, 3, dtype=plan.dtype, device=plan.device), plan], 1).permute(
+        2, 1, 0
+    )  # (3, T+1, M)
     c, s = torch.cos(poses[2]), torch.sin(poses[2])
     x, y = torch.addcmul(poses[0], rear_offset, c, value=-1.0), torch.addcmul(poses[1], rear_offset, s, value=-1.0)
-    d = torch.diff(poses[2], dim=0)                                              # np.unwrap along time
+    d = torch.diff(poses[2], dim=0)  # np.unwrap along time
     dd = _wrap_(d.clone())
     dd = torch.where((dd == -math.pi) & (d > 0), math.pi, dd)
     corr = torch.where(d.abs() < math.pi, 0.0, dd - d)
     heading = torch.cat([poses[2][:1], torch.cumsum(d + corr, 0).add_(poses[2][:1])])
     w = torch.as_tensor(interpolation_matrix_np(), dtype=plan.dtype, device=plan.device)
-    out = w @ torch.stack([x, y, heading])                                       # (3, S, M)
+    out = w @ torch.stack([x, y, heading])  # (3, S, M)
     _wrap_(out[2])
     return out
 
 
-@lru_cache(maxsize=None)
+@cache
 def _integration_matrix_np(n: int = S_STATES - 1, dt: float = DT_SIM) -> np.ndarray:
     """``L (n, n)``: row j = ``[dt, dt^2 (j ones), 0...]`` (NAVSIM's fit design, unit headings)."""
     m = np.zeros((n, n))
     m[:, 0] = dt
     for j in range(1, n):
-        m[j, 1:j + 1] = dt * dt
+        m[j, 1 : j + 1] = dt * dt
     return m
 
 
-@lru_cache(maxsize=None)
+@cache
 def velocity_fit_matrix_np(n: int = S_STATES - 1, dt: float = DT_SIM, penalty: float = JERK_PENALTY) -> np.ndarray:
     """``W (n, n)`` with ``[v0, a_0..a_{n-2}] = W p`` (``p`` = displacements along the headings)."""
     lmat = _integration_matrix_np(n, dt)
@@ -176,7 +178,7 @@ def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     diag = v * v + 2 * q
     diag[:, 0] = v[:, 0] ** 2 + q + INITIAL_CURVATURE_PENALTY / dt**2
     diag[:, -1] = v[:, -1] ** 2 + q
-    rhs = (v * dh).T.contiguous()   # (n, M): one contiguous row per unknown
+    rhs = (v * dh).T.contiguous()  # (n, M): one contiguous row per unknown
     diag = diag.T.contiguous()
     off = -q  # constant sub/super diagonal
     cp, dp = [off / diag[0]], [rhs[0] / diag[0]]
@@ -223,7 +225,7 @@ def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.nda
     return ref_idx, window
 
 
-@lru_cache(maxsize=None)
+@cache
 def _lateral_coefficients(n: int = HORIZON, dt: float = DT_SIM) -> tuple[np.ndarray, dict[str, float]]:
     """Constants of the closed-form 10-step lateral composition (see :func:`lateral_command`).
 
@@ -232,14 +234,22 @@ def _lateral_coefficients(n: int = HORIZON, dt: float = DT_SIM) -> tuple[np.ndar
     curvature window) and the scalar sums."""
     j = np.arange(n, dtype=np.float64)
     n_after = n - 1 - j
-    s_after = np.array([j[k + 1:].sum() for k in range(n)])
+    s_after = np.array([j[k + 1 :].sum() for k in range(n)])
     al, be, ga = n_after, dt * (s_after + j * n_after), dt**2 * j * s_after
-    sums = {"S": j.sum(), "Q": (j**2).sum(), "al": al.sum(), "be": be.sum(), "ga": ga.sum(),
-            "jal": (j * al).sum(), "jbe": (j * be).sum(), "jga": (j * ga).sum()}
+    sums = {
+        "S": j.sum(),
+        "Q": (j**2).sum(),
+        "al": al.sum(),
+        "be": be.sum(),
+        "ga": ga.sum(),
+        "jal": (j * al).sum(),
+        "jbe": (j * be).sum(),
+        "jga": (j * ga).sum(),
+    }
     return np.stack([al, be, ga, np.ones(n), j], -1), sums
 
 
-@lru_cache(maxsize=None)
+@cache
 def _window_feature_matrix_np(n: int = S_STATES - 1) -> np.ndarray:
     """``(5 n, n)``: row ``c n + i`` maps a curvature profile to feature c of step i's window
     (:func:`curvature_window_features` of ``k[window[i]]``, written as one matrix)."""
@@ -258,7 +268,7 @@ def curvature_window_features(curv_windows: torch.Tensor) -> torch.Tensor:
     return curv_windows @ torch.as_tensor(w, dtype=curv_windows.dtype, device=curv_windows.device)
 
 
-@lru_cache(maxsize=None)
+@cache
 def lateral_constants() -> tuple[float, ...]:
     """:func:`_lateral_coefficients`' scalar sums ``(S, Q, al, be, ga, jal, jbe, jga)`` as Python
     floats (the same doubles): on the env's one-plan path numpy scalars cost more than the math."""
@@ -284,8 +294,8 @@ def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     c_s, c_q, c_al, c_be, c_ga, c_jal, c_jbe, c_jga = lateral_constants()
     k_al, k_be, k_ga, k_one, k_j = kfeat
     v2, va, a2 = v * v, v * acc, acc * acc
-    a_sum = dt * (n * v + dt * acc * c_s)                       # sum_k v_k dt
-    vt_sum = dt * (c_al * v2 + c_be * va + c_ga * a2)           # sum_j v_j T_j
+    a_sum = dt * (n * v + dt * acc * c_s)  # sum_k v_k dt
+    vt_sum = dt * (c_al * v2 + c_be * va + c_ga * a2)  # sum_j v_j T_j
     # zero input: lat_N = e_lat + e_head sum a_k + sum_j (b_j steer + c_j) T_j, head_N = e_head + sum inc_j
     lat0 = e_lat + e_head * a_sum + steer * dt / wheelbase * vt_sum - dt * dt * (k_al * v2 + k_be * va + k_ga * a2)
     head0 = e_head + steer * a_sum / wheelbase - dt * (v * k_one + dt * acc * k_j)
@@ -300,7 +310,9 @@ def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     return -btqe / (btqb + R_LAT)
 
 
-def simulate_reference(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor) -> dict[str, torch.Tensor]:
+def simulate_reference(
+    ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """NAVSIM ``PDMSimulator.simulate_proposals``: 40 steps of LQR + kinematic bicycle at 10 Hz,
     one step of the tracker and the bicycle after the other as NAVSIM writes them (the reference
     for :func:`simulate`, ``score(..., reference=True)``).
@@ -313,12 +325,12 @@ def simulate_reference(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelba
     v_prof = fit_velocity_profile(ref)
     k_prof = fit_curvature_profile(ref, v_prof)
     ref_idx, window = _window_index(n_steps)
-    v_ref_all = v_prof[:, ref_idx]                 # (M, 40)
-    k_feat_all = curvature_window_features(k_prof[:, window])   # (M, 40, 5)
+    v_ref_all = v_prof[:, ref_idx]  # (M, 40)
+    k_feat_all = curvature_window_features(k_prof[:, window])  # (M, 40, 5)
     cols = {key: [init[key]] for key in STATE_KEYS}
     x, y, h = init["x"], init["y"], init["heading"]
     v, acc, steer, yaw = init["vx"], init["ax"], init["steering"], init["yaw_rate"]
-    ref_t = ref[:, :n_steps].transpose(0, 1).contiguous()            # (40, M, 3): one row per step
+    ref_t = ref[:, :n_steps].transpose(0, 1).contiguous()  # (40, M, 3): one row per step
     ref_sin, ref_cos = torch.sin(ref_t[..., 2]), torch.cos(ref_t[..., 2])
     v_ref_all = v_ref_all.T.contiguous()
     k_feat_all = k_feat_all.transpose(0, 1).contiguous()
@@ -348,9 +360,19 @@ def simulate_reference(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelba
         yaw_new = v_new * torch.tan(steer_new) / wheelbase
         yaw_acc = (yaw_new - yaw) / dt
         zero = torch.zeros_like(x)
-        for key, val in (("x", x_new), ("y", y_new), ("heading", h_new), ("vx", v_new), ("vy", zero),
-                         ("ax", acc_new), ("ay", zero), ("steering", steer_new), ("steering_rate", sr),
-                         ("yaw_rate", yaw_new), ("yaw_acc", yaw_acc)):
+        for key, val in (
+            ("x", x_new),
+            ("y", y_new),
+            ("heading", h_new),
+            ("vx", v_new),
+            ("vy", zero),
+            ("ax", acc_new),
+            ("ay", zero),
+            ("steering", steer_new),
+            ("steering_rate", sr),
+            ("yaw_rate", yaw_new),
+            ("yaw_acc", yaw_acc),
+        ):
             cols[key].append(val)
         x, y, h, v, acc, steer, yaw = x_new, y_new, h_new, v_new, acc_new, steer_new, yaw_new
     return {key: torch.stack(val, 1) for key, val in cols.items()}
@@ -376,7 +398,7 @@ STOP_MARGIN = 1e-9
 (where the reference speed is that low too) take the step loop (the rounding is ~1e-14)."""
 
 
-@lru_cache(maxsize=None)
+@cache
 def _longitudinal_matrix_np(n: int = S_STATES - 1) -> np.ndarray:
     """``(2n, n + 2)``: ``[v_1..v_n, acc_1..acc_n] = P [v_0, acc_0, v_ref_0..v_ref_{n-1}]`` for
     the longitudinal loop without its stopping branch (a linear recursion), built by running
@@ -403,7 +425,7 @@ def _longitudinal_fast(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor
     p = torch.as_tensor(_longitudinal_matrix_np(n), dtype=v_ref.dtype, device=v_ref.device)
     # the rank-2 initial-state part as two broadcast products: MKL's (2n, 2) @ (2, M) product
     # ran ~20x slower than its arithmetic
-    out = (p[:, 2:] @ v_ref).addcmul_(p[:, :1], v0).addcmul_(p[:, 1:2], acc0)      # (2n, M)
+    out = (p[:, 2:] @ v_ref).addcmul_(p[:, :1], v0).addcmul_(p[:, 1:2], acc0)  # (2n, M)
     v_next, acc_next = out[:n], out[n:]
     v = torch.cat([v0[None], v_next[:-1]])
     b_long = HORIZON * DT_SIM
@@ -414,13 +436,12 @@ def _longitudinal_fast(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor
     near = (v_ref <= STOPPING_VELOCITY) & (v <= STOPPING_VELOCITY + STOP_MARGIN)
     slow = torch.nonzero(near.any(0), as_tuple=True)[0]
     if slow.numel():
-        for full, part in zip((v, a_cmd, stop, v_next, acc_next),
-                              _longitudinal(v_ref[:, slow], v0[slow], acc0[slow])):
+        for full, part in zip((v, a_cmd, stop, v_next, acc_next), _longitudinal(v_ref[:, slow], v0[slow], acc0[slow])):
             full[:, slow] = part
     return v, a_cmd, stop, v_next, acc_next
 
 
-@lru_cache(maxsize=None)
+@cache
 def _velocity_rows_np(n: int = S_STATES - 1) -> np.ndarray:
     """``(2n, n)``: the velocity profile ``v_0..v_{n-1}`` (rows ``:n``) and the tracker's reference
     speeds ``v[ref_idx]`` (rows ``n:``) from the projected displacements ``p``, i.e.
@@ -429,7 +450,7 @@ def _velocity_rows_np(n: int = S_STATES - 1) -> np.ndarray:
     cum = np.zeros((n, n))
     cum[:, 0] = 1.0
     for j in range(1, n):
-        cum[j, 1:j + 1] = DT_SIM
+        cum[j, 1 : j + 1] = DT_SIM
     prof = cum @ w
     ref_idx, _ = _window_index(n)
     return np.concatenate([prof, prof[ref_idx]])
@@ -450,7 +471,9 @@ def _longitudinal(v_ref: torch.Tensor, v0: torch.Tensor, acc0: torch.Tensor) -> 
     for i in range(v_ref.shape[0]):
         err = v - v_ref[i]
         stop = ref_slow[i] & (v <= STOPPING_VELOCITY)
-        a_cmd = stop.to(err.dtype).mul_(gain - STOPPING_GAIN).sub_(gain).mul_(err)  # -STOPPING_GAIN err if stopping, else -gain err
+        a_cmd = (
+            stop.to(err.dtype).mul_(gain - STOPPING_GAIN).sub_(gain).mul_(err)
+        )  # -STOPPING_GAIN err if stopping, else -gain err
         acc = torch.add(acc, a_cmd - acc, alpha=c_acc)
         vs.append(v), cmds.append(a_cmd), stops.append(stop)
         v = torch.add(v, acc, alpha=dt)
@@ -476,27 +499,35 @@ def simulate(ref: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.
     return simulate_rows(ref.permute(2, 1, 0).contiguous(), init, wheelbase)
 
 
-def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelbase: torch.Tensor,
-                  keys: tuple[str, ...] | None = None, rows_out: dict | None = None) -> dict[str, torch.Tensor]:
+def simulate_rows(
+    ref_rows: torch.Tensor,
+    init: dict[str, torch.Tensor],
+    wheelbase: torch.Tensor,
+    keys: tuple[str, ...] | None = None,
+    rows_out: dict | None = None,
+) -> dict[str, torch.Tensor]:
     """:func:`simulate` on time-major reference rows ``(3, S, M)`` (x, y, heading; as
     :func:`reference_rows` returns them). ``keys``: the state keys to return (default all of
     :data:`STATE_KEYS`; each is one ``(M, S)`` transpose, so callers leave out what they never read).
     ``rows_out``: a dict that receives the time-major ``(S, M)`` state rows (every key but ``vy``,
     ``ay``, which are zero after the initial row) and ``"ay0" (M,)``, the initial ``ay``."""
-    dt, n_hor = DT_SIM, HORIZON
+    dt = DT_SIM
     n = ref_rows.shape[1] - 1
     L = wheelbase
     ref = ref_rows  # dtype / device
     # time-major throughout: (steps, M) rows are contiguous, no per-fit transposes
-    rx_all, ry_all, rh_all = ref_rows.unbind(0)                                  # (S, M) each
+    rx_all, ry_all, rh_all = ref_rows.unbind(0)  # (S, M) each
     rx, ry, rh = rx_all[:n], ry_all[:n], rh_all[:n]
     r_sin, r_cos = torch.sin(rh), torch.cos(rh)
-    p = torch.diff(rx_all, dim=0).mul_(r_cos).addcmul_(torch.diff(ry_all, dim=0), r_sin)   # displacement along the heading
+    p = (
+        torch.diff(rx_all, dim=0).mul_(r_cos).addcmul_(torch.diff(ry_all, dim=0), r_sin)
+    )  # displacement along the heading
     vv = torch.as_tensor(_velocity_rows_np(n), dtype=ref.dtype, device=ref.device) @ p
-    v_prof, v_ref = vv[:n], vv[n:]                                                # (n, M) each
-    k_rows = _fit_curvature_fused(_wrap_(torch.diff(rh_all, dim=0)), v_prof)      # (n, M)
-    kfeat = (torch.as_tensor(_window_feature_matrix_np(n), dtype=ref.dtype, device=ref.device)
-             @ k_rows).reshape(5, n, -1)                                          # (5, n, M)
+    v_prof, v_ref = vv[:n], vv[n:]  # (n, M) each
+    k_rows = _fit_curvature_fused(_wrap_(torch.diff(rh_all, dim=0)), v_prof)  # (n, M)
+    kfeat = (torch.as_tensor(_window_feature_matrix_np(n), dtype=ref.dtype, device=ref.device) @ k_rows).reshape(
+        5, n, -1
+    )  # (5, n, M)
     v, a_cmd, stop, v_next, acc_next = _longitudinal_fast(v_ref, init["vx"], init["ax"])
     c = _lateral_coefficients()[1]
     coef = _lateral_rows(v, a_cmd, stop, kfeat, rx, ry, r_sin, r_cos, L, c)
@@ -507,7 +538,7 @@ def simulate_rows(ref_rows: torch.Tensor, init: dict[str, torch.Tensor], wheelba
     row = dict(zip(loop_keys, buf.unbind(0)))
     for key in ("x", "y", "heading", "steering"):
         row[key][0] = init[key]
-    tans = torch.empty(n + 1, m, dtype=rh.dtype, device=rh.device)   # tan(steering) per state, kept for the yaw rate
+    tans = torch.empty(n + 1, m, dtype=rh.dtype, device=rh.device)  # tan(steering) per state, kept for the yaw rate
     _lateral_loop(row, tans, rh, r_sin, r_cos, coef)
     _wrap_(row["heading"][1:])
     for key, first, rest in (("vx", init["vx"], v_next), ("ax", init["ax"], acc_next)):
@@ -543,8 +574,10 @@ def _lateral_rows(v, a_cmd, stop, kfeat, rx, ry, r_sin, r_cos, wheelbase, c: dic
     L = wheelbase
     k_al, k_be, k_ga, k_one, k_j = kfeat.unbind(0)
     v2, va, a2 = v * v, v * a_cmd, a_cmd * a_cmd
-    a_sum = torch.add(v, a_cmd, alpha=dt * c["S"] / n_hor).mul_(dt * n_hor)                  # sum_k v_k dt
-    steer_gain = torch.mul(v2, c["al"]).add_(va, alpha=c["be"]).add_(a2, alpha=c["ga"]).mul_(dt * dt).div_(L)   # dt / L sum_j v_j T_j
+    a_sum = torch.add(v, a_cmd, alpha=dt * c["S"] / n_hor).mul_(dt * n_hor)  # sum_k v_k dt
+    steer_gain = (
+        torch.mul(v2, c["al"]).add_(va, alpha=c["be"]).add_(a2, alpha=c["ga"]).mul_(dt * dt).div_(L)
+    )  # dt / L sum_j v_j T_j
     # e_lat - lat0 terms: -(dt^2 (k_al v2 + k_be va + k_ga a2) + ry cos - rx sin)
     lat_off = torch.mul(k_al, v2).addcmul_(k_be, va).addcmul_(k_ga, a2).mul_(dt * dt)
     lat_off.addcmul_(ry, r_cos).addcmul_(rx, r_sin, value=-1.0).neg_()
@@ -553,16 +586,31 @@ def _lateral_rows(v, a_cmd, stop, kfeat, rx, ry, r_sin, r_cos, wheelbase, c: dic
     lat_u = torch.mul(v2, c["jal"]).add_(va, alpha=c["jbe"]).add_(a2, alpha=c["jga"]).mul_(dt**3).div_(L)
     q1, q2, _ = Q_LAT  # q3 = 0: the steering error does not enter the command
     den = torch.mul(lat_u, lat_u).mul_(q1).addcmul_(head_u, head_u, value=q2).add_(R_LAT)
-    c_steer = dt / (dt + STEERING_TIME_CONSTANT) * dt                             # steer_upd - steer per unit command
-    k_lat = lat_u.div_(den).mul_(-c_steer * q1).masked_fill_(stop, 0.0)           # stop: zero steering-rate command
+    c_steer = dt / (dt + STEERING_TIME_CONSTANT) * dt  # steer_upd - steer per unit command
+    k_lat = lat_u.div_(den).mul_(-c_steer * q1).masked_fill_(stop, 0.0)  # stop: zero steering-rate command
     k_head = head_u.div_(den).mul_(-c_steer * q2).masked_fill_(stop, 0.0)
     v_dt = v * dt
-    return {"lat_off": lat_off, "a_sum": a_sum, "steer_gain": steer_gain, "steer_head": a_sum / L,
-            "head_const": head_const, "k_lat": k_lat, "k_head": k_head, "v_dt": v_dt, "yaw_dt": v_dt / L}
+    return {
+        "lat_off": lat_off,
+        "a_sum": a_sum,
+        "steer_gain": steer_gain,
+        "steer_head": a_sum / L,
+        "head_const": head_const,
+        "k_lat": k_lat,
+        "k_head": k_head,
+        "v_dt": v_dt,
+        "yaw_dt": v_dt / L,
+    }
 
 
-def _lateral_loop(row: dict[str, torch.Tensor], tans: torch.Tensor, rh: torch.Tensor, r_sin: torch.Tensor,
-                  r_cos: torch.Tensor, coef: dict[str, torch.Tensor]) -> None:
+def _lateral_loop(
+    row: dict[str, torch.Tensor],
+    tans: torch.Tensor,
+    rh: torch.Tensor,
+    r_sin: torch.Tensor,
+    r_cos: torch.Tensor,
+    coef: dict[str, torch.Tensor],
+) -> None:
     """The lateral closed loop over ``x, y, heading, steering`` (state rows ``(S, M)``, row 0 set),
     ~12 fused ops per step written straight into the rows; ``steering_rate`` rows ``1:`` get the
     unclamped steering, ``tans`` rows ``:n`` the tangent of each step's steering. The heading is
@@ -571,15 +619,19 @@ def _lateral_loop(row: dict[str, torch.Tensor], tans: torch.Tensor, rh: torch.Te
     xs, ys, hs, steers, upds = (row[k].unbind(0) for k in ("x", "y", "heading", "steering", "steering_rate"))
     tan_r, rh_r, sin_r, cos_r = tans.unbind(0), rh.unbind(0), r_sin.unbind(0), r_cos.unbind(0)
     lat_off, a_sum, steer_gain, steer_head, head_const, k_lat, k_head, v_dt, yaw_dt = (
-        coef[k].unbind(0) for k in ("lat_off", "a_sum", "steer_gain", "steer_head", "head_const", "k_lat", "k_head", "v_dt", "yaw_dt"))
+        coef[k].unbind(0)
+        for k in ("lat_off", "a_sum", "steer_gain", "steer_head", "head_const", "k_lat", "k_head", "v_dt", "yaw_dt")
+    )
     e_head, lat0, head_err, trig, turns = (torch.empty_like(xs[0]) for _ in range(5))
     for i in range(len(rh_r)):
         x, y, h, steer = xs[i], ys[i], hs[i], steers[i]
         _wrap_round_(torch.sub(h, rh_r[i], out=e_head), turns)
-        torch.addcmul(lat_off[i], y, cos_r[i], out=lat0).addcmul_(x, sin_r[i], value=-1.0).addcmul_(e_head, a_sum[i]).addcmul_(steer, steer_gain[i])
+        torch.addcmul(lat_off[i], y, cos_r[i], out=lat0).addcmul_(x, sin_r[i], value=-1.0).addcmul_(
+            e_head, a_sum[i]
+        ).addcmul_(steer, steer_gain[i])
         _wrap_round_(torch.addcmul(e_head, steer, steer_head[i], out=head_err).sub_(head_const[i]), turns)
         upd = torch.addcmul(steer, k_lat[i], lat0, out=upds[i + 1]).addcmul_(k_head[i], head_err)
         torch.addcmul(x, v_dt[i], torch.cos(h, out=trig), out=xs[i + 1])
         torch.addcmul(y, v_dt[i], torch.sin(h, out=trig), out=ys[i + 1])
-        torch.addcmul(h, yaw_dt[i], torch.tan(steer, out=tan_r[i]), out=hs[i + 1])   # wrapped once, after the loop
+        torch.addcmul(h, yaw_dt[i], torch.tan(steer, out=tan_r[i]), out=hs[i + 1])  # wrapped once, after the loop
         torch.clamp(upd, -MAX_STEERING, MAX_STEERING, out=steers[i + 1])

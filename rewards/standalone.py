@@ -72,13 +72,34 @@ def _arr(name: str, value: Any, shape: tuple, dtype=np.float64) -> np.ndarray:
     try:
         return np.broadcast_to(a, shape).copy()
     except ValueError:
-        raise ValueError(f"from_arrays: {name} has shape {a.shape}, expected {shape} (or broadcastable to it)") from None
+        raise ValueError(
+            f"from_arrays: {name} has shape {a.shape}, expected {shape} (or broadcastable to it)"
+        ) from None
 
 
-def scene_arrays(*, lanes, lane_widths=4.0, lanes_valid=None, lane_on_route=None, lane_on_centerline=None,
-                 lane_in_junction=None, lane_speed_limit=None, speed=None, velocity=None, acceleration=None,
-                 steering=None, yaw_rate=None, ego_size=(5.0, 2.0), history=None, agents=None, agents_valid=None,
-                 agents_velocity=None, expert=None, reference_progress=None, scene_ids=None) -> tuple[list[SceneArrays], bool]:
+def scene_arrays(
+    *,
+    lanes,
+    lane_widths=4.0,
+    lanes_valid=None,
+    lane_on_route=None,
+    lane_on_centerline=None,
+    lane_in_junction=None,
+    lane_speed_limit=None,
+    speed=None,
+    velocity=None,
+    acceleration=None,
+    steering=None,
+    yaw_rate=None,
+    ego_size=(5.0, 2.0),
+    history=None,
+    agents=None,
+    agents_valid=None,
+    agents_velocity=None,
+    expert=None,
+    reference_progress=None,
+    scene_ids=None,
+) -> tuple[list[SceneArrays], bool]:
     """Validate batched arrays (see :func:`context_from_arrays`) into ``B`` :class:`SceneArrays`;
     also returns whether an expert plan was given."""
     lanes = _arr("lanes", lanes, np.shape(lanes))
@@ -119,8 +140,10 @@ def scene_arrays(*, lanes, lane_widths=4.0, lanes_valid=None, lane_on_route=None
         agents = np.zeros((b, S_STATES, 0, 5))
     ag = np.asarray(agents.detach().cpu() if hasattr(agents, "detach") else agents, np.float64)
     if ag.ndim != 4 or ag.shape[0] != b or ag.shape[1] != S_STATES or ag.shape[3] != 5:
-        raise ValueError(f"from_arrays: agents must have shape (B={b}, S={S_STATES}, N, 5) boxes (x, y, psi, length, "
-                         f"width) at 10 Hz over 0..4 s, got {ag.shape}")
+        raise ValueError(
+            f"from_arrays: agents must have shape (B={b}, S={S_STATES}, N, 5) boxes (x, y, psi, length, "
+            f"width) at 10 Hz over 0..4 s, got {ag.shape}"
+        )
     n_a = ag.shape[2]
     ag_valid = _arr("agents_valid", True if agents_valid is None else agents_valid, (b, S_STATES, n_a), bool)
     ag = np.where(ag_valid[..., None], ag, 0.0)
@@ -140,9 +163,30 @@ def scene_arrays(*, lanes, lane_widths=4.0, lanes_valid=None, lane_on_route=None
     ids = [f"scene-{i}" for i in range(b)] if scene_ids is None else [str(s) for s in scene_ids]
     if len(ids) != b:
         raise ValueError(f"from_arrays: {len(ids)} scene_ids for B={b} scenes")
-    out = [SceneArrays(ids[i], lanes[i], valid[i], widths[i], route[i], centre[i], junction[i], limit[i], size[i],
-                       vel[i], acc[i], float(steer[i]), float(yaw[i]), hist[i], ag[i], ag_valid[i], ag_vel[i], fut[i],
-                       float(ref[i])) for i in range(b)]
+    out = [
+        SceneArrays(
+            ids[i],
+            lanes[i],
+            valid[i],
+            widths[i],
+            route[i],
+            centre[i],
+            junction[i],
+            limit[i],
+            size[i],
+            vel[i],
+            acc[i],
+            float(steer[i]),
+            float(yaw[i]),
+            hist[i],
+            ag[i],
+            ag_valid[i],
+            ag_vel[i],
+            fut[i],
+            float(ref[i]),
+        )
+        for i in range(b)
+    ]
     for s in out:
         if not (s.lanes_valid.sum(-1) >= 2).any():
             raise ValueError(f"from_arrays: scene {s.scene_id!r} has no lane with 2 valid points")

@@ -36,7 +36,7 @@ def _subcell_classes_np(f: np.ndarray, x0: np.ndarray, y0: np.ndarray) -> tuple[
     each of the cell's ``SUB**2`` sub-cells is surely inside / surely outside the segment's area,
     ``(E, SUB**2)`` bool each. Sub-cell ``i * SUB + j`` spans ``x0 + [i, i + 1] / SUB``, ``y0 + [j, j + 1] / SUB``."""
     step = GRID_CELL / SUB
-    f = f[:, None, :]                                                          # (E, 1, F)
+    f = f[:, None, :]  # (E, 1, F)
     shrunk = f.copy()
     shrunk[..., 5:7] -= SUB_MARGIN
     shrunk[..., 7] += SUB_MARGIN
@@ -48,7 +48,7 @@ def _subcell_classes_np(f: np.ndarray, x0: np.ndarray, y0: np.ndarray) -> tuple[
     corner = corner.reshape(-1, SUB + 1, SUB + 1)
     inside = corner[:, :-1, :-1] & corner[:, 1:, :-1] & corner[:, :-1, 1:] & corner[:, 1:, 1:]
     inside = inside.reshape(len(x0), SUB * SUB) & (np.abs(f[..., 6] - f[..., 5]) < 1e-12)
-    lo_x = x0[:, None] + np.repeat(k[:-1], SUB)[None]                         # (E, SUB^2) sub-cell lower corners
+    lo_x = x0[:, None] + np.repeat(k[:-1], SUB)[None]  # (E, SUB^2) sub-cell lower corners
     lo_y = y0[:, None] + np.tile(k[:-1], SUB)[None]
     # outside: the sub-cell's circumscribed circle clears the grown area or the flat end cuts
     half = step * math.sqrt(0.5)
@@ -57,7 +57,9 @@ def _subcell_classes_np(f: np.ndarray, x0: np.ndarray, y0: np.ndarray) -> tuple[
     sc = np.clip(s, 0.0, f[..., 4])
     dist = np.hypot(rx - sc * f[..., 2], ry - sc * f[..., 3])
     rmax = np.maximum(f[..., 5], f[..., 6])
-    outside = (dist - half > rmax + SUB_MARGIN) | (s + half < f[..., 7] - SUB_MARGIN) | (s - half > f[..., 8] + SUB_MARGIN)
+    outside = (
+        (dist - half > rmax + SUB_MARGIN) | (s + half < f[..., 7] - SUB_MARGIN) | (s - half > f[..., 8] + SUB_MARGIN)
+    )
     return inside, outside
 
 
@@ -86,10 +88,15 @@ def subcell_table(grid: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     base = np.full(len(counts), -1, np.int64)
     base[partial] = np.arange(len(partial)) * SUB * SUB
     if not len(partial):
-        return {"sub_base": torch.as_tensor(base, device=dev), "sub_bits": torch.zeros(0, dtype=torch.int64, device=dev)}
+        return {
+            "sub_base": torch.as_tensor(base, device=dev),
+            "sub_bits": torch.zeros(0, dtype=torch.int64, device=dev),
+        }
     # one row per (cell, partial segment) list entry, in list order (by cell, then lane)
     cell = np.repeat(partial, counts[partial])
-    pos = grid["starts"].cpu().numpy()[cell] + (np.arange(len(cell)) - np.repeat(np.cumsum(counts[partial]) - counts[partial], counts[partial]))
+    pos = grid["starts"].cpu().numpy()[cell] + (
+        np.arange(len(cell)) - np.repeat(np.cumsum(counts[partial]) - counts[partial], counts[partial])
+    )
     f = feats[grid["segments"].cpu().numpy()[pos]]
     scene = np.searchsorted(offsets, cell, side="right") - 1
     local = cell - offsets[scene]
@@ -97,14 +104,14 @@ def subcell_table(grid: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     y0 = origin[scene, 1] + (local % ny[scene]) * GRID_CELL
     inside, outside = _subcell_classes_np(f, x0, y0)
     owner = f[:, 9].astype(np.int64)
-    lane_runs = _run_starts(cell, owner)                                      # one run per (cell, lane)
+    lane_runs = _run_starts(cell, owner)  # one run per (cell, lane)
     lane_in = np.logical_or.reduceat(inside, lane_runs, axis=0)
     lane_ok = lane_in | np.logical_and.reduceat(outside, lane_runs, axis=0)
     lane_bit = np.where(lane_in, np.int64(1) << owner[lane_runs][:, None], np.int64(0))
-    cell_runs = _run_starts(cell[lane_runs])                                  # one run per cell
+    cell_runs = _run_starts(cell[lane_runs])  # one run per cell
     bits = np.bitwise_or.reduceat(lane_bit, cell_runs, axis=0)
     decided = np.logical_and.reduceat(lane_ok, cell_runs, axis=0)
-    table = np.where(decided, bits, UNDECIDED)                                # (R, SUB^2), rows in cell order
+    table = np.where(decided, bits, UNDECIDED)  # (R, SUB^2), rows in cell order
     return {"sub_base": torch.as_tensor(base, device=dev), "sub_bits": torch.as_tensor(table.reshape(-1), device=dev)}
 
 
@@ -116,35 +123,52 @@ def _add_hit_lanes(out: torch.Tensor, rows: torch.Tensor, pt: torch.Tensor, lane
     key = pt * 64 + lane
     first = torch.ones_like(key, dtype=torch.bool)
     first[1:] = key[1:] != key[:-1]
-    first = torch.nonzero(first, as_tuple=True)[0]   # one nonzero for the three selections
+    first = torch.nonzero(first, as_tuple=True)[0]  # one nonzero for the three selections
     lane = lane.index_select(0, first)
     out.index_add_(0, rows.index_select(0, pt.index_select(0, first)), torch.ones_like(lane) << lane)
 
 
-def lane_bits_fast(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor], px: torch.Tensor,
-                   py: torch.Tensor) -> torch.Tensor:
+def lane_bits_fast(
+    grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor
+) -> torch.Tensor:
     """:func:`~coworld_rl.rewards.geometry.lane_bits` (same values) through the sub-cell table
     ``sub`` (:func:`subcell_table`): ``px, py (B, Q)`` float64 -> int64 bitmasks ``(B, Q)``."""
     b, q = px.shape
-    fx = torch.sub(px, grid["origin"][:, None, 0]).mul_(SUB / GRID_CELL).floor_().long()   # fine index: exact rescale
+    fx = torch.sub(px, grid["origin"][:, None, 0]).mul_(SUB / GRID_CELL).floor_().long()  # fine index: exact rescale
     fy = torch.sub(py, grid["origin"][:, None, 1]).mul_(SUB / GRID_CELL).floor_().long()
-    ix, iy = fx >> int(math.log2(SUB)), fy >> int(math.log2(SUB))                  # = floor((p - origin) / cell)
+    ix, iy = fx >> int(math.log2(SUB)), fy >> int(math.log2(SUB))  # = floor((p - origin) / cell)
     nx, ny = grid["nx"][:, None], grid["ny"][:, None]
     outside = (ix < 0) | (iy < 0) | (ix >= nx) | (iy >= ny)
-    cell = ix.mul_(ny).add_(iy).add_(grid["cell_offset"][:, None]).masked_fill_(outside, grid["counts"].shape[0] - 1).reshape(-1)
+    cell = (
+        ix.mul_(ny)
+        .add_(iy)
+        .add_(grid["cell_offset"][:, None])
+        .masked_fill_(outside, grid["counts"].shape[0] - 1)
+        .reshape(-1)
+    )
     out = grid["inside_bits"].index_select(0, cell)
     base = sub["sub_base"].index_select(0, cell)
     part = torch.nonzero(base >= 0, as_tuple=True)[0]
     if not part.numel():
         return out.reshape(b, q)
-    fine = (fx.reshape(-1).index_select(0, part) & (SUB - 1)).mul_(SUB).add_(fy.reshape(-1).index_select(0, part) & (SUB - 1))
+    fine = (
+        (fx.reshape(-1).index_select(0, part) & (SUB - 1))
+        .mul_(SUB)
+        .add_(fy.reshape(-1).index_select(0, part) & (SUB - 1))
+    )
     bits = sub["sub_bits"].index_select(0, base.index_select(0, part).add_(fine))
     undecided = bits == UNDECIDED
-    out.index_add_(0, part, bits.masked_fill_(undecided, 0))    # the cell's whole-lane bits and its sub-cell's are disjoint
+    out.index_add_(
+        0, part, bits.masked_fill_(undecided, 0)
+    )  # the cell's whole-lane bits and its sub-cell's are disjoint
     hard = part[undecided]
     if hard.numel():
-        pt, lane = _boundary_hits(grid, cell.index_select(0, hard), px.reshape(-1).index_select(0, hard)[None],
-                                  py.reshape(-1).index_select(0, hard)[None])
+        pt, lane = _boundary_hits(
+            grid,
+            cell.index_select(0, hard),
+            px.reshape(-1).index_select(0, hard)[None],
+            py.reshape(-1).index_select(0, hard)[None],
+        )
         _add_hit_lanes(out, hard, pt, lane)
     return out.reshape(b, q)
 
@@ -186,16 +210,16 @@ def fine_table(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor]) -> d
     rasters, fine_off, total = [], [], 0
     for off, x, y in zip(offsets, nx, ny):
         cells = np.arange(x * y) + off
-        vals = np.repeat(bits[cells][:, None], SUB * SUB, 1)                   # (x y, SUB^2)
+        vals = np.repeat(bits[cells][:, None], SUB * SUB, 1)  # (x y, SUB^2)
         part = base[cells] >= 0
         rows = sub_bits[base[cells][part] // (SUB * SUB)]
         vals[part] = np.where(rows == UNDECIDED, UNDECIDED, rows | bits[cells][part][:, None])
-        rasters.append(vals.reshape(x, y, SUB, SUB).transpose(0, 2, 1, 3).reshape(-1))   # (SUB x, SUB y) x-major
+        rasters.append(vals.reshape(x, y, SUB, SUB).transpose(0, 2, 1, 3).reshape(-1))  # (SUB x, SUB y) x-major
         fine_off.append(total)
         total += len(rasters[-1])
     values = np.concatenate(rasters)
     palette, index = np.unique(values, return_inverse=True)
-    if palette[0] != UNDECIDED:                                                # entry 0 is UNDECIDED
+    if palette[0] != UNDECIDED:  # entry 0 is UNDECIDED
         palette, index = np.concatenate([[UNDECIDED], palette]), index + 1
     if len(palette) > np.iinfo(np.int16).max:
         return None
@@ -205,14 +229,18 @@ def fine_table(grid: dict[str, torch.Tensor], sub: dict[str, torch.Tensor]) -> d
     return {
         "index": torch.as_tensor(index.astype(np.uint8 if len(palette) <= 255 else np.int16), device=dev),
         "palette": torch.as_tensor(palette.astype(np.int64), device=dev),
-        "origin_x": f64(origin[:, 0]), "origin_y": f64(origin[:, 1]),
-        "max_x": f64(nx * SUB - 1), "max_y": f64(ny * SUB - 1),
-        "fine_offset": f64(fine_off), "fine_ny": f64(ny * SUB),
+        "origin_x": f64(origin[:, 0]),
+        "origin_y": f64(origin[:, 1]),
+        "max_x": f64(nx * SUB - 1),
+        "max_y": f64(ny * SUB - 1),
+        "fine_offset": f64(fine_off),
+        "fine_ny": f64(ny * SUB),
     }
 
 
-def lane_bits_fine(grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor], px: torch.Tensor,
-                   py: torch.Tensor) -> torch.Tensor:
+def lane_bits_fine(
+    grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor], px: torch.Tensor, py: torch.Tensor
+) -> torch.Tensor:
     """:func:`~coworld_rl.rewards.geometry.lane_bits` (same values) through the flat fine table
     (:func:`fine_table`): points ``px, py (B, Q)`` float64 given **times** :data:`SUB` (an exact
     rescaling: ``SUB px - SUB origin == SUB (px - origin)``) -> int64 bitmasks ``(B, Q)``.
@@ -224,7 +252,7 @@ def lane_bits_fine(grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor],
     # clamp_min_ then clamp_max_: clamp_'s value; a tensor pair of bounds runs ~3x slower on CPU
     fx = torch.sub(px, fine["origin_x"]).floor_().clamp_min_(0.0).clamp_max_(fine["max_x"])
     fy = torch.sub(py, fine["origin_y"]).floor_().clamp_min_(0.0).clamp_max_(fine["max_y"])
-    pos = fy.add_(fine["fine_offset"]).addcmul_(fx, fine["fine_ny"]).reshape(-1)   # exact integers in float64
+    pos = fy.add_(fine["fine_offset"]).addcmul_(fx, fine["fine_ny"]).reshape(-1)  # exact integers in float64
     pos = pos.to(torch.int32 if fine["index"].numel() < 2**31 else torch.int64)
     entry = fine["index"].index_select(0, pos)
     out = fine["palette"].index_select(0, entry.to(torch.int32))
@@ -236,10 +264,14 @@ def lane_bits_fine(grid: dict[str, torch.Tensor], fine: dict[str, torch.Tensor],
     local = pos.index_select(0, hard).long() - fine["fine_offset"][:, 0].long().index_select(0, scene)
     ny_f = fine["fine_ny"][:, 0].long().index_select(0, scene)
     shift = int(math.log2(SUB))
-    cell = (torch.div(local, ny_f, rounding_mode="floor") >> shift) * grid["ny"].index_select(0, scene) \
-        + (torch.remainder(local, ny_f) >> shift) + grid["cell_offset"].index_select(0, scene)
+    cell = (
+        (torch.div(local, ny_f, rounding_mode="floor") >> shift) * grid["ny"].index_select(0, scene)
+        + (torch.remainder(local, ny_f) >> shift)
+        + grid["cell_offset"].index_select(0, scene)
+    )
     out.index_copy_(0, hard, grid["inside_bits"].index_select(0, cell))
-    pt, lane = _boundary_hits(grid, cell, px.reshape(-1).index_select(0, hard)[None] / SUB,
-                              py.reshape(-1).index_select(0, hard)[None] / SUB)
+    pt, lane = _boundary_hits(
+        grid, cell, px.reshape(-1).index_select(0, hard)[None] / SUB, py.reshape(-1).index_select(0, hard)[None] / SUB
+    )
     _add_hit_lanes(out, hard, pt, lane)
     return out.reshape(b, q)

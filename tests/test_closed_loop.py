@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 import pytest
 
 from coworld_rl.eval import closed_loop as cl
@@ -42,7 +41,7 @@ def test_planner_driver_gives_every_step_its_own_scene_id():
     first, second, again = seen[:2], seen[2:4], seen[4:]
     assert len(set(first)) == 2 and not set(first) & set(second) and again == first
     prefix = f"highway-plain-s{BRAKING_SEED}-t"
-    ms = [int(i[len(prefix):]) for i in first]
+    ms = [int(i[len(prefix) :]) for i in first]
     assert all(i.startswith(prefix) for i in first) and ms[1] - ms[0] == 500  # replanning every 0.5 s
 
 
@@ -58,8 +57,25 @@ def test_eval_closed_loop_command_writes_json_and_table(tmp_path):
     from coworld_rl.eval.evaluate import main
 
     out = tmp_path / "cl"
-    assert main(["--closed-loop", "--planner", "constant-velocity", "--episodes", "1", "--families", "highway",
-                 "--horizon-s", "1.0", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "--closed-loop",
+                "--planner",
+                "constant-velocity",
+                "--episodes",
+                "1",
+                "--families",
+                "highway",
+                "--horizon-s",
+                "1.0",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "closed_loop.json").read_text())
     assert res["planner"] == "constant-velocity" and res["overall"]["episodes"] == 1
     ep = res["episodes"][0]
@@ -69,9 +85,16 @@ def test_eval_closed_loop_command_writes_json_and_table(tmp_path):
 
 
 def test_workers_give_the_same_rows_reruns_reuse_and_against_pairs_episodes(tmp_path, monkeypatch, capsys):
-    cfg = cl.ClosedLoopConfig(planner="constant-velocity,pdm-closed", episodes=2, families=("highway",),
-                              horizon_s=1.0, out=str(tmp_path / "a"), progress=False, against="constant-velocity",
-                              bootstrap=200)
+    cfg = cl.ClosedLoopConfig(
+        planner="constant-velocity,pdm-closed",
+        episodes=2,
+        families=("highway",),
+        horizon_s=1.0,
+        out=str(tmp_path / "a"),
+        progress=False,
+        against="constant-velocity",
+        bootstrap=200,
+    )
     serial = cl.run(cfg)
     par = cl.run(cl.ClosedLoopConfig(**{**cfg.__dict__, "out": str(tmp_path / "b"), "workers": 2}))
     for s, p in zip(serial, par):
@@ -81,8 +104,12 @@ def test_workers_give_the_same_rows_reruns_reuse_and_against_pairs_episodes(tmp_
     text = (tmp_path / "a" / "closed_loop.md").read_text()
     assert "pdm-closed - constant-velocity:" in text and "over 2 episodes" in text
     # an env horizon_s override (what `rl --mode closed-loop --env-kwargs '{"horizon_s": 10}'` passes) is the horizon
-    short = cl.run(cl.ClosedLoopConfig(planner="constant-velocity", episodes=1, families=("highway",),
-                                       out=str(tmp_path / "c"), progress=False), horizon_s=1.0)
+    short = cl.run(
+        cl.ClosedLoopConfig(
+            planner="constant-velocity", episodes=1, families=("highway",), out=str(tmp_path / "c"), progress=False
+        ),
+        horizon_s=1.0,
+    )
     assert short[0]["horizon_s"] == 1.0 and short[0]["episodes"][0]["steps"] == 2
 
     def no_driving(*a, **k):
@@ -97,14 +124,18 @@ def test_workers_give_the_same_rows_reruns_reuse_and_against_pairs_episodes(tmp_
 
 def test_paired_difference_pairs_by_episode():
     def res(name, scores):
-        return {"planner": name, "episodes": [{"family": "highway", "variant": "v", "seed": i, "score": x}
-                                              for i, x in enumerate(scores)]}
+        return {
+            "planner": name,
+            "episodes": [{"family": "highway", "variant": "v", "seed": i, "score": x} for i, x in enumerate(scores)],
+        }
 
     d = cl.paired_difference(res("a", [0.2, 0.4, 0.6, 0.8]), res("b", [0.3, 0.5, 0.7, 0.9]), reps=200)
     assert d["diff"] == pytest.approx(0.1) and d["lo"] == pytest.approx(0.1) and d["outside"] and d["episodes"] == 4
     with pytest.raises(ValueError, match="no common episode"):
-        cl.paired_difference(res("a", [0.1]), {"planner": "c", "episodes": [{"family": "merge", "variant": "v",
-                                                                               "seed": 9, "score": 0.0}]})
+        cl.paired_difference(
+            res("a", [0.1]),
+            {"planner": "c", "episodes": [{"family": "merge", "variant": "v", "seed": 9, "score": 0.0}]},
+        )
 
 
 def test_config_errors():
@@ -125,8 +156,18 @@ def test_sb3_baseline_saves_safetensors_and_plans(tmp_path):
     from coworld_rl.envs.planning import PlanningEnv, to_observation
     from coworld_rl.models.registry import planner_from_checkpoint
 
-    cfg = sb3.SB3Config(algo="ppo", out=tmp_path, steps=8, n_steps=8, batch_size=8, hidden=8, families=("highway",),
-                        horizon_s=1.0, ckpt_every=4, progress=False)
+    cfg = sb3.SB3Config(
+        algo="ppo",
+        out=tmp_path,
+        steps=8,
+        n_steps=8,
+        batch_size=8,
+        hidden=8,
+        families=("highway",),
+        horizon_s=1.0,
+        ckpt_every=4,
+        progress=False,
+    )
     ckpt = sb3.train(cfg)
     assert (ckpt / "model.safetensors").is_file() and not list(ckpt.glob("*.zip"))
     planner = planner_from_checkpoint(ckpt)
@@ -146,10 +187,20 @@ def test_sb3_baseline_saves_safetensors_and_plans(tmp_path):
 
 
 def _result(name, scores, families=("highway",)):
-    rows = [{"family": families[i % len(families)], "variant": "v", "seed": i, "score": x} | {k: 0.0 for k in cl.SUMMARY_KEYS if k != "score"}
-            for i, x in enumerate(scores)]
-    return {"planner": name, "privileged": False, "episodes_per_family": len(scores), "seed_start": 0, "horizon_s": 0.0,
-            **cl.summarize(rows), "episodes": rows}
+    rows = [
+        {"family": families[i % len(families)], "variant": "v", "seed": i, "score": x}
+        | {k: 0.0 for k in cl.SUMMARY_KEYS if k != "score"}
+        for i, x in enumerate(scores)
+    ]
+    return {
+        "planner": name,
+        "privileged": False,
+        "episodes_per_family": len(scores),
+        "seed_start": 0,
+        "horizon_s": 0.0,
+        **cl.summarize(rows),
+        "episodes": rows,
+    }
 
 
 def test_pooled_seeds_row_and_its_paired_difference():
@@ -158,15 +209,24 @@ def test_pooled_seeds_row_and_its_paired_difference():
     same = [_result(f"s{i}", [r["score"] for r in base["episodes"]], ("highway", "merge")) for i in range(3)]
     # three identical seeds: the same mean, no seed spread, and the single planner's interval exactly
     pooled = cl.pool_seeds("recipe", same, reps=500)
-    assert pooled["overall"]["score"] == pytest.approx(base["overall"]["score"]) and pooled["overall"]["score_std"] == 0.0
+    assert (
+        pooled["overall"]["score"] == pytest.approx(base["overall"]["score"]) and pooled["overall"]["score_std"] == 0.0
+    )
     assert pooled["overall"]["episodes"] == 24 and pooled["by_scenario"]["merge"]["episodes"] == 12  # per seed
     single = cl.score_interval(base["episodes"], 500)
-    assert (pooled["overall"]["score_lo"], pooled["overall"]["score_hi"]) == pytest.approx((single["score_lo"], single["score_hi"]))
+    assert (pooled["overall"]["score_lo"], pooled["overall"]["score_hi"]) == pytest.approx(
+        (single["score_lo"], single["score_hi"])
+    )
     # seeds that differ: mean of the seeds, their std, and a wider interval than one seed's
-    up = [_result(f"s{i}", [r["score"] + d for r in base["episodes"]], ("highway", "merge")) for i, d in enumerate((0.0, 0.1, 0.2))]
+    up = [
+        _result(f"s{i}", [r["score"] + d for r in base["episodes"]], ("highway", "merge"))
+        for i, d in enumerate((0.0, 0.1, 0.2))
+    ]
     p2 = cl.pool_seeds("recipe", up, reps=500)
     assert p2["overall"]["score"] == pytest.approx(base["overall"]["score"] + 0.1)
-    assert p2["overall"]["score_std"] == pytest.approx(0.1) and p2["seed_scores"][2] == pytest.approx(base["overall"]["score"] + 0.2)
+    assert p2["overall"]["score_std"] == pytest.approx(0.1) and p2["seed_scores"][2] == pytest.approx(
+        base["overall"]["score"] + 0.2
+    )
     d = cl.paired_difference(base, p2, reps=500)
     assert d["diff"] == pytest.approx(0.1) and d["seeds"] == [1, 3] and d["episodes"] == 24
     # a constant shift per seed: only the seed draw moves it, between the lowest and the highest seed's shift
@@ -176,15 +236,28 @@ def test_pooled_seeds_row_and_its_paired_difference():
 
 
 def test_run_pools_a_seeds_row(tmp_path):
-    cfg = cl.ClosedLoopConfig(planner="constant-velocity,cv=constant-velocity+constant-velocity", episodes=1,
-                              families=("highway",), out=str(tmp_path), progress=False, horizon_s=1.0,
-                              against="constant-velocity", bootstrap=200)
+    cfg = cl.ClosedLoopConfig(
+        planner="constant-velocity,cv=constant-velocity+constant-velocity",
+        episodes=1,
+        families=("highway",),
+        out=str(tmp_path),
+        progress=False,
+        horizon_s=1.0,
+        against="constant-velocity",
+        bootstrap=200,
+    )
     single, pooled = cl.run(cfg)
     assert pooled["planner"] == "cv" and pooled["overall"]["seeds"] == 2 and len(pooled["runs"]) == 2
     assert pooled["overall"]["score"] == pytest.approx(single["overall"]["score"])
-    assert (tmp_path / "cv" / "seed1" / "closed_loop.json").is_file() and (tmp_path / "cv" / "closed_loop.json").is_file()
+    assert (tmp_path / "cv" / "seed1" / "closed_loop.json").is_file() and (
+        tmp_path / "cv" / "closed_loop.json"
+    ).is_file()
     text = (tmp_path / "closed_loop.md").read_text()
-    assert "| cv (2 seeds) | all |" in text and "seed1 (constant-velocity)" in text and "- cv - constant-velocity: +0.0" in text
+    assert (
+        "| cv (2 seeds) | all |" in text
+        and "seed1 (constant-velocity)" in text
+        and "- cv - constant-velocity: +0.0" in text
+    )
     assert "over 1 episodes and 1 vs 2 training seeds" in text
     with pytest.raises(ValueError, match="NAME=RUN_A"):
         cl.planner_rows(cl.ClosedLoopConfig(planner="a/b=x+y"))

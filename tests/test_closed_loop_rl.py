@@ -11,11 +11,11 @@ import pytest
 import torch
 from gymnasium import spaces
 from tensordict import TensorDict
+from test_hmef import fake_features, make_model
 
 from coworld_rl.models import hmef as H
 from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
-from test_hmef import fake_features, make_model
 
 TINY_ID = "cwtest/TinyPlanning-v0"
 
@@ -33,20 +33,27 @@ class TinyPlanningEnv(gym.Env):
 
     def __init__(self, horizon: int = 6, expert_labels: bool = False):
         self.horizon, self.expert_labels = horizon, expert_labels
-        self.observation_space = spaces.Dict({
-            "history_frames": spaces.Box(0, 255, (4, 3, 16, 16), np.uint8),
-            "history": spaces.Box(-np.inf, np.inf, (4, 3), np.float32),
-            "velocity": spaces.Box(-np.inf, np.inf, (2,), np.float32),
-            "acceleration": spaces.Box(-np.inf, np.inf, (2,), np.float32),
-            "command": spaces.Discrete(4),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "history_frames": spaces.Box(0, 255, (4, 3, 16, 16), np.uint8),
+                "history": spaces.Box(-np.inf, np.inf, (4, 3), np.float32),
+                "velocity": spaces.Box(-np.inf, np.inf, (2,), np.float32),
+                "acceleration": spaces.Box(-np.inf, np.inf, (2,), np.float32),
+                "command": spaces.Discrete(4),
+            }
+        )
         self.action_space = spaces.Box(-200.0, 200.0, (8, 3), np.float32)
 
     def _obs(self):
         frames = np.full((4, 3, 16, 16), int(np.clip(100 + 20 * self.y, 0, 255)), np.uint8)
         hist = np.stack([np.arange(-3, 1) * 0.5 * self.v, np.full(4, self.y), np.zeros(4)], -1).astype(np.float32)
-        return {"history_frames": frames, "history": hist, "velocity": np.array([self.v, 0.0], np.float32),
-                "acceleration": np.zeros(2, np.float32), "command": 1}
+        return {
+            "history_frames": frames,
+            "history": hist,
+            "velocity": np.array([self.v, 0.0], np.float32),
+            "acceleration": np.zeros(2, np.float32),
+            "command": 1,
+        }
 
     def _info(self, info: dict) -> dict:
         if self.expert_labels:
@@ -82,9 +89,18 @@ def test_gae_over_a_tiny_rollout_matches_a_hand_computation():
     # step 1 ends by termination (no bootstrap), step 3 by truncation (bootstrap from V(s_4') = 7)
     term = torch.tensor([False, True, False, False, False])
     done = torch.tensor([False, True, False, True, False])
-    td = TensorDict({"state_value": v[:, None],
-                     "next": {"state_value": v_next[:, None], "reward": r[:, None], "done": done[:, None],
-                              "terminated": term[:, None]}}, [5])
+    td = TensorDict(
+        {
+            "state_value": v[:, None],
+            "next": {
+                "state_value": v_next[:, None],
+                "reward": r[:, None],
+                "done": done[:, None],
+                "terminated": term[:, None],
+            },
+        },
+        [5],
+    )
     g, lam = 0.9, 0.8
     env_step_gae(td, g, lam)
     delta = [1 + g * 2 - 1, 0.5 - 2, 1 + g * 4 - 3, 0 + g * 7 - 4, 2 + g * 6 - 5]
@@ -108,8 +124,17 @@ def test_first_minibatch_ratio_is_one_and_the_denoising_spread_is_dppo():
     _, chain, lp = policy.sample(feats, 1, generator=torch.Generator().manual_seed(0))
     adv = torch.tensor([1.0, -1.0, 0.5, 2.0, -0.3, 0.0])
     target = torch.linspace(-1, 1, 6)
-    td = TensorDict({"chain": chain[:, 0], "action_log_prob": lp[:, 0], "advantage": adv, "value_target": target,
-                     "state_value": torch.zeros(6), "features": TensorDict(feats.tensors(), [6])}, [6])
+    td = TensorDict(
+        {
+            "chain": chain[:, 0],
+            "action_log_prob": lp[:, 0],
+            "advantage": adv,
+            "value_target": target,
+            "state_value": torch.zeros(6),
+            "features": TensorDict(feats.tensors(), [6]),
+        },
+        [6],
+    )
     out = loss(td)
     assert float(out["ratio_mean"]) == pytest.approx(1.0, abs=1e-4) and float(out["clip_fraction"]) == 0
     assert float(out["ratio_max"]) == pytest.approx(1.0, abs=1e-3)
@@ -136,11 +161,24 @@ def test_dagger_term_trains_only_the_actor_and_falls_on_a_fixed_batch():
     critic = ValueHead(policy.actor.dims)
     _, chain, lp = policy.sample(feats, 1, generator=torch.Generator().manual_seed(0))
     t = torch.arange(1, 9, dtype=torch.float32)
-    expert = torch.stack([torch.stack([v * 0.5 * t, torch.full((8,), y), torch.zeros(8)], -1)
-                          for v, y in zip(torch.linspace(4, 14, 6), torch.linspace(-1, 1, 6))])
-    td = TensorDict({"chain": chain[:, 0], "action_log_prob": lp[:, 0], "advantage": torch.randn(6),
-                     "value_target": torch.randn(6), "state_value": torch.zeros(6),
-                     "features": TensorDict(feats.tensors(), [6]), "expert_plan": expert}, [6])
+    expert = torch.stack(
+        [
+            torch.stack([v * 0.5 * t, torch.full((8,), y), torch.zeros(8)], -1)
+            for v, y in zip(torch.linspace(4, 14, 6), torch.linspace(-1, 1, 6))
+        ]
+    )
+    td = TensorDict(
+        {
+            "chain": chain[:, 0],
+            "action_log_prob": lp[:, 0],
+            "advantage": torch.randn(6),
+            "value_target": torch.randn(6),
+            "state_value": torch.zeros(6),
+            "features": TensorDict(feats.tensors(), [6]),
+            "expert_plan": expert,
+        },
+        [6],
+    )
     off = ClosedLoopPPOLoss(policy, critic)(td)
     assert "loss_dagger" not in off.keys()
     loss = ClosedLoopPPOLoss(policy, critic, dagger_coef=0.5)
@@ -186,9 +224,19 @@ def stage3_ckpt(tmp_path, monkeypatch):
 def _cl_cfg(start, out, iters):
     from coworld_rl.rl.closed_loop import ClosedLoopConfig, PPOConfig
 
-    return ClosedLoopConfig(start=start, out=out, env_id=TINY_ID, workers=0, iterations=iters, frames_per_batch=8,
-                            sde=SDEConfig(steps=3), ppo=PPOConfig(epochs=1, minibatch=4, critic_warmup=1, lr=1e-3),
-                            feature_batch=4, threads=1, seed=3)
+    return ClosedLoopConfig(
+        start=start,
+        out=out,
+        env_id=TINY_ID,
+        workers=0,
+        iterations=iters,
+        frames_per_batch=8,
+        sde=SDEConfig(steps=3),
+        ppo=PPOConfig(epochs=1, minibatch=4, critic_warmup=1, lr=1e-3),
+        feature_batch=4,
+        threads=1,
+        seed=3,
+    )
 
 
 def _rows(run_dir):
@@ -217,7 +265,11 @@ def test_closed_loop_iterations_run_resume_exactly_and_load(stage3_ckpt, tmp_pat
     for k, v in a.state_dict.items():
         torch.testing.assert_close(b.state_dict[k], v, msg=f"resumed weights differ at {k}")
     s3 = load_checkpoint(stage3_ckpt / "checkpoint", stage="stage3")
-    moved = [k for k in s3.state_dict if torch.any(s3.state_dict[k] != a.state_dict.get(f"actor.{k.removeprefix('hmef.')}", s3.state_dict[k]))]
+    moved = [
+        k
+        for k in s3.state_dict
+        if torch.any(s3.state_dict[k] != a.state_dict.get(f"actor.{k.removeprefix('hmef.')}", s3.state_dict[k]))
+    ]
     assert moved, "closed-loop RL did not change the actor"
 
     planner = planner_from_checkpoint(tmp_path / "a" / "rl-closed")
@@ -236,8 +288,9 @@ def test_closed_loop_iterations_run_resume_exactly_and_load(stage3_ckpt, tmp_pat
 
     from coworld_rl.rl.closed_loop import closed_loop_eval
 
-    ecfg = dataclasses.replace(_cl_cfg(stage3_ckpt, tmp_path / "a", 2), eval_episodes=1, families=("highway",),
-                               env_kwargs='{"horizon_s": 1.0}')
+    ecfg = dataclasses.replace(
+        _cl_cfg(stage3_ckpt, tmp_path / "a", 2), eval_episodes=1, families=("highway",), env_kwargs='{"horizon_s": 1.0}'
+    )
     res = closed_loop_eval(stage3_ckpt, tmp_path / "a" / "rl-closed", ecfg)
     assert res["episodes_per_family"] == 1 and 0.0 <= res["before"]["score"] <= 1.0 and "score" in res["after"]
     assert (tmp_path / "a" / "rl-closed" / "closed_loop" / "closed_loop.md").is_file()
@@ -277,10 +330,41 @@ def test_training_env_carries_expert_labels_only_when_asked():
 
 
 def _cli_args(start, out, *extra):
-    return ["--mode", "closed-loop", "--start", str(start), "--out", str(out), "--env-id", TINY_ID,
-            "--env-kwargs", "{}", "--workers", "0", "--frames-per-batch", "8", "--sde.steps", "3", "--ppo.epochs", "1",
-            "--ppo.minibatch", "4", "--ppo.critic-warmup", "1", "--ppo.lr", "1e-3", "--feature-batch", "4",
-            "--threads", "1", "--seed", "3", "--eval-episodes", "0", *extra]  # the preset's val evaluation drives real episodes
+    return [
+        "--mode",
+        "closed-loop",
+        "--start",
+        str(start),
+        "--out",
+        str(out),
+        "--env-id",
+        TINY_ID,
+        "--env-kwargs",
+        "{}",
+        "--workers",
+        "0",
+        "--frames-per-batch",
+        "8",
+        "--sde.steps",
+        "3",
+        "--ppo.epochs",
+        "1",
+        "--ppo.minibatch",
+        "4",
+        "--ppo.critic-warmup",
+        "1",
+        "--ppo.lr",
+        "1e-3",
+        "--feature-batch",
+        "4",
+        "--threads",
+        "1",
+        "--seed",
+        "3",
+        "--eval-episodes",
+        "0",
+        *extra,
+    ]  # the preset's val evaluation drives real episodes
 
 
 def test_closed_loop_dagger_runs_from_the_command_line_and_resumes_exactly(stage3_ckpt, tmp_path, capsys):
@@ -379,8 +463,11 @@ def test_dagger_demos_start_the_dataset_with_stage3_training_scenes_and_resume(s
     scenes = load_scenes(json.loads((stage3_ckpt / "config.json").read_text())["stage3"]["data"], "train", "auto")
     cached = stored_features(stage3_ckpt, scenes, **planner.parents)
     assert d0.batch_size == torch.Size([5]) and cached is not None
-    ids = [i for i in range(len(scenes)) if any(torch.equal(d0[LABEL_KEY][j], torch.from_numpy(scenes[i].future).float())
-                                                for j in range(5))]
+    ids = [
+        i
+        for i in range(len(scenes))
+        if any(torch.equal(d0[LABEL_KEY][j], torch.from_numpy(scenes[i].future).float()) for j in range(5))
+    ]
     assert len(ids) == 5 and torch.equal(d0["features", "history"], cached.history[ids])
 
     extra = ("--ppo.dagger-coef", "0.5", "--ppo.dagger-replay", "2", "--ppo.dagger-demos", "5")
@@ -411,11 +498,22 @@ def test_aggregate_pads_the_context_of_batches_with_different_lengths():
 
     def batch(n, l_ctx, fill):
         f = {k: torch.full((n, 2, 4), fill) for k in ("sem", "geo", "dyn", "traj", "jepa", "geo_scene")}
-        f.update(ctx=torch.full((n, l_ctx, 4), fill), ctx_mask=torch.ones(n, l_ctx, dtype=torch.bool),
-                 history=torch.zeros(n, 4, 3), velocity=torch.zeros(n, 2), acceleration=torch.zeros(n, 2),
-                 command=torch.zeros(n, dtype=torch.long))
-        return TensorDict({"features": TensorDict(f, batch_size=[n]), LABEL_KEY: torch.full((n, 8, 3), fill),
-                           "advantage": torch.zeros(n)}, batch_size=[n])
+        f.update(
+            ctx=torch.full((n, l_ctx, 4), fill),
+            ctx_mask=torch.ones(n, l_ctx, dtype=torch.bool),
+            history=torch.zeros(n, 4, 3),
+            velocity=torch.zeros(n, 2),
+            acceleration=torch.zeros(n, 2),
+            command=torch.zeros(n, dtype=torch.long),
+        )
+        return TensorDict(
+            {
+                "features": TensorDict(f, batch_size=[n]),
+                LABEL_KEY: torch.full((n, 8, 3), fill),
+                "advantage": torch.zeros(n),
+            },
+            batch_size=[n],
+        )
 
     d = aggregate(aggregate(None, batch(3, 5, 1.0)), batch(2, 7, 2.0))
     assert d.batch_size == torch.Size([5]) and set(d.keys()) == {"features", LABEL_KEY}

@@ -100,8 +100,15 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
         width: int = 4
 
     state = {"w": torch.arange(6.0).reshape(2, 3)}
-    save_checkpoint(tmp_path / "ck", state_dict=state, config=Cfg(), stage="stage1", step=3,
-                    metrics={"loss": 0.5}, trainer_state={"step": torch.tensor(3)})
+    save_checkpoint(
+        tmp_path / "ck",
+        state_dict=state,
+        config=Cfg(),
+        stage="stage1",
+        step=3,
+        metrics={"loss": 0.5},
+        trainer_state={"step": torch.tensor(3)},
+    )
     ck = load_checkpoint(tmp_path / "ck", stage="stage1")
     assert torch.equal(ck.state_dict["w"], state["w"]) and ck.config == {"width": 4} and ck.meta["step"] == 3
     assert int(ck.trainer_state()["step"]) == 3

@@ -29,14 +29,15 @@ def _toy_fit(run_dir: Path) -> None:
 
     def loss(batch):
         err = model(batch["x"]).squeeze(-1) - batch["y"]
-        return {"loss_mse": (err ** 2).mean(), "mae": err.abs().mean()}
+        return {"loss_mse": (err**2).mean(), "mae": err.abs().mean()}
 
     Trainer(model, CFG, run_dir, stage="toy", config=CFG).fit(loss, batches)
 
 
 def _rank_main(rank: int, world_size: int, port: int, run_dir: str) -> None:
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world_size), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world_size), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
     torch.set_num_threads(1)
     _toy_fit(Path(run_dir))
     torch.distributed.destroy_process_group()

@@ -23,7 +23,7 @@ SMALL = CutConfig(render=RenderConfig(image_size=32, meters_per_pixel=1.0))
 def _seg_dist(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     a, b = poly[:-1], poly[1:]
     ab = b - a
-    t = np.clip(((p[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab ** 2).sum(-1), 1e-9)[None], 0, 1)
+    t = np.clip(((p[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-9)[None], 0, 1)
     q = a[None] + t[..., None] * ab[None]
     return np.linalg.norm(p[:, None] - q, axis=-1).min(1)
 
@@ -31,8 +31,12 @@ def _seg_dist(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def scenes_by_family():
     out = {}
-    for fam, var, seed in [("highway", "braking_leader", 0), ("merge", "main", 1), ("intersection", "left", 0),
-                           ("roundabout", "right", 0)]:
+    for fam, var, seed in [
+        ("highway", "braking_leader", 0),
+        ("merge", "main", 1),
+        ("intersection", "left", 0),
+        ("roundabout", "right", 0),
+    ]:
         log = run_episode(fam, var, seed)
         scenes, _ = cut_episode(log, SMALL, "train", episode=seed)
         out[fam] = (log, scenes)
@@ -65,8 +69,11 @@ def test_real_scenes_valid_and_consistent(scenes_by_family):
             f = s.future.astype(np.float64)
             c, sn = np.cos(f[:, 2]), np.sin(f[:, 2])
             length, width = s.ego_size
-            pts = [f[:, :2]] + [np.stack([f[:, 0] + c * dx - sn * dy, f[:, 1] + sn * dx + c * dy], -1)
-                                for dx in (length / 2, -length / 2) for dy in (width / 2, -width / 2)]
+            pts = [f[:, :2]] + [
+                np.stack([f[:, 0] + c * dx - sn * dy, f[:, 1] + sn * dx + c * dy], -1)
+                for dx in (length / 2, -length / 2)
+                for dy in (width / 2, -width / 2)
+            ]
             pts = np.concatenate(pts)
             d = np.full(len(pts), np.inf)
             for i in range(len(s.lanes)):
@@ -112,17 +119,26 @@ def _lanes_loop(cut: SceneCutter, k: int, origin: np.ndarray) -> list[tuple]:
         edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
         starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
         j = int(np.argmax(ends - starts))
-        seg = e[starts[j]:ends[j]]
+        seg = e[starts[j] : ends[j]]
         if len(seg) < 2:
             continue
         rb = tuple(ln.index[:2])
         if ln.connects is not None:
-            on_centre = all(tuple(c) in centre or (c[0], c[1], None) in centre for c in ln.connects) or \
-                (tuple(ln.connects[0]) in centre and ln.connects[1][:2] in {tuple(c[:2]) for c in centre})
+            on_centre = all(tuple(c) in centre or (c[0], c[1], None) in centre for c in ln.connects) or (
+                tuple(ln.connects[0]) in centre and ln.connects[1][:2] in {tuple(c[:2]) for c in centre}
+            )
             rows.append((seg, ln.width, cut._on_route(ln), on_centre, True, ln.speed_limit))
         else:
-            rows.append((seg, ln.width, rb in cut.route_rbs, tuple(ln.index) in centre,
-                         rb in cut.log.junction_roadblocks, ln.speed_limit))
+            rows.append(
+                (
+                    seg,
+                    ln.width,
+                    rb in cut.route_rbs,
+                    tuple(ln.index) in centre,
+                    rb in cut.log.junction_roadblocks,
+                    ln.speed_limit,
+                )
+            )
     return rows
 
 
@@ -139,8 +155,11 @@ def test_vectorised_lanes_equal_the_per_lane_loop(scenes_by_family):
                     n = len(seg)
                     np.testing.assert_array_equal(got["lanes"][i, :n], seg.astype(np.float32))
                     assert got["lanes_valid"][i].sum() == n and got["lane_widths"][i, 0] == np.float32(width)
-                    assert (got["lane_on_route"][i], got["lane_on_centerline"][i], got["lane_in_junction"][i]) == \
-                        (route, centre, junction)
+                    assert (got["lane_on_route"][i], got["lane_on_centerline"][i], got["lane_in_junction"][i]) == (
+                        route,
+                        centre,
+                        junction,
+                    )
                     assert got["lane_speed_limit"][i] == np.float32(limit)
     # lanes that leave and re-enter the window (several runs, equal longest runs): wavy synthetic lanes
     log, _ = scenes_by_family["highway"]
@@ -154,7 +173,7 @@ def test_vectorised_lanes_equal_the_per_lane_loop(scenes_by_family):
     got, want = cut._lanes(15, origin), _lanes_loop(cut, 15, origin)
     assert len(want) == 4 and len(got["lanes"]) == 4
     for i, row in enumerate(want):
-        np.testing.assert_array_equal(got["lanes"][i, :len(row[0])], row[0].astype(np.float32))
+        np.testing.assert_array_equal(got["lanes"][i, : len(row[0])], row[0].astype(np.float32))
         assert got["lanes_valid"][i].sum() == len(row[0])
 
 
@@ -171,7 +190,12 @@ def test_determinism_same_seed_identical_scenes():
 def test_fast_roads_and_kernels_match_highway_env_bit_for_bit():
     """The fast path (vectorised road queries, scalar clip, Python-float kernels) against
     highway-env's own code, in every family: the same logs, exactly."""
-    for fam, var in [("highway", "braking_leader"), ("merge", "ramp"), ("intersection", "left"), ("roundabout", "right")]:
+    for fam, var in [
+        ("highway", "braking_leader"),
+        ("merge", "ramp"),
+        ("intersection", "left"),
+        ("roundabout", "right"),
+    ]:
         a = run_episode(fam, var, 2, fast=True)
         b = run_episode(fam, var, 2, fast=False)
         np.testing.assert_array_equal(a.present, b.present, err_msg=fam)
@@ -191,7 +215,10 @@ def test_fast_kernels_are_restored_after_the_block():
         with fast_kernels():
             with fast_kernels():  # re-entrant: the inner exit keeps them
                 pass
-            assert StraightLane.local_coordinates is dict((n, f) for c, n, f in KERNELS if c is StraightLane)["local_coordinates"]
+            assert (
+                StraightLane.local_coordinates
+                is dict((n, f) for c, n, f in KERNELS if c is StraightLane)["local_coordinates"]
+            )
             assert IDMVehicle.acceleration is not before[[n for _, n, _ in KERNELS].index("acceleration")]
             raise RuntimeError("leave the block by an exception")
     assert [cls.__dict__[name] for cls, name, _ in KERNELS] == before
@@ -256,8 +283,8 @@ def _doctored(log, k: int, lane_index: tuple, dy: float):
     """A copy of ``log`` that agrees with it up to tick ``k`` and differs after: the ego sits in
     ``lane_index`` and is shifted ``dy`` metres sideways from tick ``k + 1`` on."""
     pose = log.pose.copy()
-    pose[k + 1:, 0, 1] += dy
-    lanes = list(log.ego_lane[:k + 1]) + [lane_index] * (log.num_ticks - k - 1)
+    pose[k + 1 :, 0, 1] += dy
+    lanes = list(log.ego_lane[: k + 1]) + [lane_index] * (log.num_ticks - k - 1)
     return dataclasses.replace(log, pose=pose, ego_lane=lanes)
 
 
@@ -294,24 +321,37 @@ def test_merge_lane_commands_left_before_it_ends():
     assert route_lane_change(net, route, merge_lane, end - [70.0, 0.0], 50.0) == int(Command.STRAIGHT)
     assert route_lane_change(net, route, merge_lane, end - [70.0, 0.0], 80.0) == int(Command.LEFT)
     # the ramp's own lanes connect without a gap: no command until the merge lane's end is near
-    assert route_lane_change(net, route, ("j", "k", 0), net.get_lane(("j", "k", 0)).position(10.0, 0.0), 80.0) \
-        == int(Command.STRAIGHT)
+    assert route_lane_change(net, route, ("j", "k", 0), net.get_lane(("j", "k", 0)).position(10.0, 0.0), 80.0) == int(
+        Command.STRAIGHT
+    )
     main = ("b", "c", 1)
     assert route_lane_change(net, route, main, net.get_lane(main).position(70.0, 0.0), 80.0) == int(Command.STRAIGHT)
 
 
 # ----------------------------------------------------------------------------------- shards
 def _tiny_cfg(out: Path, **kw) -> CollectConfig:
-    base = dict(out=out, workers=0, scenes=6, val_scenes=2, test_scenes=3, episodes_per_shard=2, filter=False, progress=False,
-                mix={"highway/braking_leader": 1.0}, cut=SMALL)
+    base = dict(
+        out=out,
+        workers=0,
+        scenes=6,
+        val_scenes=2,
+        test_scenes=3,
+        episodes_per_shard=2,
+        filter=False,
+        progress=False,
+        mix={"highway/braking_leader": 1.0},
+        cut=SMALL,
+    )
     base.update(kw)
     return CollectConfig(**base)
 
 
 def _fake_filter():
     def metric_cache(scenes):
-        return [s.replace(reference_progress=10.0, cv_pdms=0.5 if "leader_braking" in s.events else 0.95,
-                          expert_pdms=0.9) for s in scenes]
+        return [
+            s.replace(reference_progress=10.0, cv_pdms=0.5 if "leader_braking" in s.events else 0.95, expert_pdms=0.9)
+            for s in scenes
+        ]
 
     def is_challenging(scene, cv_max, expert_min):
         return scene.cv_pdms < cv_max and scene.expert_pdms >= expert_min
@@ -328,7 +368,9 @@ def test_collect_resume_and_corruption(tmp_path):
     ranges = sorted(m1["seed_ranges"][sp] for sp in ("train", "val", "test"))
     assert all(a[1] <= b[0] for a, b in zip(ranges, ranges[1:]))  # disjoint seed ranges
     assert {sp: m1["episodes"][sp]["simulated"] for sp in ("train", "val", "test")} == {
-        sp: sum(s["seeds"][1] - s["seeds"][0] for s in m1["shards"] if s["split"] == sp) for sp in ("train", "val", "test")}
+        sp: sum(s["seeds"][1] - s["seeds"][0] for s in m1["shards"] if s["split"] == sp)
+        for sp in ("train", "val", "test")
+    }
     val = load_scenes(cfg.out, "val")
     assert len(val) == m1["counts"]["val"] and {s.split for s in val} == {"val"}
     for ep in {s.episode for s in val}:  # held-out scenes: every 2nd tick, >= 1 s apart
@@ -399,8 +441,24 @@ def test_collect_by_splits_makes_the_same_data_as_one_run(tmp_path):
     assert again["_run"]["shards_made"] == 0 and not again["_run"]["rewrote_manifest"]
     assert {p.name: p.stat().st_mtime_ns for p in cfg.out.iterdir()} == stamps
     # the CLI: a partial run that reaches its own splits' targets exits 0
-    argv = ["--out", str(tmp_path / "cli"), "--workers", "0", "--scenes", "2", "--val-scenes", "1", "--test-scenes", "1",
-            "--episodes-per-shard", "1", "--no-filter", "--no-progress", "--cut.render.image-size", "16"]
+    argv = [
+        "--out",
+        str(tmp_path / "cli"),
+        "--workers",
+        "0",
+        "--scenes",
+        "2",
+        "--val-scenes",
+        "1",
+        "--test-scenes",
+        "1",
+        "--episodes-per-shard",
+        "1",
+        "--no-filter",
+        "--no-progress",
+        "--cut.render.image-size",
+        "16",
+    ]
     assert main(argv + ["--splits", "train", "val"]) == 0
     with pytest.raises(ValueError, match="splits must be a non-empty subset"):
         _tiny_cfg(tmp_path / "bad", splits=("train", "dev"))
@@ -433,9 +491,26 @@ def test_collect_refuses_other_settings(tmp_path):
 def test_cli_no_filter(tmp_path, capsys):
     from coworld_rl.envs.collect import main
 
-    rc = main(["--out", str(tmp_path / "c"), "--workers", "0", "--scenes", "2", "--val-scenes", "1", "--test-scenes", "1",
-               "--episodes-per-shard", "1", "--no-filter", "--no-progress",
-               "--cut.render.image-size", "16"])
+    rc = main(
+        [
+            "--out",
+            str(tmp_path / "c"),
+            "--workers",
+            "0",
+            "--scenes",
+            "2",
+            "--val-scenes",
+            "1",
+            "--test-scenes",
+            "1",
+            "--episodes-per-shard",
+            "1",
+            "--no-filter",
+            "--no-progress",
+            "--cut.render.image-size",
+            "16",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "train:" in out and "val:" in out and "events" in out

@@ -20,8 +20,13 @@ def data_dir(tmp_path_factory):
     scenes = synthetic_scenes(5, seed=9, split="test")
     scenes = metric_cache(scenes[:4]) + scenes[4:]  # the last one lacks the cache: eval computes it
     sha = write_shard(d / "test-00000.npz", scenes)
-    write_manifest(d, {"shards": [{"file": "test-00000.npz", "split": "test", "count": len(scenes), "sha256": sha}],
-                       "challenging": {"scene_ids": {"test": [s.scene_id for s in scenes[1:]]}}})
+    write_manifest(
+        d,
+        {
+            "shards": [{"file": "test-00000.npz", "split": "test", "count": len(scenes), "sha256": sha}],
+            "challenging": {"scene_ids": {"test": [s.scene_id for s in scenes[1:]]}},
+        },
+    )
     return d
 
 
@@ -30,8 +35,19 @@ def test_eval_writes_summary_csv_and_tables(data_dir, tmp_path, planner, capsys)
     out = tmp_path / planner
     assert main(["--planner", planner, "--data", str(data_dir), "--split", "test", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary) == {"planner", "split", "count", "episodes", "privileged", "observation", "pdms_ci95",
-                            "epdms_ci95", "bootstrap", "overall", "by_scenario"}
+    assert set(summary) == {
+        "planner",
+        "split",
+        "count",
+        "episodes",
+        "privileged",
+        "observation",
+        "pdms_ci95",
+        "epdms_ci95",
+        "bootstrap",
+        "overall",
+        "by_scenario",
+    }
     assert summary["planner"] == planner and summary["split"] == "test" and summary["count"] == 4
     assert summary["episodes"] == 4  # synthetic scenes: one per seed
     assert summary["privileged"] == (planner != "constant-velocity")

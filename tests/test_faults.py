@@ -65,15 +65,16 @@ def toy_job(root: Path) -> None:
         x, y = batch
         x = x + 0.01 * torch.randn(x.shape, generator=gen) + float(np.random.normal()) * 1e-3 + random.random() * 1e-3
         err = model(x).squeeze(-1) - y
-        return {"loss_mse": (err ** 2).mean(), "mae": err.abs().mean()}
+        return {"loss_mse": (err**2).mean(), "mae": err.abs().mean()}
 
     tr = Trainer(model, cfg, root / "toy", stage="toy", config=cfg, generators={"noise": gen})
     tr.fit(loss, batches, eval_fn=lambda: {"w0": float(model[0].weight[0, 0])}, eval_every=5)
 
 
-SMALL_TEACHERS = dict(jepa=dict(image_size=32, patch_size=8, hidden_size=32, num_layers=1, pred_hidden_size=32,
-                                pred_num_layers=1),
-                      geo=dict(image_size=32, width=8, feature_dim=16, raster_size=8, view_metres=64.0))
+SMALL_TEACHERS = dict(
+    jepa=dict(image_size=32, patch_size=8, hidden_size=32, num_layers=1, pred_hidden_size=32, pred_num_layers=1),
+    geo=dict(image_size=32, width=8, feature_dim=16, raster_size=8, view_metres=64.0),
+)
 
 
 def teachers_job(root: Path, data: Path) -> None:
@@ -82,9 +83,17 @@ def teachers_job(root: Path, data: Path) -> None:
     from coworld_rl.pretrain.teachers import TeachersRunConfig, train_teachers
 
     t = TeachersConfig(jepa=JEPAConfig(**SMALL_TEACHERS["jepa"]), geo=GeoConfig(**SMALL_TEACHERS["geo"]))
-    train_teachers(TeachersRunConfig(data=data, out=root, subset="all", limit=8, teachers=t, threads=1,
-                                     optim=OptimConfig(steps=6, batch_size=4, lr=1e-3, warmup_steps=1, log_every=1,
-                                                       ckpt_every=2)))
+    train_teachers(
+        TeachersRunConfig(
+            data=data,
+            out=root,
+            subset="all",
+            limit=8,
+            teachers=t,
+            threads=1,
+            optim=OptimConfig(steps=6, batch_size=4, lr=1e-3, warmup_steps=1, log_every=1, ckpt_every=2),
+        )
+    )
 
 
 def stage3_job(root: Path, data: Path) -> None:
@@ -96,9 +105,18 @@ def stage3_job(root: Path, data: Path) -> None:
     from coworld_rl.pretrain import stage3
 
     model = H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2, mlp_ratio=2.0)
-    cfg = stage3.Stage3Config(data=data, stage2=data.parent / "stage2", teachers=data.parent / "teachers", out=root,
-                              subset="all", model=model, threads=1, feature_batch=16, eval_every=3,
-                              optim=OptimConfig(steps=8, batch_size=16, lr=1e-3, warmup_steps=2, log_every=2, ckpt_every=2))
+    cfg = stage3.Stage3Config(
+        data=data,
+        stage2=data.parent / "stage2",
+        teachers=data.parent / "teachers",
+        out=root,
+        subset="all",
+        model=model,
+        threads=1,
+        feature_batch=16,
+        eval_every=3,
+        optim=OptimConfig(steps=8, batch_size=16, lr=1e-3, warmup_steps=2, log_every=2, ckpt_every=2),
+    )
     stage3.train(cfg, FakeVLM.from_checkpoint(None), FakeTeachers())
 
 
@@ -114,7 +132,10 @@ def _volatile(row: dict) -> dict:
 
 
 def assert_same_run(a: Path, b: Path) -> None:
-    wa, wb = load_file(str(a / "checkpoint" / "model.safetensors")), load_file(str(b / "checkpoint" / "model.safetensors"))
+    wa, wb = (
+        load_file(str(a / "checkpoint" / "model.safetensors")),
+        load_file(str(b / "checkpoint" / "model.safetensors")),
+    )
     assert wa.keys() == wb.keys()
     differ = [k for k in wa if not torch.equal(wa[k], wb[k])]
     assert not differ, f"{b.name}: {len(differ)} of {len(wa)} tensors differ after resume, e.g. {differ[:3]}"
@@ -254,7 +275,9 @@ def test_damaged_trainer_state_missing_meta_and_full_disk(tmp_path, monkeypatch)
     good = load_checkpoint(tmp_path / "a" / "checkpoint").state_dict
     monkeypatch.setattr(C, "save_file", full_disk)
     with pytest.raises(OSError, match=r"cannot write checkpoint file .*model.safetensors: No space left") as e:
-        save_checkpoint(tmp_path / "a" / "checkpoint", state_dict={"weight": torch.ones(1, 3)}, config={}, stage="toy", step=9)
+        save_checkpoint(
+            tmp_path / "a" / "checkpoint", state_dict={"weight": torch.ones(1, 3)}, config={}, stage="toy", step=9
+        )
     from coworld_rl.cli import one_line
 
     assert "model.safetensors" in one_line(e.value) and "\n" not in one_line(e.value)
@@ -275,12 +298,17 @@ def test_nan_loss_is_skipped_then_stops_keeping_the_last_checkpoint(tmp_path):
         return out
 
     tr = Trainer(model, cfg, tmp_path, stage="toy", config=cfg)
-    with pytest.warns(UserWarning, match="non-finite"), pytest.raises(TrainingDiverged, match=r"3 non-finite .* at step 7 .*\(step 6\)"):
+    with (
+        pytest.warns(UserWarning, match="non-finite"),
+        pytest.raises(TrainingDiverged, match=r"3 non-finite .* at step 7 .*\(step 6\)"),
+    ):
         tr.fit(poisoned, batches)
     rows = read_metrics(tmp_path)
     assert sum(r.get("skipped_nonfinite", 0) for r in rows) == 4
     meta = json.loads((tmp_path / "checkpoint" / "meta.json").read_text())
-    assert meta["step"] == 6 and all(torch.isfinite(v).all() for v in load_checkpoint(tmp_path / "checkpoint").state_dict.values())
+    assert meta["step"] == 6 and all(
+        torch.isfinite(v).all() for v in load_checkpoint(tmp_path / "checkpoint").state_dict.values()
+    )
     tried(2)
 
 
@@ -289,8 +317,14 @@ def test_moved_and_copied_runs_keep_their_own_parents(tmp_path):
 
     a = tmp_path / "runA"
     save_checkpoint(a / "stage2" / "checkpoint", state_dict={"w": torch.zeros(2)}, config={}, stage="stage2", step=1)
-    save_checkpoint(a / "stage3" / "checkpoint", state_dict={"w": torch.ones(2)}, config={}, stage="stage3", step=1,
-                    parent=a / "stage2" / "checkpoint")
+    save_checkpoint(
+        a / "stage3" / "checkpoint",
+        state_dict={"w": torch.ones(2)},
+        config={},
+        stage="stage3",
+        step=1,
+        parent=a / "stage2" / "checkpoint",
+    )
     assert json.loads((a / "stage3" / "checkpoint" / "meta.json").read_text())["parent"] == "../stage2/checkpoint"
     b = tmp_path / "runB"
     a.rename(b)  # moved
@@ -298,8 +332,12 @@ def test_moved_and_copied_runs_keep_their_own_parents(tmp_path):
     c = tmp_path / "runC"
     shutil.copytree(b, c)  # copied: points at its own copy, not the original
     assert load_checkpoint(c / "stage3" / "checkpoint").meta["parent"] == str((c / "stage2" / "checkpoint").resolve())
-    save_checkpoint(c / "stage2" / "checkpoint", state_dict={"w": torch.full((2,), 5.0)}, config={}, stage="stage2", step=2)
-    with pytest.raises(CheckpointError, match=r"runC/stage3/checkpoint/meta.json: parent .*runC/stage2/checkpoint has different"):
+    save_checkpoint(
+        c / "stage2" / "checkpoint", state_dict={"w": torch.full((2,), 5.0)}, config={}, stage="stage2", step=2
+    )
+    with pytest.raises(
+        CheckpointError, match=r"runC/stage3/checkpoint/meta.json: parent .*runC/stage2/checkpoint has different"
+    ):
         load_checkpoint(c / "stage3" / "checkpoint")
     meta = json.loads((b / "stage3" / "checkpoint" / "meta.json").read_text())  # an old meta: absolute, no checksum
     meta.pop("parents")
@@ -315,8 +353,18 @@ def _collect_cfg(out: Path, **kw):
     from coworld_rl.envs.cutting import CutConfig
     from coworld_rl.envs.render import RenderConfig
 
-    base = dict(out=out, workers=0, scenes=8, val_scenes=1, test_scenes=1, episodes_per_shard=1, filter=False,
-                progress=False, mix={"highway/braking_leader": 1.0}, cut=CutConfig(render=RenderConfig(image_size=16)))
+    base = dict(
+        out=out,
+        workers=0,
+        scenes=8,
+        val_scenes=1,
+        test_scenes=1,
+        episodes_per_shard=1,
+        filter=False,
+        progress=False,
+        mix={"highway/braking_leader": 1.0},
+        cut=CutConfig(render=RenderConfig(image_size=16)),
+    )
     return CollectConfig(**{**base, **kw})
 
 
@@ -390,9 +438,11 @@ def _fake_command(monkeypatch, exc: BaseException):
 def test_cli_errors_are_one_line_unless_debug(monkeypatch, capsys):
     import errno
 
-    cases = [CheckpointError("/r/stage3/checkpoint/trainer.pt: unreadable trainer state (truncated or corrupted)"),
-             OSError(errno.ENOSPC, "No space left on device", "/r/stage3/checkpoint/model.safetensors"),
-             ValueError("RLConfig.lr must be > 0, got -1.0")]
+    cases = [
+        CheckpointError("/r/stage3/checkpoint/trainer.pt: unreadable trainer state (truncated or corrupted)"),
+        OSError(errno.ENOSPC, "No space left on device", "/r/stage3/checkpoint/model.safetensors"),
+        ValueError("RLConfig.lr must be > 0, got -1.0"),
+    ]
     for exc in cases:
         cli = _fake_command(monkeypatch, exc)
         assert cli.main(["boom"]) == 2
@@ -448,11 +498,13 @@ def test_killing_collect_kills_its_pool_workers(tmp_path):
     import time
 
     out = tmp_path / "d"
-    code = ("import sys; sys.path.insert(0, %r)\n"
-            "if __name__ == '__main__':\n"
-            "    from test_faults import _collect_cfg\n"
-            "    from coworld_rl.envs.collect import collect\n"
-            "    collect(_collect_cfg(__import__('pathlib').Path(%r), workers=2, scenes=10_000))\n") % (str(TESTS), str(out))
+    code = (
+        f"import sys; sys.path.insert(0, {str(TESTS)!r})\n"
+        "if __name__ == '__main__':\n"
+        "    from test_faults import _collect_cfg\n"
+        "    from coworld_rl.envs.collect import collect\n"
+        f"    collect(_collect_cfg(__import__('pathlib').Path({str(out)!r}), workers=2, scenes=10_000))\n"
+    )
     script = tmp_path / "run_collect.py"
     script.write_text(code)
     p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -482,8 +534,11 @@ def test_killing_collect_kills_its_pool_workers(tmp_path):
             p.kill()
 
 
-FAULT_TESTS = {name for name, f in dict(globals()).items() if name.startswith("test_") and "tried(" in
-               __import__("inspect").getsource(f)}
+FAULT_TESTS = {
+    name
+    for name, f in dict(globals()).items()
+    if name.startswith("test_") and "tried(" in __import__("inspect").getsource(f)
+}
 RAN: set[str] = set()
 
 

@@ -15,10 +15,15 @@ def fake_features(b: int, sizes=SIZES, seed: int = 0, l_ctx: int = 10) -> H.HMEF
     g = torch.Generator().manual_seed(seed)
     return H.HMEFFeatures(
         **{e: torch.randn(b, sizes.get(e, 0), D_VLM, generator=g) for e in H.EXPERTS},
-        ctx=torch.randn(b, l_ctx, D_VLM, generator=g), ctx_mask=torch.rand(b, l_ctx, generator=g) > 0.3,
-        jepa=torch.randn(b, 6, D_J, generator=g), geo_scene=torch.randn(b, 6, D_G, generator=g),
-        history=torch.randn(b, 4, 3, generator=g), velocity=torch.randn(b, 2, generator=g) * 10,
-        acceleration=torch.randn(b, 2, generator=g), command=torch.randint(0, 4, (b,), generator=g))
+        ctx=torch.randn(b, l_ctx, D_VLM, generator=g),
+        ctx_mask=torch.rand(b, l_ctx, generator=g) > 0.3,
+        jepa=torch.randn(b, 6, D_J, generator=g),
+        geo_scene=torch.randn(b, 6, D_G, generator=g),
+        history=torch.randn(b, 4, 3, generator=g),
+        velocity=torch.randn(b, 2, generator=g) * 10,
+        acceleration=torch.randn(b, 2, generator=g),
+        command=torch.randint(0, 4, (b,), generator=g),
+    )
 
 
 def small_cfg(**kw) -> H.HMEFConfig:
@@ -69,7 +74,9 @@ def test_step_exposes_rl_quantities_and_euler_chain():
         # velocity is (x0_fused - x)/(1 - tau) and the fused x0 is the α-mix of the experts
         torch.testing.assert_close(out.velocity, (out.x0_fused - chain[:, k]) / (1 - grid[k]))
         torch.testing.assert_close(out.x0_fused, (m.alpha[None, :, None, None] * out.x0_per_expert).sum(1))
-        torch.testing.assert_close(chain[:, k + 1], chain[:, k] + (grid[k + 1] - grid[k]) * out.velocity, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(
+            chain[:, k + 1], chain[:, k] + (grid[k + 1] - grid[k]) * out.velocity, rtol=1e-5, atol=1e-5
+        )
     # last Euler step lands on the fused clean prediction; the plan is its denormalisation
     torch.testing.assert_close(traj, m.normalizer.denormalize(chain[:, -1]))
     with pytest.raises(ValueError):
@@ -99,7 +106,9 @@ def test_fusion_loss_only_updates_fusion_logits():
     out = m.loss(f, fut, generator=torch.Generator().manual_seed(0))
     out["loss_fusion"].backward(retain_graph=True)
     assert m.fusion_logits.grad is not None and m.fusion_logits.grad.abs().sum() > 0
-    touched = [n for n, p in m.named_parameters() if n != "fusion_logits" and p.grad is not None and p.grad.abs().sum() > 0]
+    touched = [
+        n for n, p in m.named_parameters() if n != "fusion_logits" and p.grad is not None and p.grad.abs().sum() > 0
+    ]
     assert touched == []
     m.zero_grad()
     out["loss_diff"].backward()
@@ -178,7 +187,7 @@ def test_training_reduces_loss(planner):
     torch.manual_seed(0)
     f = fake_features(32)
     fut = torch.randn(32, 8, 3) * torch.tensor([10.0, 2.0, 0.1])
-    f.traj[:, :8, :3] = (fut / torch.tensor([10.0, 2.0, 0.1]))  # token t carries step t's pose
+    f.traj[:, :8, :3] = fut / torch.tensor([10.0, 2.0, 0.1])  # token t carries step t's pose
     m = H.HMEF(small_cfg(planner=planner), H.input_dims(f))
     m.normalizer.fit(fut)
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
@@ -206,7 +215,7 @@ def test_uncompressed_action_expert_reads_every_real_token_and_no_padding():
     cond = m.encode_condition(f)
     n_tok = f.ctx.shape[1] + sum(getattr(f, e).shape[1] for e in H.EXPERTS)
     assert cond.scene.shape == (4, n_tok, 32) and cond.scene_mask.shape == (4, n_tok)
-    assert torch.equal(cond.scene_mask[:, :f.ctx.shape[1]], f.ctx_mask) and cond.scene_mask[:, f.ctx.shape[1]:].all()
+    assert torch.equal(cond.scene_mask[:, : f.ctx.shape[1]], f.ctx_mask) and cond.scene_mask[:, f.ctx.shape[1] :].all()
     x = torch.randn(4, 8, 3)
     base = m.denoise_step(x, 0.4, cond).x0_fused
 
@@ -217,7 +226,7 @@ def test_uncompressed_action_expert_reads_every_real_token_and_no_padding():
     pad = ~f.ctx_mask
     assert pad.any() and f.ctx_mask.any()
     noise = lambda t: t + torch.randn(t.shape, generator=torch.Generator().manual_seed(3))  # noqa: E731  (a constant shift would vanish in the LayerNorm)
-    assert moved(ctx=torch.where(pad[..., None], noise(f.ctx), f.ctx)) == 0            # padding: hidden
+    assert moved(ctx=torch.where(pad[..., None], noise(f.ctx), f.ctx)) == 0  # padding: hidden
     assert moved(ctx=torch.where(f.ctx_mask[..., None], noise(f.ctx), f.ctx)) > 1e-3  # real context tokens are read
     assert moved(sem=noise(f.sem)) > 1e-3 and moved(jepa=noise(f.jepa)) == 0
     # a shared condition expanded over G samples keeps its mask
@@ -263,4 +272,3 @@ def test_action_expert_reads_the_vlm_sequence_only():
     assert torch.isfinite(make_model(egot, planner="ae").encode_condition(egot).scene).all()
     traj, _ = m.sample_from_condition(cond, torch.randn(4, 8, 3), steps=4)
     assert traj.shape == (4, 8, 3) and torch.isfinite(traj).all()
-

@@ -14,8 +14,19 @@ from coworld_rl.rewards import REFERENCE_PLANNERS, metric_cache
 from coworld_rl.testing import synthetic_scene
 from coworld_rl.types import Observation, is_privileged, observe
 
-FUTURE_FIELDS = ("future", "future_frames", "events", "expert_crashed", "variant", "reference_progress", "cv_pdms",
-                 "expert_pdms", "split", "seed", "episode")
+FUTURE_FIELDS = (
+    "future",
+    "future_frames",
+    "events",
+    "expert_crashed",
+    "variant",
+    "reference_progress",
+    "cv_pdms",
+    "expert_pdms",
+    "split",
+    "seed",
+    "episode",
+)
 
 
 def _pair():
@@ -28,12 +39,23 @@ def _pair():
 
 def _swap_futures(a, b):
     """``a`` with ``b``'s future (expert poses, future frames, agents after t0) and vice versa."""
+
     def take(dst, src):
         agents, valid, vel = dst.agents.copy(), dst.agents_valid.copy(), dst.agents_velocity.copy()
-        agents[1:], valid[1:], vel[1:] = src.agents[1:, : dst.num_agents], src.agents_valid[1:, : dst.num_agents], \
-            src.agents_velocity[1:, : dst.num_agents]
-        return dst.replace(future=src.future.copy(), future_frames=src.future_frames.copy(), agents=agents,
-                           agents_valid=valid, agents_velocity=vel, events=src.events)
+        agents[1:], valid[1:], vel[1:] = (
+            src.agents[1:, : dst.num_agents],
+            src.agents_valid[1:, : dst.num_agents],
+            src.agents_velocity[1:, : dst.num_agents],
+        )
+        return dst.replace(
+            future=src.future.copy(),
+            future_frames=src.future_frames.copy(),
+            agents=agents,
+            agents_valid=valid,
+            agents_velocity=vel,
+            events=src.events,
+        )
+
     return take(a, b), take(b, a)
 
 
@@ -74,7 +96,7 @@ def test_planner_reaches_no_future_field():
     assert batch.agents.shape[1] == 1 and batch.agents_valid.shape[1] == 1  # t0 only
     obs = scenes[0].observation()
     with pytest.raises(AttributeError):
-        obs.future
+        _ = obs.future
     with pytest.raises((AttributeError, TypeError, dataclasses.FrozenInstanceError)):
         obs.future = scenes[0].future  # no attribute can be added (slots) or changed (frozen)
     with pytest.raises(ValueError):
@@ -117,13 +139,27 @@ def _learned_planners(scenes):
     from coworld_rl.models import hmef as H
     from coworld_rl.models.vlm import VLMConfig, VLMPlanner, batch_prompts, build_vlm
 
-    tiny = dict(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, vision_depth=1, vision_hidden=32,
-                image_size=32, n_sem=2, n_geo=2, n_dyn=2, n_traj=2, head_hidden=32)
+    tiny = dict(
+        hidden_size=32,
+        num_layers=1,
+        num_heads=2,
+        num_kv_heads=1,
+        vision_depth=1,
+        vision_hidden=32,
+        image_size=32,
+        n_sem=2,
+        n_geo=2,
+        n_dyn=2,
+        n_traj=2,
+        head_hidden=32,
+    )
     vlm = build_vlm(VLMConfig(**tiny), batch_prompts(collate(observe(scenes)))).eval()
     teachers = _Teachers().eval()
     feats = H.compute_features(vlm, teachers, collate(observe(scenes)))
-    head = H.HMEF(H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=3, mlp_ratio=2.0, steps=3),
-                  H.input_dims(feats))
+    head = H.HMEF(
+        H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=3, mlp_ratio=2.0, steps=3),
+        H.input_dims(feats),
+    )
     with torch.no_grad():  # adaLN-Zero is an identity at init: perturb so the plan depends on the inputs
         for p in head.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -154,13 +190,25 @@ def test_scene_observation_and_scorer_records_declare_the_same_fields():
     from coworld_rl.types import Scene
 
     scene = {f.name: f.type for f in dataclasses.fields(Scene)}
-    after_t0 = {"future", "future_frames", "events", "expert_crashed", "variant", "reference_progress", "cv_pdms",
-                "expert_pdms", "split", "seed", "episode"}
-    assert {f.name: f.type for f in dataclasses.fields(Observation)} == {k: v for k, v in scene.items() if k not in after_t0}
+    after_t0 = {
+        "future",
+        "future_frames",
+        "events",
+        "expert_crashed",
+        "variant",
+        "reference_progress",
+        "cv_pdms",
+        "expert_pdms",
+        "split",
+        "seed",
+        "episode",
+    }
+    assert {f.name: f.type for f in dataclasses.fields(Observation)} == {
+        k: v for k, v in scene.items() if k not in after_t0
+    }
     scorer = {f.name: f.type for f in dataclasses.fields(SceneArrays)}
     assert scorer == {k: scene[k] for k in scorer}
     assert set(Observation.ARRAY_FIELDS) == {k for k, v in scene.items() if v == "np.ndarray"} - after_t0
-
 
 
 def test_observation_agents_are_chosen_and_ordered_at_t0_only():
@@ -171,11 +219,11 @@ def test_observation_agents_are_chosen_and_ordered_at_t0_only():
     base = synthetic_scene(5, image_size=32, n_agents=4)
     agents = np.zeros((base.agents.shape[0], 4, 5), np.float32)
     agents[..., 3:] = (4.5, 1.8)
-    agents[:, 0, :2] = (30.0, 0.0)              # in range now, drives away
-    agents[:, 1, :2] = (10.0, 4.0)              # nearest now
+    agents[:, 0, :2] = (30.0, 0.0)  # in range now, drives away
+    agents[:, 1, :2] = (10.0, 4.0)  # nearest now
     agents[:, 2, :2] = (AGENT_RANGE + 20, 0.0)  # beyond range now, closes in later
     agents[10:, 2, :2] = (5.0, 0.0)
-    agents[:, 3, :2] = (20.0, -4.0)             # not there at t0, appears later
+    agents[:, 3, :2] = (20.0, -4.0)  # not there at t0, appears later
     valid = np.ones(agents.shape[:2], bool)
     valid[0, 3] = False
     vel = np.zeros((*agents.shape[:2], 2), np.float32)

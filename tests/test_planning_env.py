@@ -72,13 +72,16 @@ def test_tracker_equals_scorer_simulate():
     for _ in range(3):
         v = rng.uniform(2, 25)
         t = np.arange(1, 9) * 0.5
-        plan = np.stack([v * t + rng.normal(0, 1, 8).cumsum(), rng.normal(0, 0.5, 8).cumsum(),
-                         rng.normal(0, 0.05, 8).cumsum()], -1)
+        plan = np.stack(
+            [v * t + rng.normal(0, 1, 8).cumsum(), rng.normal(0, 0.5, 8).cumsum(), rng.normal(0, 0.05, 8).cumsum()], -1
+        )
         init = dict(vx=v, ax=rng.normal(), steering=rng.normal(0, 0.02), yaw_rate=rng.normal(0, 0.05))
         ours = track(plan, init, 5.0)
         ti = {k: torch.zeros(1, dtype=torch.float64) for k in STATE_KEYS}
-        ti.update(x=torch.tensor([-2.5], dtype=torch.float64), **{k: torch.tensor([float(x)], dtype=torch.float64)
-                                                               for k, x in init.items()})
+        ti.update(
+            x=torch.tensor([-2.5], dtype=torch.float64),
+            **{k: torch.tensor([float(x)], dtype=torch.float64) for k, x in init.items()},
+        )
         ref = reference_poses(torch.tensor(plan[None]), torch.tensor([2.5], dtype=torch.float64))
         theirs = simulate(ref, ti, torch.tensor([5.0], dtype=torch.float64))
         for k in ("x", "y", "heading", "vx", "ax", "steering", "yaw_rate"):
@@ -175,8 +178,15 @@ def test_ttc_prefilter_gives_the_box_test_answer():
         v = rng.uniform(0, 20)
         ego = np.stack([v * t, rng.normal(0, 0.3) * t, np.full(n, rng.normal(0, 0.05))], 1)
         # agents placed so that many pass just beside the ego's path (boxes grazing / missing)
-        agents = np.column_stack([rng.uniform(-10, 50, na), rng.uniform(-6, 6, na), rng.uniform(-np.pi, np.pi, na),
-                                  rng.uniform(2, 12, na), rng.uniform(1, 3, na)])
+        agents = np.column_stack(
+            [
+                rng.uniform(-10, 50, na),
+                rng.uniform(-6, 6, na),
+                rng.uniform(-np.pi, np.pi, na),
+                rng.uniform(2, 12, na),
+                rng.uniform(1, 3, na),
+            ]
+        )
         vel = rng.normal(0, 8, (na, 2))
         if i % 3 == 0:  # an agent abreast, its side exactly on the ego's side (or 1e-7 m off) at t = 0.5 s
             k = 4
@@ -279,8 +289,12 @@ def test_expert_labels_only_when_asked_and_the_episode_is_unchanged():
             steps.append((obs, r, term, trunc, info))
             if term or trunc:
                 break
-        rngs = (np.random.get_state()[1].copy(), random.getstate(), env.np_random.bit_generator.state,
-                env.ep.road.np_random.bit_generator.state)
+        rngs = (
+            np.random.get_state()[1].copy(),
+            random.getstate(),
+            env.np_random.bit_generator.state,
+            env.ep.road.np_random.bit_generator.state,
+        )
         return steps, rngs
 
     plain, rng_plain = episode(False)

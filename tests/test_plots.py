@@ -25,9 +25,20 @@ def test_curves_of_a_stage_and_of_rl(tmp_path):
         log.log(10, **{"eval/ade": 1.2})
     with MetricsLogger(tmp_path / "rl") as log:
         for it in range(1, 6):
-            log.log(it, **{"rollout/reward": 0.5 + it / 20, "rollout/reward_best_of_g": 0.8, "rollout/pdms": 0.5,
-                           "rollout/nc": 0.9, "rollout/ep": 0.6, "train/loss_policy": -0.01, "train/loss_kl": 0.001,
-                           "train/approx_kl": 1e-4, "train/grad_norm": 0.3})
+            log.log(
+                it,
+                **{
+                    "rollout/reward": 0.5 + it / 20,
+                    "rollout/reward_best_of_g": 0.8,
+                    "rollout/pdms": 0.5,
+                    "rollout/nc": 0.9,
+                    "rollout/ep": 0.6,
+                    "train/loss_policy": -0.01,
+                    "train/loss_kl": 0.001,
+                    "train/approx_kl": 1e-4,
+                    "train/grad_norm": 0.3,
+                },
+            )
     assert [p[1] for p in stage_panels([{"step": 1, "rollout/reward": 1.0}], "rl")][0] == "RL reward per iteration"
     _png_ok(training_curves(tmp_path / "stage3", tmp_path / "plots" / "s3.png"))
     _png_ok(training_curves(tmp_path / "rl", tmp_path / "plots" / "rl.png"))

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from coworld_rl.models.wm import (SCENE_PROMPTS, TextEncoder, build_prompt, estimate_speed, scene_prompt,
-                                  speed_phrase)
+from coworld_rl.models.wm import SCENE_PROMPTS, TextEncoder, build_prompt, estimate_speed, scene_prompt, speed_phrase
 from coworld_rl.testing import synthetic_scene
 from coworld_rl.types import T_PLAN, Command
 
@@ -43,8 +42,9 @@ def test_speed_estimated_from_trajectory_when_missing(speed):
     assert "driving slowly" in build_prompt("intersection", speed=speed, command=1, future=slow)
 
 
-@pytest.mark.parametrize("future", [None, np.zeros((0, 3)), np.full((T_PLAN, 3), np.nan), np.zeros((T_PLAN,)),
-                                    np.zeros((T_PLAN, 4))])
+@pytest.mark.parametrize(
+    "future", [None, np.zeros((0, 3)), np.full((T_PLAN, 3), np.nan), np.zeros((T_PLAN,)), np.zeros((T_PLAN, 4))]
+)
 def test_no_valid_future_falls_back_to_scene_prompt_only(future):
     p = build_prompt("roundabout", speed=12.0, command=Command.LEFT, future=future)
     assert p == f"Scene: {SCENE_PROMPTS['roundabout']}"
@@ -52,8 +52,15 @@ def test_no_valid_future_falls_back_to_scene_prompt_only(future):
 
 def test_speed_thresholds_and_errors():
     assert [speed_phrase(v) for v in (0.0, 0.99, 1.0, 7.99, 8.0, 19.99, 20.0, 40.0)] == [
-        "nearly stopped", "nearly stopped", "driving slowly", "driving slowly", "driving at moderate speed",
-        "driving at moderate speed", "driving at high speed", "driving at high speed"]
+        "nearly stopped",
+        "nearly stopped",
+        "driving slowly",
+        "driving slowly",
+        "driving at moderate speed",
+        "driving at moderate speed",
+        "driving at high speed",
+        "driving at high speed",
+    ]
     with pytest.raises(ValueError):
         speed_phrase(-1.0)
     with pytest.raises(ValueError, match="scenario 'city'"):

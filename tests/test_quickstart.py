@@ -72,8 +72,13 @@ def test_second_lane_runs_the_baselines_in_its_own_process_with_the_same_rows(tm
     data.mkdir()
     scenes = metric_cache(synthetic_scenes(4, seed=3, split="test"))
     sha = write_shard(data / "test-00000.npz", scenes)
-    write_manifest(data, {"shards": [{"file": "test-00000.npz", "split": "test", "count": 4, "sha256": sha}],
-                          "challenging": {"scene_ids": {"test": [s.scene_id for s in scenes]}}})
+    write_manifest(
+        data,
+        {
+            "shards": [{"file": "test-00000.npz", "split": "test", "count": 4, "sha256": sha}],
+            "challenging": {"scene_ids": {"test": [s.scene_id for s in scenes]}},
+        },
+    )
     rows = {}
     for lanes in (1, 2):
         out = tmp_path / f"lanes{lanes}"
@@ -129,8 +134,20 @@ def test_second_lane_collects_the_test_split_into_the_same_data(tmp_path):
     from coworld_rl.data import read_manifest
     from coworld_rl.quickstart import run
 
-    small = ["--scenes", "2", "--val-scenes", "1", "--test-scenes", "2", "--episodes-per-shard", "1", "--no-filter",
-             "--no-progress", "--cut.render.image-size", "16"]
+    small = [
+        "--scenes",
+        "2",
+        "--val-scenes",
+        "1",
+        "--test-scenes",
+        "2",
+        "--episodes-per-shard",
+        "1",
+        "--no-filter",
+        "--no-progress",
+        "--cut.render.image-size",
+        "16",
+    ]
     shards = {}
     for lanes in (1, 2):
         data, out = tmp_path / f"d{lanes}", tmp_path / f"r{lanes}"

@@ -57,16 +57,34 @@ def test_sweep_on_ray_tune_equals_the_in_process_sweep(tmp_path, monkeypatch):
     train = metric_cache(synthetic_scenes(16, seed=1))
     test = metric_cache([s.replace(split="test") for s in synthetic_scenes(6, seed=2)])
     data = train_fake_stage3(tmp_path, monkeypatch, train, test, steps=4)
-    rl = RLConfig(subset="all", iterations=1, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
-                  sde=SDEConfig(steps=4), feature_batch=8)
+    rl = RLConfig(
+        subset="all",
+        iterations=1,
+        scenes_per_iter=8,
+        group_size=4,
+        minibatch_scenes=4,
+        ckpt_every=1,
+        sde=SDEConfig(steps=4),
+        feature_batch=8,
+    )
 
     def cfg(out: str, **kw) -> sweep.SweepConfig:
-        return sweep.SweepConfig(rewards="pdms,collision-only", seeds=1, start=tmp_path / "runs" / "stage3", data=data,
-                                 out=tmp_path / out, rl=rl, bootstrap=200, **kw)
+        return sweep.SweepConfig(
+            rewards="pdms,collision-only",
+            seeds=1,
+            start=tmp_path / "runs" / "stage3",
+            data=data,
+            out=tmp_path / out,
+            rl=rl,
+            bootstrap=200,
+            **kw,
+        )
 
     local = sweep.run(cfg("local"))
     spec_of = sweep.trial_spec
-    monkeypatch.setattr(sweep, "trial_spec", lambda *a, **k: {**spec_of(*a, **k), "runner": "test_ray:run_one_on_fakes"})
+    monkeypatch.setattr(
+        sweep, "trial_spec", lambda *a, **k: {**spec_of(*a, **k), "runner": "test_ray:run_one_on_fakes"}
+    )
     # Ray's workers inherit the environment of the raylet that ray.init starts: they find this module there
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
     on_ray = sweep.run(cfg("ray", ray_address="local", ray_cpus_per_trial=1.0))

@@ -11,11 +11,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_stage3 import FakeTeachers, FakeVLM, write_data_and_fake_parents
 
 from coworld_rl.checkpoint import CheckpointError, save_checkpoint
 from coworld_rl.testing import synthetic_scenes
-
-from test_stage3 import FakeTeachers, FakeVLM, write_data_and_fake_parents
 
 
 def _recording_fakes(monkeypatch) -> dict[str, Path]:
@@ -52,9 +51,16 @@ def moved_run(tmp_path):
     a = tmp_path / "runs" / "A"
     train, test = synthetic_scenes(24, seed=1), [s.replace(split="test") for s in synthetic_scenes(4, seed=2)]
     data = write_data_and_fake_parents(a, train, test)
-    cfg = Stage3Config(data=data, stage2=a / "stage2", teachers=a / "teachers", out=a, threads=1, feature_batch=16,
-                       model=H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2, mlp_ratio=2.0),
-                       optim=OptimConfig(steps=2, batch_size=8, lr=1e-3, warmup_steps=1, log_every=1, ckpt_every=2))
+    cfg = Stage3Config(
+        data=data,
+        stage2=a / "stage2",
+        teachers=a / "teachers",
+        out=a,
+        threads=1,
+        feature_batch=16,
+        model=H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2, mlp_ratio=2.0),
+        optim=OptimConfig(steps=2, batch_size=8, lr=1e-3, warmup_steps=1, log_every=1, ckpt_every=2),
+    )
     with pytest.warns(UserWarning):
         stage3.train(cfg, FakeVLM.from_checkpoint(None), FakeTeachers())
     s3 = a / "stage3" / "checkpoint"
@@ -73,7 +79,10 @@ def test_copied_stage3_run_loads_its_own_frozen_parents(moved_run, monkeypatch):
     a, b = moved_run
     seen = _recording_fakes(monkeypatch)
     planner = planner_from_checkpoint(b / "stage3")
-    assert seen == {"stage2": (b / "stage2" / "checkpoint").resolve(), "teachers": (b / "teachers" / "checkpoint").resolve()}
+    assert seen == {
+        "stage2": (b / "stage2" / "checkpoint").resolve(),
+        "teachers": (b / "teachers" / "checkpoint").resolve(),
+    }
     cfg = json.loads((b / "stage3" / "checkpoint" / "config.json").read_text())["stage3"]
     assert cfg["stage2"] == str((a / "stage2").resolve())  # the config still records the deleted original
     assert planner.hmef.normalizer.fitted
@@ -90,8 +99,11 @@ def test_copied_stage3_run_loads_its_own_frozen_parents(moved_run, monkeypatch):
     assert seen == {"stage2": (b / "stage2").resolve(), "teachers": (b / "teachers").resolve()}
 
     shutil.rmtree(b / "teachers")
-    with pytest.raises(CheckpointError, match=r"config.json: field 'stage3.teachers' is .*A/teachers'; none of these "
-                                              r"exists: .*A/teachers, .*B/teachers, .*B/A/teachers"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"config.json: field 'stage3.teachers' is .*A/teachers'; none of these "
+        r"exists: .*A/teachers, .*B/teachers, .*B/A/teachers",
+    ):
         planner_from_checkpoint(b / "stage3")
 
 
@@ -105,7 +117,9 @@ def test_copied_rl_run_loads_its_own_stage3(moved_run, monkeypatch):
 
     base, _ = load_hmef(b / "stage3")
     k = next(k for k, v in base.state_dict().items() if v.is_floating_point())
-    torch.testing.assert_close(planner.hmef.state_dict()[k], base.state_dict()[k] + 1.0)  # the RL weights, on B's Stage 3
+    torch.testing.assert_close(
+        planner.hmef.state_dict()[k], base.state_dict()[k] + 1.0
+    )  # the RL weights, on B's Stage 3
 
     meta_file = b / "rl" / "checkpoint" / "meta.json"  # an old meta: the absolute path of the deleted original
     meta = json.loads(meta_file.read_text())
@@ -114,6 +128,9 @@ def test_copied_rl_run_loads_its_own_stage3(moved_run, monkeypatch):
     meta_file.write_text(json.dumps(meta))
     assert load_planner(b / "rl").hmef.normalizer.fitted
     shutil.rmtree(b / "stage3")
-    with pytest.raises(CheckpointError, match=r"rl/checkpoint/meta.json: field 'parent' is .*A/stage3/checkpoint'; "
-                                              r"none of these exists: .*B/checkpoint, .*B/stage3/checkpoint"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"rl/checkpoint/meta.json: field 'parent' is .*A/stage3/checkpoint'; "
+        r"none of these exists: .*B/checkpoint, .*B/stage3/checkpoint",
+    ):
         load_planner(b / "rl")

@@ -28,21 +28,31 @@ def _plain_copy(r: TopDownRenderer) -> TopDownRenderer:
 def test_cached_frames_equal_uncached_synthetic():
     rng = np.random.default_rng(0)
     s = np.arange(0, 200, 0.5)
-    lanes = [np.stack([s, np.full_like(s, 4.0 * i)], 1) for i in range(3)]            # straight
+    lanes = [np.stack([s, np.full_like(s, 4.0 * i)], 1) for i in range(3)]  # straight
     a = np.linspace(0, 2 * np.pi, 300)
-    lanes += [np.stack([60 + 25 * np.cos(a), 40 + 25 * np.sin(a)], 1)]                # a ring
+    lanes += [np.stack([60 + 25 * np.cos(a), 40 + 25 * np.sin(a)], 1)]  # a ring
     pts = np.concatenate(lanes)
     hw = np.concatenate([np.full(len(p), w) for p, w in zip(lanes, (2.0, 2.0, 3.0, 2.5))])
     on_route = np.concatenate([np.full(len(p), i % 2 == 0) for i, p in enumerate(lanes)])
-    for cfg in (RenderConfig(), RenderConfig(image_size=48, meters_per_pixel=0.5, route_tint=False),
-                RenderConfig(image_size=33, meters_per_pixel=1.7)):
+    for cfg in (
+        RenderConfig(),
+        RenderConfig(image_size=48, meters_per_pixel=0.5, route_tint=False),
+        RenderConfig(image_size=33, meters_per_pixel=1.7),
+    ):
         fast, plain = _renderer(cfg, pts, hw, on_route, True), _renderer(cfg, pts, hw, on_route, False)
         painted = 0
         for _ in range(25):
             ego = np.array([rng.uniform(-20, 220), rng.uniform(-30, 70), rng.uniform(-np.pi, np.pi)])
             # boxes around the ego, many across the image border; kind 2 (the ego) on row 0
-            b = np.column_stack([ego[0] + rng.uniform(-50, 50, 12), ego[1] + rng.uniform(-50, 50, 12),
-                                 rng.uniform(-np.pi, np.pi, 12), rng.uniform(1, 18, 12), rng.uniform(1, 3, 12)])
+            b = np.column_stack(
+                [
+                    ego[0] + rng.uniform(-50, 50, 12),
+                    ego[1] + rng.uniform(-50, 50, 12),
+                    rng.uniform(-np.pi, np.pi, 12),
+                    rng.uniform(1, 18, 12),
+                    rng.uniform(1, 3, 12),
+                ]
+            )
             b[0, :3] = ego
             kinds = rng.integers(0, 2, 12)
             kinds[0] = 2
@@ -61,12 +71,13 @@ def test_near_road_grid_is_conservative():
     near = grid.near(q[:, 0], q[:, 1])
     assert near[d <= 3.5].all()  # never drops a point that can be road or marking
     # dilation of ceil(3.5 / 2) + 1 = 3 cells, plus one cell of quantisation: <= 4 cells * sqrt(2) away
-    assert not near[d > 4 * 2.0 * 2 ** 0.5 + 1e-9].any()
+    assert not near[d > 4 * 2.0 * 2**0.5 + 1e-9].any()
     assert 0.05 < near.mean() < 0.9
 
 
-@pytest.mark.parametrize("family,variant", [("highway", "cut_in"), ("merge", "ramp"), ("intersection", "left"),
-                                            ("roundabout", "right")])
+@pytest.mark.parametrize(
+    "family,variant", [("highway", "cut_in"), ("merge", "ramp"), ("intersection", "left"), ("roundabout", "right")]
+)
 def test_env_observation_frames_equal_uncached(family, variant):
     """Every frame of every observation of a short episode equals the plain renderer's frame, and
     its agents (cut at tick k only) are the first rows of the scene cutter's 41-tick agents."""

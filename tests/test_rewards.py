@@ -9,8 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from coworld_rl.rewards import (ConstantVelocityPlanner, LogReplayPlanner, PDMClosedPlanner, ScoringContext,
-                                is_challenging, metric_cache, pdm_closed, score)
+from coworld_rl.rewards import (
+    ConstantVelocityPlanner,
+    LogReplayPlanner,
+    PDMClosedPlanner,
+    ScoringContext,
+    is_challenging,
+    metric_cache,
+    pdm_closed,
+    score,
+)
 from coworld_rl.rewards.geometry import cos_angle_to
 from coworld_rl.rewards.loop_reference import score_loop
 from coworld_rl.rewards.savgol import savgol_matrix_np
@@ -35,7 +43,9 @@ def make_scene(lanes_y=(0.0, 4.0), speed=20.0, agents=(), future=None, lane_slop
         t = np.minimum(T_SIM, t_stop)
         x = a["x"] + v0 * t - 0.5 * dec * t**2
         v = np.where(T_SIM < t_stop, v0 - dec * T_SIM, 0.0)
-        boxes.append(np.stack([x, np.full_like(x, a["y"]), np.zeros_like(x), np.full_like(x, 5.0), np.full_like(x, 2.0)], -1))
+        boxes.append(
+            np.stack([x, np.full_like(x, a["y"]), np.zeros_like(x), np.full_like(x, 5.0), np.full_like(x, 2.0)], -1)
+        )
         vels.append(np.stack([v, np.zeros_like(v)], -1))
     if agents:
         ag = np.stack(boxes, 1).astype(np.float32)
@@ -49,11 +59,21 @@ def make_scene(lanes_y=(0.0, 4.0), speed=20.0, agents=(), future=None, lane_slop
     on_cl[int(np.argmin(np.abs(np.asarray(lanes_y))))] = True
     hist = np.stack([speed * np.arange(-3, 1) * 0.5, np.zeros(4), np.zeros(4)], -1).astype(np.float32)
     return base.replace(
-        velocity=np.array([speed, 0.0], np.float32), history=hist, future=np.asarray(future, np.float32),
-        agents=ag, agents_valid=np.ones(ag.shape[:2], bool), agents_velocity=av,
-        lanes=lanes, lanes_valid=np.ones((n_l, n_p), bool), lane_widths=np.full((n_l, n_p), width, np.float32),
-        lane_on_route=np.ones(n_l, bool), lane_on_centerline=on_cl, lane_in_junction=np.zeros(n_l, bool),
-        lane_speed_limit=np.full(n_l, 30.0, np.float32), reference_progress=50.0)
+        velocity=np.array([speed, 0.0], np.float32),
+        history=hist,
+        future=np.asarray(future, np.float32),
+        agents=ag,
+        agents_valid=np.ones(ag.shape[:2], bool),
+        agents_velocity=av,
+        lanes=lanes,
+        lanes_valid=np.ones((n_l, n_p), bool),
+        lane_widths=np.full((n_l, n_p), width, np.float32),
+        lane_on_route=np.ones(n_l, bool),
+        lane_on_centerline=on_cl,
+        lane_in_junction=np.zeros(n_l, bool),
+        lane_speed_limit=np.full(n_l, 30.0, np.float32),
+        reference_progress=50.0,
+    )
 
 
 def cv_plan(speed, y=0.0):
@@ -75,8 +95,8 @@ def test_front_collision_is_at_fault():
 def test_rear_ended_while_stopped_is_not_at_fault():
     scene = make_scene(speed=0.0, agents=[{"x": -20.0, "y": 0.0, "vx": 10.0}])
     r = score_one(scene, np.zeros((T_PLAN, 3)))
-    assert r["nc"] == 1.0          # STOPPED_EGO
-    assert r["ttc"] == 1.0          # ego speed below 5e-3: every TTC event is skipped
+    assert r["nc"] == 1.0  # STOPPED_EGO
+    assert r["ttc"] == 1.0  # ego speed below 5e-3: every TTC event is skipped
 
 
 def test_rear_ended_while_moving_is_active_rear():
@@ -87,8 +107,8 @@ def test_rear_ended_while_moving_is_active_rear():
 
 def test_lateral_contact_at_fault_only_when_straddling():
     agent = [{"x": -1.0, "y": 1.9, "vx": 20.0}]
-    inside = make_scene(lanes_y=(0.0, 4.0), agents=agent)          # ego inside its lane
-    straddle = make_scene(lanes_y=(-2.0, 2.0), agents=agent)       # ego centred on the lane boundary
+    inside = make_scene(lanes_y=(0.0, 4.0), agents=agent)  # ego inside its lane
+    straddle = make_scene(lanes_y=(-2.0, 2.0), agents=agent)  # ego centred on the lane boundary
     assert score_one(inside, cv_plan(20.0))["nc"] == 1.0
     r = score_one(straddle, cv_plan(20.0))
     assert r["nc"] == 0.0 and r["dac"] == 1.0
@@ -108,7 +128,9 @@ def test_ttc_with_braking_lead_car():
 def test_dead_ahead_angle_is_not_nan():
     one = torch.tensor([1.0], dtype=torch.float64)
     zero = torch.zeros(1, dtype=torch.float64)
-    c = cos_angle_to(one * math.cos(0.3), one * math.sin(0.3), zero, zero, one * 10 * math.cos(0.3), one * 10 * math.sin(0.3))
+    c = cos_angle_to(
+        one * math.cos(0.3), one * math.sin(0.3), zero, zero, one * 10 * math.cos(0.3), one * 10 * math.sin(0.3)
+    )
     assert torch.isfinite(c).all() and c.item() == pytest.approx(1.0)
     assert math.acos(c.item()) == pytest.approx(0.0, abs=1e-6)
 
@@ -200,8 +222,16 @@ def test_savgol_matrices_match_scipy():
     from scipy.signal import savgol_filter
 
     rng = np.random.default_rng(0)
-    for n, w, p, d in [(41, 41, 2, 0), (41, 8, 2, 0), (41, 41, 2, 1), (55, 15, 2, 1), (41, 5, 2, 1), (41, 5, 3, 2),
-                       (36, 5, 2, 2), (55, 8, 2, 0)]:
+    for n, w, p, d in [
+        (41, 41, 2, 0),
+        (41, 8, 2, 0),
+        (41, 41, 2, 1),
+        (55, 15, 2, 1),
+        (41, 5, 2, 1),
+        (41, 5, 3, 2),
+        (36, 5, 2, 2),
+        (55, 8, 2, 0),
+    ]:
         y = rng.normal(size=(3, n))
         want = savgol_filter(y, window_length=min(w, n), polyorder=p, deriv=d, delta=0.1, axis=-1)
         got = y @ savgol_matrix_np(n, w, p, d, 0.1).T
@@ -210,12 +240,17 @@ def test_savgol_matrices_match_scipy():
 
 def test_batched_equals_per_candidate_loop():
     rng = np.random.default_rng(1)
-    scenes = [make_scene(agents=[{"x": 25.0, "y": 0.0, "vx": 12.0}, {"x": -10.0, "y": 4.0, "vx": 24.0}]),
-              make_scene(lanes_y=(-2.0, 2.0), agents=[{"x": -1.0, "y": 1.9, "vx": 20.0}]),
-              *synthetic_scenes(2, seed=3)]
+    scenes = [
+        make_scene(agents=[{"x": 25.0, "y": 0.0, "vx": 12.0}, {"x": -10.0, "y": 4.0, "vx": 24.0}]),
+        make_scene(lanes_y=(-2.0, 2.0), agents=[{"x": -1.0, "y": 1.9, "vx": 20.0}]),
+        *synthetic_scenes(2, seed=3),
+    ]
     g = 5
     fut = np.stack([s.future for s in scenes]).astype(np.float64)[:, None].repeat(g, 1)
-    traj = fut * rng.uniform(0.3, 1.1, (len(scenes), g, 1, 1)) + rng.normal(0, 0.3, fut.shape) * np.linspace(0.1, 1.5, T_PLAN)[:, None]
+    traj = (
+        fut * rng.uniform(0.3, 1.1, (len(scenes), g, 1, 1))
+        + rng.normal(0, 0.3, fut.shape) * np.linspace(0.1, 1.5, T_PLAN)[:, None]
+    )
     traj[:, 0, :, 1] += np.linspace(0, 5, T_PLAN)
     ref = np.array([60.0, 70.0, 40.0, 3.0])
     got = score(scenes, torch.as_tensor(traj), reference_progress=torch.as_tensor(ref))
@@ -324,16 +359,23 @@ def test_lane_bitmask_path_equals_boolean_path():
     from coworld_rl.rewards.scorer import area_flags, ego_geometry, simulate_candidates
 
     scenes = [make_scene(lanes_y=(-2.0, 2.0)), make_scene(lanes_y=(0.0, 4.0, 8.0)), *synthetic_scenes(2, seed=8)]
-    scenes[1] = scenes[1].replace(lane_on_route=np.array([True, True, False]), lane_in_junction=np.array([False, True, False]))
+    scenes[1] = scenes[1].replace(
+        lane_on_route=np.array([True, True, False]), lane_in_junction=np.array([False, True, False])
+    )
     ctx = ScoringContext.from_scenes(scenes)
-    traj = ctx.future[:, None].expand(len(scenes), 16, T_PLAN, 3) + torch.randn(len(scenes), 16, T_PLAN, 3, dtype=torch.float64) * 2
+    traj = (
+        ctx.future[:, None].expand(len(scenes), 16, T_PLAN, 3)
+        + torch.randn(len(scenes), 16, T_PLAN, 3, dtype=torch.float64) * 2
+    )
     geo = ego_geometry(ctx, simulate_candidates(ctx, traj))
     assert "inside_bits" in ctx.lanes
     fast = area_flags(ctx, geo)
     slow = area_flags(dataclasses.replace(ctx, lanes={k: v for k, v in ctx.lanes.items() if k != "inside_bits"}), geo)
     for k in fast:
         assert torch.equal(fast[k], slow[k]), k
-    assert 0 < fast["non_drivable"].float().mean() < 1 and fast["multiple_lanes"].any() and fast["centre_junction"].any()
+    assert (
+        0 < fast["non_drivable"].float().mean() < 1 and fast["multiple_lanes"].any() and fast["centre_junction"].any()
+    )
 
 
 def test_simulator_matches_literal_navsim_loop():
@@ -346,8 +388,12 @@ def test_simulator_matches_literal_navsim_loop():
     plans = np.cumsum(rng.normal([5, 0, 0], [2, 1, 0.1], (m, T_PLAN, 3)), 1)
     ref = sim.reference_poses(torch.as_tensor(plans), torch.full((m,), 2.5, dtype=torch.float64))
     init = {k: torch.zeros(m, dtype=torch.float64) for k in sim.STATE_KEYS}
-    init.update(x=torch.full((m,), -2.5, dtype=torch.float64), vx=torch.as_tensor(rng.uniform(0, 20, m)),
-                steering=torch.as_tensor(rng.uniform(-0.3, 0.3, m)), ax=torch.as_tensor(rng.uniform(-1, 1, m)))
+    init.update(
+        x=torch.full((m,), -2.5, dtype=torch.float64),
+        vx=torch.as_tensor(rng.uniform(0, 20, m)),
+        steering=torch.as_tensor(rng.uniform(-0.3, 0.3, m)),
+        ax=torch.as_tensor(rng.uniform(-1, 1, m)),
+    )
     st = sim.simulate(ref, init, torch.full((m,), 5.0, dtype=torch.float64))
     for i in range(m):
         r = reference(plans[i], 2.5)
@@ -364,16 +410,25 @@ def _merge_scene_stored_out_of_order():
     lane last, as envs/cutting.py stores a merge ramp."""
     base = make_scene(lanes_y=(0.0,), speed=20.0)
     xa, xb, xc = np.arange(40.0, 200.1, 2.0), np.arange(-60.0, 200.1, 2.0), np.arange(-60.0, 40.1, 2.0)
-    polys = [np.stack([xa, np.zeros_like(xa)], -1), np.stack([xb, np.full_like(xb, -4.0)], -1),
-             np.stack([xc, np.zeros_like(xc)], -1)]
+    polys = [
+        np.stack([xa, np.zeros_like(xa)], -1),
+        np.stack([xb, np.full_like(xb, -4.0)], -1),
+        np.stack([xc, np.zeros_like(xc)], -1),
+    ]
     p = max(len(q) for q in polys)
     lanes = np.zeros((3, p, 2), np.float32)
     valid = np.zeros((3, p), bool)
     for i, q in enumerate(polys):
-        lanes[i, :len(q)], valid[i, :len(q)] = q, True
-    return base.replace(lanes=lanes, lanes_valid=valid, lane_widths=np.full((3, p), 4.0, np.float32),
-                        lane_on_route=np.ones(3, bool), lane_on_centerline=np.array([True, False, True]),
-                        lane_in_junction=np.zeros(3, bool), lane_speed_limit=np.full(3, 30.0, np.float32))
+        lanes[i, : len(q)], valid[i, : len(q)] = q, True
+    return base.replace(
+        lanes=lanes,
+        lanes_valid=valid,
+        lane_widths=np.full((3, p), 4.0, np.float32),
+        lane_on_route=np.ones(3, bool),
+        lane_on_centerline=np.array([True, False, True]),
+        lane_in_junction=np.zeros(3, bool),
+        lane_speed_limit=np.full(3, 30.0, np.float32),
+    )
 
 
 def test_centreline_follows_successors_not_storage_order():
@@ -382,13 +437,13 @@ def test_centreline_follows_successors_not_storage_order():
     scene = _merge_scene_stored_out_of_order()
     assert scene_chain(scene) == [2, 0]
     assert check_centerline(scene) == []
-    assert check_centerline(scene, [0, 2])             # storage order: jumps back 260 m and revisits itself
+    assert check_centerline(scene, [0, 2])  # storage order: jumps back 260 m and revisits itself
     scene = metric_cache([scene])[0]
-    assert scene.reference_progress > 70.0             # was 0 with the storage order: EP = 1 for every plan
-    r = score_one(scene, scene.future)                 # log replay: 80 m along a straight centreline
+    assert scene.reference_progress > 70.0  # was 0 with the storage order: EP = 1 for every plan
+    r = score_one(scene, scene.future)  # log replay: 80 m along a straight centreline
     assert r["progress"] == pytest.approx(80.0, abs=0.5)
     assert r["ep"] == pytest.approx(min(1.0, r["progress"] / scene.reference_progress)) and r["ep"] > 0.85
-    assert score_one(scene, cv_plan(10.0))["ep"] < 0.7   # a slower plan makes less progress (EP is not 1 for all)
+    assert score_one(scene, cv_plan(10.0))["ep"] < 0.7  # a slower plan makes less progress (EP is not 1 for all)
 
 
 def test_centreline_square_step_join_and_check_failures():
@@ -396,7 +451,7 @@ def test_centreline_square_step_join_and_check_failures():
 
     x0, x1 = np.arange(-40.0, 40.1, 2.0), np.arange(40.0, 120.1, 2.0)
     ramp = np.stack([x0, np.zeros_like(x0)], -1)
-    main = np.stack([x1, np.full_like(x1, -4.0)], -1)      # starts beside the ramp's end (a merge lane ending)
+    main = np.stack([x1, np.full_like(x1, -4.0)], -1)  # starts beside the ramp's end (a merge lane ending)
     other = np.stack([x1[::-1], np.full_like(x1, 8.0)], -1)  # oncoming: never a successor
     lanes = np.stack([main, other, ramp])
     valid, widths = np.ones(lanes.shape[:2], bool), np.full(lanes.shape[:2], 4.0)

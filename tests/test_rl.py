@@ -8,11 +8,11 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from test_hmef import fake_features, make_model
 
 from coworld_rl.models import hmef as H
 from coworld_rl.rl.loss import ChainGRPOLoss, group_advantages, step_discount
 from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig, gaussian_log_prob, sde_mean, sigma_grid, step_std
-from test_hmef import fake_features, make_model
 
 
 def _policy(noise_level=0.3, steps=5, b=3):
@@ -36,7 +36,9 @@ def test_zero_noise_sde_is_the_euler_ode():
     gen = torch.Generator().manual_seed(3)
     traj, chain, lp = policy.sample(feats, group=1, generator=gen)
     noise = chain[:, 0, 0]
-    ode, ode_chain = policy.actor.sample_from_condition(policy.actor.encode_condition(feats), noise, steps=5, return_chain=True)
+    ode, ode_chain = policy.actor.sample_from_condition(
+        policy.actor.encode_condition(feats), noise, steps=5, return_chain=True
+    )
     torch.testing.assert_close(traj[:, 0], ode, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(chain[:, 0], ode_chain, atol=1e-5, rtol=1e-5)
     assert torch.all(lp == 0)
@@ -74,8 +76,16 @@ def test_group_advantages():
 def _rollout(policy, feats, g=4):
     traj, chain, lp = policy.sample(feats, group=g, generator=torch.Generator().manual_seed(1))
     adv = torch.randn(chain.shape[0], g, generator=torch.Generator().manual_seed(2))
-    return TensorDict({"chain": chain, "sample_log_prob": lp, "advantage": adv, "future": traj[:, 0],
-                       "features": TensorDict(feats.tensors(), batch_size=[chain.shape[0]])}, batch_size=[chain.shape[0]])
+    return TensorDict(
+        {
+            "chain": chain,
+            "sample_log_prob": lp,
+            "advantage": adv,
+            "future": traj[:, 0],
+            "features": TensorDict(feats.tensors(), batch_size=[chain.shape[0]]),
+        },
+        batch_size=[chain.shape[0]],
+    )
 
 
 def test_first_update_ratio_is_one_and_only_the_actor_learns():
@@ -137,9 +147,22 @@ def test_rl_loop_end_to_end_exact_resume_and_loads(tmp_path, monkeypatch):
     data = train_fake_stage3(tmp_path, monkeypatch, train, test, steps=4)
 
     def cfg(iters, out, **kw):
-        return RLConfig(stage3=tmp_path / "runs" / "stage3", data=data, out=tmp_path / out, subset="all",
-                        iterations=iters, scenes_per_iter=6, group_size=4, minibatch_scenes=3, ckpt_every=1,
-                        sde=SDEConfig(steps=4), grpo=GRPOConfig(bc_coef=0.1), threads=1, feature_batch=8, **kw)
+        return RLConfig(
+            stage3=tmp_path / "runs" / "stage3",
+            data=data,
+            out=tmp_path / out,
+            subset="all",
+            iterations=iters,
+            scenes_per_iter=6,
+            group_size=4,
+            minibatch_scenes=3,
+            ckpt_every=1,
+            sde=SDEConfig(steps=4),
+            grpo=GRPOConfig(bc_coef=0.1),
+            threads=1,
+            feature_batch=8,
+            **kw,
+        )
 
     import coworld_rl.models.hmef as H_mod
 
@@ -214,10 +237,16 @@ def test_first_minibatch_ratio_is_one_with_dropout_flat_rows():
     policy, feats, future = _trained_style_policy()
     g = 4
     idx = torch.arange(feats.batch_size).repeat_interleave(g)
-    rows = TensorDict({"features": TensorDict(feats.index(idx).tensors(), batch_size=[len(idx)]), "scene_index": idx},
-                      batch_size=[len(idx)])
+    rows = TensorDict(
+        {"features": TensorDict(feats.index(idx).tensors(), batch_size=[len(idx)]), "scene_index": idx},
+        batch_size=[len(idx)],
+    )
     ChainActor(policy, torch.Generator().manual_seed(3))(rows)
-    assert rows["action"].shape == (16, 8, 3) and rows["action_log_prob"].shape == (16, 6) and rows["chain"].shape == (16, 7, 8, 3)
+    assert (
+        rows["action"].shape == (16, 8, 3)
+        and rows["action_log_prob"].shape == (16, 6)
+        and rows["chain"].shape == (16, 7, 8, 3)
+    )
     rows["advantage"] = torch.randn(16)
     rows["future"] = future[idx]
     loss = ChainGRPOLoss(policy, kl_coef=0.1, bc_coef=0.1)

@@ -11,16 +11,38 @@ from coworld_rl.rl.report import load_run, main, paired_difference, seed_report
 
 
 def _run(before, after, seeds):
-    rows = lambda v: [{"pdms": float(x), "nc": 1.0, "dac": 1.0, "ddc": 1.0, "ttc": 1.0, "ep": float(x), "comfort": 1.0,  # noqa: E731
-                       "epdms": float(x)} for x in v]
-    return {"scene_id": [f"s{i}" for i in range(len(before))], "seed": list(seeds), "before": rows(before), "after": rows(after)}
+    def rows(v):
+        return [
+            {
+                "pdms": float(x),
+                "nc": 1.0,
+                "dac": 1.0,
+                "ddc": 1.0,
+                "ttc": 1.0,
+                "ep": float(x),
+                "comfort": 1.0,
+                "epdms": float(x),
+            }
+            for x in v
+        ]
+
+    return {
+        "scene_id": [f"s{i}" for i in range(len(before))],
+        "seed": list(seeds),
+        "before": rows(before),
+        "after": rows(after),
+    }
 
 
 def test_paired_difference_interval():
     rng = np.random.default_rng(0)
     before = rng.uniform(0.3, 1.0, 200)
     shifted = paired_difference(before, before + 0.05, clusters=range(200))
-    assert shifted["mean"] == pytest.approx(0.05) and shifted["lo"] == pytest.approx(0.05) and shifted["positive_fraction"] == 1
+    assert (
+        shifted["mean"] == pytest.approx(0.05)
+        and shifted["lo"] == pytest.approx(0.05)
+        and shifted["positive_fraction"] == 1
+    )
     noisy = paired_difference(before, before + 0.02 + rng.normal(0, 0.1, 200), clusters=np.arange(200) // 4)
     assert noisy["lo"] < noisy["mean"] < noisy["hi"] and noisy["hi"] - noisy["lo"] > 0.01
     null = paired_difference(before, before + rng.normal(0, 0.1, 200), clusters=range(200))

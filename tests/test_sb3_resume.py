@@ -17,8 +17,17 @@ def _adam_steps(state: dict, name: str) -> int:
 def test_sb3_resume_restores_optimiser_and_replay_buffer(tmp_path, algo):
     from coworld_rl.baselines import sb3
 
-    kw = dict(algo=algo, out=tmp_path, n_steps=8, batch_size=8, hidden=8, families=("highway",), horizon_s=1.0,
-              ckpt_every=1000, progress=False)
+    kw = dict(
+        algo=algo,
+        out=tmp_path,
+        n_steps=8,
+        batch_size=8,
+        hidden=8,
+        families=("highway",),
+        horizon_s=1.0,
+        ckpt_every=1000,
+        progress=False,
+    )
     first = 12 if algo == "sac" else 8
     ckpt = sb3.train(sb3.SB3Config(steps=first, **kw))
     ck1 = load_checkpoint(ckpt, stage="sb3")
@@ -42,7 +51,9 @@ def test_sb3_resume_restores_optimiser_and_replay_buffer(tmp_path, algo):
     if algo == "sac":
         torch.testing.assert_close(model.log_ent_coef.detach(), s1["tensors"]["log_ent_coef"])
         assert model.replay_buffer.pos == first
-        torch.testing.assert_close(torch.from_numpy(model.replay_buffer.actions[:first]), s1["replay"]["arrays"]["actions"])
+        torch.testing.assert_close(
+            torch.from_numpy(model.replay_buffer.actions[:first]), s1["replay"]["arrays"]["actions"]
+        )
 
     # a resumed run continues the optimiser (its step count goes on) and, for SAC, fills the same buffer
     more = 4 if algo == "sac" else 8
@@ -54,4 +65,4 @@ def test_sb3_resume_restores_optimiser_and_replay_buffer(tmp_path, algo):
         torch.testing.assert_close(s2["replay"]["arrays"]["actions"][:first], s1["replay"]["arrays"]["actions"])
     else:
         assert _adam_steps(s2, opt) > steps1
-    assert s2["episodes"][:len(s1["episodes"])] == s1["episodes"]
+    assert s2["episodes"][: len(s1["episodes"])] == s1["episodes"]

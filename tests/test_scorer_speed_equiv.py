@@ -49,13 +49,23 @@ def test_fused_simulation_equals_step_by_step():
     m = 64
     v = rng.uniform(0.0, 25.0, m)
     t = np.arange(1, T_PLAN + 1) * 0.5
-    plan = np.stack([v[:, None] * t + rng.normal(0, 1, (m, T_PLAN)).cumsum(1), rng.normal(0, 0.5, (m, T_PLAN)).cumsum(1),
-                     rng.normal(0, 0.05, (m, T_PLAN)).cumsum(1)], -1)
+    plan = np.stack(
+        [
+            v[:, None] * t + rng.normal(0, 1, (m, T_PLAN)).cumsum(1),
+            rng.normal(0, 0.5, (m, T_PLAN)).cumsum(1),
+            rng.normal(0, 0.05, (m, T_PLAN)).cumsum(1),
+        ],
+        -1,
+    )
     plan[:8] *= 0.01  # near-standstill plans: the stopping branch
     ref = sim.reference_poses(torch.as_tensor(plan), torch.full((m,), 2.5, dtype=torch.float64))
     init = {k: torch.as_tensor(rng.normal(0, 0.05, m)) for k in sim.STATE_KEYS}
-    init.update(x=torch.full((m,), -2.5, dtype=torch.float64), vx=torch.as_tensor(v * (np.arange(m) >= 8)),
-                y=torch.zeros(m, dtype=torch.float64), heading=torch.zeros(m, dtype=torch.float64))
+    init.update(
+        x=torch.full((m,), -2.5, dtype=torch.float64),
+        vx=torch.as_tensor(v * (np.arange(m) >= 8)),
+        y=torch.zeros(m, dtype=torch.float64),
+        heading=torch.zeros(m, dtype=torch.float64),
+    )
     wheelbase = torch.full((m,), 5.0, dtype=torch.float64)
     a, b = sim.simulate_reference(ref, init, wheelbase), sim.simulate(ref, init, wheelbase)
     for k in sim.STATE_KEYS:
@@ -118,8 +128,10 @@ def test_worker_processes_give_the_same_scores():
                 assert torch.equal(two.states[k], one.states[k]), k
         assert len(pool._pool) == 1 and list(pool._pool[0][2]) == [ctx.extras["_pool_token"]]
         pool.shutdown()
-        S.FAST.update(min_parallel=10**9)   # below the threshold: scored in the caller, no worker started
-        assert torch.equal(score(ctx, traj, fast=True, previous_states=prev)["pdms"], one["pdms"]) and pool._pool is None
+        S.FAST.update(min_parallel=10**9)  # below the threshold: scored in the caller, no worker started
+        assert (
+            torch.equal(score(ctx, traj, fast=True, previous_states=prev)["pdms"], one["pdms"]) and pool._pool is None
+        )
     finally:
         S.FAST.clear()
         S.FAST.update(saved)
@@ -128,7 +140,7 @@ def test_worker_processes_give_the_same_scores():
 
 def test_reference_rows_equal_reference_poses():
     rng = np.random.default_rng(5)
-    plan = torch.as_tensor(rng.normal(0, 1, (32, T_PLAN, 3)).cumsum(1) * [4.0, 1.0, 1.5])   # headings past +-pi
+    plan = torch.as_tensor(rng.normal(0, 1, (32, T_PLAN, 3)).cumsum(1) * [4.0, 1.0, 1.5])  # headings past +-pi
     offset = torch.as_tensor(rng.uniform(2.0, 3.0, 32))
     rows = sim.reference_rows(plan, offset)
     assert torch.allclose(rows.permute(2, 1, 0), sim.reference_poses(plan, offset), rtol=0, atol=1e-12)
@@ -165,7 +177,7 @@ def test_hypot_head_shared_rows_and_nonzero_sparse_are_exact():
     y = torch.zeros_like(x)
     y[..., :3] = torch.randn(4, 9, 3, dtype=torch.float64, generator=gen)
     assert torch.equal(hypot_head(x, y, 3), torch.hypot(x, y))
-    y[0, 0, 20] = 1.0   # not zero past the head: the plain hypot
+    y[0, 0, 20] = 1.0  # not zero past the head: the plain hypot
     assert torch.equal(hypot_head(x, y, 3), torch.hypot(x, y))
     same = x[:, :1].expand(4, 9, 41)
     assert shared_rows(same).shape == (4, 1, 41) and shared_rows(x) is x
@@ -181,10 +193,12 @@ def test_hypot_head_shared_rows_and_nonzero_sparse_are_exact():
     from coworld_rl.rewards.comfort import phase_unwrap
 
     smooth = torch.cumsum(torch.randn(41, 50, dtype=torch.float64, generator=gen) * 0.05, 0)
-    for h in (smooth, torch.remainder(smooth * 40 + 3.0, 2 * torch.pi) - torch.pi):   # without and with wraps
-        literal = h - 2 * math.pi * torch.cat([torch.zeros_like(h[:1]), torch.cumsum(torch.round(torch.diff(h, dim=0) / (2 * math.pi)), 0)])
-        assert torch.equal(phase_unwrap(h, dim=0), literal)          # the time-major rows' call
-        assert torch.equal(phase_unwrap(h.T).T, literal)             # the candidate-major call
+    for h in (smooth, torch.remainder(smooth * 40 + 3.0, 2 * torch.pi) - torch.pi):  # without and with wraps
+        literal = h - 2 * math.pi * torch.cat(
+            [torch.zeros_like(h[:1]), torch.cumsum(torch.round(torch.diff(h, dim=0) / (2 * math.pi)), 0)]
+        )
+        assert torch.equal(phase_unwrap(h, dim=0), literal)  # the time-major rows' call
+        assert torch.equal(phase_unwrap(h.T).T, literal)  # the candidate-major call
 
 
 def test_driving_direction_on_counted_rows_equals_dense_formula():
@@ -198,6 +212,8 @@ def test_driving_direction_on_counted_rows_equals_dense_formula():
         step = torch.hypot(torch.diff(geo["cx"], dim=-1), torch.diff(geo["cy"], dim=-1))
         step = torch.cat([torch.zeros_like(step[..., :1]), step], -1) * (f["oncoming"] & ~f["centre_junction"])
         csum = torch.cumsum(step, -1)
-        worst = (csum - torch.cat([torch.zeros_like(csum[..., :S.DDC_HORIZON + 1]), csum[..., :-(S.DDC_HORIZON + 1)]], -1)).amax(-1)
+        worst = (
+            csum - torch.cat([torch.zeros_like(csum[..., : S.DDC_HORIZON + 1]), csum[..., : -(S.DDC_HORIZON + 1)]], -1)
+        ).amax(-1)
         dense = torch.where(worst < S.DDC_COMPLIANCE, 1.0, torch.where(worst < S.DDC_VIOLATION, 0.5, 0.0)).double()
         assert torch.equal(S.driving_direction(geo, f), dense), p

@@ -31,32 +31,56 @@ def test_docstring_example_runs_and_scores_as_described(capsys):
     exec(compile(_docstring_example(), "coworld_rl.rewards example", "exec"), env)
     res = env["result"]
     assert res["pdms"].shape == (1, 2)
-    assert res["nc"].tolist() == [[0.0, 1.0]]                 # the 20 m/s plan hits the 12 m/s car
+    assert res["nc"].tolist() == [[0.0, 1.0]]  # the 20 m/s plan hits the 12 m/s car
     assert res["pdms"][0, 1] > 0.9 and res["pdms"][0, 0] == 0.0
     assert 40.0 < float(env["ctx"].reference_progress[0]) < 80.0
-    assert torch.equal(res["epdms"], res["epdms_star"])       # no expert plan: the human filter is off
+    assert torch.equal(res["epdms"], res["epdms_star"])  # no expert plan: the human filter is off
     assert "tensor" in capsys.readouterr().out
 
 
 def _arrays_of(scenes):
     """The plain arrays of scenes (what a user outside this library would hand over)."""
     st = lambda k: np.stack([getattr(s, k) for s in scenes])  # noqa: E731
-    return dict(lanes=st("lanes"), lane_widths=st("lane_widths"), lanes_valid=st("lanes_valid"),
-                lane_on_route=st("lane_on_route"), lane_on_centerline=st("lane_on_centerline"),
-                lane_in_junction=st("lane_in_junction"), lane_speed_limit=st("lane_speed_limit"),
-                velocity=st("velocity"), acceleration=st("acceleration"), steering=[s.steering for s in scenes],
-                yaw_rate=[s.yaw_rate for s in scenes], ego_size=st("ego_size"), history=st("history"),
-                agents=st("agents"), agents_valid=st("agents_valid"), agents_velocity=st("agents_velocity"),
-                expert=st("future"), reference_progress=[s.reference_progress for s in scenes],
-                scene_ids=[s.scene_id for s in scenes])
+    return dict(
+        lanes=st("lanes"),
+        lane_widths=st("lane_widths"),
+        lanes_valid=st("lanes_valid"),
+        lane_on_route=st("lane_on_route"),
+        lane_on_centerline=st("lane_on_centerline"),
+        lane_in_junction=st("lane_in_junction"),
+        lane_speed_limit=st("lane_speed_limit"),
+        velocity=st("velocity"),
+        acceleration=st("acceleration"),
+        steering=[s.steering for s in scenes],
+        yaw_rate=[s.yaw_rate for s in scenes],
+        ego_size=st("ego_size"),
+        history=st("history"),
+        agents=st("agents"),
+        agents_valid=st("agents_valid"),
+        agents_velocity=st("agents_velocity"),
+        expert=st("future"),
+        reference_progress=[s.reference_progress for s in scenes],
+        scene_ids=[s.scene_id for s in scenes],
+    )
 
 
 def test_from_arrays_matches_from_scenes():
-    scenes = metric_cache([synthetic_scene(4, speed=18.0, ego_lane=0, lane_change=1, split="test"),
-                           synthetic_scene(5, speed=25.0, split="test"), synthetic_scene(6, speed=8.0, split="test")])
+    scenes = metric_cache(
+        [
+            synthetic_scene(4, speed=18.0, ego_lane=0, lane_change=1, split="test"),
+            synthetic_scene(5, speed=25.0, split="test"),
+            synthetic_scene(6, speed=8.0, split="test"),
+        ]
+    )
     plans = torch.as_tensor(np.stack([s.future for s in scenes]), dtype=torch.float64)[:, None]
-    plans = torch.cat([plans, plans * torch.tensor([0.7, 1.0, 1.0], dtype=torch.float64),
-                       plans + torch.tensor([0.0, 2.5, 0.0], dtype=torch.float64)], 1)     # (B, G=3, T, 3)
+    plans = torch.cat(
+        [
+            plans,
+            plans * torch.tensor([0.7, 1.0, 1.0], dtype=torch.float64),
+            plans + torch.tensor([0.0, 2.5, 0.0], dtype=torch.float64),
+        ],
+        1,
+    )  # (B, G=3, T, 3)
     a = score(ScoringContext.from_scenes(scenes), plans)
     arrays = _arrays_of(scenes)
     b = score(ScoringContext.from_arrays(**arrays), plans)
@@ -109,9 +133,30 @@ def test_score_command_matches_eval_of_the_same_plans(data_dir, tmp_path, capsys
     d, scenes = data_dir
     npz = tmp_path / "expert.npz"
     np.savez(npz, scene_ids=np.array([s.scene_id for s in scenes]), trajectories=np.stack([s.future for s in scenes]))
-    assert cli_main(["score", "--data", str(d), "--split", "test", "--trajectories", str(npz), "--out", str(tmp_path / "s")]) == 0
-    assert cli_main(["eval", "--planner", "log-replay", "--subset", "all", "--data", str(d), "--split", "test",
-                     "--out", str(tmp_path / "e")]) == 0
+    assert (
+        cli_main(
+            ["score", "--data", str(d), "--split", "test", "--trajectories", str(npz), "--out", str(tmp_path / "s")]
+        )
+        == 0
+    )
+    assert (
+        cli_main(
+            [
+                "eval",
+                "--planner",
+                "log-replay",
+                "--subset",
+                "all",
+                "--data",
+                str(d),
+                "--split",
+                "test",
+                "--out",
+                str(tmp_path / "e"),
+            ]
+        )
+        == 0
+    )
     s = json.loads((tmp_path / "s" / "summary.json").read_text())
     e = json.loads((tmp_path / "e" / "summary.json").read_text())
     assert s["overall"] == pytest.approx(e["overall"]) and s["count"] == e["count"] == 4 and s["planner"] == "expert"
@@ -130,12 +175,15 @@ def test_score_command_matches_eval_of_the_same_plans(data_dir, tmp_path, capsys
     assert (arr["progress"][:, 1] < arr["progress"][:, 0]).all()
 
 
-@pytest.mark.parametrize("content, msg", [
-    ({"scene_ids": np.array(["nope"]), "trajectories": np.zeros((1, 8, 3))}, "scene id 'nope' is not in"),
-    ({"scene_ids": np.array(["x"]), "trajectories": np.zeros((1, 7, 3))}, "trajectories must have shape"),
-    ({"trajectories": np.zeros((1, 8, 3))}, "missing array 'scene_ids'"),
-    ({"scene_ids": np.array(["x"]), "trajectories": np.full((1, 8, 3), np.nan)}, "hold NaN/inf"),
-])
+@pytest.mark.parametrize(
+    "content, msg",
+    [
+        ({"scene_ids": np.array(["nope"]), "trajectories": np.zeros((1, 8, 3))}, "scene id 'nope' is not in"),
+        ({"scene_ids": np.array(["x"]), "trajectories": np.zeros((1, 7, 3))}, "trajectories must have shape"),
+        ({"trajectories": np.zeros((1, 8, 3))}, "missing array 'scene_ids'"),
+        ({"scene_ids": np.array(["x"]), "trajectories": np.full((1, 8, 3), np.nan)}, "hold NaN/inf"),
+    ],
+)
 def test_score_command_errors(data_dir, tmp_path, content, msg):
     from coworld_rl.eval.score import main
 

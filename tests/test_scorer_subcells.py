@@ -31,7 +31,7 @@ def test_subcell_lookup_equals_exact_lookup():
     for name in ("lanes", "centerline_grid"):
         grid = getattr(ctx, name)
         sub = subcell_table(grid)
-        assert (sub["sub_bits"] != UNDECIDED).float().mean() > 0.5   # the table decides most sub-cells
+        assert (sub["sub_bits"] != UNDECIDED).float().mean() > 0.5  # the table decides most sub-cells
         px, py = _points(ctx, 20000, seed=1)
         assert torch.equal(lane_bits(grid, px, py), lane_bits_fast(grid, sub, px, py)), name
 
@@ -53,13 +53,13 @@ def test_fine_table_declines_grids_without_an_empty_border_and_the_fast_path_fal
     ctx = ScoringContext.from_scenes(metric_cache(synthetic_scenes(2, seed=5, split="test")))
     grid = dict(ctx.lanes)
     grid["inside_bits"] = grid["inside_bits"].clone()
-    grid["inside_bits"][grid["cell_offset"][1]] = 1           # scene 1's corner cell: no longer an empty ring
+    grid["inside_bits"][grid["cell_offset"][1]] = 1  # scene 1's corner cell: no longer an empty ring
     assert fine_table(grid, subcell_table(grid)) is None
     plans = torch.as_tensor(ctx.future[:, None].expand(2, 6, -1, -1).clone())
-    plans[:, 1:, :, 1] += torch.linspace(-6.0, 6.0, 5, dtype=torch.float64)[None, :, None]   # some off the road
+    plans[:, 1:, :, 1] += torch.linspace(-6.0, 6.0, 5, dtype=torch.float64)[None, :, None]  # some off the road
     geo = ego_geometry(ctx, simulate_candidates(ctx, plans), corners=False)
     fine = area_flags(ctx, geo, fast=True)
-    ctx.extras[("subcells", "lanes")] = (ctx.extras[("subcells", "lanes")][0], None)      # the two-level lookup
+    ctx.extras[("subcells", "lanes")] = (ctx.extras[("subcells", "lanes")][0], None)  # the two-level lookup
     two_level = area_flags(ctx, geo, fast=True)
     exact = area_flags(ctx, ego_geometry(ctx, simulate_candidates(ctx, plans)))
     for k in exact:

@@ -8,15 +8,29 @@ import pytest
 import torch
 
 from coworld_rl.checkpoint import CheckpointError, save_checkpoint, to_jsonable
-from coworld_rl.models.wm import (DiTConfig, VAEConfig, WorldModel, WorldModelConfig, clip_frames, frechet_distance,
-                                  future_flow_loss, psnr, ssim, swap_partners, write_synthetic_data)
+from coworld_rl.models.wm import (
+    DiTConfig,
+    VAEConfig,
+    WorldModel,
+    WorldModelConfig,
+    clip_frames,
+    frechet_distance,
+    future_flow_loss,
+    psnr,
+    ssim,
+    swap_partners,
+    write_synthetic_data,
+)
 from coworld_rl.testing import synthetic_scenes
 
 
 def tiny_cfg(**kw):
-    return WorldModelConfig(vae=VAEConfig(base_dim=4, z_dim=4, dim_mult=(1, 2, 2, 2), image_size=32),
-                            dit=DiTConfig(num_heads=2, head_dim=16, ffn_dim=32, num_layers=1, freq_dim=16),
-                            cond_dim=24, **{"cond_drop": 0.0, **kw})
+    return WorldModelConfig(
+        vae=VAEConfig(base_dim=4, z_dim=4, dim_mult=(1, 2, 2, 2), image_size=32),
+        dit=DiTConfig(num_heads=2, head_dim=16, ffn_dim=32, num_layers=1, freq_dim=16),
+        cond_dim=24,
+        **{"cond_drop": 0.0, **kw},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +74,7 @@ def test_per_token_timesteps_zero_on_history(wm, clip):
     t = wm.timesteps(zh, zf, torch.tensor([0.25, 0.5]))
     tpf = wm.tokens_per_frame(zh)
     assert t.shape == (2, 12 * tpf)
-    assert (t[:, : 4 * tpf] == 0).all() and (t[0, 4 * tpf:] == 250).all() and (t[1, 4 * tpf:] == 500).all()
+    assert (t[:, : 4 * tpf] == 0).all() and (t[0, 4 * tpf :] == 250).all() and (t[1, 4 * tpf :] == 500).all()
 
 
 def test_history_tokens_carry_no_loss(wm, clip, monkeypatch):
@@ -75,6 +89,7 @@ def test_history_tokens_carry_no_loss(wm, clip, monkeypatch):
             out = real(*a, **k).clone()
             out[:, :, frames] += 100.0 * torch.randn_like(out[:, :, frames])
             return out
+
         return velocity
 
     monkeypatch.setattr(wm, "velocity", perturbed(slice(0, 4)))  # junk on history-token outputs
@@ -143,14 +158,19 @@ def test_cond_dropout_and_classifier_free_guidance(clip):
     assert (cond.grad[0] == 1).all() and (cond.grad[1] == 0).all()
     model.eval()  # no dropout at eval: the loss is deterministic given sigma and noise
     kw = dict(sigma=torch.tensor([0.4, 0.6]), noise=torch.randn_like(zf))
-    assert torch.equal(model.flow_loss(zh, zf, cond, **kw)["loss_flow"], model.flow_loss(zh, zf, cond, **kw)["loss_flow"])
+    assert torch.equal(
+        model.flow_loss(zh, zf, cond, **kw)["loss_flow"], model.flow_loss(zh, zf, cond, **kw)["loss_flow"]
+    )
     g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
     c = cond.detach()
     plain = model.sample(zh, c, steps=2, generator=g(), guidance=1.0)
     assert not torch.equal(plain, model.sample(zh, c, steps=2, generator=g(), guidance=3.0))
     # guidance 0 is the unconditional model: the condition no longer matters
-    assert torch.allclose(model.sample(zh, c, steps=2, generator=g(), guidance=0.0),
-                          model.sample(zh, c + 5.0, steps=2, generator=g(), guidance=0.0), atol=1e-5)
+    assert torch.allclose(
+        model.sample(zh, c, steps=2, generator=g(), guidance=0.0),
+        model.sample(zh, c + 5.0, steps=2, generator=g(), guidance=0.0),
+        atol=1e-5,
+    )
 
 
 def test_flow_loss_falls_when_overfitting_one_batch(clip):
@@ -173,8 +193,14 @@ def test_flow_loss_falls_when_overfitting_one_batch(clip):
 
 def _save(wm, path, stage="stage1", files=None, state=None):
     cfg = {"model": to_jsonable(wm.cfg)}
-    save_checkpoint(path, state_dict=state if state is not None else wm.state_dict(), config=cfg, stage=stage,
-                    step=1, extra_files=wm.extra_files() if files is None else files)
+    save_checkpoint(
+        path,
+        state_dict=state if state is not None else wm.state_dict(),
+        config=cfg,
+        stage=stage,
+        step=1,
+        extra_files=wm.extra_files() if files is None else files,
+    )
     return path
 
 
@@ -222,19 +248,64 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     data = write_synthetic_data(tmp_path / "data", n_train=16, n_test=6, image_size=32, n_val=4)
     out = tmp_path / "run"
     arch = ["--vae.base-dim", "4", "--vae.z-dim", "4"]
-    assert vae.main(["--data", str(data), "--out", str(out), "--optim.steps", "2", "--optim.batch-size", "4",
-                     "--eval-frames", "8", "--vae.image-size", "32", *arch]) == 0
-    dit = ["--model.dit.num-layers", "1", "--model.dit.num-heads", "2", "--model.dit.head-dim", "16",
-           "--model.dit.ffn-dim", "32"]
-    args = ["--data", str(data), "--out", str(out), "--optim.steps", "4", "--optim.batch-size", "4",
-            "--optim.log-every", "2", "--eval-scenes", "6", "--eval-every", "0", "--text-cache", str(tmp_path / "tc"), *dit]
+    assert (
+        vae.main(
+            [
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--optim.steps",
+                "2",
+                "--optim.batch-size",
+                "4",
+                "--eval-frames",
+                "8",
+                "--vae.image-size",
+                "32",
+                *arch,
+            ]
+        )
+        == 0
+    )
+    dit = [
+        "--model.dit.num-layers",
+        "1",
+        "--model.dit.num-heads",
+        "2",
+        "--model.dit.head-dim",
+        "16",
+        "--model.dit.ffn-dim",
+        "32",
+    ]
+    args = [
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--optim.steps",
+        "4",
+        "--optim.batch-size",
+        "4",
+        "--optim.log-every",
+        "2",
+        "--eval-scenes",
+        "6",
+        "--eval-every",
+        "0",
+        "--text-cache",
+        str(tmp_path / "tc"),
+        *dit,
+    ]
     assert stage1.main(args) == 0
     run = out / "stage1"
     ck = load_checkpoint(run / "checkpoint", stage="stage1")
     assert ck.meta["step"] == 4 and ck.meta["parent"].endswith("vae/checkpoint")
     assert [r["step"] for r in read_metrics(run) if "loss_flow" in r] == [2, 4]
     # held-out metrics during training come from val, never test
-    assert any("eval/val_flow" in r for r in read_metrics(run)) and any("eval/val_psnr" in r for r in read_metrics(out / "vae"))
+    assert any("eval/val_flow" in r for r in read_metrics(run)) and any(
+        "eval/val_psnr" in r for r in read_metrics(out / "vae")
+    )
     assert not any("test" in k for r in [*read_metrics(run), *read_metrics(out / "vae")] for k in r)
     m = json.loads((run / "metrics.json").read_text())["test"]
     assert len(m["true"]["psnr_per_step"]) == 8 and np.isfinite(m["fd_vae"]) and np.isfinite(m["fd_vae_swapped"])
@@ -268,19 +339,40 @@ def test_vae_stage1_generate_end_to_end(tmp_path):
     args2 = [a.replace(str(out), str(out2)).replace(str(tmp_path / "tc"), str(tmp_path / "tc2")) for a in args]
     assert stage1.warm_text(args2) == 0
     train2, val2, _ = stage1._splits(stage1.cli(stage1.PRESETS, args2))
-    assert len(list((tmp_path / "tc2").glob("*.safetensors"))) == len({stage1.scene_prompt(s) for s in [*train2, *val2]})
+    assert len(list((tmp_path / "tc2").glob("*.safetensors"))) == len(
+        {stage1.scene_prompt(s) for s in [*train2, *val2]}
+    )
     assert stage1.train_main(args2) == 0
     assert "test" not in json.loads((out2 / "stage1" / "metrics.json").read_text())
     assert stage1.metrics_main(args2) == 0
     m2 = json.loads((out2 / "stage1" / "metrics.json").read_text())["test"]
-    assert m2["fd_vae"] == pytest.approx(m["fd_vae"], rel=1e-4) and m2["true"]["psnr"] == pytest.approx(m["true"]["psnr"], rel=1e-4)
+    assert m2["fd_vae"] == pytest.approx(m["fd_vae"], rel=1e-4) and m2["true"]["psnr"] == pytest.approx(
+        m["true"]["psnr"], rel=1e-4
+    )
     for k, v in load_checkpoint(run / "checkpoint").state_dict.items():
         torch.testing.assert_close(load_checkpoint(out2 / "stage1" / "checkpoint").state_dict[k], v, atol=1e-6, rtol=0)
     # a longer run resumes from step 4
     assert stage1.main([*args[:5], "6", *args[6:]]) == 0
     assert load_checkpoint(run / "checkpoint").meta["step"] == 6
-    assert generate.main(["--ckpt", str(run), "--data", str(data), "--out", str(tmp_path / "gen"), "--n-scenes", "2",
-                          "--steps", "2", "--text-cache", str(tmp_path / "tc")]) == 0
+    assert (
+        generate.main(
+            [
+                "--ckpt",
+                str(run),
+                "--data",
+                str(data),
+                "--out",
+                str(tmp_path / "gen"),
+                "--n-scenes",
+                "2",
+                "--steps",
+                "2",
+                "--text-cache",
+                str(tmp_path / "tc"),
+            ]
+        )
+        == 0
+    )
     assert len(list((tmp_path / "gen").glob("*.png"))) == 2 and len(list((tmp_path / "gen").glob("*.gif"))) == 2
 
 

@@ -112,10 +112,34 @@ def test_cli_trains_resumes_and_gives_a_planner(tmp_path):
 
     data = _data_dir(tmp_path / "data")
     out = tmp_path / "run"
-    flags = ["--data", str(data), "--out", str(out), "--experts", "EgoT", "--vlm.hidden-size", "32",
-             "--vlm.num-heads", "2", "--vlm.num-kv-heads", "1", "--vlm.image-size", "32", "--vlm.n-traj", "2",
-             "--optim.batch-size", "4", "--optim.log-every", "1", "--optim.ckpt-every", "2", "--eval-scenes", "4",
-             "--subset", "all"]
+    flags = [
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--experts",
+        "EgoT",
+        "--vlm.hidden-size",
+        "32",
+        "--vlm.num-heads",
+        "2",
+        "--vlm.num-kv-heads",
+        "1",
+        "--vlm.image-size",
+        "32",
+        "--vlm.n-traj",
+        "2",
+        "--optim.batch-size",
+        "4",
+        "--optim.log-every",
+        "1",
+        "--optim.ckpt-every",
+        "2",
+        "--eval-scenes",
+        "4",
+        "--subset",
+        "all",
+    ]
     assert main(flags + ["--optim.steps", "3"]) == 0
     meta = json.loads((out / "stage2" / "checkpoint" / "meta.json").read_text())
     assert meta["stage"] == "stage2" and meta["step"] == 3
@@ -139,7 +163,13 @@ def test_table4_configurations_map_to_groups():
     from coworld_rl.pretrain.stage2 import TABLE4, Stage2Config
 
     labels = {name: Stage2Config(experts=name).vlm.label for name in TABLE4}
-    assert labels == {"EgoT": "EgoT", "EgoT+Geo": "EgoT+Geo", "EgoT+Sem": "EgoT+Sem", "EgoT+Sem+Dyn": "EgoT+Sem+Dyn",
-                      "EgoT+Geo+Sem": "EgoT+Geo+Sem", "all": "EgoT+Geo+Sem+Dyn"}
+    assert labels == {
+        "EgoT": "EgoT",
+        "EgoT+Geo": "EgoT+Geo",
+        "EgoT+Sem": "EgoT+Sem",
+        "EgoT+Sem+Dyn": "EgoT+Sem+Dyn",
+        "EgoT+Geo+Sem": "EgoT+Geo+Sem",
+        "all": "EgoT+Geo+Sem+Dyn",
+    }
     with pytest.raises(ValueError, match="experts"):
         Stage2Config(experts="EgoT+Lidar")

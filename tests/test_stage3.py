@@ -42,8 +42,14 @@ class FakeVLM(torch.nn.Module):
         h = self.w(x)
         b = h.shape[0]
         n_ctx = 5 + b % 3  # ctx length varies between batches, as prompts do
-        return FakeTokens(sem=h[:, None].repeat(1, 8, 1), geo=h.new_zeros(b, 0, D_VLM), dyn=h[:, None].repeat(1, 4, 1) * 0.5,
-                          traj=h[:, None].repeat(1, 8, 1), ctx=h[:, None].repeat(1, n_ctx, 1), ctx_mask=torch.ones(b, n_ctx, dtype=torch.bool))
+        return FakeTokens(
+            sem=h[:, None].repeat(1, 8, 1),
+            geo=h.new_zeros(b, 0, D_VLM),
+            dyn=h[:, None].repeat(1, 4, 1) * 0.5,
+            traj=h[:, None].repeat(1, 8, 1),
+            ctx=h[:, None].repeat(1, n_ctx, 1),
+            ctx_mask=torch.ones(b, n_ctx, dtype=torch.bool),
+        )
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu"):
@@ -114,9 +120,16 @@ def _cfg(tmp_path, data, steps):
     from coworld_rl.pretrain.stage3 import Stage3Config
 
     model = H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2, mlp_ratio=2.0)
-    return Stage3Config(data=data, stage2=tmp_path / "stage2", teachers=tmp_path / "teachers", out=tmp_path / "runs",
-                        model=model, optim=OptimConfig(steps=steps, batch_size=16, lr=1e-3, warmup_steps=2, log_every=2,
-                                                       ckpt_every=4), threads=1, feature_batch=16)
+    return Stage3Config(
+        data=data,
+        stage2=tmp_path / "stage2",
+        teachers=tmp_path / "teachers",
+        out=tmp_path / "runs",
+        model=model,
+        optim=OptimConfig(steps=steps, batch_size=16, lr=1e-3, warmup_steps=2, log_every=2, ckpt_every=4),
+        threads=1,
+        feature_batch=16,
+    )
 
 
 def test_stage3_trains_resumes_and_loads(setup, monkeypatch):
@@ -136,7 +149,9 @@ def test_stage3_trains_resumes_and_loads(setup, monkeypatch):
     with pytest.warns(UserWarning):
         s2 = stage3.train(_cfg(tmp_path, data, 10), FakeVLM.from_checkpoint(None), FakeTeachers())
     assert s2["step"] == 10
-    assert [r["step"] for r in (json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()) if "loss" in r][:3] == [2, 4, 6]
+    assert [
+        r["step"] for r in (json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()) if "loss" in r
+    ][:3] == [2, 4, 6]
 
     # load_planner through the registry, with the frozen models it names
     use_fake_frozen_models(monkeypatch)
@@ -162,6 +177,8 @@ def test_cli_parses_presets():
     from coworld_rl.config import cli
     from coworld_rl.pretrain.stage3 import full, tiny
 
-    cfg = cli({"tiny": tiny, "full": full}, ["--preset", "tiny", "--data", "D", "--stage2", "S", "--out", "runs/x",
-                                             "--model.steps", "5"])
+    cfg = cli(
+        {"tiny": tiny, "full": full},
+        ["--preset", "tiny", "--data", "D", "--stage2", "S", "--out", "runs/x", "--model.steps", "5"],
+    )
     assert cfg.model.steps == 5 and cfg.run_dir == Path("runs/x/stage3") and cfg.model.d_model == 64

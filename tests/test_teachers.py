@@ -6,19 +6,30 @@ import torch
 
 from coworld_rl.checkpoint import save_checkpoint
 from coworld_rl.data import collate
-from coworld_rl.models.teachers import (GeoConfig, JEPAConfig, Teachers, TeachersConfig, build_vjepa2,
-                                        geometry_targets, pool_tokens, rasterize_geometry)
+from coworld_rl.models.teachers import (
+    GeoConfig,
+    JEPAConfig,
+    Teachers,
+    TeachersConfig,
+    build_vjepa2,
+    geometry_targets,
+    pool_tokens,
+    rasterize_geometry,
+)
 from coworld_rl.testing import synthetic_scene, synthetic_scenes
 
-SMALL = TeachersConfig(jepa=JEPAConfig(image_size=32, patch_size=8, hidden_size=32, num_layers=1, pred_hidden_size=32,
-                                       pred_num_layers=1),
-                       geo=GeoConfig(image_size=32, width=8, feature_dim=16, raster_size=8, view_metres=64.0))
+SMALL = TeachersConfig(
+    jepa=JEPAConfig(image_size=32, patch_size=8, hidden_size=32, num_layers=1, pred_hidden_size=32, pred_num_layers=1),
+    geo=GeoConfig(image_size=32, width=8, feature_dim=16, raster_size=8, view_metres=64.0),
+)
 
 
 def test_raster_places_lane_and_agent_in_ego_view():
     cfg = GeoConfig(image_size=64, raster_size=16, view_metres=64.0)
     xs = torch.arange(-50.0, 150.0, 2.0)
-    lanes = torch.stack([torch.stack([xs, torch.full_like(xs, y)], -1) for y in (0.0, 4.0)])[None]  # ego lane + right lane
+    lanes = torch.stack([torch.stack([xs, torch.full_like(xs, y)], -1) for y in (0.0, 4.0)])[
+        None
+    ]  # ego lane + right lane
     valid = torch.ones(lanes.shape[:3], dtype=torch.bool)
     widths = torch.full(lanes.shape[:3], 4.0)
     agents = torch.tensor([[[[12.0, 4.0, 0.0, 5.0, 2.0]]]])  # 12 m ahead, one lane to the right (+y)
@@ -29,10 +40,10 @@ def test_raster_places_lane_and_agent_in_ego_view():
     assert r[0, 8, 8] == 1 and r[0, 8, 0] == 0  # ego position is drivable, 28 m to the left is not
     assert r[4, row_agent, col_agent] < 0.2 and r[4, 15, 0] == 1  # distance to the agent, clipped far away
     # a frame seen from a pose 12 m ahead puts the agent at the image centre row
-    r2 = rasterize_geometry(lanes, valid, widths, agents, torch.ones(1, 1, 1, dtype=torch.bool),
-                            torch.tensor([[[12.0, 0.0, 0.0]]]), cfg)[0, 0]
+    r2 = rasterize_geometry(
+        lanes, valid, widths, agents, torch.ones(1, 1, 1, dtype=torch.bool), torch.tensor([[[12.0, 0.0, 0.0]]]), cfg
+    )[0, 0]
     assert r2[2, 7:9, col_agent].max() == 1
-
 
 
 def test_raster_skips_far_lanes_without_changing_a_pixel():
@@ -42,8 +53,11 @@ def test_raster_skips_far_lanes_without_changing_a_pixel():
     cfg = GeoConfig(image_size=64, raster_size=16, view_metres=64.0)
     xs = torch.arange(-60.0, 60.0, 2.0)
     ang = torch.linspace(0, 3.14, xs.numel())
-    near = [torch.stack([xs, torch.full_like(xs, 0.0)], -1), torch.stack([30 * ang.cos(), 30 * ang.sin() - 10], -1),
-            torch.stack([xs - 30, xs + 30], -1)]  # y = x + 60: 42 m from the first centre, through its corner pixel
+    near = [
+        torch.stack([xs, torch.full_like(xs, 0.0)], -1),
+        torch.stack([30 * ang.cos(), 30 * ang.sin() - 10], -1),
+        torch.stack([xs - 30, xs + 30], -1),
+    ]  # y = x + 60: 42 m from the first centre, through its corner pixel
     far = [torch.stack([xs + 400.0, torch.full_like(xs, y)], -1) for y in (0.0, 4.0, 8.0)]
     agents = torch.tensor([[[12.0, 4.0, 0.0, 5.0, 2.0]]]).expand(1, 3, 1, 5)
     poses = torch.tensor([[[0.0, 0.0, 0.0], [20.0, 2.0, 0.3], [40.0, -3.0, -0.2]]])
@@ -63,9 +77,17 @@ def test_raster_skips_far_lanes_without_changing_a_pixel():
     # a batch whose scenes keep different counts: each scene as if alone
     lanes = torch.stack([torch.stack(near + far), torch.stack(far + far)])
     widths = torch.full(lanes.shape[:3], 3.5)
-    both = rasterize_geometry(lanes, torch.ones(lanes.shape[:3], dtype=torch.bool), widths, agents.expand(2, 3, 1, 5),
-                              ok.expand(2, 3, 1), poses.expand(2, 3, 3), cfg)
+    both = rasterize_geometry(
+        lanes,
+        torch.ones(lanes.shape[:3], dtype=torch.bool),
+        widths,
+        agents.expand(2, 3, 1, 5),
+        ok.expand(2, 3, 1),
+        poses.expand(2, 3, 3),
+        cfg,
+    )
     assert torch.equal(both[:1], alone) and torch.equal(both[1:], raster(far))
+
 
 def test_pool_tokens_time_ordered_and_zero_size():
     feats = torch.arange(2 * 4 * 3 * 1, dtype=torch.float32).reshape(2, 4, 3, 1)
@@ -95,14 +117,18 @@ def test_teacher_losses_fall_and_checkpoint_round_trip(tmp_path):
     for k in first:
         assert last[k] < first[k], (k, first[k], last[k])
     # the EMA target moved away from its initial copy
-    assert any(not torch.equal(a, b) for a, b in zip(model.jepa.target.parameters(), model.jepa.model.encoder.parameters()))
+    assert any(
+        not torch.equal(a, b) for a, b in zip(model.jepa.target.parameters(), model.jepa.model.encoder.parameters())
+    )
     save_checkpoint(tmp_path, state_dict=model.state_dict(), config={"teachers": SMALL}, stage="teachers", step=1)
     loaded = Teachers.from_checkpoint(tmp_path)
     frames = batch.future_frames
     j, g = loaded.jepa_tokens(frames), loaded.geo_tokens(frames)
     assert j.shape == (4, 8, 16, 32) and g.shape == (4, 8, 16, 16) and not j.requires_grad
     model.eval()
-    assert torch.allclose(j, model.jepa_tokens(frames), atol=1e-6) and torch.allclose(g, model.geo_tokens(frames), atol=1e-6)
+    assert torch.allclose(j, model.jepa_tokens(frames), atol=1e-6) and torch.allclose(
+        g, model.geo_tokens(frames), atol=1e-6
+    )
 
 
 def test_geometry_targets_cover_current_and_future_frames():

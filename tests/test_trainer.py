@@ -18,7 +18,8 @@ def _loss(model):
     def fn(batch):
         x, y = batch
         err = model(x).squeeze(-1) - y
-        return {"loss_mse": (err ** 2).mean(), "mae": err.abs().mean()}
+        return {"loss_mse": (err**2).mean(), "mae": err.abs().mean()}
+
     return fn
 
 

@@ -8,8 +8,20 @@ from coworld_rl.data import collate
 from coworld_rl.models.vlm import ExpertVLM, VLMConfig, batch_prompts, build_vlm, load_planner, patchify_images
 from coworld_rl.testing import synthetic_scene, synthetic_scenes
 
-TINY = dict(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, vision_depth=1, vision_hidden=32,
-            image_size=32, n_sem=2, n_geo=3, n_dyn=2, n_traj=2, head_hidden=32)
+TINY = dict(
+    hidden_size=32,
+    num_layers=1,
+    num_heads=2,
+    num_kv_heads=1,
+    vision_depth=1,
+    vision_hidden=32,
+    image_size=32,
+    n_sem=2,
+    n_geo=3,
+    n_dyn=2,
+    n_traj=2,
+    head_hidden=32,
+)
 
 
 def _scenes():
@@ -58,8 +70,12 @@ def test_gradients_reach_expert_tokens_and_vision():
     vlm, scenes = _vlm()
     vlm.add_projections(d_jepa=8, d_geo=8, cond_dim=8)
     tok = vlm.expert_tokens(collate(scenes))
-    loss = (vlm.traj_normalised(tok) ** 2).mean() + vlm.sem_proj(tok.sem).pow(2).mean() \
-        + vlm.geo_proj(tok.geo).pow(2).mean() + vlm.dyn_proj(tok.dyn).pow(2).mean()
+    loss = (
+        (vlm.traj_normalised(tok) ** 2).mean()
+        + vlm.sem_proj(tok.sem).pow(2).mean()
+        + vlm.geo_proj(tok.geo).pow(2).mean()
+        + vlm.dyn_proj(tok.dyn).pow(2).mean()
+    )
     loss.backward()
     for g in ("sem", "geo", "dyn", "traj"):
         grad = getattr(vlm, f"tokens_{g}").grad
@@ -101,7 +117,9 @@ def test_checkpoint_round_trip_gives_same_plan(tmp_path):
     batch = collate(scenes)
     assert torch.allclose(planner.plan(batch), vlm.plan(batch), atol=1e-5)
     again = ExpertVLM.from_checkpoint(tmp_path)
-    assert again.sem_proj is not None and again.dyn_proj is None and not any(p.requires_grad for p in again.parameters())
+    assert (
+        again.sem_proj is not None and again.dyn_proj is None and not any(p.requires_grad for p in again.parameters())
+    )
 
 
 def test_missing_full_model_is_clear(monkeypatch, tmp_path):

@@ -37,16 +37,21 @@ def test_pdms_variant_on_the_real_scorer():
     torch.testing.assert_close(f, res["pdms"].float(), atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("name,expect", [
-    ("ep-heavy", lambda p: p["nc"] * p["dac"] * (10 * p["ep"] + 5 * p["ttc"] + 2 * p["comfort"]) / 17),
-    ("no-ttc", lambda p: p["nc"] * p["dac"] * (5 * p["ep"] + 2 * p["comfort"]) / 7),
-    ("no-comfort", lambda p: p["nc"] * p["dac"] * (p["ep"] + p["ttc"]) / 2),
-    ("collision-only", lambda p: p["nc"] * p["dac"]),
-    ("progress-only", lambda p: p["nc"] * p["dac"] * p["ep"]),
-])
+@pytest.mark.parametrize(
+    "name,expect",
+    [
+        ("ep-heavy", lambda p: p["nc"] * p["dac"] * (10 * p["ep"] + 5 * p["ttc"] + 2 * p["comfort"]) / 17),
+        ("no-ttc", lambda p: p["nc"] * p["dac"] * (5 * p["ep"] + 2 * p["comfort"]) / 7),
+        ("no-comfort", lambda p: p["nc"] * p["dac"] * (p["ep"] + p["ttc"]) / 2),
+        ("collision-only", lambda p: p["nc"] * p["dac"]),
+        ("progress-only", lambda p: p["nc"] * p["dac"] * p["ep"]),
+    ],
+)
 def test_named_variants_on_hand_made_sub_scores(name, expect):
     p = {k: torch.tensor([[1.0, 1.0, 0.0]]) for k in ("nc", "dac", "pdms", "epdms")}
-    p.update(ep=torch.tensor([[0.5, 1.0, 1.0]]), ttc=torch.tensor([[0.0, 1.0, 1.0]]), comfort=torch.tensor([[1.0, 0.0, 1.0]]))
+    p.update(
+        ep=torch.tensor([[0.5, 1.0, 1.0]]), ttc=torch.tensor([[0.0, 1.0, 1.0]]), comfort=torch.tensor([[1.0, 0.0, 1.0]])
+    )
     got = reward_parts(p, reward_config(name))["reward"]
     torch.testing.assert_close(got, expect(p), atol=1e-6, rtol=0)
     assert got[0, 2] == 0  # every variant is gated by NC·DAC
@@ -58,8 +63,16 @@ def test_user_formula_parsing():
     assert parse_formula("(ep)").gates == () and parse_formula("nc").weights == ()
     p = _parts()
     torch.testing.assert_close(parse_formula("nc*(3*ep+ttc)")(p), (p["nc"] * (3 * p["ep"] + p["ttc"]) / 4).float())
-    for bad, msg in [("nc*speed", "unknown gate"), ("nc*(ep+os.system)", "bad term"), ("nc*(ep+__import__('os'))", "parenthes"), ("(ep)*(ttc)", "at most one"),
-                     ("nc**dac", "single"), ("nc*(0*ep)", "must be > 0"), ("", "empty"), ("nc*((ep))", "parenthes")]:
+    for bad, msg in [
+        ("nc*speed", "unknown gate"),
+        ("nc*(ep+os.system)", "bad term"),
+        ("nc*(ep+__import__('os'))", "parenthes"),
+        ("(ep)*(ttc)", "at most one"),
+        ("nc**dac", "single"),
+        ("nc*(0*ep)", "must be > 0"),
+        ("", "empty"),
+        ("nc*((ep))", "parenthes"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             parse_formula(bad)
     with pytest.raises(ValueError, match="formula"):
@@ -110,8 +123,16 @@ def test_table_stats_aligns_scenes_by_id_and_renders_pairs():
 
     def rows(v, order=1):
         ids = [f"s{i}" for i in range(20)][::order]
-        return [{"scene_id": i, **{k: v + (0.01 if int(i[1:]) % 2 else 0.0) for k in ("nc", "dac", "ttc", "comfort", "ep",
-                                                                                          "pdms", "epdms")}} for i in ids]
+        return [
+            {
+                "scene_id": i,
+                **{
+                    k: v + (0.01 if int(i[1:]) % 2 else 0.0)
+                    for k in ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms")
+                },
+            }
+            for i in ids
+        ]
 
     st = table_stats({"A": [rows(0.5), rows(0.52, -1)], "B": [rows(0.9)]}, metrics=("pdms", "epdms"), reps=300)
     assert st["rows"]["A"]["pdms"]["mean"] == pytest.approx(0.515) and st["rows"]["B"]["pdms"]["std"] == 0
@@ -146,10 +167,25 @@ def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage
     from coworld_rl.workflows import sweep
 
     tmp_path, data = fake_stage3
-    rl = RLConfig(subset="all", iterations=1, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
-                  sde=SDEConfig(steps=4), feature_batch=8)
-    cfg = sweep.SweepConfig(rewards="pdms,nc*(ep)", seeds=2, start=tmp_path / "runs" / "stage3", data=data,
-                            out=tmp_path / "sweep", rl=rl, bootstrap=200)
+    rl = RLConfig(
+        subset="all",
+        iterations=1,
+        scenes_per_iter=8,
+        group_size=4,
+        minibatch_scenes=4,
+        ckpt_every=1,
+        sde=SDEConfig(steps=4),
+        feature_batch=8,
+    )
+    cfg = sweep.SweepConfig(
+        rewards="pdms,nc*(ep)",
+        seeds=2,
+        start=tmp_path / "runs" / "stage3",
+        data=data,
+        out=tmp_path / "sweep",
+        rl=rl,
+        bootstrap=200,
+    )
     st = sweep.run(cfg)
     assert list(st["rows"]) == ["w/o RL (start)", "pdms", "nc*(ep)"]
     assert st["rows"]["pdms"]["pdms"]["n_seeds"] == 2 and st["rows"]["pdms"]["pdms"]["n_scenes"] == 6
@@ -189,9 +225,13 @@ def test_apply_overrides_parses_by_field_type_and_names_bad_input():
     rl = apply_overrides(base, "sde.noise-level=0.5, grpo.train_steps=3, lr=3e-4, reward.use_dac=False")
     assert (rl.sde.noise_level, rl.grpo.train_steps, rl.lr, rl.reward.use_dac) == (0.5, 3, 3e-4, False)
     assert isinstance(rl.grpo.train_steps, int) and base.sde.noise_level == 0.3  # a copy: the base is untouched
-    for text, match in [("sde.noise=0.5", "no field 'noise'"), ("grpo.train_steps=1.5", "train_steps expects int"),
-                        ("lr", "expected field=value"), ("reward.use_dac=maybe", "True or False"),
-                        ("seed=3", "set by the job")]:
+    for text, match in [
+        ("sde.noise=0.5", "no field 'noise'"),
+        ("grpo.train_steps=1.5", "train_steps expects int"),
+        ("lr", "expected field=value"),
+        ("reward.use_dac=maybe", "True or False"),
+        ("seed=3", "set by the job"),
+    ]:
         with pytest.raises(ValueError, match=match):
             apply_overrides(base, text, frozen=("seed",))
     with pytest.raises(ValueError, match="RLConfig"):  # the config's own validation still runs
@@ -218,15 +258,35 @@ def test_sweep_vary_runs_each_knob_row_with_its_overrides(fake_stage3):
     from coworld_rl.workflows import sweep
 
     tmp_path, data = fake_stage3
-    rl = RLConfig(subset="all", iterations=1, scenes_per_iter=8, group_size=4, minibatch_scenes=4, ckpt_every=1,
-                  sde=SDEConfig(steps=4), feature_batch=8)
-    cfg = sweep.SweepConfig(rewards="pdms", vary="default; grpo.train_steps=2, lr=2e-4", seeds=1,
-                            start=tmp_path / "runs" / "stage3", data=data, out=tmp_path / "knobs", rl=rl, bootstrap=200)
+    rl = RLConfig(
+        subset="all",
+        iterations=1,
+        scenes_per_iter=8,
+        group_size=4,
+        minibatch_scenes=4,
+        ckpt_every=1,
+        sde=SDEConfig(steps=4),
+        feature_batch=8,
+    )
+    cfg = sweep.SweepConfig(
+        rewards="pdms",
+        vary="default; grpo.train_steps=2, lr=2e-4",
+        seeds=1,
+        start=tmp_path / "runs" / "stage3",
+        data=data,
+        out=tmp_path / "knobs",
+        rl=rl,
+        bootstrap=200,
+    )
     st = sweep.run(cfg)
     assert list(st["rows"]) == ["w/o RL (start)", "default", "grpo.train_steps=2, lr=2e-4"]
-    assert [(p["a"], p["b"]) for p in st["pairs"]] == [("w/o RL (start)", "default"),
-                                                      ("default", "grpo.train_steps=2, lr=2e-4")]
-    key = json.loads((tmp_path / "knobs" / "trials" / "pdms-grpo.train_steps-2+lr-2e-4-s0" / "trial.json").read_text())["key"]
+    assert [(p["a"], p["b"]) for p in st["pairs"]] == [
+        ("w/o RL (start)", "default"),
+        ("default", "grpo.train_steps=2, lr=2e-4"),
+    ]
+    key = json.loads((tmp_path / "knobs" / "trials" / "pdms-grpo.train_steps-2+lr-2e-4-s0" / "trial.json").read_text())[
+        "key"
+    ]
     assert key["rl"]["lr"] == 2e-4 and key["rl"]["grpo"]["train_steps"] == 2
     base = json.loads((tmp_path / "knobs" / "trials" / "pdms-s0" / "trial.json").read_text())["key"]
     assert base["rl"]["lr"] == rl.lr and base["rl"]["grpo"]["train_steps"] == 0
@@ -237,15 +297,19 @@ def test_table_stats_against_one_row():
     from coworld_rl.workflows import stats
 
     def runs(level):
-        return [[{"scene_id": f"s{i}", "scenario": "x", "variant": "y", "pdms": level + 0.01 * (i % 3)}
-                 for i in range(30)] for _ in range(2)]
+        return [
+            [{"scene_id": f"s{i}", "scenario": "x", "variant": "y", "pdms": level + 0.01 * (i % 3)} for i in range(30)]
+            for _ in range(2)
+        ]
 
-    st = stats.table_stats({"default": runs(0.5), "a": runs(0.6), "b": runs(0.5)}, metrics=("pdms",), reps=200,
-                           against="default")
+    st = stats.table_stats(
+        {"default": runs(0.5), "a": runs(0.6), "b": runs(0.5)}, metrics=("pdms",), reps=200, against="default"
+    )
     assert [(p["a"], p["b"]) for p in st["pairs"]] == [("default", "a"), ("default", "b")]
     assert st["pairs"][0]["outside"] and abs(st["pairs"][0]["diff"] - 0.1) < 1e-9 and not st["pairs"][1]["outside"]
-    above = stats.table_stats({"start": runs(0.4), "default": runs(0.5), "a": runs(0.6)}, metrics=("pdms",), reps=200,
-                              against="default")
+    above = stats.table_stats(
+        {"start": runs(0.4), "default": runs(0.5), "a": runs(0.6)}, metrics=("pdms",), reps=200, against="default"
+    )
     assert [(p["a"], p["b"]) for p in above["pairs"]] == [("start", "default"), ("default", "a")]
     assert above["pairs"][0]["diff"] > 0
     with pytest.raises(ValueError, match="not a row"):
@@ -265,8 +329,17 @@ def test_ablate_steps_trains_seeds_and_scores_each_step_count(fake_stage3, capsy
     from coworld_rl.workflows import ablate
 
     tmp_path, data = fake_stage3
-    cfg = ablate.AblateConfig(table="steps", seeds=2, data=data, out=tmp_path / "abl", teachers=tmp_path / "teachers",
-                              stage2=tmp_path / "stage2", stage3_steps=2, denoise_steps="2,4", bootstrap=200)
+    cfg = ablate.AblateConfig(
+        table="steps",
+        seeds=2,
+        data=data,
+        out=tmp_path / "abl",
+        teachers=tmp_path / "teachers",
+        stage2=tmp_path / "stage2",
+        stage3_steps=2,
+        denoise_steps="2,4",
+        bootstrap=200,
+    )
     st = ablate.run(cfg)
     assert list(st["rows"]) == ["Step = 2", "Step = 4"] and st["rows"]["Step = 4"]["pdms"]["n_seeds"] == 2
     text = (tmp_path / "abl" / "steps.md").read_text()
@@ -313,8 +386,11 @@ def test_frozen_features_are_computed_once_per_weights_and_scene(monkeypatch):
     again = H.compute_features_for(scenes[::-1], vlm, teachers, 4, "cpu")  # all from the memo, in the asked order
     assert calls == [4, 2]
     torch.testing.assert_close(again.dyn, first.dyn.flip(0))
-    planner = H.HMEFPlanner(H.HMEF(H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2),
-                                   H.input_dims(first)), FakeVLM.from_checkpoint(None), FakeTeachers())
+    planner = H.HMEFPlanner(
+        H.HMEF(H.HMEFConfig(d_model=32, n_heads=4, n_layers=1, expert_layers=1, n_latents=2), H.input_dims(first)),
+        FakeVLM.from_checkpoint(None),
+        FakeTeachers(),
+    )
     got = planner.features(collate(observe(scenes[:3])))  # a second copy of the same weights: same key
     torch.testing.assert_close(got.traj, first.traj[:3])
     assert calls == [4, 2]
@@ -354,12 +430,29 @@ def test_ablate_planner_has_the_papers_five_rows_with_the_action_expert(fake_sta
 
     monkeypatch.setattr(ablate, "stage2_trial", lambda cfg, experts, seed: tmp_path / "stage2")
     monkeypatch.setattr(ablate, "_vlm", lambda cfg, run: Straight)
-    cfg = ablate.AblateConfig(table="planner", seeds=1, data=data, out=tmp_path / "abl", teachers=tmp_path / "teachers",
-                              stage3_steps=2, bootstrap=100, select_on="", action_expert=head)
+    cfg = ablate.AblateConfig(
+        table="planner",
+        seeds=1,
+        data=data,
+        out=tmp_path / "abl",
+        teachers=tmp_path / "teachers",
+        stage3_steps=2,
+        bootstrap=100,
+        select_on="",
+        action_expert=head,
+    )
     st = ablate.run(cfg)
-    assert list(st["rows"]) == list(ablate.PAPER["planner"]) == [
-        "EgoT only / VLM only", "Full experts / VLM only", "Full experts / VLM+AE", "EgoT only / VLM+HMEF",
-        "Full experts / VLM+HMEF"]
+    assert (
+        list(st["rows"])
+        == list(ablate.PAPER["planner"])
+        == [
+            "EgoT only / VLM only",
+            "Full experts / VLM only",
+            "Full experts / VLM+AE",
+            "EgoT only / VLM+HMEF",
+            "Full experts / VLM+HMEF",
+        ]
+    )
     root = tmp_path / "abl" / "stage3"
     ae, _ = load_hmef(root / f"{trial}-s0" / "stage3")
     hmef, _ = load_hmef(root / "all-s0" / "stage3")

@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from coworld_rl.config import cli
-from coworld_rl.types import SCENARIO_FAMILIES, T_PLAN, DT_PLAN
+from coworld_rl.types import DT_PLAN, SCENARIO_FAMILIES, T_PLAN
 
 N_AGENTS = 8
 AHEAD = np.arange(0.0, 61.0, 10.0)
@@ -121,7 +121,7 @@ def features(o: Any) -> dict[str, np.ndarray]:
     def put(v):
         nonlocal i
         v = np.asarray(v, np.float32).reshape(-1)
-        st[i:i + len(v)] = v
+        st[i : i + len(v)] = v
         i += len(v)
 
     put(np.asarray(o.history, np.float32) / np.array([50.0, 10.0, 1.0], np.float32))
@@ -130,13 +130,31 @@ def features(o: Any) -> dict[str, np.ndarray]:
     put([_first(o.yaw_rate), _first(o.steering)])
     put(np.eye(4)[int(o.command)])
     put(np.eye(4)[SCENARIO_FAMILIES.index(o.scenario)])
-    agents, valid, vel = np.asarray(o.agents)[0], np.asarray(o.agents_valid)[0].astype(bool), np.asarray(o.agents_velocity)[0]
+    agents, valid, vel = (
+        np.asarray(o.agents)[0],
+        np.asarray(o.agents_valid)[0].astype(bool),
+        np.asarray(o.agents_velocity)[0],
+    )
     idx = np.nonzero(valid)[0]
     idx = idx[np.argsort(np.hypot(agents[idx, 0], agents[idx, 1]), kind="stable")][:N_AGENTS]
     rows = np.zeros((N_AGENTS, 7), np.float32)
     a = agents[idx]
-    rows[:len(idx)] = np.stack([a[:, 0] / 50, a[:, 1] / 10, np.sin(a[:, 2]), np.cos(a[:, 2]), vel[idx, 0] / 30,
-                                vel[idx, 1] / 30, np.ones(len(idx))], -1) if len(idx) else 0.0
+    rows[: len(idx)] = (
+        np.stack(
+            [
+                a[:, 0] / 50,
+                a[:, 1] / 10,
+                np.sin(a[:, 2]),
+                np.cos(a[:, 2]),
+                vel[idx, 0] / 30,
+                vel[idx, 1] / 30,
+                np.ones(len(idx)),
+            ],
+            -1,
+        )
+        if len(idx)
+        else 0.0
+    )
     put(rows)
     lanes = np.asarray(o.lanes)[np.asarray(o.lane_on_centerline, bool)]
     lv = np.asarray(o.lanes_valid)[np.asarray(o.lane_on_centerline, bool)]
@@ -149,8 +167,12 @@ def features(o: Any) -> dict[str, np.ndarray]:
 
 
 def observation_space() -> gym.spaces.Dict:
-    return gym.spaces.Dict({"image": gym.spaces.Box(0.0, 1.0, (IMAGE_DIM,), np.float32),
-                            "state": gym.spaces.Box(-1e3, 1e3, (STATE_DIM,), np.float32)})
+    return gym.spaces.Dict(
+        {
+            "image": gym.spaces.Box(0.0, 1.0, (IMAGE_DIM,), np.float32),
+            "state": gym.spaces.Box(-1e3, 1e3, (STATE_DIM,), np.float32),
+        }
+    )
 
 
 def action_space() -> gym.spaces.Box:
@@ -210,13 +232,26 @@ def build_model(cfg: SB3Config, env: gym.Env | None = None):
 
     if env is None:
         env = _SpacesOnly()
-    kw = dict(policy_kwargs={"net_arch": [cfg.hidden, cfg.hidden]}, learning_rate=cfg.learning_rate, seed=cfg.seed,
-              device="cpu", verbose=0)
+    kw = dict(
+        policy_kwargs={"net_arch": [cfg.hidden, cfg.hidden]},
+        learning_rate=cfg.learning_rate,
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )
     if cfg.algo == "ppo":
         return PPO("MultiInputPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=4, **kw)
     torch.manual_seed(cfg.seed)
-    return SAC("MultiInputPolicy", env, buffer_size=max(cfg.steps, 1000), learning_starts=min(64, cfg.steps // 4),
-               batch_size=cfg.batch_size, train_freq=1, gradient_steps=1, **kw)
+    return SAC(
+        "MultiInputPolicy",
+        env,
+        buffer_size=max(cfg.steps, 1000),
+        learning_starts=min(64, cfg.steps // 4),
+        batch_size=cfg.batch_size,
+        train_freq=1,
+        gradient_steps=1,
+        **kw,
+    )
 
 
 class _SpacesOnly(gym.Env):
@@ -242,9 +277,16 @@ def save(model, cfg: SB3Config, path: Path, metrics: dict | None = None, episode
     (:func:`training_state`, ``trainer.pt``); no pickle."""
     from coworld_rl.checkpoint import save_checkpoint
 
-    return save_checkpoint(path, state_dict=model.policy.state_dict(), config=_config_dict(cfg), stage="sb3",
-                           step=int(model.num_timesteps), metrics=metrics or {}, meta_extra={"algo": cfg.algo},
-                           trainer_state=training_state(model, episodes or []))
+    return save_checkpoint(
+        path,
+        state_dict=model.policy.state_dict(),
+        config=_config_dict(cfg),
+        stage="sb3",
+        step=int(model.num_timesteps),
+        metrics=metrics or {},
+        meta_extra={"algo": cfg.algo},
+        trainer_state=training_state(model, episodes or []),
+    )
 
 
 def _buffer_arrays(buf) -> dict[str, np.ndarray]:
@@ -266,14 +308,20 @@ def training_state(model, episodes: list[dict]) -> dict:
     import torch
 
     _, tensors = model._get_torch_save_params()
-    state = {"optimizers": {k: v for k, v in model.get_parameters().items() if k != "policy"},
-             "tensors": {n: getattr(model, n).detach().clone() for n in tensors},
-             "n_updates": int(getattr(model, "_n_updates", 0)), "episodes": list(episodes)}
+    state = {
+        "optimizers": {k: v for k, v in model.get_parameters().items() if k != "policy"},
+        "tensors": {n: getattr(model, n).detach().clone() for n in tensors},
+        "n_updates": int(getattr(model, "_n_updates", 0)),
+        "episodes": list(episodes),
+    }
     buf = getattr(model, "replay_buffer", None)
     if buf is not None:
         n = buf.buffer_size if buf.full else buf.pos
-        state["replay"] = {"pos": int(buf.pos), "full": bool(buf.full),
-                           "arrays": {k: torch.from_numpy(np.ascontiguousarray(a[:n])) for k, a in _buffer_arrays(buf).items()}}
+        state["replay"] = {
+            "pos": int(buf.pos),
+            "full": bool(buf.full),
+            "arrays": {k: torch.from_numpy(np.ascontiguousarray(a[:n])) for k, a in _buffer_arrays(buf).items()},
+        }
     return state
 
 
@@ -291,9 +339,11 @@ def restore_training_state(model, state: dict, where: Path) -> list[dict]:
         arrays = _buffer_arrays(buf)
         for k, t in replay["arrays"].items():
             if k not in arrays or t.shape[1:] != arrays[k].shape[1:] or len(t) > len(arrays[k]):
-                raise SystemExit(f"baseline sb3: {where}: replay buffer array {k!r} of shape {tuple(t.shape)} does not "
-                                 f"fit this run's buffer {arrays[k].shape if k in arrays else 'without it'}")
-            arrays[k][:len(t)] = t.numpy()
+                raise SystemExit(
+                    f"baseline sb3: {where}: replay buffer array {k!r} of shape {tuple(t.shape)} does not "
+                    f"fit this run's buffer {arrays[k].shape if k in arrays else 'without it'}"
+                )
+            arrays[k][: len(t)] = t.numpy()
         buf.pos, buf.full = replay["pos"], replay["full"]
     return list(state["episodes"])
 
@@ -372,9 +422,15 @@ def train(cfg: SB3Config) -> Path:
         def _on_step(self) -> bool:
             for info, d in zip(self.locals.get("infos", []), self.locals.get("dones", [])):
                 if d and "episode" in info:
-                    episodes.append({"step": int(self.num_timesteps), "return": float(info["episode"]["r"]),
-                                     "length": int(info["episode"]["l"]), "crashed": bool(info.get("crashed")),
-                                     "offroad": bool(info.get("offroad"))})
+                    episodes.append(
+                        {
+                            "step": int(self.num_timesteps),
+                            "return": float(info["episode"]["r"]),
+                            "length": int(info["episode"]["l"]),
+                            "crashed": bool(info.get("crashed")),
+                            "offroad": bool(info.get("offroad")),
+                        }
+                    )
             if self.num_timesteps - self.last >= cfg.ckpt_every:
                 self.last = self.num_timesteps
                 save(model, cfg, ckpt, _metrics(episodes), episodes)
@@ -396,9 +452,12 @@ def _metrics(episodes: list[dict]) -> dict:
     if not episodes:
         return {"episodes": 0}
     last = episodes[-20:]
-    return {"episodes": len(episodes), "mean_return_last20": float(np.mean([e["return"] for e in last])),
-            "crash_rate_last20": float(np.mean([e["crashed"] for e in last])),
-            "offroad_rate_last20": float(np.mean([e["offroad"] for e in last]))}
+    return {
+        "episodes": len(episodes),
+        "mean_return_last20": float(np.mean([e["return"] for e in last])),
+        "crash_rate_last20": float(np.mean([e["crashed"] for e in last])),
+        "offroad_rate_last20": float(np.mean([e["offroad"] for e in last])),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,7 +9,8 @@ scene scores / their scene count), then takes the percentile interval.
 from __future__ import annotations
 
 import re
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -32,8 +33,9 @@ def cluster_index(clusters: Sequence[Any]) -> np.ndarray:
     return np.unique(np.asarray([str(c) for c in clusters]), return_inverse=True)[1].reshape(-1)
 
 
-def cluster_bootstrap_ci(values: Sequence[float], clusters: Sequence[Any], resamples: int = RESAMPLES,
-                         seed: int = SEED, level: float = 0.95) -> tuple[float, float]:
+def cluster_bootstrap_ci(
+    values: Sequence[float], clusters: Sequence[Any], resamples: int = RESAMPLES, seed: int = SEED, level: float = 0.95
+) -> tuple[float, float]:
     """Percentile interval ``(lo, hi)`` of the mean of ``values (M,)``, resampling the distinct
     ``clusters (M,)`` (episode keys) with replacement ``resamples`` times (numpy generator ``seed``).
 
@@ -41,7 +43,9 @@ def cluster_bootstrap_ci(values: Sequence[float], clusters: Sequence[Any], resam
     """
     v = np.asarray(values, float)
     if v.ndim != 1 or len(v) != len(clusters):
-        raise ValueError(f"cluster_bootstrap_ci: values {v.shape} and clusters ({len(clusters)},) must be 1-D of one length")
+        raise ValueError(
+            f"cluster_bootstrap_ci: values {v.shape} and clusters ({len(clusters)},) must be 1-D of one length"
+        )
     if not 0 < level < 1 or resamples < 1:
         raise ValueError(f"cluster_bootstrap_ci: level in (0, 1) and resamples >= 1, got {level}, {resamples}")
     if len(v) == 0:
@@ -50,7 +54,7 @@ def cluster_bootstrap_ci(values: Sequence[float], clusters: Sequence[Any], resam
     n = int(inv.max()) + 1
     sums = np.bincount(inv, weights=v, minlength=n)
     counts = np.bincount(inv, minlength=n).astype(float)
-    draw = np.random.default_rng(seed).integers(0, n, size=(resamples, n))   # (R, n) episode indices
+    draw = np.random.default_rng(seed).integers(0, n, size=(resamples, n))  # (R, n) episode indices
     means = sums[draw].sum(1) / counts[draw].sum(1)
     q = (1 - level) / 2
     return float(np.quantile(means, q)), float(np.quantile(means, 1 - q))

@@ -46,9 +46,10 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -56,11 +57,28 @@ from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
 from coworld_rl.types import SCENARIO_FAMILIES
 
-EPISODE_KEYS = ("steps", "return", "mean_reward", "collision", "at_fault", "offroad", "goal", "progress",
-                "completion", "ttc", "comfort", "score")
+EPISODE_KEYS = (
+    "steps",
+    "return",
+    "mean_reward",
+    "collision",
+    "at_fault",
+    "offroad",
+    "goal",
+    "progress",
+    "completion",
+    "ttc",
+    "comfort",
+    "score",
+)
 SUMMARY_KEYS = ("collision", "at_fault", "offroad", "goal", "completion", "mean_reward", "ttc", "comfort", "score")
-TABLE_COLUMNS = (("collision", "coll. %"), ("offroad", "off-road %"), ("completion", "route compl. %"),
-                 ("mean_reward", "step reward"), ("score", "CL score"))
+TABLE_COLUMNS = (
+    ("collision", "coll. %"),
+    ("offroad", "off-road %"),
+    ("completion", "route compl. %"),
+    ("mean_reward", "step reward"),
+    ("score", "CL score"),
+)
 
 
 @dataclass
@@ -161,8 +179,10 @@ def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
         return spec, planner_driver(REFERENCE_PLANNERS[spec]()), False
     path = Path(spec)
     if not path.exists():
-        raise SystemExit(f"closed-loop: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} "
-                         "nor an existing checkpoint directory")
+        raise SystemExit(
+            f"closed-loop: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} "
+            "nor an existing checkpoint directory"
+        )
     from coworld_rl.models.registry import planner_from_checkpoint
 
     planner = planner_from_checkpoint(path, device)
@@ -182,7 +202,9 @@ def episode_plan(cfg: ClosedLoopConfig) -> list[tuple[str, str, int]]:
     """``(family, variant, seed)`` of every episode: seeds ``seed_start + i``, variants in turn."""
     from coworld_rl.envs.scenarios import VARIANTS
 
-    return [(f, VARIANTS[f][i % len(VARIANTS[f])], cfg.seed_start + i) for f in cfg.families for i in range(cfg.episodes)]
+    return [
+        (f, VARIANTS[f][i % len(VARIANTS[f])], cfg.seed_start + i) for f in cfg.families for i in range(cfg.episodes)
+    ]
 
 
 def _env(family: str, variant: str, horizon_s: float, **overrides):
@@ -203,8 +225,15 @@ def expert_progress(family: str, variant: str, seed: int, horizon_s: float = 0.0
             return {"progress": info["progress"], "goal": info["goal_reached"], "crashed": info["crashed"]}
 
 
-def run_episode(driver: Driver, family: str, variant: str, seed: int, horizon_s: float = 0.0,
-                reference: dict | None = None, **overrides) -> dict:
+def run_episode(
+    driver: Driver,
+    family: str,
+    variant: str,
+    seed: int,
+    horizon_s: float = 0.0,
+    reference: dict | None = None,
+    **overrides,
+) -> dict:
     """Drive one episode; returns its row (see module doc)."""
     env = _env(family, variant, horizon_s, **overrides)
     obs, _ = env.reset(seed=seed)
@@ -220,10 +249,22 @@ def run_episode(driver: Driver, family: str, variant: str, seed: int, horizon_s:
     ref = reference or expert_progress(family, variant, seed, horizon_s, **overrides)
     goal = bool(info["goal_reached"])
     completion = 1.0 if goal else float(min(1.0, max(0.0, info["progress"]) / max(ref["progress"], 1.0)))
-    row = {"family": family, "variant": variant, "seed": seed, "steps": len(rewards), "return": float(sum(rewards)),
-           "mean_reward": float(np.mean(rewards)), "collision": bool(info["crashed"]), "at_fault": bool(info["at_fault"]),
-           "offroad": bool(info["offroad"]), "goal": goal, "progress": float(info["progress"]), "completion": completion,
-           "ttc": float(np.mean(ttc)), "comfort": float(np.mean(comfort))}
+    row = {
+        "family": family,
+        "variant": variant,
+        "seed": seed,
+        "steps": len(rewards),
+        "return": float(sum(rewards)),
+        "mean_reward": float(np.mean(rewards)),
+        "collision": bool(info["crashed"]),
+        "at_fault": bool(info["at_fault"]),
+        "offroad": bool(info["offroad"]),
+        "goal": goal,
+        "progress": float(info["progress"]),
+        "completion": completion,
+        "ttc": float(np.mean(ttc)),
+        "comfort": float(np.mean(comfort)),
+    }
     row["score"] = episode_score(row)
     return row
 
@@ -234,7 +275,9 @@ MIN_PROGRESS = 0.2
 
 def episode_score(row: dict) -> float:
     """nuPlan-style closed-loop score of one episode (module doc)."""
-    gate = (0.0 if row["at_fault"] else 1.0) * (0.0 if row["offroad"] else 1.0) * float(row["completion"] >= MIN_PROGRESS)
+    gate = (
+        (0.0 if row["at_fault"] else 1.0) * (0.0 if row["offroad"] else 1.0) * float(row["completion"] >= MIN_PROGRESS)
+    )
     return gate * (5 * row["completion"] + 5 * row["ttc"] + 2 * row["comfort"]) / 12
 
 
@@ -269,8 +312,14 @@ def _episode_task(task: tuple) -> tuple[dict, dict]:
     return _drive(_WORKER["driver"], task)
 
 
-def _episodes(spec: str, driver: Driver, plan: list[tuple[str, str, int]], cfg: ClosedLoopConfig,
-              references: dict, overrides: dict):
+def _episodes(
+    spec: str,
+    driver: Driver,
+    plan: list[tuple[str, str, int]],
+    cfg: ClosedLoopConfig,
+    references: dict,
+    overrides: dict,
+):
     """``(row, reference)`` per episode of ``plan``, in order: in this process, or spread over
     ``cfg.workers`` spawned processes (episodes are seeded and the planners deterministic, so the rows
     are the same)."""
@@ -282,8 +331,12 @@ def _episodes(spec: str, driver: Driver, plan: list[tuple[str, str, int]], cfg: 
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=min(cfg.workers, len(plan)), mp_context=mp.get_context("spawn"),
-                             initializer=_init_worker, initargs=(spec, cfg.device, cfg.threads)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(cfg.workers, len(plan)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(spec, cfg.device, cfg.threads),
+    ) as pool:
         yield from pool.map(_episode_task, tasks)
 
 
@@ -309,9 +362,16 @@ def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, *
         bar.close()
     summary = summarize(rows)
     summary["overall"].update(score_interval(rows, cfg.bootstrap))
-    return {"planner": name, "privileged": privileged, "episodes_per_family": cfg.episodes,
-            "seed_start": cfg.seed_start, "horizon_s": cfg.horizon_s, **summary, "episodes": rows,
-            "reference": {k: references[k] for k in sorted({f"{r['family']}/{r['variant']}/{r['seed']}" for r in rows})}}
+    return {
+        "planner": name,
+        "privileged": privileged,
+        "episodes_per_family": cfg.episodes,
+        "seed_start": cfg.seed_start,
+        "horizon_s": cfg.horizon_s,
+        **summary,
+        "episodes": rows,
+        "reference": {k: references[k] for k in sorted({f"{r['family']}/{r['variant']}/{r['seed']}" for r in rows})},
+    }
 
 
 # ----------------------------------------------------------------------------------- intervals
@@ -353,7 +413,9 @@ def _score_matrix(runs: list[list[dict]], keys: list[tuple]) -> np.ndarray:
     return np.array([[b[k] for k in keys] for b in by_key], float)
 
 
-def score_interval(rows: list[dict], reps: int = 2000, level: float = 0.95, runs: list[list[dict]] | None = None) -> dict[str, float]:
+def score_interval(
+    rows: list[dict], reps: int = 2000, level: float = 0.95, runs: list[list[dict]] | None = None
+) -> dict[str, float]:
     """``{"score_lo", "score_hi"}``: bootstrap interval of the mean CL score of ``rows`` (or of
     several training seeds' ``runs`` over the same episodes, seeds resampled as well)."""
     runs = runs or [rows]
@@ -377,8 +439,16 @@ def paired_difference(base: dict, other: dict, reps: int = 2000, level: float = 
     idx, rng = _family_resamples(rows, reps), np.random.default_rng(1)
     rep_b = _replicates(xb, idx, rng)
     lo, hi = _quantiles(rep_b - _replicates(xa, idx, rng), level)
-    return {"a": base["planner"], "b": other["planner"], "episodes": len(rows), "seeds": [len(xa), len(xb)],
-            "diff": float(xb.mean() - xa.mean()), "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
+    return {
+        "a": base["planner"],
+        "b": other["planner"],
+        "episodes": len(rows),
+        "seeds": [len(xa), len(xb)],
+        "diff": float(xb.mean() - xa.mean()),
+        "lo": lo,
+        "hi": hi,
+        "outside": bool(lo > 0 or hi < 0),
+    }
 
 
 def pool_seeds(name: str, members: list[dict], reps: int = 2000, specs: list[str] | None = None) -> dict:
@@ -393,12 +463,23 @@ def pool_seeds(name: str, members: list[dict], reps: int = 2000, specs: list[str
     for m in [summary["overall"], *summary["by_scenario"].values()]:
         m["episodes"] //= len(members)  # episodes per seed: every seed drove the same ones
     scores = [m["overall"]["score"] for m in members]
-    summary["overall"].update(score_interval(runs[0], reps, runs=runs), score_std=float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0,
-                              seeds=len(members))
-    return {"planner": name, "privileged": any(m["privileged"] for m in members), "members": specs or [m["planner"] for m in members],
-            "seed_scores": scores, "episodes_per_family": members[0]["episodes_per_family"],
-            "seed_start": members[0]["seed_start"], "horizon_s": members[0]["horizon_s"], **summary,
-            "runs": runs, "episodes": [r for rows in runs for r in rows]}
+    summary["overall"].update(
+        score_interval(runs[0], reps, runs=runs),
+        score_std=float(np.std(scores, ddof=1)) if len(scores) > 1 else 0.0,
+        seeds=len(members),
+    )
+    return {
+        "planner": name,
+        "privileged": any(m["privileged"] for m in members),
+        "members": specs or [m["planner"] for m in members],
+        "seed_scores": scores,
+        "episodes_per_family": members[0]["episodes_per_family"],
+        "seed_start": members[0]["seed_start"],
+        "horizon_s": members[0]["horizon_s"],
+        **summary,
+        "runs": runs,
+        "episodes": [r for rows in runs for r in rows],
+    }
 
 
 # ----------------------------------------------------------------------------------- tables
@@ -422,18 +503,29 @@ def render_table(results: list[dict], open_loop: dict[str, float] | None = None)
                 if key == "score" and "score_lo" in m:
                     cells[-1] += f" [{100 * m['score_lo']:.1f}, {100 * m['score_hi']:.1f}]"
             ol = open_loop.get(res["planner"]) if fam == "all" else None
-            lines.append(f"| {label} | {fam} | {m['episodes']} | " + " | ".join(cells) + f" | {'' if ol is None else f'{100 * ol:.1f}'} |")
+            lines.append(
+                f"| {label} | {fam} | {m['episodes']} | "
+                + " | ".join(cells)
+                + f" | {'' if ol is None else f'{100 * ol:.1f}'} |"
+            )
     ranking = sorted(results, key=lambda r: -r["overall"]["score"])
     pooled = [r for r in results if r.get("members")]
     if pooled:  # the seeds behind each pooled row
         lines.append("\nCL score ± std over training seeds [95 % bootstrap over seeds and episodes]; per seed:")
-        lines += [f"- {r['planner']}: " + ", ".join(f"seed{i} ({make_name(m)}) {100 * v:.1f}"
-                                                    for i, (m, v) in enumerate(zip(r["members"], r["seed_scores"])))
-                  for r in pooled]
+        lines += [
+            f"- {r['planner']}: "
+            + ", ".join(
+                f"seed{i} ({make_name(m)}) {100 * v:.1f}"
+                for i, (m, v) in enumerate(zip(r["members"], r["seed_scores"]))
+            )
+            for r in pooled
+        ]
     text = head + "\n".join(lines) + "\n\nClosed-loop ranking (CL score): " + " > ".join(r["planner"] for r in ranking)
     known = [r for r in results if r["planner"] in open_loop]
     if len(known) > 1:
-        text += "\nOpen-loop ranking (PDMS): " + " > ".join(r["planner"] for r in sorted(known, key=lambda r: -open_loop[r["planner"]]))
+        text += "\nOpen-loop ranking (PDMS): " + " > ".join(
+            r["planner"] for r in sorted(known, key=lambda r: -open_loop[r["planner"]])
+        )
     return text + "\n"
 
 
@@ -456,7 +548,11 @@ def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
     for s in (x.strip() for x in cfg.planner.split(",")):
         if s == "all":
             specs += ["log-replay", "constant-velocity", "pdm-closed"]
-            specs += [str(Path(cfg.runs) / r) for r in RUN_PLANNERS if (Path(cfg.runs) / r / "checkpoint" / "meta.json").exists()]
+            specs += [
+                str(Path(cfg.runs) / r)
+                for r in RUN_PLANNERS
+                if (Path(cfg.runs) / r / "checkpoint" / "meta.json").exists()
+            ]
         elif s:
             specs.append(s)
     return specs
@@ -473,8 +569,10 @@ def planner_rows(cfg: ClosedLoopConfig) -> list[tuple[str | None, list[str]]]:
         name, members = (x.strip() for x in spec.split("=", 1))
         parts = [m.strip() for m in members.split("+")]
         if not name or "/" in name or not all(parts):
-            raise ValueError(f"closed-loop: --planner entry {spec!r} must read NAME=RUN_A+RUN_B (a name without '/', "
-                             "then one or more planners joined by '+')")
+            raise ValueError(
+                f"closed-loop: --planner entry {spec!r} must read NAME=RUN_A+RUN_B (a name without '/', "
+                "then one or more planners joined by '+')"
+            )
         rows.append((name, parts))
     return rows
 
@@ -489,8 +587,14 @@ def result_key(spec: str, cfg: ClosedLoopConfig, overrides: dict) -> dict:
     if Path(spec).exists():
         weights = _weights_of(Path(spec))
         planner = {"spec": str(Path(spec).resolve()), "sha256": sha256_of(weights) if weights.is_file() else None}
-    return trial_key(planner=planner, episodes=cfg.episodes, families=cfg.families, seed_start=cfg.seed_start,
-                     horizon_s=cfg.horizon_s, overrides=overrides)
+    return trial_key(
+        planner=planner,
+        episodes=cfg.episodes,
+        families=cfg.families,
+        seed_start=cfg.seed_start,
+        horizon_s=cfg.horizon_s,
+        overrides=overrides,
+    )
 
 
 def _stored(path: Path, key: dict) -> dict | None:
@@ -544,20 +648,26 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
             res = pool_seeds(name, seeds, cfg.bootstrap, specs=members)
             atomic_write_json(out / name / "closed_loop.json", res)
         results.append(res)
-    text = f"Closed loop: {cfg.episodes} episodes per family, seeds from {cfg.seed_start}.\n\n" + render_table(results, open_loop)
+    text = f"Closed loop: {cfg.episodes} episodes per family, seeds from {cfg.seed_start}.\n\n" + render_table(
+        results, open_loop
+    )
     if cfg.against:
         base = [r for r in results if r["planner"] == cfg.against]
         if not base:
-            raise SystemExit(f"closed-loop: --against {cfg.against!r} is not among the planners "
-                             f"({', '.join(r['planner'] for r in results)})")
+            raise SystemExit(
+                f"closed-loop: --against {cfg.against!r} is not among the planners "
+                f"({', '.join(r['planner'] for r in results)})"
+            )
         text += f"\nCL score against {cfg.against}, paired by episode (95 % bootstrap within families):\n"
         for r in results:
             if r is not base[0]:
                 d = paired_difference(base[0], r, cfg.bootstrap)
                 verdict = "a real difference" if d["outside"] else "not resolved"
                 seeds = f" and {d['seeds'][0]} vs {d['seeds'][1]} training seeds" if max(d["seeds"]) > 1 else ""
-                text += (f"- {d['b']} - {d['a']}: {100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] "
-                         f"over {d['episodes']} episodes{seeds}, {verdict}\n")
+                text += (
+                    f"- {d['b']} - {d['a']}: {100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}] "
+                    f"over {d['episodes']} episodes{seeds}, {verdict}\n"
+                )
     atomic_write_bytes(out / "closed_loop.md", text.encode())
     print(text)
     return results

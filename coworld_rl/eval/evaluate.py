@@ -28,12 +28,12 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Sequence
+from typing import Any, ClassVar
 
 import torch
 
@@ -110,7 +110,9 @@ def load_planner(spec: str, device: str = "cpu"):
         return REFERENCE_PLANNERS[spec]()
     path = Path(spec)
     if not path.exists():
-        raise SystemExit(f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} nor an existing checkpoint directory")
+        raise SystemExit(
+            f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} nor an existing checkpoint directory"
+        )
     from coworld_rl.models.registry import planner_from_checkpoint
 
     return planner_from_checkpoint(path, device)
@@ -122,8 +124,9 @@ def planner_batch(planner, scenes: Sequence[Scene], frames: bool = True):
     return collate(list(scenes) if is_privileged(planner) else observe(scenes), frames=frames)
 
 
-def score_planner(planner, scenes: Sequence[Scene], batch_size: int = 64, needs_frames: bool = True,
-                  progress: bool = True) -> list[dict[str, Any]]:
+def score_planner(
+    planner, scenes: Sequence[Scene], batch_size: int = 64, needs_frames: bool = True, progress: bool = True
+) -> list[dict[str, Any]]:
     """Plan and score every scene; returns one row per scene (ids + all sub-metrics). The planner
     sees Observations only, unless it is privileged (:func:`planner_batch`)."""
     from coworld_rl.rewards import ScoringContext, score
@@ -135,7 +138,7 @@ def score_planner(planner, scenes: Sequence[Scene], batch_size: int = 64, needs_
 
         bar = tqdm(total=len(scenes), desc="eval", unit="scene", file=sys.stderr)
     for start in range(0, len(scenes), batch_size):
-        chunk = list(scenes[start:start + batch_size])
+        chunk = list(scenes[start : start + batch_size])
         with torch.no_grad():
             plan = torch.as_tensor(planner.plan(planner_batch(planner, chunk, needs_frames))).detach().cpu()
         if plan.shape[0] != len(chunk):
@@ -169,21 +172,41 @@ def observation_info(data: Path | str | None) -> dict[str, Any]:
         cut = read_manifest(Path(data))["config"]["cut"] if data is not None else {}
     except Exception:  # noqa: BLE001 - the note is informative; a missing manifest must not stop eval
         cut = {}
-    return {"input": "Observation (t0 only)", "route_tint": bool(cut.get("render", {}).get("route_tint", True)),
-            "command": "route" if "command_min_lookahead" in cut else "expert_future"}
+    return {
+        "input": "Observation (t0 only)",
+        "route_tint": bool(cut.get("render", {}).get("route_tint", True)),
+        "command": "route" if "command_min_lookahead" in cut else "expert_future",
+    }
 
 
-def summarize(rows: Sequence[dict[str, Any]], planner: str, split: str, privileged: bool = False,
-              observation: dict[str, Any] | None = None) -> tuple[dict, dict]:
+def summarize(
+    rows: Sequence[dict[str, Any]],
+    planner: str,
+    split: str,
+    privileged: bool = False,
+    observation: dict[str, Any] | None = None,
+) -> tuple[dict, dict]:
     """``(summary, extras)`` as written to summary.json / extras.json (module doc), with the
     episode-clustered bootstrap intervals of PDMS and EPDMS."""
     families = [f for f in SCENARIO_FAMILIES if any(r["scenario"] == f for r in rows)]
-    summary = {"planner": planner, "split": split, "count": len(rows),
-               "episodes": len({episode_key(r) for r in rows}), "privileged": bool(privileged),
-               "pdms_ci95": _ci(rows, "pdms"), "epdms_ci95": _ci(rows, "epdms"),
-               "bootstrap": {"resamples": RESAMPLES, "seed": SEED, "level": 0.95, "cluster": "episode",
-                             "statistic": "mean over scenes"},
-               "overall": _means(rows, SUMMARY_KEYS), "by_scenario": {}}
+    summary = {
+        "planner": planner,
+        "split": split,
+        "count": len(rows),
+        "episodes": len({episode_key(r) for r in rows}),
+        "privileged": bool(privileged),
+        "pdms_ci95": _ci(rows, "pdms"),
+        "epdms_ci95": _ci(rows, "epdms"),
+        "bootstrap": {
+            "resamples": RESAMPLES,
+            "seed": SEED,
+            "level": 0.95,
+            "cluster": "episode",
+            "statistic": "mean over scenes",
+        },
+        "overall": _means(rows, SUMMARY_KEYS),
+        "by_scenario": {},
+    }
     if observation is not None:
         summary["observation"] = dict(observation, input="Scene (privileged)") if privileged else observation
     extras = {"overall": _means(rows, EXTRA_KEYS), "by_scenario": {}}
@@ -199,15 +222,26 @@ def render_tables(summary: dict, extras: dict, name: str, subset: str) -> str:
     merged = dict(summary["overall"], **extras["overall"])
     privileged = bool(summary.get("privileged"))
     name = row_name(name, privileged)
-    fam_rows = [(f"{name} / {f} (n={m['count']})", dict(m, **extras["by_scenario"][f])) for f, m in summary["by_scenario"].items()]
+    fam_rows = [
+        (f"{name} / {f} (n={m['count']})", dict(m, **extras["by_scenario"][f]))
+        for f, m in summary["by_scenario"].items()
+    ]
     head = f"Planner `{name}`, split `{summary['split']}`, subset `{subset}`, {summary['count']} scenes"
     if "episodes" in summary:
         lo, hi = summary["pdms_ci95"]
-        head += (f" from {summary['episodes']} episodes; PDMS {100 * summary['overall']['pdms']:.1f} "
-                 f"[{100 * lo:.1f}, {100 * hi:.1f}] (95 % episode-clustered bootstrap)")
+        head += (
+            f" from {summary['episodes']} episodes; PDMS {100 * summary['overall']['pdms']:.1f} "
+            f"[{100 * lo:.1f}, {100 * hi:.1f}] (95 % episode-clustered bootstrap)"
+        )
     head += ".\n\n" + (PRIVILEGED_NOTE + "\n\n" if privileged else "")
-    return (head + "## Table 1 layout (NAVSIM v1, PDMS)\n\n" + table1([(name, merged)] + fam_rows)
-            + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n" + table2([(name, merged)] + fam_rows) + "\n")
+    return (
+        head
+        + "## Table 1 layout (NAVSIM v1, PDMS)\n\n"
+        + table1([(name, merged)] + fam_rows)
+        + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n"
+        + table2([(name, merged)] + fam_rows)
+        + "\n"
+    )
 
 
 def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
@@ -216,8 +250,20 @@ def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
     for r in rows:
-        w.writerow({k: ("" if k not in r else int(r[k]) if k == "seed" else f"{r[k]:.6f}" if isinstance(r[k], float)
-                        else r[k]) for k in fields})
+        w.writerow(
+            {
+                k: (
+                    ""
+                    if k not in r
+                    else int(r[k])
+                    if k == "seed"
+                    else f"{r[k]:.6f}"
+                    if isinstance(r[k], float)
+                    else r[k]
+                )
+                for k in fields
+            }
+        )
     atomic_write_bytes(path, buf.getvalue().encode())
 
 
@@ -237,8 +283,9 @@ def run(cfg: EvalConfig) -> dict:
     planner = load_planner(cfg.planner, cfg.device)
     name = cfg.planner if cfg.planner in REFERENCE_PLANNERS else Path(cfg.planner).name
     rows = score_planner(planner, scenes, cfg.batch_size, needs_frames=cfg.planner not in REFERENCE_PLANNERS)
-    summary, extras = summarize(rows, name, cfg.split, privileged=is_privileged(planner),
-                                observation=observation_info(cfg.data))
+    summary, extras = summarize(
+        rows, name, cfg.split, privileged=is_privileged(planner), observation=observation_info(cfg.data)
+    )
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "scenes.csv", rows)

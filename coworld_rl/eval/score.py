@@ -65,12 +65,15 @@ def read_trajectories(path: Path | str) -> tuple[list[str], np.ndarray]:
         ids, traj = f["scene_ids"], f["trajectories"]
     shape = traj.shape
     if ids.ndim != 1 or ids.dtype.kind not in "US":
-        raise SystemExit(f"score: {path}: scene_ids must be a 1-D string array, got shape {ids.shape} dtype {ids.dtype}")
+        raise SystemExit(
+            f"score: {path}: scene_ids must be a 1-D string array, got shape {ids.shape} dtype {ids.dtype}"
+        )
     if traj.ndim == 3:
         traj = traj[:, None]
     if traj.ndim != 4 or traj.shape[-1] != 3 or traj.shape[2] != T_PLAN or traj.shape[1] < 1:
-        raise SystemExit(f"score: {path}: trajectories must have shape (B, {T_PLAN}, 3) or (B, G, {T_PLAN}, 3), "
-                         f"got {shape}")
+        raise SystemExit(
+            f"score: {path}: trajectories must have shape (B, {T_PLAN}, 3) or (B, G, {T_PLAN}, 3), got {shape}"
+        )
     if traj.shape[0] != len(ids):
         raise SystemExit(f"score: {path}: {len(ids)} scene_ids but {traj.shape[0]} trajectories")
     if traj.dtype.kind not in "fiu":
@@ -95,8 +98,10 @@ def run(cfg: ScoreConfig) -> dict:
     by_id = {s.scene_id: s for s in load_scenes(cfg.data, cfg.split, subset="all")}
     missing = [s for s in ids if s not in by_id]
     if missing:
-        raise SystemExit(f"score: scene id {missing[0]!r} is not in {cfg.data} split {cfg.split!r} "
-                         f"({len(missing)} of {len(ids)} missing)")
+        raise SystemExit(
+            f"score: scene id {missing[0]!r} is not in {cfg.data} split {cfg.split!r} "
+            f"({len(missing)} of {len(ids)} missing)"
+        )
     scenes = [by_id[s] for s in ids]
     lacking = [i for i, s in enumerate(scenes) if math.isnan(s.reference_progress)]
     if lacking:
@@ -108,15 +113,19 @@ def run(cfg: ScoreConfig) -> dict:
     arrays = {k: np.zeros((len(scenes), g)) for k in keys}
     rows = []
     for start in range(0, len(scenes), cfg.batch_size):
-        chunk = scenes[start:start + cfg.batch_size]
+        chunk = scenes[start : start + cfg.batch_size]
         ctx = ScoringContext.from_scenes(chunk, device=cfg.device)
-        res = score(ctx, torch.as_tensor(traj[start:start + len(chunk)], device=cfg.device))
+        res = score(ctx, torch.as_tensor(traj[start : start + len(chunk)], device=cfg.device))
         for k in keys:
-            arrays[k][start:start + len(chunk)] = res[k].detach().cpu().numpy()
+            arrays[k][start : start + len(chunk)] = res[k].detach().cpu().numpy()
     for i, s in enumerate(scenes):
         for j in range(g):
-            row = {"scene_id": s.scene_id if g == 1 else f"{s.scene_id}#{j}", "scenario": s.scenario,
-                   "variant": s.variant, "seed": int(s.seed)}
+            row = {
+                "scene_id": s.scene_id if g == 1 else f"{s.scene_id}#{j}",
+                "scenario": s.scenario,
+                "variant": s.variant,
+                "seed": int(s.seed),
+            }
             row.update({k: float(arrays[k][i, j]) for k in keys})
             rows.append(row)
     name = cfg.name or Path(cfg.trajectories).stem

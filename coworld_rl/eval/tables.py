@@ -13,14 +13,29 @@ planners carry :data:`PRIVILEGED_MARK` in their name (:func:`row_name`) and the 
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 TABLE1_COLUMNS: tuple[tuple[str, str], ...] = (
-    ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("Comf.", "comfort"), ("EP", "ep"), ("PDMS", "pdms"))
+    ("NC", "nc"),
+    ("DAC", "dac"),
+    ("TTC", "ttc"),
+    ("Comf.", "comfort"),
+    ("EP", "ep"),
+    ("PDMS", "pdms"),
+)
 TABLE2_COLUMNS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("NC", ("nc",)), ("DAC", ("dac",)), ("DDC", ("ddc",)), ("TL", ("tlc",)), ("EP", ("ep_v2", "ep")),
-    ("TTC", ("ttc_v2", "ttc")), ("LK", ("lk",)), ("HC", ("hc",)), ("EC", ("ec",)), ("EPDMS*", ("epdms_star",)),
-    ("EPDMS", ("epdms",)))
+    ("NC", ("nc",)),
+    ("DAC", ("dac",)),
+    ("DDC", ("ddc",)),
+    ("TL", ("tlc",)),
+    ("EP", ("ep_v2", "ep")),
+    ("TTC", ("ttc_v2", "ttc")),
+    ("LK", ("lk",)),
+    ("HC", ("hc",)),
+    ("EC", ("ec",)),
+    ("EPDMS*", ("epdms_star",)),
+    ("EPDMS", ("epdms",)),
+)
 
 Row = tuple[str, Mapping[str, float]]
 
@@ -30,15 +45,20 @@ def _cell(value: float | None) -> str:
 
 
 def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|"]
+    lines = [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|",
+    ]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
 
 
 def table1(rows: Sequence[Row]) -> str:
     """Paper Table 1 layout (PDMS and its sub-metrics, x100)."""
-    return _markdown(["Method"] + [c for c, _ in TABLE1_COLUMNS],
-                     [[name] + [_cell(m.get(k)) for _, k in TABLE1_COLUMNS] for name, m in rows])
+    return _markdown(
+        ["Method"] + [c for c, _ in TABLE1_COLUMNS],
+        [[name] + [_cell(m.get(k)) for _, k in TABLE1_COLUMNS] for name, m in rows],
+    )
 
 
 def table2(rows: Sequence[Row]) -> str:
@@ -57,8 +77,10 @@ def table2(rows: Sequence[Row]) -> str:
 
 PRIVILEGED_MARK = " †"
 """Appended to the name of a privileged row (a reference planner that reads the whole Scene)."""
-PRIVILEGED_NOTE = ("† privileged reference: reads the whole Scene (log replay: the expert's future; PDM-Closed: picks "
-                   "its proposal by scoring against the logged agents), not the planner Observation.")
+PRIVILEGED_NOTE = (
+    "† privileged reference: reads the whole Scene (log replay: the expert's future; PDM-Closed: picks "
+    "its proposal by scoring against the logged agents), not the planner Observation."
+)
 
 
 def row_name(name: str, privileged: bool) -> str:

@@ -69,13 +69,17 @@ class JEPAConfig:
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch_size:
-            raise ValueError(f"JEPAConfig.image_size {self.image_size} must be a multiple of patch_size {self.patch_size}")
+            raise ValueError(
+                f"JEPAConfig.image_size {self.image_size} must be a multiple of patch_size {self.patch_size}"
+            )
         if not 0.0 < self.mask_ratio < 1.0:
             raise ValueError(f"JEPAConfig.mask_ratio must be in (0, 1), got {self.mask_ratio}")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"JEPAConfig.ema must be in [0, 1), got {self.ema}")
         if self.hidden_size % self.num_heads:
-            raise ValueError(f"JEPAConfig.hidden_size {self.hidden_size} must be divisible by num_heads {self.num_heads}")
+            raise ValueError(
+                f"JEPAConfig.hidden_size {self.hidden_size} must be divisible by num_heads {self.num_heads}"
+            )
 
 
 @dataclass
@@ -105,7 +109,9 @@ class GeoConfig:
         if self.image_size % 8:
             raise ValueError(f"GeoConfig.image_size must be a multiple of 8, got {self.image_size}")
         if self.raster_size * 4 != self.image_size:
-            raise ValueError(f"GeoConfig.raster_size must be image_size/4 = {self.image_size // 4}, got {self.raster_size}")
+            raise ValueError(
+                f"GeoConfig.raster_size must be image_size/4 = {self.image_size // 4}, got {self.raster_size}"
+            )
         if self.view_metres <= 0:
             raise ValueError(f"GeoConfig.view_metres must be > 0, got {self.view_metres}")
         if self.lane_stride < 1:
@@ -180,8 +186,13 @@ def _segments_in_view(a: Tensor, bb: Tensor, ok: Tensor, half_w: Tensor, centres
     n = max(int(near.sum(1).max()) if near.numel() else 0, 1)
     order = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :n]  # kept segments first, in order
     if order.shape[1] < n:  # no segment at all: one filler column
-        return (a.new_zeros(a.shape[0], n, 2), a.new_zeros(a.shape[0], n, 2), ok.new_zeros(ok.shape[0], n),
-                half_w.new_zeros(half_w.shape[0], n))
+        return (
+            a.new_zeros(a.shape[0], n, 2),
+            a.new_zeros(a.shape[0], n, 2),
+            ok.new_zeros(ok.shape[0], n),
+            half_w.new_zeros(half_w.shape[0], n),
+        )
+
     def take(x: Tensor) -> Tensor:
         return x.gather(1, order[..., None].expand(-1, -1, x.shape[-1]) if x.dim() == 3 else order)
 
@@ -189,8 +200,13 @@ def _segments_in_view(a: Tensor, bb: Tensor, ok: Tensor, half_w: Tensor, centres
 
 
 def rasterize_geometry(
-    lanes: Tensor, lanes_valid: Tensor, lane_widths: Tensor,
-    agents: Tensor, agents_valid: Tensor, poses: Tensor, cfg: GeoConfig,
+    lanes: Tensor,
+    lanes_valid: Tensor,
+    lane_widths: Tensor,
+    agents: Tensor,
+    agents_valid: Tensor,
+    poses: Tensor,
+    cfg: GeoConfig,
 ) -> Tensor:
     """Geometry targets of frames seen from ``poses`` (raster in each frame's ego view).
 
@@ -216,7 +232,9 @@ def rasterize_geometry(
     seg_ok = (lanes_valid[:, :, :-1] & lanes_valid[:, :, 1:]).reshape(b, -1)
     half_w = (0.5 * (lane_widths[:, :, :-1] + lane_widths[:, :, 1:]) / 2).reshape(b, -1)
     reach = max(float(half_w.max()) + cfg.boundary_width, cfg.dist_clip_lane) if half_w.numel() else cfg.dist_clip_lane
-    a, bb, seg_ok, half_w = _segments_in_view(a, bb, seg_ok, half_w, poses[..., :2], cfg.view_metres / 2 * 2 ** 0.5 + reach)
+    a, bb, seg_ok, half_w = _segments_in_view(
+        a, bb, seg_ok, half_w, poses[..., :2], cfg.view_metres / 2 * 2**0.5 + reach
+    )
     a = a.reshape(b, 1, 1, -1, 2)
     ab = bb.reshape(b, 1, 1, -1, 2) - a
     d = _segment_distance(pts[:, :, :, None, :] - a, ab)  # (B, K, R², S)
@@ -229,18 +247,29 @@ def rasterize_geometry(
 
     # agent boxes: occupancy by the oriented box test, distance to the nearest centre
     centre, psi = agents[..., :2], agents[..., 2]
-    rel = world_to_ego_points(pts[:, :, :, None, :], torch.cat([centre, psi[..., None]], -1)[:, :, None])  # (B,K,R²,N,2)
+    rel = world_to_ego_points(
+        pts[:, :, :, None, :], torch.cat([centre, psi[..., None]], -1)[:, :, None]
+    )  # (B,K,R²,N,2)
     # a pixel is occupied when its cell overlaps the box (half a pixel of slack), so small boxes show
     half_l, half_wd = agents[..., 3][:, :, None] / 2 + m / 2, agents[..., 4][:, :, None] / 2 + m / 2
     inside = (rel[..., 0].abs() <= half_l) & (rel[..., 1].abs() <= half_wd) & agents_valid[:, :, None]
     occupancy = inside.any(-1)
-    d_agent = rel.norm(dim=-1).masked_fill(~agents_valid[:, :, None], 1e6).amin(-1) if agents.shape[2] else \
-        torch.full(pts.shape[:3], 1e6, device=pts.device)
+    d_agent = (
+        rel.norm(dim=-1).masked_fill(~agents_valid[:, :, None], 1e6).amin(-1)
+        if agents.shape[2]
+        else torch.full(pts.shape[:3], 1e6, device=pts.device)
+    )
 
-    out = torch.stack([
-        drivable.float(), boundary.float(), occupancy.float(),
-        (d_lane / cfg.dist_clip_lane).clamp(max=1.0), (d_agent / cfg.dist_clip_agent).clamp(max=1.0),
-    ], 2)  # (B, K, 5, R²)
+    out = torch.stack(
+        [
+            drivable.float(),
+            boundary.float(),
+            occupancy.float(),
+            (d_lane / cfg.dist_clip_lane).clamp(max=1.0),
+            (d_agent / cfg.dist_clip_agent).clamp(max=1.0),
+        ],
+        2,
+    )  # (B, K, 5, R²)
     return out.reshape(b, k, len(GEO_CHANNELS), r, r)
 
 
@@ -269,12 +298,22 @@ def build_vjepa2(cfg: JEPAConfig) -> nn.Module:
         except OSError as e:
             raise FileNotFoundError(
                 f"JEPAConfig.jepa_model={cfg.jepa_model!r}: cannot load V-JEPA 2 weights (give a local folder with "
-                f"config.json + model.safetensors, or a hub id that is cached locally): {e}") from e
+                f"config.json + model.safetensors, or a hub id that is cached locally): {e}"
+            ) from e
     vcfg = VJEPA2Config(
-        crop_size=cfg.image_size, patch_size=cfg.patch_size, frames_per_clip=1, tubelet_size=1,
-        hidden_size=cfg.hidden_size, num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,
-        mlp_ratio=2.0, pred_hidden_size=cfg.pred_hidden_size, pred_num_hidden_layers=cfg.pred_num_layers,
-        pred_num_attention_heads=max(1, cfg.pred_hidden_size // 32), pred_num_mask_tokens=1, num_pooler_layers=1,
+        crop_size=cfg.image_size,
+        patch_size=cfg.patch_size,
+        frames_per_clip=1,
+        tubelet_size=1,
+        hidden_size=cfg.hidden_size,
+        num_hidden_layers=cfg.num_layers,
+        num_attention_heads=cfg.num_heads,
+        mlp_ratio=2.0,
+        pred_hidden_size=cfg.pred_hidden_size,
+        pred_num_hidden_layers=cfg.pred_num_layers,
+        pred_num_attention_heads=max(1, cfg.pred_hidden_size // 32),
+        pred_num_mask_tokens=1,
+        num_pooler_layers=1,
     )
     return VJEPA2Model(vcfg)
 
@@ -330,7 +369,9 @@ class JEPATeacher(nn.Module):
             h = layer(h, ctx_idx)[0]
         h = enc.layernorm(h)
         full = h.new_zeros(n, n_tok, h.shape[-1]).scatter(1, ctx_idx[..., None].expand_as(h), h)
-        pred = self.model.predictor(encoder_hidden_states=full, context_mask=[ctx_idx], target_mask=[tgt_idx]).last_hidden_state
+        pred = self.model.predictor(
+            encoder_hidden_states=full, context_mask=[ctx_idx], target_mask=[tgt_idx]
+        ).last_hidden_state
         loss = F.smooth_l1_loss(pred, target)
         return {"loss_jepa": loss, "jepa_cos": F.cosine_similarity(pred, target, dim=-1).mean().detach()}
 
@@ -339,8 +380,14 @@ class JEPATeacher(nn.Module):
 class _Res(nn.Module):
     def __init__(self, c: int):
         super().__init__()
-        self.net = nn.Sequential(nn.GroupNorm(8, c), nn.GELU(), nn.Conv2d(c, c, 3, padding=1),
-                                 nn.GroupNorm(8, c), nn.GELU(), nn.Conv2d(c, c, 3, padding=1))
+        self.net = nn.Sequential(
+            nn.GroupNorm(8, c),
+            nn.GELU(),
+            nn.Conv2d(c, c, 3, padding=1),
+            nn.GroupNorm(8, c),
+            nn.GELU(),
+            nn.Conv2d(c, c, 3, padding=1),
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         return x + self.net(x)
@@ -357,9 +404,12 @@ class GeoTeacher(nn.Module):
         self.cfg = cfg
         w, d = cfg.width, cfg.feature_dim
         self.encoder = nn.Sequential(
-            nn.Conv2d(3, w, 3, stride=2, padding=1), nn.GELU(),
-            nn.Conv2d(w, 2 * w, 3, stride=2, padding=1), _Res(2 * w),
-            nn.Conv2d(2 * w, d, 3, stride=2, padding=1), _Res(d),
+            nn.Conv2d(3, w, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(w, 2 * w, 3, stride=2, padding=1),
+            _Res(2 * w),
+            nn.Conv2d(2 * w, d, 3, stride=2, padding=1),
+            _Res(d),
         )
         self.norm = nn.LayerNorm(d)
         self.head = nn.Sequential(nn.Conv2d(d, d, 3, padding=1), nn.GELU(), nn.Conv2d(d, 4 * len(GEO_CHANNELS), 1))
@@ -410,7 +460,9 @@ class Teachers(nn.Module):
     def d_geo(self) -> int:
         return self.geo.dim
 
-    def loss(self, batch: Any, generator: torch.Generator | None = None, rasters: Tensor | None = None) -> dict[str, Tensor]:
+    def loss(
+        self, batch: Any, generator: torch.Generator | None = None, rasters: Tensor | None = None
+    ) -> dict[str, Tensor]:
         """Training loss of both teachers on a SceneBatch (current + future frames). ``rasters``
         ``(B, 1+T, 5, R, R)`` may be precomputed (:func:`geometry_targets` is the slow part)."""
         self.jepa.update_target()  # EMA of the student after the previous optimiser step
@@ -445,25 +497,39 @@ class Teachers(nn.Module):
         return self._per_frame(self.geo.features, frames_u8)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> "Teachers":
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> Teachers:
         """Load frozen teachers from a ``pretrain teachers`` run or checkpoint folder."""
         ckpt = load_checkpoint(find_checkpoint(path), stage=cls.STAGE)
         tcfg = teachers_config_from_dict(ckpt.config.get("teachers", {}), where=str(ckpt.path / "config.json"))
         model = cls(tcfg)
         missing, unexpected = model.load_state_dict(ckpt.state_dict, strict=False)
         if missing or unexpected:
-            raise CheckpointError(f"{ckpt.path}: teachers weights do not fit the config (missing {missing[:4]}, unexpected {unexpected[:4]})")
+            raise CheckpointError(
+                f"{ckpt.path}: teachers weights do not fit the config (missing {missing[:4]}, unexpected {unexpected[:4]})"
+            )
         return model.to(device).eval().requires_grad_(False)
 
 
 def teachers_config_from_dict(d: dict, where: str = "config") -> TeachersConfig:
     """Rebuild :class:`TeachersConfig` from its JSON form (unknown keys are an error)."""
     try:
-        return TeachersConfig(jepa=JEPAConfig(**d.get("jepa", {})), geo=GeoConfig(**d.get("geo", {})),
-                              **{k: v for k, v in d.items() if k not in ("jepa", "geo")})
+        return TeachersConfig(
+            jepa=JEPAConfig(**d.get("jepa", {})),
+            geo=GeoConfig(**d.get("geo", {})),
+            **{k: v for k, v in d.items() if k not in ("jepa", "geo")},
+        )
     except TypeError as e:
         raise CheckpointError(f"{where}: field 'teachers' does not match TeachersConfig: {e}") from e
 
 
-__all__ = ["Teachers", "TeachersConfig", "JEPAConfig", "GeoConfig", "pool_tokens", "rasterize_geometry",
-           "geometry_targets", "GEO_CHANNELS", "frames_to_float"]
+__all__ = [
+    "Teachers",
+    "TeachersConfig",
+    "JEPAConfig",
+    "GeoConfig",
+    "pool_tokens",
+    "rasterize_geometry",
+    "geometry_targets",
+    "GEO_CHANNELS",
+    "frames_to_float",
+]

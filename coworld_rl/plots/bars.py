@@ -2,16 +2,27 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 
 from coworld_rl.plots.style import COLORS, plt, save
 
 BAR_METRICS = ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms")
-LABELS = {"nc": "NC", "dac": "DAC", "ddc": "DDC", "ttc": "TTC", "comfort": "C", "ep": "EP", "pdms": "PDMS",
-          "lk": "LK", "hc": "HC", "ec": "EC", "epdms": "EPDMS"}
+LABELS = {
+    "nc": "NC",
+    "dac": "DAC",
+    "ddc": "DDC",
+    "ttc": "TTC",
+    "comfort": "C",
+    "ep": "EP",
+    "pdms": "PDMS",
+    "lk": "LK",
+    "hc": "HC",
+    "ec": "EC",
+    "epdms": "EPDMS",
+}
 
 
 def _value(v) -> tuple[float, float, float]:
@@ -21,8 +32,9 @@ def _value(v) -> tuple[float, float, float]:
     return float(v), float(v), float(v)
 
 
-def metric_bars(rows: Mapping[str, Mapping[str, object]], path: Path | str, metrics: Sequence[str] = BAR_METRICS,
-                title: str = "") -> Path:
+def metric_bars(
+    rows: Mapping[str, Mapping[str, object]], path: Path | str, metrics: Sequence[str] = BAR_METRICS, title: str = ""
+) -> Path:
     """Grouped bars, x100: one group per metric, one bar per row; whiskers = the intervals if given."""
     names = list(rows)
     metrics = [m for m in metrics if all(m in rows[n] for n in names)]
@@ -33,8 +45,16 @@ def metric_bars(rows: Mapping[str, Mapping[str, object]], path: Path | str, metr
         vals = np.array([_value(rows[name][m]) for m in metrics]) * 100
         err = np.stack([vals[:, 0] - vals[:, 1], vals[:, 2] - vals[:, 0]])
         has_err = bool(np.any(err > 0))
-        ax.bar(x + (i - (len(names) - 1) / 2) * width, vals[:, 0], width, label=name, color=COLORS[i % len(COLORS)],
-               yerr=err if has_err else None, capsize=2, error_kw={"lw": 0.8})
+        ax.bar(
+            x + (i - (len(names) - 1) / 2) * width,
+            vals[:, 0],
+            width,
+            label=name,
+            color=COLORS[i % len(COLORS)],
+            yerr=err if has_err else None,
+            capsize=2,
+            error_kw={"lw": 0.8},
+        )
     ax.set_xticks(x, [LABELS.get(m, m) for m in metrics])
     lo = min(_value(rows[n][m])[1] for n in names for m in metrics) * 100 if names and metrics else 0
     ax.set_ylim(max(0.0, lo - 10), 101)

@@ -8,8 +8,8 @@ Axes are the ego frame drawn with the driver's left up: x (forward) to the right
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -36,8 +36,14 @@ def _lane_polygon(line: np.ndarray, widths: np.ndarray) -> np.ndarray | None:
     return np.concatenate([left, right[::-1]]) * [1, -1]
 
 
-def draw_scene(ax, scene: Scene, plans: Mapping[str, np.ndarray] | None = None, samples: np.ndarray | None = None,
-               scores: Mapping[str, float] | None = None, future_every: int = 10) -> None:
+def draw_scene(
+    ax,
+    scene: Scene,
+    plans: Mapping[str, np.ndarray] | None = None,
+    samples: np.ndarray | None = None,
+    scores: Mapping[str, float] | None = None,
+    future_every: int = 10,
+) -> None:
     """Draw one scene on ``ax`` (lanes, agents now and every ``future_every`` states, ego, plans; PDMS in the title)."""
     for lane, valid, w, on_route in zip(scene.lanes, scene.lanes_valid, scene.lane_widths, scene.lane_on_route):
         poly = _lane_polygon(lane[valid], w[valid])
@@ -49,7 +55,9 @@ def draw_scene(ax, scene: Scene, plans: Mapping[str, np.ndarray] | None = None, 
         for s in range(future_every, agents.shape[0], future_every):
             if valid[s, n]:
                 ring = _box(*agents[s, n])
-                ax.plot(ring[:, 0], ring[:, 1], color=COLORS[1], lw=0.6, alpha=0.25 + 0.15 * (s // future_every), zorder=2)
+                ax.plot(
+                    ring[:, 0], ring[:, 1], color=COLORS[1], lw=0.6, alpha=0.25 + 0.15 * (s // future_every), zorder=2
+                )
         if valid[0, n]:
             ring = _box(*agents[0, n])
             ax.fill(ring[:, 0], ring[:, 1], color=COLORS[1], alpha=0.85, zorder=3)
@@ -61,9 +69,17 @@ def draw_scene(ax, scene: Scene, plans: Mapping[str, np.ndarray] | None = None, 
     all_plans = {"ground truth": scene.future, **(plans or {})}
     for i, (name, traj) in enumerate(all_plans.items()):
         traj = np.concatenate([[[0.0, 0.0, 0.0]], np.asarray(traj)])
-        ax.plot(traj[:, 0], -traj[:, 1], marker="o", ms=2.5, lw=1.6 if name != "ground truth" else 2.2,
-                ls="-" if name != "ground truth" else ":", color=PLAN_COLORS.get(name, COLORS[(i + 4) % len(COLORS)]),
-                label=name, zorder=6)
+        ax.plot(
+            traj[:, 0],
+            -traj[:, 1],
+            marker="o",
+            ms=2.5,
+            lw=1.6 if name != "ground truth" else 2.2,
+            ls="-" if name != "ground truth" else ":",
+            color=PLAN_COLORS.get(name, COLORS[(i + 4) % len(COLORS)]),
+            label=name,
+            zorder=6,
+        )
     pts = np.concatenate([np.asarray(t)[:, :2] for t in all_plans.values()] + [np.zeros((1, 2))])
     x0, x1 = pts[:, 0].min() - 12, pts[:, 0].max() + 12
     yc, half = pts[:, 1].mean(), max(np.ptp(pts[:, 1]) / 2 + 8, 0.3 * (x1 - x0))  # a readable, not a sliver, panel
@@ -73,13 +89,21 @@ def draw_scene(ax, scene: Scene, plans: Mapping[str, np.ndarray] | None = None, 
     ax.grid(False)
     ax.tick_params(labelsize=6)
     sc = " · ".join(f"{k} {100 * v:.0f}" for k, v in (scores or {}).items())
-    ax.set_title(f"{scene.scenario}/{scene.variant}  {scene.scene_id.split('-', 2)[-1]}" + (f"\nPDMS: {sc}" if sc else ""),
-                 fontsize=7)
+    ax.set_title(
+        f"{scene.scenario}/{scene.variant}  {scene.scene_id.split('-', 2)[-1]}" + (f"\nPDMS: {sc}" if sc else ""),
+        fontsize=7,
+    )
 
 
-def bev_grid(scenes: Sequence[Scene], path: Path | str, plans: Mapping[str, np.ndarray] | None = None,
-             samples: np.ndarray | None = None, scores: Mapping[str, np.ndarray] | None = None, cols: int = 4,
-             title: str = "") -> Path:
+def bev_grid(
+    scenes: Sequence[Scene],
+    path: Path | str,
+    plans: Mapping[str, np.ndarray] | None = None,
+    samples: np.ndarray | None = None,
+    scores: Mapping[str, np.ndarray] | None = None,
+    cols: int = 4,
+    title: str = "",
+) -> Path:
     """A grid of :func:`draw_scene` panels. ``plans[name]`` is ``(B, T, 3)``, ``samples`` ``(B, G, T, 3)``,
     ``scores[name]`` ``(B,)`` PDMS (shown in the legend)."""
     b = len(scenes)
@@ -90,8 +114,13 @@ def bev_grid(scenes: Sequence[Scene], path: Path | str, plans: Mapping[str, np.n
         if i >= b:
             ax.axis("off")
             continue
-        draw_scene(ax, scenes[i], {k: v[i] for k, v in (plans or {}).items()},
-                   None if samples is None else samples[i], {k: float(v[i]) for k, v in (scores or {}).items()})
+        draw_scene(
+            ax,
+            scenes[i],
+            {k: v[i] for k, v in (plans or {}).items()},
+            None if samples is None else samples[i],
+            {k: float(v[i]) for k, v in (scores or {}).items()},
+        )
     handles, labels = axes.flat[0].get_legend_handles_labels()
     if samples is not None:
         handles.append(plt.Line2D([], [], color=PLAN_COLORS["w/ RL"], alpha=0.3, lw=0.8))

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from coworld_rl.plots.style import COLORS, plt, save
 from coworld_rl.runlog import read_metrics
@@ -22,7 +22,9 @@ def _panel(ax, rows, keys, title: str, log: bool = False, xlabel: str = "step") 
         x, y = _series(rows, k)
         if len(x) < 1:
             continue
-        ax.plot(x, y, marker="." if len(x) < 30 else None, lw=1.2, label=k.split("/")[-1], color=COLORS[i % len(COLORS)])
+        ax.plot(
+            x, y, marker="." if len(x) < 30 else None, lw=1.2, label=k.split("/")[-1], color=COLORS[i % len(COLORS)]
+        )
         drawn = True
     if drawn:
         if log and all(v > 0 for k in keys for v in _series(rows, k)[1]):
@@ -38,10 +40,17 @@ def stage_panels(rows: Sequence[dict], stage: str) -> list[tuple[list[str], str,
     keys = sorted({k for r in rows for k, v in r.items() if isinstance(v, (int, float)) and k not in ("step", "time")})
     if stage == "rl" or any(k.startswith("rollout/") for k in keys):
         train_losses = [k for k in keys if k.startswith("train/loss_")]
-        diag = [k for k in keys if k in ("train/approx_kl", "train/clip_fraction", "train/grad_norm", "rollout/endpoint_spread_m")]
-        return [(["rollout/reward", "rollout/reward_best_of_g"], "RL reward per iteration", False),
-                ([k for k in RL_PARTS if k in keys], "RL sub-metrics of the samples", False),
-                (train_losses, "RL loss terms", False), (diag, "RL diagnostics", True)]
+        diag = [
+            k
+            for k in keys
+            if k in ("train/approx_kl", "train/clip_fraction", "train/grad_norm", "rollout/endpoint_spread_m")
+        ]
+        return [
+            (["rollout/reward", "rollout/reward_best_of_g"], "RL reward per iteration", False),
+            ([k for k in RL_PARTS if k in keys], "RL sub-metrics of the samples", False),
+            (train_losses, "RL loss terms", False),
+            (diag, "RL diagnostics", True),
+        ]
     losses = [k for k in keys if k.split("/")[-1] == "loss" or k.split("/")[-1].startswith("loss_")]
     evals = [k for k in keys if k.startswith("eval/") and not k.startswith(("eval/before_", "eval/after_"))]
     return [(losses, f"{stage}: training losses", True), (evals, f"{stage}: held-out metrics", False)]

@@ -44,7 +44,9 @@ class PlotConfig:
     def __post_init__(self) -> None:
         self.run = Path(self.run)
         if self.per_family < 1 or self.samples < 0:
-            raise ValueError(f"PlotConfig: per_family must be >= 1 and samples >= 0, got {self.per_family}, {self.samples}")
+            raise ValueError(
+                f"PlotConfig: per_family must be >= 1 and samples >= 0, got {self.per_family}, {self.samples}"
+            )
 
 
 PRESETS = {"tiny": PlotConfig, "full": PlotConfig}
@@ -52,8 +54,11 @@ PRESETS = {"tiny": PlotConfig, "full": PlotConfig}
 
 def run_data_dir(run: Path) -> Path | None:
     """The data folder a run was trained on, from its RL or Stage 3 config."""
-    for cfg_path, keys in ((run / "rl" / "config.json", ("data",)), (run / "stage3" / "config.json", ("stage3", "data")),
-                           (run / "stage3" / "checkpoint" / "config.json", ("stage3", "data"))):
+    for cfg_path, keys in (
+        (run / "rl" / "config.json", ("data",)),
+        (run / "stage3" / "config.json", ("stage3", "data")),
+        (run / "stage3" / "checkpoint" / "config.json", ("stage3", "data")),
+    ):
         try:
             d = json.loads(cfg_path.read_text())
             for k in keys:
@@ -94,8 +99,11 @@ def plot_bev(run: Path, data: Path, per_family: int = 2, samples: int = 8, devic
     from coworld_rl.rewards import ScoringContext, score
     from coworld_rl.types import SCENARIO_FAMILIES
 
-    planners = {name: planner_from_checkpoint(run / folder, device) for name, folder in (("w/o RL", "stage3"), ("w/ RL", "rl"))
-                if (run / folder / "checkpoint").exists()}
+    planners = {
+        name: planner_from_checkpoint(run / folder, device)
+        for name, folder in (("w/o RL", "stage3"), ("w/ RL", "rl"))
+        if (run / folder / "checkpoint").exists()
+    }
     if not planners:
         return []
     scenes = pick_scenes(load_scenes(data, "test", resolve_subset(data, "auto")), per_family)
@@ -103,7 +111,9 @@ def plot_bev(run: Path, data: Path, per_family: int = 2, samples: int = 8, devic
     plans = {k: torch.as_tensor(p.plan(batch)).double() for k, p in planners.items()}
     ctx = ScoringContext.from_scenes(scenes)
     scores = {k: score(ctx, v[:, None])["pdms"][:, 0].numpy() for k, v in plans.items()}
-    scores["ground truth"] = score(ctx, torch.stack([torch.from_numpy(s.future) for s in scenes]).double()[:, None])["pdms"][:, 0].numpy()
+    scores["ground truth"] = score(ctx, torch.stack([torch.from_numpy(s.future) for s in scenes]).double()[:, None])[
+        "pdms"
+    ][:, 0].numpy()
     group = None
     if samples and "w/ RL" in planners:
         group = rl_samples(planners["w/ RL"], batch, samples)
@@ -112,9 +122,16 @@ def plot_bev(run: Path, data: Path, per_family: int = 2, samples: int = 8, devic
         idx = [i for i, s in enumerate(scenes) if s.scenario == fam]
         if not idx:
             continue
-        out.append(bev_grid([scenes[i] for i in idx], run / "plots" / f"bev_{fam}.png",
-                            {k: v[idx].numpy() for k, v in plans.items()}, None if group is None else group[idx],
-                            {k: v[idx] for k, v in scores.items()}, title=f"{fam}: test scenes ({run})"))
+        out.append(
+            bev_grid(
+                [scenes[i] for i in idx],
+                run / "plots" / f"bev_{fam}.png",
+                {k: v[idx].numpy() for k, v in plans.items()},
+                None if group is None else group[idx],
+                {k: v[idx] for k, v in scores.items()},
+                title=f"{fam}: test scenes ({run})",
+            )
+        )
     return out
 
 
@@ -137,7 +154,9 @@ def plot_strips(run: Path, data: Path, device: str = "cpu") -> Path | None:
     from coworld_rl.pretrain.generate import main as generate
 
     out = run / "plots" / "world_model"
-    generate(["--ckpt", str(run / "stage1"), "--data", str(data), "--out", str(out), "--n-scenes", "4", "--device", device])
+    generate(
+        ["--ckpt", str(run / "stage1"), "--data", str(data), "--out", str(out), "--n-scenes", "4", "--device", device]
+    )
     return out
 
 

@@ -124,16 +124,31 @@ class PPOConfig:
         for name in ("epochs", "minibatch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("clip_epsilon", "kl_coef", "vf_coef", "value_clip", "lr", "critic_lr", "grad_clip", "critic_warmup",
-                     "target_kl", "dagger_coef", "dagger_replay"):
+        for name in (
+            "clip_epsilon",
+            "kl_coef",
+            "vf_coef",
+            "value_clip",
+            "lr",
+            "critic_lr",
+            "grad_clip",
+            "critic_warmup",
+            "target_kl",
+            "dagger_coef",
+            "dagger_replay",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.dagger_replay and not self.dagger_coef:
-            raise ValueError(f"PPOConfig.dagger_replay = {self.dagger_replay} needs dagger_coef > 0 (the labels and the term's weight)")
+            raise ValueError(
+                f"PPOConfig.dagger_replay = {self.dagger_replay} needs dagger_coef > 0 (the labels and the term's weight)"
+            )
         if self.dagger_demos < -1:
             raise ValueError(f"PPOConfig.dagger_demos must be >= 0 or -1 (all), got {self.dagger_demos}")
         if self.dagger_demos and not self.dagger_replay:
-            raise ValueError(f"PPOConfig.dagger_demos = {self.dagger_demos} needs dagger_replay > 0 (they join its dataset)")
+            raise ValueError(
+                f"PPOConfig.dagger_demos = {self.dagger_demos} needs dagger_replay > 0 (they join its dataset)"
+            )
 
 
 @dataclass
@@ -192,7 +207,9 @@ class ClosedLoopConfig:
         if not self.families:
             raise ValueError("ClosedLoopConfig.families must name at least one family")
         if not 0 <= self.train_seeds[0] < self.train_seeds[1]:
-            raise ValueError(f"ClosedLoopConfig.train_seeds must be [low, high) with 0 <= low < high, got {self.train_seeds}")
+            raise ValueError(
+                f"ClosedLoopConfig.train_seeds must be [low, high) with 0 <= low < high, got {self.train_seeds}"
+            )
         try:
             kw = json.loads(self.env_kwargs)
         except json.JSONDecodeError as e:
@@ -233,17 +250,37 @@ def tiny() -> ClosedLoopConfig:
     aggregated dataset (48 extra minibatches per iteration; it starts with Stage 3's training
     scenes), a small clipped and KL-stopped PPO step, and the closed-loop evaluation of the start
     and the result on 8 val-seed episodes per family."""
-    return ClosedLoopConfig(workers=0, iterations=40, frames_per_batch=48, env_kwargs='{"horizon_s": 10}', eval_episodes=8,
-                            ppo=PPOConfig(lr=3e-4, epochs=2, minibatch=12, clip_epsilon=0.1, target_kl=0.05,
-                                          critic_warmup=2, dagger_coef=DAGGER_COEF, dagger_replay=DAGGER_REPLAY,
-                                          dagger_demos=DAGGER_DEMOS))
+    return ClosedLoopConfig(
+        workers=0,
+        iterations=40,
+        frames_per_batch=48,
+        env_kwargs='{"horizon_s": 10}',
+        eval_episodes=8,
+        ppo=PPOConfig(
+            lr=3e-4,
+            epochs=2,
+            minibatch=12,
+            clip_epsilon=0.1,
+            target_kl=0.05,
+            critic_warmup=2,
+            dagger_coef=DAGGER_COEF,
+            dagger_replay=DAGGER_REPLAY,
+            dagger_demos=DAGGER_DEMOS,
+        ),
+    )
 
 
 def full() -> ClosedLoopConfig:
-    return ClosedLoopConfig(start=Path("runs/full/stage3"), out=Path("runs/full"), workers=8, iterations=200,
-                            frames_per_batch=256, ppo=PPOConfig(minibatch=64, epochs=4, dagger_coef=DAGGER_COEF,
-                                                                dagger_replay=DAGGER_REPLAY),
-                            device="cuda", threads=0)
+    return ClosedLoopConfig(
+        start=Path("runs/full/stage3"),
+        out=Path("runs/full"),
+        workers=8,
+        iterations=200,
+        frames_per_batch=256,
+        ppo=PPOConfig(minibatch=64, epochs=4, dagger_coef=DAGGER_COEF, dagger_replay=DAGGER_REPLAY),
+        device="cuda",
+        threads=0,
+    )
 
 
 PRESETS = {"tiny": tiny, "full": full}
@@ -275,17 +312,23 @@ def observation_batch(obs: TensorDict) -> SceneBatch:
     missing = [k for k in ("history", "velocity", "acceleration", "command") if k not in keys]
     if missing:
         raise KeyError(f"observation_batch: the observation lacks {missing} (keys {sorted(keys)})")
-    tensors = {"history_frames": frames.to(torch.uint8), "history": obs["history"].float(),
-               "velocity": obs["velocity"].float(), "acceleration": obs["acceleration"].float(),
-               "command": _command_index(obs["command"])}
+    tensors = {
+        "history_frames": frames.to(torch.uint8),
+        "history": obs["history"].float(),
+        "velocity": obs["velocity"].float(),
+        "acceleration": obs["acceleration"].float(),
+        "command": _command_index(obs["command"]),
+    }
     return SceneBatch(None, tensors)  # no records: HMEFPlanner.features keeps no memo for live observations
 
 
 @torch.no_grad()
 def observation_features(planner, obs: TensorDict, batch_size: int) -> HMEFFeatures:
     """Frozen features of a flat ``[N]`` observation TensorDict, in chunks (ctx padded by concat)."""
-    parts = [planner.features(observation_batch(obs[i:i + batch_size])).to("cpu")
-             for i in range(0, obs.batch_size[0], batch_size)]
+    parts = [
+        planner.features(observation_batch(obs[i : i + batch_size])).to("cpu")
+        for i in range(0, obs.batch_size[0], batch_size)
+    ]
     return concat_features(parts)
 
 
@@ -357,8 +400,14 @@ class TrainingEnv(gym.Env):
         return flat
 
 
-def make_env(env_id: str, env_kwargs: str, threads: int = 1, families: tuple[str, ...] = ("highway",),
-             seeds: tuple[int, int] = (0, 5_000_000), expert_labels: bool = False):
+def make_env(
+    env_id: str,
+    env_kwargs: str,
+    threads: int = 1,
+    families: tuple[str, ...] = ("highway",),
+    seeds: tuple[int, int] = (0, 5_000_000),
+    expert_labels: bool = False,
+):
     """TorchRL env on the Gymnasium env (runs in the collector worker; imports no models).
 
     ``expert_labels``: pass ``expert_labels=True`` to the env and keep its ``info["expert_plan"]``
@@ -395,14 +444,21 @@ def make_collector(cfg: ClosedLoopConfig, actor, total_frames: int, seed: int):
 
     from coworld_rl.rl.policy import make_collector as in_process_collector
 
-    env_fn = functools.partial(make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds,
-                               cfg.ppo.dagger_coef > 0)
+    env_fn = functools.partial(
+        make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds, cfg.ppo.dagger_coef > 0
+    )
     common = dict(reset_at_each_iter=True, max_frames_per_traj=cfg.max_frames_per_traj or None)
     if cfg.workers == 0:
         collector = in_process_collector(env_fn(), actor, cfg.frames_per_batch, total_frames, **common)
     else:
-        collector = MultiAsyncCollector([env_fn] * cfg.workers, actor, frames_per_batch=cfg.frames_per_batch,
-                                        total_frames=total_frames, auto_register_policy_transforms=False, **common)
+        collector = MultiAsyncCollector(
+            [env_fn] * cfg.workers,
+            actor,
+            frames_per_batch=cfg.frames_per_batch,
+            total_frames=total_frames,
+            auto_register_policy_transforms=False,
+            **common,
+        )
     collector.set_seed(seed)
     return collector
 
@@ -422,8 +478,9 @@ def _next_is_following(batch: TensorDict) -> torch.Tensor:
 
 
 @torch.no_grad()
-def rollout_tensordict(batch: TensorDict, policy: FlowSDEPolicy, critic: ValueHead, obs_keys: list[str],
-                       cfg: ClosedLoopConfig) -> tuple[TensorDict, dict[str, float]]:
+def rollout_tensordict(
+    batch: TensorDict, policy: FlowSDEPolicy, critic: ValueHead, obs_keys: list[str], cfg: ClosedLoopConfig
+) -> tuple[TensorDict, dict[str, float]]:
     """Collected batch ``[..., T]`` -> the flat ``[N]`` training TensorDict of ClosedLoopPPOLoss.
 
     Computes the frozen features of every s_t (and of the s_{t+1} that are not the next row's s_t),
@@ -449,14 +506,23 @@ def rollout_tensordict(batch: TensorDict, policy: FlowSDEPolicy, critic: ValueHe
     logs = {"rollout/advantage_std": float(adv.std()), "rollout/value_mean": float(v.mean())}
     if cfg.ppo.normalize_advantage and adv.numel() > 1:
         adv = (adv - adv.mean()) / adv.std().clamp_min(1e-6)
-    td = TensorDict({"chain": flat["chain"], "action_log_prob": flat["action_log_prob"], "advantage": adv,
-                     "value_target": batch["value_target"].reshape(-1), "state_value": v.reshape(-1),
-                     "features": TensorDict(feats.tensors(), batch_size=[flat.batch_size[0]])},
-                    batch_size=[flat.batch_size[0]])
+    td = TensorDict(
+        {
+            "chain": flat["chain"],
+            "action_log_prob": flat["action_log_prob"],
+            "advantage": adv,
+            "value_target": batch["value_target"].reshape(-1),
+            "state_value": v.reshape(-1),
+            "features": TensorDict(feats.tensors(), batch_size=[flat.batch_size[0]]),
+        },
+        batch_size=[flat.batch_size[0]],
+    )
     if cfg.ppo.dagger_coef > 0:  # the label of s_t (the root's observation), reused with s_t's features
         if LABEL_KEY not in flat.keys():
-            raise KeyError(f"closed loop: ppo.dagger_coef > 0 needs the env's info[{LABEL_KEY!r}] (an env that "
-                           f"accepts expert_labels=True); the rollout holds {sorted(map(str, flat.keys()))}")
+            raise KeyError(
+                f"closed loop: ppo.dagger_coef > 0 needs the env's info[{LABEL_KEY!r}] (an env that "
+                f"accepts expert_labels=True); the rollout holds {sorted(map(str, flat.keys()))}"
+            )
         label = flat[LABEL_KEY].float()
         td.set(LABEL_KEY, label)
         logs["rollout/dagger_ade"] = float((flat["action"][..., :2].float() - label[..., :2]).norm(dim=-1).mean())
@@ -468,8 +534,11 @@ def rollout_logs(batch: TensorDict) -> dict[str, float]:
     r = batch["next", "reward"].reshape(-1).float()
     done = batch["next", "done"].reshape(-1)
     term = batch["next", "terminated"].reshape(-1)
-    logs = {"rollout/step_reward": float(r.mean()), "rollout/episodes_done": float(done.sum()),
-            "rollout/terminated_rate": float(term.float().sum() / done.float().sum().clamp_min(1))}
+    logs = {
+        "rollout/step_reward": float(r.mean()),
+        "rollout/episodes_done": float(done.sum()),
+        "rollout/terminated_rate": float(term.float().sum() / done.float().sum().clamp_min(1)),
+    }
     nxt = batch["next"]
     for k in INFO_KEYS:  # reward parts and events per step (TrainingEnv's info)
         if k in nxt.keys():
@@ -485,8 +554,14 @@ def rollout_logs(batch: TensorDict) -> dict[str, float]:
 
 
 # ----------------------------------------------------------------------------------- update
-def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: TensorDict, cfg: ClosedLoopConfig,
-           generator: torch.Generator, critic_only: bool) -> dict[str, float]:
+def update(
+    loss_module: ClosedLoopPPOLoss,
+    optim: torch.optim.Optimizer,
+    td: TensorDict,
+    cfg: ClosedLoopConfig,
+    generator: torch.Generator,
+    critic_only: bool,
+) -> dict[str, float]:
     """``epochs`` passes of minibatch updates; returns the mean of every logged entry."""
     actor_params = [p for p in loss_module.chain_loss.policy.actor.parameters() if p.requires_grad]
     critic_params = list(loss_module.critic.parameters())
@@ -497,11 +572,13 @@ def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: Ten
             break
         order = torch.randperm(td.batch_size[0], generator=generator)
         for start in range(0, len(order), cfg.ppo.minibatch):
-            mb = td[order[start:start + cfg.ppo.minibatch]]
+            mb = td[order[start : start + cfg.ppo.minibatch]]
             out = loss_module.value_terms(mb) if critic_only else dict(loss_module(mb).items())
             optim.zero_grad(set_to_none=True)
             sum_losses(out).backward()
-            gn_a = torch.nn.utils.clip_grad_norm_(actor_params, cfg.ppo.grad_clip) if not critic_only else torch.zeros(())
+            gn_a = (
+                torch.nn.utils.clip_grad_norm_(actor_params, cfg.ppo.grad_clip) if not critic_only else torch.zeros(())
+            )
             gn_c = torch.nn.utils.clip_grad_norm_(critic_params, cfg.ppo.grad_clip)
             optim.step()
             for k, v in out.items():
@@ -519,8 +596,12 @@ def update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, td: Ten
 # ----------------------------------------------------------------------------------- checkpoints
 def _rng_state() -> dict:
     np_state = np.random.get_state()
-    return {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]),
-            "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)), "numpy_pos": int(np_state[2])}
+    return {
+        "torch": torch.get_rng_state(),
+        "python": list(random.getstate()[1]),
+        "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)),
+        "numpy_pos": int(np_state[2]),
+    }
 
 
 def _set_rng_state(s: dict) -> None:
@@ -552,13 +633,24 @@ def closed_loop_eval(start: Path, result: Path, cfg: ClosedLoopConfig) -> dict:
     from coworld_rl.eval.closed_loop import make_name
     from coworld_rl.eval.closed_loop import run as run_eval
 
-    ecfg = EvalConfig(planner=f"{start},{result}", episodes=cfg.eval_episodes, families=cfg.families,
-                      seed_start=cfg.eval_seed_start,
-                      out=str(Path(cfg.out) / STAGE / "closed_loop"), device=cfg.device, threads=cfg.threads or 1,
-                      workers=max(1, cfg.workers), against=make_name(str(start)))
+    ecfg = EvalConfig(
+        planner=f"{start},{result}",
+        episodes=cfg.eval_episodes,
+        families=cfg.families,
+        seed_start=cfg.eval_seed_start,
+        out=str(Path(cfg.out) / STAGE / "closed_loop"),
+        device=cfg.device,
+        threads=cfg.threads or 1,
+        workers=max(1, cfg.workers),
+        against=make_name(str(start)),
+    )
     before, after = run_eval(ecfg, **json.loads(cfg.env_kwargs))
-    return {"before": before["overall"], "after": after["overall"], "seed_start": cfg.eval_seed_start,
-            "episodes_per_family": cfg.eval_episodes}
+    return {
+        "before": before["overall"],
+        "after": after["overall"],
+        "seed_start": cfg.eval_seed_start,
+        "episodes_per_family": cfg.eval_episodes,
+    }
 
 
 # ----------------------------------------------------------------------------------- the loop
@@ -575,10 +667,24 @@ def run(cfg: ClosedLoopConfig) -> dict:
     policy = FlowSDEPolicy(planner, cfg.sde).to(cfg.device)
     policy.actor.eval().requires_grad_(True)  # eval: no dropout, so stored log-probs are exact
     critic = ValueHead(policy.actor.dims).to(cfg.device)
-    loss_module = ClosedLoopPPOLoss(policy, critic, cfg.ppo.clip_epsilon, cfg.ppo.kl_coef, cfg.ppo.gamma_denoise,
-                                    cfg.ppo.vf_coef, cfg.ppo.value_clip, cfg.ppo.train_steps, cfg.ppo.dagger_coef)
-    optim = torch.optim.AdamW([{"params": [p for p in policy.actor.parameters() if p.requires_grad], "lr": cfg.ppo.lr},
-                               {"params": list(critic.parameters()), "lr": cfg.ppo.critic_lr}], weight_decay=0.0)
+    loss_module = ClosedLoopPPOLoss(
+        policy,
+        critic,
+        cfg.ppo.clip_epsilon,
+        cfg.ppo.kl_coef,
+        cfg.ppo.gamma_denoise,
+        cfg.ppo.vf_coef,
+        cfg.ppo.value_clip,
+        cfg.ppo.train_steps,
+        cfg.ppo.dagger_coef,
+    )
+    optim = torch.optim.AdamW(
+        [
+            {"params": [p for p in policy.actor.parameters() if p.requires_grad], "lr": cfg.ppo.lr},
+            {"params": list(critic.parameters()), "lr": cfg.ppo.critic_lr},
+        ],
+        weight_decay=0.0,
+    )
     gen = torch.Generator().manual_seed(cfg.seed)
     resuming = (ckpt_dir / "trainer.pt").is_file()
     if resuming:  # before config.json is rewritten, so a refused resume leaves the run as it was
@@ -601,16 +707,29 @@ def run(cfg: ClosedLoopConfig) -> dict:
             replay = load_replay(run_dir, start)
         print(f"{STAGE}: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
     if cfg.ppo.dagger_demos:  # D₀ first, then the visited states in iteration order (as an unkilled run)
-        demos = demonstrations(start_ckpt, cfg.ppo.dagger_demos, planner, cfg.data, cfg.feature_batch, cfg.device, cfg.seed)
+        demos = demonstrations(
+            start_ckpt, cfg.ppo.dagger_demos, planner, cfg.data, cfg.feature_batch, cfg.device, cfg.seed
+        )
         replay = demos if replay is None else aggregate(demos, replay)
 
     def save(it: int) -> None:
         state = {f"actor.{k}": v for k, v in policy.actor.state_dict().items()}
         state.update({f"critic.{k}": v for k, v in critic.state_dict().items()})
-        save_checkpoint(ckpt_dir, state_dict=state, config=cfg, stage=STAGE, step=it, parent=start_ckpt,
-                        metrics={"iteration": it},
-                        trainer_state={"optim": optim.state_dict(), "iteration": torch.tensor(it),
-                                       "generator": gen.get_state(), "rng": _rng_state()})
+        save_checkpoint(
+            ckpt_dir,
+            state_dict=state,
+            config=cfg,
+            stage=STAGE,
+            step=it,
+            parent=start_ckpt,
+            metrics={"iteration": it},
+            trainer_state={
+                "optim": optim.state_dict(),
+                "iteration": torch.tensor(it),
+                "generator": gen.get_state(),
+                "rng": _rng_state(),
+            },
+        )
 
     logger = MetricsLogger(run_dir, resume_step=start if start else None)
     obs_keys = None
@@ -638,8 +757,11 @@ def run(cfg: ClosedLoopConfig) -> dict:
                 replay = aggregate(replay, td)
                 save_replay_part(run_dir, it + 1, td)
                 if it >= cfg.ppo.critic_warmup:
-                    logs.update(replay_update(loss_module, optim, replay, cfg.ppo.dagger_replay, cfg.ppo.minibatch,
-                                              cfg.ppo.grad_clip, gen))
+                    logs.update(
+                        replay_update(
+                            loss_module, optim, replay, cfg.ppo.dagger_replay, cfg.ppo.minibatch, cfg.ppo.grad_clip, gen
+                        )
+                    )
             collector.update_policy_weights_()
             logs["time/collect_s"], logs["time/update_s"] = t1 - t0, time.time() - t1
             logger.log(it + 1, **logs)

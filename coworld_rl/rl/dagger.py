@@ -38,12 +38,18 @@ def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
         return td.select("features", LABEL_KEY).clone()
     feats = concat_features([HMEFFeatures.from_tensors(dict(x["features"].items())) for x in (replay, td)])
     n = replay.batch_size[0] + td.batch_size[0]
-    return TensorDict({"features": TensorDict(feats.tensors(), batch_size=[n]),
-                       LABEL_KEY: torch.cat([replay[LABEL_KEY], td[LABEL_KEY]])}, batch_size=[n])
+    return TensorDict(
+        {
+            "features": TensorDict(feats.tensors(), batch_size=[n]),
+            LABEL_KEY: torch.cat([replay[LABEL_KEY], td[LABEL_KEY]]),
+        },
+        batch_size=[n],
+    )
 
 
-def demonstrations(stage3: Path, n: int, planner, data: Path | None, feature_batch: int, device: str,
-                   seed: int) -> TensorDict:
+def demonstrations(
+    stage3: Path, n: int, planner, data: Path | None, feature_batch: int, device: str, seed: int
+) -> TensorDict:
     """DAgger's D₀ ``[n]``: ``n`` (-1: all) of the Stage 3 run's training scenes (its data and subset,
     or the scenes of ``data``; drawn by ``seed`` without replacement), their frozen features (Stage 3's feature
     cache when it holds exactly those scenes, else computed) and their logged futures as labels."""
@@ -55,8 +61,9 @@ def demonstrations(stage3: Path, n: int, planner, data: Path | None, feature_bat
     cfg = json.loads(run_cfg.read_text()).get("stage3", {}) if run_cfg.is_file() else {}  # {"inputs", "stage3"}
     if data is None and "data" not in cfg:
         raise ValueError(f"ppo.dagger_demos: {run_cfg} names no data folder (start from a Stage 3 run, or pass --data)")
-    scenes = load_scenes(Path(data or cfg["data"]), "train", cfg.get("subset", "auto"),
-                         limit=cfg.get("limit_train") or None)
+    scenes = load_scenes(
+        Path(data or cfg["data"]), "train", cfg.get("subset", "auto"), limit=cfg.get("limit_train") or None
+    )
     n = len(scenes) if n == -1 else n
     if len(scenes) < n:
         raise ValueError(f"ppo.dagger_demos = {n}: the training split holds only {len(scenes)} scenes")
@@ -65,8 +72,9 @@ def demonstrations(stage3: Path, n: int, planner, data: Path | None, feature_bat
         feats = compute_features_for(scenes, planner.vlm, planner.teachers, feature_batch, device, "dagger demos")
     idx = torch.randperm(len(scenes), generator=torch.Generator().manual_seed(seed))[:n].sort().values
     future = torch.stack([torch.from_numpy(scenes[i].future) for i in idx.tolist()]).float()
-    return TensorDict({"features": TensorDict(feats.index(idx).tensors(), batch_size=[n]), LABEL_KEY: future},
-                      batch_size=[n])
+    return TensorDict(
+        {"features": TensorDict(feats.index(idx).tensors(), batch_size=[n]), LABEL_KEY: future}, batch_size=[n]
+    )
 
 
 def save_replay_part(run_dir: Path, it: int, td: TensorDict) -> None:
@@ -84,14 +92,23 @@ def load_replay(run_dir: Path, iterations: int) -> TensorDict | None:
         path = run_dir / REPLAY_DIR / f"{it:05d}.safetensors"
         hit = read_tensor_cache(path, {"iteration": str(it)})
         if hit is None:
-            raise CheckpointError(f"{path}: missing or unreadable; the DAgger dataset of this run cannot be rebuilt "
-                                  f"for a resume at iteration {iterations} (start the run again in a new --out)")
+            raise CheckpointError(
+                f"{path}: missing or unreadable; the DAgger dataset of this run cannot be rebuilt "
+                f"for a resume at iteration {iterations} (start the run again in a new --out)"
+            )
         replay = aggregate(replay, TensorDict(hit[0], batch_size=[len(hit[0][LABEL_KEY])]).unflatten_keys("."))
     return replay
 
 
-def replay_update(loss_module: ClosedLoopPPOLoss, optim: torch.optim.Optimizer, replay: TensorDict, steps: int,
-                  minibatch: int, grad_clip: float, generator: torch.Generator) -> dict[str, float]:
+def replay_update(
+    loss_module: ClosedLoopPPOLoss,
+    optim: torch.optim.Optimizer,
+    replay: TensorDict,
+    steps: int,
+    minibatch: int,
+    grad_clip: float,
+    generator: torch.Generator,
+) -> dict[str, float]:
     """``steps`` minibatches of ``minibatch`` states drawn (with replacement) from ``replay`` ``[M]``
     (``features``, :data:`LABEL_KEY`: every state labelled so far), each one optimiser step on
     ``loss_dagger`` alone; returns their mean ``replay/*`` and ``replay/states``."""

@@ -20,8 +20,9 @@ from coworld_rl.models.hmef import HMEFFeatures
 from coworld_rl.rl.policy import FlowSDEPolicy, _unique_first, encode_rows, exact_mode
 
 
-def group_advantages(rewards: torch.Tensor, std_floor: float = 0.05, clip: float = 5.0,
-                     global_std: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def group_advantages(
+    rewards: torch.Tensor, std_floor: float = 0.05, clip: float = 5.0, global_std: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """GRPO advantages for ``rewards (B, G)``: (r − mean_g) / max(std, floor), clipped to ±clip.
 
     Returns ``(advantages (B, G), keep (B,) bool)``; ``keep`` is False for groups whose rewards are
@@ -31,7 +32,11 @@ def group_advantages(rewards: torch.Tensor, std_floor: float = 0.05, clip: float
     if rewards.ndim != 2:
         raise ValueError(f"group_advantages: rewards must be (B, G), got {tuple(rewards.shape)}")
     centred = rewards - rewards.mean(1, keepdim=True)
-    std = rewards.std(1, keepdim=True, unbiased=False) if not global_std else rewards.std(unbiased=False).expand(rewards.shape[0], 1)
+    std = (
+        rewards.std(1, keepdim=True, unbiased=False)
+        if not global_std
+        else rewards.std(unbiased=False).expand(rewards.shape[0], 1)
+    )
     adv = (centred / std.clamp_min(std_floor)).clamp(-clip, clip)
     keep = rewards.std(1, unbiased=False) > 1e-9
     return adv * keep[:, None], keep
@@ -74,11 +79,23 @@ class ChainGRPOLoss(LossModule):
     and ``ratio_dev_mean`` (|ρ − 1|; exactly 0 on an iteration's first minibatch), ``kl_base``.
     """
 
-    def __init__(self, policy: FlowSDEPolicy, clip_epsilon: float = 0.2, kl_coef: float = 0.01,
-                 bc_coef: float = 0.1, gamma_denoise: float = 0.8, train_steps: int = 0):
+    def __init__(
+        self,
+        policy: FlowSDEPolicy,
+        clip_epsilon: float = 0.2,
+        kl_coef: float = 0.01,
+        bc_coef: float = 0.1,
+        gamma_denoise: float = 0.8,
+        train_steps: int = 0,
+    ):
         super().__init__()
         self.policy = policy
-        self.clip_epsilon, self.kl_coef, self.bc_coef, self.gamma_denoise = clip_epsilon, kl_coef, bc_coef, gamma_denoise
+        self.clip_epsilon, self.kl_coef, self.bc_coef, self.gamma_denoise = (
+            clip_epsilon,
+            kl_coef,
+            bc_coef,
+            gamma_denoise,
+        )
         self.train_steps = train_steps
 
     @staticmethod
@@ -96,15 +113,30 @@ class ChainGRPOLoss(LossModule):
             def make_cond(model):
                 with exact_mode(model):
                     return model.encode_condition(feats).repeat_interleave(g)
-            return make_cond, chain.reshape(b * g, *chain.shape[2:]), old.reshape(b * g, -1), td["advantage"].reshape(-1), feats, future
+
+            return (
+                make_cond,
+                chain.reshape(b * g, *chain.shape[2:]),
+                old.reshape(b * g, -1),
+                td["advantage"].reshape(-1),
+                feats,
+                future,
+            )
         idx = td.get("scene_index", None)
 
         def make_cond(model):
             return encode_rows(model, feats, idx)
+
         if idx is not None:  # BC once per scene
             _, first, _ = _unique_first(idx.reshape(-1))
-            return make_cond, chain, old, td["advantage"].reshape(-1), feats.index(first), \
-                (future[first] if future is not None else None)
+            return (
+                make_cond,
+                chain,
+                old,
+                td["advantage"].reshape(-1),
+                feats.index(first),
+                (future[first] if future is not None else None),
+            )
         return make_cond, chain, old, td["advantage"].reshape(-1), feats, future
 
     def forward(self, td: TensorDict) -> TensorDict:
@@ -122,7 +154,9 @@ class ChainGRPOLoss(LossModule):
         if self.kl_coef > 0:
             base = self.policy.base
             with torch.no_grad():
-                _, base_means = self.policy.log_prob_rows(make_cond(base), chain, model=base, steps=steps, return_means=True)
+                _, base_means = self.policy.log_prob_rows(
+                    make_cond(base), chain, model=base, steps=steps, return_means=True
+                )
             var = self.policy.step_std_dev().to(lp.dtype)[steps].pow(2)[None, :, None, None]
             kl = ((means - base_means) ** 2 / (2 * var)).sum((-3, -2, -1))
             out["loss_kl"] = self.kl_coef * kl.mean()

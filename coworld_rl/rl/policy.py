@@ -121,8 +121,13 @@ def step_std(sigmas: torch.Tensor, noise_level: float) -> torch.Tensor:
     return noise_level * torch.sqrt(s / (1.0 - den))
 
 
-def sde_mean(x: torch.Tensor, x0: torch.Tensor, sigma: float | torch.Tensor, sigma_next: float | torch.Tensor,
-             s: float | torch.Tensor) -> torch.Tensor:
+def sde_mean(
+    x: torch.Tensor,
+    x0: torch.Tensor,
+    sigma: float | torch.Tensor,
+    sigma_next: float | torch.Tensor,
+    s: float | torch.Tensor,
+) -> torch.Tensor:
     """μ of one Flow-GRPO step from x_σ and the clean prediction x̂0 (any matching shapes)."""
     eps = (x - (1.0 - sigma) * x0) / sigma
     v = eps - x0
@@ -147,8 +152,10 @@ class FlowSDEPolicy(nn.Module):
     def __init__(self, planner: HMEFPlanner, cfg: SDEConfig | None = None):
         super().__init__()
         if planner.hmef.cfg.chain != "shared":
-            raise ValueError("FlowSDEPolicy needs HMEF's shared chain (HMEFConfig.chain='shared'); "
-                             f"this checkpoint uses {planner.hmef.cfg.chain!r}")
+            raise ValueError(
+                "FlowSDEPolicy needs HMEF's shared chain (HMEFConfig.chain='shared'); "
+                f"this checkpoint uses {planner.hmef.cfg.chain!r}"
+            )
         self.cfg = cfg or SDEConfig(steps=planner.steps)
         self.planner = planner
         self.actor: HMEF = planner.hmef
@@ -203,8 +210,14 @@ class FlowSDEPolicy(nn.Module):
                 chain.append(x)
         return model.normalizer.denormalize(x), torch.stack(chain, 1), torch.stack(lps, 1)
 
-    def log_prob_rows(self, cond: Condition, chain: torch.Tensor, model: HMEF | None = None,
-                      steps: torch.Tensor | None = None, return_means: bool = False):
+    def log_prob_rows(
+        self,
+        cond: Condition,
+        chain: torch.Tensor,
+        model: HMEF | None = None,
+        steps: torch.Tensor | None = None,
+        return_means: bool = False,
+    ):
         """Recompute ``log_prob (N, K')`` of stored chains ``(N, K+1, T, D)`` under ``model`` (default
         the actor; gradients flow). ``steps``: the step indices to score (default all K, in order);
         only those steps are evaluated. With ``return_means`` also returns μ ``(N, K', T, D)``."""
@@ -219,13 +232,17 @@ class FlowSDEPolicy(nn.Module):
                 x0 = model.denoise_step(chain[:, k], 1.0 - sig_all[k], cond).x0_fused
                 mu = sde_mean(chain[:, k], x0, sig_all[k], sig_all[k + 1], stds[k])
                 means.append(mu)
-                lps.append(gaussian_log_prob(chain[:, k + 1], mu, std_dev[k]) if float(std_dev[k]) > 0
-                           else torch.zeros(chain.shape[0], device=chain.device, dtype=dt))
+                lps.append(
+                    gaussian_log_prob(chain[:, k + 1], mu, std_dev[k])
+                    if float(std_dev[k]) > 0
+                    else torch.zeros(chain.shape[0], device=chain.device, dtype=dt)
+                )
         lp = torch.stack(lps, 1)
         return (lp, torch.stack(means, 1)) if return_means else lp
 
-    def sample(self, feats: HMEFFeatures, group: int, generator: torch.Generator | None = None,
-               model: HMEF | None = None):
+    def sample(
+        self, feats: HMEFFeatures, group: int, generator: torch.Generator | None = None, model: HMEF | None = None
+    ):
         """G SDE samples per scene.
 
         Returns ``trajectories (B, G, T, 3)`` (metres, ego frame), ``chain (B, G, K+1, T, D)``
@@ -236,11 +253,20 @@ class FlowSDEPolicy(nn.Module):
             cond = model.encode_condition(feats).repeat_interleave(group)
         traj, chain, lp = self.sample_rows(cond, generator, model)
         b = cond.batch_size // group
-        return (traj.reshape(b, group, *traj.shape[1:]), chain.reshape(b, group, *chain.shape[1:]),
-                lp.reshape(b, group, -1))
+        return (
+            traj.reshape(b, group, *traj.shape[1:]),
+            chain.reshape(b, group, *chain.shape[1:]),
+            lp.reshape(b, group, -1),
+        )
 
-    def log_prob(self, feats: HMEFFeatures, chain: torch.Tensor, model: HMEF | None = None,
-                 return_means: bool = False, steps: torch.Tensor | None = None):
+    def log_prob(
+        self,
+        feats: HMEFFeatures,
+        chain: torch.Tensor,
+        model: HMEF | None = None,
+        return_means: bool = False,
+        steps: torch.Tensor | None = None,
+    ):
         """Recompute ``log_prob (B, G, K')`` of stored chains ``(B, G, K+1, T, D)`` under ``model``
         (default the actor; gradients flow). With ``return_means`` also returns μ ``(B, G, K', T, D)``."""
         model = model or self.actor
@@ -275,8 +301,11 @@ class ChainActor(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         shape = td.batch_size
         flat = td.reshape(-1)
-        feats = self.features_fn(flat) if self.features_fn is not None else \
-            HMEFFeatures.from_tensors(dict(flat["features"].items()))
+        feats = (
+            self.features_fn(flat)
+            if self.features_fn is not None
+            else HMEFFeatures.from_tensors(dict(flat["features"].items()))
+        )
         cond = encode_rows(self.policy.actor, feats, flat.get("scene_index", None))
         traj, chain, lp = self.policy.sample_rows(cond, self.generator)
         td.set("action", traj.float().reshape(*shape, *traj.shape[1:]))
@@ -305,13 +334,17 @@ def load_finetuned(path: Path | str, stage: str, load_parent, device: str = "cpu
     from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, locate_recorded
 
     ckpt = load_checkpoint(find_checkpoint(path), stage=stage)
-    parent = locate_recorded(ckpt.meta.get("parent"), "parent", ckpt.path / "meta.json", run_root=ckpt.path.parent.parent)
+    parent = locate_recorded(
+        ckpt.meta.get("parent"), "parent", ckpt.path / "meta.json", run_root=ckpt.path.parent.parent
+    )
     planner = load_parent(parent, device)
-    state = {k[len("actor."):]: v for k, v in ckpt.state_dict.items() if k.startswith("actor.")}
+    state = {k[len("actor.") :]: v for k, v in ckpt.state_dict.items() if k.startswith("actor.")}
     missing, unexpected = planner.hmef.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise CheckpointError(f"{ckpt.path / 'model.safetensors'}: weights do not fit the parent HMEF "
-                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+        raise CheckpointError(
+            f"{ckpt.path / 'model.safetensors'}: weights do not fit the parent HMEF "
+            f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
     return planner.eval()
 
 
@@ -323,4 +356,19 @@ def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
     return load_finetuned(path, "rl", load_stage3, device)
 
 
-__all__ = ["FEATURE_KEYS", "ChainActor", "FlowSDEPolicy", "SDEConfig", "encode_rows", "exact_mode", "make_collector", "gaussian_log_prob", "load_finetuned", "load_planner", "scene_noise", "sde_mean", "sigma_grid", "step_std"]
+__all__ = [
+    "FEATURE_KEYS",
+    "ChainActor",
+    "FlowSDEPolicy",
+    "SDEConfig",
+    "encode_rows",
+    "exact_mode",
+    "make_collector",
+    "gaussian_log_prob",
+    "load_finetuned",
+    "load_planner",
+    "scene_noise",
+    "sde_mean",
+    "sigma_grid",
+    "step_std",
+]

@@ -18,8 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -28,8 +28,14 @@ from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci
 METRICS = ("pdms", "nc", "dac", "ddc", "ttc", "ep", "comfort", "epdms")
 
 
-def paired_difference(before: Sequence[float], after: Sequence[float], clusters: Sequence, resamples: int = RESAMPLES,
-                      seed: int = SEED, level: float = 0.95) -> dict[str, float]:
+def paired_difference(
+    before: Sequence[float],
+    after: Sequence[float],
+    clusters: Sequence,
+    resamples: int = RESAMPLES,
+    seed: int = SEED,
+    level: float = 0.95,
+) -> dict[str, float]:
     """Mean of ``after − before`` (paired per scene) and its cluster-bootstrap interval:
     ``{"mean", "lo", "hi", "positive_fraction"}`` (positive_fraction: scenes that improved, ties half)."""
     a, b = np.asarray(after, float), np.asarray(before, float)
@@ -37,7 +43,12 @@ def paired_difference(before: Sequence[float], after: Sequence[float], clusters:
         raise ValueError(f"paired_difference: before {b.shape} and after {a.shape} must be 1-D of one length")
     d = a - b
     lo, hi = cluster_bootstrap_ci(d, clusters, resamples, seed, level)
-    return {"mean": float(d.mean()), "lo": lo, "hi": hi, "positive_fraction": float((d > 0).mean() + 0.5 * (d == 0).mean())}
+    return {
+        "mean": float(d.mean()),
+        "lo": lo,
+        "hi": hi,
+        "positive_fraction": float((d > 0).mean() + 0.5 * (d == 0).mean()),
+    }
 
 
 def load_run(path: Path | str) -> dict:
@@ -63,31 +74,47 @@ def seed_report(runs: Sequence[dict], metrics: Sequence[str] = METRICS) -> dict:
     for k in metrics:
         before = [float(col(r["before"], k).mean()) for r in runs]
         after = [float(col(r["after"], k).mean()) for r in runs]
-        out["metrics"][k] = {"before": statistics.fmean(before), "before_std": statistics.pstdev(before),
-                             "after_mean": statistics.fmean(after),
-                             "after_std": statistics.stdev(after) if len(after) > 1 else 0.0, "after_per_seed": after}
+        out["metrics"][k] = {
+            "before": statistics.fmean(before),
+            "before_std": statistics.pstdev(before),
+            "after_mean": statistics.fmean(after),
+            "after_std": statistics.stdev(after) if len(after) > 1 else 0.0,
+            "after_per_seed": after,
+        }
     before = np.mean([col(r["before"], "pdms") for r in runs], 0)
     after = np.mean([col(r["after"], "pdms") for r in runs], 0)
     out["pdms_difference"] = paired_difference(before, after, clusters)
-    out["pdms_difference_per_seed"] = [paired_difference(col(r["before"], "pdms"), col(r["after"], "pdms"), clusters)
-                                       for r in runs]
+    out["pdms_difference_per_seed"] = [
+        paired_difference(col(r["before"], "pdms"), col(r["after"], "pdms"), clusters) for r in runs
+    ]
     return out
 
 
 def render(report: dict) -> str:
     """Markdown: one row per metric (×100), then the PDMS interval."""
-    lines = [f"RL seeds: {report['seeds']}, scenes: {report['scenes']}", "",
-             "| metric | w/o RL | w/ RL (mean ± std over seeds) | per seed | Δ |", "|---|---|---|---|---|"]
+    lines = [
+        f"RL seeds: {report['seeds']}, scenes: {report['scenes']}",
+        "",
+        "| metric | w/o RL | w/ RL (mean ± std over seeds) | per seed | Δ |",
+        "|---|---|---|---|---|",
+    ]
     for k, m in report["metrics"].items():
         per = ", ".join(f"{100 * v:.1f}" for v in m["after_per_seed"])
-        lines.append(f"| {k} | {100 * m['before']:.1f} | {100 * m['after_mean']:.1f} ± {100 * m['after_std']:.1f} | {per} | "
-                     f"{100 * (m['after_mean'] - m['before']):+.1f} |")
+        lines.append(
+            f"| {k} | {100 * m['before']:.1f} | {100 * m['after_mean']:.1f} ± {100 * m['after_std']:.1f} | {per} | "
+            f"{100 * (m['after_mean'] - m['before']):+.1f} |"
+        )
     d = report["pdms_difference"]
-    lines += ["", f"PDMS difference (w/ − w/o, per scene, seed-averaged): {100 * d['mean']:+.2f} "
-              f"[{100 * d['lo']:+.2f}, {100 * d['hi']:+.2f}] (95 % episode-clustered paired bootstrap); "
-              f"scenes improved: {100 * d['positive_fraction']:.0f} %"]
-    lines += [f"  seed {i}: {100 * s['mean']:+.2f} [{100 * s['lo']:+.2f}, {100 * s['hi']:+.2f}]"
-              for i, s in enumerate(report["pdms_difference_per_seed"])]
+    lines += [
+        "",
+        f"PDMS difference (w/ − w/o, per scene, seed-averaged): {100 * d['mean']:+.2f} "
+        f"[{100 * d['lo']:+.2f}, {100 * d['hi']:+.2f}] (95 % episode-clustered paired bootstrap); "
+        f"scenes improved: {100 * d['positive_fraction']:.0f} %",
+    ]
+    lines += [
+        f"  seed {i}: {100 * s['mean']:+.2f} [{100 * s['lo']:+.2f}, {100 * s['hi']:+.2f}]"
+        for i, s in enumerate(report["pdms_difference_per_seed"])
+    ]
     return "\n".join(lines) + "\n"
 
 

@@ -159,8 +159,16 @@ def tiny() -> RLConfig:
 
 
 def full() -> RLConfig:
-    return RLConfig(stage3=Path("runs/full/stage3"), data=Path("data/full"), out=Path("runs/full"), iterations=500,
-                    scenes_per_iter=64, group_size=16, device="cuda", threads=0)
+    return RLConfig(
+        stage3=Path("runs/full/stage3"),
+        data=Path("data/full"),
+        out=Path("runs/full"),
+        iterations=500,
+        scenes_per_iter=64,
+        group_size=16,
+        device="cuda",
+        threads=0,
+    )
 
 
 PRESETS = {"tiny": tiny, "full": full}
@@ -184,11 +192,13 @@ def split_scenes(cfg: RLConfig) -> tuple[list, list]:
             evals = [s for s, v in zip(train, is_val) if v]
             train = [s for s, v in zip(train, is_val) if not v]
     if cfg.train_limit:
-        train = train[:cfg.train_limit]
+        train = train[: cfg.train_limit]
     if cfg.eval_limit:
-        evals = evals[:cfg.eval_limit]
+        evals = evals[: cfg.eval_limit]
     if not train or not evals:
-        raise SystemExit(f"rl: {cfg.data} has {len(train)} train and {len(evals)} {cfg.eval_split} scenes in subset {subset!r}")
+        raise SystemExit(
+            f"rl: {cfg.data} has {len(train)} train and {len(evals)} {cfg.eval_split} scenes in subset {subset!r}"
+        )
     return train, evals
 
 
@@ -211,15 +221,27 @@ def rollout_stats(batch: TensorDict, adv: torch.Tensor, keep: torch.Tensor, grou
     end = batch["action"][:, -1, :2].reshape(-1, group, 2)
     logs = {f"rollout/{k}": float(v.mean()) for k, v in batch["next", "metrics"].items()}
     reward = batch["next", "reward"].reshape(-1, group)
-    logs.update({"rollout/reward": float(reward.mean()), "rollout/reward_best_of_g": float(reward.max(1).values.mean()),
-                 "rollout/reward_group_std": float(reward.std(1, unbiased=False).mean()),
-                 "rollout/groups_kept": float(keep.float().mean()), "rollout/adv_abs_mean": float(adv.abs().mean()),
-                 "rollout/endpoint_spread_m": float((end - end.mean(1, keepdim=True)).norm(dim=-1).mean())})
+    logs.update(
+        {
+            "rollout/reward": float(reward.mean()),
+            "rollout/reward_best_of_g": float(reward.max(1).values.mean()),
+            "rollout/reward_group_std": float(reward.std(1, unbiased=False).mean()),
+            "rollout/groups_kept": float(keep.float().mean()),
+            "rollout/adv_abs_mean": float(adv.abs().mean()),
+            "rollout/endpoint_spread_m": float((end - end.mean(1, keepdim=True)).norm(dim=-1).mean()),
+        }
+    )
     return logs
 
 
-def update(loss_module: ChainGRPOLoss, optim: torch.optim.Optimizer, rb: TensorDictReplayBuffer, rows: int,
-           minibatch_rows: int, cfg: RLConfig) -> dict[str, float]:
+def update(
+    loss_module: ChainGRPOLoss,
+    optim: torch.optim.Optimizer,
+    rb: TensorDictReplayBuffer,
+    rows: int,
+    minibatch_rows: int,
+    cfg: RLConfig,
+) -> dict[str, float]:
     """Inner epochs of minibatches from the replay buffer. Returns the mean of every loss entry, and
     ``first/*``: the ratio statistics of the first minibatch (before any update; ratio ≡ 1)."""
     sums: dict[str, list[float]] = {}
@@ -238,7 +260,11 @@ def update(loss_module: ChainGRPOLoss, optim: torch.optim.Optimizer, rb: TensorD
         for k, v in out.items():
             sums.setdefault(k, []).append(float(v.detach()))
         sums.setdefault("grad_norm", []).append(float(gn))
-    return {**first, **{f"train/{k}": sum(v) / len(v) for k, v in sums.items()}, "train/minibatches": len(sums.get("grad_norm", []))}
+    return {
+        **first,
+        **{f"train/{k}": sum(v) / len(v) for k, v in sums.items()},
+        "train/minibatches": len(sums.get("grad_norm", [])),
+    }
 
 
 class _Timed:
@@ -254,6 +280,7 @@ class _Timed:
                 return fn(*a, **kw)
             finally:
                 self.seconds += time.perf_counter() - t0
+
         return timed
 
     def take(self) -> float:
@@ -263,8 +290,9 @@ class _Timed:
 
 def make_learner(policy: FlowSDEPolicy, cfg: RLConfig) -> tuple[ChainGRPOLoss, torch.optim.Optimizer]:
     """The chain loss and AdamW over the actor's trainable parameters."""
-    loss_module = ChainGRPOLoss(policy, cfg.grpo.clip_epsilon, cfg.grpo.kl_coef, cfg.grpo.bc_coef,
-                                cfg.grpo.gamma_denoise, cfg.grpo.train_steps)
+    loss_module = ChainGRPOLoss(
+        policy, cfg.grpo.clip_epsilon, cfg.grpo.kl_coef, cfg.grpo.bc_coef, cfg.grpo.gamma_denoise, cfg.grpo.train_steps
+    )
     optim = torch.optim.AdamW([p for p in policy.actor.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=0.0)
     return loss_module, optim
 
@@ -299,13 +327,16 @@ def make_rollouts(policy: FlowSDEPolicy, train: list, feats, cfg: RLConfig) -> R
     env._step = t_score.wrap(env._step)
     collector = make_collector(env, actor, frames_per_batch=b * g, total_frames=-1, reset_at_each_iter=True)
     mb_rows = min(cfg.minibatch_scenes, b) * g
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(b * g), sampler=SamplerWithoutReplacement(), batch_size=mb_rows)
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(b * g), sampler=SamplerWithoutReplacement(), batch_size=mb_rows
+    )
     futures = torch.stack([torch.from_numpy(s.future) for s in train]).float()
     return Rollouts(env, actor, collector, rb, futures, g, b, mb_rows, t_sample, t_score)
 
 
-def train_on_batch(batch: TensorDict, loss_module: ChainGRPOLoss, optim: torch.optim.Optimizer, ro: Rollouts,
-                   cfg: RLConfig) -> dict[str, float]:
+def train_on_batch(
+    batch: TensorDict, loss_module: ChainGRPOLoss, optim: torch.optim.Optimizer, ro: Rollouts, cfg: RLConfig
+) -> dict[str, float]:
     """One collector batch ``[B·G]`` (rows b·G … b·G+G−1 are scene b's group) -> group advantages,
     flat groups dropped, the replay buffer refilled, :func:`update`. Returns the rollout and update logs."""
     g = ro.group
@@ -327,7 +358,7 @@ def result_tables(before: dict, after: dict) -> str:
     from coworld_rl.eval.tables import table1, table2
 
     rows = [("HMEF w/o RL", before["overall"]), ("HMEF w/ RL", after["overall"])]
-    return ("## Table 1 layout (PDMS)\n\n" + table1(rows) + "\n\n## Table 2 layout (EPDMS)\n\n" + table2(rows) + "\n")
+    return "## Table 1 layout (PDMS)\n\n" + table1(rows) + "\n\n## Table 2 layout (EPDMS)\n\n" + table2(rows) + "\n"
 
 
 # ----------------------------------------------------------------------------------- the loop
@@ -353,7 +384,9 @@ def run(cfg: RLConfig) -> dict:
     if (ckpt_dir / "trainer.pt").is_file():
         check_resume_config(ckpt_dir, cfg, RESUME_MAY_DIFFER, "rl")
         ck = load_checkpoint(ckpt_dir, stage="rl")
-        policy.actor.load_state_dict({k[len("actor."):]: v for k, v in ck.state_dict.items() if k.startswith("actor.")})
+        policy.actor.load_state_dict(
+            {k[len("actor.") :]: v for k, v in ck.state_dict.items() if k.startswith("actor.")}
+        )
         state = ck.trainer_state()
         optim.load_state_dict(state["optim"])
         start = int(state["iteration"])
@@ -362,7 +395,9 @@ def run(cfg: RLConfig) -> dict:
         before_rows = json.loads(rows_file.read_text()) if rows_file.is_file() else None
         print(f"rl: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(run_dir / "config.json", (json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(
+        run_dir / "config.json", (json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n").encode()
+    )
     if before is None or before_rows is None:
         before, before_rows = evaluate(planner, evals)
         atomic_write_json(run_dir / "before_rows.json", before_rows)
@@ -379,11 +414,22 @@ def run(cfg: RLConfig) -> dict:
     logger = MetricsLogger(run_dir, resume_step=start if start else None)
 
     def save(it: int, after: dict | None = None) -> None:
-        save_checkpoint(ckpt_dir, state_dict={f"actor.{k}": v for k, v in policy.actor.state_dict().items()},
-                        config=cfg, stage="rl", step=it, parent=stage3, metrics={"before": before, "after": after},
-                        trainer_state={"optim": optim.state_dict(), "iteration": torch.tensor(it),
-                                       "rng_torch": torch.get_rng_state(), "rng_actor": actor.generator.get_state(),
-                                       "rng_env": env.get_rng_state()})
+        save_checkpoint(
+            ckpt_dir,
+            state_dict={f"actor.{k}": v for k, v in policy.actor.state_dict().items()},
+            config=cfg,
+            stage="rl",
+            step=it,
+            parent=stage3,
+            metrics={"before": before, "after": after},
+            trainer_state={
+                "optim": optim.state_dict(),
+                "iteration": torch.tensor(it),
+                "rng_torch": torch.get_rng_state(),
+                "rng_actor": actor.generator.get_state(),
+                "rng_env": env.get_rng_state(),
+            },
+        )
 
     bar = tqdm(total=cfg.iterations, initial=start, desc="rl", dynamic_ncols=True, leave=False)
     batches = iter(collector)
@@ -393,9 +439,15 @@ def run(cfg: RLConfig) -> dict:
         t1 = time.perf_counter()
         logs = train_on_batch(batch, loss_module, optim, ro, cfg)
         sample_s, score_s = ro.t_sample.take(), ro.t_score.take()
-        logs.update({"time/sample_s": sample_s, "time/score_s": score_s, "time/collect_s": t1 - t0,
-                     "time/update_s": time.perf_counter() - t1,
-                     "time/trajectories_per_s": b * g / max(time.perf_counter() - t0, 1e-9)})
+        logs.update(
+            {
+                "time/sample_s": sample_s,
+                "time/score_s": score_s,
+                "time/collect_s": t1 - t0,
+                "time/update_s": time.perf_counter() - t1,
+                "time/trajectories_per_s": b * g / max(time.perf_counter() - t0, 1e-9),
+            }
+        )
         logger.log(it + 1, **logs)
         bar.update(1)
         bar.set_postfix(reward=f"{logs['rollout/reward']:.3f}")
@@ -405,11 +457,18 @@ def run(cfg: RLConfig) -> dict:
     collector.shutdown()
     after, after_rows = evaluate(planner, evals)
     save(cfg.iterations, after)
-    logger.log(cfg.iterations, **{f"eval/before_{k}": v for k, v in before["overall"].items()},
-               **{f"eval/after_{k}": v for k, v in after["overall"].items()})
+    logger.log(
+        cfg.iterations,
+        **{f"eval/before_{k}": v for k, v in before["overall"].items()},
+        **{f"eval/after_{k}": v for k, v in after["overall"].items()},
+    )
     logger.close()
-    per_scene = {"scene_id": [r["scene_id"] for r in after_rows], "seed": [r["seed"] for r in after_rows],
-                 "before": before_rows, "after": after_rows}
+    per_scene = {
+        "scene_id": [r["scene_id"] for r in after_rows],
+        "seed": [r["seed"] for r in after_rows],
+        "before": before_rows,
+        "after": after_rows,
+    }
     atomic_write_json(run_dir / "per_scene.json", per_scene)
     result = {"stage3": str(stage3), "split": cfg.eval_split, "count": after["count"], "before": before, "after": after}
     atomic_write_json(run_dir / "summary.json", result)
@@ -425,7 +484,7 @@ def main(argv: list[str] | None = None) -> int:
     for i, a in enumerate(args):  # --mode open-loop|closed-loop (closed loop: coworld_rl/rl/closed_loop.py, h4b)
         if a == "--mode" and i + 1 < len(args) or a.startswith("--mode="):
             mode = args[i + 1] if a == "--mode" else a.split("=", 1)[1]
-            del args[i:i + (2 if a == "--mode" else 1)]
+            del args[i : i + (2 if a == "--mode" else 1)]
             break
     if mode == "closed-loop":
         from coworld_rl.rl.closed_loop import main as closed_loop_main

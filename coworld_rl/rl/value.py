@@ -62,8 +62,12 @@ def pooled_features(feats: HMEFFeatures) -> torch.Tensor:
     """
     parts = [_masked_mean(getattr(feats, e)) for e in EXPERTS]
     parts += [_masked_mean(feats.ctx, feats.ctx_mask), _masked_mean(feats.jepa), _masked_mean(feats.geo_scene)]
-    parts += [feats.history.float().flatten(1) / 30.0, feats.velocity.float() / 20.0, feats.acceleration.float() / 3.0,
-              nn.functional.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).float()]
+    parts += [
+        feats.history.float().flatten(1) / 30.0,
+        feats.velocity.float() / 20.0,
+        feats.acceleration.float() / 3.0,
+        nn.functional.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).float(),
+    ]
     return torch.cat(parts, -1)
 
 
@@ -111,12 +115,27 @@ class ClosedLoopPPOLoss(LossModule):
     ``train_steps`` K′ > 0 trains only the last K′ steps (the DAgger term trains the whole model, as Stage 3).
     """
 
-    def __init__(self, policy: FlowSDEPolicy, critic: ValueHead, clip_epsilon: float = 0.2, kl_coef: float = 0.01,
-                 gamma_denoise: float = 0.8, vf_coef: float = 0.5, value_clip: float = 0.0, train_steps: int = 0,
-                 dagger_coef: float = 0.0):
+    def __init__(
+        self,
+        policy: FlowSDEPolicy,
+        critic: ValueHead,
+        clip_epsilon: float = 0.2,
+        kl_coef: float = 0.01,
+        gamma_denoise: float = 0.8,
+        vf_coef: float = 0.5,
+        value_clip: float = 0.0,
+        train_steps: int = 0,
+        dagger_coef: float = 0.0,
+    ):
         super().__init__()
-        self.chain_loss = ChainGRPOLoss(policy, clip_epsilon=clip_epsilon, kl_coef=kl_coef, bc_coef=0.0,
-                                        gamma_denoise=gamma_denoise, train_steps=train_steps)
+        self.chain_loss = ChainGRPOLoss(
+            policy,
+            clip_epsilon=clip_epsilon,
+            kl_coef=kl_coef,
+            bc_coef=0.0,
+            gamma_denoise=gamma_denoise,
+            train_steps=train_steps,
+        )
         self.critic = critic
         self.vf_coef, self.value_clip, self.dagger_coef = vf_coef, value_clip, dagger_coef
 

@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
@@ -41,18 +42,43 @@ TABLES = ("experts", "planner", "steps", "seeds")
 # The paper's numbers (NAVSIM v1 navtest, x100): NC, DAC, TTC, C, EP, PDMS.
 _COLS = ("nc", "dac", "ttc", "comfort", "ep", "pdms")
 PAPER: dict[str, dict[str, dict[str, float]]] = {
-    "experts": {n: dict(zip(_COLS, v)) for n, v in {
-        "EgoT": (97.7, 92.7, 92.7, 100, 78.5, 83.7), "EgoT+Geo": (97.7, 93.9, 92.7, 100, 80.3, 85.1),
-        "EgoT+Sem": (98.1, 93.7, 93.8, 100, 79.0, 85.2), "EgoT+Sem+Dyn": (98.3, 95.4, 95.1, 100, 81.1, 87.3),
-        "EgoT+Geo+Sem": (98.4, 95.6, 95.0, 100, 81.9, 87.7), "all": (98.4, 96.5, 95.3, 100, 82.3, 88.7)}.items()},
-    "planner": {n: dict(zip(_COLS, v)) for n, v in {
-        "EgoT only / VLM only": (97.7, 92.7, 92.7, 100, 78.5, 83.7), "Full experts / VLM only": (98.4, 96.5, 95.3, 100, 82.3, 88.7),
-        "Full experts / VLM+AE": (98.5, 96.9, 95.4, 100, 83.2, 89.1), "EgoT only / VLM+HMEF": (98.3, 96.8, 95.0, 100, 83.2, 88.9), "Full experts / VLM+HMEF": (99.1, 97.0, 96.5, 100, 84.0, 90.0)}.items()},
-    "steps": {n: dict(zip(_COLS, v)) for n, v in {
-        "Step = 5": (99.0, 96.8, 95.9, 100, 83.6, 89.5), "Step = 10": (99.1, 97.0, 96.5, 100, 84.0, 90.0),
-        "Step = 20": (99.1, 96.7, 96.4, 100, 83.5, 89.7)}.items()},
-    "seeds": {f"inference seed {s}": {"pdms": p, "epdms": e} for s, p, e in zip(
-        (42, 1, 2, 3, 4, 5), (89.964, 89.975, 89.986, 89.971, 89.982, 90.000), (89.979, 89.989, 89.961, 89.983, 90.000, 89.997))},
+    "experts": {
+        n: dict(zip(_COLS, v))
+        for n, v in {
+            "EgoT": (97.7, 92.7, 92.7, 100, 78.5, 83.7),
+            "EgoT+Geo": (97.7, 93.9, 92.7, 100, 80.3, 85.1),
+            "EgoT+Sem": (98.1, 93.7, 93.8, 100, 79.0, 85.2),
+            "EgoT+Sem+Dyn": (98.3, 95.4, 95.1, 100, 81.1, 87.3),
+            "EgoT+Geo+Sem": (98.4, 95.6, 95.0, 100, 81.9, 87.7),
+            "all": (98.4, 96.5, 95.3, 100, 82.3, 88.7),
+        }.items()
+    },
+    "planner": {
+        n: dict(zip(_COLS, v))
+        for n, v in {
+            "EgoT only / VLM only": (97.7, 92.7, 92.7, 100, 78.5, 83.7),
+            "Full experts / VLM only": (98.4, 96.5, 95.3, 100, 82.3, 88.7),
+            "Full experts / VLM+AE": (98.5, 96.9, 95.4, 100, 83.2, 89.1),
+            "EgoT only / VLM+HMEF": (98.3, 96.8, 95.0, 100, 83.2, 88.9),
+            "Full experts / VLM+HMEF": (99.1, 97.0, 96.5, 100, 84.0, 90.0),
+        }.items()
+    },
+    "steps": {
+        n: dict(zip(_COLS, v))
+        for n, v in {
+            "Step = 5": (99.0, 96.8, 95.9, 100, 83.6, 89.5),
+            "Step = 10": (99.1, 97.0, 96.5, 100, 84.0, 90.0),
+            "Step = 20": (99.1, 96.7, 96.4, 100, 83.5, 89.7),
+        }.items()
+    },
+    "seeds": {
+        f"inference seed {s}": {"pdms": p, "epdms": e}
+        for s, p, e in zip(
+            (42, 1, 2, 3, 4, 5),
+            (89.964, 89.975, 89.986, 89.971, 89.982, 90.000),
+            (89.979, 89.989, 89.961, 89.983, 90.000, 89.997),
+        )
+    },
 }
 """Paper Tables 4, 5, 6 and the appendix inference-seed table."""
 
@@ -101,7 +127,9 @@ class AblateConfig(trials.TableJobConfig):
             try:
                 vals = [int(v) for v in getattr(self, name).split(",")]
             except ValueError:
-                raise ValueError(f"AblateConfig.{name} must be comma-separated integers, got {getattr(self, name)!r}") from None
+                raise ValueError(
+                    f"AblateConfig.{name} must be comma-separated integers, got {getattr(self, name)!r}"
+                ) from None
             if name == "denoise_steps" and min(vals) < 1:
                 raise ValueError(f"AblateConfig.denoise_steps must be >= 1, got {vals}")
 
@@ -114,8 +142,15 @@ def tiny() -> AblateConfig:
 
 
 def full() -> AblateConfig:
-    return AblateConfig(data=Path("data/full"), out=Path("runs/full/ablate"), teachers=Path("runs/full/teachers"),
-                        stage1=Path("runs/full/stage1"), stage2=Path("runs/full/stage2"), threads=8, device="cuda")
+    return AblateConfig(
+        data=Path("data/full"),
+        out=Path("runs/full/ablate"),
+        teachers=Path("runs/full/teachers"),
+        stage1=Path("runs/full/stage1"),
+        stage2=Path("runs/full/stage2"),
+        threads=8,
+        device="cuda",
+    )
 
 
 PRESETS = {"tiny": tiny, "full": full}
@@ -133,8 +168,20 @@ def _call(target: str, argv: list[str]) -> None:
 def stage2_trial(cfg: AblateConfig, experts: str, seed: int) -> Path:
     """Stage 2 with one expert configuration and seed (skips itself when finished): its run folder."""
     folder = cfg.out / "stage2" / f"{experts.replace('+', '_')}-s{seed}"
-    argv = ["--data", str(cfg.data), "--out", str(folder), "--experts", experts, "--optim.seed", str(seed),
-            "--threads", str(cfg.threads), "--device", cfg.device]
+    argv = [
+        "--data",
+        str(cfg.data),
+        "--out",
+        str(folder),
+        "--experts",
+        experts,
+        "--optim.seed",
+        str(seed),
+        "--threads",
+        str(cfg.threads),
+        "--device",
+        cfg.device,
+    ]
     if experts != "EgoT" and ("Sem" in experts or "Geo" in experts or experts == "all"):
         argv += ["--teachers", str(cfg.teachers)]
     if "Dyn" in experts or experts == "all":
@@ -157,16 +204,31 @@ def _share_features(folder: Path, siblings: list[Path]) -> None:
             return
 
 
-def stage3_trial(cfg: AblateConfig, stage2: Path, name: str, seed: int, planner: str = "hmef",
-                 share: str | None = None) -> Path:
+def stage3_trial(
+    cfg: AblateConfig, stage2: Path, name: str, seed: int, planner: str = "hmef", share: str | None = None
+) -> Path:
     """Stage 3 (HMEF, or the ``ae`` action expert) on a frozen Stage 2 with one seed: its run folder.
     ``share``: glob of the trials whose feature cache it may reuse (default: the other seeds of ``name``;
     a cache of another Stage 2 fails its key check and is recomputed, so a wrong guess costs time only)."""
     folder = cfg.out / "stage3" / f"{name}-s{seed}"
     if not (folder / "stage3" / "checkpoint" / "meta.json").is_file():
         _share_features(folder, sorted((cfg.out / "stage3").glob(share or f"{name}-s*")))
-    argv = ["--data", str(cfg.data), "--stage2", str(stage2), "--teachers", str(cfg.teachers), "--out", str(folder),
-            "--optim.seed", str(seed), "--threads", str(cfg.threads), "--device", cfg.device]
+    argv = [
+        "--data",
+        str(cfg.data),
+        "--stage2",
+        str(stage2),
+        "--teachers",
+        str(cfg.teachers),
+        "--out",
+        str(folder),
+        "--optim.seed",
+        str(seed),
+        "--threads",
+        str(cfg.threads),
+        "--device",
+        cfg.device,
+    ]
     if cfg.stage3_steps:
         argv += ["--optim.steps", str(cfg.stage3_steps)]
     if planner != "hmef":
@@ -183,8 +245,9 @@ def score(cfg: AblateConfig, ckpt: Path, row: str, split: str, load: Callable[[]
     from coworld_rl.checkpoint import find_checkpoint
 
     meta = (find_checkpoint(ckpt) / "meta.json").read_text()  # a retrained checkpoint is scored again
-    key = trials.trial_key(ckpt=ckpt.resolve(), meta=meta, row=row, split=split, limit=cfg.eval_limit,
-                           data=cfg.data.resolve())
+    key = trials.trial_key(
+        ckpt=ckpt.resolve(), meta=meta, row=row, split=split, limit=cfg.eval_limit, data=cfg.data.resolve()
+    )
 
     def work():
         return trials.score_rows(load(), trials.eval_scenes(cfg.data, split, limit=cfg.eval_limit))
@@ -210,7 +273,9 @@ def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
     if cfg.table == "experts":
         from coworld_rl.pretrain.stage2 import TABLE4
 
-        return {e: [score(cfg, r, e, split, _vlm(cfg, r)) for r in (stage2_trial(cfg, e, s) for s in seeds)] for e in TABLE4}
+        return {
+            e: [score(cfg, r, e, split, _vlm(cfg, r)) for r in (stage2_trial(cfg, e, s) for s in seeds)] for e in TABLE4
+        }
     if cfg.table == "planner":
         rows: dict[str, list[list[dict]]] = {}
         s2 = {e: [stage2_trial(cfg, e, s) for s in seeds] for e in ("EgoT", "all")}
@@ -220,17 +285,26 @@ def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
         hmef = {e: [stage3_trial(cfg, r, e, s) for s, r in zip(seeds, s2[e])] for e in ("EgoT", "all")}
         # the action expert reads the same frozen features as HMEF on that Stage 2 (shared cache)
         name = "all-" + cfg.action_expert.replace("-", "")  # trial folders all-ae, all-aeseq
-        ae = [stage3_trial(cfg, r, name, s, planner=cfg.action_expert, share=f"all-s{s}") for s, r in zip(seeds, s2["all"])]
-        rows["Full experts / VLM+AE"] = [score(cfg, r, cfg.action_expert, split, _hmef(cfg, r)) for r in ae]  # the paper's order
+        ae = [
+            stage3_trial(cfg, r, name, s, planner=cfg.action_expert, share=f"all-s{s}")
+            for s, r in zip(seeds, s2["all"])
+        ]
+        rows["Full experts / VLM+AE"] = [
+            score(cfg, r, cfg.action_expert, split, _hmef(cfg, r)) for r in ae
+        ]  # the paper's order
         for e in ("EgoT", "all"):
             rows[f"{label[e]} / VLM+HMEF"] = [score(cfg, r, "hmef", split, _hmef(cfg, r)) for r in hmef[e]]
         return rows
     runs = [stage3_trial(cfg, cfg.stage2, "base", s) for s in seeds]
     if cfg.table == "steps":
-        return {f"Step = {k}": [score(cfg, r, f"steps{k}", split, _hmef(cfg, r, steps=k)) for r in runs]
-                for k in cfg.ints("denoise_steps")}
-    return {f"inference seed {i}": [score(cfg, r, f"seed{i}", split, _hmef(cfg, r, seed=i)) for r in runs]
-            for i in cfg.ints("inference_seeds")}
+        return {
+            f"Step = {k}": [score(cfg, r, f"steps{k}", split, _hmef(cfg, r, steps=k)) for r in runs]
+            for k in cfg.ints("denoise_steps")
+        }
+    return {
+        f"inference seed {i}": [score(cfg, r, f"seed{i}", split, _hmef(cfg, r, seed=i)) for r in runs]
+        for i in cfg.ints("inference_seeds")
+    }
 
 
 def selection(cfg: AblateConfig) -> str:
@@ -247,14 +321,18 @@ def seed_spread(rows: dict[str, list[list[dict]]]) -> str:
     import numpy as np
 
     names = list(rows)
-    per = np.array([[sum(r["pdms"] for r in run) / len(run) for run in rows[n]] for n in names])  # (inference, training)
+    per = np.array(
+        [[sum(r["pdms"] for r in run) / len(run) for run in rows[n]] for n in names]
+    )  # (inference, training)
     inf_std = per.std(0, ddof=1) if per.shape[0] > 1 else np.zeros(per.shape[1])
     train_std = float(per.mean(0).std(ddof=1)) if per.shape[1] > 1 else float("nan")
     paper_std = float(np.std([r["pdms"] for r in PAPER["seeds"].values()], ddof=1))  # already x100
-    return ("PDMS std (x100) over inference seeds, per trained model: "
-            + ", ".join(f"seed {s}: {100 * v:.3f}" for s, v in enumerate(inf_std))
-            + f"; over training seeds (mean over inference seeds): {100 * train_std:.3f}. "
-            f"Paper: {paper_std:.3f} over its six inference seeds, training seeds not run.\n")
+    return (
+        "PDMS std (x100) over inference seeds, per trained model: "
+        + ", ".join(f"seed {s}: {100 * v:.3f}" for s, v in enumerate(inf_std))
+        + f"; over training seeds (mean over inference seeds): {100 * train_std:.3f}. "
+        f"Paper: {paper_std:.3f} over its six inference seeds, training seeds not run.\n"
+    )
 
 
 def paper_table(table: str) -> str:
@@ -268,8 +346,12 @@ def paper_table(table: str) -> str:
 def run(cfg: AblateConfig) -> dict:
     from coworld_rl.plots.bars import metric_bars
 
-    titles = {"experts": "Table 4 (expert tokens, VLM only)", "planner": "Table 5 (representation x planner)",
-              "steps": "Table 6 (denoising steps)", "seeds": "Appendix (inference seeds)"}
+    titles = {
+        "experts": "Table 4 (expert tokens, VLM only)",
+        "planner": "Table 5 (representation x planner)",
+        "steps": "Table 6 (denoising steps)",
+        "seeds": "Appendix (inference seeds)",
+    }
     rows = table_rows(cfg, cfg.split)
     # steps / seeds: every row is the same trained Stage 3 per seed, so its seed is paired across rows
     st = stats.table_stats(rows, reps=cfg.bootstrap, paired_seeds=cfg.table in ("steps", "seeds"))
@@ -279,8 +361,10 @@ def run(cfg: AblateConfig) -> dict:
         text += "\n" + seed_spread(rows)
     text += f"\nThe paper's rows (NAVSIM v1 navtest, one training run):\n\n{paper_table(cfg.table)}"
     cfg.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(cfg.out / f"{cfg.table}.json", {"table": cfg.table, "seeds": cfg.seeds, "split": cfg.split,
-                                                      "paper": PAPER[cfg.table], **st})
+    atomic_write_json(
+        cfg.out / f"{cfg.table}.json",
+        {"table": cfg.table, "seeds": cfg.seeds, "split": cfg.split, "paper": PAPER[cfg.table], **st},
+    )
     atomic_write_bytes(cfg.out / f"{cfg.table}.md", text.encode())
     metric_bars(st["rows"], cfg.out / "plots" / f"{cfg.table}.png", title=titles[cfg.table])
     print("\n" + text)
@@ -291,6 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if args and args[0] in TABLES:
         args = ["--table", args[0]] + args[1:]
-    cfg = cli(PRESETS, args, prog="coworld-rl ablate {experts,planner,steps,seeds}", description=__doc__.split("\n\n")[0])
+    cfg = cli(
+        PRESETS, args, prog="coworld-rl ablate {experts,planner,steps,seeds}", description=__doc__.split("\n\n")[0]
+    )
     run(cfg)
     return 0

@@ -17,7 +17,7 @@ is ``(N,)``, the episode key of each scene.
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -25,8 +25,19 @@ from coworld_rl.eval.bootstrap import cluster_index, episode_key
 
 METRICS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
 """Sub-metrics reported per row (the scorer's names; ``summary.json`` keys)."""
-LABELS = {"nc": "NC", "dac": "DAC", "ddc": "DDC", "ttc": "TTC", "comfort": "C", "ep": "EP", "pdms": "PDMS",
-          "lk": "LK", "hc": "HC", "ec": "EC", "epdms": "EPDMS"}
+LABELS = {
+    "nc": "NC",
+    "dac": "DAC",
+    "ddc": "DDC",
+    "ttc": "TTC",
+    "comfort": "C",
+    "ep": "EP",
+    "pdms": "PDMS",
+    "lk": "LK",
+    "hc": "HC",
+    "ec": "EC",
+    "epdms": "EPDMS",
+}
 
 
 def score_matrix(runs: Sequence[Sequence[Mapping]], key: str) -> np.ndarray:
@@ -59,7 +70,9 @@ def _cluster_ids(clusters, n_scenes: int) -> np.ndarray:
     return cluster_index(clusters)
 
 
-def bootstrap_indices(n_seeds: int, cluster_ids: np.ndarray, reps: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def bootstrap_indices(
+    n_seeds: int, cluster_ids: np.ndarray, reps: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Seed draws ``(R, S)`` and scene weights ``(R, N)``: how often each scene's episode was drawn."""
     n_clusters = int(cluster_ids.max()) + 1
     draw = rng.integers(0, n_clusters, (reps, n_clusters))
@@ -78,14 +91,27 @@ def row_stats(x: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.9
     rep = _replicates(x, si, w)
     q = (1 - level) / 2
     per_seed = x.mean(1)
-    return {"mean": float(per_seed.mean()), "std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
-            "lo": float(np.quantile(rep, q)), "hi": float(np.quantile(rep, 1 - q)),
-            "seeds": [float(v) for v in per_seed], "n_seeds": int(x.shape[0]), "n_scenes": int(x.shape[1]),
-            "n_episodes": int(ids.max()) + 1}
+    return {
+        "mean": float(per_seed.mean()),
+        "std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
+        "lo": float(np.quantile(rep, q)),
+        "hi": float(np.quantile(rep, 1 - q)),
+        "seeds": [float(v) for v in per_seed],
+        "n_seeds": int(x.shape[0]),
+        "n_scenes": int(x.shape[1]),
+        "n_episodes": int(ids.max()) + 1,
+    }
 
 
-def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95,
-               paired_seeds: bool = False, clusters=None) -> dict[str, float]:
+def diff_stats(
+    a: np.ndarray,
+    b: np.ndarray,
+    reps: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+    paired_seeds: bool = False,
+    clusters=None,
+) -> dict[str, float]:
     """Interval of ``mean(b) - mean(a)``: episodes (``clusters``) paired; seeds resampled per row, or together when
     ``paired_seeds`` (both rows are the same trained models, e.g. one Stage 3 at 5 and 10 steps).
     ``outside`` = 0 not in it."""
@@ -103,8 +129,15 @@ def diff_stats(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0, le
     return {"diff": float(b.mean(1).mean() - a.mean(1).mean()), "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
 
 
-def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequence[str] = METRICS, reps: int = 2000,
-                seed: int = 0, compare: str = "pdms", paired_seeds: bool = False, against: str | None = None) -> dict:
+def table_stats(
+    rows: Mapping[str, Sequence[Sequence[Mapping]]],
+    metrics: Sequence[str] = METRICS,
+    reps: int = 2000,
+    seed: int = 0,
+    compare: str = "pdms",
+    paired_seeds: bool = False,
+    against: str | None = None,
+) -> dict:
     """Stats of every row and metric, plus adjacent-row differences of ``compare``, or every row's
     difference from the row named ``against`` (rows above it: its difference from them; ``paired_seeds``: seed s of every row is the same
     trained model, see :func:`diff_stats`).
@@ -115,8 +148,10 @@ def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequen
     mats = {name: {k: score_matrix(runs, k) for k in metrics} for name, runs in rows.items()}
     first = next(iter(rows.values()))[0] if rows else []
     clusters = [episode_key(r) for r in first]  # score_matrix aligns every row to the first row's scene order
-    out = {"rows": {n: {k: row_stats(m[k], reps, seed, clusters=clusters) for k in metrics} for n, m in mats.items()},
-           "pairs": []}
+    out = {
+        "rows": {n: {k: row_stats(m[k], reps, seed, clusters=clusters) for k in metrics} for n, m in mats.items()},
+        "pairs": [],
+    }
     names = list(rows)
     if against is not None and against not in rows:
         raise ValueError(f"table_stats: against={against!r} is not a row ({names})")
@@ -131,12 +166,20 @@ def table_stats(rows: Mapping[str, Sequence[Sequence[Mapping]]], metrics: Sequen
     return out
 
 
-def markdown_table(stats: dict, metrics: Sequence[str] = ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"),
-                   paper: Mapping[str, Mapping[str, float]] | None = None, title: str = "", split: str = "test") -> str:
+def markdown_table(
+    stats: dict,
+    metrics: Sequence[str] = ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms"),
+    paper: Mapping[str, Mapping[str, float]] | None = None,
+    title: str = "",
+    split: str = "test",
+) -> str:
     """Rows of ``mean ± std [lo, hi]`` x100, the paper's PDMS beside them, then the adjacent-pair verdicts."""
     paper = paper or {}
     head = ["row", "seeds"] + [LABELS[k] for k in metrics] + (["PDMS (paper)"] if paper else [])
-    lines = ([f"{title}\n"] if title else []) + ["| " + " | ".join(head) + " |", "|---|---:|" + "---:|" * (len(head) - 2)]
+    lines = ([f"{title}\n"] if title else []) + [
+        "| " + " | ".join(head) + " |",
+        "|---|---:|" + "---:|" * (len(head) - 2),
+    ]
     for name, st in stats["rows"].items():
         cells = [name, str(st[metrics[0]]["n_seeds"])]
         for k in metrics:
@@ -150,10 +193,14 @@ def markdown_table(stats: dict, metrics: Sequence[str] = ("nc", "dac", "ttc", "c
         lines.append("| " + " | ".join(cells) + " |")
     first = next(iter(stats["rows"].values()))[metrics[0]] if stats["rows"] else {}
     n, e = first.get("n_scenes", 0), first.get("n_episodes", first.get("n_scenes", 0))
-    lines.append(f"\nValues x100 on {n} {split} scenes from {e} episodes: mean ± std over training seeds, [95 % bootstrap "
-                 "interval resampling seeds and whole episodes].\n")
+    lines.append(
+        f"\nValues x100 on {n} {split} scenes from {e} episodes: mean ± std over training seeds, [95 % bootstrap "
+        "interval resampling seeds and whole episodes].\n"
+    )
     for p in stats["pairs"]:
         verdict = "outside the interval (a real difference)" if p["outside"] else "inside the interval (not resolved)"
-        lines.append(f"- {p['b']} vs {p['a']}: {LABELS.get(p['metric'], p['metric'])} {100 * p['diff']:+.1f} "
-                     f"[{100 * p['lo']:+.1f}, {100 * p['hi']:+.1f}], {verdict}")
+        lines.append(
+            f"- {p['b']} vs {p['a']}: {LABELS.get(p['metric'], p['metric'])} {100 * p['diff']:+.1f} "
+            f"[{100 * p['lo']:+.1f}, {100 * p['hi']:+.1f}], {verdict}"
+        )
     return "\n".join(lines) + "\n"

@@ -120,8 +120,9 @@ def tiny() -> SweepConfig:
 
 
 def full() -> SweepConfig:
-    return SweepConfig(start=Path("runs/full/stage3"), data=Path("data/full"), out=Path("runs/full/sweep"),
-                       rl=rl_full(), threads=0)
+    return SweepConfig(
+        start=Path("runs/full/stage3"), data=Path("data/full"), out=Path("runs/full/sweep"), rl=rl_full(), threads=0
+    )
 
 
 PRESETS = {"tiny": tiny, "full": full}
@@ -130,7 +131,11 @@ PRESETS = {"tiny": tiny, "full": full}
 def slug(variant: str, knobs: str = "") -> str:
     """A folder name for a row: the reward's name, or ``formula-<hash>`` for a formula, then
     ``-<knobs>`` for ``--vary`` overrides (``=`` and ``,`` replaced; hashed when long)."""
-    name = variant if re.fullmatch(r"[a-z0-9-]+", variant) else "formula-" + hashlib.sha256(variant.encode()).hexdigest()[:8]
+    name = (
+        variant
+        if re.fullmatch(r"[a-z0-9-]+", variant)
+        else "formula-" + hashlib.sha256(variant.encode()).hexdigest()[:8]
+    )
     if not knobs:
         return name
     tail = re.sub(r"[^A-Za-z0-9._+-]+", "_", knobs.replace("=", "-").replace(", ", "+"))
@@ -143,10 +148,25 @@ def trial_spec(cfg: SweepConfig, name: str, variant: str, knobs: str, seed: int)
     """Everything one trial needs, as plain data (Ray ships it to a worker)."""
     folder = (cfg.out / "trials" / f"{slug(variant, knobs)}-s{seed}").resolve()
     rl = apply_overrides(cfg.rl, knobs, where="sweep --vary", frozen=PER_TRIAL)
-    rl = replace(rl, stage3=find_checkpoint(cfg.start).resolve(), data=cfg.data.resolve(), out=folder, seed=seed,
-                 reward=reward_config(variant), eval_limit=cfg.rl_check_scenes, threads=cfg.threads or cfg.rl.threads)
-    return {"folder": str(folder), "variant": name, "seed": seed, "rl": rl, "split": cfg.split,
-            "eval_limit": cfg.eval_limit, "data": str(cfg.data.resolve())}
+    rl = replace(
+        rl,
+        stage3=find_checkpoint(cfg.start).resolve(),
+        data=cfg.data.resolve(),
+        out=folder,
+        seed=seed,
+        reward=reward_config(variant),
+        eval_limit=cfg.rl_check_scenes,
+        threads=cfg.threads or cfg.rl.threads,
+    )
+    return {
+        "folder": str(folder),
+        "variant": name,
+        "seed": seed,
+        "rl": rl,
+        "split": cfg.split,
+        "eval_limit": cfg.eval_limit,
+        "data": str(cfg.data.resolve()),
+    }
 
 
 def score_on(spec: dict[str, Any], split: str) -> list[dict]:
@@ -155,9 +175,15 @@ def score_on(spec: dict[str, Any], split: str) -> list[dict]:
 
     folder = Path(spec["folder"])
     key = trials.trial_key(kind="sweep-select", rl=spec["rl"], split=split, eval_limit=spec["eval_limit"])
-    return trials.run_trial(folder / f"eval-{split}", key, lambda: trials.score_rows(
-        planner_from_checkpoint(folder / "rl", spec["rl"].device),
-        trials.eval_scenes(spec["data"], split, limit=spec["eval_limit"])), split)
+    return trials.run_trial(
+        folder / f"eval-{split}",
+        key,
+        lambda: trials.score_rows(
+            planner_from_checkpoint(folder / "rl", spec["rl"].device),
+            trials.eval_scenes(spec["data"], split, limit=spec["eval_limit"]),
+        ),
+        split,
+    )
 
 
 def run_one(spec: dict[str, Any]) -> list[dict]:
@@ -166,8 +192,14 @@ def run_one(spec: dict[str, Any]) -> list[dict]:
     from coworld_rl.rl.train import run as rl_run
 
     rl: RLConfig = spec["rl"]
-    key = trials.trial_key(kind="sweep", variant=spec["variant"], seed=spec["seed"], rl=rl, split=spec["split"],
-                           eval_limit=spec["eval_limit"])
+    key = trials.trial_key(
+        kind="sweep",
+        variant=spec["variant"],
+        seed=spec["seed"],
+        rl=rl,
+        split=spec["split"],
+        eval_limit=spec["eval_limit"],
+    )
 
     def work():
         print(f"\n=== sweep: {spec['variant']} seed {spec['seed']} ===", flush=True)
@@ -192,11 +224,17 @@ def _run_ray(cfg: SweepConfig, specs: list[dict]) -> list[list[dict]]:
         rows = getattr(importlib.import_module(module), func)(config["spec"])
         return {"pdms": sum(r["pdms"] for r in rows) / len(rows)}
 
-    ray.init(address=None if cfg.ray_address == "local" else cfg.ray_address, ignore_reinit_error=True,
-             include_dashboard=False, log_to_driver=True)
-    tuner = tune.Tuner(tune.with_resources(trainable, {"cpu": cfg.ray_cpus_per_trial}),
-                       param_space={"spec": tune.grid_search(specs)},
-                       run_config=tune.RunConfig(name="sweep", storage_path=str((cfg.out / "ray").resolve()), verbose=1))
+    ray.init(
+        address=None if cfg.ray_address == "local" else cfg.ray_address,
+        ignore_reinit_error=True,
+        include_dashboard=False,
+        log_to_driver=True,
+    )
+    tuner = tune.Tuner(
+        tune.with_resources(trainable, {"cpu": cfg.ray_cpus_per_trial}),
+        param_space={"spec": tune.grid_search(specs)},
+        run_config=tune.RunConfig(name="sweep", storage_path=str((cfg.out / "ray").resolve()), verbose=1),
+    )
     try:
         results = tuner.fit()
     finally:
@@ -218,35 +256,54 @@ def run(cfg: SweepConfig) -> dict:
     specs = [trial_spec(cfg, name, r, k, s) for name, r, k in rows for s in range(cfg.seeds)]
     scenes = trials.eval_scenes(cfg.data, cfg.split, limit=cfg.eval_limit)
     start = find_checkpoint(cfg.start).resolve()
-    base_key = trials.trial_key(kind="start", start=start, split=cfg.split, eval_limit=cfg.eval_limit, data=cfg.data.resolve())
-    base = trials.run_trial(cfg.out / "trials" / "start", base_key,
-                            lambda: trials.score_rows(planner_from_checkpoint(start, cfg.rl.device), scenes), cfg.split)
+    base_key = trials.trial_key(
+        kind="start", start=start, split=cfg.split, eval_limit=cfg.eval_limit, data=cfg.data.resolve()
+    )
+    base = trials.run_trial(
+        cfg.out / "trials" / "start",
+        base_key,
+        lambda: trials.score_rows(planner_from_checkpoint(start, cfg.rl.device), scenes),
+        cfg.split,
+    )
     rows_of = _run_ray(cfg, specs) if cfg.ray_address else [run_one(s) for s in specs]
     table_rows: dict[str, list] = {"w/o RL (start)": [base]}
     for i, v in enumerate(variants):
-        table_rows[v] = rows_of[i * cfg.seeds:(i + 1) * cfg.seeds]
+        table_rows[v] = rows_of[i * cfg.seeds : (i + 1) * cfg.seeds]
     # a knob sweep judges every row against its first (the default); a reward sweep reads down the rows
     st = stats.table_stats(table_rows, reps=cfg.bootstrap, against=variants[0] if cfg.knob_sweep else None)
     kind = "RL-knob sweep" if cfg.knob_sweep else "Reward sweep"
-    title = (f"{kind} from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
-             f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`.")
+    title = (
+        f"{kind} from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
+        f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`."
+    )
     text = stats.markdown_table(st, title=title, split=cfg.split)
     selection = None
     if cfg.select_on and trials.has_split(cfg.data, cfg.select_on):
-        picked = {v: [score_on(s, cfg.select_on) for s in specs[i * cfg.seeds:(i + 1) * cfg.seeds]]
-                  for i, v in enumerate(variants)}
+        picked = {
+            v: [score_on(s, cfg.select_on) for s in specs[i * cfg.seeds : (i + 1) * cfg.seeds]]
+            for i, v in enumerate(variants)
+        }
         text += "\n" + trials.pick_line(picked, cfg.select_on)
         if len(picked) > 1:  # every row against the first on the choice split: is the pick resolved?
             selection = stats.table_stats(picked, reps=cfg.bootstrap, against=variants[0])
-            text += "\n" + stats.markdown_table(selection, split=cfg.select_on,
-                                                 title=f"The same rows on `{cfg.select_on}` (the split that chooses):")
+            text += "\n" + stats.markdown_table(
+                selection, split=cfg.select_on, title=f"The same rows on `{cfg.select_on}` (the split that chooses):"
+            )
     elif cfg.select_on:
         text += f"\nNo `{cfg.select_on}` split in {cfg.data}: no variant is chosen.\n"
     cfg.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(cfg.out / "sweep.json", {"start": str(start), "variants": variants, "seeds": cfg.seeds,
-                                               "vary": cfg.knob_rows() if cfg.knob_sweep else [],
-                                               "rl": trials.trial_key(rl=cfg.rl)["rl"], **st,
-                                               **({"selection": {"split": cfg.select_on, **selection}} if selection else {})})
+    atomic_write_json(
+        cfg.out / "sweep.json",
+        {
+            "start": str(start),
+            "variants": variants,
+            "seeds": cfg.seeds,
+            "vary": cfg.knob_rows() if cfg.knob_sweep else [],
+            "rl": trials.trial_key(rl=cfg.rl)["rl"],
+            **st,
+            **({"selection": {"split": cfg.select_on, **selection}} if selection else {}),
+        },
+    )
     atomic_write_bytes(cfg.out / "sweep.md", text.encode())
     metric_bars(st["rows"], cfg.out / "plots" / "sweep.png", title=f"{kind}: {cfg.split} sub-metrics per row")
     print("\n" + text)
@@ -254,8 +311,10 @@ def run(cfg: SweepConfig) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = ["--start" if a == "--from" else ("--start=" + a[7:] if a.startswith("--from=") else a)
-            for a in (sys.argv[1:] if argv is None else argv)]
+    args = [
+        "--start" if a == "--from" else ("--start=" + a[7:] if a.startswith("--from=") else a)
+        for a in (sys.argv[1:] if argv is None else argv)
+    ]
     cfg = cli(PRESETS, args, prog="coworld-rl sweep", description=__doc__.split("\n\n")[0])
     run(cfg)
     return 0

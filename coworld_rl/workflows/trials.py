@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Sequence
+from typing import Any, ClassVar
 
 from coworld_rl.checkpoint import to_jsonable
 from coworld_rl.data import atomic_write_json, load_scenes, resolve_subset
@@ -51,8 +52,9 @@ class TableJobConfig:
             raise ValueError(f"{name}.seeds must be >= 1, got {self.seeds}")
         if self.split not in ("val", "test") or self.select_on not in self.SELECT_ON:
             allowed = "|".join(v or "''" for v in self.SELECT_ON)
-            raise ValueError(f"{name}: split must be val|test and select_on {allowed}, "
-                             f"got {self.split!r}, {self.select_on!r}")
+            raise ValueError(
+                f"{name}: split must be val|test and select_on {allowed}, got {self.split!r}, {self.select_on!r}"
+            )
 
 
 def eval_scenes(data: Path | str, split: str, subset: str = "auto", limit: int = 0):
@@ -93,8 +95,10 @@ def score_rows(planner, scenes, batch_size: int = 64) -> list[dict[str, Any]]:
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
     with open(path) as f:
-        return [{k: (v if k in ("scene_id", "scenario", "variant") else float(v)) for k, v in r.items()}
-                for r in csv.DictReader(f)]
+        return [
+            {k: (v if k in ("scene_id", "scenario", "variant") else float(v)) for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]
 
 
 def trial_key(**parts: Any) -> dict:

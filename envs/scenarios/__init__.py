@@ -31,14 +31,35 @@ episode records), :mod:`~coworld_rl.envs.scenarios.common` (the builders' shared
 :mod:`~coworld_rl.envs.scenarios.roundabout`) and :mod:`~coworld_rl.envs.scenarios.episode` (the one simulation loop).
 """
 
-from coworld_rl.envs.scenarios.config import (ALL_VARIANTS, DEFAULT_LANE_WIDTH, VARIANTS, ExpertConfig, HighwayConfig,
-                                        IntersectionConfig, MergeConfig, RoundaboutConfig, ScenarioConfig,
-                                        config_dict)
+from coworld_rl.envs.scenarios.config import (
+    ALL_VARIANTS,
+    DEFAULT_LANE_WIDTH,
+    VARIANTS,
+    ExpertConfig,
+    HighwayConfig,
+    IntersectionConfig,
+    MergeConfig,
+    RoundaboutConfig,
+    ScenarioConfig,
+    config_dict,
+)
 from coworld_rl.envs.scenarios.episode import Episode, run_episode, sample_variant
 from coworld_rl.envs.scenarios.log import EpisodeLog, ScriptEvent
 
 __all__ = [
-    "ALL_VARIANTS", "DEFAULT_LANE_WIDTH", "VARIANTS", "Episode", "EpisodeLog", "ExpertConfig", "HighwayConfig",
-    "IntersectionConfig", "MergeConfig", "RoundaboutConfig", "ScenarioConfig", "ScriptEvent", "config_dict",
-    "run_episode", "sample_variant",
+    "ALL_VARIANTS",
+    "DEFAULT_LANE_WIDTH",
+    "VARIANTS",
+    "Episode",
+    "EpisodeLog",
+    "ExpertConfig",
+    "HighwayConfig",
+    "IntersectionConfig",
+    "MergeConfig",
+    "RoundaboutConfig",
+    "ScenarioConfig",
+    "ScriptEvent",
+    "config_dict",
+    "run_episode",
+    "sample_variant",
 ]

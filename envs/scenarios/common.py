@@ -3,8 +3,8 @@ turn-command helpers, the expert ego, and :class:`_Built` (what a builder hands 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from highway_env.road.road import Road
@@ -89,7 +89,12 @@ class _Built:
 
 def _expert(cfg: ExpertConfig, road, lane_index, s: float, speed: float, cruise: float, route=None) -> ExpertVehicle:
     ego = ExpertVehicle.make(road, lane_index, s, speed, cruise, route=route)
-    ego.brake_max, ego.accel_max, ego.jerk_max, ego.yield_decel = cfg.brake_max, cfg.accel_max, cfg.jerk_max, cfg.yield_decel
+    ego.brake_max, ego.accel_max, ego.jerk_max, ego.yield_decel = (
+        cfg.brake_max,
+        cfg.accel_max,
+        cfg.jerk_max,
+        cfg.yield_decel,
+    )
     ego.dt = DT_SIM
     return ego
 

@@ -65,14 +65,25 @@ class HighwayConfig:
     def __post_init__(self) -> None:
         if not self.lanes or any(n < 2 or n > 6 for n in self.lanes):
             raise ValueError(f"HighwayConfig.lanes: lane counts must be 2..6, got {self.lanes}")
-        for name in ("gap_range", "ego_speed", "traffic_speed", "brake_decel", "cut_in_ahead", "cut_in_slower",
-                     "cut_in_decel", "obstacle_ahead", "obstacle_gap_range"):
+        for name in (
+            "gap_range",
+            "ego_speed",
+            "traffic_speed",
+            "brake_decel",
+            "cut_in_ahead",
+            "cut_in_slower",
+            "cut_in_decel",
+            "obstacle_ahead",
+            "obstacle_gap_range",
+        ):
             _check_range(f"HighwayConfig.{name}", getattr(self, name), 0.0)
         _check_range("HighwayConfig.brake_to_fraction", self.brake_to_fraction, 0.0, 1.0)
         if self.gap_range[0] < 8:
             raise ValueError(f"HighwayConfig.gap_range: spacing below 8 m overlaps cars, got {self.gap_range}")
         if self.warmup_s < 1.5 or round(self.warmup_s * 2) != self.warmup_s * 2:
-            raise ValueError(f"HighwayConfig.warmup_s: must be a multiple of 0.5 and >= 1.5 (history), got {self.warmup_s}")
+            raise ValueError(
+                f"HighwayConfig.warmup_s: must be a multiple of 0.5 and >= 1.5 (history), got {self.warmup_s}"
+            )
         if self.events_per_episode < 1 or self.event_spacing_s < 1.0:
             raise ValueError("HighwayConfig.events_per_episode must be >= 1 and event_spacing_s >= 1")
 

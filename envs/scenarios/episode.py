@@ -20,8 +20,12 @@ from coworld_rl.envs.scenarios.roundabout import _build_roundabout
 from coworld_rl.envs.vehicles import ExpertVehicle, ScriptedVehicle, guard_idm_class_attrs
 from coworld_rl.types import DT_SIM, SCENARIO_FAMILIES
 
-_BUILDERS = {"highway": _build_highway, "merge": _build_merge, "intersection": _build_intersection,
-             "roundabout": _build_roundabout}
+_BUILDERS = {
+    "highway": _build_highway,
+    "merge": _build_merge,
+    "intersection": _build_intersection,
+    "roundabout": _build_roundabout,
+}
 
 
 class _Context:
@@ -121,13 +125,30 @@ class Episode:
         built, rec = self.built, self.rec
         pose, speed, steer, present = rec.arrays()
         log = EpisodeLog(
-            family=self.family, variant=self.variant, seed=self.seed, dt=DT_SIM, pose=pose, speed=speed,
-            steering=steer, present=present, size=np.asarray(rec.size, float), is_obstacle=np.asarray(rec.obstacle, bool),
-            ego_crashed=np.asarray(rec.ego_crashed, bool), ego_lane=rec.ego_lane,
-            ego_changing_lane=np.asarray(rec.ego_changing, bool), ego_yielding=np.asarray(rec.ego_yield, bool),
-            events=self.ctx.events, road=built.road, route=built.route, warmup_s=built.warmup_s, windows=[],
-            background_prob=built.background_prob, max_time=0.0, turn_command=built.turn_command,
-            post_junction=tuple(built.post_junction), junction_roadblocks=built.junction_roadblocks,
+            family=self.family,
+            variant=self.variant,
+            seed=self.seed,
+            dt=DT_SIM,
+            pose=pose,
+            speed=speed,
+            steering=steer,
+            present=present,
+            size=np.asarray(rec.size, float),
+            is_obstacle=np.asarray(rec.obstacle, bool),
+            ego_crashed=np.asarray(rec.ego_crashed, bool),
+            ego_lane=rec.ego_lane,
+            ego_changing_lane=np.asarray(rec.ego_changing, bool),
+            ego_yielding=np.asarray(rec.ego_yield, bool),
+            events=self.ctx.events,
+            road=built.road,
+            route=built.route,
+            warmup_s=built.warmup_s,
+            windows=[],
+            background_prob=built.background_prob,
+            max_time=0.0,
+            turn_command=built.turn_command,
+            post_junction=tuple(built.post_junction),
+            junction_roadblocks=built.junction_roadblocks,
         )
         log.windows = built.windows_fn(log) if built.windows_fn else []
         t_end = (log.num_ticks - 1) * DT_SIM - 4.0
@@ -135,8 +156,9 @@ class Episode:
         return log
 
 
-def run_episode(family: str, variant: str, seed: int, cfg: ScenarioConfig | None = None,
-                fast: bool = True) -> EpisodeLog:
+def run_episode(
+    family: str, variant: str, seed: int, cfg: ScenarioConfig | None = None, fast: bool = True
+) -> EpisodeLog:
     """Build and simulate one episode at 10 Hz; deterministic in ``(family, variant, seed, cfg)``.
 
     The expert drives; the episode ends 4 s after the expert passes its goal (``stop_fn``) or has
@@ -152,8 +174,7 @@ def run_episode(family: str, variant: str, seed: int, cfg: ScenarioConfig | None
         if stop_at is not None and k >= stop_at:
             break
         stopped = stopped + 1 if built.ego.speed < 0.5 else 0
-        if stop_at is None and ((built.stop_fn is not None and built.stop_fn(built.ego))
-                                or stopped * DT_SIM >= 2.0):
+        if stop_at is None and ((built.stop_fn is not None and built.stop_fn(built.ego)) or stopped * DT_SIM >= 2.0):
             # End 4 s later: past the goal, or stalled (a stopped expert makes no useful scene).
             stop_at = k + int(round(4.0 / DT_SIM)) + 1
         ep.advance()

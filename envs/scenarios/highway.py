@@ -27,7 +27,9 @@ def _build_highway(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) 
     ego_lane_id = int(rng.integers(n_lanes))
     x0 = 300.0
     v0 = float(rng.uniform(*hc.ego_speed))
-    ego = _expert(cfg.expert, road, ("0", "1", ego_lane_id), x0, v0, v0 + float(rng.uniform(0, 2)), route=[("0", "1", None)])
+    ego = _expert(
+        cfg.expert, road, ("0", "1", ego_lane_id), x0, v0, v0 + float(rng.uniform(0, 2)), route=[("0", "1", None)]
+    )
     road.vehicles.append(ego)
     gap = float(rng.uniform(*(hc.obstacle_gap_range if variant == "obstacle" else hc.gap_range)))
     blocked: list[tuple[int, float, float]] = [(ego_lane_id, x0 - 10, x0 + 10)]
@@ -35,15 +37,18 @@ def _build_highway(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) 
     leader_x = None
     if variant == "braking_leader":
         leader_x = x0 + float(rng.uniform(25.0, 45.0))
-        lv = ScriptedVehicle.make(road, ("0", "1", ego_lane_id), leader_x, v0 + float(rng.uniform(-1, 1)),
-                                  v0 - float(rng.uniform(0, 3)))
+        lv = ScriptedVehicle.make(
+            road, ("0", "1", ego_lane_id), leader_x, v0 + float(rng.uniform(-1, 1)), v0 - float(rng.uniform(0, 3))
+        )
         road.vehicles.append(lv)
         blocked.append((ego_lane_id, x0 + 10, leader_x + 10))
     elif variant == "cut_in":
         sides = [i for i in (ego_lane_id - 1, ego_lane_id + 1) if 0 <= i < n_lanes]
         side = int(rng.choice(sides))
         cx = x0 + float(rng.uniform(14.0, 30.0))
-        cv = ScriptedVehicle.make(road, ("0", "1", side), cx, v0 - float(rng.uniform(0, 2)), v0 - float(rng.uniform(0, 2)))
+        cv = ScriptedVehicle.make(
+            road, ("0", "1", side), cx, v0 - float(rng.uniform(0, 2)), v0 - float(rng.uniform(0, 2))
+        )
         road.vehicles.append(cv)
         blocked.append((side, cx - 10, cx + 10))
     elif variant == "obstacle":
@@ -60,8 +65,13 @@ def _build_highway(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) 
         x = x0 + hc.window[0] + float(rng.uniform(0, gap))
         while x < x0 + hc.window[1]:
             if not any(l == lane_id and a - 6 < x < b + 6 for l, a, b in blocked):
-                v = IDMVehicle(road, lane.position(x, 0.0), heading=0.0, speed=lane_speed + float(rng.uniform(-1, 1)),
-                               target_speed=lane_speed + float(rng.uniform(0, 3)))
+                v = IDMVehicle(
+                    road,
+                    lane.position(x, 0.0),
+                    heading=0.0,
+                    speed=lane_speed + float(rng.uniform(-1, 1)),
+                    target_speed=lane_speed + float(rng.uniform(0, 3)),
+                )
                 v.randomize_behavior()
                 v.check_collisions = False  # as highway-fast: traffic-traffic pairs unchecked (the ego is)
                 road.vehicles.append(v)
@@ -94,8 +104,11 @@ def _build_highway(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) 
         if best is None:
             return
         best = ctx.script(best)
-        best.start_cut_in(ego.lane_index, max(2.0, min(best.speed, ego.speed) - float(rng.uniform(*hc.cut_in_slower))),
-                          decel=float(rng.uniform(*hc.cut_in_decel)))
+        best.start_cut_in(
+            ego.lane_index,
+            max(2.0, min(best.speed, ego.speed) - float(rng.uniform(*hc.cut_in_slower))),
+            decel=float(rng.uniform(*hc.cut_in_decel)),
+        )
         ctx.event("cut_in", best)
 
     for i in range(n_ev):

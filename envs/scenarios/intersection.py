@@ -16,8 +16,12 @@ def _build_intersection(variant: str, rng: np.random.Generator, cfg: ScenarioCon
 
     ic = cfg.intersection
     with guard_idm_class_attrs():
-        h = _holder(IntersectionEnv, rng, other_vehicles_type="coworld_rl.envs.vehicles.IntersectionTrafficVehicle",
-                    spawn_probability=ic.spawn_probability)
+        h = _holder(
+            IntersectionEnv,
+            rng,
+            other_vehicles_type="coworld_rl.envs.vehicles.IntersectionTrafficVehicle",
+            spawn_probability=ic.spawn_probability,
+        )
         h._make_road()
         if _FAST[0]:
             h.road = FastRegulatedRoad(network=h.road.network, np_random=rng)
@@ -50,10 +54,20 @@ def _build_intersection(variant: str, rng: np.random.Generator, cfg: ScenarioCon
             h._spawn_vehicle(spawn_probability=ic.spawn_probability)
 
     exit_rb = (route[-1][0], route[-1][1])
-    built = _Built(road=road, ego=ego, route=route, duration=20.0, warmup_s=ic.warmup_s, every_second=every_second,
-                   background_prob=1.0, turn_command=cmd, post_junction=(exit_rb,),
-                   junction_roadblocks=frozenset((a, b) for a in road.network.graph for b in road.network.graph[a]
-                                                 if a.startswith("ir")))
+    built = _Built(
+        road=road,
+        ego=ego,
+        route=route,
+        duration=20.0,
+        warmup_s=ic.warmup_s,
+        every_second=every_second,
+        background_prob=1.0,
+        turn_command=cmd,
+        post_junction=(exit_rb,),
+        junction_roadblocks=frozenset(
+            (a, b) for a in road.network.graph for b in road.network.graph[a] if a.startswith("ir")
+        ),
+    )
     # End 4 s after the ego is 25 m down its exit lane.
     built.stop_fn = lambda e: e.lane_index[:2] == exit_rb and e.lane.local_coordinates(e.position)[0] > 25.0
     return built

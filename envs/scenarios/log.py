@@ -115,7 +115,9 @@ class _Recorder:
     def record(self) -> None:
         row = []
         for v in self.road.vehicles:
-            row.append((self.key(v), v.position[0], v.position[1], v.heading, v.speed, float(v.action.get("steering", 0.0))))
+            row.append(
+                (self.key(v), v.position[0], v.position[1], v.heading, v.speed, float(v.action.get("steering", 0.0)))
+            )
         for o in self.road.objects:
             row.append((self.key(o), o.position[0], o.position[1], o.heading, 0.0, 0.0))
         self.rows.append(row)

@@ -40,8 +40,9 @@ def _build_merge(variant: str, rng: np.random.Generator, cfg: ScenarioConfig) ->
     if variant == "main":
         # Ramp car timed to reach the merge section together with the ego, a little ahead of it.
         ms = ego_x + float(rng.uniform(5.0, 25.0))
-        merger = MergingTrafficVehicle(road, net.get_lane(("j", "k", 0)).position(ms, 0.0),
-                                       speed=v0 + float(rng.uniform(-1, 1)), target_speed=20.0)
+        merger = MergingTrafficVehicle(
+            road, net.get_lane(("j", "k", 0)).position(ms, 0.0), speed=v0 + float(rng.uniform(-1, 1)), target_speed=20.0
+        )
         merger.route = _route_lanes(road, merger.lane_index, "d")
         road.vehicles.append(merger)
 

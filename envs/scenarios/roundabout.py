@@ -21,7 +21,8 @@ def _build_roundabout(variant: str, rng: np.random.Generator, cfg: ScenarioConfi
     h._make_road()
     # Priorities via RegulatedRoad (the plain Road lets entering cars ignore circulating ones).
     road = (_SafeFastRegulatedRoad if _FAST[0] else _SafeRegulatedRoad)(
-        network=h.road.network, np_random=rng, neighbour_vehicles_connected_lanes=True)
+        network=h.road.network, np_random=rng, neighbour_vehicles_connected_lanes=True
+    )
     net = road.network
     start = ("ser", "ses", 0)
     dest, cmd = _pick_destination(road, start, ["exr", "nxr", "wxr"], _TURNS[variant])
@@ -38,8 +39,9 @@ def _build_roundabout(variant: str, rng: np.random.Generator, cfg: ScenarioConfi
     for li in rng.choice(len(ring_lanes), size=n_ring, replace=False):
         lane_index = ring_lanes[int(li)]
         lane = net.get_lane(lane_index)
-        v = IDMVehicle.make_on_lane(road, lane_index, longitudinal=float(rng.uniform(0, lane.length)),
-                                    speed=float(rng.uniform(7, 11)))
+        v = IDMVehicle.make_on_lane(
+            road, lane_index, longitudinal=float(rng.uniform(0, lane.length)), speed=float(rng.uniform(7, 11))
+        )
         v.plan_route_to(str(rng.choice(dests)))
         v.randomize_behavior()
         road.vehicles.append(v)
@@ -47,8 +49,12 @@ def _build_roundabout(variant: str, rng: np.random.Generator, cfg: ScenarioConfi
     entries = [("eer", "ees", 0), ("ner", "nes", 0), ("wer", "wes", 0)]
     for k in range(n_enter):
         lane_index = entries[k % 3]
-        v = IDMVehicle.make_on_lane(road, lane_index, longitudinal=float(rng.uniform(20, 110)) - 40.0 * (k // 3),
-                                    speed=float(rng.uniform(7, 11)))
+        v = IDMVehicle.make_on_lane(
+            road,
+            lane_index,
+            longitudinal=float(rng.uniform(20, 110)) - 40.0 * (k // 3),
+            speed=float(rng.uniform(7, 11)),
+        )
         v.plan_route_to(str(rng.choice(dests)))
         v.randomize_behavior()
         road.vehicles.append(v)
@@ -60,9 +66,17 @@ def _build_roundabout(variant: str, rng: np.random.Generator, cfg: ScenarioConfi
     road.vehicles = kept
 
     exit_rb = (route[-1][0], route[-1][1])
-    built = _Built(road=road, ego=ego, route=route, duration=25.0, warmup_s=rc.warmup_s, background_prob=1.0,
-                   turn_command=cmd, post_junction=(exit_rb,),
-                   junction_roadblocks=frozenset((a, b) for a in _RING for b in net.graph.get(a, {}) if b in _RING))
+    built = _Built(
+        road=road,
+        ego=ego,
+        route=route,
+        duration=25.0,
+        warmup_s=rc.warmup_s,
+        background_prob=1.0,
+        turn_command=cmd,
+        post_junction=(exit_rb,),
+        junction_roadblocks=frozenset((a, b) for a in _RING for b in net.graph.get(a, {}) if b in _RING),
+    )
     built.stop_fn = lambda e: e.lane_index[:2] == exit_rb and e.lane.local_coordinates(e.position)[0] > 20.0
     return built
 

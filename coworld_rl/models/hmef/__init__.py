@@ -44,17 +44,57 @@ Modules: :mod:`~coworld_rl.models.hmef.config` (settings), :mod:`~coworld_rl.mod
 """
 
 from coworld_rl.models.hmef.config import EXPERTS, SCENE_SOURCES, HMEFConfig, InputDims, full, tiny
-from coworld_rl.models.hmef.features import (HMEFFeatures, clear_feature_memo, compute_features, compute_features_for,
-                                             concat_features, ego_from_batch, frozen_key, input_dims, scene_key)
-from coworld_rl.models.hmef.layers import (ActionNormalizer, ExpertEncoder, JointBlock, PerceiverCompressor, step_assignment,
-                                           timestep_embedding)
+from coworld_rl.models.hmef.features import (
+    HMEFFeatures,
+    clear_feature_memo,
+    compute_features,
+    compute_features_for,
+    concat_features,
+    ego_from_batch,
+    frozen_key,
+    input_dims,
+    scene_key,
+)
+from coworld_rl.models.hmef.layers import (
+    ActionNormalizer,
+    ExpertEncoder,
+    JointBlock,
+    PerceiverCompressor,
+    step_assignment,
+    timestep_embedding,
+)
 from coworld_rl.models.hmef.model import HMEF, Condition, StepOutput, scene_noise, time_grid
 from coworld_rl.models.hmef.planner import HMEFPlanner, frozen_parents, load_hmef, load_planner
 
 __all__ = [
-    "EXPERTS", "HMEF", "SCENE_SOURCES", "ActionNormalizer", "Condition", "ExpertEncoder", "HMEFConfig", "HMEFFeatures",
-    "HMEFPlanner", "InputDims", "JointBlock", "PerceiverCompressor", "StepOutput", "clear_feature_memo",
-    "compute_features", "compute_features_for", "concat_features", "ego_from_batch", "frozen_key", "frozen_parents",
-    "full", "input_dims", "load_hmef", "load_planner", "scene_key", "scene_noise", "step_assignment", "time_grid",
-    "tiny", "timestep_embedding",
+    "EXPERTS",
+    "HMEF",
+    "SCENE_SOURCES",
+    "ActionNormalizer",
+    "Condition",
+    "ExpertEncoder",
+    "HMEFConfig",
+    "HMEFFeatures",
+    "HMEFPlanner",
+    "InputDims",
+    "JointBlock",
+    "PerceiverCompressor",
+    "StepOutput",
+    "clear_feature_memo",
+    "compute_features",
+    "compute_features_for",
+    "concat_features",
+    "ego_from_batch",
+    "frozen_key",
+    "frozen_parents",
+    "full",
+    "input_dims",
+    "load_hmef",
+    "load_planner",
+    "scene_key",
+    "scene_noise",
+    "step_assignment",
+    "time_grid",
+    "tiny",
+    "timestep_embedding",
 ]

@@ -79,8 +79,16 @@ class HMEFConfig:
         self.experts, self.scene_sources = tuple(self.experts), tuple(self.scene_sources)
         if self.d_model % self.n_heads:
             raise ValueError(f"HMEFConfig.d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
-        for name in ("d_model", "n_heads", "n_layers", "expert_layers", "perceiver_layers", "n_latents", "steps",
-                     "max_expert_tokens"):
+        for name in (
+            "d_model",
+            "n_heads",
+            "n_layers",
+            "expert_layers",
+            "perceiver_layers",
+            "n_latents",
+            "steps",
+            "max_expert_tokens",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"HMEFConfig.{name} must be >= 1, got {getattr(self, name)}")
         bad = [e for e in self.experts if e not in EXPERTS]
@@ -94,7 +102,9 @@ class HMEFConfig:
         if self.chain not in ("shared", "per_expert"):
             raise ValueError(f"HMEFConfig.chain must be 'shared' or 'per_expert', got {self.chain!r}")
         if self.lambda_fusion < 0 or self.fusion_logit_scale <= 0 or self.tau_std <= 0 or self.norm_margin < 0:
-            raise ValueError("HMEFConfig: lambda_fusion >= 0, fusion_logit_scale > 0, tau_std > 0, norm_margin >= 0 required")
+            raise ValueError(
+                "HMEFConfig: lambda_fusion >= 0, fusion_logit_scale > 0, tau_std > 0, norm_margin >= 0 required"
+            )
         if not 0 <= self.dropout < 1:
             raise ValueError(f"HMEFConfig.dropout must be in [0, 1), got {self.dropout}")
 
@@ -127,8 +137,17 @@ def tiny() -> HMEFConfig:
     # (333 challenging scenes, Stage 3 seeds 0 and 1; paired episode-clustered PDMS difference vs these
     # defaults, 68.9): dropout 0 +0.4 [-1.0, +1.8], fusion_logit_scale 1 -0.4 [-1.3, +0.4]. Neither is
     # resolved, so the defaults stay (dropout costs nothing in RL: sampling runs in exact mode).
-    return HMEFConfig(d_model=64, n_heads=4, n_layers=2, expert_layers=1, perceiver_layers=1, n_latents=4,
-                      mlp_ratio=2.0, fusion_logit_scale=10.0, dropout=0.1)
+    return HMEFConfig(
+        d_model=64,
+        n_heads=4,
+        n_layers=2,
+        expert_layers=1,
+        perceiver_layers=1,
+        n_latents=4,
+        mlp_ratio=2.0,
+        fusion_logit_scale=10.0,
+        dropout=0.1,
+    )
 
 
 def full() -> HMEFConfig:

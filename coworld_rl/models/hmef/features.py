@@ -5,8 +5,9 @@ memoised per process by the frozen weights' checksum."""
 from __future__ import annotations
 
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -42,16 +43,16 @@ class HMEFFeatures:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @classmethod
-    def from_tensors(cls, t: dict[str, torch.Tensor]) -> "HMEFFeatures":
+    def from_tensors(cls, t: dict[str, torch.Tensor]) -> HMEFFeatures:
         missing = [f.name for f in fields(cls) if f.name not in t]
         if missing:
             raise KeyError(f"HMEFFeatures: missing tensors {missing}")
         return cls(**{f.name: t[f.name] for f in fields(cls)})
 
-    def index(self, idx) -> "HMEFFeatures":
+    def index(self, idx) -> HMEFFeatures:
         return HMEFFeatures(**{k: v[idx] for k, v in self.tensors().items()})
 
-    def to(self, device) -> "HMEFFeatures":
+    def to(self, device) -> HMEFFeatures:
         return HMEFFeatures(**{k: v.to(device) for k, v in self.tensors().items()})
 
     @property
@@ -61,8 +62,12 @@ class HMEFFeatures:
 
 def ego_from_batch(batch) -> dict[str, torch.Tensor]:
     """The ego fields of a :class:`~coworld_rl.data.SceneBatch` that HMEF reads."""
-    return {"history": batch.history.float(), "velocity": batch.velocity.float(),
-            "acceleration": batch.acceleration.float(), "command": batch.command.long()}
+    return {
+        "history": batch.history.float(),
+        "velocity": batch.velocity.float(),
+        "acceleration": batch.acceleration.float(),
+        "command": batch.command.long(),
+    }
 
 
 @torch.no_grad()
@@ -73,12 +78,23 @@ def compute_features(vlm, teachers, batch) -> HMEFFeatures:
     frame ``history_frames[:, -1:]`` (B, 1, 3, h, w) uint8 and return (B, 1, n, d).
     """
     if vlm is None or teachers is None:
-        raise RuntimeError("HMEFPlanner: the frozen Stage 2 VLM and teachers are needed to compute features from scenes")
+        raise RuntimeError(
+            "HMEFPlanner: the frozen Stage 2 VLM and teachers are needed to compute features from scenes"
+        )
     tok = vlm.expert_tokens(batch)
     cur = batch.history_frames[:, -1:]
     jepa, geo = teachers.jepa_tokens(cur)[:, -1], teachers.geo_tokens(cur)[:, -1]
-    return HMEFFeatures(sem=tok.sem, geo=tok.geo, dyn=tok.dyn, traj=tok.traj, ctx=tok.ctx, ctx_mask=tok.ctx_mask.bool(),
-                        jepa=jepa, geo_scene=geo, **{k: v.to(tok.ctx.device) for k, v in ego_from_batch(batch).items()})
+    return HMEFFeatures(
+        sem=tok.sem,
+        geo=tok.geo,
+        dyn=tok.dyn,
+        traj=tok.traj,
+        ctx=tok.ctx,
+        ctx_mask=tok.ctx_mask.bool(),
+        jepa=jepa,
+        geo_scene=geo,
+        **{k: v.to(tok.ctx.device) for k, v in ego_from_batch(batch).items()},
+    )
 
 
 def _pad_to(t: torch.Tensor, n: int) -> torch.Tensor:
@@ -166,7 +182,9 @@ def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, de
     keys = [scene_key(s) for s in scenes]
     todo = [s for s, k in zip(scenes, keys) if memo is None or k not in memo]
     parts = []
-    for batch in tqdm(iterate_batches(observe(todo), batch_size), total=-(-len(todo) // batch_size), desc=desc, leave=False):
+    for batch in tqdm(
+        iterate_batches(observe(todo), batch_size), total=-(-len(todo) // batch_size), desc=desc, leave=False
+    ):
         feats = compute_features(vlm, teachers, batch.to(device)).to("cpu")
         if memo is None:
             parts.append(feats)
@@ -178,7 +196,14 @@ def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, de
 def input_dims(feats: HMEFFeatures) -> InputDims:
     """Infer :class:`InputDims` from one batch of features (empty groups and sources left out)."""
     experts = tuple(e for e in EXPERTS if getattr(feats, e).shape[1] > 0)
-    sources = tuple(s for s, t in (("vlm", feats.ctx), ("jepa", feats.jepa), ("geo", feats.geo_scene)) if t.shape[1] > 0)
+    sources = tuple(
+        s for s, t in (("vlm", feats.ctx), ("jepa", feats.jepa), ("geo", feats.geo_scene)) if t.shape[1] > 0
+    )
     d_vlm = next((getattr(feats, e).shape[-1] for e in EXPERTS if getattr(feats, e).shape[-1] > 0), feats.ctx.shape[-1])
-    return InputDims(d_vlm=int(d_vlm), d_jepa=int(feats.jepa.shape[-1]) or 1, d_geo=int(feats.geo_scene.shape[-1]) or 1,
-                     experts=experts, scene_sources=sources)
+    return InputDims(
+        d_vlm=int(d_vlm),
+        d_jepa=int(feats.jepa.shape[-1]) or 1,
+        d_geo=int(feats.geo_scene.shape[-1]) or 1,
+        experts=experts,
+        scene_sources=sources,
+    )

@@ -31,7 +31,9 @@ class ActionNormalizer(nn.Module):
     def fit(self, futures: torch.Tensor, per_step: bool = False, margin: float = 0.05, min_span: float = 1e-2) -> None:
         """Set ranges from ``futures (M, T, 3)`` (the training split's ground truth)."""
         if futures.ndim != 3 or futures.shape[1:] != self.lo.shape or futures.shape[0] < 1:
-            raise ValueError(f"ActionNormalizer.fit: futures must be (M, {tuple(self.lo.shape)}), got {tuple(futures.shape)}")
+            raise ValueError(
+                f"ActionNormalizer.fit: futures must be (M, {tuple(self.lo.shape)}), got {tuple(futures.shape)}"
+            )
         f = futures.float()
         lo = f.amin(0) if per_step else f.amin((0, 1)).expand_as(self.lo)
         hi = f.amax(0) if per_step else f.amax((0, 1)).expand_as(self.hi)
@@ -70,18 +72,26 @@ class PerceiverCompressor(nn.Module):
     A learned null key is always present, so rows whose tokens are all masked stay finite.
     """
 
-    def __init__(self, d_in: int, d: int, n_latents: int, n_heads: int, n_layers: int, mlp_ratio: float, dropout: float):
+    def __init__(
+        self, d_in: int, d: int, n_latents: int, n_heads: int, n_layers: int, mlp_ratio: float, dropout: float
+    ):
         super().__init__()
         self.proj = nn.Linear(d_in, d)
         self.queries = nn.Parameter(torch.randn(n_latents, d) * 0.02)
         self.null = nn.Parameter(torch.zeros(1, 1, d))
         self.layers = nn.ModuleList()
         for _ in range(n_layers):
-            self.layers.append(nn.ModuleDict({
-                "ln_q": nn.LayerNorm(d), "ln_kv": nn.LayerNorm(d),
-                "attn": nn.MultiheadAttention(d, n_heads, dropout=dropout, batch_first=True),
-                "ln_ff": nn.LayerNorm(d), "ff": _mlp(d, int(d * mlp_ratio), d, dropout),
-            }))
+            self.layers.append(
+                nn.ModuleDict(
+                    {
+                        "ln_q": nn.LayerNorm(d),
+                        "ln_kv": nn.LayerNorm(d),
+                        "attn": nn.MultiheadAttention(d, n_heads, dropout=dropout, batch_first=True),
+                        "ln_ff": nn.LayerNorm(d),
+                        "ff": _mlp(d, int(d * mlp_ratio), d, dropout),
+                    }
+                )
+            )
         self.out_norm = nn.LayerNorm(d)
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -121,15 +131,18 @@ class ExpertEncoder(nn.Module):
         self.horizon = horizon
         self.proj = nn.Linear(d_in, d)
         self.pos = nn.Parameter(torch.randn(cfg.max_expert_tokens, d) * 0.02)
-        layer = nn.TransformerEncoderLayer(d, cfg.n_heads, int(d * cfg.mlp_ratio), cfg.dropout, activation="gelu",
-                                           batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            d, cfg.n_heads, int(d * cfg.mlp_ratio), cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
         self.encoder = nn.TransformerEncoder(layer, cfg.expert_layers, enable_nested_tensor=False)
         self.step_proj = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d))
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         n = tokens.shape[1]
         if n < 1 or n > self.pos.shape[0]:
-            raise ValueError(f"ExpertEncoder: expert group has {n} tokens; need 1..{self.pos.shape[0]} (max_expert_tokens)")
+            raise ValueError(
+                f"ExpertEncoder: expert group has {n} tokens; need 1..{self.pos.shape[0]} (max_expert_tokens)"
+            )
         h = self.encoder(self.proj(tokens) + self.pos[:n])
         h = self.step_proj(h)
         return torch.einsum("tn,bnd->btd", step_assignment(n, self.horizon, tokens.device).to(h.dtype), h)
@@ -151,14 +164,22 @@ class JointBlock(nn.Module):
             ada = nn.Linear(d, 6 * d)
             nn.init.zeros_(ada.weight)
             nn.init.zeros_(ada.bias)
-            self.streams[s] = nn.ModuleDict({
-                "ln1": nn.LayerNorm(d, elementwise_affine=False), "qkv": nn.Linear(d, 3 * d), "out": nn.Linear(d, d),
-                "ln2": nn.LayerNorm(d, elementwise_affine=False), "ff": _mlp(d, int(d * mlp_ratio), d, dropout),
-                "ada": ada, "q_norm": nn.LayerNorm(d // n_heads), "k_norm": nn.LayerNorm(d // n_heads),
-            })
+            self.streams[s] = nn.ModuleDict(
+                {
+                    "ln1": nn.LayerNorm(d, elementwise_affine=False),
+                    "qkv": nn.Linear(d, 3 * d),
+                    "out": nn.Linear(d, d),
+                    "ln2": nn.LayerNorm(d, elementwise_affine=False),
+                    "ff": _mlp(d, int(d * mlp_ratio), d, dropout),
+                    "ada": ada,
+                    "q_norm": nn.LayerNorm(d // n_heads),
+                    "k_norm": nn.LayerNorm(d // n_heads),
+                }
+            )
 
-    def forward(self, c: torch.Tensor, r: torch.Tensor, temb: torch.Tensor,
-                c_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, c: torch.Tensor, r: torch.Tensor, temb: torch.Tensor, c_mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``c (B, Lc, d)``, ``r (B, Lr, d)``, ``temb (B, d)``; ``c_mask (B, Lc)`` bool (True = real
         token) hides C's padding as keys (None: every token is real). Returns the new ``(c, r)``."""
         b, h = c.shape[0], self.n_heads
@@ -168,15 +189,22 @@ class JointBlock(nn.Module):
             mods[s] = p["ada"](F.silu(temb)).chunk(6, -1)
             q, k, v = p["qkv"](_modulate(p["ln1"](x), mods[s][0], mods[s][1])).chunk(3, -1)
             q, k, v = (t.reshape(b, t.shape[1], h, -1).transpose(1, 2) for t in (q, k, v))
-            qs.append(p["q_norm"](q)); ks.append(p["k_norm"](k)); vs.append(v)
+            qs.append(p["q_norm"](q))
+            ks.append(p["k_norm"](k))
+            vs.append(v)
         keep = None
         if c_mask is not None:  # (B, 1, 1, Lc + Lr): every query sees the real C tokens and all of R
             keep = torch.cat([c_mask.bool(), c_mask.new_ones(b, r.shape[1], dtype=torch.bool)], 1)[:, None, None]
-        att = F.scaled_dot_product_attention(torch.cat(qs, 2), torch.cat(ks, 2), torch.cat(vs, 2), attn_mask=keep,
-                                             dropout_p=self.dropout if self.training else 0.0)
+        att = F.scaled_dot_product_attention(
+            torch.cat(qs, 2),
+            torch.cat(ks, 2),
+            torch.cat(vs, 2),
+            attn_mask=keep,
+            dropout_p=self.dropout if self.training else 0.0,
+        )
         att = att.transpose(1, 2).reshape(b, att.shape[2], -1)
         outs = []
-        for s, x, a in (("c", c, att[:, :c.shape[1]]), ("r", r, att[:, c.shape[1]:])):
+        for s, x, a in (("c", c, att[:, : c.shape[1]]), ("r", r, att[:, c.shape[1] :])):
             p, m = self.streams[s], mods[s]
             x = x + m[2][:, None] * p["out"](a)
             x = x + m[5][:, None] * p["ff"](_modulate(p["ln2"](x), m[3], m[4]))

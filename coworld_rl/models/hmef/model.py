@@ -5,8 +5,8 @@ per-expert heads and α-fusion, the deterministic Euler ODE sampler and the trai
 from __future__ import annotations
 
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -14,8 +14,15 @@ from torch import nn
 
 from coworld_rl.models.hmef.config import AE_BRANCH, AE_PLANNERS, EXPERTS, SCENE_SOURCES, HMEFConfig, InputDims
 from coworld_rl.models.hmef.features import HMEFFeatures
-from coworld_rl.models.hmef.layers import (ActionNormalizer, ExpertEncoder, JointBlock, PerceiverCompressor, _mlp, _modulate,
-                                           timestep_embedding)
+from coworld_rl.models.hmef.layers import (
+    ActionNormalizer,
+    ExpertEncoder,
+    JointBlock,
+    PerceiverCompressor,
+    _mlp,
+    _modulate,
+    timestep_embedding,
+)
 from coworld_rl.types import H_HIST, POSE_DIM, T_PLAN
 
 # Fixed input scales for the ego MLPs (metres, m/s, m/s^2): keep raw telemetry near unit range.
@@ -40,12 +47,16 @@ class Condition:
     def batch_size(self) -> int:
         return int(self.ego.shape[0])
 
-    def repeat_interleave(self, g: int) -> "Condition":
+    def repeat_interleave(self, g: int) -> Condition:
         """Scene b -> rows b·g … b·g+g−1 (for G samples per scene)."""
-        return Condition(*(None if t is None else t.repeat_interleave(g, 0)
-                           for t in (self.scene, self.expert, self.ego, self.scene_mask)))
+        return Condition(
+            *(
+                None if t is None else t.repeat_interleave(g, 0)
+                for t in (self.scene, self.expert, self.ego, self.scene_mask)
+            )
+        )
 
-    def index(self, idx) -> "Condition":
+    def index(self, idx) -> Condition:
         return Condition(*(None if t is None else t[idx] for t in (self.scene, self.expert, self.ego, self.scene_mask)))
 
 
@@ -100,13 +111,23 @@ class HMEF(nn.Module):
         d_src = {"vlm": dims.d_vlm, "jepa": dims.d_jepa, "geo": dims.d_geo}
         # the action expert's one source gets as many latents as HMEF's sources together: the same width of C
         n_lat = cfg.n_latents * (len(SCENE_SOURCES) if cfg.planner == "ae" else 1)
-        self.perceivers = nn.ModuleDict({s: PerceiverCompressor(d_src[s], d, n_lat, cfg.n_heads,
-                                                                cfg.perceiver_layers, cfg.mlp_ratio, cfg.dropout)
-                                         for s in self.sources if cfg.planner != "ae-seq"})
+        self.perceivers = nn.ModuleDict(
+            {
+                s: PerceiverCompressor(
+                    d_src[s], d, n_lat, cfg.n_heads, cfg.perceiver_layers, cfg.mlp_ratio, cfg.dropout
+                )
+                for s in self.sources
+                if cfg.planner != "ae-seq"
+            }
+        )
         # ae-seq: no compression, each VLM token projected to the model width
-        self.seq_in = nn.Sequential(nn.LayerNorm(dims.d_vlm), nn.Linear(dims.d_vlm, d)) if cfg.planner == "ae-seq" else None
+        self.seq_in = (
+            nn.Sequential(nn.LayerNorm(dims.d_vlm), nn.Linear(dims.d_vlm, d)) if cfg.planner == "ae-seq" else None
+        )
         self.source_emb = nn.Parameter(torch.randn(max(len(self.sources), 1), 1, d) * 0.02)
-        self.expert_enc = nn.ModuleDict({e: ExpertEncoder(dims.d_vlm, cfg, horizon) for e in self.experts if e in EXPERTS})
+        self.expert_enc = nn.ModuleDict(
+            {e: ExpertEncoder(dims.d_vlm, cfg, horizon) for e in self.experts if e in EXPERTS}
+        )
         self.hist_mlp = _mlp(H_HIST * POSE_DIM, d, d)
         self.status_mlp = _mlp(2 + 2 + _N_COMMANDS, d, d)
         self.ego_fuse = _mlp(2 * d, d, d)
@@ -179,8 +200,16 @@ class HMEF(nn.Module):
             expert.append(self.expert_enc[e](tok.to(self.dtype)))
         dt = self.dtype
         hist = self.hist_mlp((feats.history.to(dt) / _HIST_SCALE).flatten(1))
-        status = self.status_mlp(torch.cat([feats.velocity.to(dt) / _VEL_SCALE, feats.acceleration.to(dt) / _ACC_SCALE,
-                                            F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).to(dt)], -1))
+        status = self.status_mlp(
+            torch.cat(
+                [
+                    feats.velocity.to(dt) / _VEL_SCALE,
+                    feats.acceleration.to(dt) / _ACC_SCALE,
+                    F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).to(dt),
+                ],
+                -1,
+            )
+        )
         ego = self.ego_fuse(torch.cat([hist, status], -1))
         return Condition(torch.cat(scene, 1), torch.stack(expert, 1), ego, scene_mask)
 
@@ -195,12 +224,20 @@ class HMEF(nn.Module):
         if x.ndim == 3:
             x = x.unsqueeze(1).expand(-1, e_n, -1, -1)
         if x.shape != (b, e_n, t_n, POSE_DIM):
-            raise ValueError(f"HMEF.predict_x0: x has shape {tuple(x.shape)}, expected ({b}, [{e_n},] {t_n}, {POSE_DIM})")
+            raise ValueError(
+                f"HMEF.predict_x0: x has shape {tuple(x.shape)}, expected ({b}, [{e_n},] {t_n}, {POSE_DIM})"
+            )
         tau = torch.as_tensor(tau, dtype=self.dtype, device=x.device)
         tau = tau.expand(b) if tau.ndim == 0 else tau
         temb = self.t_mlp(timestep_embedding(tau, self.cfg.d_model))
-        r = (self.act_in(x.to(self.dtype)) + cond.expert + cond.ego[:, None, None] + temb[:, None, None]
-             + self.step_pos[None, None] + self.expert_emb[None, :, None])
+        r = (
+            self.act_in(x.to(self.dtype))
+            + cond.expert
+            + cond.ego[:, None, None]
+            + temb[:, None, None]
+            + self.step_pos[None, None]
+            + self.expert_emb[None, :, None]
+        )
         r = self.r_norm(r).reshape(b, e_n * t_n, -1)
         c = cond.scene
         for blk in self.blocks:
@@ -227,8 +264,9 @@ class HMEF(nn.Module):
         return StepOutput(fused, v, x0, v_e, tau_b)
 
     @torch.no_grad()
-    def sample_from_condition(self, cond: Condition, noise: torch.Tensor, steps: int | None = None,
-                              return_chain: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def sample_from_condition(
+        self, cond: Condition, noise: torch.Tensor, steps: int | None = None, return_chain: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Deterministic Euler ODE from ``noise`` (B, T, 3) [shared] or (B, E, T, 3) [per_expert].
 
         Returns ``traj (B, T, 3)`` denormalised (ego frame, metres / rad) and, if asked,
@@ -248,7 +286,9 @@ class HMEF(nn.Module):
         return ((len(self.experts),) if self.cfg.chain == "per_expert" else ()) + (self.horizon, POSE_DIM)
 
     # ------------------------------------------------------------------------------ training
-    def loss(self, feats: HMEFFeatures, future: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def loss(
+        self, feats: HMEFFeatures, future: torch.Tensor, generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         """L_act = L_diff + λ_fusion · ‖Σ_e α_e sg(Â_e) − A_norm‖² for ``future (B, T, 3)`` ground truth.
 
         Returns ``loss_diff``, ``loss_fusion`` (the weighted fusion term; its gradient reaches only
@@ -256,14 +296,24 @@ class HMEF(nn.Module):
         """
         a = self.normalizer.normalize(future.float())
         b = a.shape[0]
-        n = torch.randn(b, generator=generator, device=a.device) if generator is not None else torch.randn(b, device=a.device)
+        n = (
+            torch.randn(b, generator=generator, device=a.device)
+            if generator is not None
+            else torch.randn(b, device=a.device)
+        )
         tau = torch.sigmoid(self.cfg.tau_mean + self.cfg.tau_std * n)
-        eps = torch.randn(a.shape, generator=generator, device=a.device) if generator is not None else torch.randn_like(a)
+        eps = (
+            torch.randn(a.shape, generator=generator, device=a.device) if generator is not None else torch.randn_like(a)
+        )
         x = (1 - tau)[:, None, None] * eps + tau[:, None, None] * a
         x0 = self.predict_x0(x, tau, self.encode_condition(feats))  # (B, E, T, 3)
         per_expert = ((x0 - a[:, None]) ** 2).mean((0, 2, 3))  # (E,)
         fused_mse = ((self.fuse(x0.detach()) - a) ** 2).mean()
-        out = {"loss_diff": per_expert.mean(), "loss_fusion": self.cfg.lambda_fusion * fused_mse, "fused_mse": fused_mse.detach()}
+        out = {
+            "loss_diff": per_expert.mean(),
+            "loss_fusion": self.cfg.lambda_fusion * fused_mse,
+            "fused_mse": fused_mse.detach(),
+        }
         for e, m, al in zip(self.experts, per_expert.detach(), self.alpha.detach()):
             out[f"mse_{e}"] = m
             out[f"alpha_{e}"] = al

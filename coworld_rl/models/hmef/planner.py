@@ -12,7 +12,14 @@ import torch
 from torch import nn
 
 from coworld_rl.models.hmef.config import HMEFConfig, InputDims
-from coworld_rl.models.hmef.features import HMEFFeatures, _memo_for, _remember, compute_features, concat_features, scene_key
+from coworld_rl.models.hmef.features import (
+    HMEFFeatures,
+    _memo_for,
+    _remember,
+    compute_features,
+    concat_features,
+    scene_key,
+)
 from coworld_rl.models.hmef.layers import ActionNormalizer
 from coworld_rl.models.hmef.model import HMEF, Condition, StepOutput, scene_noise
 
@@ -72,8 +79,14 @@ class HMEFPlanner(nn.Module):
         return self.hmef.denoise_step(x, tau, cond)
 
     @torch.no_grad()
-    def sample(self, batch, steps: int | None = None, generator: torch.Generator | None = None,
-               return_chain: bool = True, noise: torch.Tensor | None = None):
+    def sample(
+        self,
+        batch,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        return_chain: bool = True,
+        noise: torch.Tensor | None = None,
+    ):
         """ODE sample: ``traj (B, T, 3)`` (metres) and ``chain (B, K+1, T, 3)`` normalised, or None.
 
         Noise comes from ``noise`` if given, else ``generator``, else the per-scene seeded noise.
@@ -119,12 +132,16 @@ def _hmef_of(ckpt, device: str) -> HMEF:
         cfg = _dataclass_from_dict(HMEFConfig, ckpt.config["stage3"]["model"])
         dims = _dataclass_from_dict(InputDims, ckpt.config["inputs"])
     except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{ckpt.path / 'config.json'}: not a stage3 config (field 'stage3.model' / 'inputs'): {e}") from e
+        raise CheckpointError(
+            f"{ckpt.path / 'config.json'}: not a stage3 config (field 'stage3.model' / 'inputs'): {e}"
+        ) from e
     model = HMEF(cfg, dims)
-    state = {k[len("hmef."):] if k.startswith("hmef.") else k: v for k, v in ckpt.state_dict.items()}
+    state = {k[len("hmef.") :] if k.startswith("hmef.") else k: v for k, v in ckpt.state_dict.items()}
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise CheckpointError(f"{ckpt.path / 'model.safetensors'}: weights do not fit HMEF (missing {missing[:5]}, unexpected {unexpected[:5]})")
+        raise CheckpointError(
+            f"{ckpt.path / 'model.safetensors'}: weights do not fit HMEF (missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
     if not bool(model.normalizer.fitted):
         raise CheckpointError(f"{ckpt.path}: the action normaliser was never fitted")
     return model.to(device).eval()
@@ -145,9 +162,16 @@ def frozen_parents(ckpt) -> dict[str, Path]:
 
     parents = [Path(p) for p in (ckpt.meta.get("parent") or "").split(";") if p]
     run_root = ckpt.path.parent.parent  # runs/NAME for runs/NAME/stage3/checkpoint
-    return {name: locate_recorded(ckpt.config["stage3"].get(name), f"stage3.{name}", ckpt.path / "config.json", run_root,
-                                  prefer=[p for p in parents if p.exists() and stage_of(p) == name])
-            for name in ("stage2", "teachers")}
+    return {
+        name: locate_recorded(
+            ckpt.config["stage3"].get(name),
+            f"stage3.{name}",
+            ckpt.path / "config.json",
+            run_root,
+            prefer=[p for p in parents if p.exists() and stage_of(p) == name],
+        )
+        for name in ("stage2", "teachers")
+    }
 
 
 def load_planner(path: Path | str, device: str = "cpu", steps: int | None = None, seed: int = 0) -> HMEFPlanner:

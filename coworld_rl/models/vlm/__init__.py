@@ -9,11 +9,30 @@
 
 from coworld_rl.models.vlm.model import GROUPS, ExpertTokens, ExpertVLM, VLMConfig, VLMPlanner, build_vlm, load_planner
 from coworld_rl.models.vlm.stage2 import Stage2LossConfig, Stage2Model, TargetCache
-from coworld_rl.models.vlm.text import (TextTokenizer, batch_prompts, build_sequences, driving_prompt, patchify_images,
-                                        tokenizer_corpus)
+from coworld_rl.models.vlm.text import (
+    TextTokenizer,
+    batch_prompts,
+    build_sequences,
+    driving_prompt,
+    patchify_images,
+    tokenizer_corpus,
+)
 
 __all__ = [
-    "GROUPS", "ExpertTokens", "ExpertVLM", "Stage2LossConfig", "Stage2Model", "TargetCache", "TextTokenizer",
-    "VLMConfig", "VLMPlanner", "batch_prompts", "build_sequences", "build_vlm", "driving_prompt", "load_planner",
-    "patchify_images", "tokenizer_corpus",
+    "GROUPS",
+    "ExpertTokens",
+    "ExpertVLM",
+    "Stage2LossConfig",
+    "Stage2Model",
+    "TargetCache",
+    "TextTokenizer",
+    "VLMConfig",
+    "VLMPlanner",
+    "batch_prompts",
+    "build_sequences",
+    "build_vlm",
+    "driving_prompt",
+    "load_planner",
+    "patchify_images",
+    "tokenizer_corpus",
 ]

@@ -84,15 +84,23 @@ class VLMConfig:
 
     def __post_init__(self) -> None:
         if self.image_size % (self.patch_size * self.merge_size):
-            raise ValueError(f"VLMConfig.image_size {self.image_size} must be a multiple of patch_size*merge_size "
-                             f"= {self.patch_size * self.merge_size}")
+            raise ValueError(
+                f"VLMConfig.image_size {self.image_size} must be a multiple of patch_size*merge_size "
+                f"= {self.patch_size * self.merge_size}"
+            )
         if self.hidden_size % self.num_heads or (self.hidden_size // self.num_heads) % 2:
-            raise ValueError(f"VLMConfig.hidden_size {self.hidden_size} / num_heads {self.num_heads} must be an even head_dim")
+            raise ValueError(
+                f"VLMConfig.hidden_size {self.hidden_size} / num_heads {self.num_heads} must be an even head_dim"
+            )
         if self.num_heads % self.num_kv_heads:
-            raise ValueError(f"VLMConfig.num_heads {self.num_heads} must be a multiple of num_kv_heads {self.num_kv_heads}")
+            raise ValueError(
+                f"VLMConfig.num_heads {self.num_heads} must be a multiple of num_kv_heads {self.num_kv_heads}"
+            )
         for g in GROUPS:
             if getattr(self, f"n_{g}") < 1:
-                raise ValueError(f"VLMConfig.n_{g} must be >= 1, got {getattr(self, f'n_{g}')} (switch a group off with use_{g})")
+                raise ValueError(
+                    f"VLMConfig.n_{g} must be >= 1, got {getattr(self, f'n_{g}')} (switch a group off with use_{g})"
+                )
 
     def enabled(self, group: str) -> bool:
         return group == "traj" or bool(getattr(self, f"use_{group}"))
@@ -114,17 +122,38 @@ def _tiny_qwen_config(cfg: VLMConfig, ids: dict[str, int], vocab: int):
     half = head_dim // 2  # mrope_section sums to head_dim / 2 (t, h, w)
     sec = [half - 2 * (half // 3), half // 3, half // 3]
     qc = Qwen3VLConfig(
-        text_config=dict(vocab_size=vocab, hidden_size=cfg.hidden_size, intermediate_size=2 * cfg.hidden_size,
-                         num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,
-                         num_key_value_heads=cfg.num_kv_heads, head_dim=head_dim, max_position_embeddings=2048,
-                         rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": sec,
-                                          "mrope_interleaved": True}),
-        vision_config=dict(depth=cfg.vision_depth, hidden_size=cfg.vision_hidden, intermediate_size=2 * cfg.vision_hidden,
-                           num_heads=4, patch_size=cfg.patch_size, spatial_merge_size=cfg.merge_size,
-                           temporal_patch_size=2, out_hidden_size=cfg.hidden_size,
-                           deepstack_visual_indexes=list(range(cfg.vision_depth)), in_channels=3,
-                           num_position_embeddings=max(16, (cfg.image_size // cfg.patch_size) ** 2)),
-        image_token_id=ids["image"], video_token_id=ids["video"], vision_start_token_id=ids["vision_start"],
+        text_config=dict(
+            vocab_size=vocab,
+            hidden_size=cfg.hidden_size,
+            intermediate_size=2 * cfg.hidden_size,
+            num_hidden_layers=cfg.num_layers,
+            num_attention_heads=cfg.num_heads,
+            num_key_value_heads=cfg.num_kv_heads,
+            head_dim=head_dim,
+            max_position_embeddings=2048,
+            rope_parameters={
+                "rope_type": "default",
+                "rope_theta": 10000.0,
+                "mrope_section": sec,
+                "mrope_interleaved": True,
+            },
+        ),
+        vision_config=dict(
+            depth=cfg.vision_depth,
+            hidden_size=cfg.vision_hidden,
+            intermediate_size=2 * cfg.vision_hidden,
+            num_heads=4,
+            patch_size=cfg.patch_size,
+            spatial_merge_size=cfg.merge_size,
+            temporal_patch_size=2,
+            out_hidden_size=cfg.hidden_size,
+            deepstack_visual_indexes=list(range(cfg.vision_depth)),
+            in_channels=3,
+            num_position_embeddings=max(16, (cfg.image_size // cfg.patch_size) ** 2),
+        ),
+        image_token_id=ids["image"],
+        video_token_id=ids["video"],
+        vision_start_token_id=ids["vision_start"],
         vision_end_token_id=ids["vision_end"],
     )
     return qc
@@ -163,13 +192,20 @@ class ExpertVLM(nn.Module):
 
     STAGE = "stage2"
 
-    def __init__(self, cfg: VLMConfig, tokenizer: TextTokenizer, qwen_config: Any | None = None,
-                 load_pretrained: bool = True):
+    def __init__(
+        self, cfg: VLMConfig, tokenizer: TextTokenizer, qwen_config: Any | None = None, load_pretrained: bool = True
+    ):
         super().__init__()
         self.cfg = cfg
         self.tokenizer = tokenizer
-        names = {"pad": cfg.pad_token, "vision_start": "<|vision_start|>", "vision_end": "<|vision_end|>",
-                 "image": "<|image_pad|>", "video": "<|video_pad|>", "expert": cfg.expert_token}
+        names = {
+            "pad": cfg.pad_token,
+            "vision_start": "<|vision_start|>",
+            "vision_end": "<|vision_end|>",
+            "image": "<|image_pad|>",
+            "video": "<|video_pad|>",
+            "expert": cfg.expert_token,
+        }
         try:
             self.ids = {k: tokenizer.id(v) for k, v in names.items()}
         except KeyError as e:
@@ -181,15 +217,18 @@ class ExpertVLM(nn.Module):
         self.merge = int(qc.vision_config.spatial_merge_size)
         self.temporal = int(qc.vision_config.temporal_patch_size)
         if cfg.image_size % (self.patch * self.merge):
-            raise ValueError(f"VLMConfig.image_size {cfg.image_size} is not a multiple of the model's patch*merge "
-                             f"= {self.patch * self.merge}")
+            raise ValueError(
+                f"VLMConfig.image_size {cfg.image_size} is not a multiple of the model's patch*merge "
+                f"= {self.patch * self.merge}"
+            )
         self.n_img = (cfg.image_size // self.patch // self.merge) ** 2
         d = self.d_vlm = int(qc.text_config.hidden_size)
         for g in GROUPS:
             if cfg.enabled(g):
                 self.register_parameter(f"tokens_{g}", nn.Parameter(torch.randn(getattr(cfg, f"n_{g}"), d) * 0.02))
-        self.traj_head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, cfg.head_hidden), nn.GELU(),
-                                       nn.Linear(cfg.head_hidden, T_PLAN * POSE_DIM))
+        self.traj_head = nn.Sequential(
+            nn.LayerNorm(d), nn.Linear(d, cfg.head_hidden), nn.GELU(), nn.Linear(cfg.head_hidden, T_PLAN * POSE_DIM)
+        )
         self.register_buffer("traj_mean", torch.zeros(T_PLAN, POSE_DIM))
         self.register_buffer("traj_std", torch.ones(T_PLAN, POSE_DIM))
         self.sem_proj: nn.Module | None = None
@@ -212,10 +251,14 @@ class ExpertVLM(nn.Module):
                     return Qwen3VLForConditionalGeneration.from_pretrained(cfg.model_id).model
                 return Qwen3VLModel(Qwen3VLConfig.from_pretrained(cfg.model_id))
             except OSError as e:
-                raise FileNotFoundError(f"VLMConfig.model_id={cfg.model_id!r}: cannot load Qwen3-VL (give a local "
-                                        f"folder or a hub id cached locally): {e}") from e
+                raise FileNotFoundError(
+                    f"VLMConfig.model_id={cfg.model_id!r}: cannot load Qwen3-VL (give a local "
+                    f"folder or a hub id cached locally): {e}"
+                ) from e
         if self.tokenizer.vocab_size > cfg.vocab_size:
-            raise ValueError(f"tokenizer has {self.tokenizer.vocab_size} tokens > VLMConfig.vocab_size {cfg.vocab_size}")
+            raise ValueError(
+                f"tokenizer has {self.tokenizer.vocab_size} tokens > VLMConfig.vocab_size {cfg.vocab_size}"
+            )
         qc = _tiny_qwen_config(cfg, self.ids, cfg.vocab_size)
         qc._attn_implementation = "sdpa"
         return Qwen3VLModel(qc)
@@ -270,11 +313,18 @@ class ExpertVLM(nn.Module):
         b = ids.shape[0]
         emb = emb.masked_scatter(mask[..., None], self._expert_matrix().to(emb.dtype)[None].expand(b, -1, -1))
         # M-RoPE ids must be passed: with inputs_embeds alone transformers falls back to 1-D positions
-        pos, _ = self.qwen.get_rope_index(ids, mm_token_type_ids=seq["mm_token_type_ids"],
-                                          image_grid_thw=seq["image_grid_thw"], attention_mask=attn)
+        pos, _ = self.qwen.get_rope_index(
+            ids, mm_token_type_ids=seq["mm_token_type_ids"], image_grid_thw=seq["image_grid_thw"], attention_mask=attn
+        )
         pv = seq["pixel_values"].to(emb.dtype)
-        out = self.qwen(inputs_embeds=emb, attention_mask=attn, position_ids=pos, pixel_values=pv,
-                        image_grid_thw=seq["image_grid_thw"], use_cache=False)
+        out = self.qwen(
+            inputs_embeds=emb,
+            attention_mask=attn,
+            position_ids=pos,
+            pixel_values=pv,
+            image_grid_thw=seq["image_grid_thw"],
+            use_cache=False,
+        )
         return out.last_hidden_state, seq["lengths"]
 
     def expert_tokens(self, batch) -> ExpertTokens:
@@ -287,7 +337,7 @@ class ExpertVLM(nn.Module):
         experts = h.gather(1, idx[..., None].expand(-1, -1, d))  # (B, K, d)
         out, o = {}, 0
         for g, n in self.expert_layout:
-            out[g] = experts[:, o:o + n]
+            out[g] = experts[:, o : o + n]
             o += n
         l_ctx = int(start.max())
         ar = torch.arange(l_ctx, device=h.device)
@@ -317,9 +367,12 @@ class ExpertVLM(nn.Module):
     # ------------------------------------------------------------------------------ checkpoints
     def extra_files(self) -> dict[str, bytes]:
         """Files stored beside the weights: the Qwen config, the tokenizer (tiny), the token ids."""
-        files = {"qwen_config.json": self.qwen_config_json.encode(),
-                 "vlm_extra.json": json.dumps({"vlm": asdict(self.cfg), "ids": self.ids,
-                                               "proj": self.projection_sizes()}, indent=2).encode()}
+        files = {
+            "qwen_config.json": self.qwen_config_json.encode(),
+            "vlm_extra.json": json.dumps(
+                {"vlm": asdict(self.cfg), "ids": self.ids, "proj": self.projection_sizes()}, indent=2
+            ).encode(),
+        }
         if self.tokenizer.kind == "bpe":
             files["tokenizer.json"] = self.tokenizer.to_json().encode()
         return files
@@ -331,7 +384,7 @@ class ExpertVLM(nn.Module):
         return {"d_jepa": out(self.sem_proj), "d_geo": out(self.geo_proj), "cond_dim": out(self.dyn_proj)}
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", prefix: str = "vlm.") -> "ExpertVLM":
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", prefix: str = "vlm.") -> ExpertVLM:
         """Load the frozen VLM of a Stage 2 run or checkpoint folder (eval mode, no grad)."""
         ckpt_dir = find_checkpoint(path)
         ckpt = load_checkpoint(ckpt_dir, stage=cls.STAGE)
@@ -344,13 +397,19 @@ class ExpertVLM(nn.Module):
         except TypeError as e:
             raise CheckpointError(f"{ckpt_dir / 'vlm_extra.json'}: field 'vlm' does not match VLMConfig: {e}") from e
         tok_file = ckpt_dir / "tokenizer.json"
-        tok = TextTokenizer.from_json(tok_file.read_text()) if tok_file.is_file() else TextTokenizer.from_pretrained(cfg.model_id)
+        tok = (
+            TextTokenizer.from_json(tok_file.read_text())
+            if tok_file.is_file()
+            else TextTokenizer.from_pretrained(cfg.model_id)
+        )
         model = cls(cfg, tok, qwen_config=json.loads((ckpt_dir / "qwen_config.json").read_text()))
         model.add_projections(**extra.get("proj", {}))
-        state = {k[len(prefix):]: v for k, v in ckpt.state_dict.items() if k.startswith(prefix)}
+        state = {k[len(prefix) :]: v for k, v in ckpt.state_dict.items() if k.startswith(prefix)}
         missing, unexpected = model.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise CheckpointError(f"{ckpt_dir}: VLM weights do not fit (missing {missing[:4]}, unexpected {unexpected[:4]})")
+            raise CheckpointError(
+                f"{ckpt_dir}: VLM weights do not fit (missing {missing[:4]}, unexpected {unexpected[:4]})"
+            )
         return model.to(device).eval().requires_grad_(False)
 
 
@@ -381,5 +440,3 @@ class VLMPlanner:
 def load_planner(path: str | Path, device: str = "cpu") -> VLMPlanner:
     """Registry entry for stage "stage2" (``coworld-rl eval --planner <stage2 checkpoint>``)."""
     return VLMPlanner(ExpertVLM.from_checkpoint(path, device))
-
-

@@ -18,9 +18,10 @@ the front / rear half of future frame k). Targets never change during Stage 2 (f
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -78,7 +79,7 @@ class TargetCache:
         geo = pool_tokens(self.teachers.geo_tokens(fut), self.n_geo) if self.n_geo else None
         return sem, geo
 
-    def fill(self, scenes: Sequence, chunk: int = 32, path: Path | None = None) -> "TargetCache":
+    def fill(self, scenes: Sequence, chunk: int = 32, path: Path | None = None) -> TargetCache:
         """Compute (or load from ``path``) the targets of ``scenes``; writes ``path`` when given."""
         if path is not None and Path(path).is_file() and self._load(Path(path)):
             missing = [s for s in scenes if s.scene_id not in self.sem and s.scene_id not in self.geo]
@@ -123,8 +124,10 @@ class TargetCache:
         else:
             sem = torch.stack([self.sem[i] for i in ids]) if self.n_sem else None
             geo = torch.stack([self.geo[i] for i in ids]) if self.n_geo else None
-        return (None if sem is None else self._standardise("sem", sem),
-                None if geo is None else self._standardise("geo", geo))
+        return (
+            None if sem is None else self._standardise("sem", sem),
+            None if geo is None else self._standardise("geo", geo),
+        )
 
     def _save(self, path: Path) -> None:
         tensors = {f"sem/{k}": v for k, v in self.sem.items()} | {f"geo/{k}": v for k, v in self.geo.items()}
@@ -147,8 +150,13 @@ class Stage2Model(nn.Module):
     """The trainable Stage 2 module: the VLM (``vlm.*``) and, with the dyn branch, the Stage 1 world
     model (``world_model.*``). The frozen teachers are held outside the module (not saved)."""
 
-    def __init__(self, vlm: ExpertVLM, loss_cfg: Stage2LossConfig, targets: TargetCache | None = None,
-                 world_model: nn.Module | None = None):
+    def __init__(
+        self,
+        vlm: ExpertVLM,
+        loss_cfg: Stage2LossConfig,
+        targets: TargetCache | None = None,
+        world_model: nn.Module | None = None,
+    ):
         super().__init__()
         self.vlm = vlm
         self.loss_cfg = loss_cfg

@@ -12,7 +12,7 @@ parameters in :class:`coworld_rl.models.vlm.model.ExpertVLM`.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -40,14 +40,20 @@ def driving_prompt(command: int, history: Tensor, velocity: Tensor, acceleration
     ax, ay = (float(a) for a in acceleration)
     speed = round(2 * (vx * vx + vy * vy) ** 0.5) / 2
     hist = " ".join(f"({float(x):.0f},{float(y):.1f})" for x, y, _ in history[:-1].tolist())
-    return (f"Command: {phrase}. Speed: {speed:.1f} m/s. Velocity: {vx:.1f} {vy:.1f}. "
-            f"Acceleration: {ax:.1f} {ay:.1f}. History: {hist}. Plan:")
+    return (
+        f"Command: {phrase}. Speed: {speed:.1f} m/s. Velocity: {vx:.1f} {vy:.1f}. "
+        f"Acceleration: {ax:.1f} {ay:.1f}. History: {hist}. Plan:"
+    )
 
 
 def batch_prompts(batch) -> list[str]:
     """Prompts of a SceneBatch, built from its tensors (``command``, ``history``, ``velocity``, ``acceleration``)."""
-    return [driving_prompt(int(batch.command[i]), batch.history[i].cpu(), batch.velocity[i].cpu(),
-                           batch.acceleration[i].cpu()) for i in range(len(batch.command))]
+    return [
+        driving_prompt(
+            int(batch.command[i]), batch.history[i].cpu(), batch.velocity[i].cpu(), batch.acceleration[i].cpu()
+        )
+        for i in range(len(batch.command))
+    ]
 
 
 def tokenizer_corpus(prompts: Sequence[str]) -> list[str]:
@@ -55,8 +61,11 @@ def tokenizer_corpus(prompts: Sequence[str]) -> list[str]:
     can show, so that unseen speeds/positions still tokenise into learned pieces."""
     sweep = [f"Speed: {s / 2:.1f} m/s. Velocity: {s / 2:.1f} {(s % 7) / 10 - 0.3:.1f}." for s in range(0, 100)]
     sweep += [f"History: ({x:.0f},{(x % 9) / 2 - 2:.1f})" for x in range(-80, 20)]
-    sweep += [f"Command: {Command(c).phrase}. Acceleration: {a / 10:.1f} {-a / 10:.1f}. Plan:" for c in range(4)
-              for a in range(-60, 61, 3)]
+    sweep += [
+        f"Command: {Command(c).phrase}. Acceleration: {a / 10:.1f} {-a / 10:.1f}. Plan:"
+        for c in range(4)
+        for a in range(-60, 61, 3)
+    ]
     return list(prompts) + sweep
 
 
@@ -69,37 +78,45 @@ class TextTokenizer:
         self.tok, self.kind = tok, kind
 
     @classmethod
-    def train_bpe(cls, corpus: Sequence[str], vocab_size: int) -> "TextTokenizer":
+    def train_bpe(cls, corpus: Sequence[str], vocab_size: int) -> TextTokenizer:
         """Train a byte-level BPE on ``corpus`` (offline, milliseconds)."""
         from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
         tok = Tokenizer(models.BPE())
         tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
         tok.decoder = decoders.ByteLevel()
-        trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(TINY_SPECIALS),
-                                      initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
+        trainer = trainers.BpeTrainer(
+            vocab_size=vocab_size,
+            special_tokens=list(TINY_SPECIALS),
+            initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+            show_progress=False,
+        )
         tok.train_from_iterator(list(corpus), trainer=trainer)
         return cls(tok, "bpe")
 
     @classmethod
-    def from_json(cls, text: str) -> "TextTokenizer":
+    def from_json(cls, text: str) -> TextTokenizer:
         from tokenizers import Tokenizer
 
         return cls(Tokenizer.from_str(text), "bpe")
 
     @classmethod
-    def from_pretrained(cls, model_id: str) -> "TextTokenizer":
+    def from_pretrained(cls, model_id: str) -> TextTokenizer:
         from transformers import AutoTokenizer
 
         try:
             return cls(AutoTokenizer.from_pretrained(model_id), "hf")
         except OSError as e:
-            raise FileNotFoundError(f"VLMConfig.model_id={model_id!r}: cannot load its tokenizer "
-                                    f"(local folder or a cached hub id needed): {e}") from e
+            raise FileNotFoundError(
+                f"VLMConfig.model_id={model_id!r}: cannot load its tokenizer "
+                f"(local folder or a cached hub id needed): {e}"
+            ) from e
 
     def to_json(self) -> str:
         if self.kind != "bpe":
-            raise ValueError("only the offline BPE tokenizer is stored in the checkpoint; the full preset reloads model_id")
+            raise ValueError(
+                "only the offline BPE tokenizer is stored in the checkpoint; the full preset reloads model_id"
+            )
         return self.tok.to_str()
 
     @property
@@ -133,7 +150,9 @@ def patchify_images(images_u8: Tensor, size: int, patch: int, merge: int, tempor
     x = images_u8.float() / 255.0
     if x.shape[-2:] != (size, size):
         x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    x = (x - torch.tensor(CLIP_MEAN, device=x.device).view(1, 3, 1, 1)) / torch.tensor(CLIP_STD, device=x.device).view(1, 3, 1, 1)
+    x = (x - torch.tensor(CLIP_MEAN, device=x.device).view(1, 3, 1, 1)) / torch.tensor(CLIP_STD, device=x.device).view(
+        1, 3, 1, 1
+    )
     g = size // patch
     p = x.reshape(b, 3, g // merge, merge, patch, g // merge, merge, patch)
     p = p.permute(0, 2, 5, 3, 6, 1, 4, 7)  # (B, gh/m, gw/m, m, m, C, ph, pw)
@@ -151,13 +170,19 @@ def build_sequences(text_ids: Sequence[list[int]], n_img: int, n_expert: int, id
     Returns ``input_ids (B, L)``, ``attention_mask (B, L)``, ``mm_token_type_ids (B, L)`` (1 on image
     pads), ``lengths (B,)`` real lengths; the expert placeholders are the last ``n_expert`` real tokens.
     """
-    rows = [[ids["vision_start"], *[ids["image"]] * n_img, ids["vision_end"], *t, *[ids["expert"]] * n_expert]
-            for t in text_ids]
+    rows = [
+        [ids["vision_start"], *[ids["image"]] * n_img, ids["vision_end"], *t, *[ids["expert"]] * n_expert]
+        for t in text_ids
+    ]
     lengths = torch.tensor([len(r) for r in rows])
     width = int(lengths.max())
     input_ids = torch.full((len(rows), width), ids["pad"], dtype=torch.long)
     for i, r in enumerate(rows):
-        input_ids[i, :len(r)] = torch.tensor(r)
+        input_ids[i, : len(r)] = torch.tensor(r)
     attention_mask = torch.arange(width)[None] < lengths[:, None]
-    return {"input_ids": input_ids, "attention_mask": attention_mask.long(),
-            "mm_token_type_ids": (input_ids == ids["image"]).int() * attention_mask.int(), "lengths": lengths}
+    return {
+        "input_ids": input_ids,
+        "attention_mask": attention_mask.long(),
+        "mm_token_type_ids": (input_ids == ids["image"]).int() * attention_mask.int(),
+        "lengths": lengths,
+    }

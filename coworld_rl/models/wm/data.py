@@ -3,8 +3,8 @@ and a small synthetic data directory for end-to-end tries before real scenes exi
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -25,8 +25,15 @@ def clip_frames(scenes: Sequence[Scene]) -> np.ndarray:
     return np.stack([np.concatenate([s.history_frames, s.future_frames]) for s in scenes])
 
 
-def write_synthetic_data(data_dir: str | Path, n_train: int = 480, n_test: int = 96, image_size: int = 64,
-                         shard_size: int = 128, seed: int = 0, n_val: int = 0) -> Path:
+def write_synthetic_data(
+    data_dir: str | Path,
+    n_train: int = 480,
+    n_test: int = 96,
+    image_size: int = 64,
+    shard_size: int = 128,
+    seed: int = 0,
+    n_val: int = 0,
+) -> Path:
     """A data directory of :func:`coworld_rl.testing.synthetic_scenes` (straight roads, lane changes)."""
     from coworld_rl.testing import synthetic_scenes
 
@@ -39,7 +46,9 @@ def write_synthetic_data(data_dir: str | Path, n_train: int = 480, n_test: int =
         scenes = synthetic_scenes(n, seed=s, image_size=image_size, split=split)
         for k in range(0, n, shard_size):
             name = f"{split}-{k // shard_size:05d}.npz"
-            part = scenes[k:k + shard_size]
-            shards.append({"file": name, "split": split, "count": len(part), "sha256": write_shard(data_dir / name, part)})
+            part = scenes[k : k + shard_size]
+            shards.append(
+                {"file": name, "split": split, "count": len(part), "sha256": write_shard(data_dir / name, part)}
+            )
     write_manifest(data_dir, {"shards": shards, "source": "coworld_rl.testing.synthetic_scenes"})
     return data_dir

@@ -16,7 +16,7 @@ swapped prompts.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -73,7 +73,7 @@ def frechet_distance(a: np.ndarray, b: np.ndarray, eps: float = 1e-6) -> float:
 def fd_features(wm, frames01: Tensor, pool: tuple[int, int, int] = FD_POOL, batch_size: int = 32) -> np.ndarray:
     """``(B, F, 3, h, w)`` frames in [0, 1] -> ``(B, C * prod(pool))`` frozen-VAE features."""
     u8 = (frames01 * 255).round().clamp(0, 255).to(torch.uint8)
-    z = torch.cat([wm.encode_frames(u8[k:k + batch_size]).cpu() for k in range(0, len(u8), batch_size)])
+    z = torch.cat([wm.encode_frames(u8[k : k + batch_size]).cpu() for k in range(0, len(u8), batch_size)])
     return F.adaptive_avg_pool3d(z, pool).flatten(1).double().numpy()
 
 
@@ -88,8 +88,15 @@ def swap_partners(scenes: Sequence[Scene]) -> list[int]:
 
 
 @torch.no_grad()
-def predict(wm, scenes: Sequence[Scene], text: TextEncoder, swapped: bool = False, steps: int | None = None,
-            batch_size: int = 32, seed: int = 0) -> tuple[Tensor, Tensor]:
+def predict(
+    wm,
+    scenes: Sequence[Scene],
+    text: TextEncoder,
+    swapped: bool = False,
+    steps: int | None = None,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> tuple[Tensor, Tensor]:
     """``(pred (B, T, 3, h, w), gt (B, T, 3, h, w))`` frames in [0, 1] for ``scenes``.
 
     The noise comes from ``seed`` per batch, so true and swapped runs share it.
@@ -97,28 +104,34 @@ def predict(wm, scenes: Sequence[Scene], text: TextEncoder, swapped: bool = Fals
     partners = swap_partners(scenes) if swapped else None
     preds, gts = [], []
     for k in range(0, len(scenes), batch_size):
-        part = scenes[k:k + batch_size]
+        part = scenes[k : k + batch_size]
         prompts = [scene_prompt(s, scenes[partners[k + i]] if swapped else None) for i, s in enumerate(part)]
         cond, mask = text.encode(prompts)
         frames = torch.from_numpy(clip_frames(part))
         z_hist = wm.encode_frames(frames[:, : wm.cfg.n_hist])
         dev = z_hist.device
-        z = wm.sample(z_hist, cond.to(dev), mask.to(dev), steps=steps, generator=torch.Generator(dev).manual_seed(seed + k))
+        z = wm.sample(
+            z_hist, cond.to(dev), mask.to(dev), steps=steps, generator=torch.Generator(dev).manual_seed(seed + k)
+        )
         preds.append(wm.decode_latents(z).cpu())
-        gts.append(frames[:, wm.cfg.n_hist:].float() / 255.0)
+        gts.append(frames[:, wm.cfg.n_hist :].float() / 255.0)
     return torch.cat(preds), torch.cat(gts)
 
 
 def frame_metrics(pred: Tensor, gt: Tensor) -> dict[str, list[float] | float]:
     p, s = psnr(pred, gt), ssim(pred, gt)  # (B, T)
-    return {"psnr": float(p.mean()), "ssim": float(s.mean()),
-            "psnr_per_step": [round(float(v), 4) for v in p.mean(0)],
-            "ssim_per_step": [round(float(v), 4) for v in s.mean(0)]}
+    return {
+        "psnr": float(p.mean()),
+        "ssim": float(s.mean()),
+        "psnr_per_step": [round(float(v), 4) for v in p.mean(0)],
+        "ssim_per_step": [round(float(v), 4) for v in s.mean(0)],
+    }
 
 
 @torch.no_grad()
-def evaluate_world_model(wm, scenes: Sequence[Scene], text: TextEncoder, steps: int | None = None,
-                         batch_size: int = 32, seed: int = 0) -> dict:
+def evaluate_world_model(
+    wm, scenes: Sequence[Scene], text: TextEncoder, steps: int | None = None, batch_size: int = 32, seed: int = 0
+) -> dict:
     """The full metric set of the module doc on ``scenes`` (a test split)."""
     wm.eval()
     pred, gt = predict(wm, scenes, text, False, steps, batch_size, seed)
@@ -129,15 +142,23 @@ def evaluate_world_model(wm, scenes: Sequence[Scene], text: TextEncoder, steps: 
 
     def fd(fut: Tensor) -> tuple[float, float]:
         """(clip FD, future-only FD) of predicted futures ``fut (B, T, 3, h, w)`` against the GT."""
-        return (frechet_distance(fd_features(wm, torch.cat([hist, fut], 1)), ref_clip),
-                frechet_distance(fd_features(wm, fut, FD_POOL_FUTURE), ref_fut))
+        return (
+            frechet_distance(fd_features(wm, torch.cat([hist, fut], 1)), ref_clip),
+            frechet_distance(fd_features(wm, fut, FD_POOL_FUTURE), ref_fut),
+        )
 
     # references: the VAE's own reconstruction (upper bound) and "the last history frame forever"
-    recon = torch.cat([wm.decode_latents(wm.encode_frames((gt[k:k + batch_size] * 255).round().to(torch.uint8)))
-                       for k in range(0, len(gt), batch_size)])
+    recon = torch.cat(
+        [
+            wm.decode_latents(wm.encode_frames((gt[k : k + batch_size] * 255).round().to(torch.uint8)))
+            for k in range(0, len(gt), batch_size)
+        ]
+    )
     last = torch.from_numpy(np.stack([s.history_frames[-1] for s in scenes])).float() / 255.0
     copy_last = last[:, None].expand_as(gt)
-    fds = {name: fd(x) for name, x in (("", pred), ("_swapped", pred_sw), ("_vae_recon", recon), ("_copy_last", copy_last))}
+    fds = {
+        name: fd(x) for name, x in (("", pred), ("_swapped", pred_sw), ("_vae_recon", recon), ("_copy_last", copy_last))
+    }
     out = {
         "n_scenes": len(scenes),
         "sample_steps": steps or wm.cfg.sample_steps,
@@ -149,7 +170,7 @@ def evaluate_world_model(wm, scenes: Sequence[Scene], text: TextEncoder, steps: 
         "vae_recon": frame_metrics(recon, gt),
         "copy_last": frame_metrics(copy_last, gt),
         "fd_features": f"frozen Wan VAE encoder (ours); clip = 4 GT history + 8 future frames, latents pooled to "
-                       f"(C,{FD_POOL[0]},{FD_POOL[1]},{FD_POOL[2]}); fd_vae_future: future frames only, "
-                       f"(C,{FD_POOL_FUTURE[0]},{FD_POOL_FUTURE[1]},{FD_POOL_FUTURE[2]}); not I3D-FVD",
+        f"(C,{FD_POOL[0]},{FD_POOL[1]},{FD_POOL[2]}); fd_vae_future: future frames only, "
+        f"(C,{FD_POOL_FUTURE[0]},{FD_POOL_FUTURE[1]},{FD_POOL_FUTURE[2]}); not I3D-FVD",
     }
     return out

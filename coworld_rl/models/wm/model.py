@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint
@@ -73,9 +72,13 @@ class VAEConfig:
         self.dim_mult = tuple(int(d) for d in self.dim_mult)
         if not self.pretrained:
             if min(self.base_dim, self.z_dim, self.num_res_blocks) < 1 or len(self.dim_mult) < 2:
-                raise ValueError(f"VAEConfig: base_dim, z_dim, num_res_blocks must be >= 1 and dim_mult have >= 2 levels, got {self}")
+                raise ValueError(
+                    f"VAEConfig: base_dim, z_dim, num_res_blocks must be >= 1 and dim_mult have >= 2 levels, got {self}"
+                )
             if self.image_size % self.spatial_stride:
-                raise ValueError(f"VAEConfig.image_size {self.image_size} is not divisible by the spatial stride {self.spatial_stride}")
+                raise ValueError(
+                    f"VAEConfig.image_size {self.image_size} is not divisible by the spatial stride {self.spatial_stride}"
+                )
 
     @property
     def spatial_stride(self) -> int:
@@ -146,7 +149,9 @@ class WorldModelConfig:
         if self.cond_dim < 1 or self.n_hist < 1 or self.n_fut < 1 or self.sample_steps < 1:
             raise ValueError(f"WorldModelConfig: cond_dim, n_hist, n_fut, sample_steps must be >= 1, got {self}")
         if not 0 <= self.cond_drop < 1 or self.guidance < 0:
-            raise ValueError(f"WorldModelConfig: cond_drop must be in [0, 1) and guidance >= 0, got {self.cond_drop}, {self.guidance}")
+            raise ValueError(
+                f"WorldModelConfig: cond_drop must be in [0, 1) and guidance >= 0, got {self.cond_drop}, {self.guidance}"
+            )
         if self.sigma_logit_std <= 0 or self.sample_shift <= 0:
             raise ValueError("WorldModelConfig: sigma_logit_std and sample_shift must be > 0")
 
@@ -162,12 +167,17 @@ def build_vae(cfg: VAEConfig):
         except (OSError, ValueError) as e:
             raise FileNotFoundError(
                 f"VAEConfig.pretrained={cfg.pretrained!r} (subfolder {cfg.subfolder!r}): cannot load a Wan VAE there "
-                f"(give a local folder, or a hub id that is cached / reachable): {e}") from e
+                f"(give a local folder, or a hub id that is cached / reachable): {e}"
+            ) from e
     n = len(cfg.dim_mult) - 1
     return AutoencoderKLWan(
-        base_dim=cfg.base_dim, z_dim=cfg.z_dim, dim_mult=list(cfg.dim_mult), num_res_blocks=cfg.num_res_blocks,
+        base_dim=cfg.base_dim,
+        z_dim=cfg.z_dim,
+        dim_mult=list(cfg.dim_mult),
+        num_res_blocks=cfg.num_res_blocks,
         temperal_downsample=[False] * n,  # frames are encoded one by one (module doc)
-        latents_mean=[0.0] * cfg.z_dim, latents_std=[1.0] * cfg.z_dim,
+        latents_mean=[0.0] * cfg.z_dim,
+        latents_std=[1.0] * cfg.z_dim,
     )
 
 
@@ -181,13 +191,22 @@ def build_dit(cfg: DiTConfig, channels: int, cond_dim: int):
         except (OSError, ValueError) as e:
             raise FileNotFoundError(f"DiTConfig.pretrained={cfg.pretrained!r}: cannot load a Wan DiT there: {e}") from e
         if dit.config.in_channels != channels or dit.config.text_dim != cond_dim:
-            raise ValueError(f"pretrained DiT takes {dit.config.in_channels} channels / text_dim {dit.config.text_dim}, "
-                             f"the world model needs {channels} / {cond_dim}")
+            raise ValueError(
+                f"pretrained DiT takes {dit.config.in_channels} channels / text_dim {dit.config.text_dim}, "
+                f"the world model needs {channels} / {cond_dim}"
+            )
         return dit
     return WanTransformer3DModel(
-        patch_size=(1, *cfg.patch), num_attention_heads=cfg.num_heads, attention_head_dim=cfg.head_dim,
-        in_channels=channels, out_channels=channels, text_dim=cond_dim, freq_dim=cfg.freq_dim,
-        ffn_dim=cfg.ffn_dim, num_layers=cfg.num_layers, rope_max_seq_len=256,
+        patch_size=(1, *cfg.patch),
+        num_attention_heads=cfg.num_heads,
+        attention_head_dim=cfg.head_dim,
+        in_channels=channels,
+        out_channels=channels,
+        text_dim=cond_dim,
+        freq_dim=cfg.freq_dim,
+        ffn_dim=cfg.ffn_dim,
+        num_layers=cfg.num_layers,
+        rope_max_seq_len=256,
     )
 
 
@@ -233,7 +252,7 @@ class WorldModel(nn.Module):
         for block in self.dit.blocks:
             block.attn2.set_processor(_MaskedCrossAttn(self._attn_state))
 
-    def train(self, mode: bool = True) -> "WorldModel":
+    def train(self, mode: bool = True) -> WorldModel:
         super().train(mode)
         self.vae.eval()  # frozen, always in eval mode
         return self
@@ -248,14 +267,20 @@ class WorldModel(nn.Module):
         """``(B, F, 3, h, w)`` uint8 -> latents ``(B, C, F, h', w')`` (normalised unless ``normalise=False``);
         frames encoded one by one."""
         if frames_u8.ndim != 5 or frames_u8.shape[2] != 3 or frames_u8.dtype != torch.uint8:
-            raise ValueError(f"encode_frames: expected (B, F, 3, h, w) uint8 frames, got {tuple(frames_u8.shape)} {frames_u8.dtype}")
+            raise ValueError(
+                f"encode_frames: expected (B, F, 3, h, w) uint8 frames, got {tuple(frames_u8.shape)} {frames_u8.dtype}"
+            )
         b, f = frames_u8.shape[:2]
         x = frames_u8.reshape(b * f, 3, 1, *frames_u8.shape[-2:]).to(self.latent_mean.device).float() / 127.5 - 1.0
         # channels-last: the VAE's RMS norms reduce over contiguous channels (1.7x faster on CPU; the same
         # bits on an Intel AVX-512 CPU, float32 rounding apart on an AMD EPYC; the decoder's outputs move
         # more in that layout, so decode_latents keeps the default one)
-        z = torch.cat([self.vae.encode(c.contiguous(memory_format=torch.channels_last_3d)).latent_dist.mode()
-                       for c in x.split(chunk)]).contiguous()  # (B*F, C, 1, h', w')
+        z = torch.cat(
+            [
+                self.vae.encode(c.contiguous(memory_format=torch.channels_last_3d)).latent_dist.mode()
+                for c in x.split(chunk)
+            ]
+        ).contiguous()  # (B*F, C, 1, h', w')
         z = z.reshape(b, f, *z.shape[1:2], *z.shape[-2:]).transpose(1, 2)
         return self.normalise(z) if normalise else z
 
@@ -293,8 +318,9 @@ class WorldModel(nn.Module):
         fut = (sigma.view(b, 1) * 1000.0).expand(b, z_fut.shape[2] * tpf)
         return torch.cat([hist, fut], 1)
 
-    def velocity(self, z_hist: Tensor, z_noisy: Tensor, sigma: Tensor, cond: Tensor,
-                 cond_mask: Tensor | None = None) -> Tensor:
+    def velocity(
+        self, z_hist: Tensor, z_noisy: Tensor, sigma: Tensor, cond: Tensor, cond_mask: Tensor | None = None
+    ) -> Tensor:
         """DiT output over the whole clip ``(B, C, H + T, h', w')``; only ``[:, :, H:]`` is used."""
         if cond.shape[-1] != self.cond_dim:
             raise ValueError(f"cond has width {cond.shape[-1]}, the world model takes cond_dim={self.cond_dim}")
@@ -312,8 +338,15 @@ class WorldModel(nn.Module):
         u = torch.randn(n, generator=generator, device=device)
         return torch.sigmoid(self.cfg.sigma_logit_mean + self.cfg.sigma_logit_std * u)
 
-    def flow_loss(self, z_hist: Tensor, z_fut: Tensor, cond: Tensor, cond_mask: Tensor | None = None,
-                  sigma: Tensor | None = None, noise: Tensor | None = None) -> dict[str, Tensor]:
+    def flow_loss(
+        self,
+        z_hist: Tensor,
+        z_fut: Tensor,
+        cond: Tensor,
+        cond_mask: Tensor | None = None,
+        sigma: Tensor | None = None,
+        noise: Tensor | None = None,
+    ) -> dict[str, Tensor]:
         """Flow matching on the future segment only.
 
         ``z_hist (B, C, H, h', w')``, ``z_fut (B, C, T, h', w')`` normalised latents (see
@@ -338,7 +371,9 @@ class WorldModel(nn.Module):
         Multiplying (not overwriting) keeps the graph, so kept rows still pass gradients to ``cond``.
         """
         keep = (~drop).to(cond.dtype).view(-1, 1, 1)
-        mask = torch.ones(cond.shape[:2], dtype=torch.bool, device=cond.device) if cond_mask is None else cond_mask.bool()
+        mask = (
+            torch.ones(cond.shape[:2], dtype=torch.bool, device=cond.device) if cond_mask is None else cond_mask.bool()
+        )
         mask = torch.where(drop[:, None], torch.zeros_like(mask), mask)
         mask[:, 0] |= drop
         return cond * keep, mask
@@ -350,9 +385,16 @@ class WorldModel(nn.Module):
         return k * s / (1 + (k - 1) * s)
 
     @torch.no_grad()
-    def sample(self, z_hist: Tensor, cond: Tensor, cond_mask: Tensor | None = None, steps: int | None = None,
-               generator: torch.Generator | None = None, n_fut: int | None = None,
-               guidance: float | None = None) -> Tensor:
+    def sample(
+        self,
+        z_hist: Tensor,
+        cond: Tensor,
+        cond_mask: Tensor | None = None,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        n_fut: int | None = None,
+        guidance: float | None = None,
+    ) -> Tensor:
         """Euler ODE from noise (σ=1) to data (σ=0): predicted ``z_fut (B, C, T, h', w')``.
 
         ``guidance`` (default ``cfg.guidance``) > 1 applies classifier-free guidance against the null
@@ -362,19 +404,30 @@ class WorldModel(nn.Module):
         scale = float(self.cfg.guidance if guidance is None else guidance)
         b, c, _, h, w = z_hist.shape
         n_fut = n_fut or self.cfg.n_fut
-        x = torch.randn(b, c, n_fut, h, w, generator=generator, device=z_hist.device) if generator is not None \
+        x = (
+            torch.randn(b, c, n_fut, h, w, generator=generator, device=z_hist.device)
+            if generator is not None
             else torch.randn(b, c, n_fut, h, w, device=z_hist.device)
+        )
         sig = self.sigmas(steps, z_hist.device)
         nh = z_hist.shape[2]
         if scale != 1.0:  # one batched pass: conditional rows, then null rows
             null, null_mask = self.drop_cond(cond, cond_mask, torch.ones(b, dtype=torch.bool, device=cond.device))
             cond2 = torch.cat([cond, null])
-            mask2 = torch.cat([torch.ones(cond.shape[:2], dtype=torch.bool, device=cond.device)
-                               if cond_mask is None else cond_mask.bool(), null_mask])
+            mask2 = torch.cat(
+                [
+                    torch.ones(cond.shape[:2], dtype=torch.bool, device=cond.device)
+                    if cond_mask is None
+                    else cond_mask.bool(),
+                    null_mask,
+                ]
+            )
         for i in range(steps):
             t = sig[i].expand(b)
             if scale != 1.0:
-                v2 = self.velocity(z_hist.repeat(2, 1, 1, 1, 1), x.repeat(2, 1, 1, 1, 1), t.repeat(2), cond2, mask2)[:, :, nh:]
+                v2 = self.velocity(z_hist.repeat(2, 1, 1, 1, 1), x.repeat(2, 1, 1, 1, 1), t.repeat(2), cond2, mask2)[
+                    :, :, nh:
+                ]
                 v = v2[b:] + scale * (v2[:b] - v2[b:])
             else:
                 v = self.velocity(z_hist, x, t, cond, cond_mask)[:, :, nh:]
@@ -384,11 +437,13 @@ class WorldModel(nn.Module):
     # ---------------------------------------------------------------- checkpoints
     def extra_files(self) -> dict[str, bytes]:
         """The diffusers configs of the VAE and DiT, stored beside the weights (rebuild without the hub)."""
-        return {VAE_CONFIG_FILE: json.dumps(dict(self.vae.config), indent=2, default=list).encode(),
-                DIT_CONFIG_FILE: json.dumps(dict(self.dit.config), indent=2, default=list).encode()}
+        return {
+            VAE_CONFIG_FILE: json.dumps(dict(self.vae.config), indent=2, default=list).encode(),
+            DIT_CONFIG_FILE: json.dumps(dict(self.dit.config), indent=2, default=list).encode(),
+        }
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> "WorldModel":
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu") -> WorldModel:
         """Load a Stage-1 checkpoint (a checkpoint folder or a ``runs/NAME/stage1`` run folder).
 
         Raises :class:`~coworld_rl.checkpoint.CheckpointError` naming the folder and the problem.
@@ -403,7 +458,7 @@ class WorldModel(nn.Module):
         return model.to(device).eval()
 
     @classmethod
-    def _from_saved_configs(cls, cfg: WorldModelConfig, folder: Path) -> "WorldModel":
+    def _from_saved_configs(cls, cfg: WorldModelConfig, folder: Path) -> WorldModel:
         from diffusers import AutoencoderKLWan, WanTransformer3DModel
 
         configs = {}
@@ -444,8 +499,10 @@ def _find(path: str | Path, what: str) -> Path:
 def _load_strict(module: nn.Module, state: dict[str, Tensor], where: Path) -> None:
     missing, unexpected = module.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise CheckpointError(f"{where}/model.safetensors does not fit the model: missing {missing[:5]} "
-                              f"(of {len(missing)}), unexpected {unexpected[:5]} (of {len(unexpected)})")
+        raise CheckpointError(
+            f"{where}/model.safetensors does not fit the model: missing {missing[:5]} "
+            f"(of {len(missing)}), unexpected {unexpected[:5]} (of {len(unexpected)})"
+        )
     for k, v in state.items():
         if not torch.isfinite(v).all():
             raise CheckpointError(f"{where}/model.safetensors: tensor {k!r} holds NaN or inf")
@@ -464,6 +521,6 @@ def vae_from_checkpoint(path: str | Path) -> tuple[Any, VAEConfig, Path]:
     if not f.is_file():
         raise CheckpointError(f"{ckpt.path}: checkpoint is incomplete, {VAE_CONFIG_FILE} is missing")
     vae = AutoencoderKLWan.from_config(json.loads(f.read_text()))
-    state = {k[len("vae."):]: v for k, v in ckpt.state_dict.items() if k.startswith("vae.")}
+    state = {k[len("vae.") :]: v for k, v in ckpt.state_dict.items() if k.startswith("vae.")}
     _load_strict(vae, state, ckpt.path)
     return vae, cfg, ckpt.path

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -20,8 +20,13 @@ def to_hwc(frame) -> np.ndarray:
     return np.ascontiguousarray(a.transpose(1, 2, 0))
 
 
-def strip_image(rows: Sequence[tuple[str, Sequence | None, Sequence]], title: str = "", scale: int = 3,
-                gap: int = 4, label_w: int = 110) -> Image.Image:
+def strip_image(
+    rows: Sequence[tuple[str, Sequence | None, Sequence]],
+    title: str = "",
+    scale: int = 3,
+    gap: int = 4,
+    label_w: int = 110,
+) -> Image.Image:
     """A grid: one row per ``(label, history frames | None, future frames)``; frames ``(3, h, w)``.
 
     History frames fill the left columns (blank where a row has none), a wider gap, then the future.
@@ -67,7 +72,10 @@ def write_gif(path: str | Path, columns: Sequence[tuple[str, Sequence]], scale: 
         img = Image.new("RGB", (len(columns) * (cw + 4), ch + 16), BG)
         draw = ImageDraw.Draw(img)
         for i, (label, frames) in enumerate(columns):
-            img.paste(Image.fromarray(to_hwc(frames[min(t, len(frames) - 1)])).resize((cw, ch), Image.NEAREST), (i * (cw + 4), 16))
+            img.paste(
+                Image.fromarray(to_hwc(frames[min(t, len(frames) - 1)])).resize((cw, ch), Image.NEAREST),
+                (i * (cw + 4), 16),
+            )
             draw.text((i * (cw + 4) + 2, 2), f"{label} {t}", fill=(0, 0, 0))
         pics.append(img)
     path = Path(path)
