@@ -91,7 +91,7 @@ def test_cluster_bootstrap_widens_with_correlated_episodes():
     wider interval than resampling scenes, and both contain the mean; the result is seeded."""
     import numpy as np
 
-    from coworld_rl.eval.bootstrap import cluster_bootstrap_ci
+    from coworld_rl.stats import cluster_bootstrap_ci
 
     rng = np.random.default_rng(1)
     episodes = np.repeat(np.arange(20), 30)

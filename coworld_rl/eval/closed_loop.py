@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from coworld_rl import stats
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
 from coworld_rl.types import SCENARIO_FAMILIES
@@ -375,29 +376,6 @@ def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, *
 
 
 # ----------------------------------------------------------------------------------- intervals
-def _family_resamples(rows: list[dict], reps: int, seed: int = 0) -> np.ndarray:
-    """``(reps, n)`` episode indices, resampled within each family (the families keep their weight)."""
-    rng = np.random.default_rng(seed)
-    fams = np.array([r["family"] for r in rows])
-    cols = [rng.choice(np.flatnonzero(fams == f), size=(reps, int((fams == f).sum()))) for f in dict.fromkeys(fams)]
-    return np.concatenate(cols, axis=1)
-
-
-def _replicates(x: np.ndarray, idx: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``(R,)`` replicate means of ``x (S, N)`` (S training seeds x N episodes): the episodes
-    ``idx (R, N)``, and with S > 1 the seeds drawn with replacement too."""
-    per = x[:, idx].mean(-1)  # (S, R): each seed's mean over the resampled episodes
-    if len(x) == 1:
-        return per[0]
-    draw = rng.integers(0, len(x), (idx.shape[0], len(x)))
-    return per[draw, np.arange(idx.shape[0])[:, None]].mean(-1)
-
-
-def _quantiles(rep: np.ndarray, level: float) -> tuple[float, float]:
-    q = (1 - level) / 2
-    return float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
-
-
 def _key(row: dict) -> tuple:
     return row["family"], row["variant"], row["seed"]
 
@@ -421,7 +399,8 @@ def score_interval(
     runs = runs or [rows]
     keys = [_key(r) for r in runs[0]]
     x = _score_matrix(runs, keys)
-    lo, hi = _quantiles(_replicates(x, _family_resamples(runs[0], reps), np.random.default_rng(1)), level)
+    families = [r["family"] for r in runs[0]]
+    lo, hi = stats.bootstrap_ci(x, strata=families, reps=reps, rng=0, level=level, seed_rng=np.random.default_rng(1))
     return {"score_lo": lo, "score_hi": hi}
 
 
@@ -436,9 +415,11 @@ def paired_difference(base: dict, other: dict, reps: int = 2000, level: float = 
         raise ValueError(f"closed-loop: {other['planner']} and {base['planner']} drove no common episode")
     keys = [_key(r) for r in rows]
     xa, xb = _score_matrix(a_runs, keys), _score_matrix(b_runs, keys)
-    idx, rng = _family_resamples(rows, reps), np.random.default_rng(1)
-    rep_b = _replicates(xb, idx, rng)
-    lo, hi = _quantiles(rep_b - _replicates(xa, idx, rng), level)
+    draw = stats.draw_clusters(np.random.default_rng(0), len(rows), reps, [r["family"] for r in rows])
+    seed_rng = np.random.default_rng(1)  # b's seeds are drawn before a's
+    rep_b = stats.replicates(xb, draw, seed_draw=stats.draw_seeds(seed_rng, len(xb), reps))
+    rep_a = stats.replicates(xa, draw, seed_draw=stats.draw_seeds(seed_rng, len(xa), reps))
+    lo, hi = stats.interval(rep_b - rep_a, level)
     return {
         "a": base["planner"],
         "b": other["planner"],

@@ -11,7 +11,7 @@ Writes into ``--out``:
   "pdms_ci95", "epdms_ci95", "bootstrap", "overall": {nc, dac, ddc, ttc, comfort, ep, pdms, lk, hc,
   ec, epdms}, "by_scenario": {family: {..., "count", "pdms_ci95"}}}``, means in [0, 1].
   ``pdms_ci95`` is a 95 % percentile interval of the per-scene mean from an episode-clustered
-  bootstrap (:mod:`coworld_rl.eval.bootstrap`: whole episodes resampled, 2000 resamples, seed 0);
+  bootstrap (:mod:`coworld_rl.stats`: whole episodes resampled, 2000 resamples, seed 0);
   ``privileged`` marks reference planners that read the whole Scene (log replay, PDM-Closed);
   ``observation`` states what the other planners were given (``route_tint``, ``command``);
 * ``extras.json`` — means of the v2-only columns Table 2 needs (``ep_v2, ttc_v2, tlc,
@@ -39,8 +39,8 @@ import torch
 
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate, load_scenes, read_manifest
-from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci, episode_key
 from coworld_rl.eval.tables import PRIVILEGED_NOTE, row_name, table1, table2
+from coworld_rl.stats import RESAMPLES, SEED, cluster_bootstrap_ci, episode_key
 from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, Scene, is_privileged, observe
 
 SUMMARY_KEYS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")

@@ -9,7 +9,7 @@ same Stage 3 checkpoint::
 prints, for PDMS and every sub-metric, the "w/o RL" value (identical across seeds: same planner,
 same noise) and the "w/ RL" mean ± std over seeds, plus the paired bootstrap 95 % interval of the
 per-scene PDMS difference (w/ − w/o, averaged over seeds per scene), resampling whole episodes
-(scenes of one episode are correlated; :func:`coworld_rl.eval.bootstrap.cluster_bootstrap_ci`),
+(scenes of one episode are correlated; :func:`coworld_rl.stats.cluster_bootstrap_ci`),
 and the same interval per seed.
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci
+from coworld_rl.stats import RESAMPLES, SEED, cluster_bootstrap_ci
 
 METRICS = ("pdms", "nc", "dac", "ddc", "ttc", "ep", "comfort", "epdms")
 

@@ -1,15 +1,12 @@
 """Seed-and-scene statistics for sweeps and ablations: mean ± std over training seeds and a
-two-level bootstrap interval.
+two-level bootstrap interval, computed by :mod:`coworld_rl.stats`.
 
-Why not rliable's stratified bootstrap alone: it resamples runs within each task, so with the
-2–3 training seeds a CPU can afford it sees only seed noise and ignores that the test scenes are
-a sample too. Here every replicate resamples the seeds (with replacement) *and* the test episodes
-(with replacement, the same episodes for every seed and every row: a paired design), and takes the
-per-scene mean. Whole episodes are drawn because the scenes cut from one episode share its traffic
-and are correlated (as in ``eval``'s ``pdms_ci95``); rows without an episode key count each scene
-as its own episode. The 95 % interval is the percentile interval of those replicates. A difference between two
-rows is called *outside the interval* when the bootstrap interval of the difference (rows
-resampled independently over seeds, paired over scenes) excludes 0.
+Every replicate resamples the seeds (with replacement) *and* the test episodes (with replacement,
+the same episodes for every seed and every row: a paired design), and takes the per-scene mean.
+Rows without an episode key count each scene as its own episode. The 95 % interval is the
+percentile interval of those replicates. A difference between two rows is called *outside the
+interval* when the bootstrap interval of the difference (rows resampled independently over seeds,
+paired over scenes) excludes 0.
 
 Shapes: a row's scores are ``(S, N)`` — S training seeds × N test scenes, one metric; ``clusters``
 is ``(N,)``, the episode key of each scene.
@@ -21,7 +18,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from coworld_rl.eval.bootstrap import cluster_index, episode_key
+from coworld_rl.stats import bootstrap_ci, cluster_ids, episode_key, paired_difference_ci
 
 METRICS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
 """Sub-metrics reported per row (the scorer's names; ``summary.json`` keys)."""
@@ -55,47 +52,19 @@ def score_matrix(runs: Sequence[Sequence[Mapping]], key: str) -> np.ndarray:
     return out
 
 
-def _replicates(x: np.ndarray, seed_idx: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Replicate means: x (S, N), seed_idx (R, S), weights (R, N) scene draw counts -> (R,)."""
-    cols = (x @ weights.T) / weights.sum(1)  # (S, R): each seed's mean over the resampled scenes
-    return cols.T[np.arange(len(seed_idx))[:, None], seed_idx].mean(-1)
-
-
-def _cluster_ids(clusters, n_scenes: int) -> np.ndarray:
-    """``(N,)`` integer episode ids (each scene its own episode when ``clusters`` is None)."""
-    if clusters is None:
-        return np.arange(n_scenes)
-    if len(clusters) != n_scenes:
-        raise ValueError(f"stats: {len(clusters)} cluster keys for {n_scenes} scenes")
-    return cluster_index(clusters)
-
-
-def bootstrap_indices(
-    n_seeds: int, cluster_ids: np.ndarray, reps: int, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """Seed draws ``(R, S)`` and scene weights ``(R, N)``: how often each scene's episode was drawn."""
-    n_clusters = int(cluster_ids.max()) + 1
-    draw = rng.integers(0, n_clusters, (reps, n_clusters))
-    counts = np.zeros((reps, n_clusters))
-    np.add.at(counts, (np.arange(reps)[:, None], draw), 1.0)
-    return rng.integers(0, n_seeds, (reps, n_seeds)), counts[:, cluster_ids]
-
-
 def row_stats(x: np.ndarray, reps: int = 2000, seed: int = 0, level: float = 0.95, clusters=None) -> dict[str, float]:
     """``{mean, std, lo, hi, n_seeds, n_scenes, n_episodes}`` of one row's ``(S, N)`` scores (``clusters (N,)``
-    episode keys, None: one per scene); std over the seeds' means (ddof 1)."""
+    episode keys, None: one per scene); std over the seeds' means (ddof 1). The interval resamples the episodes,
+    then the seeds, from ``default_rng(seed)`` (:func:`coworld_rl.stats.bootstrap_ci`)."""
     x = np.atleast_2d(np.asarray(x, dtype=float))
-    rng = np.random.default_rng(seed)
-    ids = _cluster_ids(clusters, x.shape[1])
-    si, w = bootstrap_indices(x.shape[0], ids, reps, rng)
-    rep = _replicates(x, si, w)
-    q = (1 - level) / 2
+    ids = cluster_ids(clusters, x.shape[1])
+    lo, hi = bootstrap_ci(x, clusters, reps=reps, rng=seed, level=level, reduce="matmul")
     per_seed = x.mean(1)
     return {
         "mean": float(per_seed.mean()),
         "std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
-        "lo": float(np.quantile(rep, q)),
-        "hi": float(np.quantile(rep, 1 - q)),
+        "lo": lo,
+        "hi": hi,
         "seeds": [float(v) for v in per_seed],
         "n_seeds": int(x.shape[0]),
         "n_scenes": int(x.shape[1]),
@@ -114,19 +83,10 @@ def diff_stats(
 ) -> dict[str, float]:
     """Interval of ``mean(b) - mean(a)``: episodes (``clusters``) paired; seeds resampled per row, or together when
     ``paired_seeds`` (both rows are the same trained models, e.g. one Stage 3 at 5 and 10 steps).
-    ``outside`` = 0 not in it."""
-    a, b = np.atleast_2d(a), np.atleast_2d(b)
-    if a.shape[1] != b.shape[1]:
-        raise ValueError(f"diff_stats: rows score different scene counts ({a.shape[1]} vs {b.shape[1]})")
-    if paired_seeds and a.shape[0] != b.shape[0]:
-        raise ValueError(f"diff_stats: paired seeds need equal seed counts ({a.shape[0]} vs {b.shape[0]})")
-    rng = np.random.default_rng(seed)
-    sa, w = bootstrap_indices(a.shape[0], _cluster_ids(clusters, a.shape[1]), reps, rng)
-    sb = sa if paired_seeds else rng.integers(0, b.shape[0], (reps, b.shape[0]))
-    rep = _replicates(b, sb, w) - _replicates(a, sa, w)
-    q = (1 - level) / 2
-    lo, hi = float(np.quantile(rep, q)), float(np.quantile(rep, 1 - q))
-    return {"diff": float(b.mean(1).mean() - a.mean(1).mean()), "lo": lo, "hi": hi, "outside": bool(lo > 0 or hi < 0)}
+    ``outside`` = 0 not in it (:func:`coworld_rl.stats.paired_difference_ci`)."""
+    return paired_difference_ci(
+        a, b, clusters, reps=reps, rng=seed, level=level, paired_seeds=paired_seeds, reduce="matmul"
+    )
 
 
 def table_stats(
@@ -139,8 +99,8 @@ def table_stats(
     against: str | None = None,
 ) -> dict:
     """Stats of every row and metric, plus adjacent-row differences of ``compare``, or every row's
-    difference from the row named ``against`` (rows above it: its difference from them; ``paired_seeds``: seed s of every row is the same
-    trained model, see :func:`diff_stats`).
+    difference from the row named ``against`` (rows above it: its difference from them; ``paired_seeds``:
+    seed s of every row is the same trained model, see :func:`diff_stats`).
 
     ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns
     ``{"rows": {name: {metric: row_stats}}, "pairs": [{"a", "b", **diff_stats}]}``.
