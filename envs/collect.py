@@ -53,10 +53,8 @@ TINY_MIX: dict[str, float] = {
     "roundabout/right": 0.006,
 }
 """Episode mix (weights per ``family/variant``); dominated by scripted events, which the filter
-keeps far more often than plain traffic. Kept fractions measured with this mix (tiny preset):
-braking_leader 0.81, obstacle 0.69, cut_in 0.58, merge/ramp 0.56, roundabout/left 0.48,
-intersection/left 0.50, roundabout/straight 0.42, roundabout/right 0.23, intersection/right 0.15,
-intersection/straight 0.18, highway/plain 0.10, merge/main 0.00 (weights follow)."""
+keeps far more often than plain traffic (the kept fraction of each variant, measured with this mix,
+is in docs/history_from_docstrings.md)."""
 
 
 @dataclass

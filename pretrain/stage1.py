@@ -13,13 +13,6 @@ Run folder ``OUT/stage1/``: config.json, metrics.jsonl, metrics.json, ``latents-
 them instead of encoding every clip again), checkpoint/ (stage
 ``stage1``: VAE + DiT + normaliser weights, ``vae_config.json``, ``dit_config.json``; parent = the
 VAE checkpoint). Load it with :meth:`coworld_rl.models.wm.WorldModel.from_checkpoint`.
-
-Measured in an early round (an older tiny preset and data: 64x64 scenes, 695 train, metrics on
-the 84 challenging test scenes; 1 torch thread on the shared, oversubscribed 2-core machine, load
-average 5-7): VAE 250 steps 266 s (test recon PSNR 23 dB); Stage 1 800 steps 656 s train + 140 s
-prep + 286 s metrics; flow loss 2.21 -> 0.11 (train), test flow 0.41 -> 0.15; FD-VAE 2.32 with the
-true prompts vs 2.52 swapped, PSNR 15.3 vs 14.0 dB, SSIM 0.60 vs 0.57 (copy-last-frame baseline:
-FD 2.26, PSNR 17.1 dB; VAE reconstruction ceiling: FD 0.90, PSNR 19.9 dB).
 """
 
 from __future__ import annotations
@@ -76,9 +69,8 @@ class Stage1Config:
     subset: str = "auto"
     """Training scenes: ``all``, ``challenging`` or ``auto`` (challenging when listed, else all). The
     paper pretrains the DiT on all its driving video (the ``full`` preset: ``all``); the tiny preset
-    trains on the challenging scenes that Stage 2 trains on, which encodes 37 % fewer clips and
-    prompts, with the VLM-only row on val unchanged within its seed spread
-    (docs/experiments/stage1_budget_prereg.md)."""
+    trains on the challenging scenes that Stage 2 trains on, which encodes fewer clips and prompts;
+    the VLM-only row on val stayed within its seed spread (docs/experiments/stage1_budget_prereg.md)."""
     eval_subset: str = "auto"
     """Test scenes of the metrics, same choices."""
     max_scenes: int = 0

@@ -136,9 +136,8 @@ and asks the simulation for the candidate-major geometry keys only (:data:`GEOME
 The reference path, ``score(..., reference=True)``, runs NAVSIM's step-by-step tracker loop
 (:func:`~coworld_rl.rewards.simulate.simulate_reference`) and tests every state of every broad-phase
 candidate/agent pair (:func:`_contacts`); the default path runs the fused tracker loop and the
-windowed contact test. They agree on every sub-metric (``bench/scorer.py --check-reference 16``:
-669 challenging test scenes x 16 candidates, 0 of 139,152 values differ, largest difference
-8.5e-14); ``tests/test_scorer_speed_equiv.py`` checks it in CI."""
+windowed contact test. They agree on every sub-metric (``bench/scorer.py --check-reference 16``
+compares them on the test scenes); ``tests/test_scorer_speed_equiv.py`` checks it in CI."""
 
 METRIC_KEYS = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms")
 """The sub-metrics and aggregates every consumer reads (summary.json, rewards)."""

@@ -219,33 +219,30 @@ class ClosedLoopConfig:
 
 
 DAGGER_COEF = 0.5
-"""The presets' ``ppo.dagger_coef``, chosen on val seeds on the data collected before fc00e41 (README,
-"Closed loop"): without the DAgger term closed-loop PPO did not move the closed-loop score. On the
-current data, evaluated with a noise draw per replanning step (e9572bd), seven seeds gave +3.7 CL
-[+0.6, +6.8] over Stage 3 on 384 test episodes and +1.6 [-3.8, +7.0] on 96 val episodes, but a
-planned confirmation on 192 fresh test episodes gave -0.2 [-4.3, +4.2]: no gain shown. PPO alone
-(0) scores -2.0 [-7.8, +3.2] on val. With :data:`DAGGER_REPLAY` the term also trains on every
-state visited so far, and the gain is shown."""
+"""The presets' ``ppo.dagger_coef``: the weight of the DAgger imitation term (the Stage 3 loss on the
+expert's plans for the visited states) beside the PPO loss. PPO alone does not move the closed-loop score
+of a Stage 3 start, and the term on each batch's states alone showed no confirmed gain, hence
+:data:`DAGGER_REPLAY`. Chosen on val; the measurements are in docs/history_from_docstrings.md."""
 
 
 DAGGER_REPLAY = 48
-"""The presets' ``ppo.dagger_replay`` (with lr 3e-4), chosen on val and confirmed by a planned test
-(README, "Closed loop"): on 192 fresh test episodes five seeds raised the closed-loop score from
-12.4 to 23.3 +- 13.3, +10.9 [+0.8, +22.9] paired, while the open-loop test PDMS fell from 62.3 to
-36.4 +- 6.7 (the dataset held the visited states only; :data:`DAGGER_DEMOS` adds Stage 3's training scenes)."""
+"""The presets' ``ppo.dagger_replay`` (with lr 3e-4): extra minibatches per actor iteration of the DAgger
+term alone on every state labelled so far in the run (DAgger's aggregated dataset), so the imitation does
+not stop with the PPO epochs. On the visited states only, the open-loop PDMS drops; :data:`DAGGER_DEMOS`
+adds Stage 3's training scenes to the dataset. Chosen on val and checked by a pre-registered test run
+(docs/experiments/dagger_replay_prereg.md; results in docs/history_from_docstrings.md)."""
 
 
 DAGGER_DEMOS = -1
-"""The tiny preset's ``ppo.dagger_demos``: all of Stage 3's training scenes start the aggregated dataset
-(DAgger's D₀), confirmed by a planned test (README, "Closed loop"; docs/experiments/dagger_demos_prereg.md):
-on 192 fresh test episodes five seeds raised the closed-loop score from 11.3 to 28.0 +- 6.6, +16.6
-[+9.6, +23.4] paired, and the open-loop test PDMS stays at 57.9 +- 6.1 against Stage 3's 62.3 (without
-D₀: 36.4). The ``full`` preset keeps 0: its 100k training scenes' features would not fit the replay in memory."""
+"""The tiny preset's ``ppo.dagger_demos``: all of Stage 3's training scenes (-1) start the aggregated dataset
+(DAgger's D₀): the imitation keeps the logged scenes' expert plans beside the visited states, which keeps
+most of Stage 3's open-loop PDMS (docs/experiments/dagger_demos_prereg.md; results in
+docs/history_from_docstrings.md). The ``full`` preset keeps 0: its 100k training scenes' features would not
+fit the replay in memory."""
 
 
 def tiny() -> ClosedLoopConfig:
-    """The measured 2-core recipe (README, "Closed loop"; about 8 min per seed with two runs side by
-    side on the 2 cores): 40 iterations of 48 env steps (10 s episodes) from Stage 3, in-process
+    """The 2-core recipe: 40 iterations of 48 env steps (10 s episodes) from Stage 3, in-process
     collection (spawning workers costs minutes on 2 loaded cores), the DAgger term with its
     aggregated dataset (48 extra minibatches per iteration; it starts with Stage 3's training
     scenes), a small clipped and KL-stopped PPO step, and the closed-loop evaluation of the start

@@ -22,10 +22,10 @@ The policy keeps a frozen copy of the supervised HMEF beside the fine-tuned one 
 term and the "w/o RL" rows read the frozen base.
 
 **Exact ratios.** Sampling and log-prob recomputation must evaluate *the same function*, or the
-first PPO ratio is not 1 (issue 10: dropout 0.1 in train mode gave ratio_max ≈ 17 before any
-update). Every network evaluation here runs under :func:`exact_mode`: dropout off (eval mode)
-and PyTorch's MHA / TransformerEncoder inference fast path off (it is taken only under no_grad,
-so it would make the no-grad sampling differ from the with-grad recomputation by ~3e-5 in log p).
+first PPO ratio is not 1 (dropout in train mode alone gives ratios far from 1 before any update).
+Every network evaluation here runs under :func:`exact_mode`: dropout off (eval mode) and PyTorch's
+MHA / TransformerEncoder inference fast path off (it is taken only under no_grad, so it would make
+the no-grad sampling differ from the with-grad recomputation by ~3e-5 in log p).
 Rows are independent, so a minibatch recomputes bit-identical log-probs (tested). The network
 also runs in float64 after ``policy.double()``.
 

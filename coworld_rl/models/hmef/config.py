@@ -56,10 +56,9 @@ class HMEFConfig:
     """``shared``: one chain stepped with the fused prediction; ``per_expert``: one chain per expert."""
     norm_per_step: bool = True
     """Empirical ranges per (future step, coordinate) instead of one range per coordinate. Per step
-    keeps the early poses' resolution (x spans ~0-10 m at 0.5 s but ~0-100 m at 4 s). Re-checked on
-    val (tiny preset, 333 challenging val scenes, Stage 3 seeds 0 and 1 on one Stage 2): per-coordinate
-    ranges (``--model.no-norm-per-step``) gave PDMS 70.5 vs 68.9, a paired episode-clustered
-    difference of +1.6 [-1.5, +4.8]: not resolved, so the default stays."""
+    keeps the early poses' resolution (x spans ~0-10 m at 0.5 s but ~0-100 m at 4 s). Per-coordinate
+    ranges (``--model.no-norm-per-step``) showed no resolved difference on val, so per step stays the
+    default (docs/history_from_docstrings.md)."""
     norm_margin: float = 0.05
     """Ranges are widened by this fraction of their span on each side (headroom for test scenes)."""
     dropout: float = 0.0
@@ -133,10 +132,9 @@ class InputDims:
 
 def tiny() -> HMEFConfig:
     """Small enough to train in minutes on 2 CPU cores."""
-    # dropout 0.1 and fusion_logit_scale 10 were chosen before the val split existed. Re-checked on val
-    # (333 challenging scenes, Stage 3 seeds 0 and 1; paired episode-clustered PDMS difference vs these
-    # defaults, 68.9): dropout 0 +0.4 [-1.0, +1.8], fusion_logit_scale 1 -0.4 [-1.3, +0.4]. Neither is
-    # resolved, so the defaults stay (dropout costs nothing in RL: sampling runs in exact mode).
+    # dropout 0.1 and fusion_logit_scale 10: neither alternative (dropout 0, scale 1) showed a resolved
+    # difference on val, so they stay (docs/history_from_docstrings.md); dropout costs nothing in RL: sampling runs in
+    # exact mode.
     return HMEFConfig(
         d_model=64,
         n_heads=4,
