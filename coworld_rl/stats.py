@@ -14,11 +14,12 @@ Users: ``eval``'s ``pdms_ci95`` (:func:`cluster_bootstrap_ci`), ``sweep`` / ``ab
 (:mod:`coworld_rl.workflows.stats`), the closed-loop CL-score intervals (:mod:`coworld_rl.eval.closed_loop`,
 episodes within families) and ``rl-report`` (:mod:`coworld_rl.rl.report`).
 
-Why not rliable's stratified bootstrap: it resamples runs independently within each task, so it neither keeps
-a seed's model the same across all scenes nor draws the scenes of one episode together; and its IQM drops the
-tails, where the failures (collisions, score 0) are.
+Why not rliable's stratified bootstrap: it resamples runs independently within each task (and, optionally, the
+tasks one by one), so it neither keeps a seed's model the same across all scenes nor draws the scenes of one
+episode together; and its headline IQM drops the tails, where the failures (collisions, score 0) are.
 
-Shapes (R replicates, S training seeds, N scenes, C clusters):
+Shapes (letters local to the statistics code, which has no agents or 10 Hz states: R replicates, S training
+seeds, N scenes or episodes, C clusters):
 
 * ``x (S, N)``: one metric per seed and scene; a ``(N,)`` vector is one seed.
 * ``clusters (N,)``: the cluster (episode) key of each scene; None: each scene is its own cluster.
