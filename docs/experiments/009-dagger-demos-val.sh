@@ -1,5 +1,5 @@
 #!/bin/bash
-# As run for docs/experiments/dagger_demos_prereg.md (round 13), with that machine's paths: /tmp/mj2 holds
+# As run for docs/experiments/009-dagger-demos.md (round 13), with that machine's paths: /tmp/mj2 holds
 # the 0e0d895 main job (data/tiny, runs/tiny), /tmp/dr/bs0, bs1 round 12's variant B seeds. Replace them to rerun.
 cd /work/main && source .venv/bin/activate
 for s in 0 1; do

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# usage: run.sh NAME SEED STEPS SUBSET  -> Stage 1 (from the f12e189 VAE) -> Stage 2 (its teachers) -> VLM-only on val
+# usage: docs/experiments/008-stage1-budget.sh NAME SEED STEPS SUBSET  -> Stage 1 (from the f12e189 VAE) -> Stage 2 (its teachers) -> VLM-only on val
 set -euo pipefail
 name=$1 seed=$2 steps=$3 subset=$4
 D=/tmp/tmp.wVWh39gZRO/c/data/tiny; R=/tmp/tmp.wVWh39gZRO/c/runs/tiny

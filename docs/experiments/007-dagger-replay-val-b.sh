@@ -1,5 +1,5 @@
 #!/bin/bash
-# As run for docs/experiments/dagger_replay_prereg.md (round 12), with that machine's paths: /tmp/mj2 holds
+# As run for docs/experiments/007-dagger-replay.md (round 12), with that machine's paths: /tmp/mj2 holds
 # the 0e0d895 main job (data/tiny, runs/tiny), /tmp/dag the earlier DAgger seeds. Replace them to rerun.
 cd /work/main && source .venv/bin/activate
 for s in 0 1; do

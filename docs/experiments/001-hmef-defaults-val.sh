@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Val re-check of the tiny HMEF defaults (issue 9): dropout 0.1, per-step normalisation ranges and
 # fusion-logit scale 10, each against a variant, Stage 3 seeds 0 and 1 on one trained Stage 2, scored
-# on the val split. Usage: docs/experiments/hmef_val_recheck.sh RUN_ROOT DATA OUT
+# on the val split. Usage: docs/experiments/001-hmef-defaults-val.sh RUN_ROOT DATA OUT
 #   RUN_ROOT holds stage2/ and teachers/ (e.g. runs/tiny after the main job), DATA the scene data.
-# Then: .venv/bin/python docs/experiments/hmef_val_compare.py OUT
+# Then: .venv/bin/python docs/experiments/001-hmef-defaults-compare.py OUT
 set -euo pipefail
 RUN=$1; DATA=$2; OUT=$3
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1

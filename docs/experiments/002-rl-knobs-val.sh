@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The RL knobs of issue 10 chosen on val: one change from the tiny RL preset per row, 2 RL seeds each,
 # from one Stage 3 checkpoint at the preset's full budget. Usage:
-#   docs/experiments/rl_knobs_val.sh STAGE3 DATA OUT [JOBS]
+#   docs/experiments/002-rl-knobs-val.sh STAGE3 DATA OUT [JOBS]
 # STAGE3: a Stage 3 run (runs/tiny/stage3 after the main job); DATA: its scene data; JOBS (default 2)
 # sweep processes share the rows (every trial is its own folder; a final pass builds the table, on
 # test, and again on val with each row's paired difference from the default: OUT/sweep.md).

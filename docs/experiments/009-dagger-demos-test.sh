@@ -1,6 +1,6 @@
 #!/bin/bash
-# As run for the planned test in docs/experiments/dagger_demos_prereg.md (round 13), with that machine's
-# paths (/tmp/mj2: the 0e0d895 main job; /tmp/d0/s0, s1 from dagger_demos_val.sh). Replace them to rerun.
+# As run for the planned test in docs/experiments/009-dagger-demos.md (round 13), with that machine's
+# paths (/tmp/mj2: the 0e0d895 main job; /tmp/d0/s0, s1 from 009-dagger-demos-val.sh). Replace them to rerun.
 cd /work/main && source .venv/bin/activate
 train() { nice -n 5 coworld-rl rl --mode closed-loop --start /tmp/mj2/runs/tiny/stage3 --out /tmp/d0/s$1 --seed $1 \
             --eval-episodes 0 --ppo.dagger-demos 2009 > /tmp/d0/s$1.log 2>&1; }
