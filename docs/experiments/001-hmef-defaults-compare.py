@@ -1,6 +1,6 @@
 """Val re-check of the HMEF defaults: each variant vs the defaults, per-scene PDMS on val, paired over seeds.
 
-Usage: python docs/experiments/hmef_val_compare.py OUT   (OUT of hmef_val_recheck.sh)
+Usage: python docs/experiments/001-hmef-defaults-compare.py OUT   (OUT of 001-hmef-defaults-val.sh)
 """
 
 import csv
