@@ -8,6 +8,7 @@ then be overridden (tyro generates the flags from the dataclass).
 
 from __future__ import annotations
 
+import math
 import random
 import sys
 from collections.abc import Callable, Sequence
@@ -48,7 +49,38 @@ def cli(
     default = presets[name]()
     desc = (description or "") + f"\n\nPreset: {name} (choose with --preset {{{','.join(presets)}}})."
     args = bool_values_to_flags(args, bool_flags(type(default)))
-    return tyro.cli(type(default), default=default, args=args, prog=prog, description=desc.strip())
+    cfg = tyro.cli(type(default), default=default, args=args, prog=prog, description=desc.strip())
+    check_parsed(cfg, prog or "coworld-rl")
+    return cfg
+
+
+def check_parsed(cfg: object, prog: str = "coworld-rl") -> None:
+    """What every command line refuses before any work starts, over every field of the (nested)
+    config at once: a float that is NaN or inf (naming its flag), and a ``device`` this torch
+    cannot use (:func:`coworld_rl.integrity.check_device`). Raises ``SystemExit`` with one line."""
+    import dataclasses
+
+    from coworld_rl.integrity import check_device, flag_name, nonfinite_fields
+
+    bad = nonfinite_fields(cfg)
+    if bad:
+        shown = ", ".join(f"{flag_name(k)} {v!r}" for k, v in bad)
+        raise SystemExit(f"{prog}: {shown}: float options must be finite numbers (no NaN or inf)")
+
+    def devices(node, prefix=""):
+        for f in dataclasses.fields(node):
+            v = getattr(node, f.name, None)
+            if dataclasses.is_dataclass(v) and not isinstance(v, type):
+                yield from devices(v, prefix + f.name + ".")
+            elif f.name == "device" and isinstance(v, str):
+                yield prefix + f.name, v
+
+    if dataclasses.is_dataclass(cfg):
+        for name, value in devices(cfg):
+            try:
+                check_device(value, flag_name(name))
+            except ValueError as e:
+                raise SystemExit(f"{prog}: {e}") from None
 
 
 _TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
@@ -112,9 +144,12 @@ def apply_overrides(obj: C, text: str, where: str = "overrides", frozen: Sequenc
             return value.lower() in _TRUE
         if isinstance(old, (int, float)):
             try:
-                return type(old)(value)
+                out = type(old)(value)
             except ValueError:
                 raise ValueError(f"{where}: {name} expects {type(old).__name__}, got {value!r}") from None
+            if isinstance(out, float) and not math.isfinite(out):
+                raise ValueError(f"{where}: {name} must be a finite number, got {value!r}")
+            return out
         if isinstance(old, Path):
             return Path(value)
         if isinstance(old, str) or old is None:

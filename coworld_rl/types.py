@@ -309,13 +309,6 @@ def _check_fields(obj: Any, where: str) -> None:
         raise SceneValidationError(f"{where}: field 'history' must end at the ego origin, got {obj.history[-1]}")
 
 
-def _frozen_view(a: np.ndarray) -> np.ndarray:
-    """A read-only view (the scene's own array stays writable)."""
-    v = a.view()
-    v.flags.writeable = False
-    return v
-
-
 @dataclass(frozen=True, slots=True)
 class Observation:
     """What a planner may see: the :class:`Scene` at its current time t0, nothing from after it.
@@ -325,13 +318,19 @@ class Observation:
     Scenes. There is no ``future``, ``future_frames``, agent state after t0, ``events``,
     ``expert_crashed``, ``variant`` (it names the scripted event to come), nor any scorer cache
     (``reference_progress`` is the scorer's EP reference, ``cv_pdms`` / ``expert_pdms`` are filter
-    labels): reading one raises ``AttributeError`` (frozen, slotted; arrays are read-only views).
+    labels): reading one raises ``AttributeError`` (frozen, slotted).
+
+    Every array is the Observation's own read-only copy (:func:`~coworld_rl.integrity.owned_readonly`,
+    made on construction): no ``.base`` reaches the scene store, a shard or another scene, and
+    ``flags.writeable = True`` is refused, so nothing a planner does to it reaches the Scene the
+    scorer scores.
 
     The agents keep the Scene's layout with a state axis of length 1 (``agents (1, N, 5)``), so
     code that reads state 0 works on both. The command comes from the route (see
     :attr:`Scene.command`); the route's lanes (``lane_on_route``, ``lane_on_centerline``) are
-    navigation information, as NAVSIM gives its route. ``scene_id`` is for bookkeeping and seeded
-    noise only (planners must not parse it).
+    navigation information, as NAVSIM gives its route. ``scene_id`` is an opaque token
+    (:func:`~coworld_rl.integrity.public_id`: a keyed hash of the scene's id, stable across runs, for
+    caching and seeded noise) that encodes neither seed nor variant; the mapping stays with the scorer.
 
     Planners that need more are *privileged* (``planner.privileged = True``: log replay, the
     PDM-Closed-style planner that scores its proposals against the logged agents); they get the
@@ -387,18 +386,26 @@ class Observation:
     SCALAR_FIELDS: ClassVar[tuple[str, ...]] = ("scene_id", "scenario", "time", "yaw_rate", "steering", "command")
 
     def __post_init__(self) -> None:
+        from coworld_rl.integrity import owned_readonly
+
+        for name in self.ARRAY_FIELDS:  # the planner's own copies (see the class doc)
+            value = getattr(self, name)
+            if isinstance(value, np.ndarray):
+                object.__setattr__(self, name, owned_readonly(value))
         _check_fields(self, f"observation {self.scene_id!r}")
 
     @classmethod
     def from_scene(cls, scene: Scene) -> Observation:
-        """The t0 part of ``scene`` (read-only views, no copies of the frames).
+        """The t0 part of ``scene``, as owned read-only copies, under the scene's opaque id.
 
         The Scene's agents are the objects that come within range at any state, ordered by their
         closest approach: both set and order would tell a planner the future. The Observation keeps
         those present within :data:`AGENT_RANGE` at t0, ordered by their distance at t0, as
         :class:`~coworld_rl.envs.planning.PlanningEnv` observes them live."""
+        from coworld_rl.integrity import public_id
+
         arrays = {
-            name: _frozen_view(getattr(scene, name))
+            name: getattr(scene, name)
             for name in cls.ARRAY_FIELDS
             if name not in ("agents", "agents_valid", "agents_velocity")
         }
@@ -407,9 +414,9 @@ class Observation:
         seen = np.nonzero(scene.agents_valid[0] & (dist < AGENT_RANGE))[0]
         order = seen[np.argsort(dist[seen], kind="stable")]
         for name in ("agents", "agents_valid", "agents_velocity"):
-            arrays[name] = _frozen_view(getattr(scene, name)[:1, order])
+            arrays[name] = getattr(scene, name)[:1, order]
         return cls(
-            scene_id=scene.scene_id,
+            scene_id=public_id(scene.scene_id),
             scenario=scene.scenario,
             time=float(scene.time),
             yaw_rate=float(scene.yaw_rate),

@@ -540,15 +540,18 @@ class PlanningEnv(gym.Env):
 
     # ------------------------------------------------------------------ privileged helpers
     def observation_id(self) -> str:
-        """An id of the current observation, unique per episode and tick, in the collected scenes'
-        form (``family-variant-sSEED-tMS``): a planner that seeds its sampling noise by scene id
+        """An opaque id of the current observation (:func:`~coworld_rl.integrity.public_id` of
+        ``family-variant-sSEED-tMS``, unique per episode and tick; it encodes neither seed nor
+        variant, and seeds noise as that internal id does): a planner that seeds its sampling noise by scene id
         (HMEF, :func:`~coworld_rl.models.hmef.model.scene_noise`) then draws fresh noise at every
         replanning step, as it does for every scene of the open-loop test split, and the same noise
         when the same episode is driven again. :func:`to_observation`'s default id is one constant,
         which would repeat a single draw at every step of every episode."""
         if self.ep is None:
             raise RuntimeError("PlanningEnv.observation_id before reset")
-        return f"{self.ep.family}-{self.ep.variant}-s{self.ep.seed}-t{int(round(self.k * DT_SIM * 1000))}"
+        from coworld_rl.integrity import public_id
+
+        return public_id(f"{self.ep.family}-{self.ep.variant}-s{self.ep.seed}-t{int(round(self.k * DT_SIM * 1000))}")
 
     def expert_plan(self, reach: float = 100.0) -> np.ndarray:
         """The expert's plan (8, 3) in the current ego frame: IDM/MOBIL drives the ego for 4 s in a

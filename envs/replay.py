@@ -16,8 +16,9 @@ agents and ends (``done = terminated = True``). Two front ends over the same sco
 * :class:`SceneReplayGymEnv` — the same as a Gymnasium env (batch 1), registered as
   ``coworld/SceneReplay-v0``: ``gymnasium.make("coworld/SceneReplay-v0", data="data/tiny")``.
   Observation: a Dict of history, velocity, acceleration, command and the current image;
-  ``info["observation"]`` is the :class:`~coworld_rl.types.Observation`, ``info["rewards"]``
-  (after ``step``) the named sub-metrics.
+  ``info["observation"]`` is the :class:`~coworld_rl.types.Observation` (its own read-only copies,
+  opaque id), ``info["rewards"]`` (after ``step``) the named sub-metrics and ``info["scene_id"]``
+  the same opaque id.
 
 Nothing here imports model code (DESIGN §2): features arrive as plain tensors.
 """
@@ -34,6 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from coworld_rl.integrity import public_id
 from coworld_rl.rewards import ScoringContext, score
 from coworld_rl.rewards.shaping import RewardConfig, reward_parts
 from coworld_rl.types import H_HIST, POSE_DIM, T_PLAN, Command, Scene
@@ -221,13 +223,14 @@ class SceneReplayGymEnv(gym.Env):
         self._scene: Scene | None = None
 
     def _obs(self, scene: Scene) -> dict:
+        """Fresh writable arrays every call (checkers and wrappers may edit them; nothing reaches the scene)."""
         o = scene.observation()
         return {
-            "history": np.asarray(o.history, np.float32),
-            "velocity": np.asarray(o.velocity, np.float32),
-            "acceleration": np.asarray(o.acceleration, np.float32),
+            "history": np.array(o.history, np.float32),
+            "velocity": np.array(o.velocity, np.float32),
+            "acceleration": np.array(o.acceleration, np.float32),
             "command": int(o.command),
-            "image": np.asarray(o.image, np.uint8),
+            "image": np.array(o.image, np.uint8),
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -244,7 +247,7 @@ class SceneReplayGymEnv(gym.Env):
         rewards = {k: float(parts[k]) for k in REWARD_KEYS}
         obs, scene = self._obs(self._scene), self._scene
         self._scene = None
-        return obs, float(parts["reward"]), True, False, {"rewards": rewards, "scene_id": scene.scene_id}
+        return obs, float(parts["reward"]), True, False, {"rewards": rewards, "scene_id": public_id(scene.scene_id)}
 
 
 __all__ = ["REWARD_KEYS", "SceneReplayEnv", "SceneReplayGymEnv", "score_plans"]

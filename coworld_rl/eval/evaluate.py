@@ -41,7 +41,7 @@ from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate, load_scenes, read_manifest
 from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci, episode_key
 from coworld_rl.eval.tables import PRIVILEGED_NOTE, row_name, table1, table2
-from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, Scene, is_privileged, observe
+from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, T_PLAN, Scene, is_privileged, observe
 
 SUMMARY_KEYS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
 EXTRA_KEYS = ("ep_v2", "ttc_v2", "tlc", "epdms_star", "progress")
@@ -82,13 +82,23 @@ class EvalConfig(SplitJobConfig):
     """Score at most this many scenes (0 = all)."""
     device: str = "cpu"
     """Device for checkpoint planners (the scorer runs on CPU)."""
+    plan_timeout: float = 0.0
+    """Seconds one batch's ``plan`` call may take (0 = no limit); a batch past it scores 0 (``invalid``
+    = ``timeout`` in scenes.csv)."""
+    check_determinism: bool = True
+    """Plan the first batch again after scoring and refuse the run when the plans differ."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not self.plan_timeout >= 0:
+            raise ValueError(f"eval: plan_timeout must be >= 0 seconds, got {self.plan_timeout}")
         if self.subset not in ("challenging", "all"):
             raise ValueError(f"eval: subset must be 'challenging' or 'all', got {self.subset!r}")
         if self.limit < 0:
             raise ValueError(f"eval: limit must be >= 0, got {self.limit}")
+        from coworld_rl.integrity import check_device
+
+        check_device(self.device, "eval: --device")
 
 
 def tiny() -> EvalConfig:
@@ -111,7 +121,8 @@ def load_planner(spec: str, device: str = "cpu"):
     path = Path(spec)
     if not path.exists():
         raise SystemExit(
-            f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} nor an existing checkpoint directory"
+            f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} "
+            "nor an existing checkpoint directory"
         )
     from coworld_rl.models.registry import planner_from_checkpoint
 
@@ -124,11 +135,100 @@ def planner_batch(planner, scenes: Sequence[Scene], frames: bool = True):
     return collate(list(scenes) if is_privileged(planner) else observe(scenes), frames=frames)
 
 
+PLAN_LIMIT = 1000.0
+"""Metres: a plan pose beyond this in x or y (a 4 s plan at 250 m/s) is not a plan. Such a plan, or
+one holding NaN / inf, scores 0 on every sub-metric of its scene, with the reason in ``scenes.csv``."""
+
+
+class PlannerError(ValueError):
+    """The planner broke the planner contract (raised, returned the wrong shape, or is not
+    deterministic): the evaluation is refused, nothing is written."""
+
+
+class _PlanTimeout(BaseException):  # BaseException: a planner's own ``except Exception`` cannot swallow it
+    pass
+
+
+def _call_planner(planner, batch, timeout: float):
+    """``planner.plan(batch)``; raises :class:`_PlanTimeout` once it runs past ``timeout`` s (0: no
+    limit). SIGALRM interrupts it in the main thread; elsewhere the elapsed time is checked after."""
+    import signal
+    import threading
+    import time
+
+    if not timeout:
+        return planner.plan(batch)
+    main = threading.current_thread() is threading.main_thread() and hasattr(signal, "setitimer")
+    t0 = time.monotonic()
+    if main:
+
+        def _alarm(signum, frame):
+            raise _PlanTimeout
+
+        old = signal.signal(signal.SIGALRM, _alarm)
+        signal.setitimer(signal.ITIMER_REAL, timeout)
+    try:
+        out = planner.plan(batch)
+    finally:
+        if main:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, old)
+    if time.monotonic() - t0 > timeout:
+        raise _PlanTimeout
+    return out
+
+
+def _plan_tensor(raw, n: int) -> torch.Tensor:
+    """The planner's output as a ``(n, T, 3)`` float64 CPU tensor; :class:`PlannerError` otherwise."""
+    try:
+        plan = torch.as_tensor(raw).detach().cpu()
+    except Exception as e:  # noqa: BLE001 - anything that is not an array is the planner's fault
+        raise PlannerError(f"eval: planner returned {type(raw).__name__}, not a (B, {T_PLAN}, 3) array: {e}") from None
+    if tuple(plan.shape) != (n, T_PLAN, 3):
+        raise PlannerError(
+            f"eval: planner returned shape {tuple(plan.shape)} for {n} scenes, expected ({n}, {T_PLAN}, 3)"
+        )
+    if not (plan.dtype.is_floating_point or plan.dtype in (torch.int16, torch.int32, torch.int64)):
+        raise PlannerError(f"eval: planner returned dtype {plan.dtype}, expected a float (B, {T_PLAN}, 3) array")
+    return plan.to(torch.float64)
+
+
+def _invalid_reasons(plan: torch.Tensor) -> list[str]:
+    """Per scene: '' for a usable plan, else why it scores 0 (see :data:`PLAN_LIMIT`)."""
+    finite = torch.isfinite(plan).flatten(1).all(1)
+    far = plan[..., :2].abs().flatten(1).amax(1) > PLAN_LIMIT
+    out = []
+    for ok, beyond in zip(finite.tolist(), far.tolist()):
+        out.append("non-finite plan" if not ok else f"plan beyond {PLAN_LIMIT:g} m" if beyond else "")
+    return out
+
+
 def score_planner(
-    planner, scenes: Sequence[Scene], batch_size: int = 64, needs_frames: bool = True, progress: bool = True
+    planner,
+    scenes: Sequence[Scene],
+    batch_size: int = 64,
+    needs_frames: bool = True,
+    progress: bool = True,
+    plan_timeout: float = 0.0,
+    check_determinism: bool = True,
 ) -> list[dict[str, Any]]:
     """Plan and score every scene; returns one row per scene (ids + all sub-metrics). The planner
-    sees Observations only, unless it is privileged (:func:`planner_batch`)."""
+    sees Observations only, unless it is privileged (:func:`planner_batch`); each batch's scoring
+    context is built from the stored Scenes before the planner runs, so nothing the planner does
+    reaches what is scored.
+
+    Outcomes for a planner that breaks the contract (documented in ``docs/faults.md``):
+
+    * a plan holding NaN / inf or a pose beyond :data:`PLAN_LIMIT`: that scene scores 0 on every
+      sub-metric and its row's ``invalid`` column says why; every other scene is scored as usual;
+    * ``plan_timeout`` > 0 and a batch's ``plan`` call runs longer: its scenes score 0 (``invalid``
+      = ``timeout``), the next batch goes on;
+    * ``plan`` raises (a MemoryError from a huge allocation included) or returns another shape than
+      ``(B, T, 3)``: :class:`PlannerError`, one line naming the error and the batch's first scene;
+    * ``check_determinism``: after the last batch the first batch is planned again; plans that
+      differ raise :class:`PlannerError` (DESIGN §3: planners are deterministic at eval). It runs
+      after scoring, so a planner's own random state does not shift the rows.
+    """
     from coworld_rl.rewards import ScoringContext, score
 
     rows: list[dict[str, Any]] = []
@@ -137,23 +237,53 @@ def score_planner(
         from tqdm import tqdm
 
         bar = tqdm(total=len(scenes), desc="eval", unit="scene", file=sys.stderr)
+    first: tuple[list[Scene], torch.Tensor] | None = None
     for start in range(0, len(scenes), batch_size):
         chunk = list(scenes[start : start + batch_size])
-        with torch.no_grad():
-            plan = torch.as_tensor(planner.plan(planner_batch(planner, chunk, needs_frames))).detach().cpu()
-        if plan.shape[0] != len(chunk):
-            raise ValueError(f"eval: planner returned {plan.shape[0]} plans for {len(chunk)} scenes")
-        ctx = ScoringContext.from_scenes(chunk)
-        res = score(ctx, plan[:, None])
+        ctx = ScoringContext.from_scenes(chunk)  # the scorer's own copy, built before the planner runs
+        reasons = [""] * len(chunk)
+        try:
+            with torch.no_grad():
+                raw = _call_planner(planner, planner_batch(planner, chunk, needs_frames), plan_timeout)
+            plan = _plan_tensor(raw, len(chunk))
+        except _PlanTimeout:
+            plan, reasons = torch.zeros(len(chunk), T_PLAN, 3, dtype=torch.float64), ["timeout"] * len(chunk)
+        except PlannerError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the planner's own failure, named in one line
+            raise PlannerError(
+                f"eval: planner raised {type(e).__name__} on the batch starting at scene {_public(chunk[0])}: {e}"
+            ) from e
+        if first is None and not reasons[0]:
+            first = (chunk, plan.clone())
+        reasons = [r or b for r, b in zip(reasons, _invalid_reasons(plan))]
+        bad = torch.tensor([bool(r) for r in reasons])
+        res = score(ctx, torch.where(bad[:, None, None], torch.zeros_like(plan), plan)[:, None])
         for i, s in enumerate(chunk):
             row = {"scene_id": s.scene_id, "scenario": s.scenario, "variant": s.variant, "seed": int(s.seed)}
-            row.update({k: float(res[k][i, 0]) for k in SUMMARY_KEYS + EXTRA_KEYS})
+            row.update({k: 0.0 if reasons[i] else float(res[k][i, 0]) for k in SUMMARY_KEYS + EXTRA_KEYS})
+            if reasons[i]:
+                row["invalid"] = reasons[i]
             rows.append(row)
         if bar is not None:
             bar.update(len(chunk))
     if bar is not None:
         bar.close()
+    if check_determinism and first is not None:
+        chunk, plan = first
+        with torch.no_grad():
+            again = _plan_tensor(planner.plan(planner_batch(planner, chunk, needs_frames)), len(chunk))
+        if not torch.equal(again.nan_to_num(), plan.nan_to_num()):
+            diff = float((again - plan).abs().nan_to_num(float("inf")).max())
+            raise PlannerError(
+                f"eval: planner is not deterministic: planning the batch starting at scene {_public(chunk[0])} "
+                f"again moved its plans by up to {diff:.3g} m (planners must be deterministic at eval)"
+            )
     return rows
+
+
+def _public(scene: Scene) -> str:
+    return repr(scene.scene_id)
 
 
 def _means(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, float]:
@@ -247,6 +377,8 @@ def render_tables(summary: dict, extras: dict, name: str, subset: str) -> str:
 def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     buf = io.StringIO()
     fields = ["scene_id", "scenario", "variant", "seed", *SUMMARY_KEYS, *EXTRA_KEYS]
+    if any(r.get("invalid") for r in rows):  # why a scene scored 0 (score_planner); absent when none did
+        fields.append("invalid")
     w = csv.DictWriter(buf, fieldnames=fields)
     w.writeheader()
     for r in rows:
@@ -282,7 +414,14 @@ def run(cfg: EvalConfig) -> dict:
             scenes[i] = s
     planner = load_planner(cfg.planner, cfg.device)
     name = cfg.planner if cfg.planner in REFERENCE_PLANNERS else Path(cfg.planner).name
-    rows = score_planner(planner, scenes, cfg.batch_size, needs_frames=cfg.planner not in REFERENCE_PLANNERS)
+    rows = score_planner(
+        planner,
+        scenes,
+        cfg.batch_size,
+        needs_frames=cfg.planner not in REFERENCE_PLANNERS,
+        plan_timeout=cfg.plan_timeout,
+        check_determinism=cfg.check_determinism,
+    )
     summary, extras = summarize(
         rows, name, cfg.split, privileged=is_privileged(planner), observation=observation_info(cfg.data)
     )

@@ -144,10 +144,12 @@ def scene_key(s: Any) -> str:
     (two data sets may reuse an id, tests' synthetic scenes do)."""
     import numpy as np
 
+    from coworld_rl.integrity import public_id
+
     crc = 0
     for name in ("history", "velocity", "acceleration", "history_frames"):
         crc = zlib.crc32(memoryview(np.ascontiguousarray(getattr(s, name))).cast("B"), crc)
-    return f"{s.scene_id}:{s.command}:{crc:08x}"
+    return f"{public_id(s.scene_id)}:{s.command}:{crc:08x}"  # a Scene and its Observation share one key
 
 
 def _memo_for(vlm, teachers) -> dict[str, HMEFFeatures] | None:

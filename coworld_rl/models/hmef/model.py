@@ -86,10 +86,14 @@ def time_grid(steps: int, device=None) -> torch.Tensor:
 
 def scene_noise(scene_ids: Sequence[str], seed: int, shape: tuple[int, ...], device=None) -> torch.Tensor:
     """(B, *shape) standard normal noise, one seeded generator per scene (crc32 of its id + seed),
-    so a scene's plan does not depend on which batch it was planned in."""
+    so a scene's plan does not depend on which batch it was planned in. An Observation's opaque id
+    seeds as the scene id it was minted from (:func:`~coworld_rl.integrity.noise_key`): a scene
+    draws the same noise as a planner's Observation as it does as a Scene."""
+    from coworld_rl.integrity import noise_key
+
     out = []
     for sid in scene_ids:
-        g = torch.Generator().manual_seed((zlib.crc32(sid.encode()) * 1000003 + int(seed)) % (2**63))
+        g = torch.Generator().manual_seed((zlib.crc32(noise_key(sid).encode()) * 1000003 + int(seed)) % (2**63))
         out.append(torch.randn(shape, generator=g))
     return torch.stack(out).to(device)
 
