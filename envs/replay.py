@@ -38,7 +38,7 @@ from torchrl.envs import EnvBase
 from coworld_rl.integrity import public_id
 from coworld_rl.rewards import ScoringContext, score
 from coworld_rl.rewards.shaping import RewardConfig, reward_parts
-from coworld_rl.types import H_HIST, POSE_DIM, T_PLAN, Command, Scene
+from coworld_rl.types import H_HIST, MAX_ABS_EGO, POSE_DIM, T_PLAN, Command, Scene
 
 REWARD_KEYS: tuple[str, ...] = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "epdms")
 """Sub-metrics every step reports under ``metrics/<name>``."""
@@ -209,7 +209,8 @@ class SceneReplayGymEnv(gym.Env):
             raise ValueError(f"SceneReplayGymEnv: no {split} scenes in {data}")
         self.scenes, self.reward_cfg = list(scenes), reward or RewardConfig()
         img = self.scenes[0].image
-        box = lambda *shape: gym.spaces.Box(-np.inf, np.inf, shape, np.float32)  # noqa: E731
+        # finite bounds (checkers warn on infinite ones): Scene validation keeps every pose within ±MAX_ABS_EGO
+        box = lambda *shape: gym.spaces.Box(-MAX_ABS_EGO, MAX_ABS_EGO, shape, np.float32)  # noqa: E731
         self.observation_space = gym.spaces.Dict(
             {
                 "history": box(H_HIST, POSE_DIM),
