@@ -40,9 +40,12 @@ def test_planner_driver_gives_every_step_its_own_scene_id():
         cl.run_episode(drive, "highway", "plain", seed, horizon_s=1.0, reference={"progress": 1.0})
     first, second, again = seen[:2], seen[2:4], seen[4:]
     assert len(set(first)) == 2 and not set(first) & set(second) and again == first
-    prefix = f"highway-plain-s{BRAKING_SEED}-t"
-    ms = [int(i[len(prefix) :]) for i in first]
-    assert all(i.startswith(prefix) for i in first) and ms[1] - ms[0] == 500  # replanning every 0.5 s
+    assert not any(str(BRAKING_SEED) in i or "plain" in i for i in seen)  # opaque (issue 31)
+    from coworld_rl.integrity import noise_key
+
+    prefix = f"highway-plain-s{BRAKING_SEED}-t"  # the internal id stays on the scorer's side
+    ms = [int(noise_key(i)[len(prefix) :]) for i in first]
+    assert all(noise_key(i).startswith(prefix) for i in first) and ms[1] - ms[0] == 500  # replanning every 0.5 s
 
 
 def test_episode_score_gates_and_weights():
