@@ -197,6 +197,13 @@ def save_checkpoint(
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
         tensors = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
+        bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+        if bad:  # a diverged update must never replace the last good checkpoint
+            kept = f"the last good checkpoint {path} is kept" if path.exists() else "no checkpoint is written"
+            raise CheckpointError(
+                f"{path}: refusing to write non-finite weights ({len(bad)} of {len(tensors)} tensors hold NaN/inf, "
+                f"e.g. {bad[:3]}); {kept}"
+            )
         current = tmp / "model.safetensors"
         save_file(tensors, str(current))
         fsync_path(current)
@@ -212,7 +219,6 @@ def save_checkpoint(
         }
         files = {
             "config.json": (json.dumps(to_jsonable(config), indent=2, sort_keys=True) + "\n").encode(),
-            "meta.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
             **(extra_files or {}),
         }
         if trainer_state is not None:
@@ -221,6 +227,14 @@ def save_checkpoint(
                 torch.save(trainer_state, f)
                 f.flush()
                 os.fsync(f.fileno())
+        # every other file of the folder is checked against these when it is read back (load_checkpoint)
+        meta["files"] = {
+            name: hashlib.sha256(data).hexdigest() for name, data in files.items() if isinstance(data, bytes)
+        }
+        for name in ("model.safetensors", "trainer.pt"):
+            if (tmp / name).is_file():
+                meta["files"][name] = sha256_of(tmp / name)
+        files["meta.json"] = (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()
         for name, data in files.items():
             current = tmp / name
             _write_file(current, data)
@@ -260,10 +274,23 @@ class Checkpoint:
         f = self.path / "trainer.pt"
         if not f.is_file():
             return None
+        verify_files(self.path, self.meta, ("trainer.pt",))
         try:
             return torch.load(f, weights_only=True, map_location="cpu")
         except Exception as e:  # torch raises RuntimeError / EOFError / UnpicklingError on a damaged file
             raise CheckpointError(f"{f}: unreadable trainer state (truncated or corrupted): {type(e).__name__}") from e
+
+
+def verify_files(path: Path, meta: dict[str, Any], names: Sequence[str]) -> None:
+    """Check the files ``names`` of the checkpoint folder ``path`` against the sha256 that
+    ``meta.json`` recorded for them (``files``; checkpoints written before it carry none)."""
+    recorded = meta.get("files") or {}
+    for name in names:
+        want = recorded.get(name)
+        if want and (path / name).is_file() and sha256_of(path / name) != want:
+            raise CheckpointError(
+                f"{path / name}: contents do not match the sha256 in meta.json (damaged or edited file)"
+            )
 
 
 def resolve_parents(path: Path, meta: dict[str, Any], verify: bool = True) -> list[Path]:
@@ -305,6 +332,7 @@ def load_checkpoint(
         meta = json.loads((path / "meta.json").read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path}: config.json or meta.json is not valid JSON: {e}") from e
+    verify_files(path, meta, ("config.json", "model.safetensors"))
     try:
         state = load_file(str(path / "model.safetensors"))
     except Exception as e:  # safetensors raises its own error types
@@ -335,25 +363,48 @@ def find_checkpoint(path: Path | str) -> Path:
     )
 
 
+def recorded_parent_shas(meta: dict[str, Any]) -> set[str]:
+    """The weights' sha256 of every parent ``meta.json`` recorded (empty for old metas)."""
+    return {e["sha256"] for e in meta.get("parents") or [] if e.get("sha256")}
+
+
 def locate_recorded(
-    recorded: str | Path | None, field: str, where: Path, run_root: Path, prefer: Sequence[Path] = ()
+    recorded: str | Path | None,
+    field: str,
+    where: Path,
+    run_root: Path,
+    prefer: Sequence[Path] = (),
+    sha256s: set[str] | None = None,
 ) -> Path:
     """A path a checkpoint recorded (a config or meta ``field`` of the file ``where``), found again
     after its run folder was moved or copied: the first that exists of ``prefer`` (e.g. the
     sha-checked relative parents of ``meta.json``), the recorded path itself, then its last one,
     two and three parts below ``run_root`` (``runs/NAME/stage2`` for a Stage 3 checkpoint in
-    ``runs/NAME/stage3/checkpoint``). Raises one :class:`CheckpointError` line naming the field
-    and every path tried."""
+    ``runs/NAME/stage3/checkpoint``). With ``sha256s`` (the parents' checksums that ``meta.json``
+    recorded, :func:`recorded_parent_shas`) a path counts only when its weights match one of them:
+    a run never loads another run's retrained parent through a recorded absolute path. Raises one
+    :class:`CheckpointError` line naming the field and every path tried."""
     tried = [Path(p) for p in prefer]
     if recorded:
         rec = Path(recorded)
         tried.append(rec)
         tails = (rec.parts[-k:] for k in range(1, min(3, len(rec.parts)) + 1))
         tried += [run_root.joinpath(*t) for t in tails if t[0] != rec.anchor]  # never the root "/" itself
+    differ = []
     for p in tried:
-        if p.exists():
-            return p.resolve()
+        if not p.exists():
+            continue
+        weights = _weights_of(p)
+        if sha256s and not (weights.is_file() and sha256_of(weights) in sha256s):
+            differ.append(str(p))
+            continue
+        return p.resolve()
     listed = ", ".join(dict.fromkeys(str(p) for p in tried)) or "nothing"
+    if differ:
+        raise CheckpointError(
+            f"{where}: field {field!r}: no path holds the parent weights recorded in meta.json (sha256); "
+            f"these hold other weights: {', '.join(dict.fromkeys(differ))}; tried {listed}"
+        )
     raise CheckpointError(
         f"{where}: field {field!r} is {str(recorded) if recorded else recorded!r}; none of these exists: {listed}"
     )

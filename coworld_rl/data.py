@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
@@ -117,8 +118,21 @@ def clean_stale_tmp(folder: Path | str) -> list[Path]:
     return removed
 
 
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every NaN / inf float replaced by ``None`` (JSON has no such numbers)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    """Write ``obj`` as JSON (atomic); NaN / inf become ``null``, so the file is always valid JSON."""
+    text = json.dumps(json_safe(obj), indent=2, sort_keys=True, allow_nan=False)
+    atomic_write_bytes(Path(path), (text + "\n").encode())
 
 
 def sha256_file(path: Path) -> str:
@@ -293,7 +307,8 @@ def load_scenes(
 
     ``subset`` is ``all``, ``challenging`` or ``auto``. ``challenging`` keeps the scenes listed as
     such in the manifest (written by the scorer's filter, ``coworld_rl.rewards``); it raises when
-    the filter has not been run. ``auto`` is ``challenging`` when listed, else ``all`` (warned). ``verify`` checks each shard's sha256 against the manifest.
+    the filter has not been run. ``auto`` is ``challenging`` when listed, else ``all`` (warned).
+    ``verify`` checks each shard's sha256 against the manifest.
     """
     data_dir = Path(data_dir)
     if split not in SPLITS:

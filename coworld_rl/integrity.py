@@ -189,6 +189,31 @@ def nonfinite_tensors(tensors: dict[str, Any]) -> list[str]:
     return [k for k, t in tensors.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
 
 
+# ----------------------------------------------------------------------------------- NaN guards
+def nonfinite_step(loss: Any, grad_norm: Any, optim: Any) -> bool:
+    """The NaN guard of every RL update path: True (and the gradients dropped, no optimiser step)
+    when the loss or the gradient norm is NaN / inf."""
+    import torch
+
+    if bool(torch.isfinite(loss.detach()).all()) and bool(torch.isfinite(torch.as_tensor(grad_norm)).all()):
+        return False
+    optim.zero_grad(set_to_none=True)
+    return True
+
+
+def check_finite_params(module: Any, where: str) -> None:
+    """Raise :class:`~coworld_rl.trainer.TrainingDiverged` naming ``where`` when a parameter of
+    ``module`` went NaN / inf (the run stops before such weights reach a checkpoint; the last good
+    one stays)."""
+    import torch
+
+    bad = [n for n, p in module.named_parameters() if not bool(torch.isfinite(p).all())]
+    if bad:
+        from coworld_rl.trainer import TrainingDiverged
+
+        raise TrainingDiverged(f"{where}: {len(bad)} parameters hold NaN/inf (e.g. {bad[:3]}); stopped")
+
+
 # ----------------------------------------------------------------------------------- devices
 def check_device(device: str, flag: str = "--device") -> str:
     """``device`` if this torch can use it, else a one-line ``ValueError`` naming ``flag`` (e.g.

@@ -27,12 +27,16 @@ class MetricsLogger:
     """Append one JSON object per logged step to ``run_dir/metrics.jsonl``.
 
     On resume (``resume_step``) rows after the resumed step are dropped, so the file always
-    describes one consistent history.
+    describes one consistent history. The logger holds the run folder's lock
+    (:func:`~coworld_rl.integrity.lock_run_dir`) until :meth:`close`: a second process logging into
+    the same folder is refused before it drops a row.
     """
 
     def __init__(self, run_dir: Path | str, resume_step: int | None = None, tensorboard: bool | None = None):
+        from coworld_rl.integrity import lock_run_dir
+
         self.path = Path(run_dir) / "metrics.jsonl"
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = lock_run_dir(self.path.parent)  # before anything is dropped: one writer per run folder
         if resume_step is not None and self.path.exists():
             kept = [row for row in read_metrics(self.path) if row.get("step", 0) <= resume_step]
             from coworld_rl.data import atomic_write_bytes
@@ -68,6 +72,7 @@ class MetricsLogger:
         self._file.close()
         if self._tb is not None:
             self._tb.close()
+        self._lock.release()
 
     def __enter__(self) -> MetricsLogger:
         return self

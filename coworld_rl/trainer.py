@@ -20,6 +20,9 @@ refused, naming the fields, unless they are resume-safe (:data:`RESUME_SAFE`: mo
 threads, device, out) or listed in ``--optim.resume-override``; every change is recorded in
 meta.json under ``resume_changes``.
 
+Run lock: rank 0 holds the run folder's lock (:func:`~coworld_rl.integrity.lock_run_dir`) from
+construction to the end of :meth:`Trainer.fit`; a second job into the same folder stops with one line.
+
 Numerical guard: a non-finite loss or gradient norm skips the step (logged as ``skipped_nonfinite``
 with a warning); ``max_nonfinite`` in a row stop the run with :class:`TrainingDiverged`, leaving
 the last good checkpoint untouched.
@@ -60,6 +63,7 @@ from coworld_rl.checkpoint import (
     to_jsonable,
 )
 from coworld_rl.data import atomic_write_json
+from coworld_rl.integrity import lock_run_dir
 from coworld_rl.runlog import MetricsLogger
 
 RESUME_SAFE = frozenset(
@@ -367,7 +371,10 @@ class Trainer:
         self.resume_changes: list[dict[str, Any]] = []
         self.last_metrics: dict[str, float] = {}
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = None
         if self.rank == 0:
+            # a second job into this folder stops here, before it touches the first one's files
+            self._lock = lock_run_dir(self.run_dir)
             recover_checkpoint(self.ckpt_dir)
             clean_stale_tmp(self.run_dir)
         self._barrier()
@@ -409,7 +416,8 @@ class Trainer:
         missing, unexpected = self.module.load_state_dict(ckpt.state_dict, strict=False)
         if unexpected or [k for k in missing if k in dict(self.module.named_parameters())]:
             raise CheckpointError(
-                f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})"
+                f"{self.ckpt_dir}: checkpoint does not fit the model "
+                f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
             )
         state = ckpt.trainer_state() or {}
         if "optim" in state:
@@ -495,6 +503,8 @@ class Trainer:
             self.final_eval_done = True
             self.save()
         self.logger.close()
+        if self._lock is not None:
+            self._lock.release()
         return self.last_metrics
 
     def _train(self, loss_fn, batches, eval_fn, eval_every, desc) -> None:
@@ -596,9 +606,12 @@ class Trainer:
         )
         if bad_in_a_row >= self.cfg.max_nonfinite:
             self.logger.close()
+            if self._lock is not None:
+                self._lock.release()
+            meta = self.ckpt_dir / "meta.json"
             kept = (
-                f"the last good checkpoint is {self.ckpt_dir} (step {json.loads((self.ckpt_dir / 'meta.json').read_text())['step']})"
-                if (self.ckpt_dir / "meta.json").is_file()
+                f"the last good checkpoint is {self.ckpt_dir} (step {json.loads(meta.read_text())['step']})"
+                if meta.is_file()
                 else "no checkpoint was written yet"
             )
             raise TrainingDiverged(

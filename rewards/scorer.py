@@ -103,10 +103,12 @@ FAST = {
     "keep_heap": 256 << 20,
 }
 """``score(..., fast=True)``: larger candidate chunks (fewer, longer tensor ops; on the 2-core CPU
-1k-16k chunks timed the same) and the tracker / bicycle precision. A float32 simulation flipped no
-pass/fail sub-metric on the tiny test split (``bench/scorer.py --check-float32 4``) but was not
-measurably faster on the 2-core CPU, so it stays float64; ``score(..., sim_dtype=torch.float32)``
-tries it (e.g. on a GPU).
+1k-16k chunks timed the same) and the tracker / bicycle precision. ``sim_dtype`` is float64 or
+float32 (anything else is refused). In float32 the curvature fit is still solved in float64: its
+system is singular in float32 for a plan that stands still, which made every stopped plan NaN (PDMS
+0) before; ``tests/test_faults.py`` scores a stopped plan in both dtypes, fast and not. float32 was
+not measurably faster on the 2-core CPU, so it stays float64; ``score(..., sim_dtype=torch.float32)``
+tries it (e.g. on a GPU; ``bench/scorer.py --check-float32 4`` compares the pass/fail sub-metrics).
 
 ``threads``: torch intra-op threads while a fast call runs (the caller's setting is restored
 after; None keeps it). Most of the scorer's ops are on tensors of 10^3-10^5 elements, where a
@@ -622,6 +624,8 @@ def score(
     Runs on the context's device (``ScoringContext.from_scenes(..., device="cuda")``).
     Returns a :class:`PDMSResult` of ``(B, G)`` tensors.
     """
+    if sim_dtype is not None and sim_dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"score: sim_dtype must be torch.float32 or torch.float64, got {sim_dtype}")
     ctx = scenes if isinstance(scenes, ScoringContext) else ScoringContext.from_scenes(scenes)
     traj = _as_trajectories(trajectories, len(ctx)).to(ctx.length.device)
     ref = None
@@ -633,6 +637,12 @@ def score(
         )
         if ref.shape != (len(ctx),):
             raise ValueError(f"score: reference_progress has shape {tuple(ref.shape)}, expected ({len(ctx)},)")
+        if reference_progress is not None and not bool((torch.isfinite(ref) & (ref >= 0)).all()):
+            i = int(torch.nonzero(~(torch.isfinite(ref) & (ref >= 0)))[0, 0])
+            raise ValueError(
+                f"score: reference_progress must be finite metres >= 0 (the reference planner's progress), "
+                f"got {float(ref[i])!r} for scene {i}"
+            )
         if not torch.isfinite(ref).all():
             bad = [ctx.scenes[i].scene_id for i in torch.nonzero(~torch.isfinite(ref))[:, 0].tolist()[:3]]
             raise ValueError(

@@ -171,7 +171,11 @@ def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     Minimises ``||diag(v) L x - dh||^2 + x^T Q x`` (NAVSIM batch_lqr_utils L135-186) through the
     tridiagonal system in ``z = L x`` (see module doc); ``curvature_i = z_i / dt``.
     """
-    dh = principal_value(torch.diff(ref[..., 2], dim=1))
+    out_dtype = v.dtype
+    # float64 always: at zero speed the system is q * (a path Laplacian) + 1e-8, singular in float32
+    # (1e-8 is lost beside q = 100) and the sweep divides 0 by 0 (every stopped plan went NaN)
+    dh = principal_value(torch.diff(ref[..., 2].double(), dim=1))
+    v = v.double()
     n = dh.shape[1]
     dt = DT_SIM
     q = CURVATURE_RATE_PENALTY / dt**4
@@ -189,14 +193,17 @@ def fit_curvature_profile(ref: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     z = [dp[-1]]
     for i in range(n - 2, -1, -1):
         z.append(dp[i] - cp[i] * z[-1])
-    return torch.stack(z[::-1], 1) / dt
+    return (torch.stack(z[::-1], 1) / dt).to(out_dtype)
 
 
 def _fit_curvature_fused(dh: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """:func:`fit_curvature_profile` (the same system and sweep) time-major and with fused ops:
     ``dh, v (S-1, M)`` heading steps and velocity profile -> curvature profile ``(S-1, M)``. Each
     step of the Thomas sweep is one ``add(alpha=)`` / ``addcmul`` into preallocated rows, ~40%
-    fewer ops (same values up to rounding)."""
+    fewer ops (same values up to rounding). Solved in float64 whatever the inputs' dtype (see
+    :func:`fit_curvature_profile`: the system is singular in float32 at zero speed)."""
+    out_dtype = v.dtype
+    dh, v = dh.double(), v.double()
     dt = DT_SIM
     q = CURVATURE_RATE_PENALTY / dt**4
     diag = torch.mul(v, v).add_(2 * q)
@@ -215,7 +222,7 @@ def _fit_curvature_fused(dh: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         torch.add(rhs_r[i], dp_r[i - 1], alpha=-off, out=dp_r[i]).div_(m)
     for i in range(len(v) - 2, -1, -1):  # back substitution in place: z_i = dp_i - cp_i z_{i+1}
         dp_r[i].addcmul_(cp_r[i], dp_r[i + 1], value=-1.0)
-    return dp.div_(dt)
+    return dp.div_(dt).to(out_dtype)
 
 
 def _window_index(n: int = S_STATES - 1, horizon: int = HORIZON) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,9 @@
-"""Faults a careful user would try, and what the library does with each (issue 12).
+"""Faults a careful user would try, and what the library does with each (issues 12 and 31).
 
-25 faults are tried here (``test_zz_summary`` checks the count); in every one the data and the last
-good checkpoint survive and nothing is silently dropped or shrunk:
+``docs/faults.md`` lists every fault with its outcome and the test here that tries it
+(``test_fault_table_names_existing_tests`` checks the table against this file, whatever runs and in
+whatever order). In every one the data and the last good checkpoint survive and nothing is silently
+dropped or shrunk:
 
 * kills of real processes (SIGKILL, no clean-up) after a checkpoint and inside the checkpoint swap,
   for the shared trainer, the teachers and Stage 3: the resumed runs end bit-identical (weights and
@@ -13,7 +15,12 @@ good checkpoint survive and nothing is silently dropped or shrunk:
 * a moved and a copied run tree (parents resolve inside the tree; a changed parent is refused);
 * a deleted and a damaged shard under ``collect`` (rebuilt from their seeds), a data set smaller
   than its manifest, positions of 1e9 in a shard; the bad-flag cases of the CLI (one line, no
-  traceback unless ``--debug``).
+  traceback unless ``--debug``);
+* (issue 31) NaN / inf float flags and unusable devices refused at parse time; a DAgger replay file
+  with flipped bits, a damaged checkpoint file, non-finite weights, NaN losses in every RL update
+  path; two jobs into one run folder; a copied run whose parent is gone (no unchecked absolute
+  path); empty, truncated, 0-byte and text npz files for ``score``; a negative EP reference; a
+  stopped plan in every scorer dtype, fast and not.
 
 The module also runs as a script (``python tests/test_faults.py ROOT``): the three kill jobs, one
 after another, in a fresh process that the test kills.
@@ -38,12 +45,6 @@ from coworld_rl.runlog import read_metrics
 from coworld_rl.trainer import ConfigMismatch, OptimConfig, Trainer, TrainingDiverged
 
 TESTS = Path(__file__).resolve().parent
-FAULTS_TRIED = 0
-
-
-def tried(n: int = 1) -> None:
-    global FAULTS_TRIED
-    FAULTS_TRIED += n
 
 
 # ============================================================================ the three kill jobs
@@ -188,7 +189,6 @@ def test_killed_jobs_resume_bit_exact(kill_data):
     t.join()
     for fault, rc in results[:3]:
         assert rc == -9, (fault, rc)  # really killed (SIGKILL)
-        tried()
     assert results[3][1:] == (False, True), "the Stage 3 kill should land between the two renames"
     assert results[4][1] == 0, results[4][2]
     assert stage3_ckpt.is_dir() and not list(stage3_ckpt.parent.glob(".checkpoint.*-*"))  # recovered, cleaned
@@ -223,12 +223,10 @@ def test_resume_with_a_changed_config_is_refused_or_recorded(tmp_path):
     changed = OptimConfig(**{**cfg.__dict__, "lr": 0.01, "steps": 8})
     with pytest.raises(ConfigMismatch, match=r"lr 0\.05 -> 0\.01.*--optim.resume-override lr"):
         Trainer(model, changed, tmp_path, stage="toy", config=changed)
-    tried()
     allowed = OptimConfig(**{**changed.__dict__, "resume_override": ("lr",)})
     Trainer(model, allowed, tmp_path, stage="toy", config=allowed).fit(loss, batches)
     meta = json.loads((tmp_path / "checkpoint" / "meta.json").read_text())
     assert meta["step"] == 8 and meta["resume_changes"][0]["changed"]["lr"] == [0.05, 0.01]
-    tried()
 
 
 def test_torn_metrics_line_and_stale_tmp_files(tmp_path):
@@ -246,7 +244,6 @@ def test_torn_metrics_line_and_stale_tmp_files(tmp_path):
         Trainer(model, longer, tmp_path, stage="toy", config=longer).fit(loss, batches)
     assert [r["step"] for r in read_metrics(tmp_path)] == [2, 4, 6, 8]
     assert not any(p.exists() for p in stale)
-    tried(2)
 
 
 def test_damaged_trainer_state_missing_meta_and_full_disk(tmp_path, monkeypatch):
@@ -259,15 +256,13 @@ def test_damaged_trainer_state_missing_meta_and_full_disk(tmp_path, monkeypatch)
     pt = tmp_path / "a" / "checkpoint" / "trainer.pt"
     pt.write_bytes(pt.read_bytes()[:200])
     longer = OptimConfig(**{**cfg.__dict__, "steps": 8})
-    with pytest.raises(CheckpointError, match=r"trainer.pt: unreadable trainer state"):
-        Trainer(model, longer, tmp_path / "a", stage="toy", config=longer)
-    tried()
+    with pytest.raises(CheckpointError, match=r"trainer.pt: contents do not match the sha256 in meta.json"):
+        Trainer(model, longer, tmp_path / "a", stage="toy", config=longer)  # a truncated file, caught by its checksum
     (tmp_path / "b").mkdir()
     save_checkpoint(tmp_path / "b", state_dict={"x": torch.zeros(1)}, config={}, stage="s", step=1)
     (tmp_path / "b" / "meta.json").unlink()
     with pytest.raises(CheckpointError, match=r"b/meta.json: missing"):
         find_checkpoint(tmp_path / "b")
-    tried()
 
     def full_disk(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -283,7 +278,6 @@ def test_damaged_trainer_state_missing_meta_and_full_disk(tmp_path, monkeypatch)
     assert "model.safetensors" in one_line(e.value) and "\n" not in one_line(e.value)
     kept = load_checkpoint(tmp_path / "a" / "checkpoint").state_dict  # the last good checkpoint is untouched
     assert all(torch.equal(good[k], kept[k]) for k in good) and not list((tmp_path / "a").glob(".checkpoint.tmp-*"))
-    tried()
 
 
 def test_nan_loss_is_skipped_then_stops_keeping_the_last_checkpoint(tmp_path):
@@ -309,7 +303,6 @@ def test_nan_loss_is_skipped_then_stops_keeping_the_last_checkpoint(tmp_path):
     assert meta["step"] == 6 and all(
         torch.isfinite(v).all() for v in load_checkpoint(tmp_path / "checkpoint").state_dict.values()
     )
-    tried(2)
 
 
 def test_moved_and_copied_runs_keep_their_own_parents(tmp_path):
@@ -344,7 +337,6 @@ def test_moved_and_copied_runs_keep_their_own_parents(tmp_path):
     meta["parent"] = "/old/place/stage2/checkpoint"
     (b / "stage3" / "checkpoint" / "meta.json").write_text(json.dumps(meta))
     assert load_checkpoint(b / "stage3" / "checkpoint").meta["parent"] == "/old/place/stage2/checkpoint"
-    tried(3)
 
 
 # ============================================================================ data: nothing lost
@@ -382,7 +374,6 @@ def test_collect_rebuilds_deleted_and_damaged_shards(tmp_path):
     deleted.unlink()
     damaged.write_bytes(damaged.read_bytes()[:100])
     m2 = collect(cfg)
-    tried(2)
     assert m2["complete"] and m2["_run"]["shards_made"] == 2
     assert [s["file"] for s in read_manifest(cfg.out)["shards"]] == [s["file"] for s in m1["shards"]]
     assert [s.scene_id for s in load_scenes(cfg.out, "train")] == ids  # rebuilt from the same seeds
@@ -400,7 +391,6 @@ def test_smaller_data_set_than_manifest_is_an_error(tmp_path):
     write_manifest(cfg.out, dropped)  # what the old collect did to a damaged shard
     with pytest.raises(SceneValidationError, match="counts"):
         load_scenes(cfg.out, "train")
-    tried()
 
 
 def test_positions_of_1e9_in_a_shard_name_the_file_and_field(tmp_path):
@@ -416,7 +406,6 @@ def test_positions_of_1e9_in_a_shard_name_the_file_and_field(tmp_path):
     np.savez(path, **arrays)
     with pytest.raises(SceneValidationError, match=r"train-00000.npz: scene 1: .*field 'agents' holds 1e\+09"):
         read_shard(path)
-    tried()
 
 
 def _fake_command(monkeypatch, exc: BaseException):
@@ -449,7 +438,6 @@ def test_cli_errors_are_one_line_unless_debug(monkeypatch, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "Traceback" not in err and err.startswith("coworld-rl boom: ")
         assert ("trainer.pt" in err) or ("model.safetensors: No space left" in err) or ("RLConfig.lr" in err)
-        tried()
     with pytest.raises(ValueError, match="RLConfig.lr"):  # --debug: the traceback
         cli.main(["boom", "--debug"])
     cli = _fake_command(monkeypatch, KeyError("a bug"))
@@ -468,7 +456,6 @@ def test_readme_bool_flags_and_rl_lr_validation():
     assert cli(COLLECT, ["--no-filter"]).filter is False and cli(COLLECT, ["--filter", "False"]).filter is False
     with pytest.raises(ValueError, match="RLConfig.lr must be > 0, got -1"):
         RLConfig(lr=-1.0)
-    tried(2)
 
 
 def _children(pid: int) -> set[int]:
@@ -528,31 +515,263 @@ def test_killing_collect_kills_its_pool_workers(tmp_path):
         shards = set(out.glob("*.npz"))
         time.sleep(6.0)  # a busy orphan (one _children missed) would finish its 1-episode shard by now
         assert set(out.glob("*.npz")) == shards, "a worker wrote a shard after collect was killed"
-        tried()
     finally:
         if p.poll() is None:
             p.kill()
 
 
-FAULT_TESTS = {
-    name
-    for name, f in dict(globals()).items()
-    if name.startswith("test_") and "tried(" in __import__("inspect").getsource(f)
-}
-RAN: set[str] = set()
+# ============================================================================ issue 31
+def test_float_flags_refuse_nan_and_inf_at_parse_naming_the_flag():
+    from coworld_rl.config import apply_overrides, cli
+    from coworld_rl.rl import closed_loop, train
+
+    with pytest.raises(SystemExit, match=r"--reward\.w-ep nan.*finite"):
+        cli(train.PRESETS, ["--reward.metric", "shaped", "--reward.w-ep", "nan"], prog="coworld-rl rl")
+    with pytest.raises(SystemExit, match=r"--sde\.noise-level inf"):
+        cli(closed_loop.PRESETS, ["--sde.noise-level", "inf"], prog="coworld-rl rl --mode closed-loop")
+    with pytest.raises(SystemExit, match=r"--sde\.noise-level nan"):
+        cli(train.PRESETS, ["--sde.noise-level", "nan"])
+    with pytest.raises(ValueError, match=r"sweep --vary: sde\.noise_level must be a finite number, got 'nan'"):
+        apply_overrides(train.tiny(), "sde.noise_level=nan", where="sweep --vary")
+    assert cli(train.PRESETS, ["--sde.noise-level", "0.5"]).sde.noise_level == 0.5
 
 
-@pytest.fixture(autouse=True)
-def _record(request):
-    yield
-    RAN.add(request.node.name)
+def test_unusable_device_is_one_line_at_parse():
+    from coworld_rl.eval import evaluate
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA torch: cuda:7 may exist")
+    with pytest.raises(SystemExit, match=r"--device 'cuda:7': this torch has no CUDA") as e:
+        evaluate.main(["--device", "cuda:7"])
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="no CUDA"):
+        evaluate.run(evaluate.EvalConfig(device="cuda:7"))
 
 
-def test_zz_summary():
-    """Runs last: with every fault test run, the count in the module doc holds."""
-    if not FAULT_TESTS <= RAN:
-        pytest.skip("only part of the file ran")
-    assert FAULTS_TRIED == int(__doc__.split("faults are tried")[0].split()[-1])
+def _flip_last_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0x01  # in the tensor data (the header comes first), so the file still parses
+    path.write_bytes(bytes(data))
+
+
+def test_dagger_replay_with_flipped_bits_is_refused(tmp_path):
+    from tensordict import TensorDict
+
+    from coworld_rl.rl.dagger import LABEL_KEY, REPLAY_DIR, load_replay, save_replay_part
+
+    td = TensorDict(
+        {"features": TensorDict({"ego": torch.randn(4, 6)}, batch_size=[4]), LABEL_KEY: torch.randn(4, 8, 3)},
+        batch_size=[4],
+    )
+    save_replay_part(tmp_path, 1, td)
+    assert torch.equal(load_replay(tmp_path, 1)[LABEL_KEY], td[LABEL_KEY])
+    _flip_last_byte(tmp_path / REPLAY_DIR / "00001.safetensors")
+    with pytest.raises(CheckpointError, match=r"00001\.safetensors: contents do not match their sha256"):
+        load_replay(tmp_path, 1)
+    td[LABEL_KEY][0, 0, 0] = float("nan")
+    with pytest.raises(CheckpointError, match="NaN/inf"):
+        save_replay_part(tmp_path, 2, td)
+    assert not (tmp_path / REPLAY_DIR / "00002.safetensors").exists()
+
+
+def test_damaged_checkpoint_files_and_non_finite_weights(tmp_path):
+    ck = tmp_path / "run" / "checkpoint"
+    good = {"w": torch.arange(6.0)}
+    save_checkpoint(ck, state_dict=good, config={"a": 1}, stage="toy", step=1, trainer_state={"step": torch.tensor(1)})
+    files = json.loads((ck / "meta.json").read_text())["files"]
+    assert set(files) == {"config.json", "model.safetensors", "trainer.pt"}
+    with pytest.raises(CheckpointError, match=r"refusing to write non-finite weights .*'w'.*last good checkpoint"):
+        save_checkpoint(ck, state_dict={"w": torch.full((6,), float("nan"))}, config={}, stage="toy", step=2)
+    assert torch.equal(load_checkpoint(ck).state_dict["w"], good["w"])  # the last good one, untouched
+    _flip_last_byte(ck / "model.safetensors")
+    with pytest.raises(CheckpointError, match=r"model\.safetensors: contents do not match the sha256"):
+        load_checkpoint(ck)
+    save_checkpoint(ck, state_dict=good, config={}, stage="toy", step=1, trainer_state={"step": torch.tensor(1)})
+    _flip_last_byte(ck / "trainer.pt")
+    with pytest.raises(CheckpointError, match=r"trainer\.pt: contents do not match"):
+        load_checkpoint(ck).trainer_state()
+
+
+class _NaNLoss(torch.nn.Module):
+    """Stands in for the GRPO / PPO / DAgger loss modules: every loss entry is NaN."""
+
+    def __init__(self):
+        super().__init__()
+        self.actor = torch.nn.Linear(2, 2)
+        self.critic = torch.nn.Linear(2, 1)
+        self.calls = 0
+
+    @property
+    def policy(self):  # the attribute paths the update functions read
+        return self
+
+    chain_loss = policy
+
+    def forward(self, td):
+        self.calls += 1
+        nan = (self.actor.weight.sum() + self.critic.weight.sum()) * float("nan")
+        return {"loss_x": nan, "approx_kl": torch.zeros(())}
+
+    value_terms = forward
+
+    def dagger_terms(self, td):
+        return {"loss_dagger": self.actor.weight.sum() * float("nan")}
+
+
+def test_every_rl_update_path_skips_nan_steps_and_keeps_the_weights():
+    from types import SimpleNamespace
+
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from coworld_rl.rl import closed_loop, dagger, train
+
+    loss = _NaNLoss()
+    before = {k: v.clone() for k, v in loss.state_dict().items()}
+    optim = torch.optim.AdamW(loss.parameters(), lr=0.1)
+    td = TensorDict({"x": torch.zeros(8, 2)}, batch_size=[8])
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=4)
+    rb.extend(td)
+    logs = train.update(loss, optim, rb, 8, 4, SimpleNamespace(inner_epochs=1, grad_clip=1.0))
+    assert logs["train/skipped_nonfinite"] == 2 and logs["train/minibatches"] == 0
+    cfg = SimpleNamespace(ppo=SimpleNamespace(epochs=1, minibatch=4, grad_clip=1.0, target_kl=0.0))
+    logs = closed_loop.update(loss, optim, td, cfg, torch.Generator().manual_seed(0), critic_only=False)
+    assert logs["train/skipped_nonfinite"] == 2
+    logs = dagger.replay_update(loss, optim, TensorDict({}, batch_size=[8]), 3, 4, 1.0, torch.Generator())
+    assert logs["replay/skipped_nonfinite"] == 3
+    assert all(torch.equal(v, before[k]) for k, v in loss.state_dict().items())
+
+
+_LOCKER = """
+import sys
+from coworld_rl.runlog import MetricsLogger
+try:
+    MetricsLogger(sys.argv[1], tensorboard=False)
+except Exception as e:
+    print(type(e).__name__, e)
+    sys.exit(3)
+"""
+
+
+def test_a_second_job_into_one_run_folder_is_refused_and_loses_nothing(tmp_path):
+    model, cfg, batches, loss = _toy(tmp_path, steps=4)
+    tr = Trainer(model, cfg, tmp_path, stage="toy", config=cfg)
+    tr.logger.log(1, loss=1.0)
+    tr.logger.log(2, loss=0.5)
+    p = subprocess.run([sys.executable, "-c", _LOCKER, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 3 and f"{tmp_path}: run folder is in use by another process (pid {os.getpid()})" in p.stdout
+    assert [r["step"] for r in read_metrics(tmp_path)] == [1, 2]  # the first job's rows survive
+    tr.fit(loss, batches)  # the lock is released when the job ends
+    p = subprocess.run([sys.executable, "-c", _LOCKER, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+
+
+def test_a_copied_run_loads_parents_only_through_their_sha256(tmp_path):
+    import shutil
+
+    from coworld_rl.models.hmef.planner import frozen_parents
+
+    a = tmp_path / "runA"
+    for stage in ("stage2", "teachers"):
+        save_checkpoint(a / stage / "checkpoint", state_dict={"w": torch.zeros(2)}, config={}, stage=stage, step=1)
+    save_checkpoint(
+        a / "stage3" / "checkpoint",
+        state_dict={"w": torch.ones(2)},
+        config={"stage3": {"stage2": str(a / "stage2"), "teachers": str(a / "teachers")}},
+        stage="stage3",
+        step=1,
+        parent=[a / "stage2" / "checkpoint", a / "teachers" / "checkpoint"],
+    )
+    c = tmp_path / "runC"
+    shutil.copytree(a, c)
+    shutil.rmtree(c / "stage2")
+    found = frozen_parents(load_checkpoint(c / "stage3" / "checkpoint"))
+    assert found["teachers"] == (c / "teachers" / "checkpoint").resolve()
+    assert found["stage2"] == (a / "stage2").resolve()  # the recorded path holds the recorded weights
+    save_checkpoint(a / "stage2" / "checkpoint", state_dict={"w": torch.ones(2)}, config={}, stage="stage2", step=2)
+    with pytest.raises(CheckpointError, match=r"field 'stage3.stage2': no path holds the parent weights"):
+        frozen_parents(load_checkpoint(c / "stage3" / "checkpoint"))
+
+
+@pytest.mark.parametrize("kind", ["empty", "zero-bytes", "truncated", "text", "object"])
+def test_score_refuses_bad_npz_in_one_line(tmp_path, kind):
+    from coworld_rl.eval.score import read_trajectories
+
+    path = tmp_path / "t.npz"
+    if kind == "empty":
+        np.savez(path, scene_ids=np.array([], dtype=str), trajectories=np.zeros((0, 8, 3)))
+    elif kind == "zero-bytes":
+        path.write_bytes(b"")
+    elif kind == "truncated":
+        np.savez(path, scene_ids=np.array(["a", "b"]), trajectories=np.zeros((2, 8, 3)))
+        path.write_bytes(path.read_bytes()[:300])
+    elif kind == "text":
+        path.write_text("scene_ids,trajectories\na,0\n")
+    else:
+        np.savez(path, scene_ids=np.array(["a"], dtype=object), trajectories=np.zeros((1, 8, 3)))
+    with pytest.raises(SystemExit) as e:
+        read_trajectories(path)
+    msg = str(e.value)
+    assert msg.startswith(f"score: {path}") and "\n" not in msg and "allow_pickle" not in msg, msg
+
+
+def test_json_files_never_hold_bare_nan(tmp_path):
+    from coworld_rl.data import atomic_write_json
+
+    atomic_write_json(tmp_path / "s.json", {"pdms": float("nan"), "ci": [float("inf"), 0.5]})
+    text = (tmp_path / "s.json").read_text()
+    got = json.loads(text, parse_constant=lambda c: pytest.fail(f"bare {c} in JSON"))
+    assert got == {"pdms": None, "ci": [None, 0.5]}
+
+
+def test_reference_progress_must_be_finite_and_non_negative():
+    from coworld_rl.rewards import ScoringContext, metric_cache, score
+    from coworld_rl.testing import synthetic_scenes
+
+    ctx = ScoringContext.from_scenes(metric_cache([s.replace(split="test") for s in synthetic_scenes(2, seed=5)]))
+    plans = torch.zeros(2, 1, 8, 3)
+    for bad in ([-1.0, 10.0], [float("nan"), 1.0], [float("inf"), 1.0]):
+        with pytest.raises(ValueError, match="reference_progress must be finite metres >= 0"):
+            score(ctx, plans, reference_progress=bad)
+    assert torch.isfinite(score(ctx, plans, reference_progress=[0.0, 12.0])["pdms"]).all()
+
+
+def test_a_stopped_plan_scores_the_same_in_every_dtype_fast_or_not():
+    from coworld_rl.rewards import ScoringContext, metric_cache, score
+    from coworld_rl.testing import synthetic_scenes
+
+    ctx = ScoringContext.from_scenes(metric_cache([s.replace(split="test") for s in synthetic_scenes(3, seed=5)]))
+    ref = score(ctx, torch.zeros(3, 1, 8, 3, dtype=torch.float64))
+    keys = ("nc", "dac", "ddc", "ttc", "comfort", "lk", "pdms")
+    for traj_dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.int32):
+        for sim_dtype in (torch.float32, torch.float64, None):
+            for fast in (False, True):
+                got = score(ctx, torch.zeros(3, 1, 8, 3, dtype=traj_dtype), sim_dtype=sim_dtype, fast=fast)
+                where = (traj_dtype, sim_dtype, fast)
+                assert torch.isfinite(got["pdms"]).all(), where
+                for k in keys:
+                    assert torch.allclose(got[k], ref[k], atol=1e-4), (where, k)
+    with pytest.raises(ValueError, match="sim_dtype must be torch.float32 or torch.float64"):
+        score(ctx, torch.zeros(3, 1, 8, 3), sim_dtype=torch.float16)
+
+
+def test_fault_table_names_existing_tests():
+    """Order-independent: every row of docs/faults.md names a test that exists, and every test of
+    this file appears in the table."""
+    import ast
+    import re
+
+    table = (TESTS.parent / "docs" / "faults.md").read_text()
+    named = re.findall(r"`tests/(test_\w+\.py)::(test_\w+)`", table)
+    assert named, "docs/faults.md names no test"
+    defined: dict[str, set[str]] = {}
+    for file in {f for f, _ in named} | {"test_faults.py"}:
+        tree = ast.parse((TESTS / file).read_text())
+        defined[file] = {n.name for n in tree.body if isinstance(n, ast.FunctionDef) and n.name.startswith("test_")}
+    missing = [f"{f}::{t}" for f, t in named if t not in defined[f]]
+    assert not missing, f"docs/faults.md names tests that do not exist: {missing}"
+    unlisted = sorted(defined["test_faults.py"] - {t for f, t in named if f == "test_faults.py"})
+    assert not unlisted, f"tests of test_faults.py missing from docs/faults.md: {unlisted}"
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
     coworld-rl score --data DIR --split test --trajectories FILE.npz --out DIR [--name NAME]
 
-``FILE.npz`` holds ``scene_ids (B,)`` (strings) and ``trajectories`` of shape ``(B, T, 3)`` or
+``FILE.npz`` holds ``scene_ids (B,)`` (strings: the scenes' ids, or the opaque ids their
+Observations carried) and ``trajectories`` of shape ``(B, T, 3)`` or
 ``(B, G, T, 3)``: T = 8 centre poses (x, y, heading) at 0.5 ... 4 s in each scene's ego frame.
 Writes the files ``coworld-rl eval`` writes (``scenes.csv``, ``summary.json``, ``extras.json``,
 ``tables.md``, same writers). With G > 1 every candidate is a row (``scene_id#g``; the
@@ -24,6 +25,7 @@ import torch
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json, load_scenes
 from coworld_rl.eval.evaluate import SplitJobConfig
+from coworld_rl.integrity import public_id
 from coworld_rl.types import T_PLAN
 
 
@@ -55,14 +57,32 @@ PRESETS = {"tiny": tiny, "full": full}
 
 def read_trajectories(path: Path | str) -> tuple[list[str], np.ndarray]:
     """``(scene_ids, trajectories (B, G, T, 3) float64)`` from an npz, with one-line errors."""
+    import zipfile
+
     path = Path(path)
     if not path.is_file():
         raise SystemExit(f"score: --trajectories {str(path)!r} does not exist")
-    with np.load(path, allow_pickle=False) as f:
-        for key in ("scene_ids", "trajectories"):
-            if key not in f.files:
-                raise SystemExit(f"score: {path}: missing array {key!r} (has {sorted(f.files)})")
-        ids, traj = f["scene_ids"], f["trajectories"]
+    if path.stat().st_size == 0:
+        raise SystemExit(f"score: {path}: empty file (0 bytes), not an .npz")
+    with open(path, "rb") as fh:
+        magic = fh.read(4)
+    if magic[:2] != b"PK":  # not a zip archive: never let numpy suggest unpickling it
+        raise SystemExit(f"score: {path}: not an .npz archive (it starts with {magic!r}); write it with numpy.savez")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            for key in ("scene_ids", "trajectories"):
+                if key not in f.files:
+                    raise SystemExit(f"score: {path}: missing array {key!r} (has {sorted(f.files)})")
+            ids, traj = f["scene_ids"], f["trajectories"]
+    except SystemExit:
+        raise
+    except ValueError:  # an object array inside (pickled data): refused, never unpickled
+        raise SystemExit(
+            f"score: {path}: holds an object array (pickled data), which is never loaded; "
+            "store scene_ids as a string array and trajectories as floats"
+        ) from None
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError) as e:
+        raise SystemExit(f"score: {path}: unreadable .npz (truncated or corrupted): {type(e).__name__}: {e}") from None
     shape = traj.shape
     if ids.ndim != 1 or ids.dtype.kind not in "US":
         raise SystemExit(
@@ -74,6 +94,8 @@ def read_trajectories(path: Path | str) -> tuple[list[str], np.ndarray]:
         raise SystemExit(
             f"score: {path}: trajectories must have shape (B, {T_PLAN}, 3) or (B, G, {T_PLAN}, 3), got {shape}"
         )
+    if len(ids) == 0 or traj.shape[0] == 0:
+        raise SystemExit(f"score: {path}: holds no trajectories (scene_ids has {len(ids)} entries)")
     if traj.shape[0] != len(ids):
         raise SystemExit(f"score: {path}: {len(ids)} scene_ids but {traj.shape[0]} trajectories")
     if traj.dtype.kind not in "fiu":
@@ -96,6 +118,7 @@ def run(cfg: ScoreConfig) -> dict:
 
     ids, traj = read_trajectories(cfg.trajectories)
     by_id = {s.scene_id: s for s in load_scenes(cfg.data, cfg.split, subset="all")}
+    by_id.update({public_id(k): s for k, s in list(by_id.items())})  # the opaque ids planners saw work too
     missing = [s for s in ids if s not in by_id]
     if missing:
         raise SystemExit(
@@ -103,6 +126,9 @@ def run(cfg: ScoreConfig) -> dict:
             f"({len(missing)} of {len(ids)} missing)"
         )
     scenes = [by_id[s] for s in ids]
+    twice = sorted({s.scene_id for s in scenes if sum(t is s for t in scenes) > 1})
+    if twice:
+        raise SystemExit(f"score: {cfg.trajectories}: scenes listed twice (by id and by opaque id): {twice[:3]}")
     lacking = [i for i, s in enumerate(scenes) if math.isnan(s.reference_progress)]
     if lacking:
         print(f"score: {len(lacking)} scenes lack the metric cache; computing it now", file=sys.stderr)

@@ -47,8 +47,16 @@ from tqdm.auto import tqdm
 from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
 from coworld_rl.config import seed_everything
 from coworld_rl.data import SceneBatch, atomic_write_json
+from coworld_rl.integrity import check_finite_params, lock_run_dir, nonfinite_step
 from coworld_rl.models.hmef import HMEFFeatures, concat_features
-from coworld_rl.rl.dagger import LABEL_KEY, aggregate, demonstrations, load_replay, replay_update, save_replay_part
+from coworld_rl.rl.dagger import (
+    LABEL_KEY,
+    aggregate,
+    demonstrations,
+    load_replay,
+    replay_update,
+    save_replay_part,
+)
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig
 from coworld_rl.rl.value import ClosedLoopPPOLoss, ValueHead, env_step_gae
 from coworld_rl.runlog import MetricsLogger
@@ -580,6 +588,9 @@ def update(
                 torch.nn.utils.clip_grad_norm_(actor_params, cfg.ppo.grad_clip) if not critic_only else torch.zeros(())
             )
             gn_c = torch.nn.utils.clip_grad_norm_(critic_params, cfg.ppo.grad_clip)
+            if nonfinite_step(sum_losses(out), gn_a + gn_c, optim):  # NaN guard: no step on a NaN loss / gradient
+                sums.setdefault("skipped_nonfinite", []).append(1.0)
+                continue
             optim.step()
             for k, v in out.items():
                 sums.setdefault(k, []).append(float(v.detach()))
@@ -588,8 +599,11 @@ def update(
             if cfg.ppo.target_kl and not critic_only and float(out["approx_kl"]) > cfg.ppo.target_kl:
                 stop = True
                 break
-    logs = {f"train/{k}": sum(v) / len(v) for k, v in sums.items()}
-    logs["train/minibatches"] = float(len(sums["grad_norm_critic"]))
+    check_finite_params(loss_module, "closed-loop PPO update")
+    logs = {f"train/{k}": sum(v) / len(v) for k, v in sums.items() if k != "skipped_nonfinite"}
+    logs["train/minibatches"] = float(len(sums.get("grad_norm_critic", [])))
+    if "skipped_nonfinite" in sums:
+        logs["train/skipped_nonfinite"] = float(len(sums["skipped_nonfinite"]))
     return logs
 
 
@@ -689,7 +703,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     resuming = (ckpt_dir / "trainer.pt").is_file()
     if resuming:  # before config.json is rewritten, so a refused resume leaves the run as it was
         check_resume_config(ckpt_dir, cfg, RESUME_MAY_DIFFER, STAGE)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_lock = lock_run_dir(run_dir)  # a second job into this --out stops here, before it writes anything
     atomic_write_json(run_dir / "config.json", to_jsonable(cfg))  # a kill mid-write must not break the resume check
 
     start = 0
@@ -777,6 +791,7 @@ def run(cfg: ClosedLoopConfig) -> dict:
     if cfg.eval_episodes:
         result["closed_loop"] = closed_loop_eval(start_ckpt, ckpt_dir, cfg)
     atomic_write_json(run_dir / "summary.json", result)
+    run_lock.release()
     return result
 
 

@@ -20,7 +20,14 @@ import torch
 from tensordict import TensorDict
 
 from coworld_rl.checkpoint import CheckpointError, find_checkpoint
-from coworld_rl.data import read_tensor_cache, write_tensor_cache
+from coworld_rl.integrity import (
+    IntegrityError,
+    check_finite_params,
+    nonfinite_step,
+    nonfinite_tensors,
+    read_checked_tensors,
+    write_checked_tensors,
+)
 from coworld_rl.models.hmef import HMEFFeatures, concat_features
 from coworld_rl.rl.value import ClosedLoopPPOLoss
 
@@ -81,7 +88,11 @@ def save_replay_part(run_dir: Path, it: int, td: TensorDict) -> None:
     """Iteration ``it``'s labelled states (``features``, :data:`LABEL_KEY` of ``td``) -> ``REPLAY_DIR/it.safetensors``
     (atomic; a few MB, where the whole dataset in every checkpoint grew to ~160 MB a write)."""
     flat = td.select("features", LABEL_KEY).flatten_keys(".")
-    write_tensor_cache(run_dir / REPLAY_DIR / f"{it:05d}.safetensors", dict(flat.items()), {"iteration": str(it)})
+    tensors = dict(flat.items())
+    bad = nonfinite_tensors(tensors)
+    if bad:
+        raise CheckpointError(f"{run_dir / REPLAY_DIR}: iteration {it}'s states hold NaN/inf in {bad[:3]}; not stored")
+    write_checked_tensors(run_dir / REPLAY_DIR / f"{it:05d}.safetensors", tensors, {"iteration": str(it)})
 
 
 def load_replay(run_dir: Path, iterations: int) -> TensorDict | None:
@@ -90,13 +101,14 @@ def load_replay(run_dir: Path, iterations: int) -> TensorDict | None:
     replay = None
     for it in range(1, iterations + 1):
         path = run_dir / REPLAY_DIR / f"{it:05d}.safetensors"
-        hit = read_tensor_cache(path, {"iteration": str(it)})
-        if hit is None:
+        try:  # sha256 of the contents, stored with them: a flipped bit is refused, never trained on
+            tensors = read_checked_tensors(path, {"iteration": str(it)})
+        except IntegrityError as e:
             raise CheckpointError(
-                f"{path}: missing or unreadable; the DAgger dataset of this run cannot be rebuilt "
+                f"{e}; the DAgger dataset of this run cannot be rebuilt "
                 f"for a resume at iteration {iterations} (start the run again in a new --out)"
-            )
-        replay = aggregate(replay, TensorDict(hit[0], batch_size=[len(hit[0][LABEL_KEY])]).unflatten_keys("."))
+            ) from None
+        replay = aggregate(replay, TensorDict(tensors, batch_size=[len(tensors[LABEL_KEY])]).unflatten_keys("."))
     return replay
 
 
@@ -119,10 +131,15 @@ def replay_update(
         out = loss_module.dagger_terms(replay[idx])
         optim.zero_grad(set_to_none=True)  # the critic gets no gradient, so AdamW leaves it as it is
         out["loss_dagger"].backward()
-        torch.nn.utils.clip_grad_norm_(actor_params, grad_clip)
-        optim.step()
+        gn = torch.nn.utils.clip_grad_norm_(actor_params, grad_clip)
+        if not nonfinite_step(out["loss_dagger"], gn, optim):
+            optim.step()
+        else:
+            sums["skipped_nonfinite"] = sums.get("skipped_nonfinite", 0.0) + 1.0
+            continue
         for k, v in out.items():
             sums[k] = sums.get(k, 0.0) + float(v.detach()) / steps
     logs = {f"replay/{k}": v for k, v in sums.items()}
+    check_finite_params(loss_module.chain_loss.policy.actor, "DAgger replay update")
     logs["replay/states"] = float(replay.batch_size[0])
     return logs

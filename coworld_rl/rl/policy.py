@@ -331,11 +331,21 @@ def load_finetuned(path: Path | str, stage: str, load_parent, device: str = "cpu
     """A fine-tuned checkpoint's planner: ``load_parent(parent, device)`` on the checkpoint that
     ``meta.json`` names as its parent (found again when the run was moved or copied, see
     :func:`~coworld_rl.checkpoint.locate_recorded`), with this checkpoint's ``actor.*`` HMEF weights."""
-    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, locate_recorded
+    from coworld_rl.checkpoint import (
+        CheckpointError,
+        find_checkpoint,
+        load_checkpoint,
+        locate_recorded,
+        recorded_parent_shas,
+    )
 
     ckpt = load_checkpoint(find_checkpoint(path), stage=stage)
     parent = locate_recorded(
-        ckpt.meta.get("parent"), "parent", ckpt.path / "meta.json", run_root=ckpt.path.parent.parent
+        ckpt.meta.get("parent"),
+        "parent",
+        ckpt.path / "meta.json",
+        run_root=ckpt.path.parent.parent,
+        sha256s=recorded_parent_shas(ckpt.meta) or None,
     )
     planner = load_parent(parent, device)
     state = {k[len("actor.") :]: v for k, v in ckpt.state_dict.items() if k.startswith("actor.")}

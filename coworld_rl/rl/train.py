@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.data import SUBSETS, atomic_write_bytes, atomic_write_json, load_scenes, resolve_subset
+from coworld_rl.integrity import check_finite_params, nonfinite_step
 from coworld_rl.rewards.shaping import RewardConfig
 from coworld_rl.rl.loss import ChainGRPOLoss, group_advantages
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig, make_collector
@@ -254,16 +255,22 @@ def update(
         optim.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        if nonfinite_step(loss, gn, optim):  # NaN guard: no step on a NaN loss or gradient
+            sums.setdefault("skipped_nonfinite", []).append(1.0)
+            continue
         optim.step()
         if not first:
             first = {f"first/{k}": float(out[k]) for k in ("ratio_dev_max", "ratio_dev_mean", "ratio_min", "ratio_max")}
         for k, v in out.items():
             sums.setdefault(k, []).append(float(v.detach()))
         sums.setdefault("grad_norm", []).append(float(gn))
+    check_finite_params(loss_module.policy.actor, "open-loop GRPO update")
+    skipped = sums.pop("skipped_nonfinite", None)
     return {
         **first,
         **{f"train/{k}": sum(v) / len(v) for k, v in sums.items()},
         "train/minibatches": len(sums.get("grad_norm", [])),
+        **({"train/skipped_nonfinite": float(len(skipped))} if skipped else {}),
     }
 
 

@@ -96,7 +96,7 @@ def score_rows(planner, scenes, batch_size: int = 64) -> list[dict[str, Any]]:
 def read_rows(path: Path) -> list[dict[str, Any]]:
     with open(path) as f:
         return [
-            {k: (v if k in ("scene_id", "scenario", "variant") else float(v)) for k, v in r.items()}
+            {k: (v if k in ("scene_id", "scenario", "variant", "invalid") else float(v)) for k, v in r.items()}
             for r in csv.DictReader(f)
         ]
 

@@ -29,7 +29,8 @@ class HMEFPlanner(nn.Module):
 
     ``plan(batch) -> (B, T, 3)`` is deterministic (per-scene noise seeded by ``seed`` and the scene
     id); ``batch`` is a collated batch of :class:`~coworld_rl.types.Observation` s (``eval`` and the
-    envs hand it nothing else; a Scene batch works too, only its t0 fields are read). The RL side uses :meth:`encode_condition`, :meth:`denoise_step` and :meth:`sample`.
+    envs hand it nothing else; a Scene batch works too, only its t0 fields are read). The RL side
+    uses :meth:`encode_condition`, :meth:`denoise_step` and :meth:`sample`.
     ``vlm`` / ``teachers`` may be ``None`` when only cached features are used. ``parents``: the
     ``{"stage2", "teachers"}`` checkpoints they were loaded from (:func:`load_planner` sets it).
     """
@@ -140,7 +141,8 @@ def _hmef_of(ckpt, device: str) -> HMEF:
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise CheckpointError(
-            f"{ckpt.path / 'model.safetensors'}: weights do not fit HMEF (missing {missing[:5]}, unexpected {unexpected[:5]})"
+            f"{ckpt.path / 'model.safetensors'}: weights do not fit HMEF "
+            f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
         )
     if not bool(model.normalizer.fitted):
         raise CheckpointError(f"{ckpt.path}: the action normaliser was never fitted")
@@ -151,8 +153,9 @@ def frozen_parents(ckpt) -> dict[str, Path]:
     """The Stage 2 and teachers checkpoints a loaded Stage 3 checkpoint was trained on, found again
     when its run folder was moved or copied: first ``meta.json``'s parents of that stage (relative
     to the run, sha256-checked), then the absolute ``stage3.stage2`` / ``stage3.teachers`` of its
-    config, then those paths below the run folder (``runs/NAME/stage2`` beside ``runs/NAME/stage3``)."""
-    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, locate_recorded
+    config, then those paths below the run folder (``runs/NAME/stage2`` beside ``runs/NAME/stage3``);
+    any of them only when its weights have the sha256 ``meta.json`` recorded (old metas: unchecked)."""
+    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, locate_recorded, recorded_parent_shas
 
     def stage_of(p: Path) -> str | None:
         try:
@@ -169,6 +172,7 @@ def frozen_parents(ckpt) -> dict[str, Path]:
             ckpt.path / "config.json",
             run_root,
             prefer=[p for p in parents if p.exists() and stage_of(p) == name],
+            sha256s=recorded_parent_shas(ckpt.meta) or None,  # fallbacks only to the recorded weights
         )
         for name in ("stage2", "teachers")
     }
