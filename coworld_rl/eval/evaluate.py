@@ -96,9 +96,6 @@ class EvalConfig(SplitJobConfig):
             raise ValueError(f"eval: subset must be 'challenging' or 'all', got {self.subset!r}")
         if self.limit < 0:
             raise ValueError(f"eval: limit must be >= 0, got {self.limit}")
-        from coworld_rl.integrity import check_device
-
-        check_device(self.device, "eval: --device")
 
 
 def tiny() -> EvalConfig:
@@ -252,7 +249,7 @@ def score_planner(
             raise
         except Exception as e:  # noqa: BLE001 - the planner's own failure, named in one line
             raise PlannerError(
-                f"eval: planner raised {type(e).__name__} on the batch starting at scene {_public(chunk[0])}: {e}"
+                f"eval: planner raised {type(e).__name__} on the batch starting at scene {_scene_name(chunk[0])}: {e}"
             ) from e
         if first is None and not reasons[0]:
             first = (chunk, plan.clone())
@@ -276,13 +273,14 @@ def score_planner(
         if not torch.equal(again.nan_to_num(), plan.nan_to_num()):
             diff = float((again - plan).abs().nan_to_num(float("inf")).max())
             raise PlannerError(
-                f"eval: planner is not deterministic: planning the batch starting at scene {_public(chunk[0])} "
+                f"eval: planner is not deterministic: planning the batch starting at scene {_scene_name(chunk[0])} "
                 f"again moved its plans by up to {diff:.3g} m (planners must be deterministic at eval)"
             )
     return rows
 
 
-def _public(scene: Scene) -> str:
+def _scene_name(scene: Scene) -> str:
+    """A scene as errors name it for the user (its internal id: errors go to the user, not the planner)."""
     return repr(scene.scene_id)
 
 
@@ -401,8 +399,10 @@ def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
 
 def run(cfg: EvalConfig) -> dict:
     """Evaluate ``cfg.planner``; returns the summary dict."""
+    from coworld_rl.integrity import check_device
     from coworld_rl.rewards import REFERENCE_PLANNERS, metric_cache
 
+    check_device(cfg.device, "eval: --device")  # before any scene or model loads (the CLI checks it at parse)
     scenes = load_scenes(cfg.data, cfg.split, subset=cfg.subset, limit=cfg.limit or None)
     if not scenes:
         raise SystemExit(f"eval: no scenes in {cfg.data} split {cfg.split!r} subset {cfg.subset!r}")
