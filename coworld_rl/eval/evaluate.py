@@ -21,7 +21,13 @@ Writes into ``--out``:
 Scenes without a cached ``reference_progress`` get the metric cache computed on the fly.
 
 Planner input contract: a planner gets a batch of :class:`~coworld_rl.types.Observation` s (the
-scene at t0, no future fields); only a planner with ``privileged = True`` gets the Scenes.
+scene at t0, no future fields, every array its own read-only copy, an opaque id); only a planner
+with ``privileged = True`` gets the Scenes. Each batch is scored from a context built from the
+stored Scenes before the planner runs. A planner that breaks the contract gets a defined outcome
+(:func:`score_planner`, ``docs/faults.md``): a NaN / inf / far-off plan or a batch past
+``--plan-timeout`` scores 0 for those scenes, with the reason in the ``invalid`` column of
+``scenes.csv`` (written only when some scene has one); a raise, a wrong shape or plans that differ
+for the same input (``--check-determinism``) refuse the run with one line, before anything is written.
 """
 
 from __future__ import annotations

@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 from coworld_rl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint, to_jsonable
 from coworld_rl.config import cli, seed_everything
 from coworld_rl.data import SUBSETS, atomic_write_bytes, atomic_write_json, load_scenes, resolve_subset
-from coworld_rl.integrity import check_finite_params, nonfinite_step
+from coworld_rl.integrity import check_finite_params, lock_run_dir, nonfinite_step
 from coworld_rl.rewards.shaping import RewardConfig
 from coworld_rl.rl.loss import ChainGRPOLoss, group_advantages
 from coworld_rl.rl.policy import ChainActor, FlowSDEPolicy, SDEConfig, make_collector
@@ -401,7 +401,7 @@ def run(cfg: RLConfig) -> dict:
         rows_file = run_dir / "before_rows.json"
         before_rows = json.loads(rows_file.read_text()) if rows_file.is_file() else None
         print(f"rl: resuming {ckpt_dir} at iteration {start}", file=sys.stderr)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_lock = lock_run_dir(run_dir)  # noqa: F841 - held until run() returns; a second job stops here
     atomic_write_bytes(
         run_dir / "config.json", (json.dumps(to_jsonable(cfg), indent=2, sort_keys=True) + "\n").encode()
     )
