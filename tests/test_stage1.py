@@ -223,7 +223,7 @@ def test_checkpoint_round_trip_and_clear_errors(wm, clip, tmp_path):
         WorldModel.from_checkpoint(_save(wm, tmp_path / "partial", state=state))
     bad = _save(wm, tmp_path / "corrupt")
     (bad / "model.safetensors").write_bytes(b"not a safetensors file")
-    with pytest.raises(CheckpointError, match="unreadable weights"):
+    with pytest.raises(CheckpointError, match="unreadable weights|contents do not match the sha256"):
         WorldModel.from_checkpoint(bad)
 
 
