@@ -131,3 +131,31 @@ def test_closed_loop_observation_owns_its_arrays():
     assert re.fullmatch(r"obs-[0-9a-f]{24}", o.scene_id) and "10000003" not in o.scene_id
     assert noise_key(o.scene_id).startswith("highway-plain-s10000003-t")  # the scorer side keeps the mapping
     env.close()
+
+
+def test_score_takes_the_ids_planners_saw_and_the_scenes_ids(tmp_path):
+    import json
+
+    from coworld_rl.data import write_manifest
+    from coworld_rl.eval.score import ScoreConfig, run
+
+    scenes = [s.replace(split="test") for s in synthetic_scenes(3, seed=6)]
+    sha = write_shard(tmp_path / "data" / "test-00000.npz", scenes)
+    write_manifest(
+        tmp_path / "data", {"shards": [{"file": "test-00000.npz", "split": "test", "count": 3, "sha256": sha}]}
+    )
+    traj = np.zeros((3, 8, 3))
+    traj[:, :, 0] = np.arange(1, 9) * 2.0
+    out = {}
+    for kind, ids in (("internal", [s.scene_id for s in scenes]), ("opaque", [public_id(s.scene_id) for s in scenes])):
+        np.savez(tmp_path / f"{kind}.npz", scene_ids=np.array(ids), trajectories=traj)
+        cfg = ScoreConfig(
+            data=str(tmp_path / "data"), trajectories=str(tmp_path / f"{kind}.npz"), out=str(tmp_path / kind)
+        )
+        run(cfg)
+        out[kind] = json.loads((tmp_path / kind / "summary.json").read_text())["overall"]
+    assert out["internal"] == out["opaque"]
+    mixed = [scenes[0].scene_id, public_id(scenes[0].scene_id), scenes[1].scene_id]
+    np.savez(tmp_path / "mixed.npz", scene_ids=np.array(mixed), trajectories=traj)
+    with pytest.raises(SystemExit, match="scenes listed twice"):
+        run(ScoreConfig(data=str(tmp_path / "data"), trajectories=str(tmp_path / "mixed.npz"), out=str(tmp_path / "m")))
