@@ -175,6 +175,11 @@ class Scene:
     """Constant-velocity PDMS (filter cache); NaN until computed."""
     expert_pdms: float = float("nan")
     """Log-replay PDMS (filter cache); NaN until computed."""
+    perturbation: tuple[float, ...] = ()
+    """``()`` for a scene cut from the expert's own state; ``(dx, dy, dpsi, dv)`` for a perturbed start
+    (:mod:`coworld_rl.envs.perturb`: the ego displaced by dx, dy metres in the ego frame, dpsi rad and
+    a relative speed change dv at t0, the ground truth the expert's plan from there). A label, never
+    part of the :class:`Observation`. Written to a shard only when non-empty."""
 
     SPECS: ClassVar[dict[str, FieldSpec]] = {
         "history": FieldSpec((H_HIST, POSE_DIM), "f"),
@@ -226,6 +231,16 @@ class Scene:
         unknown = set(self.events) - set(EVENT_NAMES)
         if unknown:
             raise SceneValidationError(f"{where}: field 'events' has unknown tags {sorted(unknown)}")
+        self.perturbation = tuple(float(x) for x in self.perturbation)
+        if len(self.perturbation) not in (0, 4) or not np.all(np.isfinite(self.perturbation)):
+            raise SceneValidationError(
+                f"{where}: field 'perturbation' must be () or 4 finite numbers, got {self.perturbation}"
+            )
+
+    @property
+    def perturbed(self) -> bool:
+        """The scene starts from a perturbed ego state (see :attr:`perturbation`)."""
+        return bool(self.perturbation)
 
     def observation(self) -> Observation:
         """What a planner may see of this scene (:class:`Observation`: nothing after t0)."""
@@ -255,6 +270,8 @@ class Scene:
         """JSON-ready identity, labels and metric-cache fields."""
         out = {name: getattr(self, name) for name in self.SCALAR_FIELDS}
         out["events"] = list(self.events)
+        if self.perturbation:  # only then: shards without perturbed scenes keep their bytes
+            out["perturbation"] = list(self.perturbation)
         return out
 
     def replace(self, **changes: Any) -> Scene:

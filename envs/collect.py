@@ -34,6 +34,7 @@ from typing import Any
 
 from coworld_rl.data import MANIFEST, clean_stale_tmp, read_manifest, sha256_file, write_manifest, write_shard
 from coworld_rl.envs.cutting import CutConfig, cut_episode
+from coworld_rl.envs.perturb import PerturbConfig, cut_episode_perturbed
 from coworld_rl.envs.render import RenderConfig
 from coworld_rl.envs.scenarios import ALL_VARIANTS, ScenarioConfig, run_episode, sample_variant
 from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, SceneValidationError
@@ -110,6 +111,10 @@ class CollectConfig:
     """Scenario families."""
     cut: CutConfig = field(default_factory=CutConfig)
     """Scene cutting and frames."""
+    perturb: PerturbConfig = field(default_factory=PerturbConfig)
+    """Perturbed starts with expert relabelling (:mod:`coworld_rl.envs.perturb`); off by default
+    (``--perturb.p 0.5`` is PlanTF's rate). Off, shards and manifest are those of a collection
+    without the option."""
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -173,6 +178,8 @@ class CollectConfig:
             "splits",
         ):
             d.pop(k)
+        if not self.perturb.enabled:  # off: the fingerprint of data collected before the option existed
+            d.pop("perturb")
         return json.loads(json.dumps(d, default=str))
 
 
@@ -237,9 +244,20 @@ def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> d
         t0 = time.perf_counter()
         log = run_episode(family, variant, seed, cfg.scenario)
         t1 = time.perf_counter()
-        got, rsec = cut_episode(
-            log, cfg.cut, split, episode=seed - cfg.seed_start(split), stride=cfg.scene_stride(split)
-        )
+        if cfg.perturb.applies(split):
+            got, rsec = cut_episode_perturbed(
+                log,
+                cfg.cut,
+                split,
+                seed - cfg.seed_start(split),
+                cfg.perturb,
+                cfg.scenario,
+                stride=cfg.scene_stride(split),
+            )
+        else:
+            got, rsec = cut_episode(
+                log, cfg.cut, split, episode=seed - cfg.seed_start(split), stride=cfg.scene_stride(split)
+            )
         t2 = time.perf_counter()
         t_sim += t1 - t0
         t_render += rsec
@@ -273,6 +291,7 @@ def make_shard(cfg: CollectConfig, split: str, index: int, filter_fns=None) -> d
         "event_scenes": sum(1 for s in scenes if s.events),
         "expert_crashed": sum(1 for s in scenes if s.expert_crashed),
         "challenging_ids": kept,
+        **({"perturbed": sum(1 for s in scenes if s.perturbed)} if cfg.perturb.applies(split) else {}),
         "challenging_episodes": len({s.episode for s in scenes if s.scene_id in kept_set}),
         "challenging_by_variant": dict(Counter(f"{s.scenario}/{s.variant}" for s in scenes if s.scene_id in kept_set)),
         "timing": {
@@ -615,7 +634,8 @@ def summary(manifest: dict[str, Any]) -> str:
         eps = manifest.get("episodes", {}).get(sp, {})
         lines.append(
             f"{sp}: {manifest['counts'].get(sp, 0)} raw scenes from {eps.get('simulated', '?')} episodes "
-            f"({eps.get('with_challenging', '?')} with challenging scenes), {manifest['event_scenes'].get(sp, 0)} with events, "
+            f"({eps.get('with_challenging', '?')} with challenging scenes), "
+            f"{manifest['event_scenes'].get(sp, 0)} with events, "
             f"{manifest['expert_crashed'][sp]} expert crashed; scenarios {manifest['scenario_mix'][sp]}"
         )
         lines.append(f"  events {manifest['events'][sp]}")
