@@ -62,6 +62,13 @@ class Stage3Config:
     """Keep the frozen features on disk under ``out/stage3/features`` and reuse them."""
     eval_every: int = 0
     """Steps between val-split ADE evaluations (0: only at the end)."""
+    copycat_weight: float = 0.0
+    """Weight the diffusion loss towards scenes a copycat gets wrong (0: off, the plain mean). Scene
+    ``i`` gets ``w_i = 1 + copycat_weight * min(d_i / mean(d), copycat_cap)``, normalised to mean 1
+    over the training scenes, with ``d_i`` the mean distance between the expert's plan and the
+    constant-velocity extrapolation of the ego's t0 velocity (:func:`copycat_weights`)."""
+    copycat_cap: float = 3.0
+    """Cap of ``d_i / mean(d)`` in the copycat weights (a few outliers must not own the loss)."""
     device: str = "cpu"
     """Torch device."""
     threads: int = 2
@@ -78,6 +85,11 @@ class Stage3Config:
                 raise ValueError(f"Stage3Config.{name} must be >= 0, got {getattr(self, name)}")
         if self.feature_batch < 1 or self.threads < 1:
             raise ValueError("Stage3Config.feature_batch and threads must be >= 1")
+        if self.copycat_weight < 0 or self.copycat_cap <= 0:
+            raise ValueError(
+                f"Stage3Config: copycat_weight >= 0 and copycat_cap > 0 required, got "
+                f"{self.copycat_weight}, {self.copycat_cap}"
+            )
 
     @property
     def run_dir(self) -> Path:
@@ -113,7 +125,8 @@ def feature_cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
 
     def meta(p: Path) -> str:
         ckpt = find_checkpoint(p)
-        return f"{ckpt.resolve()}@{json.loads((ckpt / 'meta.json').read_text()).get('step')}:{(ckpt / 'model.safetensors').stat().st_mtime_ns}"
+        step = json.loads((ckpt / "meta.json").read_text()).get("step")
+        return f"{ckpt.resolve()}@{step}:{(ckpt / 'model.safetensors').stat().st_mtime_ns}"
 
     return {"scene_ids": json.dumps([s.scene_id for s in scenes]), "stage2": meta(stage2), "teachers": meta(teachers)}
 
@@ -139,13 +152,50 @@ def stored_features(stage3: Path | str, scenes, stage2: Path, teachers: Path) ->
     return H.HMEFFeatures.from_tensors(hit[0]) if hit is not None else None
 
 
-def feature_batches(feats: H.HMEFFeatures, future: torch.Tensor, batch_size: int, seed: int, epoch: int, device: str):
-    """One shuffled epoch of (features, future) mini-batches; the order is seeded by (seed, epoch)."""
+def feature_batches(
+    feats: H.HMEFFeatures,
+    future: torch.Tensor,
+    batch_size: int,
+    seed: int,
+    epoch: int,
+    device: str,
+    weight: torch.Tensor | None = None,
+):
+    """One shuffled epoch of (features, future) mini-batches, (features, future, weight) when per-scene
+    ``weight (N,)`` is given; the order is seeded by (seed, epoch)."""
     g = torch.Generator().manual_seed(seed * 100003 + epoch)
     order = torch.randperm(future.shape[0], generator=g)
     for i in range(0, len(order) - batch_size + 1, batch_size):  # drop the ragged tail
         idx = order[i : i + batch_size]
-        yield feats.index(idx).to(device), future[idx].to(device)
+        if weight is None:
+            yield feats.index(idx).to(device), future[idx].to(device)
+        else:
+            yield feats.index(idx).to(device), future[idx].to(device), weight[idx].to(device)
+
+
+def copycat_weights(future: torch.Tensor, velocity: torch.Tensor, strength: float, cap: float = 3.0) -> torch.Tensor:
+    """Per-scene loss weights ``(N,)`` (mean 1) against the copycat failure.
+
+    ``future (N, T, 3)`` the expert's plans and ``velocity (N, 2)`` the ego's t0 velocity, ego frame.
+    ``d_i`` is the mean distance over the plan between the expert's poses and the constant-velocity
+    extrapolation ``v * t``: what a planner that only extrapolates the ego's own motion (its history,
+    its speed) would output. ``w_i = 1 + strength * min(d_i / mean(d), cap)``, then divided by its mean.
+
+    Why this lever: a planner that copies the ego's own motion gets most scenes nearly right (the
+    expert mostly keeps going), so the plain mean loss rewards the copycat shortcut and under-trains
+    the few scenes where the expert brakes, turns or corrects, which are the ones closed-loop drift
+    needs. Up-weighting the samples a history-only predictor gets wrong is keyframe-focused imitation
+    (Wen et al., "Keyframe-Focused Visual Imitation Learning", ICML 2021, weighting by a copycat
+    model's action-prediction error); constant velocity stands in for the copycat model here (cheap,
+    exact, no second training). It changes no input and no architecture, so it combines with the
+    history / state dropout and with perturbed starts.
+    """
+    t = torch.arange(1, future.shape[1] + 1, dtype=future.dtype) * 0.5
+    cv = velocity[:, None, :2].to(future.dtype) * t[None, :, None]
+    d = (future[..., :2] - cv).norm(dim=-1).mean(1)
+    ratio = (d / d.mean().clamp_min(1e-6)).clamp(max=cap)
+    w = 1.0 + strength * ratio
+    return w / w.mean()
 
 
 @torch.no_grad()
@@ -228,9 +278,13 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     )  # both, sha-checked
     bs = min(cfg.optim.batch_size, len(train_scenes))
     eval_fn = (lambda: ade_fde(model, f_val.to(cfg.device), y_val.to(cfg.device))) if f_val is not None else None
+    w_train = None
+    if cfg.copycat_weight > 0:
+        v_train = torch.stack([torch.from_numpy(s.velocity) for s in train_scenes]).float()
+        w_train = copycat_weights(y_train, v_train, cfg.copycat_weight, cfg.copycat_cap)
     metrics = trainer.fit(
-        lambda b: model.loss(*b),
-        lambda epoch: feature_batches(f_train, y_train, bs, cfg.optim.seed, epoch, cfg.device),
+        (lambda b: model.loss(*b)) if w_train is None else (lambda b: model.loss(b[0], b[1], weight=b[2])),
+        lambda epoch: feature_batches(f_train, y_train, bs, cfg.optim.seed, epoch, cfg.device, w_train),
         eval_fn=eval_fn,
         eval_every=cfg.eval_every,
         desc="stage3 HMEF",
@@ -250,6 +304,7 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
         "alpha": alpha,
         "inputs": to_jsonable(dims),
         "n_train": len(train_scenes),
+        **({"n_train_perturbed": n_pert} if (n_pert := sum(s.perturbed for s in train_scenes)) else {}),
         "n_val": len(val_scenes),
         "n_params": sum(p.numel() for p in model.parameters()),
         "checkpoint": str(trainer.ckpt_dir),

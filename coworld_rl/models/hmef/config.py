@@ -11,6 +11,8 @@ SCENE_SOURCES: tuple[str, ...] = ("vlm", "jepa", "geo")
 """Scene-context sources: non-action VLM tokens, current-frame JEPA tokens, current-frame geometric tokens."""
 PLANNERS: tuple[str, ...] = ("hmef", "ae", "ae-seq")
 """Planner heads on the frozen features: HMEF, or the ReCogDrive-style action expert (``HMEFConfig.planner``)."""
+HISTORY_INPUTS: tuple[str, ...] = ("full", "none")
+"""``HMEFConfig.history`` choices."""
 AE_BRANCH = "ae"
 AE_PLANNERS: tuple[str, ...] = ("ae", "ae-seq")
 """The action-expert heads (one branch, no expert features, no teachers)."""
@@ -64,6 +66,16 @@ class HMEFConfig:
     """Ranges are widened by this fraction of their span on each side (headroom for test scenes)."""
     dropout: float = 0.0
     """Dropout in attention and feed-forward layers."""
+    history: str = "full"
+    """Ego history input of the HMEF head: ``full`` (the 4 past poses) or ``none`` (always zeros, at
+    training and at inference: PlanTF's ``use_ego_history: false``). The frozen Stage 2 tokens are
+    untouched: their prompt states the history and speed (``coworld_rl.models.vlm.text``)."""
+    history_dropout: float = 0.0
+    """Training only: probability per sample of zeroing the ego history input (0: off)."""
+    state_dropout: float = 0.0
+    """Training only (PlanTF's ``state_dropout``, 0.75 there): probability per sample, drawn
+    independently for the velocity and for the acceleration input, of zeroing it, so the head cannot
+    lean on the ego's current motion alone (0: off). The command is never dropped."""
     planner: str = "hmef"
     """``hmef``: the paper's hierarchical multi-expert fusion. ``ae``: the Table 5 baseline "VLM+AE",
     a ReCogDrive-style action expert: one pose stream conditioned on the VLM's hidden states as a
@@ -107,6 +119,11 @@ class HMEFConfig:
             )
         if not 0 <= self.dropout < 1:
             raise ValueError(f"HMEFConfig.dropout must be in [0, 1), got {self.dropout}")
+        if self.history not in HISTORY_INPUTS:
+            raise ValueError(f"HMEFConfig.history must be one of {HISTORY_INPUTS}, got {self.history!r}")
+        for name in ("history_dropout", "state_dropout"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"HMEFConfig.{name} must be in [0, 1], got {getattr(self, name)}")
 
 
 @dataclass

@@ -4,6 +4,7 @@ per-expert heads and α-fusion, the deterministic Euler ODE sampler and the trai
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -199,7 +200,8 @@ class HMEF(nn.Module):
                 raise ValueError(f"HMEF: expert group {e!r} is empty but the model was built with it")
             expert.append(self.expert_enc[e](tok.to(self.dtype)))
         dt = self.dtype
-        hist = self.hist_mlp((feats.history.to(dt) / _HIST_SCALE).flatten(1))
+        history = feats.history if self.cfg.history == "full" else torch.zeros_like(feats.history)
+        hist = self.hist_mlp((history.to(dt) / _HIST_SCALE).flatten(1))
         status = self.status_mlp(
             torch.cat(
                 [
@@ -286,10 +288,38 @@ class HMEF(nn.Module):
         return ((len(self.experts),) if self.cfg.chain == "per_expert" else ()) + (self.horizon, POSE_DIM)
 
     # ------------------------------------------------------------------------------ training
+    def drop_ego(self, feats: HMEFFeatures, generator: torch.Generator | None = None) -> HMEFFeatures:
+        """In training mode, ``feats`` with the ego inputs zeroed per sample as ``history_dropout`` and
+        ``state_dropout`` say (no random draw at all when both are 0, so the default training step is
+        unchanged); in eval mode ``feats`` itself."""
+        cfg = self.cfg
+        if not self.training or (cfg.history_dropout <= 0 and cfg.state_dropout <= 0):
+            return feats
+        b, dev = feats.batch_size, feats.history.device
+
+        def keep(p: float) -> torch.Tensor:
+            u = torch.rand(b, generator=generator, device=dev) if generator is not None else torch.rand(b, device=dev)
+            return (u >= p).to(feats.history.dtype)
+
+        changes = {}
+        if cfg.history_dropout > 0:
+            changes["history"] = feats.history * keep(cfg.history_dropout)[:, None, None]
+        if cfg.state_dropout > 0:
+            changes["velocity"] = feats.velocity * keep(cfg.state_dropout)[:, None]
+            changes["acceleration"] = feats.acceleration * keep(cfg.state_dropout)[:, None]
+        return dataclasses.replace(feats, **changes)
+
     def loss(
-        self, feats: HMEFFeatures, future: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        feats: HMEFFeatures,
+        future: torch.Tensor,
+        generator: torch.Generator | None = None,
+        weight: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """L_act = L_diff + λ_fusion · ‖Σ_e α_e sg(Â_e) − A_norm‖² for ``future (B, T, 3)`` ground truth.
+
+        ``weight (B,)``: optional per-scene weights of L_diff (a weighted mean over the batch; None is
+        the plain mean). In training mode the ego inputs go through :meth:`drop_ego` first.
 
         Returns ``loss_diff``, ``loss_fusion`` (the weighted fusion term; its gradient reaches only
         the fusion logits), and diagnostics: the unweighted fused MSE, per-expert MSEs, α per expert.
@@ -306,8 +336,12 @@ class HMEF(nn.Module):
             torch.randn(a.shape, generator=generator, device=a.device) if generator is not None else torch.randn_like(a)
         )
         x = (1 - tau)[:, None, None] * eps + tau[:, None, None] * a
-        x0 = self.predict_x0(x, tau, self.encode_condition(feats))  # (B, E, T, 3)
-        per_expert = ((x0 - a[:, None]) ** 2).mean((0, 2, 3))  # (E,)
+        x0 = self.predict_x0(x, tau, self.encode_condition(self.drop_ego(feats, generator)))  # (B, E, T, 3)
+        if weight is None:
+            per_expert = ((x0 - a[:, None]) ** 2).mean((0, 2, 3))  # (E,)
+        else:  # per-scene weights (B,), e.g. Stage 3's copycat weighting; mean 1 keeps the loss scale
+            w = weight.to(x0)
+            per_expert = (((x0 - a[:, None]) ** 2).mean((2, 3)) * w[:, None]).sum(0) / w.sum()
         fused_mse = ((self.fuse(x0.detach()) - a) ** 2).mean()
         out = {
             "loss_diff": per_expert.mean(),
