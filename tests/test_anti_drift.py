@@ -119,3 +119,29 @@ def test_copycat_weights_favour_scenes_that_leave_constant_velocity():
     ((f, y, wb),) = list(feature_batches(feats, future, 4, seed=0, epoch=0, device="cpu", weight=w))
     order = [int((future == y[i]).all(2).all(1).nonzero()[0]) for i in range(4)]
     assert torch.equal(wb, w[order])
+
+
+def test_stage3_job_trains_with_every_option_and_the_checkpoint_keeps_them(tmp_path, monkeypatch):
+    """The options reach a Stage 3 run end to end: it trains, and the planner loaded from its
+    checkpoint has ``history="none"`` (the inference side of the option)."""
+    import dataclasses
+
+    from coworld_rl.models.registry import planner_from_checkpoint
+    from coworld_rl.pretrain import stage3
+    from coworld_rl.testing import synthetic_scenes
+    from tests.test_stage3 import FakeTeachers, FakeVLM, _cfg, use_fake_frozen_models, write_data_and_fake_parents
+
+    train, test = synthetic_scenes(40, seed=1), [s.replace(split="test") for s in synthetic_scenes(8, seed=2)]
+    data = write_data_and_fake_parents(tmp_path, train, test)
+    cfg = _cfg(tmp_path, data, 4)
+    model = dataclasses.replace(cfg.model, history="none", history_dropout=0.5, state_dropout=0.75)
+    cfg = dataclasses.replace(cfg, model=model, copycat_weight=1.0)
+    with pytest.warns(UserWarning):
+        summary = stage3.train(cfg, FakeVLM.from_checkpoint(None), FakeTeachers())
+    assert summary["step"] == 4 and torch.isfinite(torch.tensor(summary["metrics"]["loss"]))
+    use_fake_frozen_models(monkeypatch)
+    planner = planner_from_checkpoint(tmp_path / "runs" / "stage3")
+    hm = planner.hmef
+    assert (hm.cfg.history, hm.cfg.history_dropout, hm.cfg.state_dropout) == ("none", 0.5, 0.75)
+    with pytest.raises(ValueError, match="copycat"):
+        dataclasses.replace(cfg, copycat_weight=-1.0)

@@ -1,0 +1,54 @@
+#!/bin/bash
+# The val comparison of docs/experiments/anti_drift_prereg.md (NOT run yet). Usage:
+#   bash docs/experiments/anti_drift_val.sh MAIN [OUT]
+# MAIN: a finished main job's folder (MAIN/data/tiny, MAIN/runs/tiny/{stage2,teachers,stage3});
+# OUT: where the arms go (default /tmp/antidrift). Run from the repository root with its .venv.
+set -euo pipefail
+MAIN=${1:?usage: anti_drift_val.sh MAIN [OUT]}
+OUT=${2:-/tmp/antidrift}
+source .venv/bin/activate
+mkdir -p "$OUT"
+DATA=$MAIN/data/tiny
+PDATA=$OUT/data/tiny-perturb
+
+# 1. the perturbed data set: the main job's collect settings, train split perturbed (p 0.5, PlanTF bounds)
+nice -n 5 coworld-rl collect --out "$PDATA" --workers 2 --splits train val --perturb.p 0.5 > "$OUT/collect.log" 2>&1
+python - "$DATA" "$PDATA" <<'PY'
+import json, sys
+a, b = (json.load(open(f"{d}/manifest.json")) for d in sys.argv[1:3])
+sha = lambda m: {s["file"]: s["sha256"] for s in m["shards"] if s["split"] == "val"}
+assert sha(a) == sha(b), "val shards differ between the plain and the perturbed data set"
+print("val shards identical:", len(sha(a)))
+PY
+
+# 2. Stage 3 arms x seeds 0, 1 (the frozen Stage 2 / teachers of the main job)
+arm() {  # arm NAME DATA [stage3 flags...]
+  local name=$1 data=$2; shift 2
+  for s in 0 1; do
+    nice -n 5 coworld-rl pretrain stage3 --data "$data" --out "$OUT/$name/s$s" --stage2 "$MAIN/runs/tiny/stage2" \
+      --teachers "$MAIN/runs/tiny/teachers" --optim.seed $s "$@" > "$OUT/$name-s$s.log" 2>&1
+  done
+}
+arm base "$DATA"
+arm perturb "$PDATA"
+arm nohist "$DATA" --model.history none --model.state-dropout 0.75
+arm histdrop "$DATA" --model.history-dropout 0.5
+arm copycat "$DATA" --copycat-weight 1.0
+arm all "$PDATA" --model.history none --model.state-dropout 0.75 --copycat-weight 1.0
+
+# 3. open-loop val PDMS (challenging val scenes of the main job's data), per seed
+for name in base perturb nohist histdrop copycat all; do
+  for s in 0 1; do
+    nice -n 5 coworld-rl eval --planner "$OUT/$name/s$s/stage3" --data "$DATA" --split val \
+      --out "$OUT/ol/$name-s$s" > "$OUT/ol-$name-s$s.log" 2>&1
+  done
+done
+
+# 4. closed-loop val score: 96 val episodes (24 per family from 5,000,000), one row per arm over its seeds
+rows=""
+for name in base perturb nohist histdrop copycat all; do
+  rows="$rows${rows:+,}$name=$OUT/$name/s0/stage3+$OUT/$name/s1/stage3"
+done
+nice -n 5 coworld-rl eval --closed-loop --episodes 24 --seed-start 5000000 --workers 2 --against base \
+  --planner "$rows" --out "$OUT/cl-val" > "$OUT/cl-val.log" 2>&1
+echo "done: $OUT/ol/*/summary.json, $OUT/cl-val"
