@@ -31,8 +31,9 @@ What a perturbed scene holds (all consistent with the displaced pose ``P'``):
 * frames: re-rendered, the history frames with the ego at its moved past poses and the traffic as
   logged, the current one at ``P'``, the future frames from the fork.
 * lanes: cut around ``P'``.
-* ``perturbation``: ``(dx, dy, dpsi, dv)`` (m, m, rad, relative speed change); unperturbed scenes keep
-  ``()`` and their shard bytes are those of a collection without this option.
+* ``perturbation``: ``(dx, dy, dpsi, dv)`` (m, m, rad, relative speed change), and the scene id gets
+  the suffix ``-p``; unperturbed scenes keep ``()`` and their shard bytes are those of a collection
+  without this option.
 
 Steering stays the logged command at t0 (the expert's controller corrects the heading error from the
 next tick on). Perturbed scenes go through the scene filter like any other (a displacement that
@@ -295,7 +296,9 @@ def perturbed_scene(
     pc.render_seconds = 0.0
     spd = pc.log.speed[:, 0]
     pc.ego_acc = np.concatenate([[0.0], np.diff(spd) / pc.log.dt])
-    scene = pc.scene(k).replace(perturbation=tuple(float(x) for x in delta))
+    scene = pc.scene(k)
+    # its own id: a cache keyed by scene ids must never take it for the unperturbed scene
+    scene = scene.replace(scene_id=scene.scene_id + "-p", perturbation=tuple(float(x) for x in delta))
     return scene, pc.render_seconds
 
 

@@ -95,6 +95,7 @@ def test_perturbed_scene_is_the_experts_plan_from_the_perturbed_pose(family, var
         assert np.array_equal(delta, draw(cfg, seed, k))
         assert (np.abs(delta) <= cfg.bounds).all()
         orig = cutter.scene(k)
+        assert s.scene_id == orig.scene_id + "-p"
         # t0 is the perturbed pose: the (unchanged) traffic at t0, seen from the displaced ego
         p_world = ego_to_world_poses(delta[None, :3], log.pose[k, 0])[0]
         a0 = orig.agents_valid[0]
