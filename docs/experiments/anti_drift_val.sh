@@ -13,12 +13,15 @@ PDATA=$OUT/data/tiny-perturb
 
 # 1. the perturbed data set: the main job's collect settings, train split perturbed (p 0.5, PlanTF bounds)
 nice -n 5 coworld-rl collect --out "$PDATA" --workers 2 --splits train val --perturb.p 0.5 > "$OUT/collect.log" 2>&1
-python - "$DATA" "$PDATA" <<'PY'
+MDATA=$OUT/data/tiny-perturb-mild
+nice -n 5 coworld-rl collect --out "$MDATA" --workers 2 --splits train val --perturb.p 0.5 \
+  --perturb.lateral 0.5 --perturb.heading 0.1 > "$OUT/collect-mild.log" 2>&1
+python - "$DATA" "$PDATA" "$MDATA" <<'PY'
 import json, sys
-a, b = (json.load(open(f"{d}/manifest.json")) for d in sys.argv[1:3])
+ms = [json.load(open(f"{d}/manifest.json")) for d in sys.argv[1:4]]
 sha = lambda m: {s["file"]: s["sha256"] for s in m["shards"] if s["split"] == "val"}
-assert sha(a) == sha(b), "val shards differ between the plain and the perturbed data set"
-print("val shards identical:", len(sha(a)))
+assert all(sha(m) == sha(ms[0]) for m in ms), "val shards differ between the plain and the perturbed data sets"
+print("val shards identical:", len(sha(ms[0])))
 PY
 
 # 2. Stage 3 arms x seeds 0, 1 (the frozen Stage 2 / teachers of the main job)
@@ -35,9 +38,10 @@ arm nohist "$DATA" --model.history none --model.state-dropout 0.75
 arm histdrop "$DATA" --model.history-dropout 0.5
 arm copycat "$DATA" --copycat-weight 1.0
 arm all "$PDATA" --model.history none --model.state-dropout 0.75 --copycat-weight 1.0
+arm perturb-mild "$MDATA"
 
 # 3. open-loop val PDMS (challenging val scenes of the main job's data), per seed
-for name in base perturb nohist histdrop copycat all; do
+for name in base perturb nohist histdrop copycat all perturb-mild; do
   for s in 0 1; do
     nice -n 5 coworld-rl eval --planner "$OUT/$name/s$s/stage3" --data "$DATA" --split val \
       --out "$OUT/ol/$name-s$s" > "$OUT/ol-$name-s$s.log" 2>&1
@@ -46,7 +50,7 @@ done
 
 # 4. closed-loop val score: 96 val episodes (24 per family from 5,000,000), one row per arm over its seeds
 rows=""
-for name in base perturb nohist histdrop copycat all; do
+for name in base perturb nohist histdrop copycat all perturb-mild; do
   rows="$rows${rows:+,}$name=$OUT/$name/s0/stage3+$OUT/$name/s1/stage3"
 done
 nice -n 5 coworld-rl eval --closed-loop --episodes 24 --seed-start 5000000 --workers 2 --against base \
