@@ -430,6 +430,8 @@ def build_manifest(cfg: CollectConfig, done: dict[str, dict[int, dict]], complet
             "simulated": sum(s["seeds"][1] - s["seeds"][0] for s in ss),
             "with_challenging": sum(s.get("challenging_episodes", 0) for s in ss),
         }
+    if cfg.perturb.enabled:  # only then: a collection without perturbed starts keeps its manifest bytes
+        m["perturbed"] = {sp: sum(s.get("perturbed", 0) for s in shards if s["split"] == sp) for sp in SPLITS}
     if cfg.filter:
         total = sum((Counter(s["scenarios"]) for s in shards), Counter())
         kept: Counter = Counter()
@@ -639,6 +641,8 @@ def summary(manifest: dict[str, Any]) -> str:
             f"{manifest['expert_crashed'][sp]} expert crashed; scenarios {manifest['scenario_mix'][sp]}"
         )
         lines.append(f"  events {manifest['events'][sp]}")
+    if "perturbed" in manifest:
+        lines.append("perturbed starts: " + ", ".join(f"{sp} {n}" for sp, n in manifest["perturbed"].items()))
     ch = manifest.get("challenging")
     if ch:
         lines.append(

@@ -202,6 +202,7 @@ def test_scene_observation_and_scorer_records_declare_the_same_fields():
         "split",
         "seed",
         "episode",
+        "perturbation",  # a label of how the scene was made (perturbed starts), never planner input
     }
     assert {f.name: f.type for f in dataclasses.fields(Observation)} == {
         k: v for k, v in scene.items() if k not in after_t0

@@ -155,5 +155,9 @@ def test_perturbed_shard_stores_which_scenes_are_perturbed(tmp_path):
     flags = [s.perturbed for s in scenes]
     assert e["perturbed"] == sum(flags) and 0 < sum(flags) < len(flags)
     assert "perturb" in cfg.fingerprint()
+    m = C.build_manifest(cfg, {"train": {0: e}, "val": {}, "test": {}}, complete=False)
+    assert m["perturbed"] == {"train": sum(flags), "val": 0, "test": 0}
+    plain = C.build_manifest(C.CollectConfig(filter=False), {"train": {0: e}, "val": {}, "test": {}}, False)
+    assert "perturbed" not in plain
     # val is not perturbed by default
     assert not dataclasses.replace(cfg.perturb).applies("val")
