@@ -148,8 +148,7 @@ def fork_episode(ep: Episode) -> Episode:
     memo: dict = {id(net): net}
     for lane in net.lanes_list():
         memo[id(lane)] = lane
-    fork = Episode.__new__(Episode)
-    fork.family, fork.variant, fork.seed, fork.fast, fork.cfg = ep.family, ep.variant, ep.seed, ep.fast, ep.cfg
+    fork = copy.copy(ep)  # settings shared; the state below is replaced by copies
     nb = copy.copy(built)
     nb.road = copy.deepcopy(built.road, memo)
     nb.ego = copy.deepcopy(built.ego, memo)
@@ -168,12 +167,10 @@ def fork_episode(ep: Episode) -> Episode:
     rec.size, rec.obstacle = list(old.size), list(old.obstacle)
     rec.rows, rec.ego_lane, rec.ego_crashed, rec.ego_changing, rec.ego_yield = [], [], [], [], []
     fork.rec = rec
-    fork.k = ep.k
     fork.ctx = _Context(rec, lambda: fork.k * DT_SIM)
     fork.ctx.events = list(ep.ctx.events)
     fork.ctx._once = set(ep.ctx._once)
     fork.schedule = [(t, i, _clone(fn, memo)) for t, i, fn in ep.schedule]
-    fork.max_ticks = ep.max_ticks
     return fork
 
 
