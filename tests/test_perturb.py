@@ -161,3 +161,18 @@ def test_perturbed_shard_stores_which_scenes_are_perturbed(tmp_path):
     assert "perturbed" not in plain
     # val is not perturbed by default
     assert not dataclasses.replace(cfg.perturb).applies("val")
+
+
+def test_the_label_from_a_displaced_start_recovers_instead_of_copying_the_drift():
+    """The point of relabelling: displaced 0.75 m right and turned 0.2 rad right of its lane, the
+    expert's 4 s plan steers back towards the lane line it left (a copycat label would keep y and psi)."""
+    from coworld_rl.envs.perturb import perturbed_scene, relabel_rollouts
+
+    log = run_episode("highway", "plain", 11)
+    cutter = SceneCutter(log, CUT, "train", 0)
+    k = cutter.scene_ticks()[2]
+    delta = np.array([0.0, 0.75, 0.2, 0.0])
+    s, _ = perturbed_scene(cutter, k, delta, relabel_rollouts(log, {k: delta})[k])
+    x_end, y_end, psi_end = s.future[-1]
+    back_on_line = -0.75 - x_end * np.tan(0.2)  # where the old lane line lies in the displaced frame
+    assert y_end < 0.5 * back_on_line and psi_end < -0.1
