@@ -135,6 +135,12 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+def json_key(**parts: Any) -> dict:
+    """``parts`` as plain JSON (:func:`to_jsonable`, keys sorted): the key that says whether a stored
+    result was made with the same settings (the sweep's and ablations' trials, closed-loop results)."""
+    return json.loads(json.dumps(to_jsonable(parts), sort_keys=True))
+
+
 def _parent_list(parent: str | Path | Sequence[str | Path] | None) -> list[Path]:
     if parent is None or parent == "":
         return []

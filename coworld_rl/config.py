@@ -11,7 +11,7 @@ from __future__ import annotations
 import random
 import sys
 from collections.abc import Callable, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -139,6 +139,39 @@ def apply_overrides(obj: C, text: str, where: str = "overrides", frozen: Sequenc
             raise ValueError(f"{where}: {name} is set by the job itself and cannot be overridden")
         obj = set_path(obj, name.split("."), value.strip(), name)
     return obj
+
+
+def replace_fields(obj: C, values: dict[str, Any]) -> C:
+    """A copy of the dataclass ``obj`` with ``values`` set, by field name (dots reach nested
+    dataclasses: ``{"optim.seed": 1}``). A value given as text for a ``Path`` field becomes a Path, as
+    the command line would make it; ``__post_init__`` runs again. How the workflows (quickstart,
+    sweep, ablate) set up the jobs they run, instead of building argv lists."""
+    import dataclasses
+    import typing
+    from pathlib import Path
+
+    out = obj
+    for name, value in values.items():
+        head, _, rest = name.partition(".")
+        if not dataclasses.is_dataclass(out) or head not in {f.name for f in dataclasses.fields(out)}:
+            raise ValueError(f"replace_fields: {type(out).__name__} has no field {head!r} (in {name!r})")
+        old = getattr(out, head)
+        if rest:
+            value = replace_fields(old, {rest: value})
+        elif isinstance(value, str) and not isinstance(old, str):
+            hint = typing.get_type_hints(type(out)).get(head)
+            if hint is Path or Path in typing.get_args(hint):  # Path, Path | None
+                value = Path(value)
+        out = dataclasses.replace(out, **{head: value})
+    return out
+
+
+def parse_onto(default: C, argv: Sequence[str], prog: str | None = None) -> C:
+    """``argv`` flags (e.g. a quickstart step's ``extra``) parsed as overrides of the config ``default``."""
+    import tyro
+
+    args = bool_values_to_flags(list(argv), bool_flags(type(default)))
+    return tyro.cli(type(default), default=default, args=args, prog=prog)
 
 
 def seed_everything(seed: int) -> None:

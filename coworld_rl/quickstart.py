@@ -1,7 +1,7 @@
 """``coworld-rl quickstart``: the whole pipeline on one preset, ending in a PDMS table.
 
-Steps (each is the ordinary subcommand, run in this process with the same preset; each one
-resumes or skips work that is already done, so a second quickstart is quick)::
+Steps (each is the ordinary job, ``run(cfg)`` in this process on the same preset's config,
+:func:`step_config`; each one resumes or skips work that is already done, so a second quickstart is quick)::
 
     collect            scenes -> DATA (shards, manifest, metric cache, challenging lists)
     baselines          eval log replay, constant velocity, PDM-Closed on the test split
@@ -28,31 +28,23 @@ redraws the figures. ``--tensorboard`` also logs every training step to ``OUT/<s
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from coworld_rl.config import cli
+from coworld_rl.config import cli, parse_onto, replace_fields
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.envs import collect as collect_job
+from coworld_rl.eval import evaluate as eval_job
+from coworld_rl.eval.tables import RESULT_ROWS, results_table
+from coworld_rl.plots.run import PlotConfig, run_plots
+from coworld_rl.pretrain import stage1, stage2, stage3, teachers, vae
+from coworld_rl.rl import grpo
+from coworld_rl.runlog import TENSORBOARD_ENV
 
 STEPS = ("collect", "baselines", "vae", "stage1", "teachers", "stage2", "stage3", "rl", "eval", "plots")
 
-# (row name, eval folder under OUT/eval, --planner value relative to OUT or a reference name). The
-# eval step scores every run folder below that exists: the pipeline trains stage2, stage3 and rl;
-# closed-loop RL and the SB3 baselines get their rows once trained into OUT
-# (`coworld-rl rl --mode closed-loop`, `coworld-rl baseline sb3`), by `quickstart --steps eval`.
-ROWS = (
-    ("Log replay (human)", "log-replay", "log-replay"),
-    ("Constant velocity", "constant-velocity", "constant-velocity"),
-    ("PDM-Closed-style", "pdm-closed", "pdm-closed"),
-    ("VLM only (Stage 2)", "stage2", "@stage2"),
-    ("HMEF w/o RL (Stage 3)", "stage3", "@stage3"),
-    ("HMEF w/ RL", "rl", "@rl"),
-    ("HMEF w/ closed-loop RL", "rl-closed", "@rl-closed"),
-    ("SB3 PPO (from scratch)", "sb3-ppo", "@sb3-ppo"),
-    ("SB3 SAC (from scratch)", "sb3-sac", "@sb3-sac"),
-)
+ROWS = RESULT_ROWS
 
 
 @dataclass
@@ -97,100 +89,46 @@ def full() -> QuickstartConfig:
 PRESETS = {"tiny": tiny, "full": full}
 
 
-def _argv(cfg: QuickstartConfig, step: str) -> tuple[str, list[str]]:
-    """(module:function, argv) of one pipeline step."""
+JOBS = {
+    "collect": collect_job,
+    "vae": vae,
+    "stage1": stage1,
+    "teachers": teachers,
+    "stage2": stage2,
+    "stage3": stage3,
+    "rl": grpo,
+    "eval": eval_job,
+}
+"""The job module behind each pipeline step: its ``PRESETS`` and ``run(cfg)``."""
+
+
+def step_config(cfg: QuickstartConfig, step: str, **fields):
+    """The config one pipeline step runs: its job's preset ``cfg.preset`` with this pipeline's data,
+    run folder and device (and the folders of the steps it reads), ``fields`` on top, then the
+    ``cfg.extra[step]`` flags."""
     d, o = str(cfg.data), str(cfg.out)
-    common = ["--preset", cfg.preset, "--data", d, "--out", o, "--device", cfg.device]
-    table = {
-        "collect": ("coworld_rl.envs.collect:main", ["--preset", cfg.preset, "--out", d]),
-        "vae": ("coworld_rl.pretrain.vae:main", common),
-        "stage1": ("coworld_rl.pretrain.stage1:main", common + ["--vae", f"{o}/vae"]),
-        "teachers": ("coworld_rl.pretrain.teachers:main", common),
-        "stage2": (
-            "coworld_rl.pretrain.stage2:main",
-            common + ["--teachers", f"{o}/teachers", "--stage1", f"{o}/stage1"],
-        ),
-        "stage3": (
-            "coworld_rl.pretrain.stage3:main",
-            common + ["--stage2", f"{o}/stage2", "--teachers", f"{o}/teachers"],
-        ),
-        "rl": ("coworld_rl.rl.train:main", common + ["--stage3", f"{o}/stage3"]),
-    }
-    target, argv = table[step]
-    return target, argv + cfg.extra.get(step, [])
-
-
-def _call(target: str, argv: list[str]) -> None:
-    import importlib
-
-    module, func = target.split(":")
-    code = getattr(importlib.import_module(module), func)(argv)
-    if code:
-        raise SystemExit(f"quickstart: `{target} {' '.join(argv)}` exited with {code}")
+    common = {"data": d, "out": o, "device": cfg.device}
+    values = {
+        "collect": {"out": d},
+        "vae": common,
+        "stage1": common | {"vae": f"{o}/vae"},
+        "teachers": common,
+        "stage2": common | {"teachers": f"{o}/teachers", "stage1": f"{o}/stage1"},
+        "stage3": common | {"stage2": f"{o}/stage2", "teachers": f"{o}/teachers"},
+        "rl": common | {"stage3": f"{o}/stage3"},
+        "eval": {"data": d, "split": "test", "device": cfg.device},
+    }[step] | fields
+    presets = JOBS[step].PRESETS
+    if cfg.preset not in presets:
+        raise SystemExit(f"quickstart: {step} has no preset {cfg.preset!r}; choose from {sorted(presets)}")
+    job_cfg = replace_fields(presets[cfg.preset](), values)
+    extra = cfg.extra.get(step, [])
+    return parse_onto(job_cfg, extra, prog=f"coworld-rl quickstart ({step})") if extra else job_cfg
 
 
 def _eval(cfg: QuickstartConfig, folder: str, planner: str) -> None:
     spec = str(cfg.out / planner[1:]) if planner.startswith("@") else planner
-    _call(
-        "coworld_rl.eval.evaluate:main",
-        [
-            "--preset",
-            cfg.preset,
-            "--planner",
-            spec,
-            "--data",
-            str(cfg.data),
-            "--split",
-            "test",
-            "--out",
-            str(cfg.out / "eval" / folder),
-            "--device",
-            cfg.device,
-        ]
-        + cfg.extra.get("eval", []),
-    )
-
-
-def results_table(out: Path) -> tuple[str, dict]:
-    """Table 1 / Table 2 rows from every ``OUT/eval/*/summary.json`` that exists."""
-    from coworld_rl.eval.tables import PRIVILEGED_NOTE, row_name, table1, table2
-
-    rows, found = [], {}
-    for name, folder, _ in ROWS:
-        path = out / "eval" / folder / "summary.json"
-        extras = out / "eval" / folder / "extras.json"
-        if not path.is_file():
-            continue
-        summary = json.loads(path.read_text())
-        metrics = dict(summary["overall"])
-        if extras.is_file():
-            metrics.update(json.loads(extras.read_text())["overall"])
-        name = row_name(name, bool(summary.get("privileged")))
-        rows.append((name, metrics))
-        found[name] = {
-            "count": summary["count"],
-            "episodes": summary.get("episodes"),
-            "pdms_ci95": summary.get("pdms_ci95"),
-            **metrics,
-        }
-    n = next(iter(found.values()))["count"] if found else 0
-    episodes = next(iter(found.values())).get("episodes") if found else None
-    ci = "\n".join(
-        f"- {name}: PDMS 95% interval [{100 * r['pdms_ci95'][0]:.1f}, {100 * r['pdms_ci95'][1]:.1f}]"
-        for name, r in found.items()
-        if r.get("pdms_ci95")
-    )
-    where = f"{n} scenes" + (f" from {episodes} episodes" if episodes else "")
-    text = (
-        f"Tiny-preset results on the challenging test split ({where}), values x100.\n\n"
-        "## Table 1 layout (NAVSIM v1, PDMS)\n\n"
-        + table1(rows)
-        + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n"
-        + table2(rows)
-        + f"\n\n{PRIVILEGED_NOTE}\n"
-        + (f"\nEpisode-clustered bootstrap intervals:\n\n{ci}\n" if ci else "")
-    )
-    return text, found
+    eval_job.run(step_config(cfg, "eval", planner=spec, out=str(cfg.out / "eval" / folder)))
 
 
 def _loadavg() -> str:
@@ -202,8 +140,6 @@ def _loadavg() -> str:
 
 
 def _plots(cfg: QuickstartConfig) -> None:
-    from coworld_rl.plots.run import PlotConfig, run_plots
-
     run_plots(PlotConfig(run=cfg.out, data=cfg.data, device=cfg.device))
 
 
@@ -229,17 +165,16 @@ def _step(cfg: QuickstartConfig, step: str) -> None:
     elif step == "plots":
         _plots(cfg)
     elif step in ("collect-first", "collect-test"):  # the test split in one process: the second lane has one core
-        target, argv = _argv(cfg, "collect")
-        _call(
-            target,
-            argv
-            + (["--splits", "train", "val"] if step == "collect-first" else ["--splits", "test", "--workers", "0"]),
-        )
-    elif step in ("text", "stage1-train", "stage1-metrics"):
-        func = {"text": "warm_text", "stage1-train": "train_main", "stage1-metrics": "metrics_main"}[step]
-        _call(f"coworld_rl.pretrain.stage1:{func}", _argv(cfg, "stage1")[1])
+        splits = {"splits": ("train", "val")} if step == "collect-first" else {"splits": ("test",), "workers": 0}
+        collect_job.run(replace_fields(step_config(cfg, "collect"), splits))
+    elif step == "text":
+        stage1.warm_text_cache(step_config(cfg, "stage1"))
+    elif step == "stage1-train":
+        stage1.run(step_config(cfg, "stage1"), metrics=False)
+    elif step == "stage1-metrics":
+        stage1.add_test_metrics(step_config(cfg, "stage1"))
     else:
-        _call(*_argv(cfg, step))
+        JOBS[step].run(step_config(cfg, step))
 
 
 def _timed(cfg: QuickstartConfig, step: str) -> tuple[float, str]:
@@ -270,8 +205,6 @@ def run(cfg: QuickstartConfig) -> dict:
     from concurrent.futures import ProcessPoolExecutor
 
     import torch
-
-    from coworld_rl.runlog import TENSORBOARD_ENV
 
     if cfg.tensorboard:
         os.environ[TENSORBOARD_ENV] = "1"

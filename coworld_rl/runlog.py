@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from coworld_rl.data import atomic_write_bytes
+
 
 def _clean(v: Any) -> Any:
     if hasattr(v, "item"):
@@ -35,8 +37,6 @@ class MetricsLogger:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if resume_step is not None and self.path.exists():
             kept = [row for row in read_metrics(self.path) if row.get("step", 0) <= resume_step]
-            from coworld_rl.data import atomic_write_bytes
-
             atomic_write_bytes(self.path, "".join(json.dumps(row) + "\n" for row in kept).encode())
         elif resume_step is None and self.path.exists():
             self.path.unlink()

@@ -59,7 +59,7 @@ from coworld_rl.checkpoint import (
     save_checkpoint,
     to_jsonable,
 )
-from coworld_rl.data import atomic_write_json
+from coworld_rl.data import SceneBatch, atomic_write_json
 from coworld_rl.runlog import MetricsLogger
 
 RESUME_SAFE = frozenset(
@@ -244,6 +244,37 @@ def set_rng_state(state: dict[str, Any], generators: dict[str, torch.Generator],
         g.set_state(saved[k])
 
 
+def job_trainer_state(
+    optim: torch.optim.Optimizer, iteration: int, generators: dict[str, torch.Generator], **extra: Any
+) -> dict[str, Any]:
+    """``trainer.pt`` of a job that runs its own loop (the RL jobs): the optimiser, the iteration,
+    every RNG (:func:`rng_state`, with the job's own ``generators``) and ``extra`` entries."""
+    return {"optim": optim.state_dict(), "iteration": torch.tensor(iteration), "rng": rng_state(generators), **extra}
+
+
+def restore_rng(state: dict[str, Any], generators: dict[str, torch.Generator], where: str) -> None:
+    """:func:`set_rng_state` from a :func:`job_trainer_state`, also reading the RNG entries RL
+    checkpoints wrote before it (``rng_torch`` / ``rng_actor``; a numpy / python / torch ``rng`` and
+    one ``generator``), so an older run still resumes."""
+    rng = state.get("rng")
+    if isinstance(rng, dict) and "numpy" in rng:
+        set_rng_state(rng, generators, where)
+        return
+    if isinstance(rng, dict) and "numpy_keys" in rng:
+        torch.set_rng_state(rng["torch"])
+        random.setstate((3, tuple(int(x) for x in rng["python"]), None))
+        np.random.set_state(("MT19937", rng["numpy_keys"].numpy().astype(np.uint32), rng["numpy_pos"], 0, 0.0))
+    elif "rng_torch" in state:
+        torch.set_rng_state(state["rng_torch"])
+    else:
+        raise ConfigMismatch(f"{where}: trainer.pt holds no RNG state")
+    legacy = {"generator": state.get("generator"), "actor": state.get("rng_actor")}
+    for k, g in generators.items():
+        if legacy.get(k) is None:
+            raise ConfigMismatch(f"{where}: trainer.pt holds no state of the {k!r} generator")
+        g.set_state(legacy[k])
+
+
 # ------------------------------------------------------------------------------ distributed
 def world() -> tuple[int, int]:
     """``(rank, world_size)``: (0, 1) outside torchrun."""
@@ -279,8 +310,6 @@ def shard_batch(batch: Any, rank: int, world_size: int) -> Any:
         return type(batch)(shard_batch(b, rank, world_size) for b in batch)
     if isinstance(batch, dict):
         return {k: shard_batch(v, rank, world_size) for k, v in batch.items()}
-    from coworld_rl.data import SceneBatch
-
     if isinstance(batch, SceneBatch):
         if len(batch) % world_size:
             raise ValueError(f"global batch of {len(batch)} does not divide by WORLD_SIZE {world_size}")

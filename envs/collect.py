@@ -32,10 +32,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from coworld_rl.config import cli
 from coworld_rl.data import MANIFEST, clean_stale_tmp, read_manifest, sha256_file, write_manifest, write_shard
 from coworld_rl.envs.cutting import CutConfig, cut_episode
 from coworld_rl.envs.render import RenderConfig
 from coworld_rl.envs.scenarios import ALL_VARIANTS, ScenarioConfig, run_episode, sample_variant
+from coworld_rl.rewards import is_challenging, metric_cache
 from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, SceneValidationError
 
 TINY_MIX: dict[str, float] = {
@@ -203,15 +205,7 @@ PRESETS = {"tiny": tiny, "full": full}
 
 # ----------------------------------------------------------------------------------- filter
 def _load_filter():
-    """``(metric_cache, is_challenging)`` from coworld_rl.rewards, or a clear error."""
-    try:
-        from coworld_rl.rewards import is_challenging, metric_cache  # type: ignore[attr-defined]
-    except ImportError as e:
-        raise RuntimeError(
-            "collect: the scene filter needs coworld_rl.rewards.metric_cache(scenes) and "
-            f"coworld_rl.rewards.is_challenging(scene, cv_max, expert_min), which are not available ({e}). "
-            "Run with --no-filter to write raw scenes only."
-        ) from None
+    """``(metric_cache, is_challenging)`` of coworld_rl.rewards: the scene filter."""
     return metric_cache, is_challenging
 
 
@@ -640,9 +634,18 @@ def summary(manifest: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from coworld_rl.config import cli
+def run(cfg: CollectConfig) -> dict[str, Any]:
+    """Collect (:func:`collect`) and print the summary; returns the manifest. Raises ``SystemExit`` when
+    a split of ``cfg.splits`` is still pending (what ``main`` reports with status 1)."""
+    manifest = collect(cfg)
+    print(summary(manifest))
+    pending = sorted(set(cfg.splits) & set(manifest["pending"]))
+    if pending:
+        raise SystemExit(f"collect: splits {pending} of {cfg.out} are not complete")
+    return manifest
 
+
+def main(argv: list[str] | None = None) -> int:
     cfg = cli(PRESETS, argv, prog="coworld-rl collect", description=__doc__.split("\n")[0])
     try:
         manifest = collect(cfg)

@@ -34,6 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from coworld_rl.data import load_scenes, resolve_subset
 from coworld_rl.rewards import ScoringContext, score
 from coworld_rl.rewards.shaping import RewardConfig, reward_parts
 from coworld_rl.types import H_HIST, POSE_DIM, T_PLAN, Command, Scene
@@ -197,8 +198,6 @@ class SceneReplayGymEnv(gym.Env):
         reward: RewardConfig | None = None,
         limit: int | None = None,
     ):
-        from coworld_rl.data import load_scenes, resolve_subset
-
         if scenes is None:
             if data is None:
                 raise ValueError("SceneReplayGymEnv: pass data= (a scene directory) or scenes=")

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from coworld_rl.rewards.geometry import sat_axes
+from coworld_rl.rewards.geometry import boxes_intersect, sat_axes
 from coworld_rl.types import DT_SIM
 
 
@@ -116,8 +116,6 @@ def plan_meets_forecast(
         if (gap > SAT_MARGIN).all():
             return False
     import torch
-
-    from coworld_rl.rewards.geometry import boxes_intersect
 
     f = lambda x: torch.as_tensor(np.broadcast_to(x, ax.shape).copy())  # noqa: E731
     hit = boxes_intersect(

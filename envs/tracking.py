@@ -20,8 +20,10 @@ import numpy as np
 from scipy.linalg import solve_banded
 from scipy.linalg.lapack import dgtsv as _GTSV
 
+from coworld_rl.rewards import scorer as sc
 from coworld_rl.rewards import simulate as sim
 from coworld_rl.rewards.loop_reference import reference
+from coworld_rl.rewards.savgol import savgol_matrix_np
 from coworld_rl.types import DT_SIM, S_STATES
 
 _KEYS = ("x", "y", "heading", "vx", "ax", "steering", "steering_rate", "yaw_rate", "yaw_acc")
@@ -140,9 +142,6 @@ def comfort(ax: np.ndarray, heading: np.ndarray) -> float:
     """The scorer's v1 comfort (:func:`coworld_rl.rewards.scorer.comfort_v1`, ``ay = 0`` as the
     tracker's states carry) on one ``(S,)`` state sequence, with the same Savitzky–Golay matrices
     and NAVSIM's 8-decimal rounding; 1.0 inside every bound, else 0.0."""
-    from coworld_rl.rewards import scorer as sc
-    from coworld_rl.rewards.savgol import savgol_matrix_np
-
     n = len(ax)
     sg = lambda y, w, p, d=0: np.round(savgol_matrix_np(n, w, p, d, sc.DT if d else 1.0) @ y, 8)  # noqa: E731
     yaw = heading - 2 * np.pi * np.concatenate([[0.0], np.cumsum(np.round(np.diff(heading) / (2 * np.pi)))])

@@ -24,6 +24,7 @@ FD 2.26, PSNR 17.1 dB; VAE reconstruction ceiling: FD 0.90, PSNR 19.9 dB).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import time
@@ -43,6 +44,7 @@ from coworld_rl.models.wm import (
     WorldModelConfig,
     build_vae,
     clip_frames,
+    evaluate_world_model,
     load_split,
     pad_states,
     scene_prompt,
@@ -203,22 +205,35 @@ def _prompt_states(text: TextEncoder, train: list, val: list) -> tuple[list, lis
 
 
 def warm_text(argv: list[str] | None = None) -> int:
-    """Fill the text-encoder cache with Stage 1's train and val prompt states (the same arguments as
-    ``main``), so that Stage 1 reads them. ``quickstart`` runs it in a second process beside the teachers:
-    the frozen MiniLM is about a quarter of a cold Stage 1 on the tiny preset."""
-    cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1 (text cache)", description=__doc__.splitlines()[0])
+    """:func:`warm_text_cache` from a command line (the same arguments as ``main``)."""
+    warm_text_cache(
+        cli(PRESETS, argv, prog="coworld-rl pretrain stage1 (text cache)", description=__doc__.splitlines()[0])
+    )
+    return 0
+
+
+def warm_text_cache(cfg: Stage1Config) -> None:
+    """Fill the text-encoder cache with Stage 1's train and val prompt states, so that Stage 1 reads
+    them. ``quickstart`` runs it in a second process beside the teachers: the frozen MiniLM is about a
+    quarter of a cold Stage 1 on the tiny preset."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
     train, val, _ = _splits(cfg, test=False)
     _prompt_states(TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device), train, val)
     print(f"stage1 text cache: {len(train)} train + {len(val)} val prompts in {time.time() - t0:.0f} s")
-    return 0
 
 
 def main(argv: list[str] | None = None, metrics: bool = True) -> int:
     """Train Stage 1, then (``metrics``) add the test-split rows to ``metrics.json``."""
-    cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1", description=__doc__.splitlines()[0])
+    run(cli(PRESETS, argv, prog="coworld-rl pretrain stage1", description=__doc__.splitlines()[0]), metrics)
+    return 0
+
+
+def run(cfg: Stage1Config, metrics: bool = True) -> Path:
+    """Train Stage 1 (or find it finished with this config), then (``metrics``) add the test-split rows
+    to ``metrics.json`` (:func:`add_test_metrics`); returns the run folder ``OUT/stage1``."""
+    cfg_in, cfg = cfg, dataclasses.replace(cfg)  # the resolved model config goes into this copy, not the caller's
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.optim.seed)
@@ -229,9 +244,10 @@ def main(argv: list[str] | None = None, metrics: bool = True) -> int:
     run_dir = Path(cfg.out) / "stage1"
     if finished_run(run_dir, "stage1", cfg, cfg.optim.steps) and (run_dir / "metrics.json").is_file():
         if metrics and _needs_test_metrics(cfg, run_dir):  # trained by train_main: only the test rows are left
-            return metrics_main(argv)
+            add_test_metrics(cfg_in)
+            return run_dir
         print(f"stage1: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
-        return 0
+        return run_dir
     train, val, test = _splits(
         cfg, test=metrics and bool(cfg.eval_scenes)
     )  # after the check: a finished run reads no scenes
@@ -298,7 +314,7 @@ def main(argv: list[str] | None = None, metrics: bool = True) -> int:
     print(f"stage1: {run_dir / 'checkpoint'}  train {train_s:.0f} s, total {time.time() - t0:.0f} s")
     if metrics and cfg.eval_scenes:
         _add_test_metrics(cfg, run_dir, wm, text, test)
-    return 0
+    return run_dir
 
 
 def train_main(argv: list[str] | None = None) -> int:
@@ -313,25 +329,30 @@ def _needs_test_metrics(cfg: Stage1Config, run_dir: Path) -> bool:
 def metrics_main(argv: list[str] | None = None) -> int:
     """Add the test-split world-model rows to a finished Stage 1 run's ``metrics.json`` (the same
     arguments as ``main``; nothing to do when they are there)."""
-    cfg = cli(PRESETS, argv, prog="coworld-rl pretrain stage1 (test metrics)", description=__doc__.splitlines()[0])
+    add_test_metrics(
+        cli(PRESETS, argv, prog="coworld-rl pretrain stage1 (test metrics)", description=__doc__.splitlines()[0])
+    )
+    return 0
+
+
+def add_test_metrics(cfg: Stage1Config) -> None:
+    """Add the test-split world-model rows to a finished Stage 1 run's ``metrics.json`` (nothing to do
+    when they are there)."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.out) / "stage1"
     if not (run_dir / "metrics.json").is_file():
         raise SystemExit(f"{run_dir / 'metrics.json'}: missing; train Stage 1 first (coworld-rl pretrain stage1)")
     if not _needs_test_metrics(cfg, run_dir):
-        return 0
+        return
     wm = WorldModel.from_checkpoint(run_dir, device=cfg.device)
     text = TextEncoder(cfg.text_encoder, cfg.text_cache or None, device=cfg.device)
     _add_test_metrics(cfg, run_dir, wm, text, load_split(cfg.data, "test", cfg.eval_subset, cfg.eval_scenes))
-    return 0
 
 
 def _add_test_metrics(cfg: Stage1Config, run_dir: Path, wm: WorldModel, text: TextEncoder, test: list) -> None:
     """FD-VAE, PSNR / SSIM with the true and the swapped prompts on ``cfg.eval_scenes`` test scenes,
     merged into ``run_dir/metrics.json``."""
-    from coworld_rl.models.wm import evaluate_world_model
-
     report = json.loads((run_dir / "metrics.json").read_text())
     t2 = time.time()
     report["test"] = m = evaluate_world_model(wm, test[: cfg.eval_scenes], text)

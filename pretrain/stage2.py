@@ -36,6 +36,8 @@ from coworld_rl.models.vlm import (
     build_vlm,
     driving_prompt,
 )
+from coworld_rl.models.wm import WorldModel
+from coworld_rl.pretrain.stage1 import cached_latents
 from coworld_rl.pretrain.teachers import load_train_scenes
 from coworld_rl.trainer import OptimConfig, Trainer, finished_run
 from coworld_rl.types import observe
@@ -143,12 +145,6 @@ def full() -> Stage2Config:
 
 def load_world_model(stage1: Path, device: str):
     """The Stage 1 world model (``coworld_rl.models.wm.WorldModel``), trainable."""
-    try:
-        from coworld_rl.models.wm import WorldModel
-    except ImportError as e:
-        raise SystemExit(
-            f"--stage1 {stage1}: the Stage 1 world model (coworld_rl.models.wm) is not available: {e}"
-        ) from e
     wm = WorldModel.from_checkpoint(stage1, device=device).train()
     wm.requires_grad_(False)
     wm.dit.requires_grad_(True)  # the DiT trains with L_dyn (paper Stage 2); the VAE stays frozen
@@ -206,8 +202,6 @@ def train_stage2(cfg: Stage2Config) -> Path:
     )
     model = Stage2Model(vlm, cfg.loss, targets, world_model).to(cfg.device)
     if world_model is not None:  # the VAE is frozen: encode every clip once, before the timed loop
-        from coworld_rl.pretrain.stage1 import cached_latents
-
         ids = {s.scene_id for s in scenes}
         cached = {k: v for k, v in cached_latents(cfg.stage1, world_model.vae).items() if k in ids}
         print(f"stage2: {model.add_latents(cached)} of {len(scenes)} clips' latents from Stage 1's cache", flush=True)
@@ -247,9 +241,13 @@ def train_stage2(cfg: Stage2Config) -> Path:
     return trainer.ckpt_dir
 
 
+PRESETS = {"tiny": tiny, "full": full}
+run = train_stage2
+"""The job's ``run(cfg)``: :func:`train_stage2`."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli({"tiny": tiny, "full": full}, argv, prog="coworld-rl pretrain stage2", description=__doc__)
-    train_stage2(cfg)
+    run(cli(PRESETS, argv, prog="coworld-rl pretrain stage2", description=__doc__))
     return 0
 
 

@@ -27,8 +27,11 @@ from typing import Any
 import torch
 
 from coworld_rl.checkpoint import clean_stale_tmp, find_checkpoint, to_jsonable
+from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_json, load_scenes, read_tensor_cache, write_tensor_cache
 from coworld_rl.models import hmef as H
+from coworld_rl.models.teachers import Teachers
+from coworld_rl.models.vlm import ExpertVLM
 from coworld_rl.trainer import OptimConfig, Trainer
 
 STAGE = "stage3"
@@ -182,9 +185,6 @@ def ade_fde(
 # ============================================================================================ the job
 def load_frozen(cfg: Stage3Config):
     """The frozen Stage 2 VLM and teachers (imported here: they belong to the Stage 2 engineer)."""
-    from coworld_rl.models.teachers import Teachers
-    from coworld_rl.models.vlm import ExpertVLM
-
     vlm = ExpertVLM.from_checkpoint(find_checkpoint(cfg.stage2), device=cfg.device)
     teachers = Teachers.from_checkpoint(find_checkpoint(cfg.teachers), device=cfg.device)
     for m in (vlm, teachers):
@@ -258,15 +258,11 @@ def train(cfg: Stage3Config, vlm: Any = None, teachers: Any = None) -> dict[str,
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
-    from coworld_rl.config import cli
+PRESETS = {"tiny": tiny, "full": full}
 
-    cfg = cli(
-        {"tiny": tiny, "full": full},
-        argv,
-        prog="coworld-rl pretrain stage3",
-        description="Train the HMEF diffusion planner (Stage 3) on the frozen Stage 2 model.",
-    )
+
+def run(cfg: Stage3Config) -> dict[str, Any]:
+    """Train Stage 3 (:func:`train`) and print its summary line; returns the summary."""
     summary = train(cfg)
     a = ", ".join(f"{k} {v:.3f}" for k, v in summary["alpha"].items())
     m = summary["metrics"]
@@ -276,6 +272,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"learned fusion weights α: {a}  (paper: dyn 0.35, sem 0.19, geo 0.15, traj 0.31)")
     print(f"checkpoint: {summary['checkpoint']}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = cli(
+        PRESETS,
+        argv,
+        prog="coworld-rl pretrain stage3",
+        description="Train the HMEF diffusion planner (Stage 3) on the frozen Stage 2 model.",
+    )
+    run(cfg)
     return 0
 
 

@@ -130,9 +130,13 @@ def train_teachers(cfg: TeachersRunConfig) -> Path:
     return trainer.ckpt_dir
 
 
+PRESETS = {"tiny": tiny, "full": full}
+run = train_teachers
+"""The job's ``run(cfg)``: :func:`train_teachers`."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli({"tiny": tiny, "full": full}, argv, prog="coworld-rl pretrain teachers", description=__doc__)
-    train_teachers(cfg)
+    run(cli(PRESETS, argv, prog="coworld-rl pretrain teachers", description=__doc__))
     return 0
 
 

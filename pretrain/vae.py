@@ -131,14 +131,19 @@ def frames_of(scenes) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli(PRESETS, argv, prog="coworld-rl pretrain vae", description=__doc__.splitlines()[0])
+    run(cli(PRESETS, argv, prog="coworld-rl pretrain vae", description=__doc__.splitlines()[0]))
+    return 0
+
+
+def run(cfg: VAEStageConfig) -> Path:
+    """Train the VAE (or find it finished with this config); returns the run folder ``OUT/vae``."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     seed_everything(cfg.optim.seed)
     run_dir = Path(cfg.out) / "vae"
     if finished_run(run_dir, "vae", cfg, cfg.optim.steps):
         print(f"vae: {run_dir} is finished with this config ({cfg.optim.steps} steps); nothing to do")
-        return 0
+        return run_dir
     train = torch.from_numpy(frames_of(load_split(cfg.data, "train", cfg.subset, cfg.max_scenes)))
     # held-out metrics on val, never test (data collected before the val split has none: no eval)
     held = load_scenes(cfg.data, "val", "all", limit=max(1, cfg.eval_frames // 12 + 1))
@@ -178,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         f"vae: {run_dir / 'checkpoint'}  train psnr {metrics.get('psnr', float('nan')):.2f} dB, "
         f"val psnr {metrics.get('eval/val_psnr', float('nan')):.2f} dB"
     )
-    return 0
+    return run_dir
 
 
 def _vae_config_json(vae) -> bytes:

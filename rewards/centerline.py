@@ -22,6 +22,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from coworld_rl.data import load_scenes, read_manifest
+
 JOIN_GAP = 8.0
 """m: the largest end-to-start gap bridged between consecutive lanes. highway-env lanes meet
 exactly (0 m) except where a lane ends beside its successor (the merge ramp's end: 4 m sideways)."""
@@ -236,8 +238,6 @@ def check_collection(data_dir, splits: Sequence[str] = ("train", "val", "test"),
     """Run :func:`check_centerline` on every scene of a collection. Returns ``{"scenes": n,
     "failures": {scene_id: [problems]}, "reordered": k}`` where ``reordered`` counts scenes whose
     chain differs from the flagged lanes' storage order."""
-    from coworld_rl.data import load_scenes, read_manifest
-
     present = {sh.get("split") for sh in read_manifest(data_dir)["shards"]}
     n, failures, reordered = 0, {}, 0
     for split in splits:

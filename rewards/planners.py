@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from coworld_rl.rewards.context import ScoringContext
+from coworld_rl.rewards.scorer import score
 from coworld_rl.types import DT_PLAN, DT_SIM, S_STATES, T_PLAN
 
 SPEED_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2)
@@ -178,8 +179,6 @@ def idm_proposals(ctx: ScoringContext) -> torch.Tensor:
 def pdm_closed(ctx: ScoringContext) -> dict[str, torch.Tensor]:
     """Run the PDM-Closed-style planner: ``plan (B, T, 3)``, ``index (B,)`` chosen proposal,
     ``reference_progress (B,)`` = its raw progress x NC x DAC, ``pdms (B, P)`` of all proposals."""
-    from coworld_rl.rewards.scorer import score
-
     props = idm_proposals(ctx)
     res = score(ctx, props, ep_mode="group", human_filter=False)
     pdms = res["pdms"]

@@ -27,6 +27,9 @@ from typing import Any
 
 import torch
 
+from coworld_rl.rewards.heap import keep_freed_heap
+from coworld_rl.rewards.scorer import FAST, _chunked_raw
+
 CONTEXTS_KEPT = 4
 """Contexts a worker keeps (least recently used first out)."""
 _tokens = itertools.count()
@@ -35,12 +38,8 @@ _pool: list | None = None
 
 def _worker(conn) -> None:
     """Worker loop: ``(token, ctx or None, args)`` in, ``("ok", packed)`` or ``("err", text)`` out."""
-    from coworld_rl.rewards.scorer import FAST, _chunked_raw
-
     torch.set_num_threads(FAST["threads"] or 1)
     if FAST["keep_heap"]:
-        from coworld_rl.rewards.heap import keep_freed_heap
-
         keep_freed_heap(FAST["keep_heap"])
     contexts: OrderedDict = OrderedDict()
     while True:

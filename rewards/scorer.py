@@ -652,6 +652,7 @@ def score(
     try:
         n_procs = FAST["workers"] if fast and not reference else 1
         if n_procs > 1 and traj.shape[1] >= n_procs and traj.shape[0] * traj.shape[1] >= FAST["min_parallel"]:
+            # why: a circle otherwise (the pool's workers run this module's _chunked_raw); only with FAST workers
             from coworld_rl.rewards.pool import parallel_raw
 
             raw = parallel_raw(ctx, traj, previous_states, return_states, sim_dtype, n_procs, _chunked_raw)

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.types import DT_SIM, H_HIST, S_STATES, T_PLAN
 
 
@@ -210,8 +211,6 @@ def context_from_arrays(device: str = "cpu", **arrays):
     * ``expert (B, 8, 3)``: the logged plan for NAVSIM v2's human filter (default none: filter off).
     * ``reference_progress (B,)`` m, EP's reference (default NaN); ``scene_ids`` (B strings).
     """
-    from coworld_rl.rewards.context import ScoringContext
-
     scenes, has_expert = scene_arrays(**arrays)
     ctx = ScoringContext.from_scenes(scenes, device=device)
     ctx.extras["no_expert"] = not has_expert

@@ -1,24 +1,43 @@
-"""The quickstart wires every step with flags that step's own CLI accepts, and builds its table."""
+"""The quickstart builds every step's config as that step's own CLI would, and builds its table."""
 
-import importlib
 import json
 
 import pytest
 
+from coworld_rl.checkpoint import to_jsonable
 from coworld_rl.config import cli
-from coworld_rl.quickstart import QuickstartConfig, _argv, results_table, tiny
+from coworld_rl.eval.tables import results_table
+from coworld_rl.quickstart import JOBS, QuickstartConfig, step_config, tiny
+
+
+def _old_argv(cfg, step):
+    """The flags quickstart passed each step's command line before it built the configs itself."""
+    d, o = str(cfg.data), str(cfg.out)
+    common = ["--preset", cfg.preset, "--data", d, "--out", o, "--device", cfg.device]
+    return {
+        "collect": ["--preset", cfg.preset, "--out", d],
+        "vae": common,
+        "stage1": common + ["--vae", f"{o}/vae"],
+        "teachers": common,
+        "stage2": common + ["--teachers", f"{o}/teachers", "--stage1", f"{o}/stage1"],
+        "stage3": common + ["--stage2", f"{o}/stage2", "--teachers", f"{o}/teachers"],
+        "rl": common + ["--stage3", f"{o}/stage3"],
+    }[step] + cfg.extra.get(step, [])
 
 
 @pytest.mark.parametrize("step", ["collect", "vae", "stage1", "teachers", "stage2", "stage3", "rl"])
-def test_step_flags_parse_with_the_steps_own_cli(step, tmp_path):
+def test_step_configs_equal_the_steps_own_cli_on_the_same_flags(step, tmp_path):
     cfg = tiny()
     cfg.data, cfg.out = tmp_path / "d", tmp_path / "r"
-    target, argv = _argv(cfg, step)
-    module = importlib.import_module(target.split(":")[0])
-    parsed = cli({"tiny": module.tiny, "full": module.full}, argv)
-    assert str(parsed.out) == str(cfg.data if step == "collect" else cfg.out)
+    cfg.extra = {"rl": ["--iterations", "3"], "stage3": ["--optim.steps", "7"]}
+    module = JOBS[step]
+    built = step_config(cfg, step)
+    parsed = cli(module.PRESETS, _old_argv(cfg, step))
+    assert type(built) is type(parsed) and to_jsonable(built) == to_jsonable(parsed)
+    assert str(built.out) == str(cfg.data if step == "collect" else cfg.out)
     if step != "collect":
-        assert str(parsed.data) == str(cfg.data)
+        assert str(built.data) == str(cfg.data)
+    assert callable(module.run)
 
 
 def test_results_table_reads_eval_summaries(tmp_path):

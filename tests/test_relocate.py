@@ -33,10 +33,15 @@ def _recording_fakes(monkeypatch) -> dict[str, Path]:
             seen["teachers"] = Path(path)
             return FakeTeachers()
 
+    from coworld_rl.models.hmef import planner as hmef_planner  # the real ones first: the patches are undone
+    from coworld_rl.pretrain import stage3
+
     for name, attr, cls in (("vlm", "ExpertVLM", VLM), ("teachers", "Teachers", Teachers)):
         mod = types.ModuleType(f"coworld_rl.models.{name}")
         setattr(mod, attr, cls)
         monkeypatch.setitem(sys.modules, f"coworld_rl.models.{name}", mod)
+        for module in (hmef_planner, stage3):  # where they are imported at module level
+            monkeypatch.setattr(module, attr, cls)
     return seen
 
 

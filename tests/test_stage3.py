@@ -102,12 +102,18 @@ def train_fake_stage3(tmp_path: Path, monkeypatch, train, test, steps: int) -> P
 
 def use_fake_frozen_models(monkeypatch) -> None:
     """Make Stage 3's loader find FakeVLM / FakeTeachers where it imports the real ones."""
+    from coworld_rl.models.hmef import planner as hmef_planner  # the real ones first: the patches are undone
+    from coworld_rl.pretrain import stage3
+
     fake_vlm = types.ModuleType("coworld_rl.models.vlm")
     fake_vlm.ExpertVLM = FakeVLM
     fake_t = types.ModuleType("coworld_rl.models.teachers")
     fake_t.Teachers = FakeTeachers
     monkeypatch.setitem(sys.modules, "coworld_rl.models.vlm", fake_vlm)
     monkeypatch.setitem(sys.modules, "coworld_rl.models.teachers", fake_t)
+    for module in (hmef_planner, stage3):  # and where they were imported already, at module level
+        monkeypatch.setattr(module, "ExpertVLM", FakeVLM)
+        monkeypatch.setattr(module, "Teachers", FakeTeachers)
 
 
 @pytest.fixture()

@@ -201,7 +201,7 @@ def test_sweep_runs_every_variant_and_seed_then_skips_finished_trials(fake_stage
     def no_training(cfg):
         raise AssertionError("a finished trial was re-run")
 
-    monkeypatch.setattr("coworld_rl.rl.train.run", no_training)
+    monkeypatch.setattr("coworld_rl.rl.grpo.run", no_training)
     again = sweep.run(cfg)
     assert again["rows"]["pdms"]["pdms"]["mean"] == st["rows"]["pdms"]["pdms"]["mean"]
     with pytest.raises(ValueError, match="unknown gate"):

@@ -41,7 +41,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from coworld_rl.checkpoint import load_checkpoint, save_checkpoint
 from coworld_rl.config import cli
+from coworld_rl.data import atomic_write_json
+from coworld_rl.envs.planning import PlanningEnv, to_observation
 from coworld_rl.types import DT_PLAN, SCENARIO_FAMILIES, T_PLAN
 
 N_AGENTS = 8
@@ -195,8 +198,6 @@ class SB3PlanningEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, families: tuple[str, ...], seeds: tuple[int, int], seed: int = 0, **kwargs):
-        from coworld_rl.envs.planning import PlanningEnv
-
         self.envs = {f: PlanningEnv(family=f, **kwargs) for f in families}
         self.families, self.seeds = tuple(families), tuple(seeds)
         self.observation_space, self.action_space = observation_space(), action_space()
@@ -205,8 +206,6 @@ class SB3PlanningEnv(gym.Env):
         self._speed = 0.0
 
     def _view(self, obs: dict) -> dict:
-        from coworld_rl.envs.planning import to_observation
-
         self._speed = float(np.hypot(*obs["velocity"]))
         return features(to_observation(obs))
 
@@ -275,8 +274,6 @@ def _config_dict(cfg: SB3Config) -> dict:
 def save(model, cfg: SB3Config, path: Path, metrics: dict | None = None, episodes: list[dict] | None = None) -> Path:
     """Atomic checkpoint: policy weights (safetensors) + config/meta JSON + the resume state
     (:func:`training_state`, ``trainer.pt``); no pickle."""
-    from coworld_rl.checkpoint import save_checkpoint
-
     return save_checkpoint(
         path,
         state_dict=model.policy.state_dict(),
@@ -350,8 +347,6 @@ def restore_training_state(model, state: dict, where: Path) -> list[dict]:
 
 def load_model(path: Path | str):
     """``(model, cfg, meta)`` from a checkpoint folder written by :func:`save`."""
-    from coworld_rl.checkpoint import load_checkpoint
-
     ck = load_checkpoint(path, stage="sb3")
     raw = dict(ck.config)
     raw["out"] = Path(raw["out"])
@@ -402,8 +397,6 @@ def train(cfg: SB3Config) -> Path:
     model = build_model(cfg, env)
     done, episodes = 0, []
     if cfg.resume and (ckpt / "meta.json").exists():
-        from coworld_rl.checkpoint import load_checkpoint
-
         ck = load_checkpoint(ckpt, stage="sb3")
         model.policy.load_state_dict(ck.state_dict)
         state = ck.trainer_state()
@@ -441,8 +434,6 @@ def train(cfg: SB3Config) -> Path:
         model.learn(total_timesteps=remaining, callback=Log(), progress_bar=cfg.progress, reset_num_timesteps=False)
     metrics = _metrics(episodes)
     save(model, cfg, ckpt, metrics, episodes)
-    from coworld_rl.data import atomic_write_json
-
     atomic_write_json(run_dir / "episodes.json", episodes)
     print(json.dumps({"checkpoint": str(ckpt), "steps": int(model.num_timesteps), **metrics}))
     return ckpt

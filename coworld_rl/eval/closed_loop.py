@@ -1,6 +1,6 @@
 """Closed-loop evaluation: planners drive :class:`~coworld_rl.envs.planning.PlanningEnv` on held-out seeds.
 
-    coworld-rl eval --closed-loop --episodes 4 [--planner all|constant-velocity,pdm-closed,log-replay,RUN/stage3] --out DIR
+    coworld-rl eval closed-loop --episodes 4 [--planner all|constant-velocity,pdm-closed,log-replay,RUN/stage3] --out DIR
 
 Every family gets ``--episodes`` episodes on the TEST seed range (``seed_start + i``; variants taken
 in turn), the same seeds for every planner. Planners (``--planner``, comma-separated):
@@ -46,15 +46,21 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from coworld_rl.checkpoint import _weights_of, json_key, sha256_of
 from coworld_rl.config import cli
-from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate
+from coworld_rl.envs.planning import PlanningEnv, to_observation, to_scene
+from coworld_rl.envs.scenarios import VARIANTS
+from coworld_rl.models.registry import planner_from_checkpoint
+from coworld_rl.rewards import REFERENCE_PLANNERS
+from coworld_rl.rewards.planners import PDMClosedPlanner
 from coworld_rl.types import SCENARIO_FAMILIES
 
 EPISODE_KEYS = (
@@ -82,8 +88,8 @@ TABLE_COLUMNS = (
 
 
 @dataclass
-class ClosedLoopConfig:
-    """``coworld-rl eval --closed-loop`` options."""
+class ClosedLoopEvalConfig:
+    """``coworld-rl eval closed-loop`` (alias ``eval --closed-loop``) options."""
 
     planner: str = "all"
     """Comma-separated: ``log-replay``, ``constant-velocity``, ``pdm-closed``, checkpoint / run
@@ -131,12 +137,17 @@ class ClosedLoopConfig:
             raise ValueError("closed-loop: planner must name at least one planner")
 
 
-def tiny() -> ClosedLoopConfig:
-    return ClosedLoopConfig()
+ClosedLoopConfig = ClosedLoopEvalConfig
+"""Deprecated alias of :class:`ClosedLoopEvalConfig` (the closed-loop RL job's config is
+:class:`~coworld_rl.rl.ppo.PPOJobConfig`)."""
 
 
-def full() -> ClosedLoopConfig:
-    return ClosedLoopConfig(episodes=50, seed_start=100_000_000)
+def tiny() -> ClosedLoopEvalConfig:
+    return ClosedLoopEvalConfig()
+
+
+def full() -> ClosedLoopEvalConfig:
+    return ClosedLoopEvalConfig(episodes=50, seed_start=100_000_000)
 
 
 PRESETS = {"tiny": tiny, "full": full}
@@ -153,10 +164,6 @@ def planner_driver(planner) -> Driver:
     scorer-based planners, which read agents over the 4 s)."""
     import torch
 
-    from coworld_rl.data import collate
-    from coworld_rl.envs.planning import to_observation, to_scene
-    from coworld_rl.rewards.planners import PDMClosedPlanner
-
     scene_based = isinstance(planner, PDMClosedPlanner)
 
     def drive(env, obs) -> np.ndarray:
@@ -171,8 +178,6 @@ def planner_driver(planner) -> Driver:
 
 def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
     """``(name, driver, privileged)`` for a ``--planner`` entry."""
-    from coworld_rl.rewards import REFERENCE_PLANNERS
-
     if spec == "log-replay":
         return spec, (lambda env, obs: env.unwrapped.expert_plan()), True
     if spec in REFERENCE_PLANNERS:
@@ -183,8 +188,6 @@ def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
             f"closed-loop: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} "
             "nor an existing checkpoint directory"
         )
-    from coworld_rl.models.registry import planner_from_checkpoint
-
     planner = planner_from_checkpoint(path, device)
     if hasattr(planner, "eval"):
         planner.eval()
@@ -198,18 +201,14 @@ def make_name(spec: str) -> str:
 
 
 # ----------------------------------------------------------------------------------- episodes
-def episode_plan(cfg: ClosedLoopConfig) -> list[tuple[str, str, int]]:
+def episode_plan(cfg: ClosedLoopEvalConfig) -> list[tuple[str, str, int]]:
     """``(family, variant, seed)`` of every episode: seeds ``seed_start + i``, variants in turn."""
-    from coworld_rl.envs.scenarios import VARIANTS
-
     return [
         (f, VARIANTS[f][i % len(VARIANTS[f])], cfg.seed_start + i) for f in cfg.families for i in range(cfg.episodes)
     ]
 
 
 def _env(family: str, variant: str, horizon_s: float, **overrides):
-    from coworld_rl.envs.planning import PlanningEnv
-
     return PlanningEnv(family=family, variant=variant, horizon_s=horizon_s, **overrides)
 
 
@@ -316,7 +315,7 @@ def _episodes(
     spec: str,
     driver: Driver,
     plan: list[tuple[str, str, int]],
-    cfg: ClosedLoopConfig,
+    cfg: ClosedLoopEvalConfig,
     references: dict,
     overrides: dict,
 ):
@@ -340,7 +339,7 @@ def _episodes(
         yield from pool.map(_episode_task, tasks)
 
 
-def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, **overrides) -> dict:
+def evaluate(spec: str, cfg: ClosedLoopEvalConfig, references: dict | None = None, **overrides) -> dict:
     """Closed-loop result of one planner: ``{planner, privileged, seeds, overall, by_scenario, episodes,
     reference}``; ``overrides`` are extra :class:`~coworld_rl.envs.planning.PlanningConfig` fields."""
     name, driver, privileged = make_driver(spec, cfg.device)
@@ -542,7 +541,7 @@ def _open_loop_pdms(out: Path) -> float | None:
 RUN_PLANNERS = ("stage2", "stage3", "rl", "rl-closed", "sb3-ppo", "sb3-sac")
 
 
-def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
+def planner_specs(cfg: ClosedLoopEvalConfig) -> list[str]:
     """The ``--planner`` entries; ``all`` expands to the reference planners and the runs found."""
     specs = []
     for s in (x.strip() for x in cfg.planner.split(",")):
@@ -558,7 +557,7 @@ def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
     return specs
 
 
-def planner_rows(cfg: ClosedLoopConfig) -> list[tuple[str | None, list[str]]]:
+def planner_rows(cfg: ClosedLoopEvalConfig) -> list[tuple[str | None, list[str]]]:
     """``(name, member specs)`` per table row: ``NAME=A+B`` is one row of several training seeds;
     any other entry is its own row (name None: the planner's own name)."""
     rows: list[tuple[str | None, list[str]]] = []
@@ -577,17 +576,14 @@ def planner_rows(cfg: ClosedLoopConfig) -> list[tuple[str | None, list[str]]]:
     return rows
 
 
-def result_key(spec: str, cfg: ClosedLoopConfig, overrides: dict) -> dict:
+def result_key(spec: str, cfg: ClosedLoopEvalConfig, overrides: dict) -> dict:
     """What defines one planner's closed-loop result: the planner (a checkpoint by its weights'
     sha256), the episodes and the env overrides. A stored result with the same key is reused."""
-    from coworld_rl.checkpoint import _weights_of, sha256_of
-    from coworld_rl.workflows.trials import trial_key
-
     planner: dict[str, Any] = {"spec": spec}
     if Path(spec).exists():
         weights = _weights_of(Path(spec))
         planner = {"spec": str(Path(spec).resolve()), "sha256": sha256_of(weights) if weights.is_file() else None}
-    return trial_key(
+    return json_key(
         planner=planner,
         episodes=cfg.episodes,
         families=cfg.families,
@@ -605,9 +601,11 @@ def _stored(path: Path, key: dict) -> dict | None:
     return res if res.get("key") == key else None
 
 
-def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
-    """Drive every planner; ``overrides`` are extra PlanningConfig fields (an env ``horizon_s``
-    there becomes ``cfg.horizon_s``: the episodes and the expert reference share one horizon)."""
+def run(cfg: ClosedLoopEvalConfig, planners: Sequence[str] | None = None, **overrides) -> list[dict]:
+    """Drive every planner; one result per table row. ``planners``: the entries to drive, as a list
+    (e.g. checkpoint folders; each its own row), instead of ``cfg.planner``'s comma-separated text.
+    ``overrides`` are extra PlanningConfig fields (an env ``horizon_s`` there becomes
+    ``cfg.horizon_s``: the episodes and the expert reference share one horizon)."""
     import dataclasses
 
     import torch
@@ -618,7 +616,7 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
             raise ValueError(f"closed-loop: horizon_s {cfg.horizon_s} and the env override horizon_s {h} differ")
         cfg = dataclasses.replace(cfg, horizon_s=h)
     torch.set_num_threads(cfg.threads)
-    rows = planner_rows(cfg)
+    rows = planner_rows(cfg) if planners is None else [(None, [str(p)]) for p in planners]
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     references: dict = {}
@@ -673,9 +671,13 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
     return results
 
 
+def parse(argv: list[str] | None = None) -> ClosedLoopEvalConfig:
+    """The job's config from a command line (``--preset NAME`` plus field overrides)."""
+    return cli(PRESETS, argv, prog="coworld-rl eval closed-loop", description=__doc__.split("\n\n")[0])
+
+
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli(PRESETS, argv, prog="coworld-rl eval --closed-loop", description=__doc__.split("\n\n")[0])
-    run(cfg)
+    run(parse(argv))
     return 0
 
 

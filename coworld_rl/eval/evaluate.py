@@ -1,4 +1,4 @@
-"""``coworld-rl eval``: score a planner on a split and write the PDMS / EPDMS tables.
+"""``coworld-rl eval open-loop`` (alias ``eval``): score a planner on a split and write the PDMS / EPDMS tables.
 
     coworld-rl eval --planner log-replay|constant-velocity|pdm-closed|CHECKPOINT_DIR \\
         --data DIR --split test --out DIR [--subset challenging|all]
@@ -41,6 +41,8 @@ from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate, load_scenes, read_manifest
 from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci, episode_key
 from coworld_rl.eval.tables import PRIVILEGED_NOTE, row_name, table1, table2
+from coworld_rl.models.registry import planner_from_checkpoint
+from coworld_rl.rewards import REFERENCE_PLANNERS, ScoringContext, metric_cache, score
 from coworld_rl.types import SCENARIO_FAMILIES, SPLITS, Scene, is_privileged, observe
 
 SUMMARY_KEYS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
@@ -104,8 +106,6 @@ PRESETS = {"tiny": tiny, "full": full}
 
 def load_planner(spec: str, device: str = "cpu"):
     """A reference planner by name, or a checkpoint's planner (``planner_from_checkpoint``)."""
-    from coworld_rl.rewards import REFERENCE_PLANNERS
-
     if spec in REFERENCE_PLANNERS:
         return REFERENCE_PLANNERS[spec]()
     path = Path(spec)
@@ -113,8 +113,6 @@ def load_planner(spec: str, device: str = "cpu"):
         raise SystemExit(
             f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} nor an existing checkpoint directory"
         )
-    from coworld_rl.models.registry import planner_from_checkpoint
-
     return planner_from_checkpoint(path, device)
 
 
@@ -129,8 +127,6 @@ def score_planner(
 ) -> list[dict[str, Any]]:
     """Plan and score every scene; returns one row per scene (ids + all sub-metrics). The planner
     sees Observations only, unless it is privileged (:func:`planner_batch`)."""
-    from coworld_rl.rewards import ScoringContext, score
-
     rows: list[dict[str, Any]] = []
     bar = None
     if progress:
@@ -269,8 +265,6 @@ def write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
 
 def run(cfg: EvalConfig) -> dict:
     """Evaluate ``cfg.planner``; returns the summary dict."""
-    from coworld_rl.rewards import REFERENCE_PLANNERS, metric_cache
-
     scenes = load_scenes(cfg.data, cfg.split, subset=cfg.subset, limit=cfg.limit or None)
     if not scenes:
         raise SystemExit(f"eval: no scenes in {cfg.data} split {cfg.split!r} subset {cfg.subset!r}")
@@ -297,14 +291,20 @@ def run(cfg: EvalConfig) -> dict:
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = list(sys.argv[1:] if argv is None else argv)
-    if "--closed-loop" in args:  # closed-loop evaluation in PlanningEnv (coworld_rl.eval.closed_loop)
-        from coworld_rl.eval import closed_loop
+def parse(argv: list[str] | None = None) -> EvalConfig:
+    """The job's config from a command line (``--preset NAME`` plus field overrides)."""
+    return cli(PRESETS, argv, prog="coworld-rl eval open-loop", description=__doc__.split("\n\n")[0])
 
-        return closed_loop.main([a for a in args if a != "--closed-loop"])
-    cfg = cli(PRESETS, args, prog="coworld-rl eval", description=__doc__.split("\n\n")[0])
-    run(cfg)
+
+def main(argv: list[str] | None = None) -> int:
+    """``coworld-rl eval open-loop``; ``--closed-loop`` (the old spelling) runs ``eval closed-loop``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--closed-loop" in args:
+        # why: start-up time and layering: the CLI maps the old flag; this module never imports closed_loop
+        from coworld_rl.cli import job_module
+
+        return job_module("eval closed-loop").main([a for a in args if a != "--closed-loop"])
+    run(parse(args))
     return 0
 
 

@@ -23,7 +23,8 @@ import torch
 
 from coworld_rl.config import cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json, load_scenes
-from coworld_rl.eval.evaluate import SplitJobConfig
+from coworld_rl.eval.evaluate import EXTRA_KEYS, SUMMARY_KEYS, SplitJobConfig, render_tables, summarize, write_csv
+from coworld_rl.rewards import ScoringContext, metric_cache, score
 from coworld_rl.types import T_PLAN
 
 
@@ -91,9 +92,6 @@ def read_trajectories(path: Path | str) -> tuple[list[str], np.ndarray]:
 
 def run(cfg: ScoreConfig) -> dict:
     """Score the stored trajectories; returns the summary dict."""
-    from coworld_rl.eval.evaluate import EXTRA_KEYS, SUMMARY_KEYS, render_tables, summarize, write_csv
-    from coworld_rl.rewards import ScoringContext, metric_cache, score
-
     ids, traj = read_trajectories(cfg.trajectories)
     by_id = {s.scene_id: s for s in load_scenes(cfg.data, cfg.split, subset="all")}
     missing = [s for s in ids if s not in by_id]

@@ -13,7 +13,9 @@ planners carry :data:`PRIVILEGED_MARK` in their name (:func:`row_name`) and the 
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 TABLE1_COLUMNS: tuple[tuple[str, str], ...] = (
     ("NC", "nc"),
@@ -86,3 +88,61 @@ PRIVILEGED_NOTE = (
 def row_name(name: str, privileged: bool) -> str:
     """``name`` with the privileged mark when ``privileged``."""
     return name + PRIVILEGED_MARK if privileged and not name.endswith(PRIVILEGED_MARK) else name
+
+
+# (row name, eval folder under OUT/eval, --planner value relative to OUT or a reference name): the
+# rows of the results table (quickstart's, `coworld-rl plot`'s bars). quickstart's eval step scores every run folder below that exists: the pipeline trains stage2, stage3 and rl;
+# closed-loop RL and the SB3 baselines get their rows once trained into OUT
+# (`coworld-rl rl --mode closed-loop`, `coworld-rl baseline sb3`), by `quickstart --steps eval`.
+RESULT_ROWS = (
+    ("Log replay (human)", "log-replay", "log-replay"),
+    ("Constant velocity", "constant-velocity", "constant-velocity"),
+    ("PDM-Closed-style", "pdm-closed", "pdm-closed"),
+    ("VLM only (Stage 2)", "stage2", "@stage2"),
+    ("HMEF w/o RL (Stage 3)", "stage3", "@stage3"),
+    ("HMEF w/ RL", "rl", "@rl"),
+    ("HMEF w/ closed-loop RL", "rl-closed", "@rl-closed"),
+    ("SB3 PPO (from scratch)", "sb3-ppo", "@sb3-ppo"),
+    ("SB3 SAC (from scratch)", "sb3-sac", "@sb3-sac"),
+)
+
+
+def results_table(out: Path) -> tuple[str, dict]:
+    """Table 1 / Table 2 rows from every ``OUT/eval/*/summary.json`` that exists (:data:`RESULT_ROWS`):
+    ``(markdown, {row name: metrics, count, episodes, pdms_ci95})``."""
+    rows, found = [], {}
+    for name, folder, _ in RESULT_ROWS:
+        path = out / "eval" / folder / "summary.json"
+        extras = out / "eval" / folder / "extras.json"
+        if not path.is_file():
+            continue
+        summary = json.loads(path.read_text())
+        metrics = dict(summary["overall"])
+        if extras.is_file():
+            metrics.update(json.loads(extras.read_text())["overall"])
+        name = row_name(name, bool(summary.get("privileged")))
+        rows.append((name, metrics))
+        found[name] = {
+            "count": summary["count"],
+            "episodes": summary.get("episodes"),
+            "pdms_ci95": summary.get("pdms_ci95"),
+            **metrics,
+        }
+    n = next(iter(found.values()))["count"] if found else 0
+    episodes = next(iter(found.values())).get("episodes") if found else None
+    ci = "\n".join(
+        f"- {name}: PDMS 95% interval [{100 * r['pdms_ci95'][0]:.1f}, {100 * r['pdms_ci95'][1]:.1f}]"
+        for name, r in found.items()
+        if r.get("pdms_ci95")
+    )
+    where = f"{n} scenes" + (f" from {episodes} episodes" if episodes else "")
+    text = (
+        f"Tiny-preset results on the challenging test split ({where}), values x100.\n\n"
+        "## Table 1 layout (NAVSIM v1, PDMS)\n\n"
+        + table1(rows)
+        + "\n\n## Table 2 layout (NAVSIM v2, EPDMS)\n\n"
+        + table2(rows)
+        + f"\n\n{PRIVILEGED_NOTE}\n"
+        + (f"\nEpisode-clustered bootstrap intervals:\n\n{ci}\n" if ci else "")
+    )
+    return text, found

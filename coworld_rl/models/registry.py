@@ -19,7 +19,7 @@ PLANNER_LOADERS: dict[str, str] = {
     "stage3": "coworld_rl.models.hmef:load_planner",
     "rl": "coworld_rl.rl.policy:load_planner",
     "sb3": "coworld_rl.baselines.sb3:load_planner",
-    "rl-closed": "coworld_rl.rl.closed_loop:load_planner",
+    "rl-closed": "coworld_rl.rl.ppo:load_planner",
 }
 
 

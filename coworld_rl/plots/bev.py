@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from coworld_rl.plots.style import COLORS, plt, save
-from coworld_rl.types import Scene
+from coworld_rl.types import SCENARIO_FAMILIES, Scene
 
 PLAN_COLORS = {"ground truth": "black", "w/o RL": COLORS[0], "w/ RL": COLORS[3]}
 
@@ -136,8 +136,6 @@ def bev_grid(
 
 def pick_scenes(scenes: Sequence[Scene], per_family: int = 2) -> list[Scene]:
     """The first ``per_family`` scenes of every scenario family, in family order."""
-    from coworld_rl.types import SCENARIO_FAMILIES
-
     out = []
     for fam in SCENARIO_FAMILIES:
         out += [s for s in scenes if s.scenario == fam][:per_family]

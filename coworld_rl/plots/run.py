@@ -20,6 +20,16 @@ import numpy as np
 import torch
 
 from coworld_rl.config import cli
+from coworld_rl.data import collate, load_scenes, resolve_subset
+from coworld_rl.eval.tables import results_table
+from coworld_rl.models.registry import planner_from_checkpoint
+from coworld_rl.plots.bars import metric_bars
+from coworld_rl.plots.bev import bev_grid, pick_scenes
+from coworld_rl.plots.curves import training_curves
+from coworld_rl.pretrain.generate import main as generate
+from coworld_rl.rewards import ScoringContext, score
+from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
+from coworld_rl.types import SCENARIO_FAMILIES
 
 STAGES = ("vae", "stage1", "teachers", "stage2", "stage3", "rl")
 
@@ -70,8 +80,6 @@ def run_data_dir(run: Path) -> Path | None:
 
 
 def plot_curves(run: Path) -> list[Path]:
-    from coworld_rl.plots.curves import training_curves
-
     out = []
     for stage in STAGES:
         p = training_curves(run / stage, run / "plots" / f"curves_{stage}.png", stage)
@@ -81,9 +89,6 @@ def plot_curves(run: Path) -> list[Path]:
 
 
 def plot_results(run: Path) -> Path | None:
-    from coworld_rl.plots.bars import metric_bars
-    from coworld_rl.quickstart import results_table
-
     _, found = results_table(run)
     if not found:
         return None
@@ -93,12 +98,6 @@ def plot_results(run: Path) -> Path | None:
 @torch.no_grad()
 def plot_bev(run: Path, data: Path, per_family: int = 2, samples: int = 8, device: str = "cpu") -> list[Path]:
     """One grid per scenario family: ground truth, w/o RL and w/ RL plans, G faint RL samples."""
-    from coworld_rl.data import collate, load_scenes, resolve_subset
-    from coworld_rl.models.registry import planner_from_checkpoint
-    from coworld_rl.plots.bev import bev_grid, pick_scenes
-    from coworld_rl.rewards import ScoringContext, score
-    from coworld_rl.types import SCENARIO_FAMILIES
-
     planners = {
         name: planner_from_checkpoint(run / folder, device)
         for name, folder in (("w/o RL", "stage3"), ("w/ RL", "rl"))
@@ -138,8 +137,6 @@ def plot_bev(run: Path, data: Path, per_family: int = 2, samples: int = 8, devic
 def rl_samples(planner, batch, group: int, seed: int = 0) -> np.ndarray | None:
     """``(B, G, T, 3)`` SDE samples of the RL planner (the policy it was trained as), or None if unavailable."""
     try:
-        from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
-
         policy = FlowSDEPolicy(planner, SDEConfig(steps=planner.steps))
         traj = policy.sample(planner.features(batch), group, torch.Generator().manual_seed(seed))[0]
         return traj.double().cpu().numpy()
@@ -151,8 +148,6 @@ def rl_samples(planner, batch, group: int, seed: int = 0) -> np.ndarray | None:
 def plot_strips(run: Path, data: Path, device: str = "cpu") -> Path | None:
     if not (run / "stage1" / "checkpoint").exists():
         return None
-    from coworld_rl.pretrain.generate import main as generate
-
     out = run / "plots" / "world_model"
     generate(
         ["--ckpt", str(run / "stage1"), "--data", str(data), "--out", str(out), "--n-scenes", "4", "--device", device]

@@ -20,13 +20,12 @@ import torch
 from tensordict import TensorDict
 
 from coworld_rl.checkpoint import CheckpointError, find_checkpoint
-from coworld_rl.data import read_tensor_cache, write_tensor_cache
-from coworld_rl.models.hmef import HMEFFeatures, concat_features
+from coworld_rl.data import load_scenes, read_tensor_cache, write_tensor_cache
+from coworld_rl.envs.training import LABEL_KEY  # noqa: F401  (re-exported: the label's name)
+from coworld_rl.models.hmef import HMEFFeatures, compute_features_for, concat_features
+from coworld_rl.pretrain.stage3 import stored_features
 from coworld_rl.rl.value import ClosedLoopPPOLoss
 
-LABEL_KEY = "expert_plan"
-"""The DAgger label (``info["expert_plan"]``, (8, 3) ego frame of the returned observation), kept only
-when labels are asked for (``PPOConfig.dagger_coef > 0``)."""
 REPLAY_DIR = "dagger_replay"
 """Folder of ``OUT/rl-closed`` that holds one safetensors file of labelled states per iteration."""
 
@@ -53,10 +52,6 @@ def demonstrations(
     """DAgger's D₀ ``[n]``: ``n`` (-1: all) of the Stage 3 run's training scenes (its data and subset,
     or the scenes of ``data``; drawn by ``seed`` without replacement), their frozen features (Stage 3's feature
     cache when it holds exactly those scenes, else computed) and their logged futures as labels."""
-    from coworld_rl.data import load_scenes
-    from coworld_rl.models.hmef import compute_features_for
-    from coworld_rl.pretrain.stage3 import stored_features
-
     run_cfg = find_checkpoint(stage3).parent / "config.json"
     cfg = json.loads(run_cfg.read_text()).get("stage3", {}) if run_cfg.is_file() else {}  # {"inputs", "stage3"}
     if data is None and "data" not in cfg:

@@ -49,7 +49,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, locate_recorded
 from coworld_rl.models.hmef import HMEF, Condition, HMEFFeatures, HMEFPlanner, scene_noise
+from coworld_rl.models.hmef import load_planner as load_stage3
 
 FEATURE_KEYS: tuple[str, ...] = tuple(f.name for f in fields(HMEFFeatures))
 """Names of the :class:`HMEFFeatures` tensors, as stored under ``td["features"]``."""
@@ -314,14 +316,29 @@ class ChainActor(TensorDictModuleBase):
         return td
 
 
-def make_collector(env, actor: ChainActor, frames_per_batch: int, total_frames: int = -1, **kwargs):
-    """A single-process TorchRL collector (``Collector`` in torchrl >= 0.11, else ``SyncDataCollector``)."""
+def make_collector(env, actor: ChainActor, frames_per_batch: int, total_frames: int = -1, workers: int = 0, **kwargs):
+    """The RL jobs' TorchRL collector. ``workers = 0``: a single-process collector (``Collector`` in
+    torchrl >= 0.11, else ``SyncDataCollector``) on ``env``, an env or a function that makes one;
+    ``workers > 0``: a ``MultiAsyncCollector`` of that many processes, each running ``env()``."""
+    from torchrl.collectors import MultiAsyncCollector
+
     try:
         from torchrl.collectors import Collector
     except ImportError:  # older torchrl
         from torchrl.collectors import SyncDataCollector as Collector
     import inspect
 
+    if workers:
+        return MultiAsyncCollector(
+            [env] * workers,
+            actor,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            auto_register_policy_transforms=False,
+            **kwargs,
+        )
+    if callable(env) and not hasattr(env, "rollout"):  # a factory, not a TorchRL env
+        env = env()
     if "auto_register_policy_transforms" in inspect.signature(Collector.__init__).parameters:
         kwargs.setdefault("auto_register_policy_transforms", False)  # the chain policy needs no env transforms
     return Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=total_frames, **kwargs)
@@ -331,8 +348,6 @@ def load_finetuned(path: Path | str, stage: str, load_parent, device: str = "cpu
     """A fine-tuned checkpoint's planner: ``load_parent(parent, device)`` on the checkpoint that
     ``meta.json`` names as its parent (found again when the run was moved or copied, see
     :func:`~coworld_rl.checkpoint.locate_recorded`), with this checkpoint's ``actor.*`` HMEF weights."""
-    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, locate_recorded
-
     ckpt = load_checkpoint(find_checkpoint(path), stage=stage)
     parent = locate_recorded(
         ckpt.meta.get("parent"), "parent", ckpt.path / "meta.json", run_root=ckpt.path.parent.parent
@@ -351,8 +366,6 @@ def load_finetuned(path: Path | str, stage: str, load_parent, device: str = "cpu
 def load_planner(path: Path | str, device: str = "cpu") -> HMEFPlanner:
     """Registry entry for stage "rl": the Stage 3 planner named by ``meta.json``'s parent, with
     the fine-tuned HMEF weights of this checkpoint."""
-    from coworld_rl.models.hmef import load_planner as load_stage3
-
     return load_finetuned(path, "rl", load_stage3, device)
 
 

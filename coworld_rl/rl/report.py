@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coworld_rl.data import atomic_write_json
 from coworld_rl.eval.bootstrap import RESAMPLES, SEED, cluster_bootstrap_ci
 
 METRICS = ("pdms", "nc", "dac", "ddc", "ttc", "ep", "comfort", "epdms")
@@ -127,8 +128,6 @@ def main(argv: list[str] | None = None) -> int:
     text = render(report)
     print(text)
     if args.out:
-        from coworld_rl.data import atomic_write_json
-
         atomic_write_json(Path(args.out), report)
     return 0
 

@@ -33,8 +33,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from coworld_rl.config import cli
+from coworld_rl.checkpoint import find_checkpoint
+from coworld_rl.config import cli, replace_fields
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.models.hmef import load_planner
+from coworld_rl.models.hmef.config import AE_PLANNERS
+from coworld_rl.models.registry import planner_from_checkpoint
+from coworld_rl.plots.bars import metric_bars
+from coworld_rl.pretrain import stage2, stage3
+from coworld_rl.pretrain.stage2 import TABLE4
 from coworld_rl.workflows import stats, trials
 
 TABLES = ("experts", "planner", "steps", "seeds")
@@ -119,8 +126,6 @@ class AblateConfig(trials.TableJobConfig):
         self.teachers, self.stage1, self.stage2 = (Path(p) for p in (self.teachers, self.stage1, self.stage2))
         if self.table not in TABLES:
             raise ValueError(f"AblateConfig.table must be one of {TABLES}, got {self.table!r}")
-        from coworld_rl.models.hmef.config import AE_PLANNERS
-
         if self.action_expert not in AE_PLANNERS:
             raise ValueError(f"AblateConfig.action_expert must be one of {AE_PLANNERS}, got {self.action_expert!r}")
         for name in ("denoise_steps", "inference_seeds"):
@@ -157,38 +162,24 @@ PRESETS = {"tiny": tiny, "full": full}
 
 
 # ------------------------------------------------------------------------------------ trials
-def _call(target: str, argv: list[str]) -> None:
-    import importlib
-
-    module, func = target.split(":")
-    if getattr(importlib.import_module(module), func)(argv):
-        raise SystemExit(f"ablate: `{target} {' '.join(argv)}` failed")
-
-
 def stage2_trial(cfg: AblateConfig, experts: str, seed: int) -> Path:
     """Stage 2 with one expert configuration and seed (skips itself when finished): its run folder."""
     folder = cfg.out / "stage2" / f"{experts.replace('+', '_')}-s{seed}"
-    argv = [
-        "--data",
-        str(cfg.data),
-        "--out",
-        str(folder),
-        "--experts",
-        experts,
-        "--optim.seed",
-        str(seed),
-        "--threads",
-        str(cfg.threads),
-        "--device",
-        cfg.device,
-    ]
+    values = {
+        "data": cfg.data,
+        "out": folder,
+        "experts": experts,
+        "optim.seed": seed,
+        "threads": cfg.threads,
+        "device": cfg.device,
+    }
     if experts != "EgoT" and ("Sem" in experts or "Geo" in experts or experts == "all"):
-        argv += ["--teachers", str(cfg.teachers)]
+        values["teachers"] = cfg.teachers
     if "Dyn" in experts or experts == "all":
-        argv += ["--stage1", str(cfg.stage1)]
+        values["stage1"] = cfg.stage1
     if cfg.stage2_steps:
-        argv += ["--optim.steps", str(cfg.stage2_steps)]
-    _call("coworld_rl.pretrain.stage2:main", argv)
+        values["optim.steps"] = cfg.stage2_steps
+    stage2.run(replace_fields(stage2.tiny(), values))
     return folder / "stage2"
 
 
@@ -205,7 +196,7 @@ def _share_features(folder: Path, siblings: list[Path]) -> None:
 
 
 def stage3_trial(
-    cfg: AblateConfig, stage2: Path, name: str, seed: int, planner: str = "hmef", share: str | None = None
+    cfg: AblateConfig, stage2_run: Path, name: str, seed: int, planner: str = "hmef", share: str | None = None
 ) -> Path:
     """Stage 3 (HMEF, or the ``ae`` action expert) on a frozen Stage 2 with one seed: its run folder.
     ``share``: glob of the trials whose feature cache it may reuse (default: the other seeds of ``name``;
@@ -213,37 +204,28 @@ def stage3_trial(
     folder = cfg.out / "stage3" / f"{name}-s{seed}"
     if not (folder / "stage3" / "checkpoint" / "meta.json").is_file():
         _share_features(folder, sorted((cfg.out / "stage3").glob(share or f"{name}-s*")))
-    argv = [
-        "--data",
-        str(cfg.data),
-        "--stage2",
-        str(stage2),
-        "--teachers",
-        str(cfg.teachers),
-        "--out",
-        str(folder),
-        "--optim.seed",
-        str(seed),
-        "--threads",
-        str(cfg.threads),
-        "--device",
-        cfg.device,
-    ]
+    values = {
+        "data": cfg.data,
+        "stage2": stage2_run,
+        "teachers": cfg.teachers,
+        "out": folder,
+        "optim.seed": seed,
+        "threads": cfg.threads,
+        "device": cfg.device,
+    }
     if cfg.stage3_steps:
-        argv += ["--optim.steps", str(cfg.stage3_steps)]
+        values["optim.steps"] = cfg.stage3_steps
     if planner != "hmef":
-        argv += ["--model.planner", planner]
+        values["model.planner"] = planner
     done = folder / "stage3" / "summary.json"
     if not done.is_file():
-        _call("coworld_rl.pretrain.stage3:main", argv)
+        stage3.run(replace_fields(stage3.tiny(), values))
     return folder / "stage3"
 
 
 def score(cfg: AblateConfig, ckpt: Path, row: str, split: str, load: Callable[[], object]) -> list[dict]:
     """Per-scene rows of one trained model as one table row on ``split`` (stored beside the trial)."""
     slug = "".join(c if c.isalnum() else "_" for c in row)
-    from coworld_rl.checkpoint import find_checkpoint
-
     meta = (find_checkpoint(ckpt) / "meta.json").read_text()  # a retrained checkpoint is scored again
     key = trials.trial_key(
         ckpt=ckpt.resolve(), meta=meta, row=row, split=split, limit=cfg.eval_limit, data=cfg.data.resolve()
@@ -256,14 +238,10 @@ def score(cfg: AblateConfig, ckpt: Path, row: str, split: str, load: Callable[[]
 
 
 def _vlm(cfg: AblateConfig, run: Path):
-    from coworld_rl.models.registry import planner_from_checkpoint
-
     return lambda: planner_from_checkpoint(run, cfg.device)
 
 
 def _hmef(cfg: AblateConfig, run: Path, steps: int | None = None, seed: int = 0):
-    from coworld_rl.models.hmef import load_planner
-
     return lambda: load_planner(run, cfg.device, steps=steps, seed=seed)
 
 
@@ -271,8 +249,6 @@ def table_rows(cfg: AblateConfig, split: str) -> dict[str, list[list[dict]]]:
     """Row name -> per-training-seed lists of per-scene rows on ``split`` (training what is missing)."""
     seeds = range(cfg.seeds)
     if cfg.table == "experts":
-        from coworld_rl.pretrain.stage2 import TABLE4
-
         return {
             e: [score(cfg, r, e, split, _vlm(cfg, r)) for r in (stage2_trial(cfg, e, s) for s in seeds)] for e in TABLE4
         }
@@ -344,8 +320,6 @@ def paper_table(table: str) -> str:
 
 
 def run(cfg: AblateConfig) -> dict:
-    from coworld_rl.plots.bars import metric_bars
-
     titles = {
         "experts": "Table 4 (expert tokens, VLM only)",
         "planner": "Table 5 (representation x planner)",

@@ -11,7 +11,7 @@ RL config (``;`` between rows, ``,`` between the fields of one row), and ``--sel
 reports each row's val PDMS difference from the first row with its interval, so knobs are chosen
 on val and the test table only reports them.
 
-Every trial is the ordinary RL job (``coworld_rl.rl.train.run`` with a :class:`RLConfig` whose
+Every trial is the ordinary RL job (``coworld_rl.rl.grpo.run`` with a :class:`RLConfig` whose
 ``reward``, ``seed`` and ``out`` are the trial's), then its planner is scored on the test split
 (every trial on the same scenes) into ``OUT/trials/<variant>-s<seed>/scenes.csv``. The start
 checkpoint is scored once as the ``w/o RL`` row. A trial whose ``trial.json`` holds the same key
@@ -39,10 +39,13 @@ from typing import Any
 from coworld_rl.checkpoint import find_checkpoint
 from coworld_rl.config import apply_overrides, cli
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.models.registry import planner_from_checkpoint
+from coworld_rl.plots.bars import metric_bars
 from coworld_rl.rewards.shaping import reward_config
-from coworld_rl.rl.train import RLConfig
-from coworld_rl.rl.train import full as rl_full
-from coworld_rl.rl.train import tiny as rl_tiny
+from coworld_rl.rl import grpo
+from coworld_rl.rl.grpo import RLConfig
+from coworld_rl.rl.grpo import full as rl_full
+from coworld_rl.rl.grpo import tiny as rl_tiny
 from coworld_rl.workflows import stats, trials
 
 
@@ -171,8 +174,6 @@ def trial_spec(cfg: SweepConfig, name: str, variant: str, knobs: str, seed: int)
 
 def score_on(spec: dict[str, Any], split: str) -> list[dict]:
     """A finished trial's RL planner scored on another split (``select_on``), stored beside it."""
-    from coworld_rl.models.registry import planner_from_checkpoint
-
     folder = Path(spec["folder"])
     key = trials.trial_key(kind="sweep-select", rl=spec["rl"], split=split, eval_limit=spec["eval_limit"])
     return trials.run_trial(
@@ -188,9 +189,6 @@ def score_on(spec: dict[str, Any], split: str) -> list[dict]:
 
 def run_one(spec: dict[str, Any]) -> list[dict]:
     """One trial (RL, then score the RL planner); skipped when already finished with the same key."""
-    from coworld_rl.models.registry import planner_from_checkpoint
-    from coworld_rl.rl.train import run as rl_run
-
     rl: RLConfig = spec["rl"]
     key = trials.trial_key(
         kind="sweep",
@@ -203,7 +201,7 @@ def run_one(spec: dict[str, Any]) -> list[dict]:
 
     def work():
         print(f"\n=== sweep: {spec['variant']} seed {spec['seed']} ===", flush=True)
-        rl_run(rl)
+        grpo.run(rl)
         scenes = trials.eval_scenes(spec["data"], spec["split"], limit=spec["eval_limit"])
         return trials.score_rows(planner_from_checkpoint(Path(rl.out) / "rl", rl.device), scenes)
 
@@ -218,10 +216,13 @@ def _run_ray(cfg: SweepConfig, specs: list[dict]) -> list[list[dict]]:
         raise SystemExit("sweep: --ray-address needs Ray Tune (pip install 'coworld-rl[ray]')") from e
 
     def trainable(config: dict) -> dict:
-        import importlib
+        runner = run_one
+        if "runner" in config["spec"]:  # a test's stand-in trial, by module:function (a Ray worker imports it)
+            import importlib
 
-        module, func = config["spec"].get("runner", "coworld_rl.workflows.sweep:run_one").split(":")
-        rows = getattr(importlib.import_module(module), func)(config["spec"])
+            module, func = config["spec"]["runner"].split(":")
+            runner = getattr(importlib.import_module(module), func)
+        rows = runner(config["spec"])
         return {"pdms": sum(r["pdms"] for r in rows) / len(rows)}
 
     ray.init(
@@ -248,9 +249,6 @@ def _run_ray(cfg: SweepConfig, specs: list[dict]) -> list[list[dict]]:
 
 
 def run(cfg: SweepConfig) -> dict:
-    from coworld_rl.models.registry import planner_from_checkpoint
-    from coworld_rl.plots.bars import metric_bars
-
     rows = cfg.rows()
     variants = [name for name, _, _ in rows]
     specs = [trial_spec(cfg, name, r, k, s) for name, r, k in rows for s in range(cfg.seeds)]

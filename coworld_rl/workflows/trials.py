@@ -16,8 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
-from coworld_rl.checkpoint import to_jsonable
-from coworld_rl.data import atomic_write_json, load_scenes, resolve_subset
+from coworld_rl.checkpoint import json_key
+from coworld_rl.data import atomic_write_json, load_scenes, read_manifest, resolve_subset
+from coworld_rl.eval.evaluate import score_planner, summarize, write_csv
+
+trial_key = json_key
+"""A trial's key (:func:`coworld_rl.checkpoint.json_key`)."""
 
 
 @dataclass
@@ -67,8 +71,6 @@ def eval_scenes(data: Path | str, split: str, subset: str = "auto", limit: int =
 
 def has_split(data: Path | str, split: str) -> bool:
     """Whether the data folder's manifest lists shards of ``split``."""
-    from coworld_rl.data import read_manifest
-
     return any(s.get("split") == split for s in read_manifest(Path(data))["shards"])
 
 
@@ -82,8 +84,6 @@ def pick_line(rows: dict[str, list[list[dict[str, Any]]]], split: str, metric: s
 
 def score_rows(planner, scenes, batch_size: int = 64) -> list[dict[str, Any]]:
     """Per-scene rows (``scenes.csv`` dicts) of a planner object on ``scenes``."""
-    from coworld_rl.eval.evaluate import score_planner
-
     was = getattr(planner, "training", False)
     if hasattr(planner, "eval"):
         planner.eval()
@@ -101,10 +101,6 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
         ]
 
 
-def trial_key(**parts: Any) -> dict:
-    return json.loads(json.dumps(to_jsonable(parts), sort_keys=True))
-
-
 def finished(folder: Path, key: dict) -> list[dict[str, Any]] | None:
     """The stored rows when ``folder`` holds a finished trial with this key, else None."""
     try:
@@ -118,8 +114,6 @@ def finished(folder: Path, key: dict) -> list[dict[str, Any]] | None:
 
 def run_trial(folder: Path, key: dict, work: Callable[[], Sequence[dict[str, Any]]], split: str = "test") -> list[dict]:
     """Rows of a trial: stored ones when finished with the same key, else ``work()`` (then stored)."""
-    from coworld_rl.eval.evaluate import summarize, write_csv
-
     rows = finished(folder, key)
     if rows is not None:
         print(f"  {folder}: finished, skipped", flush=True)

@@ -12,7 +12,7 @@ from highway_env.road.road import Road
 from coworld_rl.envs.scenarios.config import ExpertConfig
 from coworld_rl.envs.vehicles import ExpertVehicle
 from coworld_rl.frames import wrap_angle
-from coworld_rl.types import DT_SIM
+from coworld_rl.types import DT_SIM, Command
 
 _FAST = [True]
 """Use the vectorised roads of :mod:`coworld_rl.envs.fastroad` (tests compare both)."""
@@ -49,8 +49,6 @@ def _leader(road: Road, ego, max_distance: float, vehicles_only: bool = True):
 
 def _heading_change_command(entry_heading: float, exit_heading: float) -> int:
     """Command from the heading change of a route (y-right frame: +dpsi is a right turn)."""
-    from coworld_rl.types import Command
-
     d = float(wrap_angle(exit_heading - entry_heading))
     if d < -np.pi / 4:
         return int(Command.LEFT)

@@ -13,7 +13,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from coworld_rl.data import iterate_batches
 from coworld_rl.models.hmef.config import EXPERTS, InputDims
+from coworld_rl.types import observe
 
 
 @dataclass
@@ -174,9 +176,6 @@ def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, de
     Scenes these frozen weights already saw in this process come from the memo.
     """
     from tqdm.auto import tqdm
-
-    from coworld_rl.data import iterate_batches
-    from coworld_rl.types import observe
 
     memo = _memo_for(vlm, teachers)
     keys = [scene_key(s) for s in scenes]

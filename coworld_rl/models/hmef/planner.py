@@ -11,6 +11,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint, locate_recorded
 from coworld_rl.models.hmef.config import HMEFConfig, InputDims
 from coworld_rl.models.hmef.features import (
     HMEFFeatures,
@@ -22,6 +23,8 @@ from coworld_rl.models.hmef.features import (
 )
 from coworld_rl.models.hmef.layers import ActionNormalizer
 from coworld_rl.models.hmef.model import HMEF, Condition, StepOutput, scene_noise
+from coworld_rl.models.teachers import Teachers
+from coworld_rl.models.vlm import ExpertVLM
 
 
 class HMEFPlanner(nn.Module):
@@ -119,15 +122,11 @@ def _dataclass_from_dict(cls, d: dict[str, Any]):
 
 def load_hmef(path: Path | str, device: str = "cpu") -> tuple[HMEF, dict[str, Any]]:
     """HMEF head from a stage3 checkpoint folder; returns (model, the checkpoint's config dict)."""
-    from coworld_rl.checkpoint import find_checkpoint, load_checkpoint
-
     ckpt = load_checkpoint(find_checkpoint(path), stage="stage3")
     return _hmef_of(ckpt, device), ckpt.config
 
 
 def _hmef_of(ckpt, device: str) -> HMEF:
-    from coworld_rl.checkpoint import CheckpointError
-
     try:
         cfg = _dataclass_from_dict(HMEFConfig, ckpt.config["stage3"]["model"])
         dims = _dataclass_from_dict(InputDims, ckpt.config["inputs"])
@@ -152,7 +151,6 @@ def frozen_parents(ckpt) -> dict[str, Path]:
     when its run folder was moved or copied: first ``meta.json``'s parents of that stage (relative
     to the run, sha256-checked), then the absolute ``stage3.stage2`` / ``stage3.teachers`` of its
     config, then those paths below the run folder (``runs/NAME/stage2`` beside ``runs/NAME/stage3``)."""
-    from coworld_rl.checkpoint import CheckpointError, find_checkpoint, locate_recorded
 
     def stage_of(p: Path) -> str | None:
         try:
@@ -177,13 +175,8 @@ def frozen_parents(ckpt) -> dict[str, Path]:
 def load_planner(path: Path | str, device: str = "cpu", steps: int | None = None, seed: int = 0) -> HMEFPlanner:
     """Registry entry for stage "stage3": HMEF head + the frozen Stage 2 VLM and teachers it was
     trained on (found by :func:`frozen_parents`, so a moved or copied run loads its own)."""
-    from coworld_rl.checkpoint import find_checkpoint, load_checkpoint
-
     ckpt = load_checkpoint(find_checkpoint(path), stage="stage3")
     model, frozen = _hmef_of(ckpt, device), frozen_parents(ckpt)
-    from coworld_rl.models.teachers import Teachers
-    from coworld_rl.models.vlm import ExpertVLM
-
     vlm = ExpertVLM.from_checkpoint(frozen["stage2"], device=device)
     teachers = Teachers.from_checkpoint(frozen["teachers"], device=device)
     planner = HMEFPlanner(model, vlm, teachers, seed=seed, steps=steps).eval()

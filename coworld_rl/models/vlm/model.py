@@ -26,7 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from coworld_rl.checkpoint import CheckpointError, find_checkpoint, load_checkpoint
-from coworld_rl.models.vlm.text import TextTokenizer, batch_prompts, build_sequences, patchify_images
+from coworld_rl.models.vlm.text import TextTokenizer, batch_prompts, build_sequences, patchify_images, tokenizer_corpus
 from coworld_rl.types import POSE_DIM, T_PLAN
 
 GROUPS = ("sem", "geo", "dyn", "traj")
@@ -416,8 +416,6 @@ class ExpertVLM(nn.Module):
 def build_vlm(cfg: VLMConfig, prompts: list[str] | None = None) -> ExpertVLM:
     """A fresh ExpertVLM: tiny -> train the offline BPE on ``prompts`` (plus a value sweep); full ->
     load ``cfg.model_id`` (weights and tokenizer)."""
-    from coworld_rl.models.vlm.text import tokenizer_corpus
-
     if cfg.model_id:
         tok = TextTokenizer.from_pretrained(cfg.model_id)
     else:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from coworld_rl.data import load_scenes, write_manifest, write_shard
+from coworld_rl.testing import synthetic_scenes
 from coworld_rl.types import Scene
 
 
@@ -35,8 +36,6 @@ def write_synthetic_data(
     n_val: int = 0,
 ) -> Path:
     """A data directory of :func:`coworld_rl.testing.synthetic_scenes` (straight roads, lane changes)."""
-    from coworld_rl.testing import synthetic_scenes
-
     data_dir = Path(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
     shards = []
