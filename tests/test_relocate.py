@@ -33,8 +33,9 @@ def _recording_fakes(monkeypatch) -> dict[str, Path]:
             seen["teachers"] = Path(path)
             return FakeTeachers()
 
-    from coworld_rl.models.hmef import planner as hmef_planner  # the real ones first: the patches are undone
-    from coworld_rl.pretrain import stage3
+    # the real modules first (the patches are undone after the test; what imports them at module level keeps them)
+    from coworld_rl.models.hmef import planner as hmef_planner
+    from coworld_rl.pretrain import stage2, stage3  # noqa: F401
 
     for name, attr, cls in (("vlm", "ExpertVLM", VLM), ("teachers", "Teachers", Teachers)):
         mod = types.ModuleType(f"coworld_rl.models.{name}")

@@ -102,8 +102,9 @@ def train_fake_stage3(tmp_path: Path, monkeypatch, train, test, steps: int) -> P
 
 def use_fake_frozen_models(monkeypatch) -> None:
     """Make Stage 3's loader find FakeVLM / FakeTeachers where it imports the real ones."""
-    from coworld_rl.models.hmef import planner as hmef_planner  # the real ones first: the patches are undone
-    from coworld_rl.pretrain import stage3
+    # the real modules first (the patches are undone after the test; what imports them at module level keeps them)
+    from coworld_rl.models.hmef import planner as hmef_planner
+    from coworld_rl.pretrain import stage2, stage3  # noqa: F401
 
     fake_vlm = types.ModuleType("coworld_rl.models.vlm")
     fake_vlm.ExpertVLM = FakeVLM
