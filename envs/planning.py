@@ -10,7 +10,7 @@ leaders, cut-ins, obstacles, merges and junction turns). The expert drives the w
 (``warmup_s`` of the scenario, so 1.5 s of history exists); from then on the action drives the ego.
 Each step the plan (8 centre poses at 0.5 ... 4 s in the ego frame, metres / radians, +y to the
 driver's right) is tracked with the scorer's LQR controller and kinematic bicycle on the rear axle
-(:mod:`coworld_rl.envs.tracking`, equal to :func:`coworld_rl.rewards.simulate.simulate`); the
+(:mod:`coworld_rl.rewards.tracking`, equal to :func:`coworld_rl.rewards.simulate.simulate`); the
 first 0.5 s (5 states at 10 Hz) are applied to highway-env's ego vehicle while the traffic steps
 with it, then the env returns the next observation (replanning every 0.5 s). The tracker's state
 (speed, acceleration, steering, yaw rate) carries over between steps. Collisions are highway-env's
@@ -87,11 +87,20 @@ import numpy as np
 from gymnasium import spaces
 
 from coworld_rl.envs.cutting import STEP, CutConfig, SceneCutter, centerline_lanes
-from coworld_rl.envs.reward_geometry import RouteLine, plan_meets_forecast
 from coworld_rl.envs.scenarios import VARIANTS, Episode, EpisodeLog, ScenarioConfig
-from coworld_rl.envs.tracking import comfort, rear_to_centre, track
 from coworld_rl.envs.vehicles import ExpertVehicle, is_vehicle
 from coworld_rl.frames import ego_to_world_poses, world_to_ego_poses, wrap_angle
+from coworld_rl.rewards.step import (
+    REWARD_PARTS,
+    RouteLine,
+    at_fault,
+    box_corners,
+    on_road,
+    progress_part,
+    step_reward,
+    ttc_part,
+)
+from coworld_rl.rewards.tracking import comfort, rear_to_centre, track
 from coworld_rl.types import (
     AGENT_RANGE,
     DT_PLAN,
@@ -111,7 +120,6 @@ OBS_BOUND = 1.0e4
 """Bound of every float observation entry (metres, m/s, rad; far beyond any value that occurs)."""
 TICKS = int(round(DT_PLAN / DT_SIM))
 HIST_TICKS = (H_HIST - 1) * STEP
-REWARD_PARTS = ("nc", "dac", "ep", "ttc", "comfort")
 TTC_PREFILTER = True
 """The ttc part's exact shortcuts (:func:`plan_meets_forecast`; the same answer, off only to time it)."""
 
@@ -444,12 +452,12 @@ class PlanningEnv(gym.Env):
         parts = {
             "nc": 0.0 if at_fault else 1.0,
             "dac": 0.0 if offroad else 1.0,
-            "ep": float(np.clip((s_new - self.s) / (limit * j * DT_SIM), 0.0, 1.0)),
+            "ep": progress_part(s_new, self.s, limit, j),
             "ttc": self._ttc(centre),
             "comfort": self._comfort(st),
         }
         self.s = s_new
-        reward = parts["nc"] * parts["dac"] * (5 * parts["ep"] + 5 * parts["ttc"] + 2 * parts["comfort"]) / 12
+        reward = step_reward(parts)
         self.steps += 1
         goal = bool(ep.built.stop_fn is not None and ep.built.stop_fn(ep.ego))
         terminated = crashed or offroad or goal
@@ -476,43 +484,26 @@ class PlanningEnv(gym.Env):
             info["expert_plan"] = self.expert_plan()
         return info
 
-    # ------------------------------------------------------------------ reward parts
+    # ------------------------------------------------------------------ reward parts (coworld_rl.rewards.step)
     def _corners(self, poses: np.ndarray) -> np.ndarray:
         """``poses (M, 3)`` world centre poses -> ``(M, 4, 2)`` ego box corners."""
         length, width = self.live.log.size[0]
-        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
-        dl = np.array([1, 1, -1, -1]) * length / 2
-        dw = np.array([1, -1, -1, 1]) * width / 2
-        return np.stack([poses[:, :1] + dl * c - dw * s, poses[:, 1:2] + dl * s + dw * c], -1)
+        return box_corners(poses, length, width)
 
     def _on_road(self, poses: np.ndarray) -> np.ndarray:
         """``(M,)`` bool: every corner of the ego box at each pose lies on a lane (+ tolerance)."""
-        r, tol = self.cutter.renderer, self.cfg.offroad_tolerance
-        pts = self._corners(poses).reshape(-1, 2)
-        dist, idx = r.tree.query(pts, k=1, distance_upper_bound=12.0)
-        ok = np.isfinite(dist)
-        ok &= dist <= r.half_width[np.where(ok, idx, 0)] + tol
-        # the nearest sample may belong to a narrower lane than one that still holds the corner (the
-        # roundabouts' 2 m wider connectors overlap the ring and sine lanes): recheck against every lane
-        for i in np.nonzero(~ok)[0]:
-            near = np.asarray(r.tree.query_ball_point(pts[i], float(r.half_width.max()) + tol), int)
-            ok[i] = bool(len(near)) and bool(
-                (np.hypot(*(r.tree.data[near] - pts[i]).T) <= r.half_width[near] + tol).any()
-            )
-        return ok.reshape(-1, 4).all(1)
+        r = self.cutter.renderer
+        return on_road(self._corners(poses), r.tree, r.half_width, self.cfg.offroad_tolerance)
 
     def _at_fault(self) -> bool:
         """Collision partner: an obstacle, or a vehicle whose centre is not behind the ego's rear axle."""
         ego = self.ep.ego
-        heading = np.array([math.cos(ego.heading), math.sin(ego.heading)])
-        for o in self.ep.road.vehicles + self.ep.road.objects:
-            if o is ego or not (getattr(o, "crashed", False) or getattr(o, "hit", False)):
-                continue
-            if np.linalg.norm(o.position - ego.position) > 12.0:
-                continue
-            if not is_vehicle(o) or float(np.dot(o.position - ego.position, heading)) > -ego.LENGTH / 2:
-                return True
-        return False
+        others = (
+            (o.position, is_vehicle(o), getattr(o, "crashed", False) or getattr(o, "hit", False))
+            for o in self.ep.road.vehicles + self.ep.road.objects
+            if o is not ego
+        )
+        return at_fault(ego.position, ego.heading, ego.LENGTH, others)
 
     def _speed_limit(self) -> float:
         lane = self.ep.road.network.get_lane(self.ep.ego.lane_index)
@@ -520,20 +511,17 @@ class PlanningEnv(gym.Env):
 
     def _ttc(self, centre: np.ndarray) -> float:
         obs = self.obs
-        valid = obs["agents_valid"].astype(bool)
-        if not valid.any():
-            return 1.0
-        n = int(round(self.cfg.ttc_horizon_s / DT_SIM))
         length, width = self.live.log.size[0]
-        hit = plan_meets_forecast(
-            centre[1 : n + 1],
-            float(length),
-            float(width),
-            obs["agents"][valid].astype(np.float64),
-            obs["agents_velocity"][valid].astype(np.float64),
+        return ttc_part(
+            centre,
+            length,
+            width,
+            obs["agents"],
+            obs["agents_velocity"],
+            obs["agents_valid"],
+            self.cfg.ttc_horizon_s,
             prefilter=TTC_PREFILTER,
         )
-        return 0.0 if hit else 1.0
 
     def _comfort(self, st: dict) -> float:
         return comfort(st["ax"], st["heading"])

@@ -89,7 +89,7 @@ def sat_axes(dx, dy, ca, sa, cb, sb, al, aw, bl, bw) -> tuple:
     """The separating-axis test's four ``(|projection|, bound)`` pairs for box A at the origin and
     box B at ``(dx, dy)``; ``ca, sa`` / ``cb, sb`` the cos and sin of their headings, ``*l, *w`` full
     length / width. Array-agnostic (torch for the scorer, numpy for the env's ttc test,
-    :func:`coworld_rl.envs.reward_geometry._sat_gap`): the same expressions either way. The boxes touch
+    :func:`coworld_rl.rewards.step._sat_gap`): the same expressions either way. The boxes touch
     or overlap when every projection is ``<=`` its bound."""
     c = abs(ca * cb + sa * sb)  # |cos(bh - ah)|
     s = abs(sa * cb - ca * sb)  # |sin(bh - ah)|

@@ -283,7 +283,7 @@ def lateral_command(e_lat, e_head, steer, v, acc, kfeat, wheelbase):
     ``v + k dt acc`` (k = 0..N-1, ``v, acc (M,)``); ``kfeat`` = the 5 features of
     :func:`curvature_window_features` of the horizon's curvatures, a sequence of ``(M,)``;
     ``wheelbase (M,)``. Returns the steering-rate command ``(M,)``. Array-agnostic: torch tensors
-    for the scorer, Python floats for the env's tracker (:mod:`coworld_rl.envs.tracking`).
+    for the scorer, Python floats for the env's tracker (:mod:`coworld_rl.rewards.tracking`).
 
     NAVSIM composes ``A <- M_k A, B <- M_k B + b, g <- M_k g + c_k`` over the 10 steps with
     ``M_k = I + [[0, v_k dt, 0], [0, 0, v_k dt / L], [0, 0, 0]]``; the products are unit upper

@@ -11,7 +11,7 @@ import torch
 
 from coworld_rl.envs.planning import PlanningEnv, to_observation, to_scene
 from coworld_rl.envs.scenarios import HighwayConfig, ScenarioConfig
-from coworld_rl.envs.tracking import comfort, track
+from coworld_rl.rewards.tracking import comfort, track
 from coworld_rl.types import Observation
 
 SEED = 10_000_003
@@ -168,7 +168,7 @@ def test_config_errors_name_the_field():
 def test_ttc_prefilter_gives_the_box_test_answer():
     """The ttc part's shortcuts (circumradius prefilter, numpy separating axes with a margin) never
     change the answer of the scorer's torch box test, also for boxes that exactly touch."""
-    from coworld_rl.envs.reward_geometry import plan_meets_forecast
+    from coworld_rl.rewards.step import plan_meets_forecast
 
     rng = np.random.default_rng(0)
     hits = 0
@@ -217,7 +217,7 @@ def test_tracker_lateral_command_is_the_scorers_bit_for_bit():
 def test_route_progress_searches_only_near_chunks_with_the_same_answer():
     """Progress along a highway route (searched by chunks) equals the search over every segment,
     at random points, on vertices and on segment midpoints."""
-    from coworld_rl.envs.reward_geometry import _polyline_progress
+    from coworld_rl.rewards.step import _polyline_progress
 
     env = PlanningEnv(family="highway", variant="cut_in", horizon_s=1.0)
     env.reset(seed=SEED)

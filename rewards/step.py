@@ -1,7 +1,19 @@
-"""Geometry of :class:`~coworld_rl.envs.planning.PlanningEnv`'s reward parts: the ``ep`` part's
-progress along the route's centreline (:class:`RouteLine`) and the ``ttc`` part's test of the
-tracked plan against constant-velocity forecasts (:func:`plan_meets_forecast`). numpy on the
-env's per-step sizes; the box test is the scorer's own."""
+"""The step reward of :class:`~coworld_rl.envs.planning.PlanningEnv`, beside the scorer it mirrors.
+
+The env tracks a plan's first 0.5 s (:mod:`~coworld_rl.rewards.tracking`, the scorer's tracker on
+one candidate) and pays :func:`step_reward` of five parts (:data:`REWARD_PARTS`):
+
+* ``nc`` — no at-fault collision (:func:`at_fault`);
+* ``dac`` — every corner of the ego box on a lane (:func:`box_corners`, :func:`on_road`);
+* ``ep`` — progress along the route's centreline (:class:`RouteLine`) over what the speed limit
+  allows (:func:`progress_part`);
+* ``ttc`` — the tracked plan clear of constant-velocity forecasts (:func:`plan_meets_forecast`,
+  :func:`ttc_part`);
+* ``comfort`` — the scorer's v1 comfort bounds (:func:`~coworld_rl.rewards.tracking.comfort`).
+
+numpy on the env's per-step sizes; the box test is the scorer's own. This module reads plain
+arrays (and the env's KD-tree of lane samples), never an env object.
+"""
 
 from __future__ import annotations
 
@@ -131,3 +143,82 @@ def plan_meets_forecast(
         f(agents[None, :, 4]),
     )
     return bool(hit.any())
+
+
+REWARD_PARTS = ("nc", "dac", "ep", "ttc", "comfort")
+"""The parts of the step reward, in ``info["rewards"]``."""
+
+
+def step_reward(parts: dict[str, float]) -> float:
+    """The step reward from its parts, in PDMS's form: ``nc * dac * (5 ep + 5 ttc + 2 comfort) / 12``."""
+    return parts["nc"] * parts["dac"] * (5 * parts["ep"] + 5 * parts["ttc"] + 2 * parts["comfort"]) / 12
+
+
+def progress_part(s_new: float, s: float, speed_limit: float, ticks: int) -> float:
+    """``ep``: route progress ``s_new - s`` (m) over what ``speed_limit`` (m/s) covers in ``ticks`` steps of DT_SIM."""
+    return float(np.clip((s_new - s) / (speed_limit * ticks * DT_SIM), 0.0, 1.0))
+
+
+def box_corners(poses: np.ndarray, length: float, width: float) -> np.ndarray:
+    """``poses (M, 3)`` world centre poses -> ``(M, 4, 2)`` corners of the ``length x width`` box."""
+    c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+    dl = np.array([1, 1, -1, -1]) * length / 2
+    dw = np.array([1, -1, -1, 1]) * width / 2
+    return np.stack([poses[:, :1] + dl * c - dw * s, poses[:, 1:2] + dl * s + dw * c], -1)
+
+
+def on_road(corners: np.ndarray, tree, half_width: np.ndarray, tol: float) -> np.ndarray:
+    """``(M,)`` bool: every corner ``corners (M, 4, 2)`` lies on a lane (+ ``tol`` m). ``tree``: a
+    ``scipy.spatial.cKDTree`` of lane samples whose half widths are ``half_width``."""
+    pts = corners.reshape(-1, 2)
+    dist, idx = tree.query(pts, k=1, distance_upper_bound=12.0)
+    ok = np.isfinite(dist)
+    ok &= dist <= half_width[np.where(ok, idx, 0)] + tol
+    # the nearest sample may belong to a narrower lane than one that still holds the corner (the
+    # roundabouts' 2 m wider connectors overlap the ring and sine lanes): recheck against every lane
+    for i in np.nonzero(~ok)[0]:
+        near = np.asarray(tree.query_ball_point(pts[i], float(half_width.max()) + tol), int)
+        ok[i] = bool(len(near)) and bool((np.hypot(*(tree.data[near] - pts[i]).T) <= half_width[near] + tol).any())
+    return ok.reshape(-1, 4).all(1)
+
+
+def at_fault(ego_position: np.ndarray, ego_heading: float, ego_length: float, others) -> bool:
+    """The at-fault rule: the collision partner is an obstacle, or a vehicle whose centre is not
+    behind the ego's rear axle. ``others``: ``(position (2,), is_vehicle, collided)`` per other
+    road object; partners farther than 12 m are not the ego's."""
+    heading = np.array([math.cos(ego_heading), math.sin(ego_heading)])
+    for position, vehicle, collided in others:
+        if not collided:
+            continue
+        if np.linalg.norm(position - ego_position) > 12.0:
+            continue
+        if not vehicle or float(np.dot(position - ego_position, heading)) > -ego_length / 2:
+            return True
+    return False
+
+
+def ttc_part(
+    centre: np.ndarray,
+    length: float,
+    width: float,
+    agents: np.ndarray,
+    velocity: np.ndarray,
+    valid: np.ndarray,
+    horizon_s: float,
+    prefilter: bool = True,
+) -> float:
+    """``ttc``: 0 when the tracked centre poses ``centre (S, 3)`` (t0 first) meet a valid agent
+    ``agents (N, 5)`` moved at constant ``velocity (N, 2)`` within ``horizon_s``, else 1."""
+    valid = valid.astype(bool)
+    if not valid.any():
+        return 1.0
+    n = int(round(horizon_s / DT_SIM))
+    hit = plan_meets_forecast(
+        centre[1 : n + 1],
+        float(length),
+        float(width),
+        agents[valid].astype(np.float64),
+        velocity[valid].astype(np.float64),
+        prefilter=prefilter,
+    )
+    return 0.0 if hit else 1.0
