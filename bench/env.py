@@ -13,7 +13,8 @@ lanes, agents, command) and the reward parts. The plan is the constant-velocity 
 is outside the timer; an episode that crashes ends there). Raw runs as many steps of each seed
 as the env made on it, so both loops time the same ticks of the same traffic (a crashed
 constant-velocity ego ends an obstacle episode within a few steps, and early ticks cost less than
-later ones). The ratio is env time per step over raw time per step (target <= 1.3). CPU time (``process_time``) is reported
+later ones). The ratio is env time per step over raw time per step (target <= 1.3). CPU time
+(``process_time``) is reported
 beside wall time since the machine is shared; the load average is printed.
 
 ``--compare`` also runs the env without its exact per-episode shortcuts (the renderer's near-road
@@ -174,7 +175,8 @@ def main() -> None:
         )
         rows.append(("env, no shortcuts", oc / on, ow / on))
     print(
-        f"| scenario | loop | steps/s (cpu) | ratio to raw (cpu) | ratio (wall) | load start / end |\n|---|---|---:|---:|---:|---|\n"
+        f"| scenario | loop | steps/s (cpu) | ratio to raw (cpu) | ratio (wall) | load start / end "
+        f"|\n|---|---|---:|---:|---:|---|\n"
         f"| {res['scenario']} | raw | {rn / rc:.1f} | 1 | 1 | {' '.join(load)} / {' '.join(load_end)} |"
     )
     for name, c, w in rows:

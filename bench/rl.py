@@ -277,7 +277,8 @@ def main(argv=None) -> int:
             f"; vs old {s['ratio_over_old']:.2f}x (CPU {s['ratio_over_old_cpu']:.2f}x)" if "ratio_over_old" in s else ""
         )
         print(
-            f"{loop.name}: B={s['B']} G={s['G']} {s['traj_per_s']:.0f} traj/s wall, {s['traj_per_cpu_s']:.0f} per CPU-s "
+            f"{loop.name}: B={s['B']} G={s['G']} {s['traj_per_s']:.0f} traj/s wall, {s['traj_per_cpu_s']:.0f} per "
+            f"CPU-s "
             f"(sample {s['sample_s']:.2f} s, score {s['score_s']:.2f} s, update {s['update_s']:.2f} s, "
             f"other {s['other_s']:.2f} s){ratio}",
             file=sys.stderr,

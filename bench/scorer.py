@@ -190,7 +190,8 @@ def bench_table(args, scenes, ctx, threads: int) -> None:
             )
         )
     print(
-        f"\ntorch threads {threads}; loadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share them)\n"
+        f"\ntorch threads {threads}; loadavg {open('/proc/loadavg').read().split()[:3]} (2 cores; other jobs share "
+        f"them)\n"
     )
     print(
         "| G | candidates | loop cand/s | reference cand/s | reference cand/CPU-s | fast cand/s | fast cand/s (median) "
@@ -200,7 +201,8 @@ def bench_table(args, scenes, ctx, threads: int) -> None:
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|")
     for g, n, loop, rw, rc, fw, fm, fc, same, ld, mean in rows:
         print(
-            f"| {g} | {n} | {loop:,.2f} | {rw:,.0f} | {rc:,.0f} | {fw:,.0f} | {fm:,.0f} | {fc:,.0f} | {fw / rw:.2f}x | {fc / rc:.2f}x | "
+            f"| {g} | {n} | {loop:,.2f} | {rw:,.0f} | {rc:,.0f} | {fw:,.0f} | {fm:,.0f} | {fc:,.0f} | {fw / rw:.2f}x "
+            f"| {fc / rc:.2f}x | "
             f"{same} | {ld:.1e} | {mean:.3f} |"
         )
     print(

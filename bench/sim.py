@@ -92,10 +92,12 @@ def main() -> None:
                     per[fam][m].append(ms)
                 same &= _same(logs[modes[0]], logs[modes[1]]) and _same(logs[modes[0]], logs[modes[2]])
     print(
-        f"load {' '.join(load)} -> {' '.join(open('/proc/loadavg').read().split()[:3])}; CPU ms per tick (mean over episodes)"
+        f"load {' '.join(load)} -> {' '.join(open('/proc/loadavg').read().split()[:3])}; CPU ms per tick (mean over "
+        f"episodes)"
     )
     print(
-        "| family | highway-env | fast roads | + kernels | kernels vs fast roads | vs highway-env |\n|---|---:|---:|---:|---:|---:|"
+        "| family | highway-env | fast roads | + kernels | kernels vs fast roads | vs highway-env "
+        "|\n|---|---:|---:|---:|---:|---:|"
     )
     rows = list(per.items()) + [("all", {m: [x for f in per.values() for x in f[m]] for m in modes})]
     for fam, d in rows:

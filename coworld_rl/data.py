@@ -293,7 +293,8 @@ def load_scenes(
 
     ``subset`` is ``all``, ``challenging`` or ``auto``. ``challenging`` keeps the scenes listed as
     such in the manifest (written by the scorer's filter, ``coworld_rl.rewards``); it raises when
-    the filter has not been run. ``auto`` is ``challenging`` when listed, else ``all`` (warned). ``verify`` checks each shard's sha256 against the manifest.
+    the filter has not been run. ``auto`` is ``challenging`` when listed, else ``all`` (warned). ``verify`` checks each
+    shard's sha256 against the manifest.
     """
     data_dir = Path(data_dir)
     if split not in SPLITS:

@@ -438,7 +438,8 @@ class Trainer:
         missing, unexpected = self.module.load_state_dict(ckpt.state_dict, strict=False)
         if unexpected or [k for k in missing if k in dict(self.module.named_parameters())]:
             raise CheckpointError(
-                f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected {unexpected[:5]})"
+                f"{self.ckpt_dir}: checkpoint does not fit the model (missing {missing[:5]}, unexpected "
+                f"{unexpected[:5]})"
             )
         state = ckpt.trainer_state() or {}
         if "optim" in state:
@@ -626,7 +627,8 @@ class Trainer:
         if bad_in_a_row >= self.cfg.max_nonfinite:
             self.logger.close()
             kept = (
-                f"the last good checkpoint is {self.ckpt_dir} (step {json.loads((self.ckpt_dir / 'meta.json').read_text())['step']})"
+                f"the last good checkpoint is {self.ckpt_dir} (step "
+                f"{json.loads((self.ckpt_dir / 'meta.json').read_text())['step']})"
                 if (self.ckpt_dir / "meta.json").is_file()
                 else "no checkpoint was written yet"
             )

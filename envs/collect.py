@@ -609,7 +609,8 @@ def summary(manifest: dict[str, Any]) -> str:
         eps = manifest.get("episodes", {}).get(sp, {})
         lines.append(
             f"{sp}: {manifest['counts'].get(sp, 0)} raw scenes from {eps.get('simulated', '?')} episodes "
-            f"({eps.get('with_challenging', '?')} with challenging scenes), {manifest['event_scenes'].get(sp, 0)} with events, "
+            f"({eps.get('with_challenging', '?')} with challenging scenes), {manifest['event_scenes'].get(sp, 0)} "
+            f"with events, "
             f"{manifest['expert_crashed'][sp]} expert crashed; scenarios {manifest['scenario_mix'][sp]}"
         )
         lines.append(f"  events {manifest['events'][sp]}")

@@ -158,7 +158,8 @@ class PlanningConfig:
             raise ValueError(f"PlanningConfig.family must be one of {SCENARIO_FAMILIES}, got {self.family!r}")
         if self.variant and self.variant not in VARIANTS[self.family]:
             raise ValueError(
-                f"PlanningConfig.variant of {self.family!r} must be one of {VARIANTS[self.family]}, got {self.variant!r}"
+                f"PlanningConfig.variant of {self.family!r} must be one of {VARIANTS[self.family]}, got "
+                f"{self.variant!r}"
             )
         if self.horizon_s < 0:
             raise ValueError(f"PlanningConfig.horizon_s must be >= 0, got {self.horizon_s}")

@@ -62,7 +62,8 @@ class Stage1Config:
     out: str = "runs/tiny"
     """Run folder; this job writes ``OUT/stage1``."""
     vae: str = ""
-    """VAE run or checkpoint folder (``""`` = ``OUT/vae``); ignored when ``model.vae.pretrained`` is set and the folder is absent."""
+    """VAE run or checkpoint folder (``""`` = ``OUT/vae``); ignored when ``model.vae.pretrained`` is set and the folder
+    is absent."""
     model: WorldModelConfig = field(default_factory=WorldModelConfig)
     """The world model (its ``vae`` part is replaced by the loaded VAE's config)."""
     optim: OptimConfig = field(

@@ -69,7 +69,8 @@ class Stage2Config:
     experts: str = ""
     """Table 4 configuration (one of TABLE4's names); empty keeps the vlm.use_* flags."""
     subset: str = "auto"
-    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or ``all``."""
+    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or
+    ``all``."""
     limit: int = 0
     """Use at most this many training scenes (0 = all)."""
     eval_scenes: int = 64

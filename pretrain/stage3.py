@@ -116,7 +116,8 @@ def feature_cache_key(scenes, stage2: Path, teachers: Path) -> dict[str, str]:
 
     def meta(p: Path) -> str:
         ckpt = find_checkpoint(p)
-        return f"{ckpt.resolve()}@{json.loads((ckpt / 'meta.json').read_text()).get('step')}:{(ckpt / 'model.safetensors').stat().st_mtime_ns}"
+        step = json.loads((ckpt / "meta.json").read_text()).get("step")
+        return f"{ckpt.resolve()}@{step}:{(ckpt / 'model.safetensors').stat().st_mtime_ns}"
 
     return {"scene_ids": json.dumps([s.scene_id for s in scenes]), "stage2": meta(stage2), "teachers": meta(teachers)}
 

@@ -33,7 +33,8 @@ class TeachersRunConfig:
     out: Path = Path("runs/tiny")
     """Run folder; the teachers go to ``OUT/teachers``."""
     subset: str = "auto"
-    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or ``all``."""
+    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or
+    ``all``."""
     limit: int = 0
     """Use at most this many training scenes (0 = all)."""
     threads: int = 1

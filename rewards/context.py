@@ -120,7 +120,8 @@ class ScoringContext:
 
     Ego: ``length, width, v0, ax0, ay0, steering0, yaw_rate0 (B,)``; ``future (B, T, 3)`` the
     expert plan; ``past (dict of (B, 14))`` history-comfort states. Agents: ``agents (B, F, N, 5)``,
-    ``agents_valid (B, F, N) bool``, ``agents_velocity (B, F, N, 2)`` with F = :data:`TTC_FRAMES`, ``agent_stopped (B, N) bool``.
+    ``agents_valid (B, F, N) bool``, ``agents_velocity (B, F, N, 2)`` with F = :data:`TTC_FRAMES`,
+    ``agent_stopped (B, N) bool``.
     Map: ``lanes`` (lane grid, :func:`~coworld_rl.rewards.geometry.stack_lane_grids`),
     ``lane_on_route, lane_in_junction (B, L) bool``; ``centerline`` (padded segments, for
     projections) and ``centerline_grid`` (its area of radius :data:`LK_DEVIATION`, for LK),

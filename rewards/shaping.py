@@ -105,7 +105,8 @@ def parse_formula(text: str) -> Formula:
 
 @dataclass
 class RewardConfig:
-    """Which reward RL optimises: a named variant, ``formula`` (the ``formula`` field), or ``shaped`` (the weights below)."""
+    """Which reward RL optimises: a named variant, ``formula`` (the ``formula`` field), or ``shaped`` (the weights
+    below)."""
 
     metric: str = "pdms"
     """A variant of :data:`VARIANTS` (``pdms``, ``epdms``, ``ep-heavy``, ``no-ttc``, ``no-comfort``,

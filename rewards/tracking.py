@@ -4,7 +4,8 @@
 tiny tensor ops cost ~70 ms of CPU, more than the traffic simulation of an env step. This module
 runs the same equations on Python floats, reusing the scorer's constants, its precomputed
 velocity-fit matrix, its closed-form lateral LQR (:func:`~coworld_rl.rewards.simulate.lateral_command`
-itself, which is array-agnostic, called on floats) and the same tridiagonal curvature system (solved with LAPACK's ``gtsv``
+itself, which is array-agnostic, called on floats) and the same tridiagonal curvature system (solved with LAPACK's
+``gtsv``
 instead of the vectorised Thomas sweep). ``tests/test_planning_env.py`` checks it against
 ``simulate`` to 1e-9, and the lateral command against the scorer's bit for bit.
 

@@ -1,6 +1,7 @@
 """Closed-loop evaluation: planners drive :class:`~coworld_rl.envs.planning.PlanningEnv` on held-out seeds.
 
-    coworld-rl eval closed-loop --episodes 4 [--planner all|constant-velocity,pdm-closed,log-replay,RUN/stage3] --out DIR
+    coworld-rl eval closed-loop --episodes 4 --out DIR \\
+        [--planner all|constant-velocity,pdm-closed,log-replay,RUN/stage3]
 
 Every family gets ``--episodes`` episodes on the TEST seed range (``seed_start + i``; variants taken
 in turn), the same seeds for every planner. Planners (``--planner``, comma-separated):
@@ -96,7 +97,8 @@ class ClosedLoopEvalConfig:
     directories; ``all`` = the three reference planners plus every planner run found in ``runs``;
     ``NAME=RUN_A+RUN_B`` = one row over several training seeds (module doc)."""
     runs: str = "runs/tiny"
-    """Where ``all`` looks for planner runs (``stage2``, ``stage3``, ``rl``, ``rl-closed``, ``sb3-ppo``, ``sb3-sac``)."""
+    """Where ``all`` looks for planner runs (``stage2``, ``stage3``, ``rl``, ``rl-closed``, ``sb3-ppo``,
+    ``sb3-sac``)."""
     episodes: int = 4
     """Episodes per family."""
     families: tuple[str, ...] = SCENARIO_FAMILIES
@@ -114,7 +116,8 @@ class ClosedLoopEvalConfig:
     progress: bool = True
     """Show a progress bar."""
     workers: int = 1
-    """Episode worker processes per planner (each loads the planner once; 1 = this process). Rows are the same either way."""
+    """Episode worker processes per planner (each loads the planner once; 1 = this process). Rows are the same either
+    way."""
     against: str = ""
     """A planner's name (``stage3``, ``log-replay``, ...): every other planner's per-episode CL-score
     difference from it, paired by seed, with a bootstrap 95 % interval ("" = none)."""

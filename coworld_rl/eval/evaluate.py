@@ -111,7 +111,8 @@ def load_planner(spec: str, device: str = "cpu"):
     path = Path(spec)
     if not path.exists():
         raise SystemExit(
-            f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} nor an existing checkpoint directory"
+            f"eval: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} nor an existing checkpoint "
+            f"directory"
         )
     return planner_from_checkpoint(path, device)
 

@@ -91,7 +91,8 @@ def row_name(name: str, privileged: bool) -> str:
 
 
 # (row name, eval folder under OUT/eval, --planner value relative to OUT or a reference name): the
-# rows of the results table (quickstart's, `coworld-rl plot`'s bars). quickstart's eval step scores every run folder below that exists: the pipeline trains stage2, stage3 and rl;
+# rows of the results table (quickstart's, `coworld-rl plot`'s bars). quickstart's eval step scores every run folder
+# below that exists: the pipeline trains stage2, stage3 and rl;
 # closed-loop RL and the SB3 baselines get their rows once trained into OUT
 # (`coworld-rl rl --mode closed-loop`, `coworld-rl baseline sb3`), by `quickstart --steps eval`.
 RESULT_ROWS = (

@@ -505,7 +505,8 @@ class Teachers(nn.Module):
         missing, unexpected = model.load_state_dict(ckpt.state_dict, strict=False)
         if missing or unexpected:
             raise CheckpointError(
-                f"{ckpt.path}: teachers weights do not fit the config (missing {missing[:4]}, unexpected {unexpected[:4]})"
+                f"{ckpt.path}: teachers weights do not fit the config (missing {missing[:4]}, unexpected "
+                f"{unexpected[:4]})"
             )
         return model.to(device).eval().requires_grad_(False)
 

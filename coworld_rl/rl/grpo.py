@@ -1,4 +1,5 @@
-"""``coworld-rl rl grpo`` (alias ``rl``, ``rl --mode open-loop``): open-loop RL fine-tuning of the HMEF denoising chain (NAVSIM-style GRPO) in TorchRL.
+"""``coworld-rl rl grpo`` (alias ``rl``, ``rl --mode open-loop``): open-loop RL fine-tuning of the HMEF denoising chain
+(NAVSIM-style GRPO) in TorchRL.
 
 One iteration::
 

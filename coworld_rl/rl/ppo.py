@@ -162,7 +162,8 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.dagger_replay and not self.dagger_coef:
             raise ValueError(
-                f"PPOConfig.dagger_replay = {self.dagger_replay} needs dagger_coef > 0 (the labels and the term's weight)"
+                f"PPOConfig.dagger_replay = {self.dagger_replay} needs dagger_coef > 0 (the labels and the term's "
+                f"weight)"
             )
         if self.dagger_demos < -1:
             raise ValueError(f"PPOConfig.dagger_demos must be >= 0 or -1 (all), got {self.dagger_demos}")
@@ -475,7 +476,8 @@ def load_planner(path: Path | str, device: str = "cpu"):
 
 def closed_loop_eval(start: Path, result: Path, cfg: PPOJobConfig) -> dict:
     """The start and the result driven by ``coworld_rl.eval.closed_loop`` on the same held-out seeds
-    (``eval_seed_start + i`` per family; ``workers`` processes; the table pairs the result with the start); writes ``OUT/rl-closed/closed_loop/`` and returns
+    (``eval_seed_start + i`` per family; ``workers`` processes; the table pairs the result with the start); writes
+    ``OUT/rl-closed/closed_loop/`` and returns
     ``{"before": overall, "after": overall}`` (CL score, collision, off-road, completion, ...)."""
     ecfg = closed_loop_eval_job.ClosedLoopEvalConfig(
         episodes=cfg.eval_episodes,

@@ -139,7 +139,8 @@ def table_stats(
     against: str | None = None,
 ) -> dict:
     """Stats of every row and metric, plus adjacent-row differences of ``compare``, or every row's
-    difference from the row named ``against`` (rows above it: its difference from them; ``paired_seeds``: seed s of every row is the same
+    difference from the row named ``against`` (rows above it: its difference from them; ``paired_seeds``: seed s of
+    every row is the same
     trained model, see :func:`diff_stats`).
 
     ``rows``: name -> per-seed lists of per-scene rows (``scenes.csv`` dicts). Returns

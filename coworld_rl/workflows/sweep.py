@@ -54,14 +54,16 @@ class SweepConfig(trials.TableJobConfig):
     """RL for every reward variant × training seed from one start checkpoint."""
 
     rewards: str = "pdms,ep-heavy,collision-only"
-    """Comma-separated reward variants (``coworld_rl.rewards.shaping.VARIANTS``) or formulas such as ``nc*dac*(2*ep+ttc)``."""
+    """Comma-separated reward variants (``coworld_rl.rewards.shaping.VARIANTS``) or formulas such as
+    ``nc*dac*(2*ep+ttc)``."""
     seeds: int = 3
     start: Path = Path("runs/tiny/stage3")
     """Start checkpoint (a Stage 3 run or checkpoint folder); ``--from`` on the command line."""
     out: Path = Path("runs/tiny/sweep")
     """Sweep folder: ``trials/``, ``sweep.json``, ``sweep.md``, ``plots/``."""
     rl: RLConfig = field(default_factory=rl_tiny)
-    """RL settings of every trial (``--rl.iterations 10``); ``stage3``, ``data``, ``out``, ``seed``, ``reward`` are set per trial."""
+    """RL settings of every trial (``--rl.iterations 10``); ``stage3``, ``data``, ``out``, ``seed``, ``reward`` are set
+    per trial."""
     rl_check_scenes: int = 8
     """Test scenes of the RL job's own before/after check (the sweep scores every trial itself)."""
     ray_address: str = ""
@@ -69,7 +71,9 @@ class SweepConfig(trials.TableJobConfig):
     ray_cpus_per_trial: float = 1.0
     """CPUs Ray reserves per trial."""
     vary: str = ""
-    """RL-knob rows crossed with every reward: ``;``-separated rows of ``field=value`` overrides of the RL config, e.g. ``default; sde.noise_level=0.5; grpo.train_steps=3,lr=3e-4`` (``default`` is the unchanged config). Empty: one row per reward."""
+    """RL-knob rows crossed with every reward: ``;``-separated rows of ``field=value`` overrides of the RL config, e.g.
+    ``default; sde.noise_level=0.5; grpo.train_steps=3,lr=3e-4`` (``default`` is the unchanged config). Empty: one row
+    per reward."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -272,7 +276,8 @@ def run(cfg: SweepConfig) -> dict:
     kind = "RL-knob sweep" if cfg.knob_sweep else "Reward sweep"
     title = (
         f"{kind} from `{start}`: {cfg.seeds} training seed(s) per variant, RL "
-        f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split `{cfg.split}`."
+        f"{cfg.rl.iterations} iterations x {cfg.rl.scenes_per_iter} scenes x G={cfg.rl.group_size}, split "
+        f"`{cfg.split}`."
     )
     text = stats.markdown_table(st, title=title, split=cfg.split)
     selection = None

@@ -41,7 +41,8 @@ class TableJobConfig:
     split: str = "test"
     """Split the table scores."""
     select_on: str = "val"
-    """Split on which the best row is chosen and reported (``""`` skips; skipped too when the data has no such split)."""
+    """Split on which the best row is chosen and reported (``""`` skips; skipped too when the data has no such
+    split)."""
     eval_limit: int = 0
     """Score at most this many scenes per split (0 = all)."""
     bootstrap: int = 2000

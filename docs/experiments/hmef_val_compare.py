@@ -36,7 +36,8 @@ for name in ["default", "dropout0", "noperstep", "scale1"]:
     v = load(name)
     seeds = sorted(set(v) & set(base))
     per = [100 * statistics.fmean(float(r["pdms"]) for r in v[s]) for s in sorted(v)]
-    line = f"{name} | {len(v)} | {', '.join(f'{x:.1f}' for x in per)} | {statistics.fmean(per) if per else float('nan'):.1f}"
+    mean = statistics.fmean(per) if per else float("nan")
+    line = f"{name} | {len(v)} | {', '.join(f'{x:.1f}' for x in per)} | {mean:.1f}"
     if name != "default" and seeds:
         ids = [r["scene_id"] for r in base[seeds[0]]]
         for s in seeds:

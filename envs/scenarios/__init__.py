@@ -25,9 +25,11 @@ Variants (``family/variant``):
 * ``roundabout/{left,straight,right}`` — highway-env's two-lane roundabout with entering and
   circulating traffic; the ego leaves by the named exit.
 
-Modules: :mod:`~coworld_rl.envs.scenarios.config` (variants and settings), :mod:`~coworld_rl.envs.scenarios.log` (what an
+Modules: :mod:`~coworld_rl.envs.scenarios.config` (variants and settings),
+:mod:`~coworld_rl.envs.scenarios.log` (what an
 episode records), :mod:`~coworld_rl.envs.scenarios.common` (the builders' shared machinery), one builder per family
-(:mod:`~coworld_rl.envs.scenarios.highway`, :mod:`~coworld_rl.envs.scenarios.merge`, :mod:`~coworld_rl.envs.scenarios.intersection`,
+(:mod:`~coworld_rl.envs.scenarios.highway`, :mod:`~coworld_rl.envs.scenarios.merge`,
+:mod:`~coworld_rl.envs.scenarios.intersection`,
 :mod:`~coworld_rl.envs.scenarios.roundabout`) and :mod:`~coworld_rl.envs.scenarios.episode` (the one simulation loop).
 """
 

@@ -29,7 +29,8 @@ one chain per expert (x of shape (B, E, T, 3), each stepped with its own Â_e); 
 
 The action expert (``HMEFConfig.planner = "ae"``, Table 5's "VLM+AE"): the same network with one
 branch named ``ae``. C is one Perceiver over the VLM's whole hidden-state sequence (ctx, then every
-expert group's tokens) with 3 x ``n_latents`` latents, as many as HMEF's three sources give; there are no per-step expert features (F = 0), no teacher sources and α = 1.
+expert group's tokens) with 3 x ``n_latents`` latents, as many as HMEF's three sources give; there are no per-step
+expert features (F = 0), no teacher sources and α = 1.
 It stands in for ReCogDrive's action expert on the same frozen VLM, so Table 5 compares conditionings.
 ``planner = "ae-seq"`` is the same head without the Perceiver: C is the VLM sequence itself, one
 token per hidden state (LayerNorm + Linear), and the joint attention masks its padding.

@@ -32,7 +32,8 @@ class HMEFPlanner(nn.Module):
 
     ``plan(batch) -> (B, T, 3)`` is deterministic (per-scene noise seeded by ``seed`` and the scene
     id); ``batch`` is a collated batch of :class:`~coworld_rl.types.Observation` s (``eval`` and the
-    envs hand it nothing else; a Scene batch works too, only its t0 fields are read). The RL side uses :meth:`encode_condition`, :meth:`denoise_step` and :meth:`sample`.
+    envs hand it nothing else; a Scene batch works too, only its t0 fields are read). The RL side uses
+    :meth:`encode_condition`, :meth:`denoise_step` and :meth:`sample`.
     ``vlm`` / ``teachers`` may be ``None`` when only cached features are used. ``parents``: the
     ``{"stage2", "teachers"}`` checkpoints they were loaded from (:func:`load_planner` sets it).
     """
@@ -139,7 +140,8 @@ def _hmef_of(ckpt, device: str) -> HMEF:
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise CheckpointError(
-            f"{ckpt.path / 'model.safetensors'}: weights do not fit HMEF (missing {missing[:5]}, unexpected {unexpected[:5]})"
+            f"{ckpt.path / 'model.safetensors'}: weights do not fit HMEF (missing {missing[:5]}, unexpected "
+            f"{unexpected[:5]})"
         )
     if not bool(model.normalizer.fitted):
         raise CheckpointError(f"{ckpt.path}: the action normaliser was never fitted")

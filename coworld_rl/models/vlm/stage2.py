@@ -2,9 +2,10 @@
 
 ::
 
-    L_sem  = λ_l1·SmoothL1(Ẑ_sem, Z_sem) + λ_cos·(1 − cos(Ẑ_sem, Z_sem))   Ẑ_sem = P_sem(H_sem),  Z_sem = Pool(E_jepa(o_fut))
-    L_geo  = MSE(Ẑ_geo, Z_geo)                                              Ẑ_geo = P_geo(H_geo),  Z_geo = Pool(E_geo(o_fut))
-    L_dyn  = L_flow(world model | z_hist, z_fut; cond = P_dyn(H_dyn))       (the world model trains with it)
+    L_sem  = λ_l1·SmoothL1(Ẑ_sem, Z_sem) + λ_cos·(1 − cos(Ẑ_sem, Z_sem)),
+             Ẑ_sem = P_sem(H_sem), Z_sem = Pool(E_jepa(o_fut))
+    L_geo  = MSE(Ẑ_geo, Z_geo),  Ẑ_geo = P_geo(H_geo), Z_geo = Pool(E_geo(o_fut))
+    L_dyn  = L_flow(world model | z_hist, z_fut; cond = P_dyn(H_dyn))  (the world model trains with it)
     L_traj = MSE(Φ(H_traj[−1]), normalise(A_{t+1:t+T}))
     L      = w_dyn·L_dyn + w_sem·L_sem + w_geo·L_geo + w_traj·L_traj
 

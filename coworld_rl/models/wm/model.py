@@ -54,7 +54,8 @@ class VAEConfig:
     """The Wan video VAE: a tiny ``AutoencoderKLWan`` built from this config, or a pretrained one."""
 
     pretrained: str = ""
-    """Local folder or hub id of a pretrained Wan VAE (e.g. ``Wan-AI/Wan2.2-TI2V-5B-Diffusers``); ``""`` builds from the fields below."""
+    """Local folder or hub id of a pretrained Wan VAE (e.g. ``Wan-AI/Wan2.2-TI2V-5B-Diffusers``); ``""`` builds from
+    the fields below."""
     subfolder: str = "vae"
     """Subfolder of ``pretrained`` holding the VAE (``""`` for a bare VAE folder)."""
     base_dim: int = 8
@@ -77,7 +78,8 @@ class VAEConfig:
                 )
             if self.image_size % self.spatial_stride:
                 raise ValueError(
-                    f"VAEConfig.image_size {self.image_size} is not divisible by the spatial stride {self.spatial_stride}"
+                    f"VAEConfig.image_size {self.image_size} is not divisible by the spatial stride "
+                    f"{self.spatial_stride}"
                 )
 
     @property
@@ -90,7 +92,8 @@ class DiTConfig:
     """The Wan DiT (``WanTransformer3DModel``) size; in/out channels follow the VAE."""
 
     pretrained: str = ""
-    """Local folder or hub id of a pretrained Wan DiT (``transformer`` subfolder); ``""`` builds from the fields below."""
+    """Local folder or hub id of a pretrained Wan DiT (``transformer`` subfolder); ``""`` builds from the fields
+    below."""
     num_heads: int = 4
     """Attention heads."""
     head_dim: int = 32
@@ -150,7 +153,8 @@ class WorldModelConfig:
             raise ValueError(f"WorldModelConfig: cond_dim, n_hist, n_fut, sample_steps must be >= 1, got {self}")
         if not 0 <= self.cond_drop < 1 or self.guidance < 0:
             raise ValueError(
-                f"WorldModelConfig: cond_drop must be in [0, 1) and guidance >= 0, got {self.cond_drop}, {self.guidance}"
+                f"WorldModelConfig: cond_drop must be in [0, 1) and guidance >= 0, got {self.cond_drop}, "
+                f"{self.guidance}"
             )
         if self.sigma_logit_std <= 0 or self.sample_shift <= 0:
             raise ValueError("WorldModelConfig: sigma_logit_std and sample_shift must be > 0")
