@@ -92,7 +92,12 @@ def _save(img_or_fn, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli(PRESETS, argv, prog="coworld-rl generate", description=__doc__.splitlines()[0])
+    run(cli(PRESETS, argv, prog="coworld-rl generate", description=__doc__.splitlines()[0]))
+    return 0
+
+
+def run(cfg: GenerateConfig) -> Path:
+    """Draw the strips and GIFs; returns the output folder."""
     wm = WorldModel.from_checkpoint(cfg.ckpt, device=cfg.device)
     run_dir = find_checkpoint(cfg.ckpt).parent  # runs/NAME/stage1
     out = Path(cfg.out) if cfg.out else run_dir / "plots" / "generate"
@@ -150,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     atomic_write_json(out / "prompts.json", listing)
     print(f"generate: {len(scenes)} strips + GIFs in {out}")
-    return 0
+    return out
 
 
 if __name__ == "__main__":

@@ -451,6 +451,10 @@ def _metrics(episodes: list[dict]) -> dict:
     }
 
 
+run = train
+"""The job's ``run(cfg)``: :func:`train`."""
+
+
 def main(argv: list[str] | None = None) -> int:
     cfg = cli(PRESETS, argv, prog="coworld-rl baseline sb3", description=__doc__.split("\n\n")[0])
     train(cfg)

@@ -19,14 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coworld_rl.config import cli
+from coworld_rl.config import cli, replace_fields
 from coworld_rl.data import collate, load_scenes, resolve_subset
 from coworld_rl.eval.tables import results_table
 from coworld_rl.models.registry import planner_from_checkpoint
 from coworld_rl.plots.bars import metric_bars
 from coworld_rl.plots.bev import bev_grid, pick_scenes
 from coworld_rl.plots.curves import training_curves
-from coworld_rl.pretrain.generate import main as generate
+from coworld_rl.pretrain import generate
 from coworld_rl.rewards import ScoringContext, score
 from coworld_rl.rl.policy import FlowSDEPolicy, SDEConfig
 from coworld_rl.types import SCENARIO_FAMILIES
@@ -149,13 +149,13 @@ def plot_strips(run: Path, data: Path, device: str = "cpu") -> Path | None:
     if not (run / "stage1" / "checkpoint").exists():
         return None
     out = run / "plots" / "world_model"
-    generate(
-        ["--ckpt", str(run / "stage1"), "--data", str(data), "--out", str(out), "--n-scenes", "4", "--device", device]
-    )
+    values = {"ckpt": str(run / "stage1"), "data": str(data), "out": str(out), "n_scenes": 4, "device": device}
+    generate.run(replace_fields(generate.PRESETS["tiny"](), values))
     return out
 
 
 def run_plots(cfg: PlotConfig) -> list[Path]:
+    """Draw every figure of ``cfg.run`` that its folders allow; returns the files (and folders) made."""
     run = cfg.run
     if not run.is_dir():
         raise SystemExit(f"plot: {run} is not a run folder")
@@ -182,3 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = cli(PRESETS, args, prog="coworld-rl plot RUN_DIR", description=__doc__.split("\n\n")[0])
     run_plots(cfg)
     return 0
+
+
+run = run_plots
+"""The job's ``run(cfg)``: :func:`run_plots`."""
