@@ -40,6 +40,16 @@ def test_step_configs_equal_the_steps_own_cli_on_the_same_flags(step, tmp_path):
     assert callable(module.run)
 
 
+def test_eval_step_config_equals_the_eval_cli_on_the_same_flags(tmp_path):
+    cfg = tiny()
+    cfg.data, cfg.out, cfg.extra = tmp_path / "d", tmp_path / "r", {"eval": ["--batch-size", "8"]}
+    spec, out = str(cfg.out / "stage3"), str(cfg.out / "eval" / "stage3")
+    built = step_config(cfg, "eval", planner=spec, out=out)
+    flags = ["--preset", "tiny", "--planner", spec, "--data", str(cfg.data), "--split", "test", "--out", out]
+    parsed = cli(JOBS["eval"].PRESETS, flags + ["--device", cfg.device, "--batch-size", "8"])
+    assert to_jsonable(built) == to_jsonable(parsed) and built.batch_size == 8
+
+
 def test_results_table_reads_eval_summaries(tmp_path):
     keys = ["nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms"]
     for folder, v in (("log-replay", 0.95), ("constant-velocity", 0.3), ("sb3-ppo", 0.2)):
