@@ -6,8 +6,8 @@
     python bench/rl.py --stage3 ... --data ... --train-steps 0 3 1 --threads 1 2
     python bench/rl.py                      # untrained tiny Stage 2 + tiny HMEF on synthetic scenes
 
-*new*: one iteration of ``coworld-rl rl`` itself (:func:`coworld_rl.rl.train.make_rollouts` and
-:func:`~coworld_rl.rl.train.train_on_batch`: SceneReplayEnv + ChainActor under a TorchRL collector,
+*new*: one iteration of ``coworld-rl rl grpo`` itself (:func:`coworld_rl.rl.grpo.make_rollouts` and
+:func:`~coworld_rl.rl.grpo.train_on_batch`: SceneReplayEnv + ChainActor under a TorchRL collector,
 replay buffer, ChainGRPOLoss on flat rows) with the tiny preset's ``RLConfig`` unless overridden;
 one variant per ``--train-steps`` K′ (0 = all K; K′ < K changes the objective, DPPO) and per
 ``--threads`` value. *old*: the loop before issue 10 (grouped sampling, a new ScoringContext per
@@ -78,8 +78,8 @@ class NewLoop:
     """One iteration of ``coworld-rl rl`` (the TorchRL path) per call."""
 
     def __init__(self, planner, scenes, feats, cfg, threads: int):
+        from coworld_rl.rl.grpo import make_learner, make_rollouts
         from coworld_rl.rl.policy import FlowSDEPolicy
-        from coworld_rl.rl.train import make_learner, make_rollouts
 
         self.cfg, self.threads = cfg, threads
         self.policy = FlowSDEPolicy(_copy_planner(planner), cfg.sde)
@@ -103,7 +103,7 @@ class NewLoop:
         }
 
     def __call__(self) -> dict:
-        from coworld_rl.rl.train import train_on_batch
+        from coworld_rl.rl.grpo import train_on_batch
 
         t0 = time.perf_counter()
         batch = next(self.batches).reshape(-1)
@@ -212,7 +212,7 @@ def summarize(loop, rows: list[dict]) -> dict:
 
 
 def main(argv=None) -> int:
-    from coworld_rl.rl.train import GRPOConfig, tiny
+    from coworld_rl.rl.grpo import GRPOConfig, tiny
 
     d = tiny()  # the new loop's defaults are the tiny preset's
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -2,9 +2,9 @@
 
     coworld-rl baseline sb3 --algo ppo --out runs/tiny            # -> runs/tiny/sb3-ppo/checkpoint
     coworld-rl eval --planner runs/tiny/sb3-ppo --data DIR        # open-loop row (test split)
-    coworld-rl eval --closed-loop --planner runs/tiny/sb3-ppo     # closed-loop row
+    coworld-rl eval closed-loop --planner runs/tiny/sb3-ppo     # closed-loop row
 
-Same env, reward and env-step budget as closed-loop RL (``coworld-rl rl --mode closed-loop``'s tiny
+Same env, reward and env-step budget as closed-loop RL (``coworld-rl rl ppo``'s tiny
 preset: 8 iterations x 64 env steps = 512; families drawn uniformly per episode, seeds from the
 train range). A ``MultiInputPolicy`` reads a Dict view of the observation, made by
 :func:`features` from the planner's :class:`~coworld_rl.types.Observation` (so the open-loop

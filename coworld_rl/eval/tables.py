@@ -94,7 +94,7 @@ def row_name(name: str, privileged: bool) -> str:
 # rows of the results table (quickstart's, `coworld-rl plot`'s bars). quickstart's eval step scores every run folder
 # below that exists: the pipeline trains stage2, stage3 and rl;
 # closed-loop RL and the SB3 baselines get their rows once trained into OUT
-# (`coworld-rl rl --mode closed-loop`, `coworld-rl baseline sb3`), by `quickstart --steps eval`.
+# (`coworld-rl rl ppo`, `coworld-rl baseline sb3`), by `quickstart --steps eval`.
 RESULT_ROWS = (
     ("Log replay (human)", "log-replay", "log-replay"),
     ("Constant velocity", "constant-velocity", "constant-velocity"),

@@ -210,7 +210,7 @@ class PPOJobConfig:
     (coworld_rl.eval.closed_loop, the same seeds for both; 0 = skip)."""
     eval_seed_start: int = 5_000_000
     """First seed of that evaluation: the val range (settings are chosen there); the final numbers
-    use the test range (10_000_000, ``coworld-rl eval --closed-loop``'s default)."""
+    use the test range (10_000_000, ``coworld-rl eval closed-loop``'s default)."""
     ckpt_every: int = 1
     """Iterations between checkpoints (the last always writes one)."""
     seed: int = 0
