@@ -318,7 +318,7 @@ def _episodes(
     spec: str,
     driver: Driver,
     plan: list[tuple[str, str, int]],
-    cfg: ClosedLoopEvalConfig,
+    cfg: ClosedLoopConfig,
     references: dict,
     overrides: dict,
 ):
@@ -342,7 +342,7 @@ def _episodes(
         yield from pool.map(_episode_task, tasks)
 
 
-def evaluate(spec: str, cfg: ClosedLoopEvalConfig, references: dict | None = None, **overrides) -> dict:
+def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, **overrides) -> dict:
     """Closed-loop result of one planner: ``{planner, privileged, seeds, overall, by_scenario, episodes,
     reference}``; ``overrides`` are extra :class:`~coworld_rl.envs.planning.PlanningConfig` fields."""
     name, driver, privileged = make_driver(spec, cfg.device)
