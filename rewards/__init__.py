@@ -25,6 +25,8 @@ Frames: each scene's ego frame (origin at the ego centre, +x along its heading, 
 * :func:`metric_cache`, :func:`is_challenging` — the scene filter used by ``coworld-rl collect``.
 * Reference planners: :class:`LogReplayPlanner`, :class:`ConstantVelocityPlanner`,
   :class:`PDMClosedPlanner` (``plan(batch) -> (B, T, 3)``).
+* :mod:`~coworld_rl.rewards.step` — the closed-loop env's step reward and its parts (on-road,
+  at-fault, progress, TTC, comfort), with the one-plan tracker :mod:`~coworld_rl.rewards.tracking`.
 
 Choices where highway-env and NAVSIM differ (details in the modules):
 
