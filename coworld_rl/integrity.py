@@ -1,14 +1,6 @@
-"""Integrity helpers (issue 31): what keeps a planner from cheating and a run from losing its work.
+"""Integrity helpers: what keeps a run from losing or corrupting its work (the planner side is
+:mod:`coworld_rl.sealed`).
 
-* **Opaque ids.** :func:`public_id` turns a scene's internal id (``family-variant-sSEED-e…-t…``,
-  which names the seed a future could be re-simulated from) into the token a planner sees: a keyed
-  hash (HMAC-SHA256), stable across runs and processes, that encodes neither seed nor variant. The
-  scorer keeps the mapping; :func:`noise_key` gives noise-seeded planners (HMEF's
-  :func:`~coworld_rl.models.hmef.model.scene_noise`) the internal id a token was minted from in this
-  process, so their draws, and every table row, are those of the internal id.
-* **Owned, read-only arrays.** :func:`owned_readonly` copies an array into a fresh read-only bytes
-  buffer: no view reaches the scene store, and ``flags.writeable = True`` is refused by numpy (the
-  array does not own its memory and its base is immutable).
 * **Run-folder lock.** :func:`lock_run_dir` takes an exclusive ``flock`` on ``RUN/.lock``: a second
   process writing into the same run folder stops at once with one line naming the folder and the
   holder's pid; the lock goes with the process (``flock`` is released when its file closes).
@@ -22,53 +14,13 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import hmac
 import math
 import os
 import weakref
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-# ----------------------------------------------------------------------------------- opaque ids
-ID_KEY_ENV = "COWORLD_ID_KEY"
-"""Environment variable holding the key of :func:`public_id` (any string). The default key is a
-library constant: tokens are then stable everywhere but a planner that knows the key could
-enumerate the id space; an evaluation host that wants tokens nobody can invert sets its own key."""
-_DEFAULT_KEY = b"coworld-rl/observation-id/v1"
-PUBLIC_PREFIX = "obs-"
-_MINTED: dict[str, str] = {}  # token -> internal id, this process only (the scorer's side)
-
-
-def _key() -> bytes:
-    k = os.environ.get(ID_KEY_ENV)
-    return k.encode() if k else _DEFAULT_KEY
-
-
-def public_id(internal: str) -> str:
-    """The opaque token a planner sees for ``internal`` (``obs-`` + 24 hex digits of
-    HMAC-SHA256(key, internal)); a token passes through unchanged."""
-    if internal.startswith(PUBLIC_PREFIX):
-        return internal
-    token = PUBLIC_PREFIX + hmac.new(_key(), internal.encode(), hashlib.sha256).hexdigest()[:24]
-    _MINTED[token] = internal
-    return token
-
-
-def noise_key(scene_id: str) -> str:
-    """The id a noise-seeded planner seeds from: the internal id behind a token minted in this
-    process (so draws are those of the scene, whatever token the planner was shown), else the id."""
-    return _MINTED.get(scene_id, scene_id)
-
-
-# ----------------------------------------------------------------------------------- owned arrays
-def owned_readonly(a: Any, dtype: Any = None) -> np.ndarray:
-    """A read-only copy of ``a`` backed by its own immutable ``bytes`` (C order): shares no memory
-    with ``a`` and cannot be made writeable again."""
-    a = np.asarray(a) if dtype is None else np.asarray(a, dtype)
-    out = np.frombuffer(np.ascontiguousarray(a).tobytes(), dtype=a.dtype)
-    return out.reshape(a.shape)
+from coworld_rl.data import read_tensor_cache, write_tensor_cache
 
 
 # ----------------------------------------------------------------------------------- run lock
@@ -154,22 +106,22 @@ def tensor_digest(tensors: dict[str, Any]) -> str:
     return h.hexdigest()
 
 
+class TrainingDiverged(FloatingPointError):
+    """Too many non-finite losses or gradients in a row, or weights gone NaN; the last good checkpoint is kept."""
+
+
 class IntegrityError(ValueError):
     """A file's contents do not match the checksum stored with it."""
 
 
 def write_checked_tensors(path: Path | str, tensors: dict[str, Any], meta: dict[str, str]) -> None:
     """Write ``tensors`` (safetensors, atomic) with ``meta`` and their :func:`tensor_digest`."""
-    from coworld_rl.data import write_tensor_cache
-
     write_tensor_cache(path, tensors, {**meta, DIGEST_KEY: tensor_digest(tensors)})
 
 
 def read_checked_tensors(path: Path | str, meta: dict[str, str]) -> dict[str, Any]:
     """The tensors of a :func:`write_checked_tensors` file whose metadata matches ``meta``; raises
     :class:`IntegrityError` naming the file when it is missing, unreadable, stale or damaged."""
-    from coworld_rl.data import read_tensor_cache
-
     hit = read_tensor_cache(path, meta)
     if hit is None:
         raise IntegrityError(f"{path}: missing, unreadable or written for other settings")
@@ -202,15 +154,13 @@ def nonfinite_step(loss: Any, grad_norm: Any, optim: Any) -> bool:
 
 
 def check_finite_params(module: Any, where: str) -> None:
-    """Raise :class:`~coworld_rl.trainer.TrainingDiverged` naming ``where`` when a parameter of
+    """Raise :class:`TrainingDiverged` naming ``where`` when a parameter of
     ``module`` went NaN / inf (the run stops before such weights reach a checkpoint; the last good
     one stays)."""
     import torch
 
     bad = [n for n, p in module.named_parameters() if not bool(torch.isfinite(p).all())]
     if bad:
-        from coworld_rl.trainer import TrainingDiverged
-
         raise TrainingDiverged(f"{where}: {len(bad)} parameters hold NaN/inf (e.g. {bad[:3]}); stopped")
 
 
@@ -265,11 +215,8 @@ __all__ = [
     "nonfinite_tensors",
     "flag_name",
     "lock_run_dir",
-    "noise_key",
     "nonfinite_fields",
     "nonfinite_tensors",
-    "owned_readonly",
-    "public_id",
     "read_checked_tensors",
     "tensor_digest",
     "write_checked_tensors",

@@ -14,6 +14,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from coworld_rl.data import atomic_write_bytes
+from coworld_rl.integrity import lock_run_dir
+
 
 def _clean(v: Any) -> Any:
     if hasattr(v, "item"):
@@ -33,14 +36,10 @@ class MetricsLogger:
     """
 
     def __init__(self, run_dir: Path | str, resume_step: int | None = None, tensorboard: bool | None = None):
-        from coworld_rl.integrity import lock_run_dir
-
         self.path = Path(run_dir) / "metrics.jsonl"
         self._lock = lock_run_dir(self.path.parent)  # before anything is dropped: one writer per run folder
         if resume_step is not None and self.path.exists():
             kept = [row for row in read_metrics(self.path) if row.get("step", 0) <= resume_step]
-            from coworld_rl.data import atomic_write_bytes
-
             atomic_write_bytes(self.path, "".join(json.dumps(row) + "\n" for row in kept).encode())
         elif resume_step is None and self.path.exists():
             self.path.unlink()

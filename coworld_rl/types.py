@@ -27,6 +27,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from coworld_rl.sealed import owned_readonly, public_id
+
 T_PLAN = 8
 """Planned poses per trajectory."""
 DT_PLAN = 0.5
@@ -337,7 +339,7 @@ class Observation:
     (``reference_progress`` is the scorer's EP reference, ``cv_pdms`` / ``expert_pdms`` are filter
     labels): reading one raises ``AttributeError`` (frozen, slotted).
 
-    Every array is the Observation's own read-only copy (:func:`~coworld_rl.integrity.owned_readonly`,
+    Every array is the Observation's own read-only copy (:func:`~coworld_rl.sealed.owned_readonly`,
     made on construction): no ``.base`` reaches the scene store, a shard or another scene, and
     ``flags.writeable = True`` is refused, so nothing a planner does to it reaches the Scene the
     scorer scores.
@@ -346,7 +348,7 @@ class Observation:
     code that reads state 0 works on both. The command comes from the route (see
     :attr:`Scene.command`); the route's lanes (``lane_on_route``, ``lane_on_centerline``) are
     navigation information, as NAVSIM gives its route. ``scene_id`` is an opaque token
-    (:func:`~coworld_rl.integrity.public_id`: a keyed hash of the scene's id, stable across runs, for
+    (:func:`~coworld_rl.sealed.public_id`: a keyed hash of the scene's id, stable across runs, for
     caching and seeded noise) that encodes neither seed nor variant; the mapping stays with the scorer.
 
     Planners that need more are *privileged* (``planner.privileged = True``: log replay, the
@@ -403,8 +405,6 @@ class Observation:
     SCALAR_FIELDS: ClassVar[tuple[str, ...]] = ("scene_id", "scenario", "time", "yaw_rate", "steering", "command")
 
     def __post_init__(self) -> None:
-        from coworld_rl.integrity import owned_readonly
-
         for name in self.ARRAY_FIELDS:  # the planner's own copies (see the class doc)
             value = getattr(self, name)
             if isinstance(value, np.ndarray):
@@ -419,8 +419,6 @@ class Observation:
         closest approach: both set and order would tell a planner the future. The Observation keeps
         those present within :data:`AGENT_RANGE` at t0, ordered by their distance at t0, as
         :class:`~coworld_rl.envs.planning.PlanningEnv` observes them live."""
-        from coworld_rl.integrity import public_id
-
         arrays = {
             name: getattr(scene, name)
             for name in cls.ARRAY_FIELDS

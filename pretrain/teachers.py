@@ -33,7 +33,8 @@ class TeachersRunConfig:
     out: Path = Path("runs/tiny")
     """Run folder; the teachers go to ``OUT/teachers``."""
     subset: str = "auto"
-    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or ``all``."""
+    """Training scenes: ``auto`` (challenging when the manifest lists it, else all, warned), ``challenging`` or
+    ``all``."""
     limit: int = 0
     """Use at most this many training scenes (0 = all)."""
     threads: int = 1
@@ -130,9 +131,13 @@ def train_teachers(cfg: TeachersRunConfig) -> Path:
     return trainer.ckpt_dir
 
 
+PRESETS = {"tiny": tiny, "full": full}
+run = train_teachers
+"""The job's ``run(cfg)``: :func:`train_teachers`."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli({"tiny": tiny, "full": full}, argv, prog="coworld-rl pretrain teachers", description=__doc__)
-    train_teachers(cfg)
+    run(cli(PRESETS, argv, prog="coworld-rl pretrain teachers", description=__doc__))
     return 0
 
 

@@ -120,7 +120,8 @@ class ScoringContext:
 
     Ego: ``length, width, v0, ax0, ay0, steering0, yaw_rate0 (B,)``; ``future (B, T, 3)`` the
     expert plan; ``past (dict of (B, 14))`` history-comfort states. Agents: ``agents (B, F, N, 5)``,
-    ``agents_valid (B, F, N) bool``, ``agents_velocity (B, F, N, 2)`` with F = :data:`TTC_FRAMES`, ``agent_stopped (B, N) bool``.
+    ``agents_valid (B, F, N) bool``, ``agents_velocity (B, F, N, 2)`` with F = :data:`TTC_FRAMES`,
+    ``agent_stopped (B, N) bool``.
     Map: ``lanes`` (lane grid, :func:`~coworld_rl.rewards.geometry.stack_lane_grids`),
     ``lane_on_route, lane_in_junction (B, L) bool``; ``centerline`` (padded segments, for
     projections) and ``centerline_grid`` (its area of radius :data:`LK_DEVIATION`, for LK),
@@ -234,6 +235,7 @@ class ScoringContext:
     def from_arrays(cls, device: str = "cpu", **arrays) -> ScoringContext:
         """A context from plain batched arrays, no :class:`Scene` needed; arguments and defaults in
         :func:`coworld_rl.rewards.standalone.context_from_arrays`."""
+        # why: a circle otherwise: standalone builds this class; the constructor is offered here for convenience
         from coworld_rl.rewards.standalone import context_from_arrays
 
         return context_from_arrays(device=device, **arrays)
@@ -241,6 +243,7 @@ class ScoringContext:
     def with_pdm_reference(self) -> ScoringContext:
         """A copy whose ``reference_progress`` is the PDM-Closed-style planner's (what
         :func:`~coworld_rl.rewards.metric_cache` stores for scenes)."""
+        # why: a circle otherwise: the planner scores this class; the method is offered here for convenience
         from coworld_rl.rewards.planners import pdm_closed
 
         return self.with_reference_progress(pdm_closed(self)["reference_progress"])

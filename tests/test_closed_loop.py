@@ -41,7 +41,7 @@ def test_planner_driver_gives_every_step_its_own_scene_id():
     first, second, again = seen[:2], seen[2:4], seen[4:]
     assert len(set(first)) == 2 and not set(first) & set(second) and again == first
     assert not any(str(BRAKING_SEED) in i or "plain" in i for i in seen)  # opaque (issue 31)
-    from coworld_rl.integrity import noise_key
+    from coworld_rl.sealed import noise_key
 
     prefix = f"highway-plain-s{BRAKING_SEED}-t"  # the internal id stays on the scorer's side
     ms = [int(noise_key(i)[len(prefix) :]) for i in first]

@@ -10,8 +10,8 @@ import torch
 
 from coworld_rl.data import read_shard, write_shard
 from coworld_rl.eval.evaluate import planner_batch, score_planner
-from coworld_rl.integrity import noise_key, public_id
 from coworld_rl.rewards import REFERENCE_PLANNERS, metric_cache
+from coworld_rl.sealed import noise_key, public_id
 from coworld_rl.testing import synthetic_scenes
 from coworld_rl.types import Observation
 

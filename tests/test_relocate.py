@@ -33,10 +33,16 @@ def _recording_fakes(monkeypatch) -> dict[str, Path]:
             seen["teachers"] = Path(path)
             return FakeTeachers()
 
+    # the real modules first (the patches are undone after the test; what imports them at module level keeps them)
+    from coworld_rl.models.hmef import planner as hmef_planner
+    from coworld_rl.pretrain import stage2, stage3  # noqa: F401
+
     for name, attr, cls in (("vlm", "ExpertVLM", VLM), ("teachers", "Teachers", Teachers)):
         mod = types.ModuleType(f"coworld_rl.models.{name}")
         setattr(mod, attr, cls)
         monkeypatch.setitem(sys.modules, f"coworld_rl.models.{name}", mod)
+        for module in (hmef_planner, stage3):  # where they are imported at module level
+            monkeypatch.setattr(module, attr, cls)
     return seen
 
 

@@ -1,6 +1,7 @@
 """Closed-loop evaluation: planners drive :class:`~coworld_rl.envs.planning.PlanningEnv` on held-out seeds.
 
-    coworld-rl eval --closed-loop --episodes 4 [--planner all|constant-velocity,pdm-closed,log-replay,RUN/stage3] --out DIR
+    coworld-rl eval closed-loop --episodes 4 --out DIR \\
+        [--planner all|constant-velocity,pdm-closed,log-replay,RUN/stage3]
 
 Every family gets ``--episodes`` episodes on the TEST seed range (``seed_start + i``; variants taken
 in turn), the same seeds for every planner. Planners (``--planner``, comma-separated):
@@ -46,7 +47,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,8 +55,14 @@ from typing import Any
 import numpy as np
 
 from coworld_rl import stats
+from coworld_rl.checkpoint import _weights_of, json_key, sha256_of
 from coworld_rl.config import cli
-from coworld_rl.data import atomic_write_bytes, atomic_write_json
+from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate
+from coworld_rl.envs.planning import PlanningEnv, to_observation, to_scene
+from coworld_rl.envs.scenarios import VARIANTS
+from coworld_rl.models.registry import planner_from_checkpoint
+from coworld_rl.rewards import REFERENCE_PLANNERS
+from coworld_rl.rewards.planners import PDMClosedPlanner
 from coworld_rl.types import SCENARIO_FAMILIES
 
 EPISODE_KEYS = (
@@ -83,15 +90,16 @@ TABLE_COLUMNS = (
 
 
 @dataclass
-class ClosedLoopConfig:
-    """``coworld-rl eval --closed-loop`` options."""
+class ClosedLoopEvalConfig:
+    """``coworld-rl eval closed-loop`` (alias ``eval --closed-loop``) options."""
 
     planner: str = "all"
     """Comma-separated: ``log-replay``, ``constant-velocity``, ``pdm-closed``, checkpoint / run
     directories; ``all`` = the three reference planners plus every planner run found in ``runs``;
     ``NAME=RUN_A+RUN_B`` = one row over several training seeds (module doc)."""
     runs: str = "runs/tiny"
-    """Where ``all`` looks for planner runs (``stage2``, ``stage3``, ``rl``, ``rl-closed``, ``sb3-ppo``, ``sb3-sac``)."""
+    """Where ``all`` looks for planner runs (``stage2``, ``stage3``, ``rl``, ``rl-closed``, ``sb3-ppo``,
+    ``sb3-sac``)."""
     episodes: int = 4
     """Episodes per family."""
     families: tuple[str, ...] = SCENARIO_FAMILIES
@@ -109,7 +117,8 @@ class ClosedLoopConfig:
     progress: bool = True
     """Show a progress bar."""
     workers: int = 1
-    """Episode worker processes per planner (each loads the planner once; 1 = this process). Rows are the same either way."""
+    """Episode worker processes per planner (each loads the planner once; 1 = this process). Rows are the same either
+    way."""
     against: str = ""
     """A planner's name (``stage3``, ``log-replay``, ...): every other planner's per-episode CL-score
     difference from it, paired by seed, with a bootstrap 95 % interval ("" = none)."""
@@ -132,12 +141,17 @@ class ClosedLoopConfig:
             raise ValueError("closed-loop: planner must name at least one planner")
 
 
-def tiny() -> ClosedLoopConfig:
-    return ClosedLoopConfig()
+ClosedLoopConfig = ClosedLoopEvalConfig
+"""Deprecated alias of :class:`ClosedLoopEvalConfig` (the closed-loop RL job's config is
+:class:`~coworld_rl.rl.ppo.PPOJobConfig`)."""
 
 
-def full() -> ClosedLoopConfig:
-    return ClosedLoopConfig(episodes=50, seed_start=100_000_000)
+def tiny() -> ClosedLoopEvalConfig:
+    return ClosedLoopEvalConfig()
+
+
+def full() -> ClosedLoopEvalConfig:
+    return ClosedLoopEvalConfig(episodes=50, seed_start=100_000_000)
 
 
 PRESETS = {"tiny": tiny, "full": full}
@@ -154,10 +168,6 @@ def planner_driver(planner) -> Driver:
     scorer-based planners, which read agents over the 4 s)."""
     import torch
 
-    from coworld_rl.data import collate
-    from coworld_rl.envs.planning import to_observation, to_scene
-    from coworld_rl.rewards.planners import PDMClosedPlanner
-
     scene_based = isinstance(planner, PDMClosedPlanner)
 
     def drive(env, obs) -> np.ndarray:
@@ -172,8 +182,6 @@ def planner_driver(planner) -> Driver:
 
 def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
     """``(name, driver, privileged)`` for a ``--planner`` entry."""
-    from coworld_rl.rewards import REFERENCE_PLANNERS
-
     if spec == "log-replay":
         return spec, (lambda env, obs: env.unwrapped.expert_plan()), True
     if spec in REFERENCE_PLANNERS:
@@ -184,8 +192,6 @@ def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
             f"closed-loop: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} "
             "nor an existing checkpoint directory"
         )
-    from coworld_rl.models.registry import planner_from_checkpoint
-
     planner = planner_from_checkpoint(path, device)
     if hasattr(planner, "eval"):
         planner.eval()
@@ -199,18 +205,14 @@ def make_name(spec: str) -> str:
 
 
 # ----------------------------------------------------------------------------------- episodes
-def episode_plan(cfg: ClosedLoopConfig) -> list[tuple[str, str, int]]:
+def episode_plan(cfg: ClosedLoopEvalConfig) -> list[tuple[str, str, int]]:
     """``(family, variant, seed)`` of every episode: seeds ``seed_start + i``, variants in turn."""
-    from coworld_rl.envs.scenarios import VARIANTS
-
     return [
         (f, VARIANTS[f][i % len(VARIANTS[f])], cfg.seed_start + i) for f in cfg.families for i in range(cfg.episodes)
     ]
 
 
 def _env(family: str, variant: str, horizon_s: float, **overrides):
-    from coworld_rl.envs.planning import PlanningEnv
-
     return PlanningEnv(family=family, variant=variant, horizon_s=horizon_s, **overrides)
 
 
@@ -523,7 +525,7 @@ def _open_loop_pdms(out: Path) -> float | None:
 RUN_PLANNERS = ("stage2", "stage3", "rl", "rl-closed", "sb3-ppo", "sb3-sac")
 
 
-def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
+def planner_specs(cfg: ClosedLoopEvalConfig) -> list[str]:
     """The ``--planner`` entries; ``all`` expands to the reference planners and the runs found."""
     specs = []
     for s in (x.strip() for x in cfg.planner.split(",")):
@@ -539,7 +541,7 @@ def planner_specs(cfg: ClosedLoopConfig) -> list[str]:
     return specs
 
 
-def planner_rows(cfg: ClosedLoopConfig) -> list[tuple[str | None, list[str]]]:
+def planner_rows(cfg: ClosedLoopEvalConfig) -> list[tuple[str | None, list[str]]]:
     """``(name, member specs)`` per table row: ``NAME=A+B`` is one row of several training seeds;
     any other entry is its own row (name None: the planner's own name)."""
     rows: list[tuple[str | None, list[str]]] = []
@@ -558,17 +560,14 @@ def planner_rows(cfg: ClosedLoopConfig) -> list[tuple[str | None, list[str]]]:
     return rows
 
 
-def result_key(spec: str, cfg: ClosedLoopConfig, overrides: dict) -> dict:
+def result_key(spec: str, cfg: ClosedLoopEvalConfig, overrides: dict) -> dict:
     """What defines one planner's closed-loop result: the planner (a checkpoint by its weights'
     sha256), the episodes and the env overrides. A stored result with the same key is reused."""
-    from coworld_rl.checkpoint import _weights_of, sha256_of
-    from coworld_rl.workflows.trials import trial_key
-
     planner: dict[str, Any] = {"spec": spec}
     if Path(spec).exists():
         weights = _weights_of(Path(spec))
         planner = {"spec": str(Path(spec).resolve()), "sha256": sha256_of(weights) if weights.is_file() else None}
-    return trial_key(
+    return json_key(
         planner=planner,
         episodes=cfg.episodes,
         families=cfg.families,
@@ -586,9 +585,11 @@ def _stored(path: Path, key: dict) -> dict | None:
     return res if res.get("key") == key else None
 
 
-def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
-    """Drive every planner; ``overrides`` are extra PlanningConfig fields (an env ``horizon_s``
-    there becomes ``cfg.horizon_s``: the episodes and the expert reference share one horizon)."""
+def run(cfg: ClosedLoopEvalConfig, planners: Sequence[str] | None = None, **overrides) -> list[dict]:
+    """Drive every planner; one result per table row. ``planners``: the entries to drive, as a list
+    (e.g. checkpoint folders; each its own row), instead of ``cfg.planner``'s comma-separated text.
+    ``overrides`` are extra PlanningConfig fields (an env ``horizon_s`` there becomes
+    ``cfg.horizon_s``: the episodes and the expert reference share one horizon)."""
     import dataclasses
 
     import torch
@@ -599,7 +600,7 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
             raise ValueError(f"closed-loop: horizon_s {cfg.horizon_s} and the env override horizon_s {h} differ")
         cfg = dataclasses.replace(cfg, horizon_s=h)
     torch.set_num_threads(cfg.threads)
-    rows = planner_rows(cfg)
+    rows = planner_rows(cfg) if planners is None else [(None, [str(p)]) for p in planners]
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     references: dict = {}
@@ -654,9 +655,13 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
     return results
 
 
+def parse(argv: list[str] | None = None) -> ClosedLoopEvalConfig:
+    """The job's config from a command line (``--preset NAME`` plus field overrides)."""
+    return cli(PRESETS, argv, prog="coworld-rl eval closed-loop", description=__doc__.split("\n\n")[0])
+
+
 def main(argv: list[str] | None = None) -> int:
-    cfg = cli(PRESETS, argv, prog="coworld-rl eval --closed-loop", description=__doc__.split("\n\n")[0])
-    run(cfg)
+    run(parse(argv))
     return 0
 
 

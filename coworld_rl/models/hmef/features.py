@@ -13,7 +13,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from coworld_rl.data import iterate_batches
 from coworld_rl.models.hmef.config import EXPERTS, InputDims
+from coworld_rl.sealed import public_id
+from coworld_rl.types import observe
 
 
 @dataclass
@@ -144,8 +147,6 @@ def scene_key(s: Any) -> str:
     (two data sets may reuse an id, tests' synthetic scenes do)."""
     import numpy as np
 
-    from coworld_rl.integrity import public_id
-
     crc = 0
     for name in ("history", "velocity", "acceleration", "history_frames"):
         crc = zlib.crc32(memoryview(np.ascontiguousarray(getattr(s, name))).cast("B"), crc)
@@ -176,9 +177,6 @@ def compute_features_for(scenes, vlm, teachers, batch_size: int, device: str, de
     Scenes these frozen weights already saw in this process come from the memo.
     """
     from tqdm.auto import tqdm
-
-    from coworld_rl.data import iterate_batches
-    from coworld_rl.types import observe
 
     memo = _memo_for(vlm, teachers)
     keys = [scene_key(s) for s in scenes]

@@ -24,6 +24,7 @@ from coworld_rl.models.hmef.layers import (
     _modulate,
     timestep_embedding,
 )
+from coworld_rl.sealed import noise_key
 from coworld_rl.types import H_HIST, POSE_DIM, T_PLAN
 
 # Fixed input scales for the ego MLPs (metres, m/s, m/s^2): keep raw telemetry near unit range.
@@ -88,10 +89,8 @@ def time_grid(steps: int, device=None) -> torch.Tensor:
 def scene_noise(scene_ids: Sequence[str], seed: int, shape: tuple[int, ...], device=None) -> torch.Tensor:
     """(B, *shape) standard normal noise, one seeded generator per scene (crc32 of its id + seed),
     so a scene's plan does not depend on which batch it was planned in. An Observation's opaque id
-    seeds as the scene id it was minted from (:func:`~coworld_rl.integrity.noise_key`): a scene
+    seeds as the scene id it was minted from (:func:`~coworld_rl.sealed.noise_key`): a scene
     draws the same noise as a planner's Observation as it does as a Scene."""
-    from coworld_rl.integrity import noise_key
-
     out = []
     for sid in scene_ids:
         g = torch.Generator().manual_seed((zlib.crc32(noise_key(sid).encode()) * 1000003 + int(seed)) % (2**63))

@@ -4,7 +4,8 @@
 tiny tensor ops cost ~70 ms of CPU, more than the traffic simulation of an env step. This module
 runs the same equations on Python floats, reusing the scorer's constants, its precomputed
 velocity-fit matrix, its closed-form lateral LQR (:func:`~coworld_rl.rewards.simulate.lateral_command`
-itself, which is array-agnostic, called on floats) and the same tridiagonal curvature system (solved with LAPACK's ``gtsv``
+itself, which is array-agnostic, called on floats) and the same tridiagonal curvature system (solved with LAPACK's
+``gtsv``
 instead of the vectorised Thomas sweep). ``tests/test_planning_env.py`` checks it against
 ``simulate`` to 1e-9, and the lateral command against the scorer's bit for bit.
 
@@ -20,8 +21,10 @@ import numpy as np
 from scipy.linalg import solve_banded
 from scipy.linalg.lapack import dgtsv as _GTSV
 
+from coworld_rl.rewards import scorer as sc
 from coworld_rl.rewards import simulate as sim
 from coworld_rl.rewards.loop_reference import reference
+from coworld_rl.rewards.savgol import savgol_matrix_np
 from coworld_rl.types import DT_SIM, S_STATES
 
 _KEYS = ("x", "y", "heading", "vx", "ax", "steering", "steering_rate", "yaw_rate", "yaw_acc")
@@ -140,9 +143,6 @@ def comfort(ax: np.ndarray, heading: np.ndarray) -> float:
     """The scorer's v1 comfort (:func:`coworld_rl.rewards.scorer.comfort_v1`, ``ay = 0`` as the
     tracker's states carry) on one ``(S,)`` state sequence, with the same Savitzky–Golay matrices
     and NAVSIM's 8-decimal rounding; 1.0 inside every bound, else 0.0."""
-    from coworld_rl.rewards import scorer as sc
-    from coworld_rl.rewards.savgol import savgol_matrix_np
-
     n = len(ax)
     sg = lambda y, w, p, d=0: np.round(savgol_matrix_np(n, w, p, d, sc.DT if d else 1.0) @ y, 8)  # noqa: E731
     yaw = heading - 2 * np.pi * np.concatenate([[0.0], np.cumsum(np.round(np.diff(heading) / (2 * np.pi)))])

@@ -1,10 +1,10 @@
 #!/bin/bash
-# The val comparison of docs/experiments/anti_drift_prereg.md (NOT run yet). Usage:
-#   bash docs/experiments/anti_drift_val.sh MAIN [OUT]
+# The val comparison of docs/experiments/010-anti-drift-arms.md (NOT run yet). Usage:
+#   bash docs/experiments/010-anti-drift-arms-val.sh MAIN [OUT]
 # MAIN: a finished main job's folder (MAIN/data/tiny, MAIN/runs/tiny/{stage2,teachers,stage3});
 # OUT: where the arms go (default /tmp/antidrift). Run from the repository root with its .venv.
 set -euo pipefail
-MAIN=${1:?usage: anti_drift_val.sh MAIN [OUT]}
+MAIN=${1:?usage: 010-anti-drift-arms-val.sh MAIN [OUT]}
 OUT=${2:-/tmp/antidrift}
 source .venv/bin/activate
 mkdir -p "$OUT"
