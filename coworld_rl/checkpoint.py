@@ -105,9 +105,11 @@ def recover_checkpoint(path: Path | str) -> Path:
 
 
 def sha256_of(path: Path) -> str:
-    """sha256 of a file (cached per path, size and mtime: weights are hashed once per process)."""
+    """sha256 of a file (cached per path, inode, size and mtime: weights are hashed once per process).
+    The inode is part of the key because a checkpoint rewritten within the clock's granularity keeps
+    the path, size and mtime of the file it replaced (a rename brings a new inode)."""
     st = path.stat()
-    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
     if key not in _SHA_CACHE:
         h = hashlib.sha256()
         with open(path, "rb") as f:
