@@ -51,7 +51,9 @@ def test_old_and_new_spellings_parse_to_the_same_config(name, spellings):
     first = parsed[0][1]
     for _, cfg in parsed[1:]:
         assert type(cfg) is type(first) and to_jsonable(cfg) == to_jsonable(first)
-    assert to_jsonable(first) != to_jsonable(parse([*name.split(), "--preset", "full", "--device", "cpu"])[1])  # the flags matter
+    assert to_jsonable(first) != to_jsonable(
+        parse([*name.split(), "--preset", "full", "--device", "cpu"])[1]
+    )  # the flags matter
 
 
 def test_the_four_jobs_have_distinct_configs():
