@@ -81,11 +81,19 @@ class SB3Config:
     seed: int = 0
     threads: int = 1
     progress: bool = True
+    n_envs: int = 1
+    """Episodes in lockstep (an SB3 ``VecEnv``, :func:`make_vec_env`; env i seeded ``seed + i``). PPO's
+    rollout is then ``n_steps`` x ``n_envs`` env steps; 1 trains on the single env as before."""
+    vec_env: str = "dummy"
+    """SB3's ``VecEnv`` with ``n_envs > 1``: ``dummy`` (``DummyVecEnv``, this process) or ``subproc``
+    (``SubprocVecEnv``, one process per env)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("ppo", "sac"):
             raise ValueError(f"SB3Config.algo must be 'ppo' or 'sac', got {self.algo!r}")
-        for name in ("steps", "n_steps", "batch_size", "hidden", "ckpt_every"):
+        if self.vec_env not in ("dummy", "subproc"):
+            raise ValueError(f"SB3Config.vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
+        for name in ("steps", "n_steps", "batch_size", "hidden", "ckpt_every", "n_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SB3Config.{name} must be >= 1, got {getattr(self, name)}")
         self.families = tuple(self.families)
@@ -222,6 +230,22 @@ class SB3PlanningEnv(gym.Env):
         plan = to_plan(action, np.array([self._speed]))[0]
         obs, r, term, trunc, info = self.current.step(plan)
         return self._view(obs), r, term, trunc, info
+
+
+def make_vec_env(cfg: SB3Config):
+    """SB3's own ``VecEnv`` (``DummyVecEnv`` or ``SubprocVecEnv``, Monitor-wrapped by SB3's
+    ``make_vec_env``) over ``cfg.n_envs`` :class:`SB3PlanningEnv` s; env i draws its episodes from
+    ``seed + i`` (its first reset), so a batched run equals ``n_envs`` single runs with those seeds."""
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    return sb3_make_vec_env(
+        SB3PlanningEnv,
+        n_envs=cfg.n_envs,
+        seed=cfg.seed,
+        vec_env_cls=DummyVecEnv if cfg.vec_env == "dummy" else SubprocVecEnv,
+        env_kwargs={"families": cfg.families, "seeds": cfg.train_seeds, "horizon_s": cfg.horizon_s},
+    )
 
 
 # ----------------------------------------------------------------------------------- model
@@ -398,7 +422,10 @@ def train(cfg: SB3Config) -> Path:
     torch.set_num_threads(cfg.threads)
     run_dir = cfg.out / f"sb3-{cfg.algo}"
     ckpt = run_dir / "checkpoint"
-    env = SB3PlanningEnv(cfg.families, cfg.train_seeds, seed=cfg.seed, horizon_s=cfg.horizon_s)
+    if cfg.n_envs > 1:
+        env = make_vec_env(cfg)
+    else:
+        env = SB3PlanningEnv(cfg.families, cfg.train_seeds, seed=cfg.seed, horizon_s=cfg.horizon_s)
     model = build_model(cfg, env)
     done, episodes = 0, []
     if cfg.resume and (ckpt / "meta.json").exists():

@@ -171,6 +171,10 @@ class ClosedLoopConfig:
     """JSON object of extra PlanningConfig keyword arguments (e.g. ``{"horizon_s": 10}``)."""
     workers: int = 2
     """Collector processes (MultiAsyncCollector, one env each); 0 collects in this process."""
+    num_envs: int = 8
+    """Episodes in lockstep per collector env (:func:`coworld_rl.rl.vector.batched_env`): the policy
+    samples the SDE chain for all of them in one forward pass; an iteration's ``frames_per_batch``
+    env steps are ``num_envs`` rows of ``frames_per_batch / num_envs`` steps (1 = one episode at a time)."""
     iterations: int = 8
     """PPO iterations (collect → advantages → update)."""
     frames_per_batch: int = 64
@@ -197,7 +201,7 @@ class ClosedLoopConfig:
     """torch CPU threads of the learner (0 keeps torch's default); workers use 1."""
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "frames_per_batch", "feature_batch", "ckpt_every"):
+        for name in ("iterations", "frames_per_batch", "feature_batch", "ckpt_every", "num_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ClosedLoopConfig.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("workers", "max_frames_per_traj", "eval_episodes", "eval_seed_start", "threads"):
@@ -252,6 +256,7 @@ def tiny() -> ClosedLoopConfig:
     and the result on 8 val-seed episodes per family."""
     return ClosedLoopConfig(
         workers=0,
+        num_envs=1,  # 48 steps an iteration from fresh episodes: 8 lockstep rows would see only their first 3 s
         iterations=40,
         frames_per_batch=48,
         env_kwargs='{"horizon_s": 10}',
@@ -407,12 +412,15 @@ def make_env(
     families: tuple[str, ...] = ("highway",),
     seeds: tuple[int, int] = (0, 5_000_000),
     expert_labels: bool = False,
+    num_envs: int = 1,
 ):
     """TorchRL env on the Gymnasium env (runs in the collector worker; imports no models).
 
     ``expert_labels``: pass ``expert_labels=True`` to the env and keep its ``info["expert_plan"]``
     ((8, 3) float32) as :data:`LABEL_KEY` in the tensordict (root: the label of the observation
-    there; ``next``: of the next one). Any other env id must accept that keyword too."""
+    there; ``next``: of the next one). Any other env id must accept that keyword too.
+    ``num_envs > 1``: that many episodes in lockstep, batch size ``[num_envs]``
+    (:func:`coworld_rl.rl.vector.batched_env`; the policy plans for all of them in one call)."""
     from torchrl.data import Unbounded
     from torchrl.envs import GymWrapper
     from torchrl.envs.libs.gym import default_info_dict_reader
@@ -423,6 +431,13 @@ def make_env(
     label_spec = {LABEL_KEY: Unbounded((T_PLAN, POSE_DIM), dtype=torch.float32)} if expert_labels else {}
     if expert_labels:
         kw["expert_labels"] = True
+    if num_envs > 1:
+        from coworld_rl.rl.vector import batched_env
+
+        if env_id == PLANNING_ID:
+            fn = functools.partial(TrainingEnv, families, seeds, **kw)
+            return batched_env([fn] * num_envs, {k: Unbounded(()) for k in INFO_KEYS} | label_spec)
+        return batched_env([functools.partial(gym.make, env_id, **kw)] * num_envs, label_spec)
     if env_id == PLANNING_ID:
         env = GymWrapper(TrainingEnv(families, seeds, **kw))
         spec = {k: Unbounded(()) for k in INFO_KEYS} | label_spec
@@ -445,7 +460,7 @@ def make_collector(cfg: ClosedLoopConfig, actor, total_frames: int, seed: int):
     from coworld_rl.rl.policy import make_collector as in_process_collector
 
     env_fn = functools.partial(
-        make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds, cfg.ppo.dagger_coef > 0
+        make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds, cfg.ppo.dagger_coef > 0, cfg.num_envs
     )
     common = dict(reset_at_each_iter=True, max_frames_per_traj=cfg.max_frames_per_traj or None)
     if cfg.workers == 0:
