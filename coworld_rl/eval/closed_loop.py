@@ -109,6 +109,9 @@ class ClosedLoopConfig:
     """Show a progress bar."""
     workers: int = 1
     """Episode worker processes per planner (each loads the planner once; 1 = this process). Rows are the same either way."""
+    batch: int = 32
+    """Episodes driven in lockstep per process, one planner call per env step for all of them
+    (:mod:`coworld_rl.eval.batched`; 1 = one episode at a time). Rows are the same either way."""
     against: str = ""
     """A planner's name (``stage3``, ``log-replay``, ...): every other planner's per-episode CL-score
     difference from it, paired by seed, with a bootstrap 95 % interval ("" = none)."""
@@ -118,6 +121,8 @@ class ClosedLoopConfig:
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ValueError(f"closed-loop: workers must be >= 1, got {self.workers}")
+        if self.batch < 1:
+            raise ValueError(f"closed-loop: batch must be >= 1, got {self.batch}")
         if self.bootstrap < 100:
             raise ValueError(f"closed-loop: bootstrap must be >= 100, got {self.bootstrap}")
         if self.episodes < 1:
@@ -166,6 +171,7 @@ def planner_driver(planner) -> Driver:
             plan = planner.plan([rec] if scene_based else collate([rec]))
         return np.asarray(torch.as_tensor(plan).detach().cpu()[0], np.float32)
 
+    drive.planner = planner  # the batched driver plans every live episode with it at once
     return drive
 
 
@@ -246,27 +252,10 @@ def run_episode(
         comfort.append(info["rewards"]["comfort"])
         if term or trunc:
             break
+    from coworld_rl.eval.batched import episode_row
+
     ref = reference or expert_progress(family, variant, seed, horizon_s, **overrides)
-    goal = bool(info["goal_reached"])
-    completion = 1.0 if goal else float(min(1.0, max(0.0, info["progress"]) / max(ref["progress"], 1.0)))
-    row = {
-        "family": family,
-        "variant": variant,
-        "seed": seed,
-        "steps": len(rewards),
-        "return": float(sum(rewards)),
-        "mean_reward": float(np.mean(rewards)),
-        "collision": bool(info["crashed"]),
-        "at_fault": bool(info["at_fault"]),
-        "offroad": bool(info["offroad"]),
-        "goal": goal,
-        "progress": float(info["progress"]),
-        "completion": completion,
-        "ttc": float(np.mean(ttc)),
-        "comfort": float(np.mean(comfort)),
-    }
-    row["score"] = episode_score(row)
-    return row
+    return episode_row(family, variant, seed, rewards, ttc, comfort, info, ref)
 
 
 MIN_PROGRESS = 0.2
@@ -312,6 +301,18 @@ def _episode_task(task: tuple) -> tuple[dict, dict]:
     return _drive(_WORKER["driver"], task)
 
 
+def _batched(driver: Driver, tasks: list[tuple], batch: int) -> list[tuple[dict, dict]]:
+    """``(row, reference)`` of ``tasks`` driven ``batch`` at a time in lockstep (coworld_rl.eval.batched)."""
+    from coworld_rl.eval.batched import episodes
+
+    return [(row, ref) for _, row, ref in episodes(driver, tasks, batch)]
+
+
+def _batched_task(args: tuple) -> list[tuple[dict, dict]]:
+    """:func:`_batched` in a worker process, with the planner :func:`_init_worker` built."""
+    return _batched(_WORKER["driver"], *args)
+
+
 def _episodes(
     spec: str,
     driver: Driver,
@@ -324,6 +325,12 @@ def _episodes(
     ``cfg.workers`` spawned processes (episodes are seeded and the planners deterministic, so the rows
     are the same)."""
     tasks = [(f, v, s, cfg.horizon_s, references.get(f"{f}/{v}/{s}"), overrides) for f, v, s in plan]
+    if cfg.batch > 1 and (cfg.workers == 1 or len(plan) == 1):
+        from coworld_rl.eval.batched import episodes
+
+        for _, row, ref in episodes(driver, tasks, cfg.batch):
+            yield row, ref
+        return
     if cfg.workers == 1 or len(plan) == 1:
         for task in tasks:
             yield _drive(driver, task)
@@ -337,7 +344,13 @@ def _episodes(
         initializer=_init_worker,
         initargs=(spec, cfg.device, cfg.threads),
     ) as pool:
-        yield from pool.map(_episode_task, tasks)
+        if cfg.batch == 1:
+            yield from pool.map(_episode_task, tasks)
+            return
+        n = min(cfg.workers, len(plan))  # one contiguous share of the episodes per worker, batched there
+        shares = [tasks[i * len(tasks) // n : (i + 1) * len(tasks) // n] for i in range(n)]
+        for rows in pool.map(_batched_task, [(share, cfg.batch) for share in shares]):
+            yield from rows
 
 
 def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, **overrides) -> dict:

@@ -4,6 +4,7 @@ per-expert heads and α-fusion, the deterministic Euler ODE sampler and the trai
 
 from __future__ import annotations
 
+import contextlib
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -60,6 +61,21 @@ class Condition:
         return Condition(*(None if t is None else t[idx] for t in (self.scene, self.expert, self.ego, self.scene_mask)))
 
 
+@contextlib.contextmanager
+def row_exact(model: HMEF):
+    """Within the block, ``model`` computes each row of a batch bit for bit as a batch of one would
+    (a plan then does not depend on the batch it was planned in; the closed-loop driver plans every
+    live episode at once and must give the one-episode driver's rows). Only the ``(B, d)`` matmuls of
+    the ego MLPs and the τ embedding differ: at B = 1 torch takes another kernel (tested).
+    The ego MLPs then run row by row; one shared τ is embedded once and broadcast."""
+    was = model.row_exact
+    model.row_exact = True
+    try:
+        yield model
+    finally:
+        model.row_exact = was
+
+
 @dataclass
 class StepOutput:
     """What one denoising step exposes (normalised action space, τ convention, see module doc).
@@ -96,6 +112,9 @@ def scene_noise(scene_ids: Sequence[str], seed: int, shape: tuple[int, ...], dev
 
 class HMEF(nn.Module):
     """The trainable Stage 3 network on top of frozen features (:class:`HMEFFeatures`)."""
+
+    row_exact = False
+    """Compute every row as a batch of one would (set by :func:`row_exact`; off: the plain batched ops)."""
 
     def __init__(self, cfg: HMEFConfig, dims: InputDims, horizon: int = T_PLAN):
         super().__init__()
@@ -177,6 +196,14 @@ class HMEF(nn.Module):
     def encode_condition(self, feats: HMEFFeatures) -> Condition:
         """Frozen features -> :class:`Condition` (everything that does not depend on x_τ or τ)."""
         b = feats.batch_size
+        if self.row_exact and b > 1:  # once per plan, so row by row costs little
+            rows = [self.encode_condition(feats.index(slice(i, i + 1))) for i in range(b)]
+            return Condition(
+                *(
+                    None if t[0] is None else torch.cat(t)
+                    for t in zip(*((c.scene, c.expert, c.ego, c.scene_mask) for c in rows))
+                )
+            )
         scene, scene_mask = [], None
         if self.seq_in is not None:  # ae-seq: C is the VLM sequence itself, its padding masked
             tok, scene_mask = self._vlm_tokens(feats)
@@ -199,18 +226,17 @@ class HMEF(nn.Module):
                 raise ValueError(f"HMEF: expert group {e!r} is empty but the model was built with it")
             expert.append(self.expert_enc[e](tok.to(self.dtype)))
         dt = self.dtype
-        hist = self.hist_mlp((feats.history.to(dt) / _HIST_SCALE).flatten(1))
-        status = self.status_mlp(
-            torch.cat(
-                [
-                    feats.velocity.to(dt) / _VEL_SCALE,
-                    feats.acceleration.to(dt) / _ACC_SCALE,
-                    F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).to(dt),
-                ],
-                -1,
-            )
+        hist_in = (feats.history.to(dt) / _HIST_SCALE).flatten(1)
+        status_in = torch.cat(
+            [
+                feats.velocity.to(dt) / _VEL_SCALE,
+                feats.acceleration.to(dt) / _ACC_SCALE,
+                F.one_hot(feats.command.long().clamp(0, _N_COMMANDS - 1), _N_COMMANDS).to(dt),
+            ],
+            -1,
         )
-        ego = self.ego_fuse(torch.cat([hist, status], -1))
+
+        ego = self.ego_fuse(torch.cat([self.hist_mlp(hist_in), self.status_mlp(status_in)], -1))
         return Condition(torch.cat(scene, 1), torch.stack(expert, 1), ego, scene_mask)
 
     # ------------------------------------------------------------------------------ denoiser
@@ -229,6 +255,12 @@ class HMEF(nn.Module):
             )
         tau = torch.as_tensor(tau, dtype=self.dtype, device=x.device)
         tau = tau.expand(b) if tau.ndim == 0 else tau
+        if self.row_exact and b > 1:
+            if not bool((tau == tau[0]).all()):  # one row at a time, each as a batch of one
+                return torch.cat(
+                    [self.predict_x0(x[i : i + 1], tau[i : i + 1], cond.index(slice(i, i + 1))) for i in range(b)]
+                )
+            tau = tau[:1]  # one shared τ: its (1, d) embedding and modulations broadcast over the rows
         temb = self.t_mlp(timestep_embedding(tau, self.cfg.d_model))
         r = (
             self.act_in(x.to(self.dtype))
