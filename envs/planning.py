@@ -141,6 +141,10 @@ class PlanningConfig:
     ``(8, 3)`` float32 plan in the ego frame of the observation returned with it (labels for DAgger-style
     imitation; privileged, so in ``info``, never in the observation). Each call simulates a copy of the
     road for 4 s (the live episode is untouched): ~0.3 s on one CPU core, 5-7x the cost of a plain step."""
+    label_every: int = 1
+    """With ``expert_labels``: label the reset state and every ``label_every``-th step after it; the other
+    steps' ``info["expert_plan"]`` is all NaN (unlabelled; the DAgger term skips those states). The labels
+    stay exact and cost ``label_every`` times less per env step."""
     cut: CutConfig = field(default_factory=CutConfig)
     """Agent range, lane window and frame geometry (the scenes' own settings)."""
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
@@ -159,6 +163,8 @@ class PlanningConfig:
                 raise ValueError(f"PlanningConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.ego_driver not in ("plan", "expert"):
             raise ValueError(f"PlanningConfig.ego_driver must be 'plan' or 'expert', got {self.ego_driver!r}")
+        if self.label_every < 1:
+            raise ValueError(f"PlanningConfig.label_every must be >= 1, got {self.label_every}")
         if not 0.1 <= self.ttc_horizon_s <= 4.0:
             raise ValueError(f"PlanningConfig.ttc_horizon_s must be in [0.1, 4], got {self.ttc_horizon_s}")
 
@@ -473,7 +479,8 @@ class PlanningEnv(gym.Env):
             "time": self.k * DT_SIM,
         }
         if self.cfg.expert_labels:  # the ego frame of self.k: the observation returned with this info
-            info["expert_plan"] = self.expert_plan()
+            labelled = self.steps % self.cfg.label_every == 0
+            info["expert_plan"] = self.expert_plan() if labelled else np.full((T_PLAN, 3), np.nan, np.float32)
         return info
 
     # ------------------------------------------------------------------ reward parts

@@ -540,7 +540,8 @@ def rollout_tensordict(
             )
         label = flat[LABEL_KEY].float()
         td.set(LABEL_KEY, label)
-        logs["rollout/dagger_ade"] = float((flat["action"][..., :2].float() - label[..., :2]).norm(dim=-1).mean())
+        ade = (flat["action"][..., :2].float() - label[..., :2]).norm(dim=-1).mean(-1)  # NaN: unlabelled
+        logs["rollout/dagger_ade"] = float(ade.nanmean())
     return td, logs
 
 

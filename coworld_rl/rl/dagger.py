@@ -33,7 +33,11 @@ REPLAY_DIR = "dagger_replay"
 
 def aggregate(replay: TensorDict | None, td: TensorDict) -> TensorDict:
     """DAgger's dataset ``[M]`` (``features``, :data:`LABEL_KEY`) with the labelled states of ``td``
-    appended; the variable-length context is padded (masked) to the longest, as in one batch."""
+    appended (its unlabelled, all-NaN rows left out); the variable-length context is padded (masked) to the
+    longest, as in one batch."""
+    labelled = torch.isfinite(td[LABEL_KEY]).flatten(1).all(1)
+    if not labelled.all():
+        td = td[labelled]
     if replay is None:
         return td.select("features", LABEL_KEY).clone()
     feats = concat_features([HMEFFeatures.from_tensors(dict(x["features"].items())) for x in (replay, td)])

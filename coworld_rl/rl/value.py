@@ -151,6 +151,12 @@ class ClosedLoopPPOLoss(LossModule):
         The features are frozen tensors, so the gradient reaches the actor's weights only."""
         if "expert_plan" not in td.keys():
             raise KeyError("ClosedLoopPPOLoss: dagger_coef > 0 needs td['expert_plan'] (the expert's plan of each s_t)")
+        labelled = torch.isfinite(td["expert_plan"]).flatten(1).all(1)  # the env's label_every leaves NaN rows
+        if not labelled.all():
+            if not labelled.any():
+                zero = td["expert_plan"].new_zeros(())
+                return {"loss_dagger": zero, "dagger_bc": zero, "dagger_fused_mse": zero}
+            td = td[labelled]
         feats = HMEFFeatures.from_tensors(dict(td["features"].items()))
         raw, bc = imitation_loss(self.chain_loss.policy.actor, feats, td["expert_plan"])
         return {"loss_dagger": self.dagger_coef * raw, "dagger_bc": raw.detach(), "dagger_fused_mse": bc["fused_mse"]}
