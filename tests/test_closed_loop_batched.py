@@ -46,27 +46,41 @@ def test_row_exact_hmef_plans_each_row_as_a_batch_of_one(chain):
     torch.testing.assert_close(plain, batched)
 
 
-def test_batched_eval_rows_equal_the_serial_driver(tmp_path, monkeypatch):
-    from test_stage3 import train_fake_stage3
-
-    from coworld_rl.eval import closed_loop as cl
+def tiny_planner():
+    """A random-weight tiny HMEF on the real tiny Stage 2 VLM and teachers (bench/hmef.py's stand-in):
+    the frozen models whose batched features must equal their batch-of-one features. (The fake VLM
+    of the Stage 3 tests is not row-exact by design: its context length depends on the batch size.)"""
+    from coworld_rl.data import collate
+    from coworld_rl.models.teachers import Teachers, TeachersConfig
+    from coworld_rl.models.vlm import VLMConfig, batch_prompts, build_vlm
     from coworld_rl.testing import synthetic_scenes
 
-    train = synthetic_scenes(16, seed=1, image_size=16)
-    test = [s.replace(split="test") for s in synthetic_scenes(4, seed=2, image_size=16)]
-    train_fake_stage3(tmp_path, monkeypatch, train, test, steps=2)
-    ckpt = str(tmp_path / "runs" / "stage3")
-    cfg = cl.ClosedLoopConfig(
-        planner=ckpt, episodes=3, families=("highway", "merge"), horizon_s=2.0, progress=False, batch=1
-    )
-    refs: dict = {}
-    serial = cl.evaluate(ckpt, cfg, refs)
-    from coworld_rl.eval.batched import hmef_planner
+    torch.manual_seed(0)
+    batch = collate(synthetic_scenes(4, image_size=64))
+    vlm, teachers = build_vlm(VLMConfig(), batch_prompts(batch)).eval(), Teachers(TeachersConfig()).eval()
+    model = H.HMEF(H.tiny(), H.input_dims(H.compute_features(vlm, teachers, batch)))
+    model.normalizer.fit(batch.future)
+    return H.HMEFPlanner(model.eval(), vlm, teachers)
 
-    assert hmef_planner(cl.make_driver(ckpt)[1]) is not None  # the one-forward-pass path is taken
-    for batch in (4, 32):  # slots refilled as episodes end / every episode at once
-        batched = cl.evaluate(ckpt, dataclasses.replace(cfg, batch=batch), dict(refs))
-        assert batched["episodes"] == serial["episodes"]
-        assert batched["overall"] == serial["overall"]
+
+def test_batched_eval_rows_equal_the_serial_driver():
+    """``eval --closed-loop``'s rows: the one-episode driver (``--batch 1``) and the lockstep driver,
+    with slots refilled as episodes end (batch 3) and every episode at once (batch 32)."""
+    from coworld_rl.eval import closed_loop as cl
+    from coworld_rl.eval.batched import episodes, hmef_planner
+    from coworld_rl.models.hmef.features import clear_feature_memo
+
+    drive = cl.planner_driver(tiny_planner())
+    assert hmef_planner(drive) is not None  # the one-forward-pass path is taken
+    cfg = cl.ClosedLoopConfig(episodes=2, families=("highway", "roundabout"), horizon_s=2.0, batch=1)
+    refs = {(f, v, s): cl.expert_progress(f, v, s, 2.0) for f, v, s in cl.episode_plan(cfg)}
+    tasks = [(f, v, s, 2.0, refs[(f, v, s)], {}) for f, v, s in cl.episode_plan(cfg)]
+    clear_feature_memo()  # every run computes its own frozen features, none comes from the memo
+    serial = [cl.run_episode(drive, f, v, s, h, ref) for f, v, s, h, ref, _ in tasks]
+    assert len({r["return"] for r in serial}) == len(serial)  # the episodes differ
+    for batch in (3, 32):
+        clear_feature_memo()
+        rows = [row for _, row, _ in episodes(drive, tasks, batch)]
+        assert rows == serial, batch
     with pytest.raises(ValueError, match="batch"):
         dataclasses.replace(cfg, batch=0)
