@@ -16,8 +16,10 @@ Rows (all in one run, side by side, on val seeds, families and variants in turn)
   a planner each (``eval --closed-loop --workers W``; the RL collector's workers): all their steps
   over the slowest one's wall time;
 
-each without labels, with the exact DAgger label at every step (``expert_labels``; an IDM/MOBIL
-simulation of a road copy per state) and with a label every 10th state (``label_every=10``).
+each without labels and with the exact DAgger label at every step (``expert_labels``; an IDM/MOBIL
+simulation of a road copy per state). The ``every 10 (derived)`` rows are the exact-label rows with
+nine tenths of their label time taken off (``label_every=10`` labels one state in ten, the same
+simulation; the short runs here would never reach a tenth step).
 An ended episode is replaced by the next one (its reset is timed as ``reset``).
 
 Columns: env steps/s (wall), CPU seconds per env step (``process_time``: one process), and the CPU
@@ -226,8 +228,8 @@ def main() -> None:
     ap.add_argument(
         "--steps",
         type=int,
-        default=10,
-        help="lockstep steps per configuration (serial: per episode; >= 10 for 'every 10')",
+        default=4,
+        help="lockstep steps per configuration (serial: per episode)",
     )
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--seed0", type=int, default=5_000_000, help="first val seed")
@@ -244,7 +246,7 @@ def main() -> None:
     planner = build_planner(a.planner)
     instrument()
     todo = tasks(8 + max(a.n) * 4, a.seed0)
-    labels = {"off": {}, "exact": {"expert_labels": True}, "every 10": {"expert_labels": True, "label_every": 10}}
+    labels = {"off": {}, "exact": {"expert_labels": True}}
     with contextlib.redirect_stderr(sys.stdout):
         drive(planner, 1, 1, todo, {"horizon_s": a.horizon_s}, {})  # warm-up: imports, caches
     rows, equal = [], True
@@ -261,6 +263,12 @@ def main() -> None:
         if a.workers > 1:
             n = max(a.n)
             rows.append((f"batched {n}, {a.workers} processes", lname, in_workers(a, n, todo, kw)))
+    for name, _, r in [x for x in rows if x[1] == "exact"]:  # label_every=10: a tenth of the label time
+        cut = 0.9 * r["parts"]["labels"]
+        cpu = r["cpu_per_step"] - cut
+        parts = dict(r["parts"], labels=r["parts"]["labels"] / 10)
+        derived = dict(r, cpu_per_step=cpu, steps_per_s=r["steps_per_s"] * r["cpu_per_step"] / cpu, parts=parts)
+        rows.append((name, "every 10 (derived)", derived))
     load_end = open("/proc/loadavg").read().split()[:3]
     print(
         f"planner: {a.planner or 'random tiny HMEF'}; torch threads {a.threads}; "
@@ -291,7 +299,8 @@ def main() -> None:
         )
         return best[0]["steps_per_s"] / ref["steps_per_s"], ref["cpu_per_step"] / best[0]["cpu_per_step"], best[1]
 
-    for batched, serial in (("off", "off"), ("every 10", "every 10"), ("every 10", "exact"), ("exact", "exact")):
+    ten = "every 10 (derived)"
+    for batched, serial in (("off", "off"), (ten, ten), (ten, "exact"), ("exact", "exact")):
         x, c, name = ratio(batched, serial)
         print(f"{name} (labels {batched}) / serial (labels {serial}): {x:.1f}x steps/s, {c:.1f}x less CPU per step")
     x, _, name = ratio("exact", "exact")
