@@ -20,7 +20,9 @@ each without labels and with the exact DAgger label at every step (``expert_labe
 simulation of a road copy per state). The ``every 10 (derived)`` rows are the exact-label rows with
 nine tenths of their label time taken off (``label_every=10`` labels one state in ten, the same
 simulation; the short runs here would never reach a tenth step).
-An ended episode is replaced by the next one (its reset is timed as ``reset``).
+Every configuration drives max(N, 8) episodes for up to ``--steps`` steps each, N at a time (a
+slot whose episode ended or ran its steps takes the next episode; resets are timed apart), so the
+serial driver and N = 1 drive the same episodes and steps.
 
 Columns: env steps/s (wall), CPU seconds per env step (``process_time``: one process), and the CPU
 split per env step: ``planner`` (observation conversion, frozen VLM + teachers, HMEF), ``labels``
@@ -101,8 +103,8 @@ class Slot:
 
 
 def drive(planner, n: int, steps: int, todo: list, env_kw: dict, trace: dict) -> dict:
-    """``n`` slots (0: the serial driver, one episode at a time) for ``steps`` lockstep steps (serial:
-    ``steps`` steps of each of 8 episodes); ``trace[(episode, step)] = (reward, plan)``."""
+    """``max(n, 8)`` episodes of up to ``steps`` steps each, ``n`` in lockstep (0: the serial driver, one
+    episode at a time, 8 episodes); ``trace[(episode, step)] = (reward, plan)``."""
     import torch
 
     from coworld_rl.eval.batched import batch_driver
@@ -140,17 +142,22 @@ def drive(planner, n: int, steps: int, todo: list, env_kw: dict, trace: dict) ->
                 done += _step(slot, plan, trace)
                 if slot.step < 0:
                     break
-    else:
+    else:  # max(n, 8) episodes of up to `steps` steps, n at a time (n < 8: the serial driver's episodes)
+        target = max(n, 8)
         live = [start() for _ in range(n)]
-        for _ in range(steps):
+        while live:
             t = time.process_time()
             with torch.no_grad():
                 plans = many([s.env for s in live], [s.obs for s in live])
             CPU["planner"] = CPU.get("planner", 0.0) + time.process_time() - t
-            for i, slot in enumerate(live):
-                done += _step(slot, plans[i], trace)
-                if slot.step < 0:
-                    live[i] = start()
+            still = []
+            for slot, plan in zip(live, plans):
+                done += _step(slot, plan, trace)
+                if 0 <= slot.step < steps:
+                    still.append(slot)
+                elif nxt < target:
+                    still.append(start())
+            live = still
     wall, cpu = time.perf_counter() - wall0 - paused[0], time.process_time() - cpu0 - paused[1]
     parts = {k: CPU.get(k, 0.0) / done for k in ("planner", "labels", "render", "tracker")}
     parts["env"] = CPU.get("step", 0.0) / done - parts["labels"] - parts["render"] - parts["tracker"]
