@@ -8,7 +8,10 @@ same IEEE operations in the same order on Python floats: ``+ - * /`` are the sam
 2-element ``np.dot`` is ``a0 * b0 + a1 * b1``, the trigonometry is numpy's own scalar ufuncs
 (whatever kernels numpy picks on the CPU, highway-env gets the same), and square roots are
 correctly rounded either way (``tests/test_envs.py`` runs whole episodes of every family with and
-without the fast path and compares their logs exactly; ``bench/sim.py`` times both).
+without the fast path and compares their logs exactly; ``bench/sim.py`` times both). The
+closest-lane search itself (every vehicle, every tick, on the merge and junction networks) computes
+that distance only for the lanes whose bounding box can still hold a nearer lane
+(:func:`closest_lane_index`: the same lane, tested against highway-env's scan).
 
 :func:`fast_kernels` swaps them into highway-env's classes for the duration of a simulation block
 (``Episode.simulating``) and restores the originals after it, like
@@ -22,6 +25,7 @@ import math
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
+from highway_env.road.road import RoadNetwork
 from highway_env.utils import not_zero, wrap_to_pi  # plain Python on floats: called as they are
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
@@ -101,6 +105,58 @@ def on_lane(self, position, longitudinal=None, lateral=None, margin: float = 0) 
     )
 
 
+def _lane_box(lane) -> tuple[float, float, float, float, float] | None:
+    """``(xmin, ymin, xmax, ymax, k)``: a box holding the lane's centreline and a factor with
+    ``k * distance_with_heading >= `` the distance to that box (cached; None: no bound known)."""
+    box = lane.__dict__.get("_kernel_box", False)
+    if box is not False:
+        return box
+    box, kind = None, type(lane)
+    if kind is StraightLane or kind is SineLane:
+        # straight: |r| + overshoot >= the Euclidean distance to the segment; a sine lane's centreline
+        # lies within its amplitude of the segment, and beyond its ends the bound grows by sqrt(1 + (A w)^2)
+        a = abs(float(lane.amplitude)) if kind is SineLane else 0.0
+        k = math.sqrt(1.0 + (float(lane.amplitude) * float(lane.pulsation)) ** 2) if kind is SineLane else 1.0
+        (x0, y0), (x1, y1) = (float(v) for v in lane.start), (float(v) for v in lane.end)
+        box = (min(x0, x1) - a, min(y0, y1) - a, max(x0, x1) + a, max(y0, y1) + a, k)
+    elif kind is CircularLane:  # the arc lies on its circle; |r| + arc overshoot >= the chord distance
+        cx, cy = _floats(lane, "center")
+        rad = float(lane.radius)
+        box = (cx - rad, cy - rad, cx + rad, cy + rad, 1.0)
+    lane.__dict__["_kernel_box"] = box
+    return box
+
+
+def closest_lane_index(self, position, heading=None):
+    """``RoadNetwork.get_closest_lane_index``: the same lane (the first of the smallest
+    ``distance_with_heading`` in graph order), computing that distance only for the lanes whose box
+    lower bound does not exceed the best distance found so far (nearest boxes first)."""
+    x, y = float(position[0]), float(position[1])
+    cands = []
+    i = 0
+    for _from, to_dict in self.graph.items():
+        for _to, lanes in to_dict.items():
+            for _id, lane in enumerate(lanes):
+                box = _lane_box(lane)
+                if box is None:
+                    bound = 0.0
+                else:
+                    dx = max(box[0] - x, 0.0, x - box[2])
+                    dy = max(box[1] - y, 0.0, y - box[3])
+                    bound = math.sqrt(dx * dx + dy * dy) / box[4] - 1e-6  # margin for rounding
+                cands.append((bound, i, (_from, _to, _id), lane))
+                i += 1
+    cands.sort(key=lambda c: (c[0], c[1]))
+    best = best_i = best_index = None
+    for bound, i, index, lane in cands:
+        if best is not None and bound > best:
+            break
+        d = lane.distance_with_heading(position, heading)
+        if best is None or d < best or (d == best and i < best_i):
+            best, best_i, best_index = d, i, index
+    return best_index
+
+
 # ----------------------------------------------------------------------------------- vehicles
 def direction(self) -> np.ndarray:
     return np.array([_cos(self.heading), _sin(self.heading)])
@@ -169,6 +225,7 @@ KERNELS = (
     (SineLane, "heading_at", sine_heading_at),
     (CircularLane, "local_coordinates", circular_local_coordinates),
     (AbstractLane, "distance_with_heading", distance_with_heading),
+    (RoadNetwork, "get_closest_lane_index", closest_lane_index),
     (AbstractLane, "on_lane", on_lane),
     (RoadObject, "direction", property(direction)),
     (IDMVehicle, "acceleration", idm_acceleration),
