@@ -204,6 +204,11 @@ class ClosedLoopConfig:
         for name in ("iterations", "frames_per_batch", "feature_batch", "ckpt_every", "num_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ClosedLoopConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.frames_per_batch % self.num_envs:
+            raise ValueError(
+                f"ClosedLoopConfig.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
+                f"num_envs ({self.num_envs})"
+            )
         for name in ("workers", "max_frames_per_traj", "eval_episodes", "eval_seed_start", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ClosedLoopConfig.{name} must be >= 0, got {getattr(self, name)}")
