@@ -12,7 +12,8 @@ a batch of one, and the rows equal those of the one-episode driver
 (:func:`coworld_rl.eval.closed_loop.run_episode`; tested). Planners that do not promise that
 (constant velocity, PDM-Closed, the VLM-only and SB3 planners) and log replay (an expert simulation
 per episode) are called once per live episode, as the serial driver calls them. When an episode
-ends, the next pending one takes its slot; rows come back in task order.
+ends, the next pending one takes its slot; rows come back in task order. :func:`ray_episodes` runs
+contiguous shares of the episodes as Ray tasks, each batched the same way (``--ray-address``).
 """
 
 from __future__ import annotations
@@ -134,4 +135,40 @@ def episodes(driver, tasks: list[tuple], batch: int = 32) -> Iterator[tuple[int,
             emitted += 1
 
 
-__all__ = ["BatchDriver", "batch_driver", "episode_row", "episodes", "hmef_planner"]
+def _ray_share(spec: str, device: str, threads: int, tasks: list[tuple], batch: int) -> list[tuple[dict, dict]]:
+    """One Ray task: build the planner, drive ``tasks`` ``batch`` at a time, return ``(row, reference)``s."""
+    import torch
+
+    from coworld_rl.eval.closed_loop import make_driver
+
+    torch.set_num_threads(threads)
+    return [(row, ref) for _, row, ref in episodes(make_driver(spec, device)[1], tasks, batch)]
+
+
+def ray_episodes(
+    spec: str, tasks: list[tuple], batch: int, address: str, shares: int, device: str = "cpu", threads: int = 1
+) -> list[tuple[dict, dict]]:
+    """``(row, reference)`` of every task, in task order, driven by ``shares`` Ray tasks (one contiguous
+    share of the episodes each, batched there; each builds the planner once). ``address``: ``local``
+    starts (and then stops) a Ray instance in this process; anything else is ``ray.init``'s address."""
+    try:
+        import ray
+    except ImportError as e:
+        raise SystemExit("closed-loop: --ray-address needs Ray (pip install 'coworld-rl[ray]')") from e
+    started = not ray.is_initialized()
+    if started:
+        if address == "local":
+            ray.init(num_cpus=max(1, shares), include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    try:
+        run = ray.remote(num_cpus=1)(_ray_share)
+        n = max(1, min(shares, len(tasks)))
+        parts = [tasks[i * len(tasks) // n : (i + 1) * len(tasks) // n] for i in range(n)]
+        return [x for part in ray.get([run.remote(spec, device, threads, p, batch) for p in parts]) for x in part]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+__all__ = ["BatchDriver", "batch_driver", "episode_row", "episodes", "hmef_planner", "ray_episodes"]

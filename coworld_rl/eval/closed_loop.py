@@ -112,6 +112,9 @@ class ClosedLoopConfig:
     batch: int = 32
     """Episodes driven in lockstep per process, one planner call per env step for all of them
     (:mod:`coworld_rl.eval.batched`; 1 = one episode at a time). Rows are the same either way."""
+    ray_address: str = ""
+    """Drive the episodes as ``workers`` Ray tasks (``local``: a Ray instance started here; else a
+    cluster address; "" = no Ray). Rows are the same as in-process."""
     against: str = ""
     """A planner's name (``stage3``, ``log-replay``, ...): every other planner's per-episode CL-score
     difference from it, paired by seed, with a bootstrap 95 % interval ("" = none)."""
@@ -325,6 +328,11 @@ def _episodes(
     ``cfg.workers`` spawned processes (episodes are seeded and the planners deterministic, so the rows
     are the same)."""
     tasks = [(f, v, s, cfg.horizon_s, references.get(f"{f}/{v}/{s}"), overrides) for f, v, s in plan]
+    if cfg.ray_address:
+        from coworld_rl.eval.batched import ray_episodes
+
+        yield from ray_episodes(spec, tasks, cfg.batch, cfg.ray_address, cfg.workers, cfg.device, cfg.threads)
+        return
     if cfg.batch > 1 and (cfg.workers == 1 or len(plan) == 1):
         from coworld_rl.eval.batched import episodes
 
