@@ -194,6 +194,10 @@ class PPOJobConfig:
     """JSON object of extra PlanningConfig keyword arguments (e.g. ``{"horizon_s": 10}``)."""
     workers: int = 2
     """Collector processes (MultiAsyncCollector, one env each); 0 collects in this process."""
+    num_envs: int = 8
+    """Episodes in lockstep per collector env (:func:`coworld_rl.envs.vector.batched_env`): the policy
+    samples the SDE chain for all of them in one forward pass; an iteration's ``frames_per_batch``
+    env steps are ``num_envs`` rows of ``frames_per_batch / num_envs`` steps (1 = one episode at a time)."""
     iterations: int = 8
     """PPO iterations (collect → advantages → update)."""
     frames_per_batch: int = 64
@@ -220,9 +224,14 @@ class PPOJobConfig:
     """torch CPU threads of the learner (0 keeps torch's default); workers use 1."""
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "frames_per_batch", "feature_batch", "ckpt_every"):
+        for name in ("iterations", "frames_per_batch", "feature_batch", "ckpt_every", "num_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PPOJobConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.frames_per_batch % self.num_envs:
+            raise ValueError(
+                f"PPOJobConfig.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
+                f"num_envs ({self.num_envs})"
+            )
         for name in ("workers", "max_frames_per_traj", "eval_episodes", "eval_seed_start", "threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOJobConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -272,6 +281,7 @@ def tiny() -> PPOJobConfig:
     and the result on 8 val-seed episodes per family."""
     return PPOJobConfig(
         workers=0,
+        num_envs=1,  # 48 steps an iteration from fresh episodes: 8 lockstep rows would see only their first 3 s
         iterations=40,
         frames_per_batch=48,
         env_kwargs='{"horizon_s": 10}',
@@ -314,7 +324,7 @@ def ppo_collector(cfg: PPOJobConfig, actor, total_frames: int, seed: int):
     """The closed-loop collector (:func:`~coworld_rl.rl.policy.make_collector`): in this process for
     ``workers = 0``, else MultiAsyncCollector with one :class:`~coworld_rl.envs.training.TrainingEnv` per worker."""
     env_fn = functools.partial(
-        make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds, cfg.ppo.dagger_coef > 0
+        make_env, cfg.env_id, cfg.env_kwargs, 1, cfg.families, cfg.train_seeds, cfg.ppo.dagger_coef > 0, cfg.num_envs
     )
     collector = make_collector(
         env_fn,
@@ -391,7 +401,8 @@ def rollout_tensordict(
             )
         label = flat[LABEL_KEY].float()
         td.set(LABEL_KEY, label)
-        logs["rollout/dagger_ade"] = float((flat["action"][..., :2].float() - label[..., :2]).norm(dim=-1).mean())
+        ade = (flat["action"][..., :2].float() - label[..., :2]).norm(dim=-1).mean(-1)  # NaN: unlabelled
+        logs["rollout/dagger_ade"] = float(ade.nanmean())
     return td, logs
 
 
