@@ -4,6 +4,7 @@ its observations through :mod:`coworld_rl.rl.observations`."""
 
 from __future__ import annotations
 
+import functools
 import json
 
 import gymnasium as gym
@@ -11,6 +12,7 @@ import numpy as np
 import torch
 
 from coworld_rl.envs.planning import PlanningEnv
+from coworld_rl.envs.vector import batched_env
 from coworld_rl.types import POSE_DIM, T_PLAN
 
 LABEL_KEY = "expert_plan"
@@ -76,12 +78,15 @@ def make_env(
     families: tuple[str, ...] = ("highway",),
     seeds: tuple[int, int] = (0, 5_000_000),
     expert_labels: bool = False,
+    num_envs: int = 1,
 ):
     """TorchRL env on the Gymnasium env (runs in the collector worker; imports no models).
 
     ``expert_labels``: pass ``expert_labels=True`` to the env and keep its ``info["expert_plan"]``
     ((8, 3) float32) as :data:`LABEL_KEY` in the tensordict (root: the label of the observation
-    there; ``next``: of the next one). Any other env id must accept that keyword too."""
+    there; ``next``: of the next one). Any other env id must accept that keyword too.
+    ``num_envs > 1``: that many episodes in lockstep, batch size ``[num_envs]``
+    (:func:`coworld_rl.envs.vector.batched_env`; the policy plans for all of them in one call)."""
     from torchrl.data import Unbounded
     from torchrl.envs import GymWrapper
     from torchrl.envs.libs.gym import default_info_dict_reader
@@ -92,6 +97,11 @@ def make_env(
     label_spec = {LABEL_KEY: Unbounded((T_PLAN, POSE_DIM), dtype=torch.float32)} if expert_labels else {}
     if expert_labels:
         kw["expert_labels"] = True
+    if num_envs > 1:
+        if env_id == PLANNING_ID:
+            fn = functools.partial(TrainingEnv, families, seeds, **kw)
+            return batched_env([fn] * num_envs, {k: Unbounded(()) for k in INFO_KEYS} | label_spec)
+        return batched_env([functools.partial(gym.make, env_id, **kw)] * num_envs, label_spec)
     if env_id == PLANNING_ID:
         env = GymWrapper(TrainingEnv(families, seeds, **kw))
         spec = {k: Unbounded(()) for k in INFO_KEYS} | label_spec
