@@ -89,7 +89,7 @@ from gymnasium import spaces
 from coworld_rl.envs.cutting import STEP, CutConfig, SceneCutter, centerline_lanes
 from coworld_rl.envs.reward_geometry import RouteLine, plan_meets_forecast
 from coworld_rl.envs.scenarios import VARIANTS, Episode, EpisodeLog, ScenarioConfig
-from coworld_rl.envs.tracking import comfort, rear_to_centre, track
+from coworld_rl.envs.tracking import CONTROLLERS, comfort, rear_to_centre, track
 from coworld_rl.envs.vehicles import ExpertVehicle, is_vehicle
 from coworld_rl.frames import ego_to_world_poses, world_to_ego_poses, wrap_angle
 from coworld_rl.types import (
@@ -136,6 +136,18 @@ class PlanningConfig:
     ego_driver: str = "plan"
     """``plan`` (the action drives) or ``expert`` (IDM/MOBIL drives itself, the action is ignored:
     the reference run of the closed-loop evaluation)."""
+    controller: str = "navsim-lqr"
+    """The env's lateral tracking law (:data:`~coworld_rl.envs.tracking.CONTROLLERS`): ``feedforward``
+    (curvature feed-forward + state feedback, :func:`~coworld_rl.envs.tracking.feedforward_command`) or
+    ``navsim-lqr`` (the scorer's NAVSIM LQR; docs/closed_loop_controller.md compares them)."""
+    controller_distance: float = 4.0
+    """Settling distance (m) of the ``feedforward`` law's feedback."""
+    reactive: bool = True
+    """Reactive traffic (nuPlan's "R"): the agents are highway-env's IDM/MOBIL cars reacting to the ego.
+    ``False`` is nuPlan's non-reactive "NR" mode: every agent, script and spawn replays the expert's
+    own episode (the same seed driven by the IDM/MOBIL expert, as ``ego_driver="expert"`` records it)
+    and ignores the planned ego, which is then a separate vehicle that only collides with them. With
+    ``ego_driver="expert"`` both modes are that same episode."""
     expert_labels: bool = False
     """Also return ``info["expert_plan"]`` at every reset and step: :meth:`PlanningEnv.expert_plan`, an
     ``(8, 3)`` float32 plan in the ego frame of the observation returned with it (labels for DAgger-style
@@ -159,6 +171,10 @@ class PlanningConfig:
                 raise ValueError(f"PlanningConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.ego_driver not in ("plan", "expert"):
             raise ValueError(f"PlanningConfig.ego_driver must be 'plan' or 'expert', got {self.ego_driver!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"PlanningConfig.controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if not self.controller_distance > 0:
+            raise ValueError(f"PlanningConfig.controller_distance must be > 0, got {self.controller_distance}")
         if not 0.1 <= self.ttc_horizon_s <= 4.0:
             raise ValueError(f"PlanningConfig.ttc_horizon_s must be in [0.1, 4], got {self.ttc_horizon_s}")
 
@@ -251,6 +267,14 @@ def _pad(a: np.ndarray, shape: tuple, dtype) -> np.ndarray:
     return out
 
 
+def _detached_copy(vehicle, road):
+    """A copy of ``vehicle`` on ``road`` (lanes and network shared), not on the road's vehicle list."""
+    memo = {id(road): road, id(road.network): road.network}
+    for lane in road.network.lanes_list():
+        memo[id(lane)] = lane
+    return copy.deepcopy(vehicle, memo)
+
+
 # ----------------------------------------------------------------------------------- the env
 class PlanningEnv(gym.Env):
     """Closed-loop planning in live highway-env (module doc: spaces, reward, termination)."""
@@ -324,8 +348,14 @@ class PlanningEnv(gym.Env):
             "steering": float(ego.action.get("steering", 0.0)),
             "yaw_rate": float(wrap_angle(log.pose[self.k, 0, 2] - log.pose[self.k - 1, 0, 2]) / DT_SIM),
         }
+        self.shadow = None  # non-reactive: the logged expert, who still drives the episode's traffic
+        if cfg.ego_driver == "plan" and not cfg.reactive:
+            self.shadow, ego = ego, _detached_copy(ego, ep.road)
         if cfg.ego_driver == "plan":
             ego.__class__ = _TrackedEgo
+        self.ego = ego
+        self._partners: list = []
+        self._logged = None
         self._route_line()
         self.s0 = self.s = self._progress(log.pose[self.k, 0, :2])
         steps = int(round((ep.max_ticks - 1 - self.k) / TICKS))
@@ -408,7 +438,7 @@ class PlanningEnv(gym.Env):
         cfg, ep, log = self.cfg, self.ep, self.live.log
         plan = np.clip(np.nan_to_num(np.asarray(action, np.float64).reshape(T_PLAN, 3)), ACTION_LOW, ACTION_HIGH)
         origin = log.pose[self.k, 0].copy()
-        st = track(plan, self.state, self.length)
+        st = track(plan, self.state, self.length, controller=cfg.controller, lookahead=cfg.controller_distance)
         centre = rear_to_centre(st["x"], st["y"], st["heading"], self.length)  # (S, 3) plan frame
         world = ego_to_world_poses(centre, origin)
         beta = np.arctan(0.5 * np.tan(st["steering"]))
@@ -418,11 +448,15 @@ class PlanningEnv(gym.Env):
         j = 0
         for j in range(1, TICKS + 1):
             if cfg.ego_driver == "plan":
-                ep.ego.next_state = (*world[j], st["vx"][j] / math.cos(beta[j]), st["ax"][j], st["steering"][j])
+                self.ego.next_state = (*world[j], st["vx"][j] / math.cos(beta[j]), st["ax"][j], st["steering"][j])
             ep.advance()
+            if self.shadow is not None:  # the logged traffic has moved; now the planned ego, on its own
+                self._step_detached()
             ep.record()
             self.k = self.live.sync()
-            if ep.ego.crashed:
+            if self.shadow is not None:
+                self._sync_detached()
+            if self.ego.crashed:
                 crashed, at_fault = True, self._at_fault()
             if not (on_road[j - 1] if on_road is not None else self._on_road(log.pose[self.k, 0][None])[0]):
                 offroad = True
@@ -451,7 +485,7 @@ class PlanningEnv(gym.Env):
         self.s = s_new
         reward = parts["nc"] * parts["dac"] * (5 * parts["ep"] + 5 * parts["ttc"] + 2 * parts["comfort"]) / 12
         self.steps += 1
-        goal = bool(ep.built.stop_fn is not None and ep.built.stop_fn(ep.ego))
+        goal = bool(ep.built.stop_fn is not None and ep.built.stop_fn(self.ego))
         terminated = crashed or offroad or goal
         truncated = not terminated and (self.steps >= self.max_steps or ep.k + TICKS >= ep.max_ticks)
         self.obs = self._observation()  # kept for the ttc part; callers get a shallow copy (TorchRL edits it)
@@ -475,6 +509,36 @@ class PlanningEnv(gym.Env):
         if self.cfg.expert_labels:  # the ego frame of self.k: the observation returned with this info
             info["expert_plan"] = self.expert_plan()
         return info
+
+    # ------------------------------------------------------------------ non-reactive ego
+    def _step_detached(self) -> None:
+        """Move the planned ego (not on the road's vehicle list) one tick and test it against the
+        traffic with highway-env's own test (:meth:`~highway_env.vehicle.objects.RoadObject.handle_collisions`,
+        impact one tick ahead included), marking only the ego: the logged agents never learn of it."""
+        ego, road = self.ego, self.ep.road
+        with self.ep.simulating():
+            ego.step(DT_SIM)
+            for o in road.vehicles + road.objects:
+                if o is self.shadow or not (ego.check_collisions or o.check_collisions):
+                    continue
+                if not (ego.collidable and o.collidable and ego.solid and o.solid):
+                    continue
+                intersecting, will_intersect, transition = ego._is_colliding(o, DT_SIM)
+                if will_intersect:
+                    ego.impact = transition if not is_vehicle(o) else transition / 2
+                if intersecting:
+                    ego.crashed = True
+                if intersecting or will_intersect:
+                    self._partners.append(o)
+
+    def _sync_detached(self) -> None:
+        """Tick ``k``'s ego row of the live log from the planned ego (the recorder logged the expert)."""
+        log, k, e = self.live.log, self.k, self.ego
+        log.pose[k, 0] = (e.position[0], e.position[1], e.heading)
+        log.speed[k, 0] = e.speed
+        log.steering[k, 0] = float(e.action.get("steering", 0.0))
+        log.ego_crashed[k] = bool(e.crashed)
+        log.ego_lane[k] = e.lane_index
 
     # ------------------------------------------------------------------ reward parts
     def _corners(self, poses: np.ndarray) -> np.ndarray:
@@ -503,10 +567,10 @@ class PlanningEnv(gym.Env):
 
     def _at_fault(self) -> bool:
         """Collision partner: an obstacle, or a vehicle whose centre is not behind the ego's rear axle."""
-        ego = self.ep.ego
+        ego = self.ego
         heading = np.array([math.cos(ego.heading), math.sin(ego.heading)])
-        for o in self.ep.road.vehicles + self.ep.road.objects:
-            if o is ego or not (getattr(o, "crashed", False) or getattr(o, "hit", False)):
+        for o in self._partners if self.shadow is not None else self.ep.road.vehicles + self.ep.road.objects:
+            if o is ego or not (self.shadow is not None or getattr(o, "crashed", False) or getattr(o, "hit", False)):
                 continue
             if np.linalg.norm(o.position - ego.position) > 12.0:
                 continue
@@ -515,7 +579,7 @@ class PlanningEnv(gym.Env):
         return False
 
     def _speed_limit(self) -> float:
-        lane = self.ep.road.network.get_lane(self.ep.ego.lane_index)
+        lane = self.ep.road.network.get_lane(self.ego.lane_index)
         return float(lane.speed_limit) if lane.speed_limit else 30.0
 
     def _ttc(self, centre: np.ndarray) -> float:
@@ -555,8 +619,11 @@ class PlanningEnv(gym.Env):
         copy of the live road holding the traffic within ``reach`` metres (reactive). Privileged: it
         sees how the traffic will react; the closed-loop evaluation's log-replay row."""
         ep = self.ep
-        road, me = ep.road, ep.ego
-        near = [v for v in road.vehicles if v is me or np.linalg.norm(v.position - me.position) < reach]
+        road, me = ep.road, self.ego
+        # non-reactive: the planned ego replaces the logged expert in the copy (its traffic then reacts
+        # to it there: the expert's forecast, while the live traffic keeps to the log)
+        others = [v for v in road.vehicles if v is not me and v is not self.shadow]
+        near = [me] + [v for v in others if np.linalg.norm(v.position - me.position) < reach]
         shallow = copy.copy(road)
         shallow.vehicles, shallow.objects = near, list(road.objects)
         memo = {id(road.network): road.network, id(road): shallow, id(ep.ctx): None}
@@ -593,6 +660,24 @@ class PlanningEnv(gym.Env):
                     poses.append((ego.position[0], ego.position[1], ego.heading))
         origin = self.live.log.pose[self.k, 0]
         return world_to_ego_poses(np.asarray(poses, float), origin).astype(np.float32)
+
+    def logged_plan(self) -> np.ndarray:
+        """The logged expert's poses at 0.5 ... 4 s (8, 3) in the current ego frame: nuPlan's
+        non-reactive log replay. The log is the expert's own episode (this seed driven by the
+        IDM/MOBIL expert, the episode the non-reactive traffic replays; simulated once per reset, on
+        the first call); past the log's end the last pose repeats. Privileged."""
+        if self.ep is None:
+            raise RuntimeError("PlanningEnv.logged_plan before reset")
+        if self._logged is None:
+            ep = self.ep
+            logged = Episode(ep.family, ep.variant, ep.seed, self.cfg.scenario)
+            for _ in range(ep.max_ticks):
+                logged.record()
+                logged.advance()
+            rows = [[r[1:4] for r in row if r[0] == 0] for row in logged.rec.rows]  # the ego's log id is 0
+            self._logged = np.asarray([r[0] for r in rows if r], float)
+        ticks = np.minimum(self.k + TICKS * np.arange(1, T_PLAN + 1), len(self._logged) - 1)
+        return world_to_ego_poses(self._logged[ticks], self.live.log.pose[self.k, 0]).astype(np.float32)
 
     def render(self):
         return self.obs["frames"][-1].transpose(1, 2, 0) if self.ep is not None else None

@@ -53,15 +53,49 @@ def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
     return x / dt
 
 
-def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = S_STATES - 1) -> dict[str, np.ndarray]:
+FF_DISTANCE = 4.0
+"""Default settling distance (m) of :func:`feedforward_command`'s feedback."""
+_STEER_LAG = DT_SIM / (DT_SIM + sim.STEERING_TIME_CONSTANT)
+
+
+def feedforward_command(e_lat: float, e_head: float, steer: float, kappa: float, wheelbase: float, d: float) -> float:
+    """Steering-rate command of the env's ``feedforward`` lateral law.
+
+    Kinematic bicycle on the rear axle: ``d e_lat / ds = e_head``, ``d e_head / ds = tan(steer) / L - kappa_ref``.
+    The wanted curvature ``kappa_ref - e_lat / d^2 - 2 e_head / d`` (the reference curvature of the next
+    step, where a steering set now first turns the heading, plus critically damped feedback settling
+    within about ``d`` metres, whatever the speed) gives the wanted steering ``atan(L kappa)``; the
+    rate command reaches it in one step through the bicycle's first-order steering lag.
+    """
+    want = math.atan(wheelbase * (kappa - e_lat / (d * d) - 2.0 * e_head / d))
+    return (want - steer) / (DT_SIM * _STEER_LAG)
+
+
+CONTROLLERS = ("navsim-lqr", "feedforward")
+"""Lateral laws of :func:`track`: NAVSIM's LQR (the scorer's) and curvature feed-forward + state feedback."""
+
+
+def track(
+    plan: np.ndarray,
+    init: dict[str, float],
+    length: float,
+    steps: int = S_STATES - 1,
+    controller: str = "navsim-lqr",
+    lookahead: float = FF_DISTANCE,
+) -> dict[str, np.ndarray]:
     """Track ``plan (T, 3)`` centre poses (0.5 ... 4 s, ego frame) for ``steps`` 0.1 s steps.
 
     ``init`` holds the t0 rear-axle state (``vx, ax, steering, yaw_rate``; x, y, heading are the
     rear axle at ``(-L/2, 0, 0)``); ``length`` is the wheelbase (= ego length, see
     :mod:`~coworld_rl.rewards.simulate`). Returns ``(steps + 1,)`` arrays for ``x, y, heading, vx,
     ax, steering, steering_rate, yaw_rate, yaw_acc`` (row 0 = t0), equal to the first rows of the
-    scorer's ``simulate``.
+    scorer's ``simulate`` with ``controller="navsim-lqr"``. ``controller="feedforward"`` keeps the
+    reference, the fits, the longitudinal LQR and the bicycle and replaces the lateral LQR by
+    :func:`feedforward_command` with settling distance ``lookahead`` (m).
     """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"track: controller must be one of {CONTROLLERS}, got {controller!r}")
+    feedforward = controller == "feedforward"
     dt = DT_SIM
     ref = reference(np.asarray(plan, np.float64), length / 2)  # (S, 3) rear-axle reference
     n = len(ref) - 1
@@ -81,6 +115,7 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
     # Python floats in the loop (the same IEEE doubles as numpy scalars, without numpy's scalar
     # dispatch); the constant factors are hoisted, each expression keeps the scorer's order
     v_ref_list = v_prof[ref_idx].tolist()
+    k_list = k_prof.tolist()
     ref_list = ref.tolist()
     stop_v, stop_gain, max_steer = sim.STOPPING_VELOCITY, sim.STOPPING_GAIN, sim.MAX_STEERING
     b_long = sim.HORIZON * dt
@@ -101,7 +136,10 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
             a_cmd, sr_cmd = -stop_gain * (v - v_ref), 0.0
         else:
             a_cmd = long_gain * (v - v_ref) / long_den
-            sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeats[i], wheelbase)
+            if feedforward:
+                sr_cmd = feedforward_command(e_lat, e_head, steer, k_list[min(i + 1, n - 1)], wheelbase, lookahead)
+            else:
+                sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeats[i], wheelbase)
         # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags
         acc_new = acc + acc_lag * (a_cmd - acc)
         steer_upd = steer + steer_lag * (steer + dt * sr_cmd - steer)

@@ -329,3 +329,117 @@ def test_expert_label_is_in_the_frame_of_the_returned_observation():
         got = world_to_ego_poses(env.live.log.pose[env.k, 0], origin)
         assert np.hypot(*(got[:2] - plan[0, :2])) < 0.5, (got, plan[0])
         assert not term
+
+
+# ----------------------------------------------------------------------------------- controller
+def _arc_plan(radius: float, speed: float, straight_s: float, length: float = 5.0) -> np.ndarray:
+    """Centre poses at 0.5 ... 4 s of a rear axle that drives ``straight_s`` seconds straight,
+    then on a circle of ``radius`` (heading = the rear axle's path tangent, as a bicycle's)."""
+    out = []
+    for t in np.arange(1, 9) * 0.5:
+        s = speed * t
+        if t <= straight_s:
+            x, y, h = s, 0.0, 0.0
+        else:
+            th = (s - speed * straight_s) / radius
+            x, y, h = speed * straight_s + radius * np.sin(th), radius * (1 - np.cos(th)), th
+        out.append((x - length / 2 + length / 2 * np.cos(h), y + length / 2 * np.sin(h), h))
+    return np.array(out)
+
+
+def test_feedforward_controller_follows_a_curve_entry_the_navsim_lqr_lags_on():
+    """Entering a 12 m circle after 0.3 s straight (a roundabout ring): NAVSIM's LQR drifts >1 m
+    off the reference within 2 s; the feed-forward law stays within 0.3 m over the whole 4 s."""
+    from coworld_rl.rewards.loop_reference import reference
+
+    plan = _arc_plan(12.0, 8.0, 0.3)
+    ref = reference(plan, 2.5)
+    init = dict(vx=8.0, ax=0.0, steering=0.0, yaw_rate=0.0)
+    err = {}
+    for ctl in ("navsim-lqr", "feedforward"):
+        st = track(plan, init, 5.0, controller=ctl)
+        dx, dy = st["x"] - ref[:, 0], st["y"] - ref[:, 1]
+        err[ctl] = np.abs(-dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2]))
+    assert err["navsim-lqr"].max() > 1.0 and err["feedforward"].max() < 0.3, err
+    with pytest.raises(ValueError, match="controller"):
+        track(plan, init, 5.0, controller="pid")
+    with pytest.raises(ValueError, match="PlanningConfig.controller"):
+        PlanningEnv(controller="pid")
+
+
+# ----------------------------------------------------------------------------------- traffic modes
+def _drive(driver: str, reactive: bool, seed: int = 7, horizon_s: float = 8.0, **kw) -> tuple[PlanningEnv, dict]:
+    env = PlanningEnv(family="highway", variant="braking_leader", horizon_s=horizon_s, reactive=reactive, **kw)
+    obs, info = env.reset(seed=seed)
+    while True:
+        plan = {"cv": lambda: cv_plan(obs), "logged": env.logged_plan, "expert": env.expert_plan}[driver]()
+        obs, _, term, trunc, info = env.step(plan)
+        if term or trunc:
+            return env, info
+
+
+def _agents(env: PlanningEnv, k: int) -> np.ndarray:
+    return np.nan_to_num(env.live.log.pose[: k + 1, 1:], nan=-1e9)
+
+
+def test_non_reactive_traffic_is_the_same_whatever_the_ego_does():
+    """Seed 7's leader brakes: constant velocity runs into it, log replay does not; with
+    reactive=False the agents' states are the same tick for tick under both, and equal to the
+    expert's own episode (ego_driver="expert", which reactive does not change)."""
+    cv, cv_info = _drive("cv", reactive=False)
+    lr, lr_info = _drive("logged", reactive=False)
+    log, _ = _drive("cv", reactive=False, ego_driver="expert")
+    log_r, _ = _drive("cv", reactive=True, ego_driver="expert")
+    assert cv_info["crashed"] and cv_info["at_fault"] and not lr_info["crashed"]
+    k = cv.k
+    assert np.array_equal(_agents(cv, k), _agents(lr, k)) and np.array_equal(_agents(lr, k), _agents(log, k))
+    assert np.array_equal(log.live.log.pose[: log.k + 1], log_r.live.log.pose[: log_r.k + 1], equal_nan=True)
+    assert not np.allclose(cv.live.log.pose[k, 0], lr.live.log.pose[k, 0])  # the egos did differ
+    # reactive traffic does react: constant velocity's crash changes the agents' states
+    cv_r, cv_r_info = _drive("cv", reactive=True)
+    assert cv_r_info["crashed"] and not np.array_equal(_agents(cv_r, cv_r.k), _agents(log, cv_r.k))
+
+
+def test_log_replay_in_non_reactive_traffic_reproduces_its_logged_episode():
+    """The tracked logged plan keeps the ego within 1 m of the logged expert at every tick, to the
+    same end (here the horizon, no collision, on the road)."""
+    lr, info = _drive("logged", reactive=False, horizon_s=8.0)
+    log, log_info = _drive("cv", reactive=False, horizon_s=8.0, ego_driver="expert")
+    assert lr.k == log.k and not info["crashed"] and not info["offroad"] and not log_info["crashed"]
+    dev = np.hypot(*(lr.live.log.pose[: lr.k + 1, 0, :2] - log.live.log.pose[: log.k + 1, 0, :2]).T)
+    assert dev.max() < 1.0, dev.max()
+    assert np.allclose(lr.logged_plan(), lr.logged_plan())  # the log is simulated once and reused
+
+
+def test_reactive_default_is_unchanged():
+    """reactive=True (the default) with the NAVSIM LQR controller gives the values 7993127 gave
+    (before the traffic modes and the feed-forward controller existed)."""
+    pinned = {
+        ("highway", "cut_in", 123, "cv", 8): (
+            5.1248110381694945,
+            [426.92383340902194, 4.0, 0.0],
+            5751.718337826402,
+            321285.81943068246,
+        ),
+        ("roundabout", "left", 321, "expert", 6): (
+            4.622389219878498,
+            [2.049804437958369, 44.40372466799623, -1.5588711295866022],
+            15.299755723822614,
+            685.9544112687094,
+        ),
+    }
+    for (family, variant, seed, driver, n), (ret, ego, agents_now, agents_all) in pinned.items():
+        env = PlanningEnv(family=family, variant=variant, controller="navsim-lqr")
+        obs, _ = env.reset(seed=seed)
+        rewards = []
+        for _ in range(n):
+            obs, r, term, trunc, _ = env.step(cv_plan(obs) if driver == "cv" else env.expert_plan())
+            rewards.append(r)
+            if term or trunc:  # constant velocity reaches the cut-in car at the 8th step
+                break
+        assert len(rewards) == n
+        pose = env.live.log.pose
+        np.testing.assert_allclose(sum(rewards), ret, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(pose[env.k, 0], ego, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.nansum(pose[env.k, 1:]), agents_now, rtol=1e-12)
+        np.testing.assert_allclose(np.nansum(pose[: env.k + 1, 1:]), agents_all, rtol=1e-12)

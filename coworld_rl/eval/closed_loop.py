@@ -81,6 +81,10 @@ TABLE_COLUMNS = (
 )
 
 
+TRAFFIC_MODES = {"reactive": ("reactive",), "non-reactive": ("non-reactive",), "both": ("reactive", "non-reactive")}
+"""``ClosedLoopConfig.traffic`` -> the traffic modes driven, the first one the table's main columns."""
+
+
 @dataclass
 class ClosedLoopConfig:
     """``coworld-rl eval --closed-loop`` options."""
@@ -114,6 +118,10 @@ class ClosedLoopConfig:
     difference from it, paired by seed, with a bootstrap 95 % interval ("" = none)."""
     bootstrap: int = 2000
     """Bootstrap replicates of the CL-score intervals (resampling episodes within each family)."""
+    traffic: str = "reactive"
+    """``reactive`` (nuPlan's R: IDM/MOBIL traffic reacting to the ego), ``non-reactive`` (NR: the
+    traffic replays the expert's own episode, ``PlanningEnv(reactive=False)``) or ``both`` (every
+    planner drives both; the table gives NR, R and R - NR; the NR results go under ``--out/non-reactive``)."""
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -129,6 +137,8 @@ class ClosedLoopConfig:
             raise ValueError(f"closed-loop: horizon_s must be >= 0, got {self.horizon_s}")
         if not self.planner.strip():
             raise ValueError("closed-loop: planner must name at least one planner")
+        if self.traffic not in TRAFFIC_MODES:
+            raise ValueError(f"closed-loop: traffic must be one of {sorted(TRAFFIC_MODES)}, got {self.traffic!r}")
 
 
 def tiny() -> ClosedLoopConfig:
@@ -169,12 +179,20 @@ def planner_driver(planner) -> Driver:
     return drive
 
 
+def log_replay(env, obs) -> np.ndarray:
+    """The expert row: in reactive traffic the IDM/MOBIL expert's plan from the current state
+    (:meth:`~coworld_rl.envs.planning.PlanningEnv.expert_plan`), in non-reactive traffic the logged
+    expert's trajectory (:meth:`~coworld_rl.envs.planning.PlanningEnv.logged_plan`, nuPlan's log replay)."""
+    env = env.unwrapped
+    return env.expert_plan() if env.cfg.reactive else env.logged_plan()
+
+
 def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
     """``(name, driver, privileged)`` for a ``--planner`` entry."""
     from coworld_rl.rewards import REFERENCE_PLANNERS
 
     if spec == "log-replay":
-        return spec, (lambda env, obs: env.unwrapped.expert_plan()), True
+        return spec, log_replay, True
     if spec in REFERENCE_PLANNERS:
         return spec, planner_driver(REFERENCE_PLANNERS[spec]()), False
     path = Path(spec)
@@ -365,6 +383,7 @@ def evaluate(spec: str, cfg: ClosedLoopConfig, references: dict | None = None, *
     return {
         "planner": name,
         "privileged": privileged,
+        "traffic": "reactive" if overrides.get("reactive", True) else "non-reactive",
         "episodes_per_family": cfg.episodes,
         "seed_start": cfg.seed_start,
         "horizon_s": cfg.horizon_s,
@@ -483,25 +502,55 @@ def pool_seeds(name: str, members: list[dict], reps: int = 2000, specs: list[str
 
 
 # ----------------------------------------------------------------------------------- tables
-def render_table(results: list[dict], open_loop: dict[str, float] | None = None) -> str:
-    """Markdown: one row per planner overall, then per family; open-loop PDMS beside where known."""
+def _score_cell(m: dict) -> str:
+    cell = f"{100 * m['score']:.1f}"
+    if "score_std" in m:
+        cell += f" ± {100 * m['score_std']:.1f}"
+    if "score_lo" in m:
+        cell += f" [{100 * m['score_lo']:.1f}, {100 * m['score_hi']:.1f}]"
+    return cell
+
+
+def render_table(results: list[dict], open_loop: dict[str, float] | None = None, bootstrap: int = 2000) -> str:
+    """Markdown: one row per planner overall, then per family; open-loop PDMS beside where known.
+
+    A result that carries its non-reactive twin (``res["non_reactive"]``, ``traffic="both"``) gets
+    each rate as ``NR / R`` and the columns ``CL NR``, ``CL R`` and ``R − NR`` (overall: the paired
+    difference with its 95 % bootstrap interval over episodes, within families) instead of ``CL score``."""
     open_loop = open_loop or {}
-    head = "| planner | family | episodes | " + " | ".join(c for _, c in TABLE_COLUMNS) + " | open-loop PDMS |\n"
-    head += "|---|---|---:|" + "---:|" * (len(TABLE_COLUMNS) + 1) + "\n"
+    both = any(r.get("non_reactive") for r in results)
+    names = [c for k, c in TABLE_COLUMNS if k != "score" or not both]
+    if both:
+        names = [c if c == "step reward" else f"{c} NR / R" for c in names] + ["CL NR", "CL R", "R − NR"]
+    head = "| planner | family | episodes | " + " | ".join(names) + " | open-loop PDMS |\n"
+    head += "|---|---|---:|" + "---:|" * (len(names) + 1) + "\n"
     lines = []
     for res in results:
         label = res["planner"] + (" (privileged)" if res["privileged"] else "")
         if res.get("members"):
             label += f" ({len(res['members'])} seeds)"
+        nr = res.get("non_reactive")
         for fam, m in [("all", res["overall"])] + list(res["by_scenario"].items()):
+            m_nr = (nr["overall"] if fam == "all" else nr["by_scenario"].get(fam)) if nr else None
             cells = []
             for key, _ in TABLE_COLUMNS:
-                v = m[key]
-                cells.append(f"{v:.3f}" if key == "mean_reward" else f"{100 * v:.1f}")
-                if key == "score" and "score_std" in m:
-                    cells[-1] += f" ± {100 * m['score_std']:.1f}"
-                if key == "score" and "score_lo" in m:
-                    cells[-1] += f" [{100 * m['score_lo']:.1f}, {100 * m['score_hi']:.1f}]"
+                if key == "score":
+                    continue
+                fmt = (lambda v: f"{v:.3f}") if key == "mean_reward" else (lambda v: f"{100 * v:.1f}")  # noqa: E731
+                if not both:
+                    cells.append(fmt(m[key]))
+                else:
+                    cells.append("—" if m_nr is None else f"{fmt(m_nr[key])} / {fmt(m[key])}")
+            if not both:
+                cells.append(_score_cell(m))
+            elif m_nr is None:
+                cells += ["—", _score_cell(m), "—"]
+            else:
+                diff = f"{100 * (m['score'] - m_nr['score']):+.1f}"
+                if fam == "all":
+                    d = paired_difference(nr, res, bootstrap)
+                    diff = f"{100 * d['diff']:+.1f} [{100 * d['lo']:+.1f}, {100 * d['hi']:+.1f}]"
+                cells += [_score_cell(m_nr), _score_cell(m), diff]
             ol = open_loop.get(res["planner"]) if fam == "all" else None
             lines.append(
                 f"| {label} | {fam} | {m['episodes']} | "
@@ -624,32 +673,43 @@ def run(cfg: ClosedLoopConfig, **overrides) -> list[dict]:
     references: dict = {}
     results, open_loop = [], {}
 
-    def drive(spec: str, where: Path) -> dict:
-        key = result_key(spec, cfg, overrides)
+    def drive(spec: str, where: Path, env_overrides: dict) -> dict:
+        key = result_key(spec, cfg, env_overrides)
         res = _stored(where / "closed_loop.json", key)
         if res is not None:  # finished before with the same planner and episodes: reuse it
             print(f"closed-loop {res['planner']}: finished in {where}, reused", file=sys.stderr)
         else:
-            res = evaluate(spec, cfg, references, **overrides) | {"key": key}
+            res = evaluate(spec, cfg, references, **env_overrides) | {"key": key}
             where.mkdir(parents=True, exist_ok=True)
             atomic_write_json(where / "closed_loop.json", res)
-        references.update(res["reference"])
+        references.update(res["reference"])  # the expert drives itself alike in both traffic modes
         return res
 
+    modes = TRAFFIC_MODES[cfg.traffic]
     for name, members in rows:
-        if name is None:
-            where = out if len(rows) == 1 else out / make_name(members[0])
-            res = drive(members[0], where)
-            pdms = _open_loop_pdms(where)
-            if pdms is not None:
-                open_loop[res["planner"]] = pdms
-        else:
-            seeds = [drive(spec, out / name / f"seed{i}") for i, spec in enumerate(members)]
-            res = pool_seeds(name, seeds, cfg.bootstrap, specs=members)
-            atomic_write_json(out / name / "closed_loop.json", res)
+        per_mode = {}
+        for mode in modes:
+            # the reactive overrides stay as they were (stored results keep their keys)
+            env_overrides = overrides if mode == "reactive" else {**overrides, "reactive": False}
+            base = out if mode == modes[0] else out / "non-reactive"
+            if name is None:
+                where = base if len(rows) == 1 else base / make_name(members[0])
+                res = drive(members[0], where, env_overrides)
+                pdms = _open_loop_pdms(where) if mode == modes[0] else None
+                if pdms is not None:
+                    open_loop[res["planner"]] = pdms
+            else:
+                seeds = [drive(spec, base / name / f"seed{i}", env_overrides) for i, spec in enumerate(members)]
+                res = pool_seeds(name, seeds, cfg.bootstrap, specs=members) | {"traffic": mode}
+                atomic_write_json(base / name / "closed_loop.json", res)
+            per_mode[mode] = res
+        res = per_mode[modes[0]]
+        if len(modes) > 1:
+            res = res | {"non_reactive": per_mode["non-reactive"]}
         results.append(res)
-    text = f"Closed loop: {cfg.episodes} episodes per family, seeds from {cfg.seed_start}.\n\n" + render_table(
-        results, open_loop
+    text = (
+        f"Closed loop: {cfg.episodes} episodes per family, seeds from {cfg.seed_start}; {cfg.traffic} traffic.\n\n"
+        + render_table(results, open_loop, cfg.bootstrap)
     )
     if cfg.against:
         base = [r for r in results if r["planner"] == cfg.against]
