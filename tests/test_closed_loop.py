@@ -261,3 +261,33 @@ def test_run_pools_a_seeds_row(tmp_path):
     assert "over 1 episodes and 1 vs 2 training seeds" in text
     with pytest.raises(ValueError, match="NAME=RUN_A"):
         cl.planner_rows(cl.ClosedLoopConfig(planner="a/b=x+y"))
+
+
+def test_both_traffic_modes_give_nr_r_and_the_difference(tmp_path):
+    out = tmp_path / "both"
+    cfg = cl.ClosedLoopConfig(
+        planner="constant-velocity,log-replay",
+        episodes=1,
+        families=("highway",),
+        horizon_s=1.0,
+        traffic="both",
+        out=str(out),
+        progress=False,
+        bootstrap=100,
+    )
+    results = cl.run(cfg)
+    for res in results:
+        nr = json.loads((out / "non-reactive" / res["planner"] / "closed_loop.json").read_text())
+        r = json.loads((out / res["planner"] / "closed_loop.json").read_text())
+        assert (r["traffic"], nr["traffic"]) == ("reactive", "non-reactive")
+        assert res["non_reactive"]["overall"]["score"] == nr["overall"]["score"]
+        assert nr["key"] != r["key"] and nr["reference"] == r["reference"]  # one expert reference
+    table = (out / "closed_loop.md").read_text()
+    assert "| CL NR | CL R | R − NR |" in table and "both traffic" in table
+    row = next(line for line in table.splitlines() if line.startswith("| constant-velocity | all"))
+    assert row.count(" / ") == 4  # collision, off-road, completion, step reward as NR / R
+    only_nr = cl.run(cl.ClosedLoopConfig(**{**cfg.__dict__, "traffic": "non-reactive", "out": str(tmp_path / "nr")}))
+    assert only_nr[0]["overall"] == results[0]["non_reactive"]["overall"]
+    assert "CL score" in (tmp_path / "nr" / "closed_loop.md").read_text()
+    with pytest.raises(ValueError, match="traffic"):
+        cl.ClosedLoopConfig(traffic="nr")

@@ -521,7 +521,7 @@ def render_table(results: list[dict], open_loop: dict[str, float] | None = None,
     both = any(r.get("non_reactive") for r in results)
     names = [c for k, c in TABLE_COLUMNS if k != "score" or not both]
     if both:
-        names = [c if c == "step reward" else f"{c} NR / R" for c in names] + ["CL NR", "CL R", "R − NR"]
+        names = [f"{c} NR / R" for c in names] + ["CL NR", "CL R", "R − NR"]
     head = "| planner | family | episodes | " + " | ".join(names) + " | open-loop PDMS |\n"
     head += "|---|---|---:|" + "---:|" * (len(names) + 1) + "\n"
     lines = []
