@@ -9,12 +9,21 @@ loop that collection runs: same builders, reactive IDM/MOBIL traffic, the same s
 leaders, cut-ins, obstacles, merges and junction turns). The expert drives the warm-up
 (``warmup_s`` of the scenario, so 1.5 s of history exists); from then on the action drives the ego.
 Each step the plan (8 centre poses at 0.5 ... 4 s in the ego frame, metres / radians, +y to the
-driver's right) is tracked with the scorer's LQR controller and kinematic bicycle on the rear axle
-(:mod:`coworld_rl.envs.tracking`, equal to :func:`coworld_rl.rewards.simulate.simulate`); the
+driver's right) is tracked with the scorer's reference, fits, longitudinal LQR and kinematic bicycle
+on the rear axle and the lateral law ``controller`` (:mod:`coworld_rl.envs.tracking`; with
+``controller="navsim-lqr"`` equal to :func:`coworld_rl.rewards.simulate.simulate`); the
 first 0.5 s (5 states at 10 Hz) are applied to highway-env's ego vehicle while the traffic steps
 with it, then the env returns the next observation (replanning every 0.5 s). The tracker's state
 (speed, acceleration, steering, yaw rate) carries over between steps. Collisions are highway-env's
 own (``Road.step``). Plans are clipped to :data:`ACTION_LOW` / :data:`ACTION_HIGH`.
+
+Traffic (``reactive``). Reactive (default, nuPlan's R): the IDM/MOBIL traffic reacts to the ego.
+Non-reactive (``reactive=False``, nuPlan's NR): the episode's own ego object keeps being the IDM/MOBIL
+expert, so every agent, script and spawn is the expert's own episode, tick for tick, whatever the
+plan does; the planned ego is a copy of it taken at the end of the warm-up, off the road's vehicle
+list (no agent sees it), moved by the tracker and tested against the agents with highway-env's
+collision test; the log's ego row, lanes and frames show the planned ego, never the expert.
+:meth:`PlanningEnv.logged_plan` gives that log's ego trajectory (log replay).
 
 Observation (``spaces.Dict``; ego frame at the step's time t0, nothing from after t0):
 
@@ -136,7 +145,7 @@ class PlanningConfig:
     ego_driver: str = "plan"
     """``plan`` (the action drives) or ``expert`` (IDM/MOBIL drives itself, the action is ignored:
     the reference run of the closed-loop evaluation)."""
-    controller: str = "navsim-lqr"
+    controller: str = "feedforward"
     """The env's lateral tracking law (:data:`~coworld_rl.envs.tracking.CONTROLLERS`): ``feedforward``
     (curvature feed-forward + state feedback, :func:`~coworld_rl.envs.tracking.feedforward_command`) or
     ``navsim-lqr`` (the scorer's NAVSIM LQR; docs/closed_loop_controller.md compares them)."""

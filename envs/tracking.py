@@ -8,6 +8,14 @@ itself, which is array-agnostic, called on floats) and the same tridiagonal curv
 instead of the vectorised Thomas sweep). ``tests/test_planning_env.py`` checks it against
 ``simulate`` to 1e-9, and the lateral command against the scorer's bit for bit.
 
+Two lateral laws (``track(..., controller=)``, ``PlanningConfig.controller``; docs/closed_loop_controller.md):
+
+* ``navsim-lqr`` — NAVSIM's one-step lateral LQR, the scorer's (the open-loop benchmark always uses it);
+* ``feedforward`` — the env's closed-loop law: curvature feed-forward from the same fitted curvature
+  profile plus critically damped feedback on the lateral and heading errors
+  (:func:`feedforward_command`). Everything else (reference, velocity and curvature fits,
+  longitudinal LQR, bicycle, actuator lags) is the scorer's in both.
+
 Frames: the plan's ego frame (origin at the ego centre at replanning time, +y to the driver's
 right). States are rear-axle quantities as in the scorer (rear axle at ``(-L/2, 0, 0)`` at t0).
 """
@@ -54,21 +62,29 @@ def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 FF_DISTANCE = 4.0
-"""Default settling distance (m) of :func:`feedforward_command`'s feedback."""
+"""Default shortest settling distance (m) of :func:`feedforward_command`'s feedback."""
+FF_TIME = 0.5
+"""Settling time (s) of the feedback: the distance is ``max(FF_DISTANCE, FF_TIME * v)`` (a fixed
+distance is unstable at highway speed, where one 0.1 s step covers most of it)."""
+FF_RESPONSE = 0.2
+"""Time constant (s) of the steering's approach to the wanted angle (one step would be the bicycle's
+0.07 s lag, with yaw accelerations past the comfort bound at every knot of the linear reference)."""
 _STEER_LAG = DT_SIM / (DT_SIM + sim.STEERING_TIME_CONSTANT)
 
 
-def feedforward_command(e_lat: float, e_head: float, steer: float, kappa: float, wheelbase: float, d: float) -> float:
+def feedforward_command(
+    e_lat: float, e_head: float, steer: float, kappa: float, wheelbase: float, d: float, response: float = FF_RESPONSE
+) -> float:
     """Steering-rate command of the env's ``feedforward`` lateral law.
 
     Kinematic bicycle on the rear axle: ``d e_lat / ds = e_head``, ``d e_head / ds = tan(steer) / L - kappa_ref``.
-    The wanted curvature ``kappa_ref - e_lat / d^2 - 2 e_head / d`` (the reference curvature of the next
-    step, where a steering set now first turns the heading, plus critically damped feedback settling
-    within about ``d`` metres, whatever the speed) gives the wanted steering ``atan(L kappa)``; the
-    rate command reaches it in one step through the bicycle's first-order steering lag.
+    The wanted curvature ``kappa_ref - e_lat / d^2 - 2 e_head / d`` (``kappa`` = the reference curvature
+    previewed by the steering's delay, plus critically damped feedback settling within about ``d``
+    metres) gives the wanted steering ``atan(L kappa)``; the rate command approaches it with time
+    constant ``response`` (at least the one step the bicycle's first-order steering lag allows).
     """
     want = math.atan(wheelbase * (kappa - e_lat / (d * d) - 2.0 * e_head / d))
-    return (want - steer) / (DT_SIM * _STEER_LAG)
+    return (want - steer) / max(DT_SIM * _STEER_LAG, response)
 
 
 CONTROLLERS = ("navsim-lqr", "feedforward")
@@ -82,6 +98,8 @@ def track(
     steps: int = S_STATES - 1,
     controller: str = "navsim-lqr",
     lookahead: float = FF_DISTANCE,
+    settle_time: float = FF_TIME,
+    response: float = FF_RESPONSE,
 ) -> dict[str, np.ndarray]:
     """Track ``plan (T, 3)`` centre poses (0.5 ... 4 s, ego frame) for ``steps`` 0.1 s steps.
 
@@ -91,11 +109,13 @@ def track(
     ax, steering, steering_rate, yaw_rate, yaw_acc`` (row 0 = t0), equal to the first rows of the
     scorer's ``simulate`` with ``controller="navsim-lqr"``. ``controller="feedforward"`` keeps the
     reference, the fits, the longitudinal LQR and the bicycle and replaces the lateral LQR by
-    :func:`feedforward_command` with settling distance ``lookahead`` (m).
+    :func:`feedforward_command` with settling distance ``max(lookahead, settle_time * v)`` (m) and
+    steering time constant ``response`` (s), previewing the curvature by ``1 + response / 0.1`` steps.
     """
     if controller not in CONTROLLERS:
         raise ValueError(f"track: controller must be one of {CONTROLLERS}, got {controller!r}")
     feedforward = controller == "feedforward"
+    preview = 1 + int(round(max(response, 0.0) / DT_SIM))
     dt = DT_SIM
     ref = reference(np.asarray(plan, np.float64), length / 2)  # (S, 3) rear-axle reference
     n = len(ref) - 1
@@ -137,7 +157,9 @@ def track(
         else:
             a_cmd = long_gain * (v - v_ref) / long_den
             if feedforward:
-                sr_cmd = feedforward_command(e_lat, e_head, steer, k_list[min(i + 1, n - 1)], wheelbase, lookahead)
+                d = max(lookahead, settle_time * v)
+                kappa = k_list[min(i + preview, n - 1)]
+                sr_cmd = feedforward_command(e_lat, e_head, steer, kappa, wheelbase, d, response)
             else:
                 sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeats[i], wheelbase)
         # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags

@@ -348,8 +348,8 @@ def _arc_plan(radius: float, speed: float, straight_s: float, length: float = 5.
 
 
 def test_feedforward_controller_follows_a_curve_entry_the_navsim_lqr_lags_on():
-    """Entering a 12 m circle after 0.3 s straight (a roundabout ring): NAVSIM's LQR drifts >1 m
-    off the reference within 2 s; the feed-forward law stays within 0.3 m over the whole 4 s."""
+    """Entering a 12 m circle after 0.3 s straight (a roundabout ring): NAVSIM's LQR drifts >1.5 m
+    off the reference within 2 s; the feed-forward law stays within 0.5 m over the whole 4 s."""
     from coworld_rl.rewards.loop_reference import reference
 
     plan = _arc_plan(12.0, 8.0, 0.3)
@@ -360,7 +360,7 @@ def test_feedforward_controller_follows_a_curve_entry_the_navsim_lqr_lags_on():
         st = track(plan, init, 5.0, controller=ctl)
         dx, dy = st["x"] - ref[:, 0], st["y"] - ref[:, 1]
         err[ctl] = np.abs(-dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2]))
-    assert err["navsim-lqr"].max() > 1.0 and err["feedforward"].max() < 0.3, err
+    assert err["navsim-lqr"].max() > 1.5 and err["feedforward"].max() < 0.5, err
     with pytest.raises(ValueError, match="controller"):
         track(plan, init, 5.0, controller="pid")
     with pytest.raises(ValueError, match="PlanningConfig.controller"):
@@ -443,3 +443,20 @@ def test_reactive_default_is_unchanged():
         np.testing.assert_allclose(pose[env.k, 0], ego, rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.nansum(pose[env.k, 1:]), agents_now, rtol=1e-12)
         np.testing.assert_allclose(np.nansum(pose[: env.k + 1, 1:]), agents_all, rtol=1e-12)
+
+
+def test_feedforward_controller_is_stable_and_comfortable_at_highway_speed():
+    """A 4 m lane change in 3 s at 8, 15, 25 and 35 m/s: the feed-forward law keeps within 0.35 m of
+    the reference and passes the comfort bounds (its feedback distance grows with the speed)."""
+    from coworld_rl.rewards.loop_reference import reference
+
+    for v in (8.0, 15.0, 25.0, 35.0):
+        t = np.arange(1, 9) * 0.5
+        u = np.clip(t / 3.0, 0, 1)
+        y = 4.0 * u * u * (3 - 2 * u)
+        plan = np.stack([v * t, y, np.arctan(np.gradient(y, v * t))], -1)
+        st = track(plan, dict(vx=v, ax=0.0, steering=0.0, yaw_rate=0.0), 5.0, controller="feedforward")
+        ref = reference(plan, 2.5)
+        dx, dy = st["x"] - ref[:, 0], st["y"] - ref[:, 1]
+        assert np.abs(-dx * np.sin(ref[:, 2]) + dy * np.cos(ref[:, 2])).max() < 0.35, v
+        assert comfort(st["ax"], st["heading"]) == 1.0, v

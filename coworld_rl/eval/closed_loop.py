@@ -7,7 +7,8 @@ in turn), the same seeds for every planner. Planners (``--planner``, comma-separ
 
 * ``log-replay`` — the expert: IDM/MOBIL drives the ego for 4 s in a copy of the live road
   (reactive traffic) and that plan is tracked like any other (privileged: it sees how the traffic
-  reacts, :meth:`PlanningEnv.expert_plan`);
+  reacts, :meth:`PlanningEnv.expert_plan`); in non-reactive traffic the logged expert's own
+  trajectory is tracked instead (:meth:`PlanningEnv.logged_plan`, nuPlan's log replay);
 * ``constant-velocity`` — the current speed straight ahead;
 * ``pdm-closed`` — the PDM-Closed-style rule planner replanning every 0.5 s on a Scene rebuilt from
   the observation with constant-velocity agent forecasts (:func:`~coworld_rl.envs.planning.to_scene`;
@@ -28,6 +29,12 @@ multiplier a planner that stands still would score 7/12). ``completion`` is 1 wh
 reached, else ``min(1, progress / expert progress)`` where the expert progress is that of the
 expert IDM/MOBIL driving itself on the same seed and horizon (``reference`` in the JSON). The
 summary has the means overall and per family (rates for the booleans).
+
+Traffic (``--traffic``): ``reactive`` (nuPlan's R, the default), ``non-reactive`` (NR: the agents replay
+the expert's own episode and ignore the ego, ``PlanningEnv(reactive=False)``) or ``both``: every
+planner drives both (NR results under ``--out/non-reactive``), and the table gives each rate as
+NR / R and the columns CL NR, CL R and R − NR (the paired difference, 95 % bootstrap within families).
+The expert's reference progress is the same in both (the expert drives itself alike).
 
 Training seeds: ``NAME=RUN_A+RUN_B+RUN_C`` is one row of several trained models (e.g. one RL recipe
 run with three seeds). Each member drives the same episodes (``--out/NAME/seed<i>/closed_loop.json``);
