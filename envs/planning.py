@@ -631,8 +631,13 @@ class PlanningEnv(gym.Env):
         road, me = ep.road, self.ego
         # non-reactive: the planned ego replaces the logged expert in the copy (its traffic then reacts
         # to it there: the expert's forecast, while the live traffic keeps to the log)
-        others = [v for v in road.vehicles if v is not me and v is not self.shadow]
-        near = [me] + [v for v in others if np.linalg.norm(v.position - me.position) < reach]
+        near = [
+            v
+            for v in road.vehicles
+            if v is not self.shadow and (v is me or np.linalg.norm(v.position - me.position) < reach)
+        ]
+        if self.shadow is not None:
+            near.insert(0, me)
         shallow = copy.copy(road)
         shallow.vehicles, shallow.objects = near, list(road.objects)
         memo = {id(road.network): road.network, id(road): shallow, id(ep.ctx): None}
