@@ -150,7 +150,8 @@ class PlanningConfig:
     (curvature feed-forward + state feedback, :func:`~coworld_rl.envs.tracking.feedforward_command`) or
     ``navsim-lqr`` (the scorer's NAVSIM LQR; docs/closed_loop_controller.md compares them)."""
     controller_distance: float = 4.0
-    """Settling distance (m) of the ``feedforward`` law's feedback."""
+    """Shortest settling distance (m) of the ``feedforward`` law's feedback (it is ``max(this,
+    FF_TIME * speed)``, :data:`~coworld_rl.envs.tracking.FF_TIME` = 0.5 s)."""
     reactive: bool = True
     """Reactive traffic (nuPlan's "R"): the agents are highway-env's IDM/MOBIL cars reacting to the ego.
     ``False`` is nuPlan's non-reactive "NR" mode: every agent, script and spawn replays the expert's
