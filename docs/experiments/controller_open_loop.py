@@ -51,4 +51,4 @@ if __name__ == "__main__":
     data, split, out, law = sys.argv[1:5]
     if law != "scorer":
         scorer.simulate_candidates = env_simulation(law)
-    main(["--planner", "log-replay", "--data", data, "--split", split, "--out", out, "--no-progress"])
+    main(["--planner", "log-replay", "--data", data, "--split", split, "--out", out])
