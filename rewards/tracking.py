@@ -9,6 +9,14 @@ itself, which is array-agnostic, called on floats) and the same tridiagonal curv
 instead of the vectorised Thomas sweep). ``tests/test_planning_env.py`` checks it against
 ``simulate`` to 1e-9, and the lateral command against the scorer's bit for bit.
 
+Two lateral laws (``track(..., controller=)``, ``PlanningConfig.controller``; docs/closed_loop_controller.md):
+
+* ``navsim-lqr`` — NAVSIM's one-step lateral LQR, the scorer's (the open-loop benchmark always uses it);
+* ``feedforward`` — the env's closed-loop law: curvature feed-forward from the same fitted curvature
+  profile plus critically damped feedback on the lateral and heading errors
+  (:func:`feedforward_command`). Everything else (reference, velocity and curvature fits,
+  longitudinal LQR, bicycle, actuator lags) is the scorer's in both.
+
 Frames: the plan's ego frame (origin at the ego centre at replanning time, +y to the driver's
 right). States are rear-axle quantities as in the scorer (rear axle at ``(-L/2, 0, 0)`` at t0).
 """
@@ -56,15 +64,61 @@ def _curvature_profile(ref: np.ndarray, v: np.ndarray) -> np.ndarray:
     return x / dt
 
 
-def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = S_STATES - 1) -> dict[str, np.ndarray]:
+FF_DISTANCE = 4.0
+"""Default shortest settling distance (m) of :func:`feedforward_command`'s feedback."""
+FF_TIME = 0.5
+"""Settling time (s) of the feedback: the distance is ``max(FF_DISTANCE, FF_TIME * v)`` (a fixed
+distance is unstable at highway speed, where one 0.1 s step covers most of it)."""
+FF_RESPONSE = 0.2
+"""Time constant (s) of the steering's approach to the wanted angle (one step would be the bicycle's
+0.07 s lag, with yaw accelerations past the comfort bound at every knot of the linear reference)."""
+_STEER_LAG = DT_SIM / (DT_SIM + sim.STEERING_TIME_CONSTANT)
+
+
+def feedforward_command(
+    e_lat: float, e_head: float, steer: float, kappa: float, wheelbase: float, d: float, response: float = FF_RESPONSE
+) -> float:
+    """Steering-rate command of the env's ``feedforward`` lateral law.
+
+    Kinematic bicycle on the rear axle: ``d e_lat / ds = e_head``, ``d e_head / ds = tan(steer) / L - kappa_ref``.
+    The wanted curvature ``kappa_ref - e_lat / d^2 - 2 e_head / d`` (``kappa`` = the reference curvature
+    previewed by the steering's delay, plus critically damped feedback settling within about ``d``
+    metres) gives the wanted steering ``atan(L kappa)``; the rate command approaches it with time
+    constant ``response`` (at least the one step the bicycle's first-order steering lag allows).
+    """
+    want = math.atan(wheelbase * (kappa - e_lat / (d * d) - 2.0 * e_head / d))
+    return (want - steer) / max(DT_SIM * _STEER_LAG, response)
+
+
+CONTROLLERS = ("navsim-lqr", "feedforward")
+"""Lateral laws of :func:`track`: NAVSIM's LQR (the scorer's) and curvature feed-forward + state feedback."""
+
+
+def track(
+    plan: np.ndarray,
+    init: dict[str, float],
+    length: float,
+    steps: int = S_STATES - 1,
+    controller: str = "navsim-lqr",
+    lookahead: float = FF_DISTANCE,
+    settle_time: float = FF_TIME,
+    response: float = FF_RESPONSE,
+) -> dict[str, np.ndarray]:
     """Track ``plan (T, 3)`` centre poses (0.5 ... 4 s, ego frame) for ``steps`` 0.1 s steps.
 
     ``init`` holds the t0 rear-axle state (``vx, ax, steering, yaw_rate``; x, y, heading are the
     rear axle at ``(-L/2, 0, 0)``); ``length`` is the wheelbase (= ego length, see
     :mod:`~coworld_rl.rewards.simulate`). Returns ``(steps + 1,)`` arrays for ``x, y, heading, vx,
     ax, steering, steering_rate, yaw_rate, yaw_acc`` (row 0 = t0), equal to the first rows of the
-    scorer's ``simulate``.
+    scorer's ``simulate`` with ``controller="navsim-lqr"``. ``controller="feedforward"`` keeps the
+    reference, the fits, the longitudinal LQR and the bicycle and replaces the lateral LQR by
+    :func:`feedforward_command` with settling distance ``max(lookahead, settle_time * v)`` (m) and
+    steering time constant ``response`` (s), previewing the curvature by ``1 + response / 0.1`` steps.
     """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"track: controller must be one of {CONTROLLERS}, got {controller!r}")
+    feedforward = controller == "feedforward"
+    preview = 1 + int(round(max(response, 0.0) / DT_SIM))
     dt = DT_SIM
     ref = reference(np.asarray(plan, np.float64), length / 2)  # (S, 3) rear-axle reference
     n = len(ref) - 1
@@ -84,6 +138,7 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
     # Python floats in the loop (the same IEEE doubles as numpy scalars, without numpy's scalar
     # dispatch); the constant factors are hoisted, each expression keeps the scorer's order
     v_ref_list = v_prof[ref_idx].tolist()
+    k_list = k_prof.tolist()
     ref_list = ref.tolist()
     stop_v, stop_gain, max_steer = sim.STOPPING_VELOCITY, sim.STOPPING_GAIN, sim.MAX_STEERING
     b_long = sim.HORIZON * dt
@@ -104,7 +159,12 @@ def track(plan: np.ndarray, init: dict[str, float], length: float, steps: int = 
             a_cmd, sr_cmd = -stop_gain * (v - v_ref), 0.0
         else:
             a_cmd = long_gain * (v - v_ref) / long_den
-            sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeats[i], wheelbase)
+            if feedforward:
+                d = max(lookahead, settle_time * v)
+                kappa = k_list[min(i + preview, n - 1)]
+                sr_cmd = feedforward_command(e_lat, e_head, steer, kappa, wheelbase, d, response)
+            else:
+                sr_cmd = sim.lateral_command(e_lat, e_head, steer, v, a_cmd, kfeats[i], wheelbase)
         # bicycle: the scorer's explicit Euler on the old state, first-order actuator lags
         acc_new = acc + acc_lag * (a_cmd - acc)
         steer_upd = steer + steer_lag * (steer + dt * sr_cmd - steer)
