@@ -10,7 +10,7 @@ Rows (all in one run, side by side, on val seeds, families and variants in turn)
 * ``serial`` — :func:`coworld_rl.eval.closed_loop.planner_driver`, the one-episode driver: one
   episode at a time, one ``plan`` call of batch 1 per env step (what ``eval --closed-loop
   --batch 1`` and the unbatched RL collector do);
-* ``batched N`` — N episodes in lockstep (:mod:`coworld_rl.eval.batched`): one planner call per
+* ``batched N`` — N episodes in lockstep (:mod:`coworld_rl.eval.episodes`): one planner call per
   env step for all N (HMEF's ODE chain in one forward pass, row-exact), then N env steps;
 * ``batched N, W processes`` (``--workers``, largest N only) — the same split over W processes with
   a planner each (``eval --closed-loop --workers W``; the RL collector's workers): all their steps
@@ -107,8 +107,8 @@ def drive(planner, n: int, steps: int, todo: list, env_kw: dict, trace: dict) ->
     episode at a time, 8 episodes); ``trace[(episode, step)] = (reward, plan)``."""
     import torch
 
-    from coworld_rl.eval.batched import batch_driver
     from coworld_rl.eval.closed_loop import planner_driver
+    from coworld_rl.eval.episodes import batch_driver
     from coworld_rl.models.hmef.features import clear_feature_memo
 
     clear_feature_memo()  # the planner's in-process feature memo would serve the episodes driven before

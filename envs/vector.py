@@ -18,7 +18,7 @@ Autoreset: :data:`AUTORESET_MODE` (``SAME_STEP``) is the mode this project uses 
 and SB3: the step that ends an episode returns the *next* episode's first observation, with the
 last one in ``info["final_obs"]`` (SB3's ``terminal_observation``). TorchRL asks for ``DISABLED``
 (it resets ended sub-envs itself with ``options["reset_mask"]``, gymnasium >= 1.1), and the
-closed-loop evaluation drives its own episode schedule (:mod:`coworld_rl.eval.batched`). A
+closed-loop evaluation drives its own episode schedule (:mod:`coworld_rl.eval.episodes`). A
 sub-env's next episode draws its seed from the sub-env's own RNG, seeded by its first reset
 (PlanningEnv's ``reset(seed=None)``), so the sequence of episodes is fixed by the reset seed.
 
@@ -51,8 +51,6 @@ def make_vec(
         raise ValueError(f"make_vec: num_envs must be >= 1, got {num_envs}")
     if vectorization_mode not in ("sync", "async"):
         raise ValueError(f"make_vec: vectorization_mode must be 'sync' or 'async', got {vectorization_mode!r}")
-    import coworld_rl.envs  # noqa: F401  (registers the ids)
-
     return gym.make_vec(
         PLANNING_ID,
         num_envs=num_envs,

@@ -67,7 +67,7 @@ def test_batched_eval_rows_equal_the_serial_driver():
     """``eval --closed-loop``'s rows: the one-episode driver (``--batch 1``) and the lockstep driver,
     with slots refilled as episodes end (batch 3) and every episode at once (batch 32)."""
     from coworld_rl.eval import closed_loop as cl
-    from coworld_rl.eval.batched import episodes, hmef_planner
+    from coworld_rl.eval.episodes import episodes, hmef_planner
     from coworld_rl.models.hmef.features import clear_feature_memo
 
     drive = cl.planner_driver(tiny_planner())

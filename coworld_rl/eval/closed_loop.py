@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,12 +64,25 @@ import numpy as np
 from coworld_rl import stats
 from coworld_rl.checkpoint import _weights_of, json_key, sha256_of
 from coworld_rl.config import cli
-from coworld_rl.data import atomic_write_bytes, atomic_write_json, collate
-from coworld_rl.envs.planning import PlanningEnv, to_observation, to_scene
+from coworld_rl.data import atomic_write_bytes, atomic_write_json
 from coworld_rl.envs.scenarios import VARIANTS
-from coworld_rl.models.registry import planner_from_checkpoint
-from coworld_rl.rewards import REFERENCE_PLANNERS
-from coworld_rl.rewards.planners import PDMClosedPlanner
+from coworld_rl.eval.episodes import (  # noqa: F401 (re-exported: the one-episode API beside the job)
+    MIN_PROGRESS,
+    Driver,
+    _batched_task,
+    _drive,
+    _episode_task,
+    _init_worker,
+    episode_score,
+    episodes,
+    expert_progress,
+    log_replay,
+    make_driver,
+    make_name,
+    planner_driver,
+    ray_episodes,
+    run_episode,
+)
 from coworld_rl.types import SCENARIO_FAMILIES
 
 EPISODE_KEYS = (
@@ -132,7 +145,7 @@ class ClosedLoopEvalConfig:
     way."""
     batch: int = 32
     """Episodes driven in lockstep per process, one planner call per env step for all of them
-    (:mod:`coworld_rl.eval.batched`; 1 = one episode at a time). Rows are the same either way."""
+    (:mod:`coworld_rl.eval.episodes`; 1 = one episode at a time). Rows are the same either way."""
     ray_address: str = ""
     """Drive the episodes as ``workers`` Ray tasks (``local``: a Ray instance started here; else a
     cluster address; "" = no Ray). Rows are the same as in-process."""
@@ -182,62 +195,6 @@ def full() -> ClosedLoopEvalConfig:
 PRESETS = {"tiny": tiny, "full": full}
 
 
-# ----------------------------------------------------------------------------------- drivers
-Driver = Callable[[Any, dict], np.ndarray]
-"""``driver(env, obs) -> plan (T, 3)``: what a planner does at one env step."""
-
-
-def planner_driver(planner) -> Driver:
-    """A planner's ``plan(batch) -> (B, T, 3)`` on the env's observation, rebuilt as the planner's
-    :class:`~coworld_rl.types.Observation` (a Scene with constant-velocity agent forecasts for
-    scorer-based planners, which read agents over the 4 s)."""
-    import torch
-
-    scene_based = isinstance(planner, PDMClosedPlanner)
-
-    def drive(env, obs) -> np.ndarray:
-        sid = env.unwrapped.observation_id()  # per step: a noise-seeded planner draws afresh at each replan
-        rec = to_scene(obs, sid) if scene_based else to_observation(obs, sid)
-        with torch.no_grad():
-            plan = planner.plan([rec] if scene_based else collate([rec]))
-        return np.asarray(torch.as_tensor(plan).detach().cpu()[0], np.float32)
-
-    drive.planner = planner  # the batched driver plans every live episode with it at once
-    return drive
-
-
-def log_replay(env, obs) -> np.ndarray:
-    """The expert row: in reactive traffic the IDM/MOBIL expert's plan from the current state
-    (:meth:`~coworld_rl.envs.planning.PlanningEnv.expert_plan`), in non-reactive traffic the logged
-    expert's trajectory (:meth:`~coworld_rl.envs.planning.PlanningEnv.logged_plan`, nuPlan's log replay)."""
-    env = env.unwrapped
-    return env.expert_plan() if env.cfg.reactive else env.logged_plan()
-
-
-def make_driver(spec: str, device: str = "cpu") -> tuple[str, Driver, bool]:
-    """``(name, driver, privileged)`` for a ``--planner`` entry."""
-    if spec == "log-replay":
-        return spec, log_replay, True
-    if spec in REFERENCE_PLANNERS:
-        return spec, planner_driver(REFERENCE_PLANNERS[spec]()), False
-    path = Path(spec)
-    if not path.exists():
-        raise SystemExit(
-            f"closed-loop: --planner {spec!r} is neither one of {sorted(REFERENCE_PLANNERS)} "
-            "nor an existing checkpoint directory"
-        )
-    planner = planner_from_checkpoint(path, device)
-    if hasattr(planner, "eval"):
-        planner.eval()
-    return make_name(spec), planner_driver(planner), bool(getattr(planner, "privileged", False))
-
-
-def make_name(spec: str) -> str:
-    """The table name of a ``--planner`` entry: the reference planner's name, or the run folder's."""
-    path = Path(spec)
-    return spec if not path.exists() else (path.name if path.name != "checkpoint" else path.parent.name)
-
-
 # ----------------------------------------------------------------------------------- episodes
 def episode_plan(cfg: ClosedLoopEvalConfig) -> list[tuple[str, str, int]]:
     """``(family, variant, seed)`` of every episode: seeds ``seed_start + i``, variants in turn."""
@@ -246,102 +203,12 @@ def episode_plan(cfg: ClosedLoopEvalConfig) -> list[tuple[str, str, int]]:
     ]
 
 
-def _env(family: str, variant: str, horizon_s: float, **overrides):
-    return PlanningEnv(family=family, variant=variant, horizon_s=horizon_s, **overrides)
-
-
-def expert_progress(family: str, variant: str, seed: int, horizon_s: float = 0.0, **overrides) -> dict:
-    """The expert driving itself (``ego_driver="expert"``): its route progress and whether it
-    reached the goal, the reference of ``completion``."""
-    env = _env(family, variant, horizon_s, ego_driver="expert", **overrides)
-    env.reset(seed=seed)
-    dummy = np.zeros((8, 3), np.float32)
-    while True:
-        _, _, term, trunc, info = env.step(dummy)
-        if term or trunc:
-            return {"progress": info["progress"], "goal": info["goal_reached"], "crashed": info["crashed"]}
-
-
-def run_episode(
-    driver: Driver,
-    family: str,
-    variant: str,
-    seed: int,
-    horizon_s: float = 0.0,
-    reference: dict | None = None,
-    **overrides,
-) -> dict:
-    """Drive one episode; returns its row (see module doc)."""
-    env = _env(family, variant, horizon_s, **overrides)
-    obs, _ = env.reset(seed=seed)
-    rewards, ttc, comfort = [], [], []
-    info: dict = {}
-    while True:
-        obs, r, term, trunc, info = env.step(driver(env, obs))
-        rewards.append(r)
-        ttc.append(info["rewards"]["ttc"])
-        comfort.append(info["rewards"]["comfort"])
-        if term or trunc:
-            break
-    from coworld_rl.eval.batched import episode_row
-
-    ref = reference or expert_progress(family, variant, seed, horizon_s, **overrides)
-    return episode_row(family, variant, seed, rewards, ttc, comfort, info, ref)
-
-
-MIN_PROGRESS = 0.2
-"""nuPlan's "ego is making progress" multiplier: a route completion below this scores 0."""
-
-
-def episode_score(row: dict) -> float:
-    """nuPlan-style closed-loop score of one episode (module doc)."""
-    gate = (
-        (0.0 if row["at_fault"] else 1.0) * (0.0 if row["offroad"] else 1.0) * float(row["completion"] >= MIN_PROGRESS)
-    )
-    return gate * (5 * row["completion"] + 5 * row["ttc"] + 2 * row["comfort"]) / 12
-
-
 def summarize(rows: list[dict]) -> dict:
     def means(sub):
         return {k: float(np.mean([float(r[k]) for r in sub])) for k in SUMMARY_KEYS} | {"episodes": len(sub)}
 
     fams = [f for f in SCENARIO_FAMILIES if any(r["family"] == f for r in rows)]
     return {"overall": means(rows), "by_scenario": {f: means([r for r in rows if r["family"] == f]) for f in fams}}
-
-
-_WORKER: dict = {}
-"""The planner of an episode worker process (built once by :func:`_init_worker`)."""
-
-
-def _init_worker(spec: str, device: str, threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-    _WORKER["driver"] = make_driver(spec, device)[1]
-
-
-def _drive(driver: Driver, task: tuple) -> tuple[dict, dict]:
-    """One episode: ``(row, expert reference)``; the reference is computed when the task has none."""
-    family, variant, seed, horizon_s, ref, overrides = task
-    ref = ref or expert_progress(family, variant, seed, horizon_s, **overrides)
-    return run_episode(driver, family, variant, seed, horizon_s, ref, **overrides), ref
-
-
-def _episode_task(task: tuple) -> tuple[dict, dict]:
-    """:func:`_drive` in a worker process, with the planner :func:`_init_worker` built."""
-    return _drive(_WORKER["driver"], task)
-
-
-def _batched(driver: Driver, tasks: list[tuple], batch: int) -> list[tuple[dict, dict]]:
-    """``(row, reference)`` of ``tasks`` driven ``batch`` at a time in lockstep (coworld_rl.eval.batched)."""
-    from coworld_rl.eval.batched import episodes
-
-    return [(row, ref) for _, row, ref in episodes(driver, tasks, batch)]
-
-
-def _batched_task(args: tuple) -> list[tuple[dict, dict]]:
-    """:func:`_batched` in a worker process, with the planner :func:`_init_worker` built."""
-    return _batched(_WORKER["driver"], *args)
 
 
 def _episodes(
@@ -357,13 +224,9 @@ def _episodes(
     are the same)."""
     tasks = [(f, v, s, cfg.horizon_s, references.get(f"{f}/{v}/{s}"), overrides) for f, v, s in plan]
     if cfg.ray_address:
-        from coworld_rl.eval.batched import ray_episodes
-
         yield from ray_episodes(spec, tasks, cfg.batch, cfg.ray_address, cfg.workers, cfg.device, cfg.threads)
         return
     if cfg.batch > 1 and (cfg.workers == 1 or len(plan) == 1):
-        from coworld_rl.eval.batched import episodes
-
         for _, row, ref in episodes(driver, tasks, cfg.batch):
             yield row, ref
         return
