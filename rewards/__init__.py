@@ -9,8 +9,8 @@ or model code: the package is usable on its own. Example (runs in the tests)::
     x = np.arange(-50.0, 151.0, 2.0)                                   # two straight lanes, 4 m apart
     lanes = np.stack([np.stack([x, np.full_like(x, y)], -1) for y in (0.0, 4.0)])[None]   # (B=1, L=2, P, 2)
     car = np.array([30.0, 0.0, 0.0, 5.0, 2.0]) + np.arange(41)[:, None] * [1.2, 0, 0, 0, 0]  # 12 m/s, 30 m ahead
-    ctx = ScoringContext.from_arrays(lanes=lanes, lane_widths=4.0, speed=[20.0],
-                                     agents=car[None, :, None]).with_pdm_reference()
+    ctx = with_pdm_reference(context_from_arrays(lanes=lanes, lane_widths=4.0, speed=[20.0],
+                                                 agents=car[None, :, None]))
     plans = torch.zeros(1, 2, 8, 3, dtype=torch.float64)              # (B, G, T, 3): x, y, heading at 2 Hz
     plans[0, :, :, 0] = torch.tensor([20.0, 13.0])[:, None] * torch.arange(1, 9) * 0.5
     result = score(ctx, plans)
@@ -19,7 +19,7 @@ or model code: the package is usable on its own. Example (runs in the tests)::
 Frames: each scene's ego frame (origin at the ego centre, +x along its heading, centre poses).
 
 * :func:`score` — NAVSIM v1.1 PDMS and v2 EPDMS sub-metrics for ``(B, G, T, 3)`` plans.
-* :class:`ScoringContext` — per-scene tensors prepared once (``from_scenes`` or ``from_arrays``,
+* :class:`ScoringContext` — per-scene tensors prepared once (``from_scenes``, or :func:`context_from_arrays`,
   :mod:`~coworld_rl.rewards.standalone`); pass it to :func:`score` repeatedly.
 * :func:`~coworld_rl.rewards.centerline.check_centerline` — the centreline sanity check.
 * :func:`metric_cache`, :func:`is_challenging` — the scene filter used by ``coworld-rl collect``.
@@ -52,8 +52,10 @@ from coworld_rl.rewards.planners import (
     LogReplayPlanner,
     PDMClosedPlanner,
     pdm_closed,
+    with_pdm_reference,
 )
 from coworld_rl.rewards.scorer import METRIC_KEYS, PDMSResult, score
+from coworld_rl.rewards.standalone import context_from_arrays
 
 __all__ = [
     "CV_MAX",
@@ -65,8 +67,10 @@ __all__ = [
     "PDMClosedPlanner",
     "PDMSResult",
     "ScoringContext",
+    "context_from_arrays",
     "is_challenging",
     "metric_cache",
     "pdm_closed",
     "score",
+    "with_pdm_reference",
 ]

@@ -7,7 +7,7 @@ stores lanes as polylines in road-network order, with the centreline lanes flagg
 follows another when its first point continues the other's last point (within :data:`JOIN_GAP`,
 not behind it, heading within :data:`JOIN_ANGLE`). Nothing here depends on how the lanes were cut,
 so the same code serves scenes and the plain-array interface
-(:meth:`~coworld_rl.rewards.context.ScoringContext.from_arrays`).
+(:func:`~coworld_rl.rewards.standalone.context_from_arrays`).
 
 :func:`check_centerline` is the collection-wide sanity check (``coworld-rl
 check-centreline --data DIR``): every flagged lane is on the chain, the chain moves

@@ -231,23 +231,6 @@ class ScoringContext:
             device=device,
         )
 
-    @classmethod
-    def from_arrays(cls, device: str = "cpu", **arrays) -> ScoringContext:
-        """A context from plain batched arrays, no :class:`Scene` needed; arguments and defaults in
-        :func:`coworld_rl.rewards.standalone.context_from_arrays`."""
-        # why: a circle otherwise: standalone builds this class; the constructor is offered here for convenience
-        from coworld_rl.rewards.standalone import context_from_arrays
-
-        return context_from_arrays(device=device, **arrays)
-
-    def with_pdm_reference(self) -> ScoringContext:
-        """A copy whose ``reference_progress`` is the PDM-Closed-style planner's (what
-        :func:`~coworld_rl.rewards.metric_cache` stores for scenes)."""
-        # why: a circle otherwise: the planner scores this class; the method is offered here for convenience
-        from coworld_rl.rewards.planners import pdm_closed
-
-        return self.with_reference_progress(pdm_closed(self)["reference_progress"])
-
     def with_reference_progress(self, progress: torch.Tensor) -> ScoringContext:
         """A shallow copy with ``reference_progress (B,)`` replaced."""
         import dataclasses

@@ -194,6 +194,13 @@ def pdm_closed(ctx: ScoringContext) -> dict[str, torch.Tensor]:
     return {"plan": props[bi, idx], "index": idx, "reference_progress": ref, "pdms": pdms, "proposals": props}
 
 
+def with_pdm_reference(ctx: ScoringContext) -> ScoringContext:
+    """A copy of ``ctx`` whose ``reference_progress`` is the PDM-Closed-style planner's (what
+    :func:`~coworld_rl.rewards.metric_cache` stores for scenes): EP's reference for a context built
+    from arrays (:func:`~coworld_rl.rewards.standalone.context_from_arrays`)."""
+    return ctx.with_reference_progress(pdm_closed(ctx)["reference_progress"])
+
+
 class PDMClosedPlanner:
     """PDM-Closed-style rule planner (see module doc)."""
 

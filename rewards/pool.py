@@ -28,7 +28,6 @@ from typing import Any
 import torch
 
 from coworld_rl.rewards.heap import keep_freed_heap
-from coworld_rl.rewards.scorer import FAST, _chunked_raw
 
 CONTEXTS_KEPT = 4
 """Contexts a worker keeps (least recently used first out)."""
@@ -36,11 +35,13 @@ _tokens = itertools.count()
 _pool: list | None = None
 
 
-def _worker(conn) -> None:
-    """Worker loop: ``(token, ctx or None, args)`` in, ``("ok", packed)`` or ``("err", text)`` out."""
-    torch.set_num_threads(FAST["threads"] or 1)
-    if FAST["keep_heap"]:
-        keep_freed_heap(FAST["keep_heap"])
+def _worker(conn, raw: Callable, settings: dict) -> None:
+    """Worker loop: ``(token, ctx or None, args)`` in, ``("ok", packed)`` or ``("err", text)`` out.
+    ``raw`` is the scorer's chunked sub-metric function and ``settings`` its ``FAST`` dict, handed
+    in by the caller (spawn pickles the function by name) so that this module never imports the scorer."""
+    torch.set_num_threads(settings["threads"] or 1)
+    if settings["keep_heap"]:
+        keep_freed_heap(settings["keep_heap"])
     contexts: OrderedDict = OrderedDict()
     while True:
         msg = conn.recv()
@@ -53,7 +54,7 @@ def _worker(conn) -> None:
                 while len(contexts) > CONTEXTS_KEPT:
                     contexts.popitem(last=False)
             contexts.move_to_end(token)
-            conn.send(("ok", _pack(_chunked_raw(contexts[token], traj, prev, keep_states, True, sim_dtype))))
+            conn.send(("ok", _pack(raw(contexts[token], traj, prev, keep_states, True, sim_dtype))))
         except Exception:  # report to the caller, keep serving
             conn.send(("err", traceback.format_exc()))
 
@@ -80,7 +81,7 @@ def _unpack(packed) -> dict[str, Any]:
     return out
 
 
-def _start(n: int) -> list:
+def _start(n: int, raw: Callable, settings: dict) -> list:
     """``n`` spawned worker processes: ``[(process, connection, tokens sent)]``; the tokens mirror
     the worker's context cache (same least-recently-used rule, same order of uses)."""
     import torch.multiprocessing as tmp
@@ -89,7 +90,7 @@ def _start(n: int) -> list:
     workers = []
     for _ in range(n):
         parent, child = mp.Pipe()
-        p = mp.Process(target=_worker, args=(child,), daemon=True)
+        p = mp.Process(target=_worker, args=(child, raw, dict(settings)), daemon=True)
         # the worker needs only this module: hide the caller's __main__ from spawn, which would
         # otherwise re-run the caller's script in the child (and fail without a __main__ guard)
         main = sys.modules["__main__"]
@@ -125,25 +126,33 @@ def worker_pids() -> list[int]:
     return [p.pid for p, _, _ in _pool or [] if p.is_alive()]
 
 
-def _workers(n: int) -> list:
+def _workers(n: int, raw: Callable, settings: dict) -> list:
     global _pool
     if _pool is not None and (len(_pool) != n or not all(p.is_alive() for p, _, _ in _pool)):
         shutdown()
     if _pool is None:
-        _pool = _start(n)
+        _pool = _start(n, raw, settings)
     return _pool
 
 
 def parallel_raw(
-    ctx, traj: torch.Tensor, previous_states: dict | None, keep_states: bool, sim_dtype, n_procs: int, local: Callable
+    ctx,
+    traj: torch.Tensor,
+    previous_states: dict | None,
+    keep_states: bool,
+    sim_dtype,
+    n_procs: int,
+    local: Callable,
+    settings: dict,
 ) -> dict[str, Any]:
     """``_chunked_raw(ctx, traj, ...)`` with the G candidates of ``traj (B, G, T, 3)`` split over
-    the caller (``local``, which scores the first share) and ``n_procs - 1`` worker processes.
+    the caller (``local``, which scores the first share) and ``n_procs - 1`` worker processes, which
+    run the same ``local`` with ``settings`` (the scorer's ``FAST``: threads, heap) when they start.
     Returns the same dict of ``(B, G)`` tensors (``states``: dict of ``(B, G, S)``)."""
     g = traj.shape[1]
     bounds = [round(g * i / n_procs) for i in range(n_procs + 1)]
     token = ctx.extras.setdefault("_pool_token", next(_tokens))
-    pool = _workers(n_procs - 1)
+    pool = _workers(n_procs - 1, local, settings)
 
     def part(x, i):
         return x if x.shape[1] == 1 else x[:, bounds[i] : bounds[i + 1]]

@@ -81,6 +81,7 @@ from coworld_rl.rewards.comfort_rows import comfort_v1_rows, history_comfort_row
 from coworld_rl.rewards.context import ScoringContext
 from coworld_rl.rewards.geometry import box_corners, lane_bits, lane_membership
 from coworld_rl.rewards.heap import keep_freed_heap
+from coworld_rl.rewards.pool import parallel_raw
 from coworld_rl.rewards.simulate import STATE_KEYS, reference_poses, reference_rows, simulate_reference, simulate_rows
 from coworld_rl.rewards.subcells import SUB, fine_table, lane_bits_fast, lane_bits_fine, subcell_table
 from coworld_rl.types import T_PLAN, Scene
@@ -661,10 +662,7 @@ def score(
     try:
         n_procs = FAST["workers"] if fast and not reference else 1
         if n_procs > 1 and traj.shape[1] >= n_procs and traj.shape[0] * traj.shape[1] >= FAST["min_parallel"]:
-            # why: a circle otherwise (the pool's workers run this module's _chunked_raw); only with FAST workers
-            from coworld_rl.rewards.pool import parallel_raw
-
-            raw = parallel_raw(ctx, traj, previous_states, return_states, sim_dtype, n_procs, _chunked_raw)
+            raw = parallel_raw(ctx, traj, previous_states, return_states, sim_dtype, n_procs, _chunked_raw, FAST)
         else:
             raw = _chunked_raw(ctx, traj, previous_states, return_states, fast, sim_dtype, reference)
     finally:

@@ -1,6 +1,6 @@
 """The scorer without the rest of the library: a :class:`ScoringContext` from plain arrays.
 
-:func:`context_from_arrays` (also ``ScoringContext.from_arrays``) takes batched numpy / torch
+:func:`context_from_arrays` (exported as ``coworld_rl.rewards.context_from_arrays``) takes batched numpy / torch
 arrays in the ego frame of each scene (origin at the ego centre, +x along its heading) and
 returns the same context :meth:`ScoringContext.from_scenes` builds from :class:`Scene` records
 (the example is in the :mod:`coworld_rl.rewards` docstring).
@@ -10,7 +10,7 @@ polyline, see :mod:`~coworld_rl.rewards.geometry`); polygons are not accepted. W
 ``lane_on_centerline`` the centreline is chained from the start lane through the route lanes
 (:func:`~coworld_rl.rewards.centerline.chain_lanes`). Without ``expert`` NAVSIM v2's human
 filter is off (``epdms == epdms_star``). Without ``reference_progress`` EP needs
-:meth:`ScoringContext.with_pdm_reference` (the PDM-Closed-style planner) or
+:func:`~coworld_rl.rewards.planners.with_pdm_reference` (the PDM-Closed-style planner) or
 ``score(..., reference_progress=...)``.
 """
 

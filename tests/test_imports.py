@@ -14,14 +14,6 @@ PACKAGE_DIRS = {  # pyproject's [tool.setuptools.package-dir]
     "coworld_rl.rewards": ROOT / "rewards",
     "coworld_rl.pretrain": ROOT / "pretrain",
 }
-CIRCLE_EDGES = {
-    ("coworld_rl.rewards.context", "coworld_rl.rewards.standalone"): "ScoringContext.from_arrays",
-    ("coworld_rl.rewards.context", "coworld_rl.rewards.planners"): "ScoringContext.with_pdm_reference",
-    ("coworld_rl.rewards.scorer", "coworld_rl.rewards.pool"): "score(fast=True) with FAST['workers'] > 1",
-}
-"""The only imports that close a circle, all inside ``rewards``: convenience methods of the scorer's
-data type that call the modules built on it, and the scorer starting its worker pool. Each stays
-function-local (so no module needs another half-imported) and says why; the circle test leaves them out."""
 WHY = "# why"
 """The comment a function-local project import carries on its line (or the line above): the reason,
 an optional dependency or start-up time, that keeps it out of the module's top."""
@@ -132,10 +124,10 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-def _graph(edges, local: bool | None = None, skip=()) -> dict[str, set[str]]:
+def _graph(edges, local: bool | None = None) -> dict[str, set[str]]:
     graph: dict[str, set[str]] = {}
     for a, b, is_local, _, _ in edges:
-        if (local is None or is_local == local) and (a, b) not in skip:
+        if local is None or is_local == local:
             graph.setdefault(a, set()).add(b)
     return graph
 
@@ -153,16 +145,9 @@ def test_the_graph_sees_the_package():
 
 
 def test_no_import_circle_between_modules():
-    """Module-level and function-local imports together: no module reaches itself (but through the
-    :data:`CIRCLE_EDGES`, which are function-local and say why)."""
-    edges = imports(modules())
-    cycle = find_cycle(_graph(edges, skip=CIRCLE_EDGES))
+    """Module-level and function-local imports together: no module reaches itself."""
+    cycle = find_cycle(_graph(imports(modules())))
     assert cycle is None, "import circle: " + " -> ".join(cycle)
-    for a, b, local, line, src in edges:
-        if (a, b) in CIRCLE_EDGES:
-            assert local, f"{a}:{line} imports {b} at module level, closing a circle: {src.strip()}"
-    found = {(a, b) for a, b, *_ in edges}
-    assert set(CIRCLE_EDGES) <= found, f"stale CIRCLE_EDGES (no such import now): {set(CIRCLE_EDGES) - found}"
 
 
 def test_layering():

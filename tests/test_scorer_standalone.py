@@ -12,7 +12,7 @@ import torch
 
 import coworld_rl.rewards as rewards
 from coworld_rl.data import write_manifest, write_shard
-from coworld_rl.rewards import ScoringContext, metric_cache, score
+from coworld_rl.rewards import ScoringContext, context_from_arrays, metric_cache, score
 from coworld_rl.testing import synthetic_scene, synthetic_scenes
 
 
@@ -83,12 +83,12 @@ def test_from_arrays_matches_from_scenes():
     )  # (B, G=3, T, 3)
     a = score(ScoringContext.from_scenes(scenes), plans)
     arrays = _arrays_of(scenes)
-    b = score(ScoringContext.from_arrays(**arrays), plans)
+    b = score(context_from_arrays(**arrays), plans)
     for k in a:
         assert torch.equal(a[k], b[k]), k
     # derived agent velocities (finite differences) give the same scores on constant-speed traffic
     arrays.pop("agents_velocity")
-    c = score(ScoringContext.from_arrays(**arrays), plans)
+    c = score(context_from_arrays(**arrays), plans)
     assert torch.equal(a["pdms"], c["pdms"]) and torch.equal(a["epdms"], c["epdms"])
 
 
@@ -104,9 +104,9 @@ def test_from_arrays_and_score_errors_are_one_line():
     ]
     for kwargs, msg in cases:
         with pytest.raises(ValueError) as e:
-            ScoringContext.from_arrays(**kwargs)
+            context_from_arrays(**kwargs)
         assert msg in str(e.value) and "\n" not in str(e.value)
-    ctx = ScoringContext.from_arrays(**ok)
+    ctx = context_from_arrays(**ok)
     with pytest.raises(ValueError, match="reference_progress is NaN"):
         score(ctx, torch.zeros(1, 1, 8, 3))
     with pytest.raises(ValueError, match=r"shape \(B, G, T, 3\)"):
