@@ -4,7 +4,7 @@ Works from :class:`~coworld_rl.types.Scene` records or from plain arrays, and ne
 or model code: the package is usable on its own. Example (runs in the tests)::
 
     import numpy as np, torch
-    from coworld_rl.rewards import ScoringContext, score
+    from coworld_rl.rewards import context_from_arrays, score, with_pdm_reference
 
     x = np.arange(-50.0, 151.0, 2.0)                                   # two straight lanes, 4 m apart
     lanes = np.stack([np.stack([x, np.full_like(x, y)], -1) for y in (0.0, 4.0)])[None]   # (B=1, L=2, P, 2)
