@@ -144,6 +144,20 @@ compares them on the test scenes); ``tests/test_scorer_speed_equiv.py`` checks i
 
 METRIC_KEYS = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "lk", "hc", "ec", "epdms")
 """The sub-metrics and aggregates every consumer reads (summary.json, rewards)."""
+METRIC_LABELS = {
+    "nc": "NC",
+    "dac": "DAC",
+    "ddc": "DDC",
+    "ttc": "TTC",
+    "comfort": "C",
+    "ep": "EP",
+    "pdms": "PDMS",
+    "lk": "LK",
+    "hc": "HC",
+    "ec": "EC",
+    "epdms": "EPDMS",
+}
+"""Their column headers in the tables and plots."""
 
 
 @dataclass

@@ -8,21 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from coworld_rl.plots.style import COLORS, plt, save
+from coworld_rl.rewards.scorer import METRIC_LABELS
 
 BAR_METRICS = ("nc", "dac", "ttc", "comfort", "ep", "pdms", "epdms")
-LABELS = {
-    "nc": "NC",
-    "dac": "DAC",
-    "ddc": "DDC",
-    "ttc": "TTC",
-    "comfort": "C",
-    "ep": "EP",
-    "pdms": "PDMS",
-    "lk": "LK",
-    "hc": "HC",
-    "ec": "EC",
-    "epdms": "EPDMS",
-}
+LABELS = METRIC_LABELS
 
 
 def _value(v) -> tuple[float, float, float]:

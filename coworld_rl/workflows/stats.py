@@ -18,23 +18,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from coworld_rl.rewards.scorer import METRIC_LABELS
 from coworld_rl.stats import bootstrap_ci, cluster_ids, episode_key, paired_difference_ci
 
 METRICS = ("nc", "dac", "ddc", "ttc", "comfort", "ep", "pdms", "lk", "hc", "ec", "epdms")
 """Sub-metrics reported per row (the scorer's names; ``summary.json`` keys)."""
-LABELS = {
-    "nc": "NC",
-    "dac": "DAC",
-    "ddc": "DDC",
-    "ttc": "TTC",
-    "comfort": "C",
-    "ep": "EP",
-    "pdms": "PDMS",
-    "lk": "LK",
-    "hc": "HC",
-    "ec": "EC",
-    "epdms": "EPDMS",
-}
+LABELS = METRIC_LABELS
 
 
 def score_matrix(runs: Sequence[Sequence[Mapping]], key: str) -> np.ndarray:
