@@ -10,6 +10,7 @@ Steps (each is the ordinary job, ``run(cfg)`` in this process on the same preset
     stage3             HMEF diffusion planner on the frozen Stage 2 features    OUT/stage3
     rl                 GRPO over the HMEF denoising chain                       OUT/rl
     eval               VLM only (Stage 2), HMEF w/o RL (Stage 3), HMEF w/ RL
+    closed-loop        every reference and learned row driven in live highway-env  OUT/eval/closed-loop
     plots              training curves, bird's-eye views, metric bars, world-model strips   OUT/plots
 
 With ``--lanes 2`` (the default) a second process takes the one-thread work that nothing waits
@@ -35,6 +36,7 @@ from pathlib import Path
 from coworld_rl.config import cli, parse_onto, replace_fields
 from coworld_rl.data import atomic_write_bytes, atomic_write_json
 from coworld_rl.envs import collect as collect_job
+from coworld_rl.eval import closed_loop as closed_loop_job
 from coworld_rl.eval import evaluate as eval_job
 from coworld_rl.eval.tables import RESULT_ROWS, results_table
 from coworld_rl.plots.run import PlotConfig, run_plots
@@ -42,7 +44,7 @@ from coworld_rl.pretrain import stage1, stage2, stage3, teachers, vae
 from coworld_rl.rl import grpo
 from coworld_rl.runlog import TENSORBOARD_ENV
 
-STEPS = ("collect", "baselines", "vae", "stage1", "teachers", "stage2", "stage3", "rl", "eval", "plots")
+STEPS = ("collect", "baselines", "vae", "stage1", "teachers", "stage2", "stage3", "rl", "eval", "closed-loop", "plots")
 
 ROWS = RESULT_ROWS
 
@@ -98,6 +100,7 @@ JOBS = {
     "stage3": stage3,
     "rl": grpo,
     "eval": eval_job,
+    "closed-loop": closed_loop_job,
 }
 """The job module behind each pipeline step: its ``PRESETS`` and ``run(cfg)``."""
 
@@ -117,6 +120,7 @@ def step_config(cfg: QuickstartConfig, step: str, **fields):
         "stage3": common | {"stage2": f"{o}/stage2", "teachers": f"{o}/teachers"},
         "rl": common | {"stage3": f"{o}/stage3"},
         "eval": {"data": d, "split": "test", "device": cfg.device},
+        "closed-loop": {"runs": o, "out": f"{o}/eval/closed-loop", "device": cfg.device} | CLOSED_LOOP,
     }[step] | fields
     presets = JOBS[step].PRESETS
     if cfg.preset not in presets:
@@ -124,6 +128,18 @@ def step_config(cfg: QuickstartConfig, step: str, **fields):
     job_cfg = replace_fields(presets[cfg.preset](), values)
     extra = cfg.extra.get(step, [])
     return parse_onto(job_cfg, extra, prog=f"coworld-rl quickstart ({step})") if extra else job_cfg
+
+
+CLOSED_LOOP = {"episodes": 8, "horizon_s": 10.0, "progress": False}
+"""The main job's closed-loop table: 8 test-seed episodes per family of 10 s, for every row."""
+CLOSED_LOOP_REFERENCES = ("log-replay", "constant-velocity", "pdm-closed")
+
+
+def _closed_loop(cfg: QuickstartConfig) -> None:
+    """The references and every learned row of the table that trained (Stage 2, Stage 3, RL)."""
+    runs = [cfg.out / planner[1:] for _, _, planner in ROWS[3:]]
+    trained = [str(r) for r in runs if (r / "checkpoint" / "meta.json").is_file()]
+    closed_loop_job.run(step_config(cfg, "closed-loop"), planners=[*CLOSED_LOOP_REFERENCES, *trained])
 
 
 def _eval(cfg: QuickstartConfig, folder: str, planner: str) -> None:
@@ -148,7 +164,7 @@ LANE2 = (("text", "collect"), ("collect-test", "stage1"), ("stage1-metrics", "st
 past the named step: Stage 1's text encoding beside ``teachers`` (the VAE waits for it), then the
 test split's collection, Stage 1's test rows and the baselines beside ``stage2``. These run on one
 thread; every other step on its usual threads."""
-ORDER2 = ("collect", "teachers", "vae", "stage1", "stage2", "stage3", "rl", "eval", "plots")
+ORDER2 = ("collect", "teachers", "vae", "stage1", "stage2", "stage3", "rl", "eval", "closed-loop", "plots")
 """The first lane's order with ``lanes=2``: the one-thread ``teachers`` first, beside the text."""
 
 
@@ -162,6 +178,8 @@ def _step(cfg: QuickstartConfig, step: str) -> None:
                 cfg.out / planner[1:] / "checkpoint" / "meta.json"
             ).is_file():  # a trained run (not a killed first step)
                 _eval(cfg, folder, planner)
+    elif step == "closed-loop":
+        _closed_loop(cfg)
     elif step == "plots":
         _plots(cfg)
     elif step in ("collect-first", "collect-test"):  # the test split in one process: the second lane has one core
@@ -244,7 +262,7 @@ def run(cfg: QuickstartConfig) -> dict:
         for step in ORDER2 if side else STEPS:
             if step in ("vae", "stage1"):
                 wait("text")  # one thread per lane: the two-thread steps start when the text is encoded
-            if step in ("stage3", "rl", "eval", "plots"):
+            if step in ("stage3", "rl", "eval", "closed-loop", "plots"):
                 wait(*tasks)
             if step in cfg.steps and step not in tasks:
                 run_as = {
@@ -262,6 +280,9 @@ def run(cfg: QuickstartConfig) -> dict:
             pool.shutdown(wait=True, cancel_futures=True)
     wall = round(time.time() - t_start, 1)
     text, found = results_table(cfg.out)
+    closed = cfg.out / "eval" / "closed-loop" / "closed_loop.md"
+    if "closed-loop" in cfg.steps and closed.is_file():
+        text += "\n" + closed.read_text()
     text += (
         "\nStep times (s): "
         + ", ".join(f"{k} {v}" for k, v in timings.items())

@@ -188,3 +188,19 @@ def test_second_lane_collects_the_test_split_into_the_same_data(tmp_path):
         assert set(res["step_seconds"]) == ({"collect"} if lanes == 1 else {"collect", "collect-test"})
     assert shards[1] == shards[2]
     assert "=== quickstart: collect-test ===" in (tmp_path / "r2" / "quickstart-lane2.log").read_text()
+
+
+def test_closed_loop_step_drives_the_references_and_appends_its_table(tmp_path):
+    """The main job's closed-loop step: the three references (no learned run trained here), their
+    rows in ``OUT/eval/closed-loop`` and the table appended to ``results.md``."""
+    from coworld_rl.quickstart import STEPS, run
+
+    assert STEPS.index("eval") < STEPS.index("closed-loop") < STEPS.index("plots")
+    out = tmp_path / "r"
+    small = ["--episodes", "1", "--horizon-s", "1.5", "--families", "highway"]
+    cfg = QuickstartConfig(data=tmp_path / "d", out=out, steps=("closed-loop",), lanes=1, extra={"closed-loop": small})
+    run(cfg)
+    done = sorted(p.parent.name for p in (out / "eval" / "closed-loop").glob("*/closed_loop.json"))
+    assert done == ["constant-velocity", "log-replay", "pdm-closed"]
+    text = (out / "results.md").read_text()
+    assert "Closed loop: 1 episodes per family" in text and "| pdm-closed | all | 1 |" in text
