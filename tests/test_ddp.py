@@ -40,6 +40,9 @@ def _rank_main(rank: int, world_size: int, port: int, run_dir: str) -> None:
     )
     torch.set_num_threads(1)
     _toy_fit(Path(run_dir))
+    # both ranks done before either tears gloo down: rank 1 once aborted (SIGABRT, "terminate called
+    # without an active exception") destroying its group while rank 0 was still finishing
+    torch.distributed.barrier()
     torch.distributed.destroy_process_group()
 
 
