@@ -14,6 +14,22 @@ from coworld_rl.types import DT_PLAN, DT_SIM, H_HIST, S_STATES, T_PLAN, Command,
 
 LANE_WIDTH = 4.0
 
+TINY_VLM = dict(
+    hidden_size=32,
+    num_layers=1,
+    num_heads=2,
+    num_kv_heads=1,
+    vision_depth=1,
+    vision_hidden=32,
+    image_size=32,
+    n_sem=2,
+    n_geo=3,
+    n_dyn=2,
+    n_traj=2,
+    head_hidden=32,
+)
+"""``VLMConfig`` fields of the smallest expert-token VLM that builds (tests and examples on synthetic scenes)."""
+
 
 def _render(
     ego_x: float, ego_y: float, agents_xy: np.ndarray, lanes_y: np.ndarray, size: int, metres: float = 64.0

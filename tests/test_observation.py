@@ -11,7 +11,7 @@ import torch
 from coworld_rl.data import collate
 from coworld_rl.eval.evaluate import planner_batch, score_planner
 from coworld_rl.rewards import REFERENCE_PLANNERS, metric_cache
-from coworld_rl.testing import synthetic_scene
+from coworld_rl.testing import TINY_VLM, synthetic_scene
 from coworld_rl.types import Observation, is_privileged, observe
 
 FUTURE_FIELDS = (
@@ -139,20 +139,7 @@ def _learned_planners(scenes):
     from coworld_rl.models import hmef as H
     from coworld_rl.models.vlm import VLMConfig, VLMPlanner, batch_prompts, build_vlm
 
-    tiny = dict(
-        hidden_size=32,
-        num_layers=1,
-        num_heads=2,
-        num_kv_heads=1,
-        vision_depth=1,
-        vision_hidden=32,
-        image_size=32,
-        n_sem=2,
-        n_geo=2,
-        n_dyn=2,
-        n_traj=2,
-        head_hidden=32,
-    )
+    tiny = {**TINY_VLM, "n_geo": 2}
     vlm = build_vlm(VLMConfig(**tiny), batch_prompts(collate(observe(scenes)))).eval()
     teachers = _Teachers().eval()
     feats = H.compute_features(vlm, teachers, collate(observe(scenes)))

@@ -14,26 +14,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from coworld_rl.testing import TINY_VLM as TINY
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 BLOCKS = re.findall(r"^```python\n(.*?)^```$", README.read_text(), flags=re.S | re.M)
 MAX_LINES = 300
 
-# the smallest expert-token VLM that builds (the sizes of tests/test_vlm.py)
-TINY_VLM = dict(
-    hidden_size=32,
-    num_layers=1,
-    num_heads=2,
-    num_kv_heads=1,
-    vision_depth=1,
-    vision_hidden=32,
-    image_size=32,
-    n_sem=2,
-    n_geo=3,
-    n_dyn=2,
-    n_traj=2,
-    head_hidden=32,
-    use_dyn=False,
-)
+TINY_VLM = {**TINY, "use_dyn": False}  # the smallest VLM that builds, without the world model
 
 
 @pytest.fixture(scope="module")

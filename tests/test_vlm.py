@@ -6,22 +6,9 @@ import torch
 
 from coworld_rl.data import collate
 from coworld_rl.models.vlm import ExpertVLM, VLMConfig, batch_prompts, build_vlm, load_planner, patchify_images
-from coworld_rl.testing import synthetic_scene, synthetic_scenes
+from coworld_rl.testing import TINY_VLM, synthetic_scene, synthetic_scenes
 
-TINY = dict(
-    hidden_size=32,
-    num_layers=1,
-    num_heads=2,
-    num_kv_heads=1,
-    vision_depth=1,
-    vision_hidden=32,
-    image_size=32,
-    n_sem=2,
-    n_geo=3,
-    n_dyn=2,
-    n_traj=2,
-    head_hidden=32,
-)
+TINY = TINY_VLM
 
 
 def _scenes():
